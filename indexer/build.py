@@ -1,0 +1,198 @@
+"""The bulk job: index every image under a folder, in parallel, resumably.
+
+Image ids are paths relative to the folder (with `/` separators). Each batch is committed
+in one transaction, so a killed job loses at most the batch in flight, and a re-run skips
+every image already indexed. Undecodable files are reported, never fatal.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from indexer.decode import ImageDecodeError
+from indexer.features import Features, extract_features
+from indexer.indexing import Indexer, IndexingOptions, load_tree, prepare_entry, save_tree
+from indexer.vocabulary import VocabularyOptions, VocabularyTree, sample_descriptors, train_vocabulary
+from indexer.weighting import WeightingOptions
+from storage.catalogue import NewImage
+from storage.index_store import IndexStore
+
+#: File name endings treated as images (case-insensitive).
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp", ".ppm",
+                            ".pgm", ".pbm", ".pnm", ".gif"})
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Settings of `build_index` and `train_index`."""
+
+    batch_size: int = 200  # images per committed transaction
+    workers: int = 0  # extraction processes; 0 = one per CPU core
+    train_images: int = 5000  # images sampled (seeded) to train the vocabulary
+    vocabulary: VocabularyOptions = VocabularyOptions()  # tree shape and k-means
+    indexing: IndexingOptions = IndexingOptions()  # decoding, SIFT, thumbnails
+    weighting: WeightingOptions = WeightingOptions()  # tf-idf (fixed when the index is created)
+
+
+@dataclass
+class BuildSummary:
+    """What a run did; `failed` lists `(image_id, reason)`."""
+
+    indexed: int = 0
+    skipped: int = 0
+    failed: list[tuple[str, str]] = field(default_factory=list)
+    trained: bool = False
+    seconds: float = 0.0
+
+
+def find_images(root: Path) -> list[tuple[str, Path]]:
+    """`(image_id, path)` for every image file under `root`, sorted by id."""
+    root = Path(root)
+    if not root.is_dir():
+        raise NotADirectoryError(f"{root} is not a folder")
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in filenames:
+            path = Path(dirpath) / name
+            if path.suffix.lower() in IMAGE_SUFFIXES and not name.startswith("."):
+                found.append((path.relative_to(root).as_posix(), path))
+    return sorted(found)
+
+
+# -- worker processes -------------------------------------------------------------------
+_worker_tree: VocabularyTree | None = None
+_worker_options: IndexingOptions = IndexingOptions()
+
+
+def _init_worker(tree_bytes: bytes | None, options: IndexingOptions) -> None:
+    global _worker_tree, _worker_options
+    cv2.setNumThreads(1)  # one process per core already
+    _worker_tree = VocabularyTree.from_bytes(tree_bytes) if tree_bytes else None
+    _worker_options = options
+
+
+def _read(path: Path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
+def _index_one(item: tuple[str, str]) -> NewImage | tuple[str, str]:
+    image_id, path = item
+    try:
+        assert _worker_tree is not None
+        return prepare_entry(image_id, _read(Path(path)), _worker_tree, _worker_options, source_path=path)
+    except (ImageDecodeError, OSError) as exc:
+        return image_id, str(exc)
+    except Exception as exc:  # noqa: BLE001 — one bad file must not stop the job
+        return image_id, f"{type(exc).__name__}: {exc}"
+
+
+def _descriptors_one(item: tuple[str, str]) -> np.ndarray | tuple[str, str]:
+    image_id, path = item
+    try:
+        return extract_features(_read(Path(path)), _worker_options.features).descriptors
+    except Exception as exc:  # noqa: BLE001
+        return image_id, str(exc)
+
+
+def _features_one(item: tuple[str, str]) -> tuple[Features | str, float]:
+    _, path = item
+    start = time.perf_counter()
+    try:
+        features: Features | str = extract_features(_read(Path(path)), _worker_options.features)
+    except Exception as exc:  # noqa: BLE001
+        features = f"{type(exc).__name__}: {exc}"
+    return features, time.perf_counter() - start
+
+
+def extract_many(paths: Sequence[Path], options: IndexingOptions = IndexingOptions(), workers: int = 0,
+                 progress: bool = True, desc: str = "features") -> Iterator[tuple[Features | str, float]]:
+    """Features of each file, in order, extracted in parallel: `(features or error message,
+    seconds spent decoding and extracting)`."""
+    items = [(str(p), str(p)) for p in paths]
+    yield from tqdm(_parallel(_features_one, items, workers, None, options), total=len(items),
+                    desc=desc, unit="img", disable=not progress)
+
+
+def _parallel(fn, items: Sequence[tuple[str, str]], workers: int, tree: VocabularyTree | None,
+              options: IndexingOptions) -> Iterator:
+    workers = workers or os.cpu_count() or 1
+    if workers == 1:
+        _init_worker(tree.to_bytes() if tree else None, options)
+        yield from map(fn, items)
+        return
+    ctx = mp.get_context("spawn")  # no fork of a process holding database connections
+    with ctx.Pool(workers, initializer=_init_worker,
+                  initargs=(tree.to_bytes() if tree else None, options)) as pool:
+        yield from pool.imap(fn, items, chunksize=2)
+
+
+# -- jobs ------------------------------------------------------------------------------
+def train_index(store: IndexStore, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
+                progress: bool = True) -> VocabularyTree:
+    """Train the vocabulary on a seeded sample of `files` and save it in the index."""
+    rng = np.random.default_rng(options.vocabulary.seed)
+    sample = list(files)
+    if len(sample) > options.train_images:
+        sample = [sample[i] for i in sorted(rng.choice(len(sample), options.train_images, replace=False))]
+    items = [(image_id, str(path)) for image_id, path in sample]
+    descriptor_sets = []
+    for result in tqdm(_parallel(_descriptors_one, items, options.workers, None, options.indexing),
+                       total=len(items), desc="features for vocabulary", unit="img", disable=not progress):
+        if isinstance(result, np.ndarray):
+            descriptor_sets.append(result)
+    descriptors = sample_descriptors(descriptor_sets, options.vocabulary.max_training_descriptors, rng)
+    tree = train_vocabulary(descriptors, options.vocabulary, progress=progress)
+    save_tree(store, tree)
+    return tree
+
+
+def build_folder(store: IndexStore, root: Path, options: BuildOptions = BuildOptions(),
+                 progress: bool = True) -> BuildSummary:
+    """Index every image under `root`, named by its path relative to `root`."""
+    return build_index(store, find_images(root), options, progress)
+
+
+def build_index(store: IndexStore, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
+                progress: bool = True) -> BuildSummary:
+    """Index every `(image_id, path)` not yet in the index; train a vocabulary first if
+    the index has none. Safe to interrupt and re-run."""
+    start = time.perf_counter()
+    summary = BuildSummary()
+    tree = load_tree(store)
+    if tree is None:
+        if not files:
+            raise ValueError("no images to train a vocabulary on")
+        tree = train_index(store, files, options, progress)
+        summary.trained = True
+    indexer = Indexer(store, options.indexing, options.weighting)
+    done = store.live_image_ids()
+    pending = [(image_id, str(path)) for image_id, path in files if image_id not in done]
+    summary.skipped = len(files) - len(pending)
+    batch: list[NewImage] = []
+    bar = tqdm(total=len(pending), desc="indexing", unit="img", disable=not progress)
+    for result in _parallel(_index_one, pending, options.workers, tree, options.indexing):
+        if isinstance(result, NewImage):
+            batch.append(result)
+        else:
+            summary.failed.append(result)
+        if len(batch) >= options.batch_size:
+            summary.indexed += len(indexer.add_entries(batch))
+            batch = []
+        bar.update(1)
+    summary.indexed += len(indexer.add_entries(batch))
+    bar.close()
+    if summary.indexed or store.num_segments() > 1 or store.get_meta("norms_generation") is None:
+        indexer.prepare()
+    summary.seconds = time.perf_counter() - start
+    return summary

@@ -1,0 +1,90 @@
+"""Command-line commands of the indexer: `viewfinder build` and `viewfinder train`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from indexer.build import BuildOptions, build_folder, find_images, train_index
+from indexer.features import FeatureOptions
+from indexer.indexing import IndexingOptions, load_tree
+from indexer.decode import DecodeOptions
+from indexer.vocabulary import VocabularyOptions
+from storage.index_store import IndexStore, IndexStoreError
+
+IndexOption = typer.Option(..., "--index", "-i", help="Index file (SQLite) or SQLAlchemy URL.")
+
+
+def build_options(branching: int, depth: int, max_keypoints: int, max_side: int, workers: int,
+                  batch_size: int, seed: int) -> BuildOptions:
+    """Map command-line flags onto the options dataclasses (defaults live there)."""
+    return BuildOptions(
+        batch_size=batch_size, workers=workers,
+        vocabulary=VocabularyOptions(branching=branching, depth=depth, seed=seed),
+        indexing=IndexingOptions(features=FeatureOptions(max_keypoints=max_keypoints,
+                                                         decode=DecodeOptions(max_side=max_side))))
+
+
+_D = BuildOptions()
+
+
+def register(app: typer.Typer) -> None:
+    """Add the indexer's commands to the `viewfinder` application."""
+
+    @app.command()
+    def build(
+        images_dir: Path = typer.Argument(..., help="Folder of images; ids are paths relative to it."),
+        index: str = IndexOption,
+        branching: int = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k."),
+        depth: int = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L."),
+        max_keypoints: int = typer.Option(_D.indexing.features.max_keypoints, help="SIFT keypoints kept per image."),
+        max_side: int = typer.Option(_D.indexing.features.decode.max_side, help="Longest side images are shrunk to, px."),
+        workers: int = typer.Option(_D.workers, help="Extraction processes (0 = one per core)."),
+        batch_size: int = typer.Option(_D.batch_size, help="Images per committed transaction."),
+        seed: int = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+    ) -> None:
+        """Index every image under IMAGES_DIR (training the vocabulary first if needed).
+
+        Re-running skips images already indexed; an interrupted run resumes."""
+        options = build_options(branching, depth, max_keypoints, max_side, workers, batch_size, seed)
+        try:
+            store = IndexStore(index)
+            summary = build_folder(store, images_dir, options, progress=not quiet)
+        except (IndexStoreError, NotADirectoryError, ValueError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from exc
+        typer.echo(f"indexed {summary.indexed}, already indexed {summary.skipped}, "
+                   f"failed {len(summary.failed)} in {summary.seconds:.1f} s"
+                   + (" (vocabulary trained)" if summary.trained else ""))
+        for image_id, reason in summary.failed:
+            typer.echo(f"  failed: {image_id}: {reason}")
+        typer.echo(f"index: {store.describe()}")
+
+    @app.command()
+    def train(
+        images_dir: Path = typer.Argument(..., help="Folder of images to train on."),
+        index: str = IndexOption,
+        branching: int = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k."),
+        depth: int = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L."),
+        max_keypoints: int = typer.Option(_D.indexing.features.max_keypoints, help="SIFT keypoints kept per image."),
+        max_side: int = typer.Option(_D.indexing.features.decode.max_side, help="Longest side images are shrunk to, px."),
+        workers: int = typer.Option(_D.workers, help="Extraction processes (0 = one per core)."),
+        seed: int = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training."),
+        quiet: bool = typer.Option(False, "--quiet", "-q"),
+    ) -> None:
+        """Train the vocabulary tree only (on a sample of IMAGES_DIR) and save it in the index."""
+        options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed)
+        try:
+            store = IndexStore(index)
+            if load_tree(store) is not None:
+                raise IndexStoreError("the index already has a vocabulary")
+            files = find_images(images_dir)
+            if not files:
+                raise ValueError(f"no images under {images_dir}")
+            tree = train_index(store, files, options, progress=not quiet)
+        except (IndexStoreError, NotADirectoryError, ValueError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from exc
+        typer.echo(f"vocabulary: {tree.num_words} words (k={branching}, L={depth})")

@@ -1,0 +1,106 @@
+"""Ranking latency at scale on a synthetic index (`viewfinder bench ranking`).
+
+Fills a temporary index with `num_images` synthetic images of `words_per_image` visual
+words drawn from a Zipf law over the vocabulary (word frequencies in natural images and in
+visual vocabularies are heavy-tailed; Sivic & Zisserman 2003 §4.1), written and prepared
+through the same storage path as a real build (batched segments, norms, compaction), then
+times `rank` — document-frequency look-up, posting reads, tf-idf scoring and the top-K
+shortlist — for fresh queries drawn from the same law.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from indexer.indexing import entry_norms, renormalise
+from indexer.vocabulary import VocabularyOptions
+from indexer.weighting import WeightingOptions
+from service.scoring import ImageTable, ScoringOptions, rank
+from storage.catalogue import NewImage
+from storage.index_store import IndexStore
+
+
+@dataclass(frozen=True)
+class RankingBenchmarkOptions:
+    """Size and shape of the synthetic index."""
+
+    num_images: int = 100_000  # images in the index
+    words_per_image: int = 1000  # visual words (features) per image
+    num_words: int = 0  # vocabulary size; 0 = the default tree's branching ** depth
+    num_queries: int = 200  # timed queries (after 10 warm-up queries)
+    zipf: float = 1.0  # exponent s of P(rank r) ∝ r^-s
+    shortlist: int = 100  # candidates returned by each ranking
+    batch_images: int = 10_000  # images per written segment
+    seed: int = 0
+
+
+def zipf_sampler(num_words: int, exponent: float, rng: np.random.Generator):
+    """A function drawing `(n,) int32` word ids with Zipf-distributed frequencies; the
+    frequency rank of each word id is a random permutation."""
+    p = 1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** exponent
+    cdf = np.cumsum(p / p.sum())
+    word_of_rank = rng.permutation(num_words).astype(np.int32)
+
+    def draw(n: int) -> np.ndarray:
+        ranks = np.minimum(np.searchsorted(cdf, rng.random(n)), num_words - 1)
+        return word_of_rank[ranks]
+
+    return draw
+
+
+def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOptions(),
+                          workdir: Path | None = None, progress: bool = True) -> dict[str, Any]:
+    vocab = VocabularyOptions()
+    num_words = options.num_words or vocab.branching ** vocab.depth
+    rng = np.random.default_rng(options.seed)
+    draw = zipf_sampler(num_words, options.zipf, rng)
+    weighting = WeightingOptions()
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        store = IndexStore(Path(tmp) / "bench.sqlite")
+        store.set_meta("weighting", weighting.to_json())
+        build_start = time.perf_counter()
+        n = options.words_per_image
+        bar = tqdm(total=options.num_images, desc="synthetic index", unit="img", disable=not progress)
+        for start in range(0, options.num_images, options.batch_images):
+            count = min(options.batch_images, options.num_images - start)
+            words = draw(count * n).reshape(count, n)
+            geometry = np.empty((count, n, 4), np.float32)
+            geometry[..., 0] = rng.random((count, n)) * 1024
+            geometry[..., 1] = rng.random((count, n)) * 768
+            geometry[..., 2] = 2 + rng.random((count, n)) * 30
+            geometry[..., 3] = rng.random((count, n)) * 360
+            entries = [NewImage(f"synthetic/{start + i:07d}", 1024, 768, geometry[i], words[i])
+                       for i in range(count)]
+            store.add_images(entries, entry_norms(store, entries, weighting))
+            bar.update(count)
+        bar.close()
+        renormalise(store, num_words, weighting)
+        store.compact()
+        build_seconds = time.perf_counter() - build_start
+        size = store.size_bytes() or 0
+
+        table = ImageTable(store)
+        scoring = ScoringOptions()
+        latencies, postings = [], []
+        for i in range(options.num_queries + 10):
+            query = draw(n)
+            t = time.perf_counter()
+            result = rank(store, table, query, options.shortlist, weighting, scoring)
+            elapsed = (time.perf_counter() - t) * 1e3
+            if i >= 10:
+                latencies.append(elapsed)
+                postings.append(result.num_postings)
+        store.close()
+    lat = np.asarray(latencies)
+    return {"num_images": options.num_images, "words_per_image": n, "num_words": num_words,
+            "zipf": options.zipf, "num_queries": options.num_queries,
+            "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
+            "mean_postings_per_query": int(np.mean(postings)),
+            "bytes_per_image": round(size / options.num_images, 1), "build_seconds": round(build_seconds, 1)}

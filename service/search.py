@@ -1,0 +1,142 @@
+"""The query pipeline: features → words → tf-idf shortlist → spatial verification → hits.
+
+`Searcher` follows the lifecycle of a visual index: it is opened on a prepared index,
+keeps the small per-image arrays in memory (refreshed when the index changes) and
+answers queries; everything heavy stays in the index.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from indexer.features import FeatureOptions, Features, extract_features
+from indexer.indexing import load_tree
+from indexer.vocabulary import VocabularyTree
+from indexer.weighting import WeightingOptions
+from service.scoring import ImageTable, ScoringOptions, rank
+from service.verification import VerificationOptions, project_outline, verify
+from storage.index_store import IndexStore, IndexStoreError
+
+#: Values accepted for `SearchOptions.verify`.
+VERIFY_MODES = ("none", "ransac", "hough")
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """Per-query settings."""
+
+    top_k: int = 10  # hits returned
+    shortlist: int = 100  # bag-of-words candidates passed to spatial verification
+    verify: str = "ransac"  # 'none', 'ransac' or 'hough'
+    min_inliers: int = 12  # a verified hit needs at least this many inliers
+    scoring: ScoringOptions = ScoringOptions()  # tf-idf ranking
+    verification: VerificationOptions = field(default_factory=VerificationOptions)
+
+
+@dataclass(frozen=True)
+class Hit:
+    """One result. `query_from_db` `(3, 3) float64` maps database pixels into the query;
+    `polygon` `(4, 2) float64` is the database image's outline in query pixels."""
+
+    image_id: str
+    score: float  # ranking score: inliers + bow_score when verified, else bow_score
+    bow_score: float
+    num_inliers: int
+    query_from_db: np.ndarray | None
+    polygon: np.ndarray | None
+    metadata: dict[str, Any]
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    hits: list[Hit]
+    timing_ms: dict[str, float]
+    num_query_features: int
+
+
+def order_candidates(bow_scores: np.ndarray, num_inliers: np.ndarray, min_inliers: int) -> tuple[np.ndarray, np.ndarray]:
+    """Re-rank by inliers (Philbin et al., CVPR 2007, §5): images with at least
+    `min_inliers` come first by inlier count, the rest keep their bag-of-words order.
+
+    `(K,)` arrays in bag-of-words order → `(order (K,) int64, score (K,) float64)` where
+    `score = inliers + bow` for verified images and `bow` (≤ 1) otherwise.
+    """
+    verified = num_inliers >= min_inliers
+    score = np.where(verified, num_inliers + bow_scores, bow_scores)
+    order = np.lexsort((np.arange(score.size), -score))
+    return order, score
+
+
+class Searcher:
+    """Answers queries against one index."""
+
+    def __init__(self, store: IndexStore, feature_options: FeatureOptions = FeatureOptions()) -> None:
+        tree = load_tree(store)
+        if tree is None:
+            raise IndexStoreError("the index has no vocabulary: build it first")
+        self.store = store
+        self.tree: VocabularyTree = tree
+        self.feature_options = feature_options
+        self.weighting = WeightingOptions.from_json(store.get_meta("weighting"))
+        self.table = ImageTable(store)
+        self.table.refresh()
+
+    def search(self, data: bytes, options: SearchOptions = SearchOptions(),
+               roi: tuple[float, float, float, float] | None = None) -> SearchResult:
+        """Search with image bytes; raises `ImageDecodeError` for bad bytes."""
+        start = time.perf_counter()
+        features = extract_features(data, self.feature_options)
+        extract_ms = (time.perf_counter() - start) * 1e3
+        return self.search_features(features, options, roi, extract_ms)
+
+    def search_features(self, features: Features, options: SearchOptions = SearchOptions(),
+                        roi: tuple[float, float, float, float] | None = None,
+                        extract_ms: float = 0.0) -> SearchResult:
+        if options.verify not in VERIFY_MODES:
+            raise ValueError(f"unknown verification {options.verify!r}; expected one of {VERIFY_MODES}")
+        if roi is not None:
+            features = features.within(roi)
+        timing = {"decode_extract": extract_ms}
+        t = time.perf_counter()
+        words = self.tree.quantize(features.descriptors)
+        timing["quantize"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        shortlist = max(options.top_k, options.shortlist if options.verify != "none" else options.top_k)
+        ranking = rank(self.store, self.table, words, shortlist, self.weighting, options.scoring)
+        timing["rank"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        pks, bow = ranking.pks, ranking.scores
+        num_inliers = np.zeros(pks.size, np.int64)
+        transforms: list[np.ndarray | None] = [None] * pks.size
+        if options.verify != "none" and pks.size:
+            verification = replace(options.verification, min_inliers=options.min_inliers)
+            geometry = self.store.keypoints(pks[: options.shortlist].tolist())
+            records = self.store.images_by_pk(pks[: options.shortlist].tolist())
+            for i, pk in enumerate(pks[: options.shortlist]):
+                if int(pk) not in geometry:
+                    continue
+                db_kp, db_words = geometry[int(pk)]
+                record = records[int(pk)]
+                result = verify(options.verify, features.keypoints, words, db_kp, db_words,
+                                (record.width, record.height), verification)
+                num_inliers[i], transforms[i] = result.num_inliers, result.query_from_db
+        timing["verify"] = (time.perf_counter() - t) * 1e3
+        order, score = order_candidates(bow, num_inliers, options.min_inliers)
+        order = order[: options.top_k]
+        records = self.store.images_by_pk(pks[order].tolist())
+        hits = []
+        for i in order:
+            record = records[int(pks[i])]
+            h = transforms[i] if num_inliers[i] >= options.min_inliers else None
+            hits.append(Hit(record.image_id, float(score[i]), float(bow[i]),
+                            int(num_inliers[i]) if h is not None else 0, h,
+                            project_outline(h, record.width, record.height) if h is not None else None,
+                            record.metadata, record.width, record.height))
+        timing["total"] = extract_ms + sum(v for k, v in timing.items() if k != "decode_extract")
+        return SearchResult(hits, timing, features.num_features)

@@ -1,0 +1,76 @@
+"""Database tables of an index (SQLAlchemy 2 Core metadata).
+
+Postings are stored one row per (visual word, segment): each row holds all the images of
+one write batch that contain the word, as packed arrays, so one read per query word
+returns its postings. Segments are merged by compaction. Deleted images are flagged and
+dropped from postings at the next compaction.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import (JSON, Boolean, Column, DateTime, Float, ForeignKey, Integer,
+                        LargeBinary, MetaData, String, Table, Text)
+
+metadata = MetaData()
+
+#: Key/value settings of the index: format version, write generation, weighting.
+meta = Table(
+    "meta", metadata,
+    Column("key", String(64), primary_key=True),
+    Column("value", Text, nullable=False),
+)
+
+images = Table(
+    "images", metadata,
+    Column("pk", Integer, primary_key=True, autoincrement=True),
+    Column("image_id", String(1024), nullable=False, index=True),
+    Column("source_path", Text, nullable=True),
+    Column("width", Integer, nullable=False),
+    Column("height", Integer, nullable=False),
+    Column("num_features", Integer, nullable=False),
+    Column("metadata", JSON, nullable=False, default=dict),
+    Column("added_at", DateTime(timezone=True), nullable=False),
+    Column("deleted", Boolean, nullable=False, default=False, index=True),
+    Column("norm_l1", Float, nullable=False, default=0.0),
+    Column("norm_l2", Float, nullable=False, default=0.0),
+)
+
+#: Per-image keypoint geometry and visual words (packed `KEYPOINT_DTYPE` records).
+keypoints = Table(
+    "keypoints", metadata,
+    Column("image_pk", Integer, ForeignKey("images.pk", ondelete="CASCADE"), primary_key=True),
+    Column("data", LargeBinary, nullable=False),
+)
+
+#: Small JPEG preview per image.
+thumbnails = Table(
+    "thumbnails", metadata,
+    Column("image_pk", Integer, ForeignKey("images.pk", ondelete="CASCADE"), primary_key=True),
+    Column("jpeg", LargeBinary, nullable=False),
+)
+
+vocabulary = Table(
+    "vocabulary", metadata,
+    Column("id", Integer, primary_key=True, autoincrement=True),
+    Column("format_version", Integer, nullable=False),
+    Column("num_words", Integer, nullable=False),
+    Column("params", JSON, nullable=False),
+    Column("data", LargeBinary, nullable=False),
+    Column("created_at", DateTime(timezone=True), nullable=False),
+)
+
+#: Document frequency of each visual word over the live images.
+word_stats = Table(
+    "word_stats", metadata,
+    Column("word_id", Integer, primary_key=True, autoincrement=False),
+    Column("df", Integer, nullable=False),
+)
+
+#: Inverted file: `image_pks` is `(n,) int32` sorted, `tfs` is `(n,) uint16` term counts.
+postings = Table(
+    "postings", metadata,
+    Column("word_id", Integer, primary_key=True, autoincrement=False),
+    Column("segment_id", Integer, primary_key=True, autoincrement=False),
+    Column("image_pks", LargeBinary, nullable=False),
+    Column("tfs", LargeBinary, nullable=False),
+)
