@@ -128,8 +128,12 @@ def _parallel(fn, items: Sequence[tuple[str, str]], workers: int, tree: Vocabula
               options: IndexingOptions) -> Iterator:
     workers = workers or os.cpu_count() or 1
     if workers == 1:
+        threads = cv2.getNumThreads()
         _init_worker(tree.to_bytes() if tree else None, options)
-        yield from map(fn, items)
+        try:
+            yield from map(fn, items)
+        finally:
+            cv2.setNumThreads(threads)
         return
     ctx = mp.get_context("spawn")  # no fork of a process holding database connections
     with ctx.Pool(workers, initializer=_init_worker,

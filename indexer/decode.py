@@ -17,6 +17,11 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 
+# Our own header check (`DecodeOptions.max_pixels`) is the decompression-bomb guard; Pillow's
+# process-wide one would otherwise cap every configured limit at its own ≈ 89 Mpx.
+Image.MAX_IMAGE_PIXELS = None
+
+
 class ImageDecodeError(ValueError):
     """The bytes are not an image we can read (empty, truncated, unknown format, too big)."""
 
@@ -90,6 +95,8 @@ def decode_image(data: bytes, options: DecodeOptions = DecodeOptions()) -> Decod
             grey = _to_grey_array(image)
     except ImageDecodeError:
         raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise ImageTooLargeError(f"image exceeds the decompression-bomb limit: {exc}") from exc
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError,
             Image.DecompressionBombWarning, EOFError, TypeError, IndexError, KeyError) as exc:
         raise ImageDecodeError(f"cannot decode image: {exc}") from exc

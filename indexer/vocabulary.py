@@ -16,6 +16,7 @@ import io
 from collections import deque
 import json
 from dataclasses import asdict, dataclass
+from functools import cached_property
 
 import numpy as np
 from sklearn.cluster import KMeans
@@ -66,14 +67,20 @@ class VocabularyTree:
             out[start:start + chunk] = self._descend(descriptors[start:start + chunk])
         return out
 
+    @cached_property
+    def _center_sq_norms(self) -> np.ndarray:
+        return np.einsum("nd,nd->n", self.centers, self.centers)
+
     def _descend(self, x: np.ndarray) -> np.ndarray:
         node = np.zeros(x.shape[0], np.int64)
         active = np.flatnonzero(self.words[node] < 0)
+        sq = self._center_sq_norms
         while active.size:
             kids = self.children[node[active]]  # (A, k)
             valid = kids >= 0
-            c = self.centers[np.where(valid, kids, 0)]  # (A, k, D)
-            d = np.einsum("akd,akd->ak", c, c) - 2.0 * np.einsum("akd,ad->ak", c, x[active])
+            safe = np.where(valid, kids, 0)
+            # ‖x − c‖² = ‖x‖² + ‖c‖² − 2 x·c; ‖x‖² is the same for every child.
+            d = sq[safe] - 2.0 * np.einsum("akd,ad->ak", self.centers[safe], x[active])
             d[~valid] = np.inf
             node[active] = kids[np.arange(kids.shape[0]), np.argmin(d, axis=1)]
             active = active[self.words[node[active]] < 0]

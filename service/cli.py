@@ -129,3 +129,6 @@ def bench_ranking(
                                       num_words=num_words, num_queries=num_queries, zipf=zipf, seed=seed)
     result = run_ranking_benchmark(options, workdir, progress=True)
     typer.echo(json.dumps(result))
+
+from service import serve_cli  # noqa: E402
+serve_cli.register(app)

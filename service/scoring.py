@@ -71,7 +71,8 @@ class ImageTable:
                 alive[: self.alive.size] = self.alive
                 norm_l1[pks], norm_l2[pks], alive[pks] = l1, l2, ~deleted
                 self.norm_l1, self.norm_l2, self.alive = norm_l1, norm_l2, alive
-            self.alive[self.store.deleted_pks()] = False
+            deleted = self.store.deleted_pks()
+            self.alive[deleted[deleted < self.alive.size]] = False
             self.alive[0] = False
             self.num_alive = int(self.alive.sum())
             self.norms_generation, self.generation = norms_generation, generation

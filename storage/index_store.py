@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, bindparam, func, insert, select, update
+from sqlalchemy import Connection, Integer, Text, bindparam, cast, func, insert, select, update
 
 from storage import inverted_file
 from storage.catalogue import ImageRecord, NewImage
@@ -69,10 +69,13 @@ class IndexStore:
             self._set_meta(conn, key, value)
 
     def _bump_generation(self, conn: Connection) -> int:
-        # Written first in every write transaction: it also takes SQLite's write lock early.
-        value = int(self._get_meta(conn, "generation") or 0) + 1
-        self._set_meta(conn, "generation", str(value))
-        return value
+        # The first statement of every write transaction, and an UPDATE: it takes SQLite's
+        # write lock before anything is read, so concurrent writers get distinct values.
+        bumped = (update(meta).where(meta.c.key == "generation")
+                  .values(value=cast(cast(meta.c.value, Integer) + 1, Text)))
+        if conn.execute(bumped).rowcount == 0:
+            conn.execute(insert(meta).values(key="generation", value="1"))
+        return int(self._get_meta(conn, "generation") or 0)
 
     def generation(self) -> int:
         """A counter that changes with every committed write; readers poll it to refresh."""
@@ -99,6 +102,10 @@ class IndexStore:
         """
         if not batch:
             return []
+        last = {im.image_id: i for i, im in enumerate(batch)}  # a repeated id: the last wins
+        if len(last) < len(batch):
+            keep = sorted(last.values())
+            batch, norms = [batch[i] for i in keep], [norms[i] for i in keep]
         now = datetime.now(timezone.utc)
         with self.engine.begin() as conn:
             segment = self._bump_generation(conn)

@@ -98,7 +98,7 @@ def document_frequencies(conn: Connection, words: np.ndarray) -> np.ndarray:
 def all_document_frequencies(conn: Connection, num_words: int) -> np.ndarray:
     """df of every word `0 … num_words-1` as a dense `(num_words,) int64` array."""
     dense = np.zeros(num_words, np.int64)
-    rows = conn.execute(select(word_stats.c.word_id, word_stats.c.df)).tuples().all()
+    rows = conn.execute(select(word_stats.c.word_id, word_stats.c.df)).all()
     if rows:
         flat = np.fromiter((v for r in rows for v in r), np.int64, count=2 * len(rows)).reshape(-1, 2)
         dense[flat[:, 0]] = flat[:, 1]
@@ -122,9 +122,12 @@ def add_document_frequencies(conn: Connection, words: np.ndarray, deltas: np.nda
                                               set_={"df": word_stats.c.df + stmt.excluded.df})
             conn.execute(stmt, [{"word_id": w, "df": d} for w, d in rows[start:start + 50_000]])
         return
-    existing = document_frequencies(conn, np.array([w for w, _ in rows]))
-    for (w, d), old in zip(rows, existing):
-        if old:
+    existing = set()
+    for chunk in _chunks([w for w, _ in rows]):
+        existing |= set(conn.execute(select(word_stats.c.word_id)
+                                     .where(word_stats.c.word_id.in_(chunk))).scalars())
+    for w, d in rows:
+        if w in existing:
             conn.execute(update(word_stats).where(word_stats.c.word_id == w).values(df=word_stats.c.df + d))
         else:
             conn.execute(insert(word_stats).values(word_id=w, df=d))
@@ -152,7 +155,7 @@ def compact(conn: Connection, live_pks: np.ndarray, segment_id: int = 0,
                                "WHERE word_id >= ? AND word_id < ?", (lo, hi)).fetchall()
         else:
             rows = conn.execute(select(postings.c.word_id, postings.c.image_pks, postings.c.tfs)
-                                .where(postings.c.word_id >= lo, postings.c.word_id < hi)).tuples().all()
+                                .where(postings.c.word_id >= lo, postings.c.word_id < hi)).all()
         if not rows:
             continue
         lengths = np.fromiter((len(r[1]) // 4 for r in rows), np.int64, count=len(rows))

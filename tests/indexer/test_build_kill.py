@@ -1,0 +1,78 @@
+"""A `viewfinder build` killed with SIGKILL half-way, then re-run, indexes every image once."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+NUM_IMAGES = 24
+
+
+def _textured_image(rng: np.random.Generator, size: tuple[int, int] = (240, 320)) -> np.ndarray:
+    image = np.full((*size, 3), 255, np.uint8)
+    for _ in range(60):
+        color = tuple(int(c) for c in rng.integers(0, 255, 3))
+        center = (int(rng.integers(0, size[1])), int(rng.integers(0, size[0])))
+        if rng.random() < 0.5:
+            cv2.circle(image, center, int(rng.integers(3, 25)), color, -1)
+        else:
+            corner = (center[0] + int(rng.integers(5, 40)), center[1] + int(rng.integers(5, 40)))
+            cv2.rectangle(image, center, corner, color, -1)
+    return image
+
+
+def _live_rows(index: Path) -> list[str]:
+    if not index.exists():
+        return []
+    try:
+        with sqlite3.connect(index, timeout=30) as conn:
+            return [r[0] for r in conn.execute("SELECT image_id FROM images WHERE deleted = 0")]
+    except sqlite3.OperationalError:  # tables not created yet
+        return []
+
+
+def _build_command(folder: Path, index: Path) -> list[str]:
+    return [sys.executable, "-c", "from service.cli import app; app()", "build", str(folder), "--index", str(index),
+            "--branching", "4", "--depth", "3", "--workers", "1", "--batch-size", "2", "--quiet"]
+
+
+@pytest.mark.skipif(os.name != "posix", reason="needs SIGKILL")
+def test_build_killed_half_way_resumes_and_indexes_each_image_once(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    folder = tmp_path / "images"
+    (folder / "sub").mkdir(parents=True)
+    for i in range(NUM_IMAGES):
+        target = folder / ("sub" if i % 3 == 0 else "") / f"img{i:02d}.png"
+        cv2.imwrite(str(target), _textured_image(rng))
+    index = tmp_path / "index.sqlite"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+
+    process = subprocess.Popen(_build_command(folder, index), env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(_live_rows(index)) < NUM_IMAGES // 3:
+        if process.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert process.poll() is None, "the build finished before it could be interrupted"
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=30)
+    partial = _live_rows(index)
+    assert 0 < len(partial) < NUM_IMAGES
+
+    rerun = subprocess.run(_build_command(folder, index), env=env, capture_output=True, text=True,
+                           timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"already indexed {len(partial)}" in rerun.stdout
+    rows = _live_rows(index)
+    expected = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.png"))
+    assert sorted(rows) == expected  # every image, each exactly once

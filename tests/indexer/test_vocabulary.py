@@ -1,0 +1,245 @@
+"""Hierarchical k-means vocabulary tree: structure, quantisation, determinism, serialisation."""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_limits
+
+from indexer.vocabulary import (VOCABULARY_FORMAT_VERSION, VocabularyOptions, VocabularyTree,
+                                sample_descriptors, train_vocabulary)
+
+
+def _clusters(num_clusters: int, per_cluster: int, seed: int, dim: int = 128, spread: float = 0.02
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points around well-separated centres: `(descriptors, labels, centres)`."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(num_clusters, dim))
+    centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+    labels = np.repeat(np.arange(num_clusters), per_cluster)
+    x = centres[labels] + spread * rng.normal(size=(labels.size, dim))
+    order = rng.permutation(labels.size)
+    return x[order].astype(np.float32), labels[order], centres.astype(np.float32)
+
+
+def _naive_quantize(tree: VocabularyTree, x: np.ndarray) -> np.ndarray:
+    """Greedy descent, one descriptor at a time, with float64 Euclidean distances."""
+    out = np.empty(len(x), np.int32)
+    centres = tree.centers.astype(np.float64)
+    for i, d in enumerate(x.astype(np.float64)):
+        node = 0
+        while tree.words[node] < 0:
+            kids = [int(k) for k in tree.children[node] if k >= 0]
+            node = kids[int(np.argmin([np.sum((centres[k] - d) ** 2) for k in kids]))]
+        out[i] = tree.words[node]
+    return out
+
+
+def _depths(tree: VocabularyTree) -> np.ndarray:
+    depth = np.zeros(len(tree.words), np.int64)
+    for node in range(len(tree.words)):  # children always have larger ids (breadth first)
+        for k in tree.children[node]:
+            if k >= 0:
+                assert k > node
+                depth[k] = depth[node] + 1
+    return depth
+
+
+@pytest.fixture(scope="module")
+def random_descriptors() -> np.ndarray:
+    rng = np.random.default_rng(3)
+    return rng.random((1500, 32)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def tree(random_descriptors) -> VocabularyTree:
+    with threadpool_limits(limits=1):  # module scope: set up before the autouse limit
+        return train_vocabulary(random_descriptors, VocabularyOptions(branching=3, depth=4, seed=1))
+
+
+def test_depth_one_recovers_the_clusters():
+    x, labels, _ = _clusters(4, 60, seed=0)
+    tree = train_vocabulary(x, VocabularyOptions(branching=4, depth=1))
+    assert tree.num_words == 4
+    words = tree.quantize(x)
+    mapping = {c: set(words[labels == c].tolist()) for c in range(4)}
+    assert all(len(m) == 1 for m in mapping.values()), mapping  # one word per cluster
+    assert len({next(iter(m)) for m in mapping.values()}) == 4  # and a different one each
+
+
+def test_new_points_of_a_cluster_land_in_its_word():
+    x, labels, centres = _clusters(5, 50, seed=1)
+    tree = train_vocabulary(x, VocabularyOptions(branching=5, depth=1))
+    word_of_cluster = {int(c): int(tree.quantize(x[labels == c][:1])[0]) for c in range(5)}
+    rng = np.random.default_rng(9)
+    fresh = (centres + 0.02 * rng.normal(size=centres.shape)).astype(np.float32)
+    assert tree.quantize(fresh).tolist() == [word_of_cluster[c] for c in range(5)]
+
+
+def test_nested_clusters_share_their_parent():
+    """Three super-clusters each made of three sub-clusters: a 3 × 2 tree puts each
+    sub-cluster in one leaf, and siblings under the same first-level node."""
+    rng = np.random.default_rng(2)
+    tops = rng.normal(size=(3, 16)) * 10
+    subs = tops[:, None, :] + rng.normal(size=(3, 3, 16)) * 1.0
+    labels = np.repeat(np.arange(9), 40)
+    x = (subs.reshape(9, 16)[labels] + 0.02 * rng.normal(size=(labels.size, 16))).astype(np.float32)
+    tree = train_vocabulary(x, VocabularyOptions(branching=3, depth=2))
+    words = tree.quantize(x)
+    assert tree.num_words == 9
+    for c in range(9):
+        assert len(set(words[labels == c].tolist())) == 1
+    assert len(set(words.tolist())) == 9
+    leaf_of_word = {int(w): n for n, w in enumerate(tree.words) if w >= 0}
+    parent = {int(k): n for n, kids in enumerate(tree.children) for k in kids if k >= 0}
+    for top in range(3):
+        parents = {parent[leaf_of_word[int(words[labels == 3 * top + s][0])]] for s in range(3)}
+        assert len(parents) == 1
+
+
+def test_quantize_matches_naive_greedy_descent(tree, random_descriptors):
+    rng = np.random.default_rng(4)
+    queries = np.concatenate([random_descriptors[:300], rng.random((300, 32)).astype(np.float32)])
+    expected = _naive_quantize(tree, queries)
+    np.testing.assert_array_equal(tree.quantize(queries), expected)
+    np.testing.assert_array_equal(tree.quantize(queries, chunk=17), expected)
+
+
+def test_quantize_of_nothing_and_dtype(tree):
+    assert tree.quantize(np.zeros((0, 32), np.float32)).shape == (0,)
+    words = tree.quantize(np.random.default_rng(0).random((5, 32)))  # float64 input accepted
+    assert words.dtype == np.int32 and words.shape == (5,)
+
+
+def test_leaves_have_unique_word_ids_zero_to_w_minus_one(tree):
+    is_leaf = np.all(tree.children < 0, axis=1)
+    assert np.all(tree.words[~is_leaf] == -1)
+    assert sorted(tree.words[is_leaf].tolist()) == list(range(tree.num_words))
+    assert tree.num_words == int(is_leaf.sum()) <= 3 ** 4
+    assert tree.centers.dtype == np.float32 and tree.children.dtype == np.int32
+    assert tree.words.dtype == np.int32 and tree.branching == 3
+
+
+def test_leaves_never_go_below_the_maximum_depth(tree):
+    depths = _depths(tree)
+    assert depths.max() == 4
+    assert np.all(depths[tree.words >= 0] <= 4)
+
+
+def test_every_word_is_reachable(tree, random_descriptors):
+    assert set(tree.quantize(random_descriptors).tolist()) == set(range(tree.num_words))
+
+
+def test_small_nodes_become_leaves_early(random_descriptors):
+    options = VocabularyOptions(branching=3, depth=6, min_descriptors_to_split=200, seed=0)
+    tree = train_vocabulary(random_descriptors[:1000], options)
+    depths = _depths(tree)
+    leaves = tree.words >= 0
+    assert depths[leaves].min() < 6
+    counts = np.bincount(tree.quantize(random_descriptors[:1000]), minlength=tree.num_words)
+    inner = np.flatnonzero(~leaves)
+    assert inner.size and counts.sum() == 1000
+    # Every inner node split at least `min_descriptors_to_split` training descriptors.
+    assert np.all(counts > 0)
+
+
+def test_training_is_deterministic_for_a_seed(random_descriptors):
+    options = VocabularyOptions(branching=4, depth=2, seed=7)
+    a = train_vocabulary(random_descriptors, options)
+    b = train_vocabulary(random_descriptors, options)
+    np.testing.assert_array_equal(a.centers, b.centers)
+    np.testing.assert_array_equal(a.children, b.children)
+    np.testing.assert_array_equal(a.words, b.words)
+    c = train_vocabulary(random_descriptors, VocabularyOptions(branching=4, depth=2, seed=8))
+    assert c.centers.shape != a.centers.shape or not np.array_equal(c.centers, a.centers)
+
+
+def test_training_subsamples_deterministically(random_descriptors):
+    options = VocabularyOptions(branching=3, depth=2, max_training_descriptors=500, seed=5)
+    a = train_vocabulary(random_descriptors, options)
+    b = train_vocabulary(random_descriptors, options)
+    np.testing.assert_array_equal(a.centers, b.centers)
+    # The root centre is the mean of the 500-descriptor sample, not of all 3000.
+    assert not np.allclose(a.centers[0], random_descriptors.mean(axis=0), atol=1e-6)
+
+
+def test_training_on_the_scenes_rootsift(small_tree):
+    assert small_tree.centers.shape[1] == 128
+    assert 16 < small_tree.num_words <= 64
+
+
+@pytest.mark.parametrize("options, n", [
+    (VocabularyOptions(branching=1, depth=2), 100),
+    (VocabularyOptions(branching=4, depth=0), 100),
+    (VocabularyOptions(branching=4, depth=2), 3),
+])
+def test_invalid_training_raises(options, n):
+    with pytest.raises(ValueError):
+        train_vocabulary(np.random.default_rng(0).random((n, 8)).astype(np.float32), options)
+
+
+def test_identical_descriptors_do_not_break_training():
+    x = np.tile(np.arange(8, dtype=np.float32), (50, 1))
+    tree = train_vocabulary(x, VocabularyOptions(branching=3, depth=2))
+    assert tree.num_words >= 1
+    assert len(set(tree.quantize(x).tolist())) == 1
+
+
+# -- serialisation ------------------------------------------------------------------------------
+def test_to_bytes_from_bytes_round_trip(tree, random_descriptors):
+    data = tree.to_bytes()
+    assert isinstance(data, bytes)
+    back = VocabularyTree.from_bytes(data)
+    np.testing.assert_array_equal(back.centers, tree.centers)
+    np.testing.assert_array_equal(back.children, tree.children)
+    np.testing.assert_array_equal(back.words, tree.words)
+    assert back.options == tree.options and back.num_words == tree.num_words
+    np.testing.assert_array_equal(back.quantize(random_descriptors[:200]), tree.quantize(random_descriptors[:200]))
+
+
+def _rewrite(data: bytes, **replace) -> bytes:
+    with np.load(io.BytesIO(data)) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(replace)
+    out = io.BytesIO()
+    np.savez_compressed(out, **arrays)
+    return out.getvalue()
+
+
+def test_wrong_format_version_raises(tree):
+    data = _rewrite(tree.to_bytes(), version=np.array([VOCABULARY_FORMAT_VERSION + 1]))
+    with pytest.raises(ValueError, match="format"):
+        VocabularyTree.from_bytes(data)
+
+
+def test_serialised_options_are_json(tree):
+    with np.load(io.BytesIO(tree.to_bytes())) as z:
+        assert json.loads(z["options"].tobytes().decode()) == asdict(tree.options)
+        assert int(z["version"][0]) == VOCABULARY_FORMAT_VERSION
+
+
+# -- sampling ----------------------------------------------------------------------------------
+def test_sample_descriptors_draws_without_replacement():
+    rng = np.random.default_rng(0)
+    sets = [np.arange(i * 100, (i + 1) * 100 * 128, 128, dtype=np.float32)[:, None].repeat(128, 1)[:50]
+            for i in range(4)]
+    sets.append(np.zeros((0, 128), np.float32))
+    sample = sample_descriptors(sets, 120, rng)
+    assert sample.shape == (120, 128) and sample.dtype == np.float32
+    assert len({row.tobytes() for row in sample}) == 120
+    everything = {row.tobytes() for s in sets for row in s}
+    assert all(row.tobytes() in everything for row in sample)
+
+
+def test_sample_descriptors_keeps_everything_below_the_cap():
+    sets = [np.ones((3, 128), np.float32), np.zeros((2, 128), np.float32)]
+    sample = sample_descriptors(sets, 10, np.random.default_rng(0))
+    np.testing.assert_array_equal(sample, np.concatenate(sets))
+
+
+def test_sample_descriptors_of_nothing():
+    assert sample_descriptors([], 10, np.random.default_rng(0)).shape == (0, 128)

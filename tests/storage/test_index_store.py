@@ -1,0 +1,437 @@
+"""`IndexStore`: catalogue, document frequencies, postings, compaction, generations,
+keypoints, vocabulary, schema version and transaction atomicity."""
+
+from __future__ import annotations
+
+import sqlite3
+from datetime import datetime
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from storage.index_store import SCHEMA_VERSION, IndexStore, IndexStoreError
+from storage.schema import images, keypoints, postings
+from storage.vocabulary_store import VocabularyArtifact
+from synthetic_entries import make_entry, naive_df, naive_postings, random_entries, read_back
+
+NUM_WORDS = 80
+
+
+def _norms(entries) -> list[tuple[float, float]]:
+    return [(float(i + 1), float(i + 2)) for i in range(len(entries))]
+
+
+def _add(store: IndexStore, entries) -> list[int]:
+    return store.add_images(entries, _norms(entries))
+
+
+def _live_rows(store: IndexStore) -> list[tuple[int, str]]:
+    with store.engine.connect() as conn:
+        return [tuple(r) for r in conn.execute(select(images.c.pk, images.c.image_id)
+                                               .where(images.c.deleted.is_(False)))]
+
+
+def _all_df(store: IndexStore) -> np.ndarray:
+    return store.all_document_frequencies(NUM_WORDS)
+
+
+def _postings_rows(store: IndexStore) -> list[tuple]:
+    with store.engine.connect() as conn:
+        return sorted(tuple(r) for r in conn.execute(select(postings)))
+
+
+# -- catalogue -------------------------------------------------------------------------
+def test_add_images_records_the_catalogue(store):
+    entry = make_entry("a/b.jpg", [1, 2, 2, 5], width=640, height=480, source_path="/data/a/b.jpg",
+                       metadata={"title": "Bridge", "n": 3}, thumbnail_jpeg=b"\xff\xd8thumb")
+    (pk,) = store.add_images([entry], [(1.5, 2.5)])
+    record = store.get_image("a/b.jpg")
+    assert record.pk == pk and record.image_id == "a/b.jpg"
+    assert (record.width, record.height, record.num_features) == (640, 480, 4)
+    assert record.source_path == "/data/a/b.jpg" and record.metadata == {"title": "Bridge", "n": 3}
+    assert isinstance(record.added_at, datetime)
+    assert store.thumbnail("a/b.jpg") == b"\xff\xd8thumb"
+    assert store.count_images() == 1 and store.count_features() == 4
+    assert store.live_image_ids() == {"a/b.jpg"}
+    assert store.images_by_pk([pk])[pk].image_id == "a/b.jpg"
+    pks, l1, l2, deleted = store.image_norms()
+    assert pks.tolist() == [pk] and l1.tolist() == [1.5] and l2.tolist() == [2.5] and not deleted.any()
+
+
+def test_empty_batch_writes_nothing(store):
+    generation = store.generation()
+    assert store.add_images([], []) == []
+    assert store.generation() == generation and store.count_images() == 0
+
+
+def test_pks_ascend_and_list_images_pages(store):
+    entries = random_entries(7, NUM_WORDS, seed=1)
+    pks = _add(store, entries[:3]) + _add(store, entries[3:])
+    assert pks == sorted(pks) and len(set(pks)) == 7
+    assert [r.image_id for r in store.list_images(offset=2, limit=3)] == ["img2", "img3", "img4"]
+    assert [r.pk for r in store.list_images()] == pks
+    assert store.get_image("nope") is None and store.thumbnail("img0") is None
+
+
+def test_replace_by_image_id(store):
+    old = make_entry("x", [1, 2, 3], width=100, height=50)
+    new = make_entry("x", [3, 4], width=200, height=80)
+    (old_pk,) = _add(store, [old])
+    (new_pk,) = _add(store, [new])
+    assert new_pk != old_pk
+    assert store.count_images() == 1 and store.count_features() == 2
+    record = store.get_image("x")
+    assert record.pk == new_pk and (record.width, record.height) == (200, 80)
+    assert store.deleted_pks().tolist() == [old_pk]
+    assert _live_rows(store) == [(new_pk, "x")]
+
+
+def test_delete_image(store):
+    entries = random_entries(3, NUM_WORDS, seed=2)
+    pks = _add(store, entries)
+    assert store.delete_image("img1") is True
+    assert store.delete_image("img1") is False
+    assert store.delete_image("never-added") is False
+    assert store.count_images() == 2 and store.live_image_ids() == {"img0", "img2"}
+    assert store.get_image("img1") is None
+    assert store.count_features() == len(entries[0].words) + len(entries[2].words)
+    assert store.deleted_pks().tolist() == [pks[1]]
+    assert store.image_norms()[3].tolist() == [False, True, False]
+    assert [pk for pk, _ in store.iter_image_words()] == [pks[0], pks[2]]
+
+
+def test_a_deleted_image_can_be_added_again(store):
+    _add(store, [make_entry("x", [1, 2])])
+    store.delete_image("x")
+    (pk,) = _add(store, [make_entry("x", [2, 3])])
+    assert store.get_image("x").pk == pk and store.count_images() == 1
+    np.testing.assert_array_equal(store.document_frequencies(np.array([1, 2, 3])), [0, 1, 1])
+
+
+def test_a_batch_naming_one_image_twice_keeps_one_live_row(store):
+    """Add-or-replace by id within one batch: the last entry of an id should win."""
+    _add(store, [make_entry("x", [1]), make_entry("x", [2])])
+    assert len(_live_rows(store)) == 1, "two live rows share image_id 'x'"
+    np.testing.assert_array_equal(store.document_frequencies(np.array([1, 2])), [0, 1])
+
+
+
+# -- document frequencies -----------------------------------------------------------------
+def test_df_counts_follow_add_replace_and_delete(store):
+    entries = random_entries(10, NUM_WORDS, seed=3)
+    _add(store, entries[:6])
+    _add(store, entries[6:])
+    np.testing.assert_array_equal(_all_df(store), naive_df(entries, NUM_WORDS))
+
+    replacement = make_entry("img4", [0, 0, 1, 79])
+    _add(store, [replacement])
+    live = {e.image_id: e for e in entries}
+    live["img4"] = replacement
+    np.testing.assert_array_equal(_all_df(store), naive_df(list(live.values()), NUM_WORDS))
+
+    for image_id in ("img0", "img7"):
+        store.delete_image(image_id)
+        del live[image_id]
+    np.testing.assert_array_equal(_all_df(store), naive_df(list(live.values()), NUM_WORDS))
+    words = np.array([79, 0, 13, 500])
+    np.testing.assert_array_equal(store.document_frequencies(words),
+                                  np.append(naive_df(list(live.values()), NUM_WORDS)[words[:3]], 0))
+
+
+def test_df_counts_an_image_once_per_word(store):
+    _add(store, [make_entry("a", [7, 7, 7, 8]), make_entry("b", [7])])
+    np.testing.assert_array_equal(store.document_frequencies(np.array([7, 8])), [2, 1])
+
+
+def test_df_counts_survive_compaction(store):
+    entries = random_entries(8, NUM_WORDS, seed=4)
+    _add(store, entries[:4])
+    _add(store, entries[4:])
+    store.delete_image("img2")
+    before = _all_df(store)
+    store.compact()
+    np.testing.assert_array_equal(_all_df(store), before)
+
+
+# -- postings --------------------------------------------------------------------------
+def test_postings_read_back_as_arrays_per_word(store):
+    entries = random_entries(9, NUM_WORDS, seed=5)
+    pks = _add(store, entries[:5]) + _add(store, entries[5:])
+    expected = naive_postings(entries, pks)
+    assert read_back(store, range(NUM_WORDS)) == expected
+    # One row per (word, segment): two batches, so each word has at most two rows.
+    rows = _postings_rows(store)
+    per_batch = [{int(w) for e in part for w in e.words} for part in (entries[:5], entries[5:])]
+    assert len(rows) == sum(len(words) for words in per_batch)
+    assert store.num_segments() == 2
+    for word_id, _, pk_blob, tf_blob in rows:
+        assert len(pk_blob) == 2 * len(tf_blob)
+        assert np.all(np.diff(np.frombuffer(pk_blob, np.int32)) > 0)
+
+
+def test_compaction_merges_segments_and_drops_deleted_images(store):
+    entries = random_entries(12, NUM_WORDS, seed=6)
+    pks = []
+    for start in range(0, 12, 3):
+        pks += _add(store, entries[start:start + 3])
+    replacement = make_entry("img5", [1, 2, 3, 3])
+    (new_pk,) = _add(store, [replacement])
+    store.delete_image("img9")
+    assert store.num_segments() == 5
+
+    store.compact()
+    assert store.num_segments() == 1
+    live_entries = [e for e in entries if e.image_id not in ("img5", "img9")] + [replacement]
+    live_pks = [pk for pk, e in zip(pks, entries) if e.image_id not in ("img5", "img9")] + [new_pk]
+    assert read_back(store, range(NUM_WORDS)) == naive_postings(live_entries, live_pks)
+    rows = _postings_rows(store)
+    assert len(rows) == len({int(w) for e in live_entries for w in e.words})  # one row per word
+
+    # Adding after compaction opens a new segment; compaction merges it again.
+    extra = make_entry("extra", [1, 79])
+    (extra_pk,) = _add(store, [extra])
+    assert store.num_segments() == 2
+    store.compact()
+    assert store.num_segments() == 1
+    assert read_back(store, range(NUM_WORDS)) == naive_postings(live_entries + [extra], live_pks + [extra_pk])
+
+
+def test_compaction_of_an_index_whose_images_are_all_deleted(store):
+    _add(store, random_entries(3, NUM_WORDS, seed=7))
+    for i in range(3):
+        store.delete_image(f"img{i}")
+    store.compact()
+    assert store.num_segments() == 0 and _postings_rows(store) == []
+
+
+def test_compaction_of_an_empty_index(store):
+    store.compact()
+    assert store.num_segments() == 0
+
+
+def test_images_without_features(store):
+    empty = make_entry("blank", [])
+    (pk,) = _add(store, [empty, make_entry("one", [4])])[:1]
+    assert store.get_image("blank").num_features == 0
+    geometry, words = store.keypoints([pk])[pk]
+    assert geometry.shape == (0, 4) and words.shape == (0,)
+    assert store.document_frequencies(np.array([4])).tolist() == [1]
+
+
+# -- generation --------------------------------------------------------------------------
+def test_generation_changes_on_every_write(store):
+    seen = [store.generation()]
+
+    def wrote():
+        seen.append(store.generation())
+        assert seen[-1] != seen[-2], "a write left the generation unchanged"
+
+    store.save_vocabulary(VocabularyArtifact(b"tree", 1, 10, {}))
+    wrote()
+    _add(store, [make_entry("a", [1, 2])])
+    wrote()
+    _add(store, [make_entry("a", [2, 3])])  # replace
+    wrote()
+    _add(store, [make_entry("b", [3])])
+    wrote()
+    store.delete_image("b")
+    wrote()
+    store.set_norms(np.array([store.get_image("a").pk]), np.array([1.0]), np.array([1.0]))
+    wrote()
+    store.compact()
+    wrote()
+    assert seen == sorted(seen)
+
+
+def test_generation_persists_across_reopening(tmp_path):
+    store = IndexStore(tmp_path / "index.sqlite")
+    _add(store, [make_entry("a", [1])])
+    generation = store.generation()
+    store.close()
+    again = IndexStore(tmp_path / "index.sqlite", create=False)
+    assert again.generation() == generation and again.count_images() == 1
+    again.close()
+
+
+def test_set_norms_and_norms_generation(store):
+    pks = _add(store, random_entries(3, NUM_WORDS, seed=8))
+    assert store.get_meta("norms_generation") is None
+    store.set_norms(np.array(pks), np.array([0.1, 0.2, 0.3]), np.array([1.0, 2.0, 3.0]))
+    got_pks, l1, l2, _ = store.image_norms()
+    assert got_pks.tolist() == pks
+    np.testing.assert_allclose(l1, [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(l2, [1.0, 2.0, 3.0])
+    assert store.get_meta("norms_generation") == str(store.generation())
+    assert store.image_norms(after_pk=pks[1])[0].tolist() == [pks[2]]
+
+
+def test_meta_values(store):
+    assert store.get_meta("weighting") is None
+    store.set_meta("weighting", '{"tf_power": 1.0}')
+    store.set_meta("weighting", '{"tf_power": 0.5}')
+    assert store.get_meta("weighting") == '{"tf_power": 0.5}'
+
+
+# -- keypoints ----------------------------------------------------------------------------
+def test_keypoints_round_trip(store):
+    entries = random_entries(4, NUM_WORDS, seed=9)
+    pks = _add(store, entries)
+    got = store.keypoints(pks[1:3] + [9999])
+    assert set(got) == set(pks[1:3])
+    for pk, entry in zip(pks[1:3], entries[1:3]):
+        geometry, words = got[pk]
+        np.testing.assert_array_equal(words, entry.words)
+        np.testing.assert_array_equal(geometry[:, :2], entry.keypoints[:, :2])
+        np.testing.assert_allclose(geometry[:, 2:], entry.keypoints[:, 2:], rtol=2**-11, atol=1e-3)
+
+
+def test_iter_image_words_pages_over_live_images(store):
+    entries = random_entries(7, NUM_WORDS, seed=10)
+    pks = _add(store, entries)
+    store.delete_image("img3")
+    got = list(store.iter_image_words(batch_size=2))
+    assert [pk for pk, _ in got] == [pk for pk, e in zip(pks, entries) if e.image_id != "img3"]
+    for (_, words), entry in zip(got, [e for e in entries if e.image_id != "img3"]):
+        np.testing.assert_array_equal(words, entry.words)
+
+
+# -- vocabulary -----------------------------------------------------------------------------
+def test_vocabulary_save_and_load(store):
+    assert store.load_vocabulary() is None
+    store.save_vocabulary(VocabularyArtifact(b"\x00first", 1, 64, {"branching": 4}))
+    store.save_vocabulary(VocabularyArtifact(b"\x00second\xff", 2, 100, {"branching": 10, "depth": 2}))
+    artifact = store.load_vocabulary()
+    assert artifact.data == b"\x00second\xff" and artifact.format_version == 2
+    assert artifact.num_words == 100 and artifact.params == {"branching": 10, "depth": 2}
+    assert isinstance(artifact.created_at, datetime)
+
+
+def test_vocabulary_cannot_change_once_images_are_indexed(store):
+    store.save_vocabulary(VocabularyArtifact(b"tree", 1, 10, {}))
+    _add(store, [make_entry("a", [1])])
+    with pytest.raises(IndexStoreError):
+        store.save_vocabulary(VocabularyArtifact(b"other", 1, 10, {}))
+    assert store.load_vocabulary().data == b"tree"
+
+
+# -- opening --------------------------------------------------------------------------------
+def test_schema_version_is_written_and_checked(tmp_path):
+    path = tmp_path / "index.sqlite"
+    store = IndexStore(path)
+    assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
+    store.set_meta("schema_version", str(SCHEMA_VERSION + 1))
+    store.close()
+    with pytest.raises(IndexStoreError, match="schema version"):
+        IndexStore(path)
+    with pytest.raises(IndexStoreError):
+        IndexStore(path, create=False)
+
+
+def test_opening_a_missing_index_without_create_fails(tmp_path):
+    with pytest.raises(IndexStoreError):
+        IndexStore(tmp_path / "missing.sqlite", create=False)
+    assert not (tmp_path / "missing.sqlite").exists()
+
+
+def test_describe(store):
+    _add(store, [make_entry("a", [1, 2, 3])])
+    info = store.describe()
+    assert info["images"] == 1 and info["features"] == 3 and info["segments"] == 1
+    assert info["url"].startswith("sqlite:///") and info["bytes"] > 0
+
+
+def test_an_in_memory_index_has_no_size():
+    store = IndexStore("sqlite://")
+    _add(store, [make_entry("a", [1])])
+    assert store.count_images() == 1 and store.size_bytes() is None
+    store.close()
+
+
+# -- atomicity ------------------------------------------------------------------------------
+def _snapshot(store: IndexStore) -> dict:
+    with store.engine.connect() as conn:
+        counts = {t.name: conn.execute(select(func.count()).select_from(t)).scalar_one()
+                  for t in (images, keypoints, postings)}
+    return {"generation": store.generation(), "live": store.live_image_ids(), "counts": counts,
+            "df": _all_df(store).tolist(), "postings": _postings_rows(store),
+            "deleted": store.deleted_pks().tolist()}
+
+
+def test_a_batch_that_fails_midway_leaves_nothing_behind(store):
+    _add(store, random_entries(3, NUM_WORDS, seed=11))
+    before = _snapshot(store)
+    good = make_entry("new-good", [1, 2, 3])
+    replacing = make_entry("img1", [4, 5])  # would replace (delete) img1
+    bad = make_entry("new-bad", [6, 7, 8, 9])
+    bad = type(bad)(**{**bad.__dict__, "words": bad.words[:3]})  # 4 keypoints, 3 words
+    with pytest.raises(ValueError):
+        store.add_images([good, replacing, bad], _norms([good, replacing, bad]))
+    assert _snapshot(store) == before
+    assert store.get_image("new-good") is None and store.get_image("img1") is not None
+    # The store is still usable afterwards.
+    _add(store, [good])
+    assert store.count_images() == 4
+
+
+def test_a_failed_batch_leaves_no_trace_for_another_connection(tmp_path):
+    path = tmp_path / "index.sqlite"
+    store = IndexStore(path)
+    _add(store, [make_entry("a", [1])])
+    bad = make_entry("b", [1, 2])
+    bad = type(bad)(**{**bad.__dict__, "keypoints": bad.keypoints[:1]})
+    with pytest.raises(ValueError):
+        store.add_images([make_entry("c", [3]), bad], [(1, 1), (1, 1)])
+    store.close()
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("SELECT image_id FROM images").fetchall() == [("a",)]
+        assert raw.execute("SELECT count(*) FROM keypoints").fetchone() == (1,)
+        assert raw.execute("SELECT word_id, df FROM word_stats").fetchall() == [(1, 1)]
+
+
+# -- concurrent writers -------------------------------------------------------------------------
+def test_two_writers_racing_get_distinct_generations(tmp_path):
+    """Writer A reads the generation, then writer B commits a whole batch, then A goes on.
+    Each committed write must still change the generation (readers poll it) and A's
+    segment must not collide with B's."""
+    import threading
+
+    path = tmp_path / "index.sqlite"
+    store_a, store_b = IndexStore(path), IndexStore(path)
+    start = store_a.generation()
+    a_has_read, b_done = threading.Event(), threading.Event()
+    original = IndexStore._get_meta
+
+    def paused_get_meta(conn, key):
+        value = original(conn, key)
+        if key == "generation" and not a_has_read.is_set():
+            a_has_read.set()
+            b_done.wait(timeout=1.0)  # a correct store holds the write lock here: B waits for A
+        return value
+
+    store_a._get_meta = paused_get_meta  # only A's instance pauses
+    errors: list[BaseException] = []
+
+    def write_b():
+        a_has_read.wait(timeout=5.0)
+        try:
+            _add(store_b, [make_entry("b", [1, 2, 3])])
+        except BaseException as exc:  # noqa: BLE001 — reported below
+            errors.append(exc)
+        finally:
+            b_done.set()
+
+    thread = threading.Thread(target=write_b)
+    thread.start()
+    try:
+        _add(store_a, [make_entry("a", [1, 2, 3])])  # same words: same (word, segment) keys if ids collide
+    except BaseException as exc:  # noqa: BLE001
+        errors.append(exc)
+    thread.join(timeout=40.0)
+    assert not errors, errors
+    assert store_a.live_image_ids() == {"a", "b"}
+    assert store_a.generation() == start + 2, "one of the two commits did not change the generation"
+    assert store_a.num_segments() == 2
+    store_a.close()
+    store_b.close()
+

@@ -1,0 +1,199 @@
+"""The inverted file: grouping postings, segments, document frequencies, compaction."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from storage import inverted_file
+from storage.database import open_engine
+from storage.schema import postings, word_stats
+
+
+def _naive_group(pks: np.ndarray, words: np.ndarray) -> dict[int, list[tuple[int, int]]]:
+    """word → [(pk, count)] sorted by pk, by a plain loop."""
+    counts: dict[int, dict[int, int]] = defaultdict(dict)
+    for pk, w in zip(pks.tolist(), words.tolist()):
+        counts[w][pk] = counts[w].get(pk, 0) + 1
+    return {w: sorted(c.items()) for w, c in counts.items()}
+
+
+def _as_dict(unique_words, offsets, pks, tfs) -> dict[int, list[tuple[int, int]]]:
+    return {int(w): list(zip(pks[offsets[i]:offsets[i + 1]].tolist(), tfs[offsets[i]:offsets[i + 1]].tolist()))
+            for i, w in enumerate(unique_words)}
+
+
+@pytest.mark.parametrize("seed, n, max_pk, max_word", [
+    (0, 1, 5, 5), (1, 50, 3, 10), (2, 5000, 40, 300), (3, 20000, 2**31 - 1, 10**6), (4, 3000, 2, 2),
+])
+def test_group_postings_matches_a_naive_loop(seed, n, max_pk, max_word):
+    rng = np.random.default_rng(seed)
+    pks = rng.integers(1, max_pk + 1, n)
+    words = rng.integers(0, max_word + 1, n)
+    unique_words, offsets, out_pks, tfs = inverted_file.group_postings(pks, words)
+    assert out_pks.dtype == np.int32 and tfs.dtype == np.uint16
+    assert offsets.shape == (unique_words.size + 1,) and offsets[0] == 0 and offsets[-1] == out_pks.size
+    assert np.all(np.diff(unique_words) > 0)
+    for i in range(unique_words.size):  # images ascending within a word
+        assert np.all(np.diff(out_pks[offsets[i]:offsets[i + 1]]) > 0)
+    assert _as_dict(unique_words, offsets, out_pks, tfs) == _naive_group(pks, words)
+    assert int(tfs.sum()) == n
+
+
+def test_group_postings_of_nothing():
+    unique_words, offsets, pks, tfs = inverted_file.group_postings(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    assert unique_words.size == 0 and pks.size == 0 and tfs.size == 0
+    np.testing.assert_array_equal(offsets, [0])
+
+
+def test_group_postings_saturates_term_counts():
+    pks = np.full(70_000, 3)
+    words = np.full(70_000, 9)
+    unique_words, offsets, out_pks, tfs = inverted_file.group_postings(pks, words)
+    assert unique_words.tolist() == [9] and out_pks.tolist() == [3] and tfs.tolist() == [65535]
+
+
+@pytest.fixture
+def engine(tmp_path):
+    e = open_engine(tmp_path / "index.sqlite")
+    yield e
+    e.dispose()
+
+
+def _write(engine, segment: int, pks: np.ndarray, words: np.ndarray) -> None:
+    with engine.begin() as conn:
+        inverted_file.write_segment(conn, segment, *inverted_file.group_postings(pks, words))
+
+
+def _read(engine, words) -> dict[int, list[tuple[int, int]]]:
+    words = np.asarray(words, np.int64)
+    with engine.connect() as conn:
+        word_index, pks, tfs = inverted_file.read_postings(conn, words)
+    assert word_index.dtype == np.int32 and pks.dtype == np.int32 and tfs.dtype == np.uint16
+    out: dict[int, list[tuple[int, int]]] = defaultdict(list)
+    for i, pk, tf in zip(word_index.tolist(), pks.tolist(), tfs.tolist()):
+        out[int(words[i])].append((pk, tf))
+    return {w: sorted(v) for w, v in out.items()}
+
+
+def test_one_row_per_word_and_segment(engine, sql_path):
+    rng = np.random.default_rng(5)
+    pks, words = rng.integers(1, 20, 400), rng.integers(0, 50, 400)
+    _write(engine, 1, pks, words)
+    with engine.connect() as conn:
+        rows = conn.execute(select(postings.c.word_id, postings.c.segment_id)).all()
+    assert sorted(r[0] for r in rows) == sorted(set(words.tolist()))
+    assert {r[1] for r in rows} == {1}
+
+
+def test_postings_read_back_per_word(engine, sql_path):
+    rng = np.random.default_rng(6)
+    pks, words = rng.integers(1, 30, 2000), rng.integers(0, 200, 2000)
+    _write(engine, 1, pks, words)
+    expected = _naive_group(pks, words)
+    query = np.array([3, 0, 199, 57, 1000], np.int64)  # 1000 is not in the index
+    assert _read(engine, query) == {w: expected[w] for w in query.tolist() if w in expected}
+
+
+def test_read_postings_word_index_refers_to_query_positions(engine, sql_path):
+    _write(engine, 1, np.array([1, 2, 2]), np.array([10, 10, 20]))
+    with engine.connect() as conn:
+        word_index, pks, tfs = inverted_file.read_postings(conn, np.array([20, 99, 10]))
+    got = sorted(zip(word_index.tolist(), pks.tolist(), tfs.tolist()))
+    assert got == [(0, 2, 1), (2, 1, 1), (2, 2, 1)]
+
+
+def test_read_postings_of_unknown_or_no_words(engine, sql_path):
+    with engine.connect() as conn:
+        for words in (np.zeros(0, np.int64), np.array([1, 2, 3])):
+            word_index, pks, tfs = inverted_file.read_postings(conn, words)
+            assert word_index.size == pks.size == tfs.size == 0
+
+
+def test_read_postings_spans_segments_and_chunks(engine, sql_path, monkeypatch):
+    monkeypatch.setattr(inverted_file, "_IN_CHUNK", 7)
+    rng = np.random.default_rng(7)
+    batches = [(rng.integers(10 * s + 1, 10 * s + 10, 300), rng.integers(0, 40, 300)) for s in range(3)]
+    for s, (pks, words) in enumerate(batches, start=1):
+        _write(engine, s, pks, words)
+    expected = _naive_group(np.concatenate([b[0] for b in batches]), np.concatenate([b[1] for b in batches]))
+    assert _read(engine, np.arange(40)) == expected
+    with engine.connect() as conn:
+        assert inverted_file.num_segments(conn) == 3
+
+
+def test_document_frequencies_accumulate_and_go_down(engine, sql_path):
+    with engine.begin() as conn:
+        inverted_file.add_document_frequencies(conn, np.array([1, 2, 3]), np.array([1, 2, 0]))
+        inverted_file.add_document_frequencies(conn, np.array([2, 5]), np.array([3, 1]))
+        inverted_file.add_document_frequencies(conn, np.array([1, 5]), np.array([-1, -1]))
+    with engine.connect() as conn:
+        np.testing.assert_array_equal(
+            inverted_file.document_frequencies(conn, np.array([5, 1, 2, 3, 4])), [0, 0, 5, 0, 0])
+        np.testing.assert_array_equal(inverted_file.all_document_frequencies(conn, 7), [0, 0, 5, 0, 0, 0, 0])
+        # A zero delta writes nothing.
+        assert conn.execute(select(func.count()).select_from(word_stats)
+                            .where(word_stats.c.word_id == 3)).scalar_one() == 0
+
+
+def test_a_word_whose_df_fell_to_zero_can_come_back(engine, sql_path, request):
+    """A word seen, then deleted everywhere (df row left at 0), then seen again."""
+    with engine.begin() as conn:
+        inverted_file.add_document_frequencies(conn, np.array([4]), np.array([1]))
+    with engine.begin() as conn:
+        inverted_file.add_document_frequencies(conn, np.array([4]), np.array([-1]))
+    with engine.begin() as conn:
+        inverted_file.add_document_frequencies(conn, np.array([4]), np.array([1]))
+    with engine.connect() as conn:
+        assert inverted_file.document_frequencies(conn, np.array([4])).tolist() == [1]
+
+
+def test_all_document_frequencies_of_an_empty_index(engine):
+    with engine.connect() as conn:
+        np.testing.assert_array_equal(inverted_file.all_document_frequencies(conn, 4), np.zeros(4))
+
+
+@pytest.mark.parametrize("words_per_pass", [200_000, 7])
+def test_compact_merges_segments_and_drops_dead_images(engine, sql_path, words_per_pass):
+    rng = np.random.default_rng(8)
+    batches = [(rng.integers(10 * s + 1, 10 * s + 10, 400), rng.integers(0, 60, 400)) for s in range(4)]
+    for s, (pks, words) in enumerate(batches, start=1):
+        _write(engine, s, pks, words)
+    all_pks = np.concatenate([b[0] for b in batches])
+    all_words = np.concatenate([b[1] for b in batches])
+    live = np.array(sorted(set(all_pks.tolist()) - {3, 15, 22, 39}), np.int64)
+    with engine.begin() as conn:
+        inverted_file.compact(conn, live, words_per_pass=words_per_pass)
+    keep = np.isin(all_pks, live)
+    expected = _naive_group(all_pks[keep], all_words[keep])
+    assert _read(engine, np.arange(60)) == expected
+    with engine.connect() as conn:
+        assert inverted_file.num_segments(conn) == 1
+        rows = conn.execute(select(postings.c.word_id, postings.c.image_pks)).all()
+    assert sorted(r[0] for r in rows) == sorted(expected)  # one row per word, none empty
+    for _, blob in rows:
+        assert np.all(np.diff(np.frombuffer(blob, np.int32)) > 0)
+
+
+def test_compact_drops_images_above_the_largest_live_pk(engine, sql_path):
+    _write(engine, 1, np.array([1, 2, 50, 50]), np.array([0, 1, 1, 2]))
+    with engine.begin() as conn:
+        inverted_file.compact(conn, np.array([1, 2], np.int64))
+    assert _read(engine, [0, 1, 2]) == {0: [(1, 1)], 1: [(2, 1)]}
+
+
+def test_compact_with_no_live_image_empties_the_inverted_file(engine, sql_path):
+    _write(engine, 1, np.array([1, 2]), np.array([0, 1]))
+    with engine.begin() as conn:
+        inverted_file.compact(conn, np.zeros(0, np.int64))
+        assert inverted_file.num_segments(conn) == 0
+        assert conn.execute(select(func.count()).select_from(postings)).scalar_one() == 0
+
+
+def test_compact_of_an_empty_inverted_file(engine, sql_path):
+    with engine.begin() as conn:
+        inverted_file.compact(conn, np.array([1, 2], np.int64))
+        assert inverted_file.num_segments(conn) == 0
