@@ -1,0 +1,202 @@
+"""The `/v1` endpoints of the HTTP API.
+
+Endpoints that decode images or touch the index are plain `def` functions: FastAPI runs
+them in its threadpool, so feature extraction and scoring never block the event loop.
+Image ids may contain `/` (`build` names images by their relative path), hence the
+`:path` converters; the thumbnail route is declared first so that `…/thumbnail` reaches it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import uuid
+from datetime import timezone
+from typing import Annotated, Any, Literal
+from urllib.parse import quote
+
+from fastapi import APIRouter, Depends, File, Form, Query, Request, Response, UploadFile
+
+from indexer.decode import ImageDecodeError
+from service.access import require_reader, require_writer
+from service.http_errors import ApiError, ErrorBodyResponses, not_found
+from service.index_service import IndexService, NoFeaturesError
+from service.schemas import AddedImage, ImageInfo, ImagePage, QueryInfo, SearchHit, SearchResponse, Stats
+from service.search import SearchOptions
+from service.settings import Settings
+from service.uploads import read_upload
+from storage.catalogue import ImageRecord
+
+router = APIRouter(prefix="/v1", responses=ErrorBodyResponses)
+
+#: Longest accepted image id, characters.
+MAX_IMAGE_ID_LENGTH = 512
+
+_S = SearchOptions()
+
+
+def _service(request: Request) -> IndexService:
+    return request.app.state.service
+
+
+def _settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def thumbnail_url(image_id: str) -> str:
+    return f"/v1/images/{quote(image_id, safe='/')}/thumbnail"
+
+
+def _image_info(record: ImageRecord) -> ImageInfo:
+    added_at = record.added_at
+    if added_at.tzinfo is None:  # stored in UTC; SQLite drops the zone
+        added_at = added_at.replace(tzinfo=timezone.utc)
+    return ImageInfo(image_id=record.image_id, width=record.width, height=record.height,
+                     num_features=record.num_features, metadata=record.metadata,
+                     added_at=added_at, thumbnail_url=thumbnail_url(record.image_id))
+
+
+def parse_image_id(value: str | None, default: str) -> str:
+    """A client-chosen id, checked; `default` when none was given."""
+    if value is None or value == "":
+        return default
+    if len(value) > MAX_IMAGE_ID_LENGTH or value != value.strip() or value.startswith("/") \
+            or any(ord(c) < 32 or ord(c) == 127 for c in value):
+        raise ApiError(422, "invalid_request",
+                       f"image_id must be 1–{MAX_IMAGE_ID_LENGTH} printable characters, "
+                       "without surrounding spaces or a leading '/'")
+    return value
+
+
+def parse_metadata(value: str | None) -> dict[str, Any]:
+    """The `metadata` form field: a JSON object (absent or empty → `{}`)."""
+    if value is None or value.strip() == "":
+        return {}
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError as exc:
+        raise ApiError(422, "invalid_request", f"metadata is not valid JSON: {exc.msg}") from exc
+    if not isinstance(parsed, dict):
+        raise ApiError(422, "invalid_request", "metadata must be a JSON object")
+    return parsed
+
+
+def parse_roi(value: str | None) -> tuple[float, float, float, float] | None:
+    """`x0,y0,x1,y1` in query pixels, with x0 < x1 and y0 < y1."""
+    if value is None or value.strip() == "":
+        return None
+    try:
+        x0, y0, x1, y1 = (float(v) for v in value.split(","))
+    except ValueError as exc:
+        raise ApiError(422, "invalid_request", "roi must be x0,y0,x1,y1 (four numbers)") from exc
+    if not all(abs(v) < 1e9 for v in (x0, y0, x1, y1)) or not (x1 > x0 and y1 > y0):
+        raise ApiError(422, "invalid_request", "roi must satisfy x0 < x1 and y0 < y1")
+    return (x0, y0, x1, y1)
+
+
+@router.post("/images", status_code=201, response_model=AddedImage,
+             dependencies=[Depends(require_writer)], summary="Add or replace an image")
+def add_image(
+    request: Request,
+    file: Annotated[UploadFile, File(description="The image (JPEG, PNG, WebP, TIFF, BMP, GIF…).")],
+    image_id: Annotated[str | None, Form(description="Id to store it under; default: a new id.")] = None,
+    metadata: Annotated[str | None, Form(description="A JSON object kept with the image.")] = None,
+) -> AddedImage:
+    """Index an image. It is searchable, and durable, as soon as the response is sent.
+    Adding an id that exists replaces that image."""
+    image_id = parse_image_id(image_id, uuid.uuid4().hex)
+    meta = parse_metadata(metadata)
+    data = read_upload(file, _settings(request).max_upload_bytes)
+    if not data:
+        raise ImageDecodeError("empty file")
+    try:
+        entry, replaced = _service(request).add(image_id, data, meta)
+    except NoFeaturesError as exc:
+        raise ApiError(422, "no_features", str(exc)) from exc
+    return AddedImage(image_id=image_id, num_features=len(entry.words), replaced=replaced)
+
+
+@router.get("/images", response_model=ImagePage, dependencies=[Depends(require_reader)],
+            summary="List the collection")
+def list_images(
+    request: Request,
+    offset: Annotated[int, Query(ge=0, description="Records to skip.")] = 0,
+    limit: Annotated[int, Query(ge=1, description="Records to return (capped by the server).")] = 50,
+) -> ImagePage:
+    limit = min(limit, _settings(request).max_page_size)
+    records, total = _service(request).page(offset, limit)
+    return ImagePage(images=[_image_info(r) for r in records], total=total, offset=offset, limit=limit)
+
+
+@router.get("/images/{image_id:path}/thumbnail", dependencies=[Depends(require_reader)],
+            response_class=Response, summary="Thumbnail of an image (JPEG)",
+            responses={200: {"content": {"image/jpeg": {}}}})
+def get_thumbnail(request: Request, image_id: str) -> Response:
+    """A small JPEG preview (the service never keeps the originals)."""
+    jpeg = _service(request).thumbnail(image_id)
+    if jpeg is None:
+        raise not_found(f"thumbnail of image {image_id!r}")
+    etag = '"' + hashlib.sha1(jpeg).hexdigest() + '"'
+    headers = {"ETag": etag, "Cache-Control": "no-cache"}
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers=headers)
+    return Response(jpeg, media_type="image/jpeg", headers=headers)
+
+
+@router.get("/images/{image_id:path}", response_model=ImageInfo, dependencies=[Depends(require_reader)],
+            summary="One image's record")
+def get_image(request: Request, image_id: str) -> ImageInfo:
+    record = _service(request).get(image_id)
+    if record is None:
+        raise not_found(f"image {image_id!r}")
+    return _image_info(record)
+
+
+@router.delete("/images/{image_id:path}", status_code=204, response_class=Response,
+               dependencies=[Depends(require_writer)], summary="Delete an image")
+def delete_image(request: Request, image_id: str) -> Response:
+    """Remove an image; it never appears in a result again."""
+    if not _service(request).delete(image_id):
+        raise not_found(f"image {image_id!r}")
+    return Response(status_code=204)
+
+
+@router.post("/search", response_model=SearchResponse, dependencies=[Depends(require_reader)],
+             summary="Search with a photo")
+def search(
+    request: Request,
+    file: Annotated[UploadFile, File(description="The query photo.")],
+    top_k: Annotated[int, Query(ge=1, description="Hits returned (capped by the server).")] = _S.top_k,
+    verify: Annotated[Literal["none", "ransac", "hough"],
+                      Query(description="Spatial verification of the shortlist.")] = _S.verify,
+    roi: Annotated[str | None, Query(description="Region of the query to search with: x0,y0,x1,y1 "
+                                                 "(query pixels).", examples=["0,0,640,480"])] = None,
+    min_inliers: Annotated[int, Query(ge=4, description="Inliers a verified hit needs.")] = _S.min_inliers,
+) -> SearchResponse:
+    """Find the collection images that show what the photo shows, ranked by verified score.
+    `transform` maps database-image pixels into the query; `polygon` is the database
+    image's outline in query pixels (both null without verification)."""
+    settings = _settings(request)
+    if top_k > settings.max_top_k:
+        raise ApiError(422, "invalid_request", f"top_k must be at most {settings.max_top_k}")
+    region = parse_roi(roi)
+    data = read_upload(file, settings.max_upload_bytes)
+    if not data:
+        raise ImageDecodeError("empty file")
+    options = SearchOptions(top_k=top_k, verify=verify, min_inliers=min_inliers,
+                            shortlist=max(settings.shortlist, top_k))
+    outcome = _service(request).search(data, options, region)
+    hits = [SearchHit(image_id=h.image_id, score=h.score, bow_score=h.bow_score, num_inliers=h.num_inliers,
+                      transform=h.query_from_db.tolist() if h.query_from_db is not None else None,
+                      polygon=h.polygon.tolist() if h.polygon is not None else None,
+                      metadata=h.metadata, width=h.width, height=h.height,
+                      thumbnail_url=thumbnail_url(h.image_id))
+            for h in outcome.result.hits]
+    return SearchResponse(results=hits, timing_ms={k: round(v, 3) for k, v in outcome.result.timing_ms.items()},
+                          query=QueryInfo(width=outcome.width, height=outcome.height,
+                                          num_features=outcome.result.num_query_features))
+
+
+@router.get("/stats", response_model=Stats, dependencies=[Depends(require_reader)], summary="Index statistics")
+def stats(request: Request) -> Stats:
+    return Stats(**_service(request).stats())
