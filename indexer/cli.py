@@ -8,7 +8,7 @@ import typer
 
 from indexer.build import BuildOptions, build_folder, find_images, train_index
 from indexer.features import FeatureOptions
-from indexer.indexing import IndexingOptions, load_tree
+from indexer.indexing import Indexer, IndexingOptions, load_tree
 from indexer.decode import DecodeOptions
 from indexer.vocabulary import VocabularyOptions
 from storage.index_store import IndexStore, IndexStoreError
@@ -88,3 +88,14 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from exc
         typer.echo(f"vocabulary: {tree.num_words} words (k={branching}, L={depth})")
+
+    @app.command()
+    def prepare(index: str = IndexOption) -> None:
+        """Recompute norms and merge posting segments (after many online adds or deletes)."""
+        try:
+            store = IndexStore(index, create=False)
+            Indexer(store).prepare()
+        except IndexStoreError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from exc
+        typer.echo(f"index: {store.describe()}")

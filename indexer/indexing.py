@@ -8,11 +8,13 @@ consistent (`renormalise`) and merges posting segments (`compact`).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+import json
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from indexer.decode import DecodeOptions
 from indexer.features import FeatureOptions, Features, extract_features
 from indexer.thumbnail import make_thumbnail
 from indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
@@ -85,6 +87,22 @@ def renormalise(store: IndexStore, num_words: int, weighting: WeightingOptions) 
     store.set_norms(np.array(pks, np.int64), np.array(l1), np.array(l2))
 
 
+def features_to_json(options: FeatureOptions) -> str:
+    return json.dumps(asdict(options))
+
+
+def stored_feature_options(store: IndexStore, given: FeatureOptions = FeatureOptions()) -> FeatureOptions:
+    """The extraction settings an index was built with (so queries match its images), with
+    the caller's decoding limits (`max_pixels`, `min_side`) kept; `given` when none are stored."""
+    text = store.get_meta("features")
+    if text is None:
+        return given
+    raw = json.loads(text)
+    decode = DecodeOptions(**{**raw.pop("decode"), "max_pixels": given.decode.max_pixels,
+                              "min_side": given.decode.min_side})
+    return FeatureOptions(**raw, decode=decode)
+
+
 class Indexer:
     """Writes entries to an index whose vocabulary is trained (build → add → prepare)."""
 
@@ -96,6 +114,11 @@ class Indexer:
         if tree is None:
             raise IndexStoreError("the index has no vocabulary yet: train one first")
         self.tree = tree
+        if store.get_meta("features") is None:
+            store.set_meta("features", features_to_json(options.features))
+        else:
+            options = replace(options, features=stored_feature_options(store, options.features))
+        self.options = options
         stored = store.get_meta("weighting")
         if stored is None:
             self.weighting = weighting or WeightingOptions()

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from indexer.features import FeatureOptions, Features, extract_features
-from indexer.indexing import load_tree
+from indexer.indexing import load_tree, stored_feature_options
 from indexer.vocabulary import VocabularyTree
 from indexer.weighting import WeightingOptions
 from service.scoring import ImageTable, ScoringOptions, rank
@@ -56,8 +56,10 @@ class Hit:
 @dataclass(frozen=True)
 class SearchResult:
     hits: list[Hit]
-    timing_ms: dict[str, float]
+    timing_ms: dict[str, float]  # decode_extract, quantize, rank, verify, total
     num_query_features: int
+    query_width: int  # px, EXIF orientation applied
+    query_height: int
 
 
 def order_candidates(bow_scores: np.ndarray, num_inliers: np.ndarray, min_inliers: int) -> tuple[np.ndarray, np.ndarray]:
@@ -77,12 +79,14 @@ class Searcher:
     """Answers queries against one index."""
 
     def __init__(self, store: IndexStore, feature_options: FeatureOptions = FeatureOptions()) -> None:
+        """`feature_options` only supplies decoding limits when the index records the
+        extraction settings its images were built with (it always does once built)."""
         tree = load_tree(store)
         if tree is None:
             raise IndexStoreError("the index has no vocabulary: build it first")
         self.store = store
         self.tree: VocabularyTree = tree
-        self.feature_options = feature_options
+        self.feature_options = stored_feature_options(store, feature_options)
         self.weighting = WeightingOptions.from_json(store.get_meta("weighting"))
         self.table = ImageTable(store)
         self.table.refresh()
@@ -129,14 +133,16 @@ class Searcher:
         timing["verify"] = (time.perf_counter() - t) * 1e3
         order, score = order_candidates(bow, num_inliers, options.min_inliers)
         order = order[: options.top_k]
-        records = self.store.images_by_pk(pks[order].tolist())
+        records = self.store.images_by_pk(pks[order].tolist(), live_only=True)
         hits = []
         for i in order:
-            record = records[int(pks[i])]
+            record = records.get(int(pks[i]))
+            if record is None:  # deleted while this query ran
+                continue
             h = transforms[i] if num_inliers[i] >= options.min_inliers else None
             hits.append(Hit(record.image_id, float(score[i]), float(bow[i]),
                             int(num_inliers[i]) if h is not None else 0, h,
                             project_outline(h, record.width, record.height) if h is not None else None,
                             record.metadata, record.width, record.height))
         timing["total"] = extract_ms + sum(v for k, v in timing.items() if k != "decode_extract")
-        return SearchResult(hits, timing, features.num_features)
+        return SearchResult(hits, timing, features.num_features, features.width, features.height)

@@ -203,9 +203,13 @@ class IndexStore:
                                                     images.c.deleted.is_(False))).first()
             return ImageRecord.from_row(row) if row else None
 
-    def images_by_pk(self, pks: Sequence[int]) -> dict[int, ImageRecord]:
+    def images_by_pk(self, pks: Sequence[int], live_only: bool = False) -> dict[int, ImageRecord]:
+        """Records of `pks` (those still live only, when `live_only`)."""
+        query = select(images).where(images.c.pk.in_([int(p) for p in pks]))
+        if live_only:
+            query = query.where(images.c.deleted.is_(False))
         with self.engine.connect() as conn:
-            rows = conn.execute(select(images).where(images.c.pk.in_([int(p) for p in pks]))).all()
+            rows = conn.execute(query).all()
             return {r.pk: ImageRecord.from_row(r) for r in rows}
 
     def list_images(self, offset: int = 0, limit: int = 100) -> list[ImageRecord]:
