@@ -14,12 +14,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
+from tqdm import tqdm
 
 from indexer.build import BuildOptions, build_index, extract_many
 from indexer.features import Features
 from service.benchmark import Benchmark, load_benchmark
-from service.metrics import (corner_error, precision_recall_curve, summarise,
-                             summarise_homographies)
+from service.metrics import (corner_error, mean_interpolated_curve, precision_recall_curve,
+                             summarise, summarise_homographies)
+from service.pr_plot import plot_precision_recall
 from service.search import SearchOptions, Searcher
 from storage.index_store import IndexStore
 
@@ -82,8 +85,6 @@ def query_features(benchmarks: list[Benchmark], workdir: Path, options: Evaluati
 
 def run_queries(benchmarks: list[Benchmark], searcher: Searcher, features: dict[str, tuple[Features, float]],
                 options: SearchOptions, progress: bool) -> dict[str, list[QueryOutcome]]:
-    from tqdm import tqdm
-
     bow_options = replace(options, verify="none", top_k=RANKING_LENGTH)
     verified_options = replace(options, top_k=RANKING_LENGTH)
     out: dict[str, list[QueryOutcome]] = {}
@@ -114,8 +115,6 @@ def homography_errors(benchmark: Benchmark, outcomes: list[QueryOutcome]) -> lis
     for pair in benchmark.homographies:
         outcome = by_image.get(benchmark.qualify(pair.dst))
         estimate = outcome.transforms.get(benchmark.qualify(pair.src)) if outcome else None
-        from PIL import Image
-
         with Image.open(benchmark.image_path(pair.src)) as im:
             width, height = im.size
         errors.append(corner_error(estimate, pair.H, width, height))
@@ -173,15 +172,11 @@ def evaluate(benchmark_paths: list[Path], workdir: Path, options: EvaluationOpti
     if rankings_path:
         write_rankings(rankings_path, all_rows)
     if plot_path:
-        from service.pr_plot import plot_precision_recall
-
         plot_precision_recall(curves, plot_path)
     return report
 
 
 def _mean_curve(b: Benchmark, rankings: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
-    from service.metrics import mean_interpolated_curve
-
     per_query = []
     for q, ranking in zip(b.queries, rankings):
         exclude = (b.qualify(q.image),) if b.queries_in_database else ()

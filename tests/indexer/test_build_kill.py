@@ -10,24 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
+from synthetic_scenes import encode_png, textured_scene
 
 NUM_IMAGES = 24
-
-
-def _textured_image(rng: np.random.Generator, size: tuple[int, int] = (240, 320)) -> np.ndarray:
-    image = np.full((*size, 3), 255, np.uint8)
-    for _ in range(60):
-        color = tuple(int(c) for c in rng.integers(0, 255, 3))
-        center = (int(rng.integers(0, size[1])), int(rng.integers(0, size[0])))
-        if rng.random() < 0.5:
-            cv2.circle(image, center, int(rng.integers(3, 25)), color, -1)
-        else:
-            corner = (center[0] + int(rng.integers(5, 40)), center[1] + int(rng.integers(5, 40)))
-            cv2.rectangle(image, center, corner, color, -1)
-    return image
 
 
 def _live_rows(index: Path) -> list[str]:
@@ -47,12 +33,11 @@ def _build_command(folder: Path, index: Path) -> list[str]:
 
 @pytest.mark.skipif(os.name != "posix", reason="needs SIGKILL")
 def test_build_killed_half_way_resumes_and_indexes_each_image_once(tmp_path: Path) -> None:
-    rng = np.random.default_rng(7)
     folder = tmp_path / "images"
     (folder / "sub").mkdir(parents=True)
     for i in range(NUM_IMAGES):
         target = folder / ("sub" if i % 3 == 0 else "") / f"img{i:02d}.png"
-        cv2.imwrite(str(target), _textured_image(rng))
+        target.write_bytes(encode_png(textured_scene(i)))
     index = tmp_path / "index.sqlite"
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
 

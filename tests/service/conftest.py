@@ -8,6 +8,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+pytest.register_assert_rewrite("synthetic_matches")  # its shared assertions report like the tests' own
+
 from demo_index import BuiltIndex, build_demo_index, copy_index
 
 

@@ -3,12 +3,12 @@ re-ranking rule."""
 
 from __future__ import annotations
 
-import sqlite3
 from dataclasses import replace
 
 import cv2
 import numpy as np
 import pytest
+from synthetic_scenes import SCENE_SIZE, copy_index, encode_png, textured_scene, write_scenes
 from threadpoolctl import threadpool_limits
 
 import service.search as search_module
@@ -20,33 +20,10 @@ from service.search import VERIFY_MODES, Hit, SearchOptions, Searcher, order_can
 from service.verification import project_outline
 from storage.index_store import IndexStore, IndexStoreError
 
-W, H = 320, 240
+W, H = SCENE_SIZE
 SEEDS = range(100, 106)
 #: A mild perspective: database pixels → query pixels.
 PERSPECTIVE = np.array([[0.92, 0.07, 14.0], [-0.05, 0.96, 10.0], [1.5e-4, -1.0e-4, 1.0]])
-
-
-def _scene(seed: int, size: tuple[int, int] = (W, H)) -> np.ndarray:
-    """`(H, W) uint8` smooth noise plus random discs, rectangles and lines."""
-    w, h = size
-    rng = np.random.default_rng(seed)
-    img = cv2.GaussianBlur(rng.integers(0, 256, (h // 8, w // 8)).astype(np.uint8), (0, 0), 1)
-    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC)
-    for _ in range(40):
-        c = int(rng.integers(0, 256))
-        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
-        kind = rng.integers(3)
-        if kind == 0:
-            cv2.circle(img, (x, y), int(rng.integers(3, 25)), c, -1)
-        elif kind == 1:
-            cv2.rectangle(img, (x, y), (x + int(rng.integers(5, 40)), y + int(rng.integers(5, 40))), c, -1)
-        else:
-            cv2.line(img, (x, y), (int(rng.integers(0, w)), int(rng.integers(0, h))), c, int(rng.integers(1, 4)))
-    return img
-
-
-def _png(image: np.ndarray) -> bytes:
-    return cv2.imencode(".png", image)[1].tobytes()
 
 
 def _warp(image: np.ndarray, query_from_db: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -61,8 +38,7 @@ def _name(seed: int) -> str:
 @pytest.fixture(scope="module")
 def index(tmp_path_factory) -> IndexStore:
     folder = tmp_path_factory.mktemp("db")
-    for seed in SEEDS:
-        (folder / _name(seed)).write_bytes(_png(_scene(seed)))
+    write_scenes(folder, SEEDS)  # scene{seed}.png, as `_name` says
     store = IndexStore(tmp_path_factory.mktemp("index") / "index.sqlite")
     options = BuildOptions(workers=1, vocabulary=VocabularyOptions(branching=10, depth=3, seed=0))
     threads = cv2.getNumThreads()  # an in-process build leaves OpenCV on one thread
@@ -81,7 +57,7 @@ def searcher(index) -> Searcher:
 
 @pytest.fixture(scope="module")
 def warped_query() -> bytes:
-    return _png(_warp(_scene(102), PERSPECTIVE, (W, H)))
+    return encode_png(_warp(textured_scene(102), PERSPECTIVE, (W, H)))
 
 
 def _corner_error(query_from_db: np.ndarray, truth: np.ndarray, width: float = W, height: float = H) -> float:
@@ -141,16 +117,16 @@ def test_transform_is_in_original_query_pixels_when_the_query_is_shrunk(index, v
     angle, scale = np.radians(12.0), 1.5
     similarity = np.array([[scale * np.cos(angle), -scale * np.sin(angle), 60.0],
                            [scale * np.sin(angle), scale * np.cos(angle), 10.0], [0.0, 0.0, 1.0]])
-    query = _warp(_scene(104), similarity, (560, 420))
+    query = _warp(textured_scene(104), similarity, (560, 420))
     small = Searcher(index, FeatureOptions(decode=DecodeOptions(max_side=400)))
-    result = small.search(_png(query), SearchOptions(verify=verify))
+    result = small.search(encode_png(query), SearchOptions(verify=verify))
     top = result.hits[0]
     assert top.image_id == _name(104) and top.query_from_db is not None
     assert _corner_error(top.query_from_db, similarity) < 4.0
 
 
 def test_jpeg_query(searcher):
-    query = _warp(_scene(101), PERSPECTIVE, (W, H))
+    query = _warp(textured_scene(101), PERSPECTIVE, (W, H))
     data = cv2.imencode(".jpg", query, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     top = searcher.search(data, SearchOptions(verify="ransac")).hits[0]
     assert top.image_id == _name(101) and _corner_error(top.query_from_db, PERSPECTIVE) < 3.0
@@ -182,9 +158,9 @@ def test_search_features_equals_search(searcher, warped_query):
 def two_scene_query() -> bytes:
     """Scene 102 warped on the left half of a 640 × 240 canvas, scene 105 shifted into the
     right half."""
-    left = _warp(_scene(102), PERSPECTIVE, (W, H))
-    right = _scene(105)
-    return _png(np.hstack([left, right]))
+    left = _warp(textured_scene(102), PERSPECTIVE, (W, H))
+    right = textured_scene(105)
+    return encode_png(np.hstack([left, right]))
 
 
 def test_roi_search_uses_only_the_features_inside_it(searcher, two_scene_query, monkeypatch):
@@ -223,10 +199,7 @@ def test_an_empty_roi_finds_nothing(searcher, two_scene_query):
 
 # -- index changes and errors ------------------------------------------------------------------
 def test_a_deleted_image_is_never_returned(index, warped_query, tmp_path):
-    target = tmp_path / "copy.sqlite"
-    with sqlite3.connect(index.url[len("sqlite:///"):]) as src, sqlite3.connect(target) as dst:
-        src.backup(dst)
-    store = IndexStore(target, create=False)
+    store = copy_index(index, tmp_path / "copy.sqlite")
     searcher = Searcher(store)
     assert searcher.search(warped_query).hits[0].image_id == _name(102)
     store.delete_image(_name(102))
@@ -255,7 +228,7 @@ def test_an_index_without_vocabulary_cannot_be_searched(tmp_path):
 
 
 def test_a_featureless_query_finds_nothing(searcher):
-    result = searcher.search(_png(np.full((H, W), 128, np.uint8)), SearchOptions(verify="ransac"))
+    result = searcher.search(encode_png(np.full((H, W), 128, np.uint8)), SearchOptions(verify="ransac"))
     assert result.hits == [] and result.num_query_features == 0
 
 

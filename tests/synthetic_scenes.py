@@ -1,4 +1,4 @@
-"""Synthetic textured scenes and small-index helpers for the indexer tests."""
+"""Synthetic textured scenes and small-index helpers for the indexer and service tests."""
 
 from __future__ import annotations
 
