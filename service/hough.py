@@ -14,21 +14,19 @@ dimension: 16 votes per match. Each of the fullest bins is then verified by an i
 least-squares affine fit (§7.4, eq. 5): members further than half a location bin from the
 fit are discarded, the tolerance shrinks to ``threshold_px``, and a final top-down pass
 gathers every tentative match that agrees with the model. The peak whose model has the
-most inliers wins; :func:`service.verification.refine_homography` can then make it
+most inliers wins; :func:`service.geometry.refine_homography` can then make it
 projective, which viewpoint changes such as Oxford 'graf' and 'wall' need.
 
-Keypoint and transform conventions are those of :mod:`service.verification`.
+Keypoint and transform conventions are those of :mod:`service.geometry`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from service.verification import Verification
+from service.geometry import Verification, is_plausible, refine_homography
 
 # Votes per match: 2 closest bins in each of the 4 pose dimensions.
 VOTES_PER_MATCH = 16
@@ -259,13 +257,10 @@ def verify_hough(
         options: bin sizes, thresholds and iteration budgets.
 
     Returns:
-        A :class:`~service.verification.Verification` over the ``K`` matches; no model
+        A :class:`~service.geometry.Verification` over the ``K`` matches; no model
         (zero inliers) when no bin has ``min_votes`` votes or no bin yields a plausible
         model.
     """
-    # Imported here because service.verification imports this module for its dispatcher.
-    from service.verification import Verification, is_plausible, refine_homography
-
     matches = np.asarray(matches).reshape(-1, 2)
     num_matches = len(matches)
     if num_matches < 3:

@@ -8,23 +8,21 @@ marginalising over the noise scale instead of counting points under one threshol
 A 4-point sample needs an inlier ratio of about 1/6 or more to be drawn clean within
 ``max_iters = 10000`` at ``confidence = 0.999``; below that, Hough voting
 (:mod:`service.hough`) still finds the model. The fitted model is checked with
-:func:`service.verification.is_plausible` and, optionally, polished with
-:func:`service.verification.refine_homography`. Philbin et al. (CVPR 2007) use the same
+:func:`service.geometry.is_plausible` and, optionally, polished with
+:func:`service.geometry.refine_homography`. Philbin et al. (CVPR 2007) use the same
 verify-then-count scheme to re-rank retrieval results.
 
-Keypoint and transform conventions are those of :mod:`service.verification`.
+Keypoint and transform conventions are those of :mod:`service.geometry`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-if TYPE_CHECKING:
-    from service.verification import Verification
+from service.geometry import Verification, is_plausible, refine_homography, reprojection_errors
 
 RANSAC_MODELS = ("homography", "affine")
 
@@ -73,19 +71,11 @@ def verify_ransac(
         options: estimator settings.
 
     Returns:
-        A :class:`~service.verification.Verification` over the ``K`` matches. No model
+        A :class:`~service.geometry.Verification` over the ``K`` matches. No model
         (zero inliers) when there are too few matches for a minimal sample (4 for a
         homography, 3 for an affine map), when the estimator fails, or when the model is
         not plausible.
     """
-    # Imported here because service.verification imports this module for its dispatcher.
-    from service.verification import (
-        Verification,
-        is_plausible,
-        refine_homography,
-        reprojection_errors,
-    )
-
     matches = np.asarray(matches).reshape(-1, 2)
     num_matches = len(matches)
     min_sample = 4 if options.model == "homography" else 3
