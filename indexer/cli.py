@@ -27,6 +27,14 @@ def build_options(branching: int, depth: int, max_keypoints: int, max_side: int,
 
 
 _D = BuildOptions()
+# Flags shared by `build` and `train` (typer option declarations can be reused).
+BranchingOption = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k.")
+DepthOption = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L.")
+MaxKeypointsOption = typer.Option(_D.indexing.features.max_keypoints, help="SIFT keypoints kept per image.")
+MaxSideOption = typer.Option(_D.indexing.features.decode.max_side, help="Longest side images are shrunk to, px.")
+WorkersOption = typer.Option(_D.workers, help="Extraction processes (0 = one per core).")
+SeedOption = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training.")
+QuietOption = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
 def register(app: typer.Typer) -> None:
@@ -36,14 +44,14 @@ def register(app: typer.Typer) -> None:
     def build(
         images_dir: Path = typer.Argument(..., help="Folder of images; ids are paths relative to it."),
         index: str = IndexOption,
-        branching: int = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k."),
-        depth: int = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L."),
-        max_keypoints: int = typer.Option(_D.indexing.features.max_keypoints, help="SIFT keypoints kept per image."),
-        max_side: int = typer.Option(_D.indexing.features.decode.max_side, help="Longest side images are shrunk to, px."),
-        workers: int = typer.Option(_D.workers, help="Extraction processes (0 = one per core)."),
+        branching: int = BranchingOption,
+        depth: int = DepthOption,
+        max_keypoints: int = MaxKeypointsOption,
+        max_side: int = MaxSideOption,
+        workers: int = WorkersOption,
         batch_size: int = typer.Option(_D.batch_size, help="Images per committed transaction."),
-        seed: int = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training."),
-        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+        seed: int = SeedOption,
+        quiet: bool = QuietOption,
     ) -> None:
         """Index every image under IMAGES_DIR (training the vocabulary first if needed).
 
@@ -66,13 +74,13 @@ def register(app: typer.Typer) -> None:
     def train(
         images_dir: Path = typer.Argument(..., help="Folder of images to train on."),
         index: str = IndexOption,
-        branching: int = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k."),
-        depth: int = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L."),
-        max_keypoints: int = typer.Option(_D.indexing.features.max_keypoints, help="SIFT keypoints kept per image."),
-        max_side: int = typer.Option(_D.indexing.features.decode.max_side, help="Longest side images are shrunk to, px."),
-        workers: int = typer.Option(_D.workers, help="Extraction processes (0 = one per core)."),
-        seed: int = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training."),
-        quiet: bool = typer.Option(False, "--quiet", "-q"),
+        branching: int = BranchingOption,
+        depth: int = DepthOption,
+        max_keypoints: int = MaxKeypointsOption,
+        max_side: int = MaxSideOption,
+        workers: int = WorkersOption,
+        seed: int = SeedOption,
+        quiet: bool = QuietOption,
     ) -> None:
         """Train the vocabulary tree only (on a sample of IMAGES_DIR) and save it in the index."""
         options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed)
