@@ -116,24 +116,25 @@ class Searcher:
         timing["rank"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         pks, bow = ranking.pks, ranking.scores
+        # One read serves verification (image sizes) and the hits; an image deleted while
+        # this query runs is neither verified nor returned.
+        records = self.store.images_by_pk(pks.tolist(), live_only=True)
         num_inliers = np.zeros(pks.size, np.int64)
         transforms: list[np.ndarray | None] = [None] * pks.size
         if options.verify != "none" and pks.size:
             verification = replace(options.verification, min_inliers=options.min_inliers)
             geometry = self.store.keypoints(pks[: options.shortlist].tolist())
-            records = self.store.images_by_pk(pks[: options.shortlist].tolist())
             for i, pk in enumerate(pks[: options.shortlist]):
-                if int(pk) not in geometry:
+                record = records.get(int(pk))
+                if record is None or int(pk) not in geometry:
                     continue
                 db_kp, db_words = geometry[int(pk)]
-                record = records[int(pk)]
                 result = verify(options.verify, features.keypoints, words, db_kp, db_words,
                                 (record.width, record.height), verification)
                 num_inliers[i], transforms[i] = result.num_inliers, result.query_from_db
         timing["verify"] = (time.perf_counter() - t) * 1e3
         order, score = order_candidates(bow, num_inliers, options.min_inliers)
         order = order[: options.top_k]
-        records = self.store.images_by_pk(pks[order].tolist(), live_only=True)
         hits = []
         for i in order:
             record = records.get(int(pks[i]))
