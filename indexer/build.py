@@ -11,7 +11,7 @@ import multiprocessing as mp
 import os
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from indexer.decode import ImageDecodeError
 from indexer.features import Features, extract_features
+from indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
 from indexer.indexing import Indexer, IndexingOptions, load_tree, prepare_entry, save_tree
 from indexer.vocabulary import VocabularyOptions, VocabularyTree, sample_descriptors, train_vocabulary
 from indexer.weighting import WeightingOptions
@@ -41,6 +42,8 @@ class BuildOptions:
     vocabulary: VocabularyOptions = VocabularyOptions()  # tree shape and k-means
     indexing: IndexingOptions = IndexingOptions()  # decoding, SIFT, thumbnails
     weighting: WeightingOptions = WeightingOptions()  # tf-idf (fixed when the index is created)
+    # Per-feature descriptor codes for verification (trained with the vocabulary); None = none.
+    descriptor_code: DescriptorCodeOptions | None = DescriptorCodeOptions()
 
 
 @dataclass
@@ -157,6 +160,8 @@ def train_index(store: IndexStore, files: Sequence[tuple[str, Path]], options: B
             descriptor_sets.append(result)
     descriptors = sample_descriptors(descriptor_sets, options.vocabulary.max_training_descriptors, rng)
     tree = train_vocabulary(descriptors, options.vocabulary, progress=progress)
+    if options.descriptor_code is not None:
+        tree = replace(tree, code=train_descriptor_code(descriptors, options.descriptor_code))
     save_tree(store, tree)
     return tree
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from indexer.build import BuildOptions, build_folder, find_images, train_index
+from indexer.descriptor_code import DescriptorCodeOptions
 from indexer.features import FeatureOptions
 from indexer.indexing import Indexer, IndexingOptions, load_tree
 from indexer.decode import DecodeOptions
@@ -17,10 +18,11 @@ IndexOption = typer.Option(..., "--index", "-i", help="Index file (SQLite) or SQ
 
 
 def build_options(branching: int, depth: int, max_keypoints: int, max_side: int, workers: int,
-                  batch_size: int, seed: int) -> BuildOptions:
+                  batch_size: int, seed: int, code_dims: int) -> BuildOptions:
     """Map command-line flags onto the options dataclasses (defaults live there)."""
     return BuildOptions(
         batch_size=batch_size, workers=workers,
+        descriptor_code=DescriptorCodeOptions(dims=code_dims, seed=seed) if code_dims > 0 else None,
         vocabulary=VocabularyOptions(branching=branching, depth=depth, seed=seed),
         indexing=IndexingOptions(features=FeatureOptions(max_keypoints=max_keypoints,
                                                          decode=DecodeOptions(max_side=max_side))))
@@ -34,6 +36,8 @@ MaxKeypointsOption = typer.Option(_D.indexing.features.max_keypoints, help="SIFT
 MaxSideOption = typer.Option(_D.indexing.features.decode.max_side, help="Longest side images are shrunk to, px.")
 WorkersOption = typer.Option(_D.workers, help="Extraction processes (0 = one per core).")
 SeedOption = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training.")
+CodeDimsOption = typer.Option(_D.descriptor_code.dims if _D.descriptor_code else 0, min=0, max=128,
+                              help="Bytes of descriptor code kept per feature for matching (0 = none).")
 QuietOption = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
@@ -51,12 +55,14 @@ def register(app: typer.Typer) -> None:
         workers: int = WorkersOption,
         batch_size: int = typer.Option(_D.batch_size, help="Images per committed transaction."),
         seed: int = SeedOption,
+        code_dims: int = CodeDimsOption,
         quiet: bool = QuietOption,
     ) -> None:
         """Index every image under IMAGES_DIR (training the vocabulary first if needed).
 
         Re-running skips images already indexed; an interrupted run resumes."""
-        options = build_options(branching, depth, max_keypoints, max_side, workers, batch_size, seed)
+        options = build_options(branching, depth, max_keypoints, max_side, workers, batch_size, seed,
+                                code_dims)
         try:
             store = IndexStore(index)
             summary = build_folder(store, images_dir, options, progress=not quiet)
@@ -80,10 +86,12 @@ def register(app: typer.Typer) -> None:
         max_side: int = MaxSideOption,
         workers: int = WorkersOption,
         seed: int = SeedOption,
+        code_dims: int = CodeDimsOption,
         quiet: bool = QuietOption,
     ) -> None:
         """Train the vocabulary tree only (on a sample of IMAGES_DIR) and save it in the index."""
-        options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed)
+        options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed,
+                                code_dims)
         try:
             store = IndexStore(index)
             if load_tree(store) is not None:

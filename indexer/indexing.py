@@ -47,7 +47,8 @@ def entry_from_features(image_id: str, features: Features, tree: VocabularyTree,
                         thumbnail_jpeg: bytes | None = None) -> NewImage:
     return NewImage(image_id=image_id, width=features.width, height=features.height,
                     keypoints=features.keypoints, words=tree.quantize(features.descriptors),
-                    source_path=source_path, metadata=metadata or {}, thumbnail_jpeg=thumbnail_jpeg)
+                    source_path=source_path, metadata=metadata or {}, thumbnail_jpeg=thumbnail_jpeg,
+                    codes=tree.code.encode(features.descriptors) if tree.code is not None else None)
 
 
 def save_tree(store: IndexStore, tree: VocabularyTree) -> None:

@@ -22,6 +22,8 @@ import numpy as np
 from sklearn.cluster import KMeans
 from tqdm import tqdm
 
+from indexer.descriptor_code import DescriptorCode
+
 #: Format version of the serialised tree; bump on incompatible changes.
 VOCABULARY_FORMAT_VERSION = 1
 
@@ -46,6 +48,8 @@ class VocabularyTree:
     children: np.ndarray
     words: np.ndarray
     options: VocabularyOptions
+    # Per-feature codes trained on the same sample, kept for descriptor matching; optional.
+    code: DescriptorCode | None = None
 
     @property
     def num_words(self) -> int:
@@ -54,6 +58,62 @@ class VocabularyTree:
     @property
     def branching(self) -> int:
         return int(self.children.shape[1])
+
+    @cached_property
+    def _parents_and_levels(self) -> tuple[np.ndarray, np.ndarray]:
+        """`(num_nodes,) int64` parent of each node (−1 for the root) and its level."""
+        parent = np.full(self.children.shape[0], -1, np.int64)
+        rows, _ = np.nonzero(self.children >= 0)
+        parent[self.children[self.children >= 0]] = rows
+        level = np.zeros(self.children.shape[0], np.int64)
+        frontier = np.array([0])
+        while frontier.size:
+            kids = self.children[frontier].ravel()
+            kids = kids[kids >= 0]
+            level[kids] = level[parent[kids]] + 1
+            frontier = kids
+        return parent, level
+
+    def word_cells(self, level: int) -> np.ndarray:
+        """`(num_words,) int32`: for each word, the node id of its ancestor at `level`
+        (the word's own leaf when that leaf sits at or above `level`). Words sharing a cell
+        fell into the same subtree; level 0 puts every word in one cell."""
+        if level < 0:
+            raise ValueError(f"level must be >= 0, got {level}")
+        if level not in self._cells_by_level:
+            self._cells_by_level[level] = self._word_cells(level)
+        return self._cells_by_level[level]
+
+    @cached_property
+    def _cells_by_level(self) -> dict[int, np.ndarray]:
+        return {}
+
+    def assign_cells(self, descriptors: np.ndarray, words: np.ndarray, level: int, count: int) -> np.ndarray:
+        """`(N, count) int32` cells for `(N, D)` descriptors quantised to `words`: column 0
+        is the cell of the word (`word_cells`), the others the next cells at `level` by
+        distance to their centres, nearest first (multiple assignment)."""
+        own = self.word_cells(level)[np.asarray(words)]
+        if count <= 1 or own.size == 0:
+            return own[:, None].astype(np.int32)
+        nodes = np.unique(self.word_cells(level))
+        centres = self.centers[nodes]
+        x = np.asarray(descriptors, np.float32)
+        d = np.einsum("nd,nd->n", centres, centres)[None, :] - 2.0 * (x @ centres.T)
+        d[np.arange(own.size), np.searchsorted(nodes, own)] = -np.inf  # own cell first
+        k = min(count, nodes.size)
+        nearest = np.argpartition(d, k - 1, axis=1)[:, :k] if k < nodes.size else np.tile(np.arange(k), (own.size, 1))
+        order = np.argsort(np.take_along_axis(d, nearest, axis=1), axis=1)
+        return nodes[np.take_along_axis(nearest, order, axis=1)].astype(np.int32)
+
+    def _word_cells(self, level: int) -> np.ndarray:
+        parent, node_level = self._parents_and_levels
+        cell = np.flatnonzero(self.words >= 0)
+        cell = cell[np.argsort(self.words[cell])]
+        deeper = node_level[cell] > level
+        while deeper.any():
+            cell[deeper] = parent[cell[deeper]]
+            deeper = node_level[cell] > level
+        return cell.astype(np.int32)
 
     def quantize(self, descriptors: np.ndarray, chunk: int = 8192) -> np.ndarray:
         """Visual word of each descriptor by greedy descent of the tree.
@@ -92,8 +152,9 @@ class VocabularyTree:
         buffer = io.BytesIO()
         np.savez_compressed(
             buffer, centers=self.centers, children=self.children, words=self.words,
-            options=np.frombuffer(json.dumps(asdict(self)["options"]).encode(), np.uint8),
+            options=np.frombuffer(json.dumps(asdict(self.options)).encode(), np.uint8),
             version=np.array([VOCABULARY_FORMAT_VERSION]),
+            **({"code": np.frombuffer(self.code.to_bytes(), np.uint8)} if self.code is not None else {}),
         )
         return buffer.getvalue()
 
@@ -105,7 +166,8 @@ class VocabularyTree:
                 raise ValueError(f"vocabulary format {version} is not supported "
                                  f"(expected {VOCABULARY_FORMAT_VERSION})")
             options = VocabularyOptions(**json.loads(z["options"].tobytes().decode()))
-            return cls(z["centers"], z["children"], z["words"], options)
+            code = DescriptorCode.from_bytes(z["code"].tobytes()) if "code" in z.files else None
+            return cls(z["centers"], z["children"], z["words"], options, code)
 
 
 def sample_descriptors(descriptor_sets: list[np.ndarray], max_count: int,

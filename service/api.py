@@ -172,6 +172,10 @@ def search(
     roi: Annotated[str | None, Query(description="Region of the query to search with: x0,y0,x1,y1 "
                                                  "(query pixels).", examples=["0,0,640,480"])] = None,
     min_inliers: Annotated[int, Query(ge=4, description="Inliers a verified hit needs.")] = _S.min_inliers,
+    matching: Annotated[Literal["descriptors", "words"],
+                        Query(description="How tentative matches are formed: nearest-neighbour "
+                                          "descriptor codes (when the index keeps them) or shared "
+                                          "visual words.")] = _S.matching,
 ) -> SearchResponse:
     """Find the collection images that show what the photo shows, ranked by verified score.
     `transform` maps database-image pixels into the query; `polygon` is the database
@@ -183,7 +187,7 @@ def search(
     data = read_upload(file, settings.max_upload_bytes)
     if not data:
         raise ImageDecodeError("empty file")
-    options = SearchOptions(top_k=top_k, verify=verify, min_inliers=min_inliers,
+    options = SearchOptions(top_k=top_k, verify=verify, min_inliers=min_inliers, matching=matching,
                             shortlist=max(settings.shortlist, top_k))
     outcome = _service(request).search(data, options, region)
     hits = [SearchHit(image_id=h.image_id, score=h.score, bow_score=h.bow_score, num_inliers=h.num_inliers,

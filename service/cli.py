@@ -11,7 +11,7 @@ import typer
 from indexer import cli as indexer_cli
 from indexer.decode import ImageDecodeError
 from service.scoring import ScoringOptions
-from service.search import VERIFY_MODES, SearchOptions, Searcher
+from service.search import MATCHING_MODES, VERIFY_MODES, SearchOptions, Searcher
 from storage.index_store import IndexStore, IndexStoreError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -27,6 +27,16 @@ def _verify_mode(value: str) -> str:
     if value not in VERIFY_MODES:
         raise typer.BadParameter(f"must be one of {', '.join(VERIFY_MODES)}")
     return value
+
+
+def _matching(value: str) -> str:
+    if value not in MATCHING_MODES:
+        raise typer.BadParameter(f"must be one of {', '.join(MATCHING_MODES)}")
+    return value
+
+
+MatchingOption = typer.Option(_S.matching, callback=_matching,
+                              help="Tentative matches: descriptors (codes in the index) or words.")
 
 
 def _norm(value: str) -> str:
@@ -55,6 +65,7 @@ def query(
     verify: str = typer.Option(_S.verify, callback=_verify_mode, help="none, ransac or hough."),
     shortlist: int = typer.Option(_S.shortlist, help="Candidates verified."),
     min_inliers: int = typer.Option(_S.min_inliers, help="Inliers needed for a verified hit."),
+    matching: str = MatchingOption,
     norm: str = typer.Option(_S.scoring.norm, callback=_norm, help="Bag-of-words norm: l1 or l2."),
     roi: Optional[str] = typer.Option(None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
@@ -64,7 +75,7 @@ def query(
         searcher = Searcher(IndexStore(index, create=False))
         data = image.read_bytes()
         result = searcher.search(data, SearchOptions(top_k=top_k, verify=verify, shortlist=shortlist,
-                                                     min_inliers=min_inliers,
+                                                     min_inliers=min_inliers, matching=matching,
                                                      scoring=ScoringOptions(norm=norm)), roi)
     except (IndexStoreError, ImageDecodeError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -90,6 +101,7 @@ def eval_command(
     verify: str = typer.Option(_S.verify, callback=_verify_mode, help="none, ransac or hough."),
     shortlist: int = typer.Option(_S.shortlist, help="Candidates verified per query."),
     min_inliers: int = typer.Option(_S.min_inliers, help="Inliers needed for a verified hit."),
+    matching: str = MatchingOption,
     norm: str = typer.Option(_S.scoring.norm, callback=_norm, help="Bag-of-words norm: l1 or l2."),
     report: Optional[Path] = typer.Option(None, help="Write the JSON report here."),
     rankings: Optional[Path] = typer.Option(None, help="Write the verified rankings (TSV) here."),
@@ -101,7 +113,8 @@ def eval_command(
     from service.evaluation import EvaluationOptions, evaluate, write_report
 
     options = EvaluationOptions(search=SearchOptions(top_k=100, verify=verify, shortlist=shortlist,
-                                                     min_inliers=min_inliers, scoring=ScoringOptions(norm=norm)))
+                                                     min_inliers=min_inliers, matching=matching,
+                                                     scoring=ScoringOptions(norm=norm)))
     try:
         result = evaluate(benchmarks, workdir, options, rankings, plot, progress=not quiet)
     except (BenchmarkFormatError, IndexStoreError, ValueError, OSError) as exc:
@@ -119,6 +132,7 @@ def bench_ranking(
     num_words: int = typer.Option(0, help="Vocabulary size (0 = the default tree's k**L)."),
     num_queries: int = typer.Option(200, help="Queries timed."),
     zipf: float = typer.Option(1.0, help="Zipf exponent of word frequencies."),
+    code_dims: int = typer.Option(32, min=0, max=128, help="Descriptor-code bytes per feature stored (0 = none)."),
     workdir: Optional[Path] = typer.Option(None, help="Where to put the index (default: a temporary folder)."),
     seed: int = typer.Option(0),
 ) -> None:
@@ -126,7 +140,8 @@ def bench_ranking(
     from service.ranking_benchmark import RankingBenchmarkOptions, run_ranking_benchmark
 
     options = RankingBenchmarkOptions(num_images=num_images, words_per_image=words_per_image,
-                                      num_words=num_words, num_queries=num_queries, zipf=zipf, seed=seed)
+                                      num_words=num_words, num_queries=num_queries, zipf=zipf,
+                                      code_dims=code_dims, seed=seed)
     result = run_ranking_benchmark(options, workdir, progress=True)
     typer.echo(json.dumps(result))
 

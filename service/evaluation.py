@@ -147,6 +147,7 @@ def evaluate(benchmark_paths: list[Path], workdir: Path, options: EvaluationOpti
     report: dict[str, Any] = {"benchmarks": {}, "settings": {
         "verify": options.search.verify, "shortlist": options.search.shortlist,
         "min_inliers": options.search.min_inliers, "norm": options.search.scoring.norm,
+        "matching": options.search.matching if searcher.tree.code is not None else "words",
         "vocabulary_words": searcher.tree.num_words, "ranking_length": RANKING_LENGTH}}
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for b in benchmarks:

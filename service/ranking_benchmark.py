@@ -3,7 +3,8 @@
 Fills a temporary index with `num_images` synthetic images of `words_per_image` visual
 words drawn from a Zipf law over the vocabulary (word frequencies in natural images and in
 visual vocabularies are heavy-tailed; Sivic & Zisserman 2003 §4.1), written and prepared
-through the same storage path as a real build (batched segments, norms, compaction), then
+through the same storage path as a real build (batched segments, norms, compaction, and
+random descriptor codes of the default width so the size on disk is a real index's), then
 times `rank` — document-frequency look-up, posting reads, tf-idf scoring and the top-K
 shortlist — for fresh queries drawn from the same law.
 """
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from indexer.descriptor_code import DescriptorCodeOptions
 from indexer.indexing import entry_norms, renormalise
 from indexer.vocabulary import VocabularyOptions
 from indexer.weighting import WeightingOptions
@@ -38,6 +40,7 @@ class RankingBenchmarkOptions:
     zipf: float = 1.0  # exponent s of P(rank r) ∝ r^-s
     shortlist: int = 100  # candidates returned by each ranking
     batch_images: int = 10_000  # images per written segment
+    code_dims: int = DescriptorCodeOptions().dims  # bytes of descriptor code per feature (0 = none)
     seed: int = 0
 
 
@@ -76,8 +79,10 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
             geometry[..., 1] = rng.random((count, n)) * 768
             geometry[..., 2] = 2 + rng.random((count, n)) * 30
             geometry[..., 3] = rng.random((count, n)) * 360
-            entries = [NewImage(f"synthetic/{start + i:07d}", 1024, 768, geometry[i], words[i])
-                       for i in range(count)]
+            codes = (rng.integers(-127, 128, (count, n, options.code_dims), dtype=np.int8)
+                     if options.code_dims else [None] * count)
+            entries = [NewImage(f"synthetic/{start + i:07d}", 1024, 768, geometry[i], words[i],
+                                codes=codes[i]) for i in range(count)]
             store.add_images(entries, entry_norms(store, entries, weighting))
             bar.update(count)
         bar.close()
@@ -100,7 +105,7 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
         store.close()
     lat = np.asarray(latencies)
     return {"num_images": options.num_images, "words_per_image": n, "num_words": num_words,
-            "zipf": options.zipf, "num_queries": options.num_queries,
+            "zipf": options.zipf, "num_queries": options.num_queries, "code_dims": options.code_dims,
             "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
             "mean_postings_per_query": int(np.mean(postings)),
             "bytes_per_image": round(size / options.num_images, 1), "build_seconds": round(build_seconds, 1)}

@@ -18,11 +18,15 @@ from indexer.indexing import load_tree, stored_feature_options
 from indexer.vocabulary import VocabularyTree
 from indexer.weighting import WeightingOptions
 from service.scoring import ImageTable, ScoringOptions, rank
-from service.verification import VerificationOptions, project_outline, verify
+from service.descriptor_matching import match_descriptors
+from service.matching import tentative_matches
+from service.verification import VerificationOptions, project_outline, verify_matches
 from storage.index_store import IndexStore, IndexStoreError
 
 #: Values accepted for `SearchOptions.verify`.
 VERIFY_MODES = ("none", "ransac", "hough")
+#: Values accepted for `SearchOptions.matching`.
+MATCHING_MODES = ("descriptors", "words")
 
 
 @dataclass(frozen=True)
@@ -33,6 +37,9 @@ class SearchOptions:
     shortlist: int = 100  # bag-of-words candidates passed to spatial verification
     verify: str = "ransac"  # 'none', 'ransac' or 'hough'
     min_inliers: int = 12  # a verified hit needs at least this many inliers
+    # Tentative matches for verification: nearest-neighbour 'descriptors' (needs an index
+    # with descriptor codes; otherwise 'words' is used) or shared visual 'words'.
+    matching: str = "descriptors"
     scoring: ScoringOptions = ScoringOptions()  # tf-idf ranking
     verification: VerificationOptions = field(default_factory=VerificationOptions)
 
@@ -104,6 +111,8 @@ class Searcher:
                         extract_ms: float = 0.0) -> SearchResult:
         if options.verify not in VERIFY_MODES:
             raise ValueError(f"unknown verification {options.verify!r}; expected one of {VERIFY_MODES}")
+        if options.matching not in MATCHING_MODES:
+            raise ValueError(f"unknown matching {options.matching!r}; expected one of {MATCHING_MODES}")
         if roi is not None:
             features = features.within(roi)
         timing = {"decode_extract": extract_ms}
@@ -123,14 +132,16 @@ class Searcher:
         transforms: list[np.ndarray | None] = [None] * pks.size
         if options.verify != "none" and pks.size:
             verification = replace(options.verification, min_inliers=options.min_inliers)
-            geometry = self.store.keypoints(pks[: options.shortlist].tolist())
+            candidates = [int(pk) for pk in pks[: options.shortlist]
+                          if int(pk) in records]
+            matches = self._tentative_matches(features, words, candidates, options)
             for i, pk in enumerate(pks[: options.shortlist]):
                 record = records.get(int(pk))
-                if record is None or int(pk) not in geometry:
+                if record is None or int(pk) not in matches:
                     continue
-                db_kp, db_words = geometry[int(pk)]
-                result = verify(options.verify, features.keypoints, words, db_kp, db_words,
-                                (record.width, record.height), verification)
+                db_kp, pair = matches[int(pk)]
+                result = verify_matches(options.verify, features.keypoints, db_kp, pair,
+                                        (record.width, record.height), verification)
                 num_inliers[i], transforms[i] = result.num_inliers, result.query_from_db
         timing["verify"] = (time.perf_counter() - t) * 1e3
         order, score = order_candidates(bow, num_inliers, options.min_inliers)
@@ -147,3 +158,26 @@ class Searcher:
                             record.metadata, record.width, record.height))
         timing["total"] = extract_ms + sum(v for k, v in timing.items() if k != "decode_extract")
         return SearchResult(hits, timing, features.num_features, features.width, features.height)
+
+    def _tentative_matches(self, features: Features, words: np.ndarray, pks: list[int],
+                           options: SearchOptions) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Per candidate pk: its keypoints `(M, 4)` and the tentative matches `(K, 2)`
+        between the query and it, by descriptor codes when the index keeps them."""
+        geometry = self.store.keypoints(pks)
+        code = self.tree.code
+        codes = self.store.descriptor_codes(pks) if options.matching == "descriptors" and code is not None else {}
+        by_words = [pk for pk in pks if pk in geometry and pk not in codes]
+        out = {pk: (geometry[pk][0], tentative_matches(words, geometry[pk][1],
+                                                       options.verification.matching))
+               for pk in by_words}
+        coded = [pk for pk in pks if pk in geometry and pk in codes]
+        if coded and code is not None:
+            matching = options.verification.descriptor_matching
+            cells = self.tree.word_cells(matching.cell_level)
+            query_cells = self.tree.assign_cells(features.descriptors, words, matching.cell_level,
+                                                 matching.query_cells)
+            found = match_descriptors(query_cells, code.encode(features.descriptors),
+                                      [(cells[geometry[pk][1]], codes[pk]) for pk in coded],
+                                      options.verification.descriptor_matching)
+            out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found)})
+        return out

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from service.descriptor_matching import DescriptorMatchingOptions
 from service.geometry import (PlausibilityOptions, Verification, is_plausible, project_outline,
                               project_points, refine_homography, reprojection_errors)
 from service.hough import HoughOptions, verify_hough
@@ -21,7 +22,7 @@ from service.ransac import RansacOptions, verify_ransac
 
 __all__ = ["PlausibilityOptions", "VERIFICATION_METHODS", "Verification", "VerificationOptions",
            "is_plausible", "project_outline", "project_points", "refine_homography",
-           "reprojection_errors", "verify"]
+           "reprojection_errors", "verify", "verify_matches"]
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,8 @@ class VerificationOptions:
 
     # How tentative matches are formed from shared visual words.
     matching: MatchingOptions = field(default_factory=MatchingOptions)
+    # How they are formed from descriptor codes, when the index keeps them.
+    descriptor_matching: DescriptorMatchingOptions = field(default_factory=DescriptorMatchingOptions)
     # Options of the 'ransac' verifier.
     ransac: RansacOptions = field(default_factory=RansacOptions)
     # Options of the 'hough' verifier.
@@ -74,9 +77,26 @@ def verify(
     Raises:
         ValueError: for an unknown ``method``.
     """
+    return verify_matches(method, query_keypoints, db_keypoints,
+                          tentative_matches(query_words, db_words, options.matching), db_size, options)
+
+
+def verify_matches(
+    method: str,
+    query_keypoints: np.ndarray,
+    db_keypoints: np.ndarray,
+    matches: np.ndarray,
+    db_size: tuple[float, float],
+    options: VerificationOptions = VerificationOptions(),
+) -> Verification:
+    """Verify given tentative matches ``(K, 2)`` ``(query_index, db_index)`` (formed by
+    shared words or by :func:`service.descriptor_matching.match_descriptors`); otherwise as
+    :func:`verify`, whose inlier mask then runs over ``matches``."""
     if method not in VERIFICATION_METHODS:
         raise ValueError(f"unknown verification method {method!r}; expected one of {VERIFICATION_METHODS}")
-    matches = tentative_matches(query_words, db_words, options.matching)
+    matches = np.asarray(matches).reshape(-1, 2)
+    if len(matches) < options.min_inliers:  # cannot reach the acceptance bar
+        return Verification.none(len(matches))
     if method == "ransac":
         result = verify_ransac(query_keypoints, db_keypoints, matches, db_size, options.ransac)
     else:

@@ -34,7 +34,8 @@ class ImageRecord:
 class NewImage:
     """An image ready to be written: its record fields plus features quantised to words.
 
-    `keypoints` is `(N, 4) float32` (x, y, scale, angle); `words` is `(N,) int32`.
+    `keypoints` is `(N, 4) float32` (x, y, scale, angle); `words` is `(N,) int32`;
+    `codes`, when the index keeps descriptor codes, is `(N, dims) int8`.
     """
 
     image_id: str
@@ -45,3 +46,4 @@ class NewImage:
     source_path: str | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
     thumbnail_jpeg: bytes | None = None
+    codes: Any = None

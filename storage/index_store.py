@@ -20,7 +20,7 @@ from storage import inverted_file
 from storage.catalogue import ImageRecord, NewImage
 from storage.database import database_url, insert_many, open_engine
 from storage.keypoint_store import pack_keypoints, unpack_keypoints
-from storage.schema import images, keypoints, meta, thumbnails
+from storage.schema import descriptor_codes, images, keypoints, meta, thumbnails
 from storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
 
 #: Version of the table layout; an index written by another version is refused.
@@ -121,6 +121,17 @@ class IndexStore:
             insert_many(conn, keypoints, [
                 (pk, pack_keypoints(np.asarray(im.keypoints, np.float32), np.asarray(im.words, np.int32)))
                 for pk, im in zip(pks, batch)])
+            coded = []
+            for pk, im in zip(pks, batch):
+                if im.codes is None:
+                    continue
+                codes = np.ascontiguousarray(im.codes, np.int8)
+                if codes.ndim != 2 or codes.shape[0] != len(im.words):
+                    raise ValueError(f"codes {codes.shape} of {im.image_id!r} do not match its "
+                                     f"{len(im.words)} keypoints")
+                coded.append((pk, codes))
+            if coded:
+                insert_many(conn, descriptor_codes, [(pk, c.shape[1], c.tobytes()) for pk, c in coded])
             thumbs = [{"image_pk": pk, "jpeg": im.thumbnail_jpeg}
                       for pk, im in zip(pks, batch) if im.thumbnail_jpeg]
             if thumbs:
@@ -229,6 +240,14 @@ class IndexStore:
             rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data)
                                 .where(keypoints.c.image_pk.in_([int(p) for p in pks]))).all()
             return {pk: unpack_keypoints(data) for pk, data in rows}
+
+    def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
+        """Descriptor codes `(N, dims) int8` of each image in `pks` that has them."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(select(descriptor_codes.c.image_pk, descriptor_codes.c.dims,
+                                       descriptor_codes.c.data)
+                                .where(descriptor_codes.c.image_pk.in_([int(p) for p in pks]))).all()
+        return {pk: np.frombuffer(data, np.int8).reshape(-1, dims) for pk, dims, data in rows}
 
     def iter_image_words(self, batch_size: int = 2000) -> Iterator[tuple[int, np.ndarray]]:
         """`(pk, words (N,) int32)` of every live image, in pk order."""

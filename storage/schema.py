@@ -42,6 +42,14 @@ keypoints = Table(
     Column("data", LargeBinary, nullable=False),
 )
 
+#: Per-image descriptor codes: `(N, dims) int8`, row-major, rows in keypoint order.
+descriptor_codes = Table(
+    "descriptor_codes", metadata,
+    Column("image_pk", Integer, ForeignKey("images.pk", ondelete="CASCADE"), primary_key=True),
+    Column("dims", Integer, nullable=False),
+    Column("data", LargeBinary, nullable=False),
+)
+
 #: Small JPEG preview per image.
 thumbnails = Table(
     "thumbnails", metadata,

@@ -243,3 +243,55 @@ def test_sample_descriptors_keeps_everything_below_the_cap():
 
 def test_sample_descriptors_of_nothing():
     assert sample_descriptors([], 10, np.random.default_rng(0)).shape == (0, 128)
+
+
+# -- cells and codes -------------------------------------------------------------------------
+def test_word_cells_are_ancestors_at_the_level(tree):
+    depth = _depths(tree)
+    leaf_of_word = np.empty(tree.num_words, np.int64)
+    leaf_of_word[tree.words[tree.words >= 0]] = np.flatnonzero(tree.words >= 0)
+    parent = {int(k): n for n in range(len(tree.words)) for k in tree.children[n] if k >= 0}
+    assert np.all(tree.word_cells(0) == 0)
+    for level in range(1, 6):
+        cells = tree.word_cells(level)
+        assert cells.shape == (tree.num_words,) and cells.dtype == np.int32
+        for word, leaf in enumerate(leaf_of_word):
+            node = int(leaf)
+            while depth[node] > level:
+                node = parent[node]
+            assert cells[word] == node
+    # Deep enough, every word is its own cell; the cells nest from level to level.
+    assert len(np.unique(tree.word_cells(tree.options.depth))) == tree.num_words
+    fine, coarse = tree.word_cells(3), tree.word_cells(2)
+    for cell in np.unique(fine):
+        assert len(np.unique(coarse[fine == cell])) == 1
+    with pytest.raises(ValueError):
+        tree.word_cells(-1)
+
+
+def test_a_tree_carries_its_descriptor_code_through_serialisation(tree, random_descriptors):
+    from dataclasses import replace
+
+    from indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
+
+    coded = replace(tree, code=train_descriptor_code(random_descriptors, DescriptorCodeOptions(dims=8)))
+    back = VocabularyTree.from_bytes(coded.to_bytes())
+    assert back.code is not None and back.code.dims == 8
+    np.testing.assert_array_equal(back.code.encode(random_descriptors), coded.code.encode(random_descriptors))
+    assert VocabularyTree.from_bytes(tree.to_bytes()).code is None
+
+
+def test_assign_cells_adds_the_nearest_other_cells(tree, random_descriptors):
+    x = random_descriptors[:300]
+    words = tree.quantize(x)
+    cells = tree.assign_cells(x, words, 2, 3)
+    assert cells.shape == (300, 3) and cells.dtype == np.int32
+    np.testing.assert_array_equal(cells[:, 0], tree.word_cells(2)[words])
+    assert np.all(cells[:, 0] != cells[:, 1]) and np.all(cells[:, 1] != cells[:, 2])
+    nodes = np.unique(tree.word_cells(2))
+    d = ((x[:, None, :] - tree.centers[nodes][None]) ** 2).sum(-1)
+    for i in range(300):
+        others = [n for n in nodes[np.argsort(d[i])] if n != cells[i, 0]]
+        assert list(cells[i, 1:]) == others[:2]
+    np.testing.assert_array_equal(tree.assign_cells(x, words, 2, 1)[:, 0], cells[:, 0])
+    assert tree.assign_cells(x[:0], words[:0], 2, 2).shape[0] == 0

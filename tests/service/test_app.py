@@ -108,10 +108,14 @@ def test_search_options(client: TestClient, built_index: BuiltIndex) -> None:
     assert region["results"][0]["image_id"] == "astronaut.jpg"
     empty_region = client.post("/v1/search", params={"roi": "-10,-10,-5,-5"}, files=_files(data))
     assert empty_region.status_code == 200 and empty_region.json()["results"] == []
+    words = client.post("/v1/search", params={"matching": "words"}, files=_files(data)).json()
+    assert words["results"][0]["image_id"] == "astronaut.jpg"
+    assert full["results"][0]["num_inliers"] > words["results"][0]["num_inliers"] >= 12
 
 
 @pytest.mark.parametrize("params", [{"top_k": 0}, {"top_k": "ten"}, {"top_k": 101}, {"verify": "magic"},
-                                    {"roi": "1,2,3"}, {"roi": "5,5,1,1"}, {"roi": "a,b,c,d"}, {"min_inliers": 2}])
+                                    {"roi": "1,2,3"}, {"roi": "5,5,1,1"}, {"roi": "a,b,c,d"}, {"min_inliers": 2},
+                                    {"matching": "magic"}])
 def test_search_rejects_bad_parameters(client: TestClient, built_index: BuiltIndex,
                                        params: dict[str, Any]) -> None:
     response = client.post("/v1/search", params=params, files=_files(_query(built_index).path.read_bytes()))

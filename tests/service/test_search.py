@@ -165,13 +165,13 @@ def two_scene_query() -> bytes:
 
 def test_roi_search_uses_only_the_features_inside_it(searcher, two_scene_query, monkeypatch):
     seen = []
-    original = search_module.verify
+    original = search_module.verify_matches
 
     def spy(method, query_keypoints, *args, **kwargs):
         seen.append(np.array(query_keypoints))
         return original(method, query_keypoints, *args, **kwargs)
 
-    monkeypatch.setattr(search_module, "verify", spy)
+    monkeypatch.setattr(search_module, "verify_matches", spy)
     roi = (330.0, 5.0, 640.0, 235.0)
     features = extract_features(two_scene_query)
     result = searcher.search(two_scene_query, SearchOptions(verify="ransac"), roi=roi)
@@ -215,6 +215,46 @@ def test_a_deleted_image_is_never_returned(index, warped_query, tmp_path):
 def test_unknown_verification_is_refused(searcher, warped_query):
     with pytest.raises(ValueError):
         searcher.search(warped_query, SearchOptions(verify="magic"))
+    with pytest.raises(ValueError):
+        searcher.search(warped_query, SearchOptions(matching="magic"))
+
+
+# -- descriptor codes ------------------------------------------------------------------------
+def test_the_index_keeps_a_code_per_feature(index, searcher):
+    assert searcher.tree.code is not None
+    records = index.list_images(0, 100)
+    codes = index.descriptor_codes([r.pk for r in records])
+    geometry = index.keypoints([r.pk for r in records])
+    for r in records:
+        assert codes[r.pk].shape == (r.num_features, searcher.tree.code.dims)
+        assert codes[r.pk].shape[0] == geometry[r.pk][0].shape[0]
+
+
+@pytest.mark.parametrize("verify", ["ransac", "hough"])
+def test_descriptor_matching_finds_more_inliers_than_shared_words(searcher, warped_query, verify):
+    by_codes = searcher.search(warped_query, SearchOptions(verify=verify, matching="descriptors")).hits[0]
+    by_words = searcher.search(warped_query, SearchOptions(verify=verify, matching="words")).hits[0]
+    assert by_codes.image_id == by_words.image_id == _name(102)
+    assert by_codes.num_inliers > by_words.num_inliers
+    assert _corner_error(by_codes.query_from_db, PERSPECTIVE) < 3.0
+
+
+def test_an_index_without_codes_falls_back_to_words(tmp_path, warped_query):
+    folder = tmp_path / "db"
+    write_scenes(folder, SEEDS[:4])
+    store = IndexStore(tmp_path / "plain.sqlite")
+    options = BuildOptions(workers=1, descriptor_code=None,
+                           vocabulary=VocabularyOptions(branching=10, depth=3, seed=0))
+    with threadpool_limits(limits=1):
+        build_folder(store, folder, options, progress=False)
+    searcher = Searcher(store)
+    assert searcher.tree.code is None
+    assert store.descriptor_codes([r.pk for r in store.list_images(0, 10)]) == {}
+    default = searcher.search(warped_query, SearchOptions())
+    words = searcher.search(warped_query, SearchOptions(matching="words"))
+    assert default.hits[0].image_id == _name(102)
+    assert [(h.image_id, h.num_inliers) for h in default.hits] == [(h.image_id, h.num_inliers) for h in words.hits]
+    store.close()
 
 
 def test_bad_query_bytes_raise_image_decode_error(searcher):

@@ -13,7 +13,7 @@ from storage import database
 from storage.database import database_url, insert_many, open_engine, sqlite_connection
 from storage.schema import metadata, word_stats
 
-TABLES = {"meta", "images", "keypoints", "thumbnails", "vocabulary", "word_stats", "postings"}
+TABLES = {"meta", "descriptor_codes", "images", "keypoints", "thumbnails", "vocabulary", "word_stats", "postings"}
 
 
 @contextmanager

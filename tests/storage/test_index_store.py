@@ -435,3 +435,25 @@ def test_two_writers_racing_get_distinct_generations(tmp_path):
     store_a.close()
     store_b.close()
 
+
+
+# -- descriptor codes --------------------------------------------------------------------
+def test_descriptor_codes_are_stored_per_image(store):
+    rng = np.random.default_rng(7)
+    coded = make_entry("coded", rng.integers(0, NUM_WORDS, 30), rng,
+                       codes=rng.integers(-127, 128, (30, 16)).astype(np.int8))
+    plain = make_entry("plain", rng.integers(0, NUM_WORDS, 10), rng)
+    pk_coded, pk_plain = _add(store, [coded, plain])
+    got = store.descriptor_codes([pk_coded, pk_plain])
+    assert set(got) == {pk_coded}
+    np.testing.assert_array_equal(got[pk_coded], coded.codes)
+    assert got[pk_coded].dtype == np.int8
+
+
+def test_codes_that_do_not_match_the_keypoints_are_refused_and_nothing_is_written(store):
+    rng = np.random.default_rng(8)
+    bad = make_entry("bad", rng.integers(0, NUM_WORDS, 30), rng, codes=np.zeros((29, 16), np.int8))
+    with pytest.raises(ValueError, match="codes"):
+        _add(store, [bad])
+    assert store.count_images() == 0
+

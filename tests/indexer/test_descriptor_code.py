@@ -1,0 +1,75 @@
+"""Descriptor codes: PCA projection to int8, nearest neighbours kept, serialisation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from indexer.descriptor_code import DescriptorCode, DescriptorCodeOptions, train_descriptor_code
+
+
+@pytest.fixture(scope="module")
+def descriptors() -> np.ndarray:
+    """RootSIFT-like data: non-negative, unit norm, most variance in a few directions."""
+    rng = np.random.default_rng(3)
+    basis = rng.standard_normal((8, 128))
+    x = np.abs(rng.standard_normal((4000, 8)) @ basis + 0.05 * rng.standard_normal((4000, 128)))
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_codes_are_int8_with_the_chosen_width(descriptors):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=16))
+    out = code.encode(descriptors[:100])
+    assert out.dtype == np.int8 and out.shape == (100, 16)
+    assert code.dims == 16 and code.components.shape == (16, 128)
+    # Orthonormal projection rows.
+    assert np.allclose(code.components @ code.components.T, np.eye(16), atol=1e-4)
+    # The coverage quantile fits in range: few codes saturate.
+    assert np.mean(np.abs(code.encode(descriptors)) == 127) < 0.01
+
+
+def test_codes_keep_nearest_neighbours(descriptors):
+    code = train_descriptor_code(descriptors)
+    rng = np.random.default_rng(5)
+    base = descriptors[:200]
+    noisy = base + 0.01 * rng.standard_normal(base.shape).astype(np.float32)
+    a, b = code.encode(noisy).astype(np.float32), code.encode(base).astype(np.float32)
+    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    assert np.mean(d.argmin(axis=1) == np.arange(200)) > 0.95
+
+
+def test_encoding_is_chunked_consistently(descriptors):
+    code = train_descriptor_code(descriptors)
+    assert np.array_equal(code.encode(descriptors, chunk=333), code.encode(descriptors))
+    assert code.encode(np.zeros((0, 128), np.float32)).shape == (0, code.dims)
+
+
+def test_round_trip_and_version(descriptors):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
+    again = DescriptorCode.from_bytes(code.to_bytes())
+    assert again.scale == code.scale
+    assert np.array_equal(again.encode(descriptors), code.encode(descriptors))
+    bad = DescriptorCode(code.mean, code.components, code.scale)
+    data = bytearray(bad.to_bytes())
+    with pytest.raises(Exception):
+        DescriptorCode.from_bytes(bytes(data[:20]))
+
+
+def test_training_is_deterministic(descriptors):
+    a = train_descriptor_code(descriptors).encode(descriptors[:50])
+    b = train_descriptor_code(descriptors).encode(descriptors[:50])
+    assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("kwargs", [{"dims": 0}, {"dims": 129}, {"coverage": 0.4}, {"coverage": 1.5}])
+def test_invalid_options_raise(kwargs):
+    with pytest.raises(ValueError):
+        DescriptorCodeOptions(**kwargs)
+
+
+def test_too_little_training_data_or_wrong_width_raises(descriptors):
+    with pytest.raises(ValueError):
+        train_descriptor_code(descriptors[:10], DescriptorCodeOptions(dims=32))
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
+    with pytest.raises(ValueError):
+        code.encode(np.zeros((3, 64), np.float32))
