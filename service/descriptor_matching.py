@@ -66,8 +66,9 @@ def match_descriptors(
             Schmid, ECCV 2008 §3.3).
         query_codes: ``(N, d) int8`` code of each query feature.
         candidates: per database image, ``(cells (M_j,), codes (M_j, d) int8)``.
-        options: the cell level is applied by the caller (it chooses the cells); only
-            ``ratio`` is used here.
+        options: only ``ratio`` is read here; ``cell_level`` and ``query_cells`` are
+            applied by the caller, which chooses the cells (see
+            :meth:`indexer.vocabulary.VocabularyTree.assign_cells`).
 
     Returns:
         Per candidate, ``(K_j, 2) int32`` rows ``(query_index, db_index)``, one-to-one

@@ -132,8 +132,7 @@ class Searcher:
         transforms: list[np.ndarray | None] = [None] * pks.size
         if options.verify != "none" and pks.size:
             verification = replace(options.verification, min_inliers=options.min_inliers)
-            candidates = [int(pk) for pk in pks[: options.shortlist]
-                          if int(pk) in records]
+            candidates = [int(pk) for pk in pks[: options.shortlist] if int(pk) in records]
             matches = self._tentative_matches(features, words, candidates, options)
             for i, pk in enumerate(pks[: options.shortlist]):
                 record = records.get(int(pk))
