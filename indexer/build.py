@@ -19,8 +19,8 @@ import numpy as np
 from tqdm import tqdm
 
 from indexer.decode import ImageDecodeError
-from indexer.features import Features, extract_features
 from indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
+from indexer.features import Features, extract_features
 from indexer.indexing import Indexer, IndexingOptions, load_tree, prepare_entry, save_tree
 from indexer.vocabulary import VocabularyOptions, VocabularyTree, sample_descriptors, train_vocabulary
 from indexer.weighting import WeightingOptions

@@ -48,7 +48,7 @@ class VocabularyTree:
     children: np.ndarray
     words: np.ndarray
     options: VocabularyOptions
-    # Per-feature codes trained on the same sample, kept for descriptor matching; optional.
+    # Projection to per-feature descriptor codes, trained on the same sample; optional.
     code: DescriptorCode | None = None
 
     @property
