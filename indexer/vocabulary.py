@@ -78,30 +78,35 @@ class VocabularyTree:
         """`(num_words,) int32`: for each word, the node id of its ancestor at `level`
         (the word's own leaf when that leaf sits at or above `level`). Words sharing a cell
         fell into the same subtree; level 0 puts every word in one cell."""
+        return self._level_cells(level)[0]
+
+    def _level_cells(self, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """`word_cells(level)` and the sorted distinct cells, computed once per level."""
         if level < 0:
             raise ValueError(f"level must be >= 0, got {level}")
         if level not in self._cells_by_level:
-            self._cells_by_level[level] = self._word_cells(level)
+            cells = self._word_cells(level)
+            self._cells_by_level[level] = (cells, np.unique(cells))
         return self._cells_by_level[level]
 
     @cached_property
-    def _cells_by_level(self) -> dict[int, np.ndarray]:
+    def _cells_by_level(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         return {}
 
     def assign_cells(self, descriptors: np.ndarray, words: np.ndarray, level: int, count: int) -> np.ndarray:
         """`(N, count) int32` cells for `(N, D)` descriptors quantised to `words`: column 0
         is the cell of the word (`word_cells`), the others the next cells at `level` by
         distance to their centres, nearest first (multiple assignment)."""
-        own = self.word_cells(level)[np.asarray(words)]
+        cells, nodes = self._level_cells(level)
+        own = cells[np.asarray(words)]
         if count <= 1 or own.size == 0:
             return own[:, None].astype(np.int32)
-        nodes = np.unique(self.word_cells(level))
         centres = self.centers[nodes]
         x = np.asarray(descriptors, np.float32)
         d = np.einsum("nd,nd->n", centres, centres)[None, :] - 2.0 * (x @ centres.T)
         d[np.arange(own.size), np.searchsorted(nodes, own)] = -np.inf  # own cell first
         k = min(count, nodes.size)
-        nearest = np.argpartition(d, k - 1, axis=1)[:, :k] if k < nodes.size else np.tile(np.arange(k), (own.size, 1))
+        nearest = np.argpartition(d, k - 1, axis=1)[:, :k]
         order = np.argsort(np.take_along_axis(d, nearest, axis=1), axis=1)
         return nodes[np.take_along_axis(nearest, order, axis=1)].astype(np.int32)
 

@@ -176,7 +176,6 @@ class Searcher:
             query_cells = self.tree.assign_cells(features.descriptors, words, matching.cell_level,
                                                  matching.query_cells)
             found = match_descriptors(query_cells, code.encode(features.descriptors),
-                                      [(cells[geometry[pk][1]], codes[pk]) for pk in coded],
-                                      options.verification.descriptor_matching)
+                                      [(cells[geometry[pk][1]], codes[pk]) for pk in coded], matching)
             out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found)})
         return out
