@@ -1,0 +1,1 @@
+"""Images → index entries: decoding, SIFT, the vocabulary tree, descriptor codes, tf-idf weighting, the bulk build."""

@@ -3,6 +3,10 @@
 Image ids are paths relative to the folder (with `/` separators). Each batch is committed
 in one transaction, so a killed job loses at most the batch in flight, and a re-run skips
 every image already indexed. Undecodable files are reported, never fatal.
+
+The job writes through a `BuildTarget`, the index object that owns the index's lifecycle
+(`viewfinder.service.search.visual_index.VisualIndex` implements it): the job extracts and
+quantises, the index records settings, writes batches and prepares.
 """
 
 from __future__ import annotations
@@ -13,19 +17,19 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from indexer.decode import ImageDecodeError
-from indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
-from indexer.features import Features, extract_features
-from indexer.indexing import Indexer, IndexingOptions, load_tree, prepare_entry, save_tree
-from indexer.vocabulary import VocabularyOptions, VocabularyTree, sample_descriptors, train_vocabulary
-from indexer.weighting import WeightingOptions
-from storage.catalogue import NewImage
-from storage.index_store import IndexStore
+from viewfinder.indexer.decode import ImageDecodeError
+from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
+from viewfinder.indexer.features import Features, extract_features
+from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, prepare_entry
+from viewfinder.indexer.vocabulary import VocabularyOptions, VocabularyTree, sample_descriptors, train_vocabulary
+from viewfinder.indexer.weighting import WeightingOptions
+from viewfinder.storage.catalogue import NewImage
 
 #: File name endings treated as images (case-insensitive).
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp", ".ppm",
@@ -44,6 +48,32 @@ class BuildOptions:
     weighting: WeightingOptions = WeightingOptions()  # tf-idf (fixed when the index is created)
     # Per-feature descriptor codes for verification (trained with the vocabulary); None = none.
     descriptor_code: DescriptorCodeOptions | None = DescriptorCodeOptions()
+
+
+class BuildTarget(Protocol):
+    """The index a build writes to."""
+
+    @property
+    def tree(self) -> VocabularyTree | None:
+        """The vocabulary, None until one is stored."""
+
+    @property
+    def settings(self) -> IndexSettings:
+        """The settings the index records (meaningful once it has a vocabulary)."""
+
+    def set_vocabulary(self, tree: VocabularyTree, settings: IndexSettings) -> None:
+        """Store the vocabulary and the settings images will be indexed with."""
+
+    def live_image_ids(self) -> set[str]: ...
+
+    def add_entries(self, entries: Sequence[NewImage]) -> list[int]:
+        """Write entries in one transaction; returns their internal ids."""
+
+    def needs_prepare(self) -> bool:
+        """Whether `prepare` would change anything."""
+
+    def prepare(self) -> object:
+        """Freeze the weighting, merge postings, purge deleted images."""
 
 
 @dataclass
@@ -145,9 +175,10 @@ def _parallel(fn, items: Sequence[tuple[str, str]], workers: int, tree: Vocabula
 
 
 # -- jobs ------------------------------------------------------------------------------
-def train_index(store: IndexStore, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
+def train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
                 progress: bool = True) -> VocabularyTree:
-    """Train the vocabulary on a seeded sample of `files` and save it in the index."""
+    """Train the vocabulary on a seeded sample of `files` and store it in the index, with
+    the settings (`options.indexing`, `options.weighting`) its images will be indexed with."""
     rng = np.random.default_rng(options.vocabulary.seed)
     sample = list(files)
     if len(sample) > options.train_images:
@@ -162,46 +193,47 @@ def train_index(store: IndexStore, files: Sequence[tuple[str, Path]], options: B
     tree = train_vocabulary(descriptors, options.vocabulary, progress=progress)
     if options.descriptor_code is not None:
         tree = replace(tree, code=train_descriptor_code(descriptors, options.descriptor_code))
-    save_tree(store, tree)
+    target.set_vocabulary(tree, IndexSettings(options.indexing, options.weighting))
     return tree
 
 
-def build_folder(store: IndexStore, root: Path, options: BuildOptions = BuildOptions(),
+def build_folder(target: BuildTarget, root: Path, options: BuildOptions = BuildOptions(),
                  progress: bool = True) -> BuildSummary:
     """Index every image under `root`, named by its path relative to `root`."""
-    return build_index(store, find_images(root), options, progress)
+    return build_index(target, find_images(root), options, progress)
 
 
-def build_index(store: IndexStore, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
+def build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
                 progress: bool = True) -> BuildSummary:
     """Index every `(image_id, path)` not yet in the index; train a vocabulary first if
-    the index has none. Safe to interrupt and re-run."""
+    the index has none. Images are extracted with the settings the index records (for a
+    new index, `options.indexing`). Safe to interrupt and re-run."""
     start = time.perf_counter()
     summary = BuildSummary()
-    tree = load_tree(store)
+    tree = target.tree
     if tree is None:
         if not files:
             raise ValueError("no images to train a vocabulary on")
-        tree = train_index(store, files, options, progress)
+        tree = train_index(target, files, options, progress)
         summary.trained = True
-    indexer = Indexer(store, options.indexing, options.weighting)
-    done = store.live_image_ids()
+    indexing = target.settings.indexing
+    done = target.live_image_ids()
     pending = [(image_id, str(path)) for image_id, path in files if image_id not in done]
     summary.skipped = len(files) - len(pending)
     batch: list[NewImage] = []
     bar = tqdm(total=len(pending), desc="indexing", unit="img", disable=not progress)
-    for result in _parallel(_index_one, pending, options.workers, tree, options.indexing):
+    for result in _parallel(_index_one, pending, options.workers, tree, indexing):
         if isinstance(result, NewImage):
             batch.append(result)
         else:
             summary.failed.append(result)
         if len(batch) >= options.batch_size:
-            summary.indexed += len(indexer.add_entries(batch))
+            summary.indexed += len(target.add_entries(batch))
             batch = []
         bar.update(1)
-    summary.indexed += len(indexer.add_entries(batch))
+    summary.indexed += len(target.add_entries(batch))
     bar.close()
-    if summary.indexed or store.num_segments() > 1 or store.get_meta("norms_generation") is None:
-        indexer.prepare()
+    if target.needs_prepare():
+        target.prepare()
     summary.seconds = time.perf_counter() - start
     return summary

@@ -17,7 +17,6 @@ import io
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.decomposition import PCA
 
 #: Version of :meth:`DescriptorCode.to_bytes`'s format.
 DESCRIPTOR_CODE_FORMAT_VERSION = 1
@@ -86,6 +85,8 @@ class DescriptorCode:
 def train_descriptor_code(descriptors: np.ndarray,
                           options: DescriptorCodeOptions = DescriptorCodeOptions()) -> DescriptorCode:
     """Fit the projection on ``(N, D)`` training descriptors (``N >= dims``)."""
+    from sklearn.decomposition import PCA  # imported here: scikit-learn costs seconds to import
+
     descriptors = np.asarray(descriptors, np.float32)
     if descriptors.ndim != 2 or descriptors.shape[0] < options.dims or descriptors.shape[1] < options.dims:
         raise ValueError(f"need at least {options.dims} descriptors of at least {options.dims} "

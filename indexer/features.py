@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from indexer.decode import DecodedImage, DecodeOptions, decode_image
+from viewfinder.indexer.decode import DecodedImage, DecodeOptions, decode_image
 
 #: Columns of a keypoint array: x, y (px), scale (SIFT diameter, px), angle (degrees, 0–360).
 KEYPOINT_COLUMNS = ("x", "y", "scale", "angle")
@@ -33,14 +33,18 @@ class FeatureOptions:
 class Features:
     """Keypoints and descriptors of one image.
 
-    `keypoints` is `(N, 4) float32` with columns `KEYPOINT_COLUMNS`; `descriptors` is
-    `(N, 128) float32`; `width`, `height` are the original image size in px.
+    `keypoints` is `(N, 4) float32` with columns `KEYPOINT_COLUMNS`, in original pixels;
+    `descriptors` is `(N, 128) float32`; `width`, `height` are the original image size in
+    px; `scale` is detection pixels per original pixel (≤ 1: the image was shrunk to
+    `DecodeOptions.max_side` before detection), so that tolerances can be stated in the
+    pixels keypoints were detected in, whatever the upload's resolution.
     """
 
     keypoints: np.ndarray
     descriptors: np.ndarray
     width: int
     height: int
+    scale: float = 1.0
 
     @property
     def num_features(self) -> int:
@@ -51,7 +55,7 @@ class Features:
         x0, y0, x1, y1 = roi
         x, y = self.keypoints[:, 0], self.keypoints[:, 1]
         keep = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
-        return Features(self.keypoints[keep], self.descriptors[keep], self.width, self.height)
+        return Features(self.keypoints[keep], self.descriptors[keep], self.width, self.height, self.scale)
 
 
 def root_sift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -78,7 +82,7 @@ def extract_from_grey(image: DecodedImage, options: FeatureOptions = FeatureOpti
     keypoints, descriptors = _sift(options).detectAndCompute(image.grey, None)
     if descriptors is None or not keypoints:
         return Features(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32),
-                        image.width, image.height)
+                        image.width, image.height, image.scale)
     if options.max_keypoints and len(keypoints) > options.max_keypoints:
         # OpenCV may return a few more than asked (ties, extra orientations).
         order = np.argsort([-kp.response for kp in keypoints], kind="stable")[: options.max_keypoints]
@@ -89,7 +93,7 @@ def extract_from_grey(image: DecodedImage, options: FeatureOptions = FeatureOpti
     geometry[:, :2] = (geometry[:, :2] + 0.5) / image.scale - 0.5
     geometry[:, 2] /= image.scale
     descriptors = root_sift(descriptors) if options.root_sift else descriptors.astype(np.float32)
-    return Features(geometry, descriptors, image.width, image.height)
+    return Features(geometry, descriptors, image.width, image.height, image.scale)
 
 
 def extract_features(data: bytes, options: FeatureOptions = FeatureOptions()) -> Features:

@@ -19,10 +19,9 @@ from dataclasses import asdict, dataclass
 from functools import cached_property
 
 import numpy as np
-from sklearn.cluster import KMeans
 from tqdm import tqdm
 
-from indexer.descriptor_code import DescriptorCode
+from viewfinder.indexer.descriptor_code import DescriptorCode
 
 #: Format version of the serialised tree; bump on incompatible changes.
 VOCABULARY_FORMAT_VERSION = 1
@@ -192,6 +191,8 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
     `branching` clusters, breadth first, down to `depth` levels (Nistér & Stewénius 2006,
     §3). Deterministic for a given `options.seed`.
     """
+    from sklearn.cluster import KMeans  # imported here: scikit-learn costs seconds to import
+
     k, depth = options.branching, options.depth
     if k < 2 or depth < 1:
         raise ValueError("branching must be ≥ 2 and depth ≥ 1")

@@ -1,0 +1,1 @@
+"""Persistence only: schema, engine, inverted file, image catalogue, keypoints, vocabulary artifact."""

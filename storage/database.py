@@ -1,12 +1,21 @@
-"""Engine creation: any SQLAlchemy URL, or a file path meaning SQLite (the default)."""
+"""Engine creation: any SQLAlchemy URL, or a file path meaning SQLite (the default).
+
+SQLite runs in WAL mode so that readers proceed while a writer commits a batch. The
+pysqlite driver's own transaction handling is switched off and every SQLAlchemy
+transaction starts with an explicit `BEGIN` (the recipe of SQLAlchemy's SQLite dialect
+documentation, "Serializable isolation / Savepoints / Transactional DDL"): a read
+transaction then sees one snapshot of the index from its first statement to its end,
+which the driver's default (a transaction only around writes) does not give.
+"""
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
-from sqlalchemy import Connection, Engine, Table, create_engine, event, insert
+from sqlalchemy import URL, Connection, Engine, Table, create_engine, event, insert, make_url
 
-from storage.schema import metadata
+from viewfinder.storage.schema import metadata
 
 
 def database_url(location: str | Path) -> str:
@@ -17,10 +26,29 @@ def database_url(location: str | Path) -> str:
     return f"sqlite:///{Path(text).expanduser().resolve()}"
 
 
-def _configure_sqlite(dbapi_connection, _record) -> None:  # noqa: ANN001 (DB-API objects)
+def sqlite_file(url: str | URL) -> Path | None:
+    """The database file of an SQLite URL; None for other backends and in-memory SQLite."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite" or parsed.database in (None, "", ":memory:"):
+        return None
+    return Path(parsed.database)
+
+
+def masked_url(url: str | URL) -> str:
+    """`url` with its password replaced by `***`, for anything logged or printed."""
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def _configure_sqlite(dbapi_connection, _record, create: bool = True) -> None:  # noqa: ANN001 (DB-API objects)
+    dbapi_connection.isolation_level = None  # SQLAlchemy's "begin" event emits BEGIN instead
     cursor = dbapi_connection.cursor()
-    # WAL lets readers (search workers) proceed while a writer commits a batch.
-    cursor.execute("PRAGMA journal_mode=WAL")
+    if create:
+        # Both persist in the file, which an index made here already has; setting them on
+        # a file opened only to be read would write to it.
+        # auto_vacuum only takes effect on a new, empty file: freed pages can then be
+        # returned to the file system by `PRAGMA incremental_vacuum` after a purge.
+        cursor.execute("PRAGMA auto_vacuum=INCREMENTAL")
+        cursor.execute("PRAGMA journal_mode=WAL")
     cursor.execute("PRAGMA synchronous=NORMAL")
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute("PRAGMA busy_timeout=30000")
@@ -28,14 +56,20 @@ def _configure_sqlite(dbapi_connection, _record) -> None:  # noqa: ANN001 (DB-AP
     cursor.close()
 
 
+def _begin_sqlite(conn: Connection) -> None:
+    conn.exec_driver_sql("BEGIN")
+
+
 def open_engine(location: str | Path, create: bool = True) -> Engine:
     """Create an engine for `location` and, when `create`, the tables that are missing."""
     url = database_url(location)
-    if url.startswith("sqlite:///") and create:
-        Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
-    engine = create_engine(url, future=True)
+    path = sqlite_file(url)
+    if path is not None and create:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    engine = create_engine(url)
     if engine.dialect.name == "sqlite":
-        event.listen(engine, "connect", _configure_sqlite)
+        event.listen(engine, "connect", partial(_configure_sqlite, create=create))
+        event.listen(engine, "begin", _begin_sqlite)
     if create:
         metadata.create_all(engine)
     return engine

@@ -1,72 +1,301 @@
-"""`IndexStore`: the one object the indexer and the service use to read and write an index.
+"""`IndexStore`: persistence of one index (catalogue, keypoints, codes, vocabulary, frozen
+weighting, inverted file).
 
-It wraps an SQLAlchemy engine (any URL; a plain path means SQLite in WAL mode) and runs
-every write batch in one transaction, so an interrupted job leaves the index as it was
-after its last committed batch.
+It wraps an SQLAlchemy engine (any URL; a plain path means SQLite in WAL mode). Every
+write runs in one transaction that starts by bumping the index's write *generation*, so an
+interrupted job leaves the index as it was after its last committed batch and readers can
+tell that something changed. `IndexStore.read()` opens one read transaction, an
+`IndexReader`: everything read through it comes from one snapshot of the index. Every
+read method exists on both; on the store each call is its own short transaction.
 """
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Integer, Text, bindparam, cast, func, insert, select, update
+from sqlalchemy import (Connection, Integer, Text, bindparam, cast, delete, func, insert, select,
+                        update)
+from sqlalchemy.exc import DatabaseError
 
-from storage import inverted_file
-from storage.catalogue import ImageRecord, NewImage
-from storage.database import database_url, insert_many, open_engine
-from storage.keypoint_store import pack_keypoints, unpack_keypoints
-from storage.schema import descriptor_codes, images, keypoints, meta, thumbnails
-from storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
+from viewfinder.storage import inverted_file
+from viewfinder.storage.catalogue import ImageRecord, NewImage
+from viewfinder.storage.database import database_url, insert_many, masked_url, open_engine, sqlite_file
+from viewfinder.storage.keypoint_store import pack_keypoints, unpack_keypoints
+from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, thumbnails,
+                                       weighting)
+from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
 
 #: Version of the table layout; an index written by another version is refused.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Meta key of the generation at which readers must reload everything (weighting frozen
+#: again, or deleted rows purged) instead of catching up incrementally.
+EPOCH_KEY = "epoch"
+
+#: `(l1, l2)` norms of each image of a batch, given the weighting frozen in the index
+#: (None before the first `prepare`); called inside the batch's write transaction.
+NormsFunction = Callable[["StoredWeighting | None"], Sequence[tuple[float, float]]]
 
 
 class IndexStoreError(RuntimeError):
     """The index cannot be used (wrong schema version, missing vocabulary…)."""
 
 
-class IndexStore:
-    """Persistence of one index: catalogue, keypoints, vocabulary, inverted file."""
+@dataclass(frozen=True)
+class StoredWeighting:
+    """The weighting frozen by the last `prepare`: `idf` `(num_words,) float32`."""
+
+    idf: np.ndarray
+    num_images: int  # live images when it was frozen
+    generation: int  # write generation that froze it
+
+
+@dataclass(frozen=True)
+class ImageRows:
+    """Per-image scoring state, `(n,)` arrays in pk order."""
+
+    pks: np.ndarray  # int64
+    norm_l1: np.ndarray  # float64
+    norm_l2: np.ndarray  # float64
+    deleted: np.ndarray  # bool
+
+
+def _get_meta(conn: Connection, key: str) -> str | None:
+    return conn.execute(select(meta.c.value).where(meta.c.key == key)).scalar()
+
+
+def _set_meta(conn: Connection, key: str, value: str) -> None:
+    if conn.execute(update(meta).where(meta.c.key == key).values(value=value)).rowcount == 0:
+        conn.execute(insert(meta).values(key=key, value=value))
+
+
+def _live_count(conn: Connection) -> int:
+    return int(conn.execute(select(func.count()).select_from(images)
+                            .where(images.c.deleted.is_(False))).scalar_one())
+
+
+def _in_chunks(values: Sequence[int], size: int = 5000) -> Iterator[list[int]]:
+    for start in range(0, len(values), size):
+        yield [int(v) for v in values[start:start + size]]
+
+
+class _Reads:
+    """The read methods, over the connection that `_connection` provides."""
+
+    def _connection(self) -> AbstractContextManager[Connection]:
+        raise NotImplementedError
+
+    def get_meta(self, key: str) -> str | None:
+        with self._connection() as conn:
+            return _get_meta(conn, key)
+
+    def generation(self) -> int:
+        """A counter that changes with every committed write; readers poll it to refresh."""
+        return int(self.get_meta("generation") or 0)
+
+    def epoch(self) -> int:
+        """The generation of the last write after which readers must reload everything."""
+        return int(self.get_meta(EPOCH_KEY) or 0)
+
+    def load_vocabulary(self) -> VocabularyArtifact | None:
+        with self._connection() as conn:
+            return load_vocabulary(conn)
+
+    def stored_weighting(self) -> StoredWeighting | None:
+        """The weighting frozen by the last `prepare`, or None before the first."""
+        with self._connection() as conn:
+            row = conn.execute(select(weighting.c.idf, weighting.c.num_images, weighting.c.generation)
+                               .where(weighting.c.id == 1)).first()
+        if row is None:
+            return None
+        return StoredWeighting(np.frombuffer(row[0], "<f4").copy(), int(row[1]), int(row[2]))
+
+    def count_images(self) -> int:
+        with self._connection() as conn:
+            return _live_count(conn)
+
+    def count_features(self) -> int:
+        with self._connection() as conn:
+            return int(conn.execute(select(func.coalesce(func.sum(images.c.num_features), 0))
+                                    .where(images.c.deleted.is_(False))).scalar_one())
+
+    def count_changes_since(self, generation: int) -> tuple[int, int]:
+        """`(added, deleted)`: images added and deleted (replacements count in both) by
+        writes after `generation`; both count rows that are still stored."""
+        with self._connection() as conn:
+            deleted = conn.execute(select(func.count()).select_from(images)
+                                   .where(images.c.deleted_generation > generation)).scalar_one()
+            added = conn.execute(select(func.count()).select_from(images)
+                                 .where(images.c.added_generation > generation)).scalar_one()
+        return int(added), int(deleted)
+
+    def live_image_ids(self) -> set[str]:
+        with self._connection() as conn:
+            return set(conn.execute(select(images.c.image_id)
+                                    .where(images.c.deleted.is_(False))).scalars())
+
+    def get_image(self, image_id: str) -> ImageRecord | None:
+        with self._connection() as conn:
+            row = conn.execute(select(images).where(images.c.image_id == image_id,
+                                                    images.c.deleted.is_(False))).first()
+            return ImageRecord.from_row(row) if row else None
+
+    def images_by_pk(self, pks: Sequence[int], live_only: bool = False) -> dict[int, ImageRecord]:
+        """Records of `pks` (those still live only, when `live_only`)."""
+        out: dict[int, ImageRecord] = {}
+        with self._connection() as conn:
+            for chunk in _in_chunks(pks):
+                query = select(images).where(images.c.pk.in_(chunk))
+                if live_only:
+                    query = query.where(images.c.deleted.is_(False))
+                out.update({r.pk: ImageRecord.from_row(r) for r in conn.execute(query)})
+        return out
+
+    def list_images(self, offset: int = 0, limit: int = 100) -> list[ImageRecord]:
+        with self._connection() as conn:
+            rows = conn.execute(select(images).where(images.c.deleted.is_(False))
+                                .order_by(images.c.pk).offset(offset).limit(limit)).all()
+            return [ImageRecord.from_row(r) for r in rows]
+
+    def thumbnail(self, image_id: str) -> bytes | None:
+        with self._connection() as conn:
+            return conn.execute(select(thumbnails.c.jpeg).join(images, images.c.pk == thumbnails.c.image_pk)
+                                .where(images.c.image_id == image_id, images.c.deleted.is_(False))).scalar()
+
+    def keypoints(self, pks: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Geometry `(N, 4) float32` and words `(N,) int32` of each image in `pks`."""
+        out = {}
+        with self._connection() as conn:
+            for chunk in _in_chunks(pks):
+                out.update({pk: unpack_keypoints(data) for pk, data in conn.execute(
+                    select(keypoints.c.image_pk, keypoints.c.data).where(keypoints.c.image_pk.in_(chunk)))})
+        return out
+
+    def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
+        """Descriptor codes `(N, dims) int8` of each image in `pks` that has them."""
+        out = {}
+        with self._connection() as conn:
+            for chunk in _in_chunks(pks):
+                out.update({pk: np.frombuffer(data, np.int8).reshape(-1, dims) for pk, dims, data in conn.execute(
+                    select(descriptor_codes.c.image_pk, descriptor_codes.c.dims, descriptor_codes.c.data)
+                    .where(descriptor_codes.c.image_pk.in_(chunk)))})
+        return out
+
+    def iter_image_words(self, batch_size: int = 2000) -> Iterator[tuple[int, np.ndarray]]:
+        """`(pk, words (N,) int32)` of every live image, in pk order."""
+        last = 0
+        while True:
+            with self._connection() as conn:
+                rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data)
+                                    .join(images, images.c.pk == keypoints.c.image_pk)
+                                    .where(keypoints.c.image_pk > last, images.c.deleted.is_(False))
+                                    .order_by(keypoints.c.image_pk).limit(batch_size)).all()
+            if not rows:
+                return
+            for pk, data in rows:
+                yield pk, unpack_keypoints(data)[1]
+            last = rows[-1][0]
+
+    def image_rows(self, after_pk: int = 0) -> ImageRows:
+        """Scoring state of the images with pk > `after_pk` (deleted ones included)."""
+        with self._connection() as conn:
+            rows = conn.execute(select(images.c.pk, images.c.norm_l1, images.c.norm_l2, images.c.deleted)
+                                .where(images.c.pk > after_pk).order_by(images.c.pk)).all()
+        arr = np.array([(r[0], r[1], r[2], float(r[3])) for r in rows], np.float64).reshape(-1, 4)
+        return ImageRows(arr[:, 0].astype(np.int64), arr[:, 1], arr[:, 2], arr[:, 3].astype(bool))
+
+    def deleted_since(self, generation: int) -> np.ndarray:
+        """`(n,) int64` pks of the images deleted (or replaced) by writes after `generation`."""
+        with self._connection() as conn:
+            return np.array(conn.execute(select(images.c.pk).where(images.c.deleted_generation > generation))
+                            .scalars().all(), np.int64)
+
+    def document_frequencies(self, words: np.ndarray) -> np.ndarray:
+        with self._connection() as conn:
+            return inverted_file.document_frequencies(conn, words)
+
+    def all_document_frequencies(self, num_words: int) -> np.ndarray:
+        with self._connection() as conn:
+            return inverted_file.all_document_frequencies(conn, num_words)
+
+    def read_postings(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """See `inverted_file.read_postings`."""
+        with self._connection() as conn:
+            return inverted_file.read_postings(conn, words)
+
+    def num_segments(self) -> int:
+        with self._connection() as conn:
+            return inverted_file.num_segments(conn)
+
+
+class IndexReader(_Reads):
+    """Reads inside one read transaction: one consistent snapshot of the index."""
+
+    def __init__(self, conn: Connection) -> None:
+        self._conn = conn
+
+    def _connection(self) -> AbstractContextManager[Connection]:
+        return nullcontext(self._conn)
+
+
+class IndexStore(_Reads):
+    """Persistence of one index: catalogue, keypoints, vocabulary, weighting, inverted file."""
 
     def __init__(self, location: str | Path, create: bool = True) -> None:
         self.url = database_url(location)
-        if not create and self.url.startswith("sqlite:///") and not Path(self.url[10:]).exists():
+        path = sqlite_file(self.url)
+        if not create and path is not None and not path.exists():
             raise IndexStoreError(f"no index at {location}")
-        self.engine = open_engine(location, create=create)
-        with self.engine.begin() as conn:
-            version = self._get_meta(conn, "schema_version")
-            if version is None:
-                self._set_meta(conn, "schema_version", str(SCHEMA_VERSION))
-            elif int(version) != SCHEMA_VERSION:
-                raise IndexStoreError(f"index schema version {version} is not supported "
-                                      f"(this program reads version {SCHEMA_VERSION})")
+        # Opening without `create` only reads: a search never writes to the index.
+        self.engine = open_engine(location, create=False)
+        try:
+            if create:
+                self.engine.dispose()
+                self.engine = open_engine(location, create=True)
+            with (self.engine.begin() if create else self.engine.connect()) as conn:
+                version = _get_meta(conn, "schema_version")
+                if version is None and create:
+                    _set_meta(conn, "schema_version", str(SCHEMA_VERSION))
+        except DatabaseError as exc:
+            self.engine.dispose()
+            raise IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}") from exc
+        if version is None and not create:
+            self.engine.dispose()
+            raise IndexStoreError(f"{self.display_url} is not a Viewfinder index")
+        if version is not None and int(version) != SCHEMA_VERSION:
+            self.engine.dispose()
+            raise IndexStoreError(f"index schema version {version} is not supported "
+                                  f"(this program reads version {SCHEMA_VERSION}); rebuild the index")
 
     def close(self) -> None:
         self.engine.dispose()
 
-    # -- meta ----------------------------------------------------------------------
-    @staticmethod
-    def _get_meta(conn: Connection, key: str) -> str | None:
-        return conn.execute(select(meta.c.value).where(meta.c.key == key)).scalar()
+    @property
+    def display_url(self) -> str:
+        """The URL with any password masked, for messages and logs."""
+        return masked_url(self.url)
 
-    @staticmethod
-    def _set_meta(conn: Connection, key: str, value: str) -> None:
-        if conn.execute(update(meta).where(meta.c.key == key).values(value=value)).rowcount == 0:
-            conn.execute(insert(meta).values(key=key, value=value))
-
-    def get_meta(self, key: str) -> str | None:
+    @contextmanager
+    def _connection(self) -> Iterator[Connection]:
         with self.engine.connect() as conn:
-            return self._get_meta(conn, key)
+            yield conn
 
-    def set_meta(self, key: str, value: str) -> None:
-        with self.engine.begin() as conn:
-            self._set_meta(conn, key, value)
+    @contextmanager
+    def read(self) -> Iterator[IndexReader]:
+        """One read transaction; every read through the reader sees the same snapshot."""
+        with self.engine.connect() as conn:
+            if conn.dialect.name == "postgresql":
+                conn = conn.execution_options(isolation_level="REPEATABLE READ", postgresql_readonly=True)
+            with conn.begin():
+                yield IndexReader(conn)
+
+    # -- writing ---------------------------------------------------------------------
+    _get_meta = staticmethod(_get_meta)  # a seam for tests that interleave two writers
 
     def _bump_generation(self, conn: Connection) -> int:
         # The first statement of every write transaction, and an UPDATE: it takes SQLite's
@@ -77,45 +306,51 @@ class IndexStore:
             conn.execute(insert(meta).values(key="generation", value="1"))
         return int(self._get_meta(conn, "generation") or 0)
 
-    def generation(self) -> int:
-        """A counter that changes with every committed write; readers poll it to refresh."""
-        return int(self.get_meta("generation") or 0)
-
-    # -- vocabulary ------------------------------------------------------------------
-    def save_vocabulary(self, artifact: VocabularyArtifact) -> None:
+    def set_meta(self, key: str, value: str) -> None:
         with self.engine.begin() as conn:
-            if self._count(conn) > 0:
+            self._bump_generation(conn)
+            _set_meta(conn, key, value)
+
+    def save_vocabulary(self, artifact: VocabularyArtifact, settings: dict[str, str] | None = None) -> None:
+        """Store the vocabulary, and with it the `settings` meta values that must never
+        disagree with it (how the images are extracted and weighted), in one transaction."""
+        with self.engine.begin() as conn:
+            self._bump_generation(conn)
+            if _live_count(conn) > 0:
                 raise IndexStoreError("the index already holds images quantised with another "
                                       "vocabulary; build a new index to change it")
-            self._bump_generation(conn)
             save_vocabulary(conn, artifact)
+            conn.execute(delete(weighting))  # a weighting frozen for another vocabulary
+            for key, value in (settings or {}).items():
+                _set_meta(conn, key, value)
 
-    def load_vocabulary(self) -> VocabularyArtifact | None:
-        with self.engine.connect() as conn:
-            return load_vocabulary(conn)
-
-    # -- writing ---------------------------------------------------------------------
-    def add_images(self, batch: Sequence[NewImage], norms: Sequence[tuple[float, float]]) -> list[int]:
+    def add_images(self, batch: Sequence[NewImage],
+                   norms: Sequence[tuple[float, float]] | NormsFunction) -> list[int]:
         """Add (or replace, by `image_id`) a batch of images in one transaction.
 
-        `norms[i]` is `(l1, l2)` of image i's weighted word vector. Returns internal pks.
+        `norms[i]` is `(l1, l2)` of image i's weighted word vector, or a function giving
+        them from the stored weighting, called inside the transaction (so a concurrent
+        `prepare` can never leave the batch weighted by another idf). Returns internal pks.
         """
         if not batch:
             return []
         last = {im.image_id: i for i, im in enumerate(batch)}  # a repeated id: the last wins
-        if len(last) < len(batch):
-            keep = sorted(last.values())
-            batch, norms = [batch[i] for i in keep], [norms[i] for i in keep]
+        keep = sorted(last.values())
+        batch = [batch[i] for i in keep]
         now = datetime.now(timezone.utc)
         with self.engine.begin() as conn:
             segment = self._bump_generation(conn)
-            self._delete_live(conn, [im.image_id for im in batch])
+            if callable(norms):
+                norms = norms(self._stored_weighting(conn))
+            elif len(keep) < len(norms):
+                norms = [norms[i] for i in keep]
+            self._delete_live(conn, [im.image_id for im in batch], segment)
             pks: list[int] = []
             for im, (l1, l2) in zip(batch, norms):
                 pk = conn.execute(insert(images).values(
                     image_id=im.image_id, source_path=im.source_path, width=int(im.width),
                     height=int(im.height), num_features=int(len(im.words)),
-                    metadata=im.metadata or {}, added_at=now, deleted=False,
+                    metadata=im.metadata or {}, added_at=now, added_generation=segment, deleted=False,
                     norm_l1=float(l1), norm_l2=float(l2))).inserted_primary_key[0]
                 pks.append(int(pk))
             insert_many(conn, keypoints, [
@@ -147,11 +382,12 @@ class IndexStore:
     def delete_image(self, image_id: str) -> bool:
         """Remove an image from every future result; False when it is not indexed."""
         with self.engine.begin() as conn:
-            self._bump_generation(conn)
-            return self._delete_live(conn, [image_id]) > 0
+            generation = self._bump_generation(conn)
+            return self._delete_live(conn, [image_id], generation) > 0
 
-    def _delete_live(self, conn: Connection, image_ids: Sequence[str]) -> int:
-        rows = []
+    @staticmethod
+    def _delete_live(conn: Connection, image_ids: Sequence[str], generation: int) -> int:
+        rows: list[int] = []
         for start in range(0, len(image_ids), 5000):
             rows += conn.execute(select(images.c.pk).where(
                 images.c.image_id.in_(list(image_ids[start:start + 5000])),
@@ -163,146 +399,74 @@ class IndexStore:
         if words:
             unique, counts = np.unique(np.concatenate(words), return_counts=True)
             inverted_file.add_document_frequencies(conn, unique, -counts)
-        conn.execute(update(images).where(images.c.pk.in_(rows)).values(deleted=True))
+        conn.execute(update(images).where(images.c.pk.in_(rows))
+                     .values(deleted=True, deleted_generation=generation))
         return len(rows)
 
-    def set_norms(self, pks: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> None:
-        """Store recomputed norms (after document frequencies changed)."""
+    @staticmethod
+    def _stored_weighting(conn: Connection) -> StoredWeighting | None:
+        return IndexReader(conn).stored_weighting()
+
+    def freeze_weighting(self, num_words: int, make_idf: Callable[[np.ndarray, int], np.ndarray],
+                         image_norms: Callable[[np.ndarray, np.ndarray], tuple[float, float]]) -> StoredWeighting:
+        """Freeze a new weighting and renormalise every live image with it, in one transaction.
+
+        `make_idf(df (num_words,) int64, num_images) → (num_words,) idf` and
+        `image_norms(words (N,) int32, idf) → (l1, l2)` are the weighting's mathematics;
+        the store gives them the document frequencies and words as of this transaction.
+        """
         with self.engine.begin() as conn:
-            self._bump_generation(conn)
+            generation = self._bump_generation(conn)
+            reader = IndexReader(conn)
+            num_images = _live_count(conn)
+            word_idf = np.asarray(make_idf(reader.all_document_frequencies(num_words), num_images), "<f4")
+            rows = [{"b_pk": int(pk), "b_l1": l1, "b_l2": l2}
+                    for pk, words in reader.iter_image_words()
+                    for l1, l2 in [image_norms(words, word_idf)]]
             stmt = (update(images).where(images.c.pk == bindparam("b_pk"))
                     .values(norm_l1=bindparam("b_l1"), norm_l2=bindparam("b_l2")))
-            rows = [{"b_pk": int(p), "b_l1": float(a), "b_l2": float(b)} for p, a, b in zip(pks, l1, l2)]
             for start in range(0, len(rows), 50_000):
                 conn.execute(stmt, rows[start:start + 50_000])
-            self._set_meta(conn, "norms_generation", self._get_meta(conn, "generation") or "0")
+            conn.execute(delete(weighting))
+            conn.execute(insert(weighting).values(id=1, generation=generation, num_images=num_images,
+                                                  idf=word_idf.tobytes(), created_at=datetime.now(timezone.utc)))
+            _set_meta(conn, EPOCH_KEY, str(generation))
+        return StoredWeighting(word_idf.astype(np.float32), num_images, generation)
 
     def compact(self) -> None:
-        """Merge posting segments into one row per word and drop deleted images' postings."""
+        """Merge posting segments into one row per word, purge deleted images (their
+        postings, keypoints, codes, thumbnails and records) and give the space back."""
         with self.engine.begin() as conn:
-            self._bump_generation(conn)
+            generation = self._bump_generation(conn)
             live = np.array(conn.execute(select(images.c.pk).where(images.c.deleted.is_(False))
                                          .order_by(images.c.pk)).scalars().all(), np.int64)
             inverted_file.compact(conn, live)
-        if self.engine.dialect.name == "sqlite":
-            with self.engine.connect() as conn:
-                conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
+            dead = conn.execute(select(images.c.pk).where(images.c.deleted.is_(True))).scalars().all()
+            for chunk in _in_chunks(dead):
+                for table in (keypoints, descriptor_codes, thumbnails):
+                    conn.execute(delete(table).where(table.c.image_pk.in_(chunk)))
+                conn.execute(delete(images).where(images.c.pk.in_(chunk)))
+            _set_meta(conn, EPOCH_KEY, str(generation))
+        self._return_free_space()
 
-    # -- reading ---------------------------------------------------------------------
-    @staticmethod
-    def _count(conn: Connection) -> int:
-        return int(conn.execute(select(func.count()).select_from(images)
-                                .where(images.c.deleted.is_(False))).scalar_one())
-
-    def count_images(self) -> int:
-        with self.engine.connect() as conn:
-            return self._count(conn)
-
-    def count_features(self) -> int:
-        with self.engine.connect() as conn:
-            return int(conn.execute(select(func.coalesce(func.sum(images.c.num_features), 0))
-                                    .where(images.c.deleted.is_(False))).scalar_one())
-
-    def live_image_ids(self) -> set[str]:
-        with self.engine.connect() as conn:
-            return set(conn.execute(select(images.c.image_id)
-                                    .where(images.c.deleted.is_(False))).scalars())
-
-    def get_image(self, image_id: str) -> ImageRecord | None:
-        with self.engine.connect() as conn:
-            row = conn.execute(select(images).where(images.c.image_id == image_id,
-                                                    images.c.deleted.is_(False))).first()
-            return ImageRecord.from_row(row) if row else None
-
-    def images_by_pk(self, pks: Sequence[int], live_only: bool = False) -> dict[int, ImageRecord]:
-        """Records of `pks` (those still live only, when `live_only`)."""
-        query = select(images).where(images.c.pk.in_([int(p) for p in pks]))
-        if live_only:
-            query = query.where(images.c.deleted.is_(False))
-        with self.engine.connect() as conn:
-            rows = conn.execute(query).all()
-            return {r.pk: ImageRecord.from_row(r) for r in rows}
-
-    def list_images(self, offset: int = 0, limit: int = 100) -> list[ImageRecord]:
-        with self.engine.connect() as conn:
-            rows = conn.execute(select(images).where(images.c.deleted.is_(False))
-                                .order_by(images.c.pk).offset(offset).limit(limit)).all()
-            return [ImageRecord.from_row(r) for r in rows]
-
-    def thumbnail(self, image_id: str) -> bytes | None:
-        with self.engine.connect() as conn:
-            return conn.execute(select(thumbnails.c.jpeg).join(images, images.c.pk == thumbnails.c.image_pk)
-                                .where(images.c.image_id == image_id, images.c.deleted.is_(False))).scalar()
-
-    def keypoints(self, pks: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Geometry `(N, 4) float32` and words `(N,) int32` of each image in `pks`."""
-        with self.engine.connect() as conn:
-            rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data)
-                                .where(keypoints.c.image_pk.in_([int(p) for p in pks]))).all()
-            return {pk: unpack_keypoints(data) for pk, data in rows}
-
-    def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
-        """Descriptor codes `(N, dims) int8` of each image in `pks` that has them."""
-        with self.engine.connect() as conn:
-            rows = conn.execute(select(descriptor_codes.c.image_pk, descriptor_codes.c.dims,
-                                       descriptor_codes.c.data)
-                                .where(descriptor_codes.c.image_pk.in_([int(p) for p in pks]))).all()
-        return {pk: np.frombuffer(data, np.int8).reshape(-1, dims) for pk, dims, data in rows}
-
-    def iter_image_words(self, batch_size: int = 2000) -> Iterator[tuple[int, np.ndarray]]:
-        """`(pk, words (N,) int32)` of every live image, in pk order."""
-        last = 0
-        while True:
-            with self.engine.connect() as conn:
-                rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data)
-                                    .join(images, images.c.pk == keypoints.c.image_pk)
-                                    .where(keypoints.c.image_pk > last, images.c.deleted.is_(False))
-                                    .order_by(keypoints.c.image_pk).limit(batch_size)).all()
-            if not rows:
-                return
-            for pk, data in rows:
-                yield pk, unpack_keypoints(data)[1]
-            last = rows[-1][0]
-
-    def image_norms(self, after_pk: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """`(pks, norm_l1, norm_l2, deleted)` arrays of images with pk > `after_pk`."""
-        with self.engine.connect() as conn:
-            rows = conn.execute(select(images.c.pk, images.c.norm_l1, images.c.norm_l2, images.c.deleted)
-                                .where(images.c.pk > after_pk).order_by(images.c.pk)).all()
-        if not rows:
-            return (np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, bool))
-        arr = np.array([(r[0], r[1], r[2], float(r[3])) for r in rows], np.float64)
-        return arr[:, 0].astype(np.int64), arr[:, 1], arr[:, 2], arr[:, 3].astype(bool)
-
-    def deleted_pks(self) -> np.ndarray:
-        with self.engine.connect() as conn:
-            return np.array(conn.execute(select(images.c.pk).where(images.c.deleted.is_(True))).scalars().all(),
-                            np.int64)
-
-    def document_frequencies(self, words: np.ndarray) -> np.ndarray:
-        with self.engine.connect() as conn:
-            return inverted_file.document_frequencies(conn, words)
-
-    def all_document_frequencies(self, num_words: int) -> np.ndarray:
-        with self.engine.connect() as conn:
-            return inverted_file.all_document_frequencies(conn, num_words)
-
-    def read_postings(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """See `inverted_file.read_postings`."""
-        with self.engine.connect() as conn:
-            return inverted_file.read_postings(conn, words)
-
-    def num_segments(self) -> int:
-        with self.engine.connect() as conn:
-            return inverted_file.num_segments(conn)
+    def _return_free_space(self) -> None:
+        if self.engine.dialect.name != "sqlite":
+            return  # PostgreSQL's autovacuum reclaims dead tuples itself
+        raw = self.engine.raw_connection()
+        try:
+            # `executescript` steps a statement to its end: the driver's `execute` would stop
+            # `incremental_vacuum` after its first freed page.
+            raw.driver_connection.executescript("PRAGMA incremental_vacuum; PRAGMA wal_checkpoint(TRUNCATE);")
+        finally:
+            raw.close()
 
     def size_bytes(self) -> int | None:
         """Bytes on disk (SQLite file plus its WAL); None for server databases."""
-        if not self.url.startswith("sqlite:///"):
+        path = sqlite_file(self.url)
+        if path is None:
             return None
-        path = self.url[len("sqlite:///"):]
-        return sum(os.path.getsize(p) for p in (path, path + "-wal") if os.path.exists(p))
+        return sum(p.stat().st_size for p in (path, Path(f"{path}-wal")) if p.exists())
 
     def describe(self) -> dict[str, Any]:
-        return {"url": self.url, "images": self.count_images(), "features": self.count_features(),
+        return {"url": self.display_url, "images": self.count_images(), "features": self.count_features(),
                 "segments": self.num_segments(), "bytes": self.size_bytes()}

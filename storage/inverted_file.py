@@ -13,8 +13,8 @@ import numpy as np
 from sqlalchemy import Connection, delete, func, insert, select, update
 from sqlalchemy.dialects import postgresql
 
-from storage.database import insert_many, sqlite_connection
-from storage.schema import postings, word_stats
+from viewfinder.storage.database import insert_many, sqlite_connection
+from viewfinder.storage.schema import postings, word_stats
 
 #: Bound parameters per IN (...) list; well under every backend's limit.
 _IN_CHUNK = 5000

@@ -2,8 +2,9 @@
 
 Postings are stored one row per (visual word, segment): each row holds all the images of
 one write batch that contain the word, as packed arrays, so one read per query word
-returns its postings. Segments are merged by compaction. Deleted images are flagged and
-dropped from postings at the next compaction.
+returns its postings. Segments are merged by compaction. A deleted image is flagged (with
+the write generation that deleted it, so readers catch up on deletions incrementally);
+compaction drops its postings and purges its rows.
 """
 
 from __future__ import annotations
@@ -30,9 +31,14 @@ images = Table(
     Column("num_features", Integer, nullable=False),
     Column("metadata", JSON, nullable=False, default=dict),
     Column("added_at", DateTime(timezone=True), nullable=False),
+    # Write generation of the transaction that added the image.
+    Column("added_generation", Integer, nullable=False, default=0, index=True),
     Column("deleted", Boolean, nullable=False, default=False, index=True),
+    # Write generation of the transaction that deleted (or replaced) the image; NULL while live.
+    Column("deleted_generation", Integer, nullable=True, index=True),
     Column("norm_l1", Float, nullable=False, default=0.0),
     Column("norm_l2", Float, nullable=False, default=0.0),
+    sqlite_autoincrement=True,  # a purged image's pk is never given to a new one
 )
 
 #: Per-image keypoint geometry and visual words (packed `KEYPOINT_DTYPE` records).
@@ -64,6 +70,17 @@ vocabulary = Table(
     Column("num_words", Integer, nullable=False),
     Column("params", JSON, nullable=False),
     Column("data", LargeBinary, nullable=False),
+    Column("created_at", DateTime(timezone=True), nullable=False),
+)
+
+#: The weighting frozen by the last `prepare`: `idf` is `(num_words,) float32` (0 for stop
+#: words), used for every image's norms and every query until the next `prepare`.
+weighting = Table(
+    "weighting", metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),  # always 1: one row
+    Column("generation", Integer, nullable=False),  # write generation that froze it
+    Column("num_images", Integer, nullable=False),  # live images it was computed over
+    Column("idf", LargeBinary, nullable=False),
     Column("created_at", DateTime(timezone=True), nullable=False),
 )
 

@@ -8,7 +8,7 @@ from typing import Any
 
 from sqlalchemy import Connection, insert, select
 
-from storage.schema import vocabulary
+from viewfinder.storage.schema import vocabulary
 
 
 @dataclass(frozen=True)

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import sqlite3
+from contextlib import closing
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from indexer.build import BuildOptions
-from indexer.vocabulary import VocabularyOptions
-from storage.index_store import IndexStore
+from viewfinder.indexer.build import BuildOptions
+from viewfinder.indexer.vocabulary import VocabularyOptions
+from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.storage.database import sqlite_file
+from viewfinder.storage.index_store import IndexStore
 
 NUM_SCENES = 8
 SCENE_SIZE = (320, 240)  # width, height px
@@ -55,8 +58,12 @@ def write_scenes(folder: Path, seeds, prefix: str = "scene") -> list[Path]:
     return paths
 
 
-def copy_index(source: IndexStore, target: Path) -> IndexStore:
-    """A private copy of an SQLite index (online backup, so the WAL is included)."""
-    with sqlite3.connect(source.url[len("sqlite:///"):]) as src, sqlite3.connect(target) as dst:
+def copy_index(source: VisualIndex | IndexStore, target: Path) -> VisualIndex:
+    """A private copy of an SQLite index (online backup, so the WAL is included), opened."""
+    store = source.store if isinstance(source, VisualIndex) else source
+    path = sqlite_file(store.url)
+    if path is None:
+        raise ValueError(f"copy_index copies SQLite files only, not {store.display_url}")
+    with closing(sqlite3.connect(path)) as src, closing(sqlite3.connect(target)) as dst:
         src.backup(dst)
-    return IndexStore(target, create=False)
+    return VisualIndex.open(target)

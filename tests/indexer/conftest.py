@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from indexer.build import BuildSummary, build_folder
-from indexer.features import extract_features
-from indexer.vocabulary import VocabularyTree, train_vocabulary
-from storage.index_store import IndexStore
+from viewfinder.indexer.build import BuildSummary, build_folder
+from viewfinder.indexer.features import extract_features
+from viewfinder.indexer.vocabulary import VocabularyTree, train_vocabulary
+from viewfinder.service.search.visual_index import VisualIndex
 from synthetic_scenes import BUILD_OPTIONS, NUM_SCENES, SMALL_VOCABULARY, encode_png, textured_scene, write_scenes
 
 
@@ -56,12 +56,13 @@ def scene_folder(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def built_index(tmp_path_factory, scene_folder) -> Iterator[tuple[IndexStore, BuildSummary]]:
-    """`(store, summary)` of `build_folder(scene_folder)`; read-only (see `copy_index`)."""
-    store = IndexStore(tmp_path_factory.mktemp("built") / "index.sqlite")
+def built_index(tmp_path_factory, scene_folder) -> Iterator[tuple[VisualIndex, BuildSummary]]:
+    """`(index, summary)` of `build_folder(scene_folder)` on a new index; read-only (see
+    `copy_index`)."""
+    index = VisualIndex.create(tmp_path_factory.mktemp("built") / "index.sqlite")
     threads = cv2.getNumThreads()
     with threadpool_limits(limits=1):
-        summary = build_folder(store, scene_folder, BUILD_OPTIONS, progress=False)
+        summary = build_folder(index, scene_folder, BUILD_OPTIONS, progress=False)
     cv2.setNumThreads(threads)
-    yield store, summary
-    store.close()
+    yield index, summary
+    index.close()

@@ -27,8 +27,10 @@ def _live_rows(index: Path) -> list[str]:
 
 
 def _build_command(folder: Path, index: Path) -> list[str]:
-    return [sys.executable, "-c", "from service.cli import app; app()", "build", str(folder), "--index", str(index),
-            "--branching", "4", "--depth", "3", "--workers", "1", "--batch-size", "2", "--quiet"]
+    # The installed `viewfinder` console script, run with this interpreter.
+    return [sys.executable, "-c", "from viewfinder.service.cli import app; app()", "build", str(folder),
+            "--index", str(index), "--branching", "4", "--depth", "3", "--workers", "1", "--batch-size", "2",
+            "--quiet"]
 
 
 @pytest.mark.skipif(os.name != "posix", reason="needs SIGKILL")
@@ -39,9 +41,7 @@ def test_build_killed_half_way_resumes_and_indexes_each_image_once(tmp_path: Pat
         target = folder / ("sub" if i % 3 == 0 else "") / f"img{i:02d}.png"
         target.write_bytes(encode_png(textured_scene(i)))
     index = tmp_path / "index.sqlite"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-
-    process = subprocess.Popen(_build_command(folder, index), env=env,
+    process = subprocess.Popen(_build_command(folder, index),
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and len(_live_rows(index)) < NUM_IMAGES // 3:
@@ -54,8 +54,7 @@ def test_build_killed_half_way_resumes_and_indexes_each_image_once(tmp_path: Pat
     partial = _live_rows(index)
     assert 0 < len(partial) < NUM_IMAGES
 
-    rerun = subprocess.run(_build_command(folder, index), env=env, capture_output=True, text=True,
-                           timeout=300)
+    rerun = subprocess.run(_build_command(folder, index), capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert f"already indexed {len(partial)}" in rerun.stdout
     rows = _live_rows(index)

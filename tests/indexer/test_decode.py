@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from indexer.decode import DecodedImage, DecodeOptions, ImageDecodeError, ImageTooLargeError, decode_image
+from viewfinder.indexer.decode import DecodedImage, DecodeOptions, ImageDecodeError, ImageTooLargeError, decode_image
 from synthetic_scenes import textured_scene
 
 W, H = 320, 240

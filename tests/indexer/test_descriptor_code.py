@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from indexer.descriptor_code import DescriptorCode, DescriptorCodeOptions, train_descriptor_code
+from viewfinder.indexer.descriptor_code import DescriptorCode, DescriptorCodeOptions, train_descriptor_code
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from indexer.decode import DecodeOptions, ImageDecodeError, decode_image
-from indexer.features import FeatureOptions, Features, extract_features, extract_from_grey, root_sift
+from viewfinder.indexer.decode import DecodeOptions, ImageDecodeError, decode_image
+from viewfinder.indexer.features import FeatureOptions, Features, extract_features, extract_from_grey, root_sift
 from synthetic_scenes import encode_png, textured_scene
 
 FULL = FeatureOptions(decode=DecodeOptions(max_side=0))
@@ -96,6 +96,20 @@ def test_a_known_blob_is_found_where_it_is(max_side):
     assert distance[best] < 1.5
     # SIFT's size (diameter) of a blob of σ = 8 px: about 2·√2·σ·(something ≈ 1–2), in original px.
     assert 10.0 < found.keypoints[best, 2] < 60.0
+
+
+@pytest.mark.parametrize("max_side, scale", [(0, 1.0), (1024, 1.0), (320, 0.5), (160, 0.25)])
+def test_features_report_the_detection_scale(max_side, scale):
+    found = extract_features(encode_png(_blob_image(300.0, 240.0, sigma=8.0)),
+                             FeatureOptions(decode=DecodeOptions(max_side=max_side)))
+    assert found.scale == pytest.approx(scale)
+    assert found.within((0, 0, 10, 10)).scale == found.scale  # a region keeps it
+
+
+def test_features_of_a_flat_shrunk_image_report_the_scale():
+    empty = extract_features(encode_png(np.full((240, 320), 128, np.uint8)),
+                             FeatureOptions(decode=DecodeOptions(max_side=160)))
+    assert empty.num_features == 0 and empty.scale == pytest.approx(0.5)
 
 
 def test_blob_scale_is_independent_of_shrinking():

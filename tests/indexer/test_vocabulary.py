@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from indexer.vocabulary import (VOCABULARY_FORMAT_VERSION, VocabularyOptions, VocabularyTree,
+from viewfinder.indexer.vocabulary import (VOCABULARY_FORMAT_VERSION, VocabularyOptions, VocabularyTree,
                                 sample_descriptors, train_vocabulary)
 
 
@@ -272,7 +272,7 @@ def test_word_cells_are_ancestors_at_the_level(tree):
 def test_a_tree_carries_its_descriptor_code_through_serialisation(tree, random_descriptors):
     from dataclasses import replace
 
-    from indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
+    from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
 
     coded = replace(tree, code=train_descriptor_code(random_descriptors, DescriptorCodeOptions(dims=8)))
     back = VocabularyTree.from_bytes(coded.to_bytes())

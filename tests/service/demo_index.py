@@ -7,10 +7,10 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from indexer.build import BuildOptions, build_folder
-from indexer.vocabulary import VocabularyOptions
-from service.demo_collection import DemoCollection, DemoCollectionOptions, make_demo_collection
-from storage.index_store import IndexStore
+from viewfinder.indexer.build import BuildOptions, build_folder
+from viewfinder.indexer.vocabulary import VocabularyOptions
+from viewfinder.service.evaluation.demo_collection import DemoCollection, DemoCollectionOptions, make_demo_collection
+from viewfinder.service.search.visual_index import VisualIndex
 
 #: Photos of the test collection (a subset of the demo's, enough texture to verify).
 TEST_PHOTOS = ("astronaut", "camera", "chelsea", "coffee", "coins", "hubble_deep_field",
@@ -31,10 +31,9 @@ def build_demo_index(root: Path) -> BuiltIndex:
     """Write the test collection under `root` and index its images in `root/index.sqlite`."""
     collection = make_demo_collection(root, DemoCollectionOptions(photos=TEST_PHOTOS))
     path = root / "index.sqlite"
-    store = IndexStore(path)
-    summary = build_folder(store, collection.images_dir, BuildOptions(workers=1, vocabulary=TEST_VOCABULARY),
-                           progress=False)
-    store.close()
+    with VisualIndex.create(path) as index:
+        summary = build_folder(index, collection.images_dir, BuildOptions(workers=1, vocabulary=TEST_VOCABULARY),
+                               progress=False)
     assert summary.indexed == len(TEST_PHOTOS) and not summary.failed
     return BuiltIndex(collection, path)
 

@@ -6,8 +6,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from storage import database, inverted_file
-from storage.index_store import IndexStore
+from viewfinder.storage import database, inverted_file
+from viewfinder.storage.index_store import IndexStore
 
 
 @pytest.fixture

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from storage.catalogue import NewImage
-from storage.index_store import IndexStore
+from viewfinder.storage.catalogue import NewImage
+from viewfinder.storage.index_store import IndexStore
 
 
 def make_entry(image_id: str, words, rng: np.random.Generator | None = None, width: int = 320,

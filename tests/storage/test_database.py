@@ -9,11 +9,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy import Engine, func, inspect, select
 
-from storage import database
-from storage.database import database_url, insert_many, open_engine, sqlite_connection
-from storage.schema import metadata, word_stats
+from viewfinder.storage import database
+from viewfinder.storage.database import database_url, insert_many, open_engine, sqlite_connection
+from viewfinder.storage.schema import metadata, word_stats
 
-TABLES = {"meta", "descriptor_codes", "images", "keypoints", "thumbnails", "vocabulary", "word_stats", "postings"}
+TABLES = {"meta", "descriptor_codes", "images", "keypoints", "thumbnails", "vocabulary", "weighting", "word_stats",
+          "postings"}
 
 
 @contextmanager

@@ -4,15 +4,16 @@ keypoints, vocabulary, schema version and transaction atomicity."""
 from __future__ import annotations
 
 import sqlite3
+from dataclasses import replace
 from datetime import datetime
 
 import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from storage.index_store import SCHEMA_VERSION, IndexStore, IndexStoreError
-from storage.schema import images, keypoints, postings
-from storage.vocabulary_store import VocabularyArtifact
+from viewfinder.storage.index_store import SCHEMA_VERSION, IndexStore, IndexStoreError
+from viewfinder.storage.schema import descriptor_codes, images, keypoints, postings, thumbnails
+from viewfinder.storage.vocabulary_store import VocabularyArtifact
 from synthetic_entries import make_entry, naive_df, naive_postings, random_entries, read_back
 
 NUM_WORDS = 80
@@ -55,7 +56,8 @@ def test_add_images_records_the_catalogue(store):
     assert store.count_images() == 1 and store.count_features() == 4
     assert store.live_image_ids() == {"a/b.jpg"}
     assert store.images_by_pk([pk])[pk].image_id == "a/b.jpg"
-    pks, l1, l2, deleted = store.image_norms()
+    rows = store.image_rows()
+    pks, l1, l2, deleted = rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted
     assert pks.tolist() == [pk] and l1.tolist() == [1.5] and l2.tolist() == [2.5] and not deleted.any()
 
 
@@ -83,7 +85,7 @@ def test_replace_by_image_id(store):
     assert store.count_images() == 1 and store.count_features() == 2
     record = store.get_image("x")
     assert record.pk == new_pk and (record.width, record.height) == (200, 80)
-    assert store.deleted_pks().tolist() == [old_pk]
+    assert store.deleted_since(0).tolist() == [old_pk]
     assert _live_rows(store) == [(new_pk, "x")]
 
 
@@ -96,8 +98,8 @@ def test_delete_image(store):
     assert store.count_images() == 2 and store.live_image_ids() == {"img0", "img2"}
     assert store.get_image("img1") is None
     assert store.count_features() == len(entries[0].words) + len(entries[2].words)
-    assert store.deleted_pks().tolist() == [pks[1]]
-    assert store.image_norms()[3].tolist() == [False, True, False]
+    assert store.deleted_since(0).tolist() == [pks[1]]
+    assert store.image_rows().deleted.tolist() == [False, True, False]
     assert [pk for pk, _ in store.iter_image_words()] == [pks[0], pks[2]]
 
 
@@ -237,7 +239,7 @@ def test_generation_changes_on_every_write(store):
     wrote()
     store.delete_image("b")
     wrote()
-    store.set_norms(np.array([store.get_image("a").pk]), np.array([1.0]), np.array([1.0]))
+    store.freeze_weighting(NUM_WORDS, lambda df, n: np.ones(NUM_WORDS), lambda words, idf: (1.0, 1.0))
     wrote()
     store.compact()
     wrote()
@@ -254,16 +256,41 @@ def test_generation_persists_across_reopening(tmp_path):
     again.close()
 
 
-def test_set_norms_and_norms_generation(store):
+def test_freeze_weighting_stores_the_idf_and_every_live_norm_in_one_write(store):
     pks = _add(store, random_entries(3, NUM_WORDS, seed=8))
-    assert store.get_meta("norms_generation") is None
-    store.set_norms(np.array(pks), np.array([0.1, 0.2, 0.3]), np.array([1.0, 2.0, 3.0]))
-    got_pks, l1, l2, _ = store.image_norms()
-    assert got_pks.tolist() == pks
-    np.testing.assert_allclose(l1, [0.1, 0.2, 0.3])
-    np.testing.assert_allclose(l2, [1.0, 2.0, 3.0])
-    assert store.get_meta("norms_generation") == str(store.generation())
-    assert store.image_norms(after_pk=pks[1])[0].tolist() == [pks[2]]
+    store.delete_image("img1")
+    assert store.stored_weighting() is None and store.epoch() == 0
+    seen = {}
+
+    def make_idf(df, num_images):
+        seen["df"], seen["n"] = df.copy(), num_images
+        return np.arange(NUM_WORDS, dtype=np.float64)
+
+    def norms(words, word_idf):
+        np.testing.assert_array_equal(word_idf, np.arange(NUM_WORDS, dtype=np.float32))
+        return float(len(words)), float(words.sum())
+
+    stored = store.freeze_weighting(NUM_WORDS, make_idf, norms)
+    np.testing.assert_array_equal(seen["df"], _all_df(store))
+    assert seen["n"] == 2 and stored.num_images == 2 and stored.generation == store.generation()
+    again = store.stored_weighting()
+    np.testing.assert_array_equal(again.idf, np.arange(NUM_WORDS, dtype=np.float32))
+    assert again.generation == stored.generation and store.epoch() == stored.generation
+    rows = store.image_rows()
+    live = {pk: words for pk, words in store.iter_image_words()}
+    for pk, l1, l2, deleted in zip(rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted):
+        if not deleted:
+            assert (l1, l2) == (len(live[pk]), live[pk].sum())
+    assert store.image_rows(after_pk=pks[1]).pks.tolist() == [pks[2]]
+
+
+def test_a_norms_function_is_called_with_the_stored_weighting(store):
+    seen = []
+    _add(store, random_entries(2, NUM_WORDS, seed=3))
+    store.add_images([make_entry("x", [1, 2])], lambda stored: seen.append(stored) or [(1.0, 2.0)])
+    stored = store.freeze_weighting(NUM_WORDS, lambda df, n: np.ones(NUM_WORDS), lambda w, i: (1.0, 1.0))
+    store.add_images([make_entry("y", [1, 2])], lambda s: seen.append(s) or [(1.0, 2.0)])
+    assert seen[0] is None and seen[1].generation == stored.generation
 
 
 def test_meta_values(store):
@@ -355,7 +382,7 @@ def _snapshot(store: IndexStore) -> dict:
                   for t in (images, keypoints, postings)}
     return {"generation": store.generation(), "live": store.live_image_ids(), "counts": counts,
             "df": _all_df(store).tolist(), "postings": _postings_rows(store),
-            "deleted": store.deleted_pks().tolist()}
+            "deleted": store.deleted_since(0).tolist()}
 
 
 def test_a_batch_that_fails_midway_leaves_nothing_behind(store):
@@ -457,3 +484,60 @@ def test_codes_that_do_not_match_the_keypoints_are_refused_and_nothing_is_writte
         _add(store, [bad])
     assert store.count_images() == 0
 
+
+
+# -- purging deleted images ----------------------------------------------------------------
+def _row_counts(store: IndexStore) -> dict[str, int]:
+    with store.engine.connect() as conn:
+        return {t.name: conn.execute(select(func.count()).select_from(t)).scalar_one()
+                for t in (images, keypoints, descriptor_codes, thumbnails)}
+
+
+def test_compaction_purges_deleted_images_and_gives_the_space_back(tmp_path):
+    """Half the images deleted, then compacted: their rows are gone and the file shrinks."""
+    rng = np.random.default_rng(5)
+    store = IndexStore(tmp_path / "index.sqlite")
+    entries = []
+    for i in range(60):
+        words = rng.integers(0, NUM_WORDS, 800).astype(np.int32)
+        entry = make_entry(f"img{i:02d}", words, rng, thumbnail_jpeg=rng.bytes(12_000))
+        entries.append(replace(entry, codes=rng.integers(-127, 128, (words.size, 32), dtype=np.int8)))
+    for start in range(0, 60, 10):
+        _add(store, entries[start:start + 10])
+    store.compact()
+    full = store.size_bytes()
+    for i in range(0, 60, 2):
+        assert store.delete_image(f"img{i:02d}")
+    assert _row_counts(store)["images"] == 60  # deletion only flags …
+    store.compact()
+    assert _row_counts(store) == {"images": 30, "keypoints": 30, "descriptor_codes": 30, "thumbnails": 30}
+    assert store.deleted_since(0).size == 0 and store.count_images() == 30
+    after = store.size_bytes()
+    assert after < 0.6 * full, (full, after)  # … the purge gives the pages back to the file system
+    assert store.live_image_ids() == {f"img{i:02d}" for i in range(1, 60, 2)}
+    store.close()
+
+
+@pytest.mark.parametrize("content", [b"", b"this is not a database" * 100])
+def test_a_file_that_is_not_an_index_is_refused_clearly(tmp_path, content):
+    path = tmp_path / "other.sqlite"
+    path.write_bytes(content)
+    with pytest.raises(IndexStoreError, match="not a Viewfinder index"):
+        IndexStore(path, create=False)
+    assert path.read_bytes() == content
+
+
+def test_another_sqlite_database_is_refused_and_left_as_it_was(tmp_path):
+    path = tmp_path / "other.sqlite"
+    with sqlite3.connect(path) as raw:
+        raw.execute("CREATE TABLE notes (x TEXT)")
+    before = path.read_bytes()
+    with pytest.raises(IndexStoreError, match="not a Viewfinder index"):
+        IndexStore(path, create=False)
+    assert path.read_bytes() == before
+
+
+def test_a_url_password_is_never_shown(tmp_path):
+    from viewfinder.storage.database import masked_url
+
+    assert masked_url("postgresql+psycopg://user:hunter2@db:5432/vf") == "postgresql+psycopg://user:***@db:5432/vf"

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from storage import inverted_file
-from storage.database import open_engine
-from storage.schema import postings, word_stats
+from viewfinder.storage import inverted_file
+from viewfinder.storage.database import open_engine
+from viewfinder.storage.schema import postings, word_stats
 
 
 def _naive_group(pks: np.ndarray, words: np.ndarray) -> dict[int, list[tuple[int, int]]]:

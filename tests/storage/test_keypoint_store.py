@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from storage.keypoint_store import KEYPOINT_DTYPE, pack_keypoints, unpack_keypoints
+from viewfinder.storage.keypoint_store import KEYPOINT_DTYPE, pack_keypoints, unpack_keypoints
 
 
 def _random_geometry(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

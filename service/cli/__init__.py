@@ -1,0 +1,62 @@
+"""The `viewfinder` command line: one module per command group, loaded when used.
+
+`viewfinder --help` lists the commands without importing any of them (OpenCV, SQLAlchemy,
+scikit-learn and FastAPI together cost seconds to import); a command's own module is
+imported when it runs or shows its own help.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import typer
+from typer.core import TyperCommand, TyperGroup
+
+#: Command name → (module under `viewfinder.service.cli`, its short help). The short help
+#: must equal the first line of the command's docstring (a test checks it).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "build": ("index", "Index every image under IMAGES_DIR (training the vocabulary first if needed)."),
+    "train": ("index", "Train the vocabulary tree only (on a sample of IMAGES_DIR) and store it in the index."),
+    "prepare": ("index", "Freeze the weighting, merge posting segments and purge deleted images."),
+    "query": ("query", "Search the index with IMAGE and print the hits."),
+    "eval": ("evaluate", "Measure retrieval quality and speed on benchmarks (see the README for the metrics)."),
+    "bench": ("evaluate", "Speed benchmarks."),
+    "serve": ("serve", "Serve the HTTP API and the web page on an index built with `viewfinder build`."),
+    "demo": ("serve", "Index a folder (or a generated demo collection) and serve it."),
+}
+
+
+def load_command(name: str) -> Any:
+    """The real command `name` (a click command built by typer), importing its module."""
+    module = importlib.import_module(f"{__name__}.{COMMANDS[name][0]}")
+    command = typer.main.get_command(module.app)
+    return getattr(command, "commands", {}).get(name, command)
+
+
+class LazyGroup(TyperGroup):
+    """A group whose listing comes from `COMMANDS` and whose commands load on use."""
+
+    def list_commands(self, ctx: Any) -> list[str]:
+        return list(COMMANDS)
+
+    def get_command(self, ctx: Any, cmd_name: str) -> Any:
+        # Used for listings only: `resolve_command` loads the real command to run it.
+        if cmd_name not in COMMANDS:
+            return None
+        return TyperCommand(cmd_name, help=COMMANDS[cmd_name][1], short_help=COMMANDS[cmd_name][1])
+
+    def resolve_command(self, ctx: Any, args: list[str]) -> tuple[str | None, Any, list[str]]:
+        name = args[0] if args else ""
+        if name in COMMANDS:
+            return name, load_command(name), args[1:]
+        return super().resolve_command(ctx, args)
+
+
+app = typer.Typer(cls=LazyGroup, add_completion=False, no_args_is_help=True,
+                  help="Viewfinder: find the images of a collection that show the same object as a photo.")
+
+
+@app.callback()
+def main() -> None:
+    """Viewfinder: find the images of a collection that show the same object as a photo."""

@@ -1,0 +1,71 @@
+"""`viewfinder eval` and `viewfinder bench`: measuring quality and speed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from viewfinder.service.cli.options import QuietOption, reported_errors
+from viewfinder.service.evaluation.ranking_benchmark import RankingBenchmarkOptions, run_ranking_benchmark
+from viewfinder.service.cli.query import (MatchingOption, MinInliersOption, NormOption, ShortlistOption,
+                                          VerifyOption, search_options)
+from viewfinder.service.search.query import MatchingMode, VerifyMode
+from viewfinder.service.search.scoring import Norm
+
+app = typer.Typer()
+_R = RankingBenchmarkOptions()
+bench = typer.Typer(help="Speed benchmarks.", no_args_is_help=True)
+app.add_typer(bench, name="bench")
+
+
+@bench.callback()
+def bench_group() -> None:
+    """Speed benchmarks."""
+
+
+@app.command(name="eval")
+def eval_command(
+    benchmarks: list[Path] = typer.Argument(..., help="benchmark.json files (or their folders)."),
+    workdir: Path = typer.Option(..., "--workdir", help="Folder for the index and cached query features."),
+    verify: VerifyMode = VerifyOption,
+    shortlist: int = ShortlistOption,
+    min_inliers: int = MinInliersOption,
+    matching: MatchingMode = MatchingOption,
+    norm: Norm = NormOption,
+    report: Optional[Path] = typer.Option(None, help="Write the JSON report here."),
+    rankings: Optional[Path] = typer.Option(None, help="Write the verified rankings (TSV) here."),
+    plot: Optional[Path] = typer.Option(None, help="Draw precision-recall curves (PNG) here."),
+    quiet: bool = QuietOption,
+) -> None:
+    """Measure retrieval quality and speed on benchmarks (see the README for the metrics)."""
+    from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, EvaluationOptions, evaluate, write_report
+
+    options = EvaluationOptions(search=search_options(RANKING_LENGTH, verify, shortlist, min_inliers, matching, norm))
+    with reported_errors():
+        result = evaluate(benchmarks, workdir, options, rankings, plot, progress=not quiet)
+        if report:
+            write_report(result, report)
+    typer.echo(json.dumps(result, indent=2, default=float))
+
+
+@bench.command("ranking")
+def bench_ranking(
+    num_images: int = typer.Option(_R.num_images, help="Synthetic images in the index."),
+    words_per_image: int = typer.Option(_R.words_per_image, help="Visual words per image."),
+    num_words: int = typer.Option(_R.num_words, help="Vocabulary size (0 = the default tree's k**L)."),
+    num_queries: int = typer.Option(_R.num_queries, help="Queries timed."),
+    zipf: float = typer.Option(_R.zipf, help="Zipf exponent of word frequencies."),
+    code_dims: int = typer.Option(_R.code_dims, min=0, max=128,
+                                  help="Descriptor-code bytes per feature stored (0 = none)."),
+    workdir: Optional[Path] = typer.Option(None, help="Where to put the index (default: a temporary folder)."),
+    seed: int = typer.Option(_R.seed, help="Seed of the synthetic words and geometry."),
+) -> None:
+    """Ranking latency and index size on a synthetic index; prints a JSON line last."""
+    options = RankingBenchmarkOptions(num_images=num_images, words_per_image=words_per_image,
+                                      num_words=num_words, num_queries=num_queries, zipf=zipf,
+                                      code_dims=code_dims, seed=seed)
+    result = run_ranking_benchmark(options, workdir, progress=True)
+    typer.echo(json.dumps(result))

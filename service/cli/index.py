@@ -1,0 +1,122 @@
+"""`viewfinder build`, `viewfinder train` and `viewfinder prepare`: making an index."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from viewfinder.indexer.build import BuildOptions, find_images, train_index
+from viewfinder.indexer.decode import DecodeOptions
+from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
+from viewfinder.indexer.features import FeatureOptions
+from viewfinder.indexer.indexing import IndexingOptions
+from viewfinder.indexer.vocabulary import VocabularyOptions
+from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
+from viewfinder.service.search.visual_index import PrepareSummary, VisualIndex
+
+app = typer.Typer()
+
+
+def build_options(branching: int, depth: int, max_keypoints: int, max_side: int, workers: int,
+                  batch_size: int, seed: int, code_dims: int) -> BuildOptions:
+    """Map command-line flags onto the options dataclasses (defaults live there)."""
+    return BuildOptions(
+        batch_size=batch_size, workers=workers,
+        descriptor_code=DescriptorCodeOptions(dims=code_dims, seed=seed) if code_dims > 0 else None,
+        vocabulary=VocabularyOptions(branching=branching, depth=depth, seed=seed),
+        indexing=IndexingOptions(features=FeatureOptions(max_keypoints=max_keypoints,
+                                                         decode=DecodeOptions(max_side=max_side))))
+
+
+_D = BuildOptions()
+# Flags shared by `build` and `train` (typer option declarations can be reused).
+BranchingOption = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k.")
+DepthOption = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L.")
+MaxKeypointsOption = typer.Option(_D.indexing.features.max_keypoints,
+                                  help="SIFT keypoints kept per image (a new index records it).")
+MaxSideOption = typer.Option(_D.indexing.features.decode.max_side,
+                             help="Longest side images are shrunk to, px (a new index records it).")
+WorkersOption = typer.Option(_D.workers, help="Extraction processes (0 = one per core).")
+SeedOption = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training.")
+CodeDimsOption = typer.Option(_D.descriptor_code.dims if _D.descriptor_code else 0, min=0, max=128,
+                              help="Bytes of descriptor code kept per feature for matching (0 = none).")
+
+
+def describe_prepare(summary: PrepareSummary) -> str:
+    size = (f", {summary.bytes_before / 1e6:.1f} → {summary.bytes_after / 1e6:.1f} MB"
+            if summary.bytes_before is not None and summary.bytes_after is not None else "")
+    return (f"prepared: weighting frozen over {summary.num_images} images "
+            f"({summary.num_weighted_words} weighted words){size} in {summary.seconds:.1f} s")
+
+
+@app.command()
+def build(
+    images_dir: Path = typer.Argument(..., help="Folder of images; ids are paths relative to it."),
+    index: str = IndexOption,
+    branching: int = BranchingOption,
+    depth: int = DepthOption,
+    max_keypoints: int = MaxKeypointsOption,
+    max_side: int = MaxSideOption,
+    workers: int = WorkersOption,
+    batch_size: int = typer.Option(_D.batch_size, help="Images per committed transaction."),
+    seed: int = SeedOption,
+    code_dims: int = CodeDimsOption,
+    quiet: bool = QuietOption,
+) -> None:
+    """Index every image under IMAGES_DIR (training the vocabulary first if needed).
+
+    Re-running skips images already indexed; an interrupted run resumes. An existing index
+    keeps the extraction settings it records."""
+    options = build_options(branching, depth, max_keypoints, max_side, workers, batch_size, seed, code_dims)
+    with reported_errors():
+        files = find_images(images_dir)
+        with VisualIndex.create(index) as visual_index:
+            summary = visual_index.build(files, options, progress=not quiet)
+            description = visual_index.store.describe()
+    typer.echo(f"indexed {summary.indexed}, already indexed {summary.skipped}, "
+               f"failed {len(summary.failed)} in {summary.seconds:.1f} s"
+               + (" (vocabulary trained)" if summary.trained else ""))
+    for image_id, reason in summary.failed:
+        typer.echo(f"  failed: {image_id}: {reason}")
+    typer.echo(f"index: {description}")
+
+
+@app.command()
+def train(
+    images_dir: Path = typer.Argument(..., help="Folder of images to train on."),
+    index: str = IndexOption,
+    branching: int = BranchingOption,
+    depth: int = DepthOption,
+    max_keypoints: int = MaxKeypointsOption,
+    max_side: int = MaxSideOption,
+    workers: int = WorkersOption,
+    seed: int = SeedOption,
+    code_dims: int = CodeDimsOption,
+    quiet: bool = QuietOption,
+) -> None:
+    """Train the vocabulary tree only (on a sample of IMAGES_DIR) and store it in the index."""
+    options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed, code_dims)
+    with reported_errors():
+        files = find_images(images_dir)
+        if not files:
+            fail(f"no images under {images_dir}")
+        with VisualIndex.create(index) as visual_index:
+            if visual_index.tree is not None:
+                fail("the index already has a vocabulary")
+            tree = train_index(visual_index, files, options, progress=not quiet)
+    typer.echo(f"vocabulary: {tree.num_words} words (k={branching}, L={depth})")
+
+
+@app.command()
+def prepare(index: str = IndexOption) -> None:
+    """Freeze the weighting, merge posting segments and purge deleted images.
+
+    Run it after many online adds or deletes: until then, scores use the weighting of the
+    last prepare."""
+    with reported_errors():
+        with VisualIndex.open(index) as visual_index:
+            summary = visual_index.prepare()
+            description = visual_index.store.describe()
+    typer.echo(describe_prepare(summary))
+    typer.echo(f"index: {description}")

@@ -1,0 +1,112 @@
+"""`viewfinder serve` and `viewfinder demo`: the HTTP service."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from viewfinder.indexer.build import BuildOptions, find_images
+from viewfinder.indexer.vocabulary import VocabularyOptions
+from viewfinder.service.api.settings import ENV_PREFIX, Settings
+from viewfinder.service.cli.options import fail, reported_errors
+from viewfinder.service.evaluation.demo_collection import make_demo_collection
+from viewfinder.service.search.visual_index import VisualIndex
+
+app = typer.Typer()
+
+#: Vocabulary of `viewfinder demo`: a few thousand words suit a collection of tens of images.
+DEMO_VOCABULARY = VocabularyOptions(branching=8, depth=4)
+
+_D = Settings.model_fields
+
+
+def settings_from_flags(**flags: Any) -> Settings:
+    """Settings from `VIEWFINDER_*` variables, overridden by the flags that were given (not None).
+
+    The given flags are also exported as `VIEWFINDER_*` variables, so that worker processes
+    started by uvicorn (which build the app with `app_from_environment`) see the same settings.
+    """
+    given = {k: v for k, v in flags.items() if v is not None}
+    settings = Settings(**given)
+    for name, value in given.items():
+        os.environ[ENV_PREFIX + name.upper()] = str(value).lower() if isinstance(value, bool) else str(value)
+    return settings
+
+
+def check_index(location: str) -> None:
+    """Exit with a message when `location` is not a usable index (before starting workers)."""
+    if not location:
+        fail("no index given (--index or VIEWFINDER_INDEX)")
+    with reported_errors():
+        VisualIndex.open(location).close()
+
+
+def run_server(settings: Settings) -> None:
+    """Serve the API with uvicorn (blocks until interrupted)."""
+    import uvicorn
+
+    if settings.workers > 1:
+        uvicorn.run("viewfinder.service.api.app:app_from_environment", factory=True, host=settings.host, port=settings.port,
+                    workers=settings.workers, log_level=settings.log_level)
+    else:
+        from viewfinder.service.api.app import create_app
+
+        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level)
+
+
+@app.command()
+def serve(
+    index: str | None = typer.Option(None, "--index", "-i",
+                                        help="Index file (SQLite) or SQLAlchemy URL (env VIEWFINDER_INDEX)."),
+    host: str | None = typer.Option(None, help=f"Interface to listen on (default {_D['host'].default})."),
+    port: int | None = typer.Option(None, help=f"TCP port (default {_D['port'].default})."),
+    workers: int | None = typer.Option(None, help="Worker processes (default 1)."),
+    log_level: str | None = typer.Option(None, help="critical, error, warning, info or debug."),
+) -> None:
+    """Serve the HTTP API and the web page on an index built with `viewfinder build`.
+
+    Other settings (API keys, upload limits…) come from VIEWFINDER_* variables."""
+    settings = settings_from_flags(index=index, host=host, port=port, workers=workers, log_level=log_level)
+    check_index(settings.index)
+    run_server(settings)
+
+
+@app.command()
+def demo(
+    images: Path | None = typer.Option(None, help="Folder of images to index; default: make a demo "
+                                                     "collection from scikit-image's photos."),
+    workdir: Path = typer.Option(Path("viewfinder-demo"), help="Folder for the demo collection and index."),
+    index: str | None = typer.Option(None, "--index", "-i", help="Index file (default WORKDIR/index.sqlite)."),
+    host: str | None = typer.Option(None, help="Interface to listen on (default 127.0.0.1)."),
+    port: int | None = typer.Option(None, help="TCP port (default 8000)."),
+    branching: int = typer.Option(DEMO_VOCABULARY.branching, help="Vocabulary tree branching k (new index)."),
+    depth: int = typer.Option(DEMO_VOCABULARY.depth, help="Vocabulary tree depth L (new index)."),
+    workers: int = typer.Option(0, help="Indexing processes (0 = one per core)."),
+    no_serve: bool = typer.Option(False, "--no-serve", help="Build the index and exit."),
+) -> None:
+    """Index a folder (or a generated demo collection) and serve it.
+
+    Open the printed URL and search with a photo of one of the images (see queries/)."""
+    if images is None:
+        collection = make_demo_collection(workdir)
+        images_dir = collection.images_dir
+        typer.echo(f"demo collection: {len(collection.queries)} images in {images_dir}, "
+                   f"warped copies to search with in {collection.queries_dir}")
+    else:
+        images_dir = images
+    location = index or str(workdir / "index.sqlite")
+    options = BuildOptions(workers=workers, vocabulary=VocabularyOptions(branching=branching, depth=depth))
+    with reported_errors():
+        files = find_images(images_dir)
+        with VisualIndex.create(location) as visual_index:
+            summary = visual_index.build(files, options, progress=True)
+    typer.echo(f"indexed {summary.indexed}, already indexed {summary.skipped}, "
+               f"failed {len(summary.failed)} in {summary.seconds:.1f} s; index: {location}")
+    if no_serve:
+        return
+    settings = settings_from_flags(index=location, host=host, port=port)
+    typer.echo(f"open http://{settings.host}:{settings.port}/ (API docs at /docs)")
+    run_server(settings)

@@ -1,0 +1,209 @@
+"""The evaluation job: index the union of benchmarks' databases, run every query, report.
+
+Image names are qualified as `<benchmark folder>/<path>` so several benchmarks share one
+index, each database acting as distractors for the others' queries. Query features are
+cached in the work folder so that evaluating another verification mode costs only the
+search.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from viewfinder.indexer.build import BuildOptions, extract_many
+from viewfinder.indexer.indexing import IndexingOptions
+from viewfinder.indexer.features import Features
+from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
+from viewfinder.service.evaluation.metrics import (corner_error, mean_interpolated_curve, precision_recall_curve,
+                             summarise, summarise_homographies)
+from viewfinder.service.evaluation.pr_plot import plot_precision_recall
+from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.visual_index import VisualIndex
+
+#: Length of each ranking that is scored and written.
+RANKING_LENGTH = 100
+STAGES = ("decode_extract", "quantize", "rank", "verify", "total")
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    """Settings of an evaluation run."""
+
+    search: SearchOptions = SearchOptions(top_k=RANKING_LENGTH)  # verification mode, shortlist…
+    build: BuildOptions = BuildOptions()  # how the index is built when missing
+
+
+@dataclass
+class QueryOutcome:
+    name: str  # qualified query name
+    bow: list[str]  # ranking before verification, qualified image names
+    verified: list[str]
+    scores: list[float]  # verified ranking scores
+    transforms: dict[str, np.ndarray]  # qualified image name → query_from_db
+    timing_ms: dict[str, float]
+
+
+def _cache_path(workdir: Path, name: str) -> Path:
+    return workdir / "query-features" / (name.replace("#", "_") + ".npz")
+
+
+def query_features(benchmarks: list[Benchmark], workdir: Path, indexing: IndexingOptions, workers: int,
+                   progress: bool) -> dict[str, tuple[Features, float]]:
+    """Features (and extraction seconds) of every distinct query image, extracted with the
+    index's settings `indexing` and cached on disk."""
+    wanted: dict[str, Path] = {}
+    for b in benchmarks:
+        for q in b.queries:
+            wanted[b.qualify(q.image)] = b.image_path(q.image)
+    out: dict[str, tuple[Features, float]] = {}
+    missing = []
+    for name, path in wanted.items():
+        cache = _cache_path(workdir, name)
+        if cache.exists():
+            with np.load(cache) as z:
+                scale = float(z["scale"][0]) if "scale" in z.files else 1.0
+                out[name] = (Features(z["keypoints"], z["descriptors"], int(z["size"][0]), int(z["size"][1]), scale),
+                             float(z["seconds"][0]))
+        else:
+            missing.append(name)
+    results = extract_many([wanted[n] for n in missing], indexing, workers, progress, desc="query features")
+    for name, (features, seconds) in zip(missing, results):
+        if isinstance(features, str):
+            raise ValueError(f"query {name} cannot be read: {features}")
+        cache = _cache_path(workdir, name)
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, keypoints=features.keypoints, descriptors=features.descriptors,
+                 size=np.array([features.width, features.height]), seconds=np.array([seconds]),
+                 scale=np.array([features.scale]))
+        out[name] = (features, seconds)
+    return out
+
+
+def run_queries(benchmarks: list[Benchmark], index: VisualIndex, features: dict[str, tuple[Features, float]],
+                options: SearchOptions, progress: bool) -> dict[str, list[QueryOutcome]]:
+    bow_options = replace(options, verify=VerifyMode.NONE, top_k=RANKING_LENGTH)
+    verified_options = replace(options, top_k=RANKING_LENGTH)
+    out: dict[str, list[QueryOutcome]] = {}
+    total = sum(len(b.queries) for b in benchmarks)
+    bar = tqdm(total=total, desc=f"queries ({options.verify.value})", unit="q", disable=not progress)
+    for b in benchmarks:
+        rows = []
+        for i, q in enumerate(b.queries):
+            feats, seconds = features[b.qualify(q.image)]
+            bow = index.search_features(feats, bow_options, q.roi)
+            ver = index.search_features(feats, verified_options, q.roi, extract_ms=seconds * 1e3)
+            rows.append(QueryOutcome(
+                name=b.query_name(i), bow=[h.image_id for h in bow.hits],
+                verified=[h.image_id for h in ver.hits], scores=[h.score for h in ver.hits],
+                transforms={h.image_id: h.query_from_db for h in ver.hits if h.query_from_db is not None},
+                timing_ms=ver.timing_ms))
+            bar.update(1)
+        out[b.name] = rows
+    bar.close()
+    return out
+
+
+def homography_errors(benchmark: Benchmark, outcomes: list[QueryOutcome]) -> list[float]:
+    """Corner error of each ground-truth pair, from the verified hit of `src` in the
+    results of the query `dst` (inf when `src` was not verified)."""
+    by_image = {benchmark.qualify(q.image): o for q, o in zip(benchmark.queries, outcomes) if q.roi is None}
+    errors = []
+    for pair in benchmark.homographies:
+        outcome = by_image.get(benchmark.qualify(pair.dst))
+        estimate = outcome.transforms.get(benchmark.qualify(pair.src)) if outcome else None
+        with Image.open(benchmark.image_path(pair.src)) as im:
+            width, height = im.size
+        errors.append(corner_error(estimate, pair.H, width, height))
+    return errors
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, np.float64)
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))} if a.size else {}
+
+
+def evaluate(benchmark_paths: list[Path], workdir: Path, options: EvaluationOptions = EvaluationOptions(),
+             rankings_path: Path | None = None, plot_path: Path | None = None,
+             progress: bool = True) -> dict[str, Any]:
+    """Run the whole evaluation and return the report (see the README for its keys)."""
+    benchmarks = [load_benchmark(Path(p)) for p in benchmark_paths]
+    names = [b.name for b in benchmarks]
+    if len(set(names)) != len(names) or len({b.folder_name for b in benchmarks}) != len(names):
+        raise ValueError("benchmarks must have distinct names and folders")
+    workdir.mkdir(parents=True, exist_ok=True)
+    with VisualIndex.create(workdir / "index.sqlite") as index:
+        return _evaluate(benchmarks, index, workdir, options, rankings_path, plot_path, progress)
+
+
+def _evaluate(benchmarks: list[Benchmark], index: VisualIndex, workdir: Path, options: EvaluationOptions,
+              rankings_path: Path | None, plot_path: Path | None, progress: bool) -> dict[str, Any]:
+    store = index.store
+    files = sorted({(b.qualify(p), b.image_path(p)) for b in benchmarks for p in b.database})
+    build_summary = index.build(files, options.build, progress)
+    if store.count_images() != len(files) or set(store.live_image_ids()) != {f[0] for f in files}:
+        raise ValueError("the work folder's index holds other images; use a new --workdir")
+    tree = index.require_tree()
+    features = query_features(benchmarks, workdir, index.settings.indexing, options.build.workers, progress)
+    outcomes = run_queries(benchmarks, index, features, options.search, progress)
+
+    report: dict[str, Any] = {"benchmarks": {}, "settings": {
+        "verify": options.search.verify.value, "shortlist": options.search.shortlist,
+        "min_inliers": options.search.min_inliers, "norm": options.search.scoring.norm.value,
+        "matching": options.search.matching.value if tree.code is not None else "words",
+        "vocabulary_words": tree.num_words, "ranking_length": RANKING_LENGTH}}
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for b in benchmarks:
+        rows = outcomes[b.name]
+        entry = {}
+        for stage in ("bow", "verified"):
+            rankings = [getattr(o, stage) for o in rows]
+            summary = summarise(b, rankings, qualified=True)
+            if b.homographies:
+                summary.update(summarise_homographies(homography_errors(b, rows)) if stage == "verified"
+                               else {"homography_within_5px": None, "mean_corner_error_px": None})
+            else:
+                summary.update({"homography_within_5px": None})
+            entry[stage] = summary
+            curves[f"{b.name} {stage}"] = _mean_curve(b, rankings)
+        report["benchmarks"][b.name] = entry
+    all_rows = [o for rows in outcomes.values() for o in rows]
+    report["timing_ms"] = {stage: percentiles([o.timing_ms[stage] for o in all_rows]) for stage in STAGES}
+    size = store.size_bytes()
+    report["index"] = {"images": store.count_images(), "bytes": size,
+                       "bytes_per_image": (size / max(store.count_images(), 1)) if size else None,
+                       "built_now": build_summary.indexed, "failed": build_summary.failed}
+    if rankings_path:
+        write_rankings(rankings_path, all_rows)
+    if plot_path:
+        plot_precision_recall(curves, plot_path)
+    return report
+
+
+def _mean_curve(b: Benchmark, rankings: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
+    per_query = []
+    for q, ranking in zip(b.queries, rankings):
+        exclude = (b.qualify(q.image),) if b.queries_in_database else ()
+        per_query.append(precision_recall_curve(ranking, [b.qualify(r) for r in q.relevant],
+                                                [b.qualify(j) for j in q.junk], exclude))
+    return mean_interpolated_curve(per_query)
+
+
+def write_rankings(path: Path, outcomes: list[QueryOutcome]) -> None:
+    """`query<TAB>rank<TAB>image<TAB>score`, rank from 1, the verified ranking."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", encoding="utf-8") as f:
+        for o in outcomes:
+            for rank, (image, score) in enumerate(zip(o.verified, o.scores), start=1):
+                f.write(f"{o.name}\t{rank}\t{image}\t{score:.6f}\n")
+
+
+def write_report(report: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2, default=float))

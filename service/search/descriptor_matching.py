@@ -1,0 +1,148 @@
+"""Tentative correspondences by nearest-neighbour matching of descriptor codes.
+
+Shared-word matching (:mod:`viewfinder.service.search.matching`) misses every true pair whose two
+descriptors fell into different leaves of a fine vocabulary, which is most of them when
+the query is blurred or small. Here a pair is formed the way Lowe (IJCV 2004, §7.1)
+forms it, on the compact codes of :mod:`viewfinder.indexer.descriptor_code`:
+
+- both keypoints lie in the same *cell*, the subtree of the vocabulary at a coarse level
+  (level 2 of a k = 10 tree: 100 cells), which is what makes matching against a whole
+  shortlist affordable; a query feature is looked up in its own cell and in the next
+  nearest one (multiple assignment, Jégou, Douze & Schmid, ECCV 2008), since a true pair
+  often straddles a cell boundary;
+- the pair is a mutual nearest neighbour: the database feature is the query feature's
+  nearest among that database image's features in the cell, and the query feature is the
+  database feature's nearest among the query's features in the cell;
+- it passes the ratio test from the database feature's side: its nearest query
+  feature is closer than ``ratio`` times the second nearest.
+
+Every shortlisted image is matched in one pass: for each cell, one matrix product
+between the query's codes and the codes of all candidates in that cell.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DescriptorMatchingOptions:
+    """Options of :func:`match_descriptors`."""
+
+    # Level of the vocabulary tree whose subtrees are the cells; 0 matches across all.
+    cell_level: int = 2
+    # Lowe's ratio: nearest / second-nearest distance must be below this; 1.
+    ratio: float = 0.85
+    # Cells each query feature is searched in: its own plus the nearest others (1 = own only).
+    query_cells: int = 2
+
+    def __post_init__(self) -> None:
+        if self.cell_level < 0:
+            raise ValueError(f"cell_level must be >= 0, got {self.cell_level}")
+        if not 0.0 < self.ratio <= 1.0:
+            raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
+        if self.query_cells < 1:
+            raise ValueError(f"query_cells must be >= 1, got {self.query_cells}")
+
+
+def _empty() -> np.ndarray:
+    return np.empty((0, 2), np.int32)
+
+
+def match_descriptors(
+    query_cells: np.ndarray,
+    query_codes: np.ndarray,
+    candidates: Sequence[tuple[np.ndarray, np.ndarray]],
+    options: DescriptorMatchingOptions = DescriptorMatchingOptions(),
+) -> list[np.ndarray]:
+    """Match the query's features against each candidate image's features.
+
+    Args:
+        query_cells: ``(N,)`` integer cell of each query feature, or ``(N, a)``: the ``a``
+            cells each query feature is searched in (multiple assignment, Jégou, Douze &
+            Schmid, ECCV 2008 §3.3).
+        query_codes: ``(N, d) int8`` code of each query feature.
+        candidates: per database image, ``(cells (M_j,), codes (M_j, d) int8)``.
+        options: only ``ratio`` is read here; ``cell_level`` and ``query_cells`` are
+            applied by the caller, which chooses the cells (see
+            :meth:`viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`).
+
+    Returns:
+        Per candidate, ``(K_j, 2) int32`` rows ``(query_index, db_index)``, one-to-one
+        (a query feature found in several cells keeps its closest pair), ordered by
+        database index.
+    """
+    query_cells = np.asarray(query_cells)
+    if query_cells.ndim == 1:
+        query_cells = query_cells[:, None]
+    num_query = query_cells.shape[0]
+    out = [_empty() for _ in candidates]
+    sizes = np.array([len(c) for c, _ in candidates], np.int64)
+    if num_query == 0 or sizes.sum() == 0:
+        return out
+    dims = query_codes.shape[1]
+    # One row per (query feature, cell it is searched in).
+    row_cells = query_cells.ravel()
+    row_feature = np.repeat(np.arange(num_query), query_cells.shape[1])
+    db_cells = np.concatenate([np.asarray(c).ravel() for c, _ in candidates])
+    db_codes = np.concatenate([np.asarray(x).reshape(-1, dims) for _, x in candidates]).astype(np.float32)
+    db_owner = np.repeat(np.arange(len(candidates)), sizes)
+    db_local = np.arange(db_cells.size) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    d_order = np.lexsort((db_owner, db_cells))
+    q_order = np.argsort(row_cells, kind="stable")
+    q_codes = np.asarray(query_codes, np.float32)
+    q_sq = np.einsum("nd,nd->n", q_codes, q_codes)
+    d_sq = np.einsum("nd,nd->n", db_codes, db_codes)
+
+    q_sorted, d_sorted = row_cells[q_order], db_cells[d_order]
+    cells = np.intersect1d(q_sorted, d_sorted)
+    q_lo, q_hi = np.searchsorted(q_sorted, cells), np.searchsorted(q_sorted, cells, "right")
+    d_lo, d_hi = np.searchsorted(d_sorted, cells), np.searchsorted(d_sorted, cells, "right")
+    ratio_sq = options.ratio ** 2
+    found_q, found_d, found_dist = [], [], []
+    for a, b, c, e in zip(q_lo, q_hi, d_lo, d_hi):
+        if b - a < 2:  # no second neighbour: the ratio test cannot pass
+            continue
+        fi, di = row_feature[q_order[a:b]], d_order[c:e]
+        dist = q_codes[fi] @ db_codes[di].T  # (n, t) squared distances, built in place
+        dist *= -2.0
+        dist += q_sq[fi, None]
+        dist += d_sq[None, di]
+        nearest = np.argmin(dist, axis=0)  # query row nearest to each db column
+        columns = np.arange(dist.shape[1])
+        best = dist[nearest, columns]
+        dist[nearest, columns] = np.inf
+        second = dist.min(axis=0)
+        dist[nearest, columns] = best
+        passes = best < ratio_sq * second
+        # Nearest db column of each query row within each candidate (columns are grouped
+        # by candidate inside the cell).
+        owner = db_owner[di]
+        starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+        row_min = np.minimum.reduceat(dist, starts, axis=1)  # (n, segments)
+        segment = np.cumsum(np.r_[False, owner[1:] != owner[:-1]])
+        mutual = best <= row_min[nearest, segment]
+        keep = np.flatnonzero(passes & mutual)
+        found_q.append(fi[nearest[keep]])
+        found_d.append(di[keep])
+        found_dist.append(best[keep])
+    if not found_q:
+        return out
+    fq, fd, fdist = np.concatenate(found_q), np.concatenate(found_d), np.concatenate(found_dist)
+    # A query feature searched in several cells (or tied) keeps its closest pair per candidate.
+    owners = db_owner[fd]
+    order = np.lexsort((fdist, fq, owners))
+    fq, fd, owners = fq[order], fd[order], owners[order]
+    first = np.r_[True, (owners[1:] != owners[:-1]) | (fq[1:] != fq[:-1])]
+    fq, fd, owners = fq[first], fd[first], owners[first]
+    order = np.lexsort((db_local[fd], owners))
+    fq, fd, owners = fq[order], fd[order], owners[order]
+    bounds = np.searchsorted(owners, np.arange(len(candidates) + 1))
+    for j in range(len(candidates)):
+        s, t = bounds[j], bounds[j + 1]
+        if t > s:
+            out[j] = np.stack([fq[s:t], db_local[fd[s:t]]], axis=1).astype(np.int32)
+    return out

@@ -1,0 +1,301 @@
+"""Spatial verification by pose clustering: Lowe's generalized Hough transform.
+
+Follows Lowe, "Distinctive image features from scale-invariant keypoints", IJCV 2004, §7.
+A single SIFT correspondence fixes a similarity pose of the database image in the query:
+rotation ``θ = angle_q − angle_d``, scale ``s = size_q / size_d`` and the position ``c_q``
+where the database image centre ``c_d`` lands,
+
+    c_q = x_q + s R(θ) (c_d − x_d)                                          (§7.1)
+
+Every match votes for its pose in a 4-D histogram over (x, y, log₂ s, θ) with Lowe's bins
+(30° in orientation, a factor of 2 in scale, and 0.25 times the database image's larger
+dimension, scaled by the bin's scale, in location), into the 2 closest bins of each
+dimension: 16 votes per match. Each of the fullest bins is then verified by an iterative
+least-squares affine fit (§7.4, eq. 5): members further than half a location bin from the
+fit are discarded, the tolerance shrinks to ``threshold_px``, and a final top-down pass
+gathers every tentative match that agrees with the model. The peak whose model has the
+most inliers wins; :func:`viewfinder.service.search.geometry.refine_homography` can then make it
+projective, which viewpoint changes such as Oxford 'graf' and 'wall' need.
+
+Keypoint and transform conventions are those of :mod:`viewfinder.service.search.geometry`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from viewfinder.service.search.geometry import Verification, is_plausible, refine_homography
+
+# Votes per match: 2 closest bins in each of the 4 pose dimensions.
+VOTES_PER_MATCH = 16
+
+
+@dataclass(frozen=True)
+class HoughOptions:
+    """Options of :func:`verify_hough`; bin sizes after Lowe (IJCV 2004, §7.3)."""
+
+    # Orientation bin width (360 / n for an integer n is used); degrees.
+    angle_bin_deg: float = 30.0
+    # Scale bin width; octaves (log₂ of the scale ratio, 1 = a factor of 2).
+    scale_bin_log2: float = 1.0
+    # Location bin width as a fraction of the db image's larger side times the bin's
+    # scale; 1.
+    location_bin_fraction: float = 0.25
+    # Matches predicting a scale change beyond this factor (up or down) do not vote; ratio.
+    max_scale_ratio: float = 64.0
+    # Fewest votes for a bin to be verified; matches (Lowe: 3).
+    min_votes: int = 3
+    # Most bins verified, fullest first; bins.
+    max_peaks: int = 5
+    # Inlier reprojection error of the final model; query detection pixels (see
+    # `verify_matches`: the same tolerance whatever the upload's resolution).
+    threshold_px: float = 6.0
+    # Most least-squares / outlier-removal rounds per bin; rounds.
+    max_fit_iterations: int = 12
+    # Polish the best affine model into a least-squares homography on its inliers.
+    refine_homography: bool = True
+    # Most least-squares rounds of the polishing step; rounds.
+    refine_iterations: int = 5
+
+
+@dataclass(frozen=True)
+class _Votes:
+    """Hough votes of the valid matches: vote ``v`` was cast by match
+    ``match_index[v // 16]`` for its scale choice ``(v // 8) % 2``."""
+
+    # (V,) int64 bin of each vote, compacted to 0 .. B-1.
+    bins: np.ndarray
+    # (B,) votes in each bin.
+    bin_counts: np.ndarray
+    # (K',) index into the tentative matches of each voting match.
+    match_index: np.ndarray
+    # (K', 2) location bin width for each voting match's 2 scale bins; query pixels.
+    width_px: np.ndarray
+
+
+# Packed key ranges up to this many bins are counted densely with np.bincount, which
+# avoids sorting the votes; wider ranges (poses spread over many scales) are compacted
+# with np.unique first. Both cost about 0.3 ms for 16 000 votes at this size.
+_MAX_DENSE_BINS = 1 << 18
+
+
+def _closest_two(u: np.ndarray) -> np.ndarray:
+    """Indices of the 2 unit bins whose centres (``k + 0.5``) are closest to ``u``:
+    ``(...,)`` float → ``(..., 2) int64``."""
+    low = np.floor(u - 0.5).astype(np.int64)
+    return np.stack([low, low + 1], axis=-1)
+
+
+def _vote(
+    query_kp: np.ndarray, db_kp: np.ndarray, db_size: tuple[float, float], options: HoughOptions
+) -> _Votes:
+    """Cast 16 pose votes per match and count them per bin (no loop over matches).
+
+    Args:
+        query_kp, db_kp: ``(K, 4) float64`` keypoints of the matches, row for row.
+        db_size: database image ``(width, height)``, pixels.
+        options: bin sizes.
+    """
+    valid = (
+        np.all(np.isfinite(query_kp), axis=1)
+        & np.all(np.isfinite(db_kp), axis=1)
+        & (query_kp[:, 2] > 0)
+        & (db_kp[:, 2] > 0)
+    )
+    scale = np.ones(len(query_kp))
+    scale[valid] = query_kp[valid, 2] / db_kp[valid, 2]
+    valid &= (scale <= options.max_scale_ratio) & (scale >= 1.0 / options.max_scale_ratio)
+    index = np.flatnonzero(valid)
+    if index.size == 0:
+        empty = np.empty(0, dtype=np.int64)
+        return _Votes(empty, empty, empty, np.empty((0, 2)))
+    q, d, s = query_kp[index], db_kp[index], scale[index]
+
+    rotation_deg = np.mod(q[:, 3] - d[:, 3], 360.0)
+    theta = np.radians(rotation_deg)
+    cos, sin = np.cos(theta), np.sin(theta)
+    to_centre_x = 0.5 * db_size[0] - d[:, 0]
+    to_centre_y = 0.5 * db_size[1] - d[:, 1]
+    centre_x = q[:, 0] + s * (cos * to_centre_x - sin * to_centre_y)
+    centre_y = q[:, 1] + s * (sin * to_centre_x + cos * to_centre_y)
+
+    num_angle_bins = max(1, int(round(360.0 / options.angle_bin_deg)))
+    scale_bins = _closest_two(np.log2(s) / options.scale_bin_log2)  # (K', 2)
+    angle_bins = np.mod(_closest_two(rotation_deg * num_angle_bins / 360.0), num_angle_bins)
+    # The location bin grows with the pose scale (Lowe: "the maximum projected training
+    # image dimension, using the predicted scale"); each scale bin uses its centre scale.
+    width_px = (
+        options.location_bin_fraction
+        * max(db_size)
+        * np.exp2((scale_bins + 0.5) * options.scale_bin_log2)
+    )  # (K', 2)
+    x_bins = _closest_two(centre_x[:, None] / width_px)  # (K', 2 scale, 2 x)
+    y_bins = _closest_two(centre_y[:, None] / width_px)  # (K', 2 scale, 2 y)
+
+    # Pack the 4 bin indices into one int64 key, laid out (match, scale, angle, x, y) so
+    # that vote v belongs to match v // 16; the scale limit keeps the ranges small.
+    scale_bins -= scale_bins.min()
+    x_bins -= x_bins.min()
+    y_bins -= y_bins.min()
+    num_x, num_y = int(x_bins.max()) + 1, int(y_bins.max()) + 1
+    keys = (
+        (scale_bins[:, :, None, None, None] * num_angle_bins + angle_bins[:, None, :, None, None])
+        * (num_x * num_y)
+        + x_bins[:, :, None, :, None] * num_y
+        + y_bins[:, :, None, None, :]
+    ).ravel()
+    num_bins = (int(scale_bins.max()) + 1) * num_angle_bins * num_x * num_y
+    if num_bins > _MAX_DENSE_BINS:
+        _, keys = np.unique(keys, return_inverse=True)
+        keys = keys.ravel()
+    return _Votes(bins=keys, bin_counts=np.bincount(keys), match_index=index, width_px=width_px)
+
+
+def _peaks(bin_counts: np.ndarray, options: HoughOptions) -> np.ndarray:
+    """The ``max_peaks`` fullest bins with at least ``min_votes`` votes, fullest first."""
+    candidates = np.flatnonzero(bin_counts >= options.min_votes)
+    if candidates.size > options.max_peaks:
+        top = np.argpartition(-bin_counts[candidates], options.max_peaks - 1)
+        candidates = np.sort(candidates[top[: options.max_peaks]])
+    return candidates[np.argsort(-bin_counts[candidates], kind="stable")]
+
+
+def _fit_affine(db_xy: np.ndarray, query_xy: np.ndarray) -> np.ndarray | None:
+    """Least-squares affine map from database to query points (Lowe 2004, eq. 5).
+
+    Solved on centred coordinates through the 2×2 normal equations, which is exact for the
+    6-parameter affine model and well conditioned.
+
+    Args:
+        db_xy, query_xy: ``(K, 2) float64`` corresponding points, ``K >= 3``.
+
+    Returns:
+        ``(3, 3) float64`` affine ``query_from_db``, or None when the points are collinear.
+    """
+    db_mean = db_xy.sum(axis=0) / len(db_xy)
+    query_mean = query_xy.sum(axis=0) / len(query_xy)
+    db_c = db_xy - db_mean
+    normal = db_c.T @ db_c  # 2×2
+    det = normal[0, 0] * normal[1, 1] - normal[0, 1] * normal[1, 0]
+    if not det > 1e-9 * (normal[0, 0] + normal[1, 1]) ** 2:
+        return None
+    inverse = np.array([[normal[1, 1], -normal[0, 1]], [-normal[1, 0], normal[0, 0]]]) / det
+    linear = (inverse @ (db_c.T @ (query_xy - query_mean))).T
+    model = np.eye(3)
+    model[:2, :2] = linear
+    model[:2, 2] = query_mean - linear @ db_mean
+    return model
+
+
+def _affine_errors(model: np.ndarray, query_xy: np.ndarray, db_xy: np.ndarray) -> np.ndarray:
+    """``(K,)`` Euclidean residuals of an affine ``model`` in query pixels."""
+    diff = db_xy @ model[:2, :2].T + model[:2, 2] - query_xy
+    return np.hypot(diff[:, 0], diff[:, 1])
+
+
+def _fit_peak(
+    members: np.ndarray,
+    start_tolerance_px: float,
+    query_xy: np.ndarray,
+    db_xy: np.ndarray,
+    options: HoughOptions,
+) -> np.ndarray | None:
+    """Iterative least-squares affine fit of one Hough bin (Lowe 2004, §7.4).
+
+    The bin's members are fitted and those further than the tolerance from the fit are
+    discarded; the tolerance starts at half the bin's location width and halves each round
+    down to ``threshold_px``. Then top-down rounds let every tentative match within
+    ``threshold_px`` of the model join, until the inlier set is stable.
+
+    Args:
+        members: ``(P,) int`` indices of the matches that voted for the bin.
+        start_tolerance_px: first outlier tolerance (half the bin's location width), px.
+        query_xy, db_xy: ``(K, 2) float64`` points of all tentative matches.
+        options: threshold and iteration budget.
+
+    Returns:
+        The ``(3, 3)`` affine model, or None when fewer than 3 consistent matches remain.
+    """
+    tolerance = max(start_tolerance_px, options.threshold_px)
+    model = None
+    top_down = False
+    for _ in range(options.max_fit_iterations):
+        if members.size < 3:
+            break
+        fitted = _fit_affine(db_xy[members], query_xy[members])
+        if fitted is None:
+            break
+        model = fitted
+        if not top_down:
+            errors = _affine_errors(model, query_xy[members], db_xy[members])
+            members = members[errors < tolerance]
+            top_down = tolerance <= options.threshold_px
+            tolerance = max(options.threshold_px, 0.5 * tolerance)
+        else:
+            updated = np.flatnonzero(_affine_errors(model, query_xy, db_xy) < options.threshold_px)
+            if np.array_equal(updated, members):
+                break
+            members = updated
+    return model if members.size >= 3 else None
+
+
+def verify_hough(
+    query_keypoints: np.ndarray,
+    db_keypoints: np.ndarray,
+    matches: np.ndarray,
+    db_size: tuple[float, float],
+    options: HoughOptions = HoughOptions(),
+) -> Verification:
+    """Verify tentative matches by Hough pose clustering and a least-squares fit.
+
+    Args:
+        query_keypoints: ``(N, 4) float32`` ``[x, y, size, angle_deg]`` rows, query pixels.
+        db_keypoints: ``(M, 4) float32`` rows in the same layout, database pixels.
+        matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
+        db_size: database image ``(width, height)``, pixels.
+        options: bin sizes, thresholds and iteration budgets.
+
+    Returns:
+        A :class:`~service.geometry.Verification` over the ``K`` matches; no model
+        (zero inliers) when no bin has ``min_votes`` votes or no bin yields a plausible
+        model.
+    """
+    matches = np.asarray(matches).reshape(-1, 2)
+    num_matches = len(matches)
+    if num_matches < 3:
+        return Verification.none(num_matches)
+    query_kp = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]]
+    db_kp = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]]
+    query_xy = np.ascontiguousarray(query_kp[:, :2])
+    db_xy = np.ascontiguousarray(db_kp[:, :2])
+
+    votes = _vote(query_kp, db_kp, db_size, options)
+    best_model: np.ndarray | None = None
+    best_inliers = np.zeros(num_matches, dtype=bool)
+    for peak in _peaks(votes.bin_counts, options):
+        in_bin = np.flatnonzero(votes.bins == peak)
+        voter = in_bin // VOTES_PER_MATCH
+        members = votes.match_index[voter]
+        # Neighbouring bins share most votes of one pose; skip a bin the best model
+        # already explains.
+        if best_model is not None and 2 * int(best_inliers[members].sum()) >= members.size:
+            continue
+        width = votes.width_px[voter[0], (in_bin[0] // (VOTES_PER_MATCH // 2)) % 2]
+        model = _fit_peak(members, 0.5 * width, query_xy, db_xy, options)
+        if model is None or not is_plausible(model, db_size[0], db_size[1]):
+            continue
+        inliers = _affine_errors(model, query_xy, db_xy) < options.threshold_px
+        if int(inliers.sum()) > int(best_inliers.sum()):
+            best_model, best_inliers = model, inliers
+
+    if best_model is None:
+        return Verification.none(num_matches)
+    if options.refine_homography:
+        best_model, best_inliers = refine_homography(
+            query_xy, db_xy, best_model, options.threshold_px, db_size, options.refine_iterations
+        )
+    return Verification(
+        num_inliers=int(best_inliers.sum()), query_from_db=best_model, inliers=best_inliers
+    )

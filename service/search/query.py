@@ -1,0 +1,191 @@
+"""The query pipeline: features → words → tf-idf shortlist → tentative matches → spatial
+verification → re-ranked hits.
+
+`run_query` answers one query from one read transaction of the index (an `IndexReader`)
+and the matching in-memory `IndexSnapshot`; `VisualIndex.search` supplies both.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from viewfinder.indexer.features import Features
+from viewfinder.indexer.vocabulary import VocabularyTree
+from viewfinder.indexer.weighting import WeightingOptions
+from viewfinder.service.search.descriptor_matching import match_descriptors
+from viewfinder.service.search.matching import tentative_matches
+from viewfinder.service.search.region import Roi
+from viewfinder.service.search.scoring import (Norm, Ranking, ScoringOptions, query_vector, score_postings,
+                                               top_candidates)
+from viewfinder.service.search.snapshot import IndexSnapshot
+from viewfinder.service.search.verification import VerificationOptions, project_outline, verify_matches
+from viewfinder.storage.catalogue import ImageRecord
+from viewfinder.storage.index_store import IndexReader
+
+
+class VerifyMode(str, Enum):
+    """Spatial verification of the shortlist."""
+
+    NONE = "none"  # bag-of-words ranking only
+    RANSAC = "ransac"  # OpenCV USAC MAGSAC homography
+    HOUGH = "hough"  # Lowe's 4-D pose voting, then a least-squares affine and homography
+
+
+class MatchingMode(str, Enum):
+    """How tentative matches are formed for verification."""
+
+    DESCRIPTORS = "descriptors"  # nearest-neighbour descriptor codes (when the index keeps them)
+    WORDS = "words"  # shared visual words
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """Per-query settings."""
+
+    top_k: int = 10  # hits returned
+    shortlist: int = 100  # bag-of-words candidates passed to spatial verification
+    verify: VerifyMode = VerifyMode.RANSAC
+    # Tentative matches for verification; an index without descriptor codes uses words.
+    matching: MatchingMode = MatchingMode.DESCRIPTORS
+    scoring: ScoringOptions = ScoringOptions()  # tf-idf ranking
+    # Matching, verifiers and the inliers a verified hit needs (`min_inliers`).
+    verification: VerificationOptions = field(default_factory=VerificationOptions)
+
+    def __post_init__(self) -> None:
+        # Plain strings are accepted and checked: ValueError names the bad value.
+        object.__setattr__(self, "verify", VerifyMode(self.verify))
+        object.__setattr__(self, "matching", MatchingMode(self.matching))
+        if self.top_k < 1 or self.shortlist < 1:
+            raise ValueError("top_k and shortlist must be at least 1")
+
+    @property
+    def min_inliers(self) -> int:
+        return self.verification.min_inliers
+
+
+@dataclass(frozen=True)
+class Hit:
+    """One result. `query_from_db` `(3, 3) float64` maps database pixels into the query;
+    `polygon` `(4, 2) float64` is the database image's outline in query pixels."""
+
+    image_id: str
+    score: float  # ranking score: inliers + bow_score when verified, else bow_score
+    bow_score: float
+    num_inliers: int
+    query_from_db: np.ndarray | None
+    polygon: np.ndarray | None
+    metadata: dict[str, Any]
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    hits: list[Hit]
+    timing_ms: dict[str, float]  # decode_extract, quantize, rank, verify, total
+    num_query_features: int
+    query_width: int  # px, EXIF orientation applied
+    query_height: int
+
+
+def order_candidates(bow_scores: np.ndarray, num_inliers: np.ndarray, min_inliers: int) -> tuple[np.ndarray, np.ndarray]:
+    """Re-rank by inliers (Philbin et al., CVPR 2007, §5): images with at least
+    `min_inliers` come first by inlier count, the rest keep their bag-of-words order.
+
+    `(K,)` arrays in bag-of-words order → `(order (K,) int64, score (K,) float64)` where
+    `score = inliers + bow` for verified images and `bow` (≤ 1) otherwise.
+    """
+    verified = num_inliers >= min_inliers
+    score = np.where(verified, num_inliers + bow_scores, bow_scores)
+    order = np.lexsort((np.arange(score.size), -score))
+    return order, score
+
+
+def rank(reader: IndexReader, snapshot: IndexSnapshot, query_words: np.ndarray, shortlist: int,
+         weighting: WeightingOptions, options: ScoringOptions = ScoringOptions()) -> Ranking:
+    """The `shortlist` best images for a query given by its `(N,) int32` visual words."""
+    norm = Norm(options.norm)
+    query = query_vector(query_words, snapshot.idf, weighting, norm)
+    if not query.words.size:
+        return Ranking.empty()
+    word_index, image_pks, tfs = reader.read_postings(query.words)
+    scores = score_postings(query, word_index, image_pks, tfs, snapshot.norms(norm is Norm.L1),
+                            snapshot.alive, weighting, norm)
+    return top_candidates(scores, shortlist, int(image_pks.size))
+
+
+def run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree, weighting: WeightingOptions,
+              features: Features, options: SearchOptions = SearchOptions(), roi: Roi | None = None,
+              extract_ms: float = 0.0) -> SearchResult:
+    """Answer one query with its `features`, everything read through `reader`.
+
+    `snapshot` must be the scoring state of the state `reader` sees.
+    """
+    if roi is not None:
+        features = features.within(roi)
+    timing = {"decode_extract": extract_ms}
+    t = time.perf_counter()
+    words = tree.quantize(features.descriptors)
+    timing["quantize"] = (time.perf_counter() - t) * 1e3
+    t = time.perf_counter()
+    verifying = options.verify is not VerifyMode.NONE
+    shortlist = max(options.top_k, options.shortlist if verifying else options.top_k)
+    ranking = rank(reader, snapshot, words, shortlist, weighting, options.scoring)
+    timing["rank"] = (time.perf_counter() - t) * 1e3
+    t = time.perf_counter()
+    pks, bow = ranking.pks, ranking.scores
+    # One read serves verification (image sizes) and the hits.
+    records = reader.images_by_pk(pks.tolist(), live_only=True)
+    num_inliers = np.zeros(pks.size, np.int64)
+    transforms: list[np.ndarray | None] = [None] * pks.size
+    if verifying and pks.size:
+        candidates = [int(pk) for pk in pks[: options.shortlist] if int(pk) in records]
+        matches = _tentative_matches(reader, tree, features, words, candidates, options)
+        for i, pk in enumerate(pks[: options.shortlist]):
+            record = records.get(int(pk))
+            if record is None or int(pk) not in matches:
+                continue
+            db_kp, pair = matches[int(pk)]
+            result = verify_matches(options.verify.value, features.keypoints, db_kp, pair,
+                                    (record.width, record.height), options.verification, features.scale)
+            num_inliers[i], transforms[i] = result.num_inliers, result.query_from_db
+    timing["verify"] = (time.perf_counter() - t) * 1e3
+    order, score = order_candidates(bow, num_inliers, options.min_inliers)
+    hits = [_hit(records[int(pks[i])], float(score[i]), float(bow[i]), int(num_inliers[i]), transforms[i],
+                 options.min_inliers) for i in order[: options.top_k] if int(pks[i]) in records]
+    timing["total"] = extract_ms + sum(v for k, v in timing.items() if k != "decode_extract")
+    return SearchResult(hits, timing, features.num_features, features.width, features.height)
+
+
+def _hit(record: ImageRecord, score: float, bow: float, num_inliers: int, transform: np.ndarray | None,
+         min_inliers: int) -> Hit:
+    h = transform if num_inliers >= min_inliers else None
+    return Hit(record.image_id, score, bow, num_inliers if h is not None else 0, h,
+               project_outline(h, record.width, record.height) if h is not None else None,
+               record.metadata, record.width, record.height)
+
+
+def _tentative_matches(reader: IndexReader, tree: VocabularyTree, features: Features, words: np.ndarray,
+                       pks: list[int], options: SearchOptions) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per candidate pk: its keypoints `(M, 4)` and the tentative matches `(K, 2)`
+    between the query and it, by descriptor codes when the index keeps them."""
+    geometry = reader.keypoints(pks)
+    code = tree.code
+    by_codes = options.matching is MatchingMode.DESCRIPTORS and code is not None
+    codes = reader.descriptor_codes(pks) if by_codes else {}
+    out = {pk: (geometry[pk][0], tentative_matches(words, geometry[pk][1], options.verification.matching))
+           for pk in pks if pk in geometry and pk not in codes}
+    coded = [pk for pk in pks if pk in geometry and pk in codes]
+    if coded and code is not None:
+        matching = options.verification.descriptor_matching
+        cells = tree.word_cells(matching.cell_level)
+        query_cells = tree.assign_cells(features.descriptors, words, matching.cell_level, matching.query_cells)
+        found = match_descriptors(query_cells, code.encode(features.descriptors),
+                                  [(cells[geometry[pk][1]], codes[pk]) for pk in coded], matching)
+        out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found)})
+    return out

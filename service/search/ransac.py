@@ -1,0 +1,125 @@
+"""Spatial verification by robust model fitting over tentative matches (RANSAC family).
+
+Fits a homography or an affine map from database pixels to query pixels with OpenCV's
+implementation of the USAC framework (Raguram, Chum, Pollefeys, Matas & Frahm, "USAC: A
+universal framework for random sample consensus", TPAMI 2013); the default estimator is
+MAGSAC++ (Barath, Noskova, Ivashechkin & Matas, CVPR 2020), which scores models by
+marginalising over the noise scale instead of counting points under one threshold.
+A 4-point sample needs an inlier ratio of about 1/6 or more to be drawn clean within
+``max_iters = 10000`` at ``confidence = 0.999``; below that, Hough voting
+(:mod:`viewfinder.service.search.hough`) still finds the model. The fitted model is checked with
+:func:`viewfinder.service.search.geometry.is_plausible` and, optionally, polished with
+:func:`viewfinder.service.search.geometry.refine_homography`. Philbin et al. (CVPR 2007) use the same
+verify-then-count scheme to re-rank retrieval results.
+
+Keypoint and transform conventions are those of :mod:`viewfinder.service.search.geometry`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from viewfinder.service.search.geometry import Verification, is_plausible, refine_homography, reprojection_errors
+
+RANSAC_MODELS = ("homography", "affine")
+
+
+@dataclass(frozen=True)
+class RansacOptions:
+    """Options of :func:`verify_ransac`."""
+
+    # Model fitted by the robust estimator: "homography" (8 dof) or "affine" (6 dof).
+    model: str = "homography"
+    # OpenCV robust-estimation flag (cv2.USAC_MAGSAC, cv2.USAC_ACCURATE, cv2.RANSAC, ...).
+    method: int = cv2.USAC_MAGSAC
+    # Inlier reprojection error; query detection pixels (see `verify_matches`: the same
+    # tolerance whatever the upload's resolution). For USAC_MAGSAC OpenCV treats it as the
+    # largest noise scale considered and returns the points under it as inliers.
+    threshold_px: float = 6.0
+    # Probability that the estimator draws at least one all-inlier sample; 1.
+    confidence: float = 0.999
+    # Most robust-estimation iterations; iterations.
+    max_iters: int = 10000
+    # Polish the model with a least-squares homography on its inliers (the result is then
+    # projective even when model is "affine").
+    refine: bool = True
+    # Most least-squares rounds of the polishing step; rounds.
+    refine_iterations: int = 5
+
+    def __post_init__(self) -> None:
+        if self.model not in RANSAC_MODELS:
+            raise ValueError(f"unknown model {self.model!r}; expected one of {RANSAC_MODELS}")
+
+
+def verify_ransac(
+    query_keypoints: np.ndarray,
+    db_keypoints: np.ndarray,
+    matches: np.ndarray,
+    db_size: tuple[float, float],
+    options: RansacOptions = RansacOptions(),
+) -> Verification:
+    """Fit a transform from the database image to the query by robust sampling.
+
+    Args:
+        query_keypoints: ``(N, 4) float32`` ``[x, y, size, angle_deg]`` rows; only x and y
+            are used.
+        db_keypoints: ``(M, 4) float32`` rows in the same layout.
+        matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
+        db_size: database image ``(width, height)``, pixels.
+        options: estimator settings.
+
+    Returns:
+        A :class:`~service.geometry.Verification` over the ``K`` matches. No model
+        (zero inliers) when there are too few matches for a minimal sample (4 for a
+        homography, 3 for an affine map), when the estimator fails, or when the model is
+        not plausible.
+    """
+    matches = np.asarray(matches).reshape(-1, 2)
+    num_matches = len(matches)
+    min_sample = 4 if options.model == "homography" else 3
+    if num_matches < min_sample:
+        return Verification.none(num_matches)
+
+    query_xy = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0], :2]
+    db_xy = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1], :2]
+    try:
+        if options.model == "homography":
+            model, _ = cv2.findHomography(
+                db_xy,
+                query_xy,
+                options.method,
+                options.threshold_px,
+                maxIters=options.max_iters,
+                confidence=options.confidence,
+            )
+        else:
+            affine, _ = cv2.estimateAffine2D(
+                db_xy,
+                query_xy,
+                method=options.method,
+                ransacReprojThreshold=options.threshold_px,
+                maxIters=options.max_iters,
+                confidence=options.confidence,
+            )
+            model = None if affine is None else np.vstack([affine, [0.0, 0.0, 1.0]])
+    except cv2.error:
+        # Degenerate input (for example all points coincident) is an expected failure.
+        return Verification.none(num_matches)
+    if model is None or not np.all(np.isfinite(model)) or abs(model[2, 2]) < 1e-12:
+        return Verification.none(num_matches)
+    query_from_db = np.asarray(model, dtype=np.float64) / model[2, 2]
+    if not is_plausible(query_from_db, db_size[0], db_size[1]):
+        return Verification.none(num_matches)
+
+    if options.refine:
+        query_from_db, inliers = refine_homography(
+            query_xy, db_xy, query_from_db, options.threshold_px, db_size, options.refine_iterations
+        )
+    else:
+        inliers = reprojection_errors(query_from_db, query_xy, db_xy) < options.threshold_px
+    return Verification(
+        num_inliers=int(inliers.sum()), query_from_db=query_from_db, inliers=inliers
+    )

@@ -1,0 +1,294 @@
+"""`VisualIndex`: the one object that owns an index's lifecycle, as COLMAP's `VisualIndex`
+does: open → (train) → add / delete → prepare → query.
+
+It resolves what the index records once, when it is opened (the vocabulary, how images
+are extracted and weighted), and every user goes through it: the CLI, the bulk build (it
+is the build's `BuildTarget`), the HTTP service and the evaluation. So an image is always
+described the way the index's images were, whoever sends it.
+
+- **Weighting** is frozen by `prepare`: an idf vector, 0 for stop words, stored in the
+  index. New images are normalised with it (inside their write transaction) and queries
+  weighted with it, so scores are exact cosines until the next `prepare`, however many
+  images were added or deleted meanwhile.
+- **Consistency.** A query reads everything inside one read transaction, and scores with
+  the in-memory `IndexSnapshot` of that same state; snapshots are immutable and replaced
+  by one reference assignment, so the threads of a server never see a half-updated one.
+  A request that starts after a write's response was received sees the write, in any
+  process on the same database, since every query compares the index's write generation.
+- **Opening for search writes nothing** to the index.
+
+Thread-safe: a server shares one instance between its request threads; writes are
+serialised within the process by a lock, and across processes by the database.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from viewfinder.indexer.build import BuildOptions, BuildSummary, build_index
+from viewfinder.indexer.decode import DecodeOptions
+from viewfinder.indexer.features import FeatureOptions, Features, extract_features
+from viewfinder.indexer.indexing import IndexSettings, prepare_entry
+from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
+from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
+from viewfinder.service.search.query import SearchOptions, SearchResult, run_query
+from viewfinder.service.search.region import Roi
+from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
+from viewfinder.storage.catalogue import ImageRecord, NewImage
+from viewfinder.storage.index_store import (IndexReader, IndexStore, IndexStoreError, NormsFunction,
+                                             StoredWeighting)
+from viewfinder.storage.vocabulary_store import VocabularyArtifact
+
+
+class NoFeaturesError(ValueError):
+    """The image decodes but has no local features, so it could never be found."""
+
+
+@dataclass(frozen=True)
+class AddOutcome:
+    """What `VisualIndex.add` did."""
+
+    image_id: str
+    num_features: int
+    replaced: bool  # an image of that id was replaced
+
+
+@dataclass(frozen=True)
+class PrepareSummary:
+    """What `VisualIndex.prepare` did."""
+
+    num_images: int  # live images the weighting was frozen over
+    num_weighted_words: int  # words of non-zero idf (the others are stop words or unseen)
+    bytes_before: int | None  # index size on disk (SQLite), before and after
+    bytes_after: int | None
+    seconds: float
+
+
+def entry_norms(entries: Sequence[NewImage], num_words: int, weighting: WeightingOptions) -> NormsFunction:
+    """The norms of `entries` under the weighting the index has frozen (evaluated by
+    `IndexStore.add_images` inside the write transaction)."""
+
+    def norms(stored: StoredWeighting | None) -> list[tuple[float, float]]:
+        word_idf = idf_or_uniform(stored, num_words)
+        return [image_norms(e.words, word_idf, weighting) for e in entries]
+
+    return norms
+
+
+def freeze_weighting(store: IndexStore, num_words: int, weighting: WeightingOptions) -> StoredWeighting:
+    """Freeze the idf of the live images (`frozen_idf`) and renormalise them with it."""
+    return store.freeze_weighting(num_words, lambda df, n: frozen_idf(df, n, weighting),
+                                  lambda words, word_idf: image_norms(words, word_idf, weighting))
+
+
+class VisualIndex:
+    """One index, opened on a location (a SQLite path or an SQLAlchemy URL)."""
+
+    def __init__(self, store: IndexStore, limits: DecodeOptions = DecodeOptions()) -> None:
+        """Prefer `open` and `create`. `limits` supplies the input limits (`max_pixels`,
+        `min_side`) of whoever serves the index; everything else comes from the index."""
+        self.store = store
+        self._limits = limits
+        self._tree: VocabularyTree | None = None
+        self._settings = IndexSettings().with_limits(limits)
+        self._snapshot: IndexSnapshot | None = None
+        self._snapshot_lock = threading.Lock()
+        self._write_lock = threading.Lock()
+        artifact = store.load_vocabulary()
+        if artifact is not None:
+            self._tree = VocabularyTree.from_bytes(artifact.data)
+            self._settings = IndexSettings.from_meta(
+                {key: store.get_meta(key) for key in IndexSettings.KEYS}).with_limits(limits)
+
+    @classmethod
+    def open(cls, location: str | Path, limits: DecodeOptions = DecodeOptions(),
+             require_vocabulary: bool = True) -> VisualIndex:
+        """Open an existing index (writing nothing to it). Raises `IndexStoreError` when
+        there is none, or when it has no vocabulary and `require_vocabulary`."""
+        store = IndexStore(location, create=False)
+        try:
+            index = cls(store, limits)
+            if require_vocabulary:
+                index.require_tree()
+            return index
+        except Exception:
+            store.close()
+            raise
+
+    @classmethod
+    def create(cls, location: str | Path, limits: DecodeOptions = DecodeOptions()) -> VisualIndex:
+        """Open the index at `location`, creating an empty one when there is none."""
+        return cls(IndexStore(location, create=True), limits)
+
+    def close(self) -> None:
+        self.store.close()
+
+    def __enter__(self) -> VisualIndex:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- what the index records ----------------------------------------------------------
+    @property
+    def tree(self) -> VocabularyTree | None:
+        return self._tree
+
+    def require_tree(self) -> VocabularyTree:
+        if self._tree is None:
+            raise IndexStoreError("the index has no vocabulary yet: build it first (viewfinder build)")
+        return self._tree
+
+    @property
+    def settings(self) -> IndexSettings:
+        """How this index's images are extracted, thumbnailed and weighted."""
+        return self._settings
+
+    @property
+    def feature_options(self) -> FeatureOptions:
+        return self._settings.indexing.features
+
+    @property
+    def weighting(self) -> WeightingOptions:
+        return self._settings.weighting
+
+    def set_vocabulary(self, tree: VocabularyTree, settings: IndexSettings) -> None:
+        """Store the vocabulary and the settings every image will be indexed with."""
+        with self._write_lock:
+            self.store.save_vocabulary(
+                VocabularyArtifact(tree.to_bytes(), VOCABULARY_FORMAT_VERSION, tree.num_words,
+                                   asdict(tree.options)),
+                settings.to_meta())
+            self._tree = tree
+            self._settings = settings.with_limits(self._limits)
+            self._snapshot = None
+
+    # -- writing -------------------------------------------------------------------------
+    def extract(self, data: bytes) -> Features:
+        """Features of image bytes, extracted as this index's images were."""
+        return extract_features(data, self.feature_options)
+
+    def prepare_entry(self, image_id: str, data: bytes, metadata: dict[str, Any] | None = None,
+                      source_path: str | None = None) -> NewImage:
+        """Decode, extract and quantise one image (no write). Raises `ImageDecodeError` for
+        bad bytes and `NoFeaturesError` for an image without features."""
+        entry = prepare_entry(image_id, data, self.require_tree(), self._settings.indexing,
+                              source_path=source_path, metadata=metadata)
+        if len(entry.words) == 0:
+            raise NoFeaturesError("the image has no local features (too flat or too small) and could never be found")
+        return entry
+
+    def add(self, image_id: str, data: bytes, metadata: dict[str, Any] | None = None,
+            source_path: str | None = None) -> AddOutcome:
+        """Index `data` as `image_id`, replacing an image of that id; committed on return."""
+        return self.add_entry(self.prepare_entry(image_id, data, metadata, source_path))
+
+    def add_entry(self, entry: NewImage) -> AddOutcome:
+        """Write one prepared entry (see `prepare_entry`); committed on return."""
+        with self._write_lock:
+            replaced = self.store.get_image(entry.image_id) is not None
+            self._write([entry])
+        return AddOutcome(entry.image_id, len(entry.words), replaced)
+
+    def add_entries(self, entries: Sequence[NewImage]) -> list[int]:
+        """Write prepared entries in one transaction; returns their internal pks."""
+        with self._write_lock:
+            return self._write(entries)
+
+    def _write(self, entries: Sequence[NewImage]) -> list[int]:
+        return self.store.add_images(entries, entry_norms(entries, self.require_tree().num_words, self.weighting))
+
+    def delete(self, image_id: str) -> bool:
+        """Remove `image_id` from every later result; False when it is not indexed."""
+        with self._write_lock:
+            return self.store.delete_image(image_id)
+
+    def needs_prepare(self) -> bool:
+        """Whether `prepare` would change anything: never prepared, images added or deleted
+        since, or posting segments to merge."""
+        stored = self.store.stored_weighting()
+        if stored is None:
+            return True
+        return any(self.store.count_changes_since(stored.generation)) or self.store.num_segments() > 1
+
+    def prepare(self) -> PrepareSummary:
+        """Freeze the weighting over the live images (idf, stop list), renormalise every
+        image with it, merge posting segments and purge deleted images."""
+        start = time.perf_counter()
+        num_words = self.require_tree().num_words
+        weighting = self.weighting
+        before = self.store.size_bytes()
+        with self._write_lock:
+            stored = freeze_weighting(self.store, num_words, weighting)
+            self.store.compact()
+        return PrepareSummary(stored.num_images, int(np.count_nonzero(stored.idf)), before,
+                              self.store.size_bytes(), time.perf_counter() - start)
+
+    def build(self, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
+              progress: bool = True) -> BuildSummary:
+        """The bulk job (`viewfinder.indexer.build.build_index`) on this index."""
+        return build_index(self, files, options, progress)
+
+    # -- reading -------------------------------------------------------------------------
+    def _snapshot_for(self, reader: IndexReader) -> IndexSnapshot:
+        """The scoring state matching what `reader` sees; published for later queries when
+        it is the newest."""
+        current = self._snapshot
+        snapshot = load_snapshot(reader, self.require_tree().num_words, current)
+        if snapshot is not current:
+            with self._snapshot_lock:
+                if self._snapshot is None or snapshot.generation > self._snapshot.generation:
+                    self._snapshot = snapshot
+        return snapshot
+
+    def search(self, data: bytes, options: SearchOptions = SearchOptions(), roi: Roi | None = None) -> SearchResult:
+        """Search with image bytes; raises `ImageDecodeError` for bad bytes."""
+        start = time.perf_counter()
+        features = self.extract(data)
+        return self.search_features(features, options, roi, (time.perf_counter() - start) * 1e3)
+
+    def search_features(self, features: Features, options: SearchOptions = SearchOptions(),
+                        roi: Roi | None = None, extract_ms: float = 0.0) -> SearchResult:
+        """Search with features extracted by `extract` (or with the same settings)."""
+        tree = self.require_tree()
+        with self.store.read() as reader:
+            return run_query(reader, self._snapshot_for(reader), tree, self.weighting, features, options, roi,
+                             extract_ms)
+
+    def live_image_ids(self) -> set[str]:
+        return self.store.live_image_ids()
+
+    def get(self, image_id: str) -> ImageRecord | None:
+        return self.store.get_image(image_id)
+
+    def page(self, offset: int, limit: int) -> tuple[list[ImageRecord], int]:
+        """Records `offset … offset + limit` in the order they were added, and the total."""
+        with self.store.read() as reader:
+            return reader.list_images(offset, limit), reader.count_images()
+
+    def thumbnail(self, image_id: str) -> bytes | None:
+        return self.store.thumbnail(image_id)
+
+    def stats(self) -> dict[str, Any]:
+        """Counts, sizes and how far the index is from its last `prepare`."""
+        with self.store.read() as reader:
+            stored = reader.stored_weighting()
+            added, deleted = reader.count_changes_since(stored.generation if stored else 0)
+            return {"images": reader.count_images(), "features": reader.count_features(),
+                    "vocabulary_size": self._tree.num_words if self._tree else 0,
+                    "index_bytes": self.store.size_bytes(), "generation": reader.generation(),
+                    "prepared_generation": stored.generation if stored else None,
+                    "added_since_prepare": added, "deleted_since_prepare": deleted,
+                    "segments": reader.num_segments()}
+
+    def ping(self) -> None:
+        """Raise when the index cannot be read."""
+        self.store.generation()
+

@@ -1,0 +1,79 @@
+"""Settings from `VIEWFINDER_*` variables and from `viewfinder serve` flags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from demo_index import BuiltIndex
+from pydantic import ValidationError
+from typer.testing import CliRunner
+
+from viewfinder.indexer.decode import DecodeOptions
+from viewfinder.service.cli import serve as serve_cli
+from viewfinder.service.api.app import input_limits
+from viewfinder.service.cli import app
+from viewfinder.service.search.query import SearchOptions
+from viewfinder.service.api.settings import Settings
+
+
+@pytest.fixture(autouse=True)
+def _environment(isolated_environment: None) -> None:
+    """Every test here starts without VIEWFINDER_* variables and leaves none behind."""
+
+
+def test_defaults_come_from_the_engine_options() -> None:
+    settings = Settings()
+    assert (settings.host, settings.port, settings.workers) == ("127.0.0.1", 8000, 1)
+    assert settings.max_pixels == DecodeOptions().max_pixels
+    assert settings.shortlist == SearchOptions().shortlist
+    assert settings.key_list == () and not settings.auth_enabled and settings.public_search
+    assert input_limits(settings).max_pixels == settings.max_pixels
+
+
+def test_environment_variables(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("VIEWFINDER_INDEX", "/data/index.sqlite")
+    monkeypatch.setenv("VIEWFINDER_PORT", "9001")
+    monkeypatch.setenv("VIEWFINDER_API_KEYS", " one, two ,,three ")
+    monkeypatch.setenv("VIEWFINDER_PUBLIC_SEARCH", "false")
+    monkeypatch.setenv("VIEWFINDER_MAX_UPLOAD_BYTES", "1000")
+    monkeypatch.setenv("VIEWFINDER_MAX_PIXELS", "5000000")
+    settings = Settings()
+    assert settings.index == "/data/index.sqlite" and settings.port == 9001
+    assert settings.key_list == ("one", "two", "three") and settings.auth_enabled
+    assert settings.public_search is False
+    assert settings.max_upload_bytes == 1000
+    assert input_limits(settings).max_pixels == 5_000_000
+
+
+@pytest.mark.parametrize("name, value", [("VIEWFINDER_PORT", "eighty"), ("VIEWFINDER_PORT", "70000"),
+                                         ("VIEWFINDER_WORKERS", "0"), ("VIEWFINDER_MAX_UPLOAD_BYTES", "-1"),
+                                         ("VIEWFINDER_PUBLIC_SEARCH", "perhaps")])
+def test_invalid_values_are_refused(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
+    monkeypatch.setenv(name, value)
+    with pytest.raises(ValidationError):
+        Settings()
+
+
+def test_flags_override_the_environment_and_reach_worker_processes(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("VIEWFINDER_PORT", "9001")
+    monkeypatch.setenv("VIEWFINDER_HOST", "0.0.0.0")
+    settings = serve_cli.settings_from_flags(index="x.sqlite", host=None, port=8123, workers=None)
+    assert (settings.index, settings.host, settings.port, settings.workers) == ("x.sqlite", "0.0.0.0", 8123, 1)
+    # Worker processes build their settings from the environment: they must agree.
+    assert Settings() == settings
+
+
+def test_serve_command(monkeypatch: pytest.MonkeyPatch, built_index: BuiltIndex, tmp_path: Path) -> None:
+    served: list[Settings] = []
+    monkeypatch.setattr(serve_cli, "run_server", served.append)
+    monkeypatch.setenv("VIEWFINDER_API_KEYS", "k")
+    result = CliRunner().invoke(app, ["serve", "--index", str(built_index.path), "--port", "8555", "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    assert served[0].index == str(built_index.path) and served[0].port == 8555 and served[0].workers == 2
+    assert served[0].key_list == ("k",)
+    missing = CliRunner().invoke(app, ["serve", "--index", str(tmp_path / "absent.sqlite")])
+    assert missing.exit_code == 2 and "no index" in missing.output
+    monkeypatch.delenv("VIEWFINDER_INDEX")
+    unset = CliRunner().invoke(app, ["serve"])
+    assert unset.exit_code == 2 and "no index given" in unset.output

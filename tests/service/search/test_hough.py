@@ -1,0 +1,82 @@
+"""Generalized Hough verification (Lowe 2004, §7) on synthetic scenes with a known transform."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic_matches import DB_SIZE, PERSPECTIVE, SIMILARITY, assert_recovers, corner_error, make_scene
+
+from viewfinder.service.search.hough import HoughOptions, verify_hough
+from viewfinder.service.search.verification import VerificationOptions, verify
+
+
+@pytest.mark.parametrize("truth", [SIMILARITY, PERSPECTIVE], ids=["similarity", "perspective"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_transform_under_half_outliers(truth: np.ndarray, seed: int) -> None:
+    scene = make_scene(truth, seed)
+    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    assert_recovers(result, scene, truth)
+
+
+def test_affine_fit_without_refinement_on_similarity() -> None:
+    scene = make_scene(SIMILARITY, 2)
+    options = HoughOptions(refine_homography=False)
+    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options)
+    assert result.query_from_db is not None
+    np.testing.assert_allclose(result.query_from_db[2], [0.0, 0.0, 1.0])
+    assert corner_error(result.query_from_db, SIMILARITY) < 1.0
+
+
+@pytest.mark.parametrize("angle_deg", [-8.0, 178.0, 345.0])
+def test_rotations_across_bin_and_wrap_boundaries(angle_deg: float) -> None:
+    a = np.radians(angle_deg)
+    truth = np.array([[0.8 * np.cos(a), -0.8 * np.sin(a), 300.0], [0.8 * np.sin(a), 0.8 * np.cos(a), 250.0], [0, 0, 1]])
+    scene = make_scene(truth, 6)
+    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    assert result.query_from_db is not None
+    assert corner_error(result.query_from_db, truth) < 1.0
+
+
+def test_through_verify() -> None:
+    scene = make_scene(PERSPECTIVE, 3)
+    result = verify("hough", scene.query_keypoints, scene.query_words, scene.db_keypoints, scene.db_words, DB_SIZE)
+    assert result.query_from_db is not None
+    assert corner_error(result.query_from_db, PERSPECTIVE) < 1.0
+
+
+@pytest.mark.parametrize("num", [0, 2])
+def test_too_few_matches_is_no_model(num: int) -> None:
+    scene = make_scene(SIMILARITY, 4, num=20, outlier_fraction=0.0)
+    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches[:num], DB_SIZE, HoughOptions())
+    assert result.num_inliers == 0 and result.query_from_db is None
+    assert result.inliers.shape == (num,)
+
+
+def test_bins_below_min_votes_are_no_model() -> None:
+    scene = make_scene(SIMILARITY, 4, num=20, outlier_fraction=0.0)
+    options = HoughOptions(min_votes=21)
+    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options)
+    assert result.num_inliers == 0 and result.query_from_db is None
+
+
+def test_all_random_matches_stay_below_min_inliers() -> None:
+    scene = make_scene(SIMILARITY, 5, num=500, outlier_fraction=1.0)
+    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    assert result.num_inliers < VerificationOptions().min_inliers
+
+
+def test_scale_changes_beyond_limit_do_not_vote() -> None:
+    scene = make_scene(SIMILARITY, 7, outlier_fraction=0.0)
+    query_keypoints = scene.query_keypoints.copy()
+    query_keypoints[:, 2] *= 1000.0  # every match now predicts a ×1500 scale change
+    result = verify_hough(query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    assert result.num_inliers == 0 and result.query_from_db is None
+
+
+def test_invalid_keypoint_scales_are_ignored() -> None:
+    scene = make_scene(SIMILARITY, 8)
+    db_keypoints = scene.db_keypoints.copy()
+    db_keypoints[::10, 2] = 0.0  # a zero size predicts no scale
+    result = verify_hough(scene.query_keypoints, db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    assert result.query_from_db is not None
+    assert corner_error(result.query_from_db, SIMILARITY) < 1.0

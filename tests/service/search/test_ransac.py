@@ -1,0 +1,67 @@
+"""RANSAC (OpenCV USAC) verification on synthetic scenes with a known transform."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic_matches import DB_SIZE, PERSPECTIVE, SIMILARITY, assert_recovers, corner_error, make_scene
+
+from viewfinder.service.search.ransac import RansacOptions, verify_ransac
+from viewfinder.service.search.verification import VerificationOptions, verify
+
+
+@pytest.mark.parametrize("truth", [SIMILARITY, PERSPECTIVE], ids=["similarity", "perspective"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_transform_under_half_outliers(truth: np.ndarray, seed: int) -> None:
+    scene = make_scene(truth, seed)
+    result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, RansacOptions())
+    assert_recovers(result, scene, truth)
+
+
+def test_affine_model_on_similarity() -> None:
+    scene = make_scene(SIMILARITY, 2)
+    for refine in (False, True):
+        options = RansacOptions(model="affine", refine=refine)
+        result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options)
+        assert result.query_from_db is not None
+        assert corner_error(result.query_from_db, SIMILARITY) < 1.0
+        if not refine:
+            np.testing.assert_allclose(result.query_from_db[2], [0.0, 0.0, 1.0])
+
+
+def test_through_verify() -> None:
+    scene = make_scene(PERSPECTIVE, 3)
+    result = verify("ransac", scene.query_keypoints, scene.query_words, scene.db_keypoints, scene.db_words, DB_SIZE)
+    assert result.query_from_db is not None
+    assert corner_error(result.query_from_db, PERSPECTIVE) < 1.0
+    assert result.inliers.shape == (len(scene.matches),)
+
+
+@pytest.mark.parametrize(("model", "num"), [("homography", 3), ("affine", 2), ("homography", 0)])
+def test_too_few_matches_is_no_model(model: str, num: int) -> None:
+    scene = make_scene(SIMILARITY, 4, num=20, outlier_fraction=0.0)
+    matches = scene.matches[:num]
+    result = verify_ransac(scene.query_keypoints, scene.db_keypoints, matches, DB_SIZE, RansacOptions(model=model))
+    assert result.num_inliers == 0 and result.query_from_db is None
+    assert result.inliers.shape == (num,) and not result.inliers.any()
+
+
+def test_degenerate_points_are_no_model() -> None:
+    # Every db keypoint at the same place: no transform is determined.
+    keypoints = np.tile(np.array([[100.0, 100.0, 5.0, 0.0]], np.float32), (30, 1))
+    matches = np.c_[np.arange(30), np.arange(30)].astype(np.int32)
+    for model in ("homography", "affine"):
+        result = verify_ransac(keypoints, keypoints, matches, DB_SIZE, RansacOptions(model=model))
+        assert result.num_inliers == 0 and result.query_from_db is None
+
+
+def test_all_random_matches_stay_below_min_inliers() -> None:
+    scene = make_scene(SIMILARITY, 5, num=500, outlier_fraction=1.0)
+    result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, RansacOptions())
+    assert result.num_inliers < VerificationOptions().min_inliers
+
+
+def test_unknown_model_is_misuse() -> None:
+    with pytest.raises(ValueError):
+        RansacOptions(model="similarity")
+
