@@ -43,12 +43,14 @@ def _configure_sqlite(dbapi_connection, _record, create: bool = True) -> None:  
     dbapi_connection.isolation_level = None  # SQLAlchemy's "begin" event emits BEGIN instead
     cursor = dbapi_connection.cursor()
     if create:
-        # Both persist in the file, which an index made here already has; setting them on
-        # a file opened only to be read would write to it.
-        # auto_vacuum only takes effect on a new, empty file: freed pages can then be
-        # returned to the file system by `PRAGMA incremental_vacuum` after a purge.
-        cursor.execute("PRAGMA auto_vacuum=INCREMENTAL")
-        cursor.execute("PRAGMA journal_mode=WAL")
+        # Both persist in the file: set them only on a file that lacks them, since setting
+        # them is a write (and opening only to read must write nothing).
+        if cursor.execute("PRAGMA page_count").fetchone()[0] == 0:
+            # Only a new, empty file can take it: freed pages can then be returned to the
+            # file system by `PRAGMA incremental_vacuum` after a purge.
+            cursor.execute("PRAGMA auto_vacuum=INCREMENTAL")
+        if str(cursor.execute("PRAGMA journal_mode").fetchone()[0]).lower() != "wal":
+            cursor.execute("PRAGMA journal_mode=WAL")
     cursor.execute("PRAGMA synchronous=NORMAL")
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute("PRAGMA busy_timeout=30000")

@@ -28,13 +28,26 @@ before it is scored. ``H`` maps pixel ``(x, y, 1)`` of ``src`` to ``dst``
 from __future__ import annotations
 
 import json
-import math
-from collections.abc import Callable, Mapping, Sequence
+from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    FiniteFloat,
+    StrictBool,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from viewfinder.service.search.region import parse_roi
 
 BENCHMARK_FILENAME = "benchmark.json"
 ROI_SEPARATOR = "#roi"
@@ -136,9 +149,6 @@ def load_benchmark(path: Path) -> Benchmark:
     return parse_benchmark(raw, root=file.resolve().parent, source=file)
 
 
-_Fail = Callable[[str], BenchmarkFormatError]
-
-
 def parse_benchmark(raw: Any, root: Path, source: Path | None = None) -> Benchmark:
     """Validate the decoded JSON of a benchmark whose images live under ``root``.
 
@@ -147,156 +157,145 @@ def parse_benchmark(raw: Any, root: Path, source: Path | None = None) -> Benchma
     Raises:
         BenchmarkFormatError: as :func:`load_benchmark`.
     """
-    file = source if source is not None else root / BENCHMARK_FILENAME
-
-    def fail(problem: str) -> BenchmarkFormatError:
-        return BenchmarkFormatError(file, problem)
-
-    if not isinstance(raw, Mapping):
-        raise fail("top level must be a JSON object")
-    for key in ("name", "database", "queries", "queries_in_database"):
-        if key not in raw:
-            raise fail(f"missing key {key!r}")
-
-    name = raw["name"]
-    if not isinstance(name, str) or not name:
-        raise fail("'name' must be a non-empty string")
-    if not isinstance(raw["queries_in_database"], bool):
-        raise fail("'queries_in_database' must be true or false")
-    queries_in_database: bool = raw["queries_in_database"]
-
-    database = _image_list(raw["database"], "database", fail)
-    if not database:
-        raise fail("'database' is empty")
-    seen: set[str] = set()
-    for image in database:
-        if image in seen:
-            raise fail(f"'database' lists {image!r} more than once")
-        seen.add(image)
-    in_database = frozenset(database)
-
-    if not isinstance(raw["queries"], Sequence) or isinstance(raw["queries"], str):
-        raise fail("'queries' must be a list")
-    queries = tuple(
-        _query(entry, f"queries[{i}]", in_database, queries_in_database, fail)
-        for i, entry in enumerate(raw["queries"])
-    )
-    if not queries:
-        raise fail("'queries' is empty")
-
-    known_images = in_database | {q.image for q in queries}
-    homographies_raw = raw.get("homographies", [])
-    if homographies_raw is None:
-        homographies_raw = []
-    if not isinstance(homographies_raw, Sequence) or isinstance(homographies_raw, str):
-        raise fail("'homographies' must be a list")
-    homographies = tuple(
-        _homography(entry, f"homographies[{i}]", known_images, fail)
-        for i, entry in enumerate(homographies_raw)
-    )
-
+    try:
+        data = _BenchmarkFile.model_validate(raw)
+    except ValidationError as error:
+        raise BenchmarkFormatError(source or root / BENCHMARK_FILENAME, _problem(error)) from error
     return Benchmark(
-        name=name,
+        name=data.name,
         root=root,
-        database=tuple(database),
-        queries=queries,
-        queries_in_database=queries_in_database,
-        homographies=homographies,
+        database=tuple(data.database),
+        queries=tuple(
+            BenchmarkQuery(image=q.image, relevant=tuple(q.relevant), junk=tuple(q.junk), roi=parse_roi(q.roi))
+            for q in data.queries
+        ),
+        queries_in_database=data.queries_in_database,
+        homographies=tuple(_homography_pair(h) for h in data.homographies or ()),
     )
 
 
-def _image_path(value: Any, where: str, fail: _Fail) -> str:
-    if not isinstance(value, str) or not value:
-        raise fail(f"{where} must be a non-empty string image path")
+def _where(loc: Sequence[str | int]) -> str:
+    """A location as written in messages: ``("queries", 3, "relevant")`` → ``queries[3].relevant``."""
+    return "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in loc).lstrip(".")
+
+
+def _problem(error: ValidationError) -> str:
+    """The first error of ``error`` as ``<location>: <what is wrong>``."""
+    first = error.errors(include_url=False)[0]
+    loc, kind = first["loc"], first["type"]
+    if kind == "missing":
+        return f"{_where(loc[:-1])}: missing key {loc[-1]!r}" if len(loc) > 1 else f"missing key {loc[-1]!r}"
+    if kind == "model_type":
+        return f"{_where(loc) or 'the top level'} must be a JSON object"
+    # Our validators' own messages, without pydantic's "Value error, " prefix; cross-field ones
+    # (raised at the top level, empty location) name their location themselves.
+    message = str(first["ctx"]["error"]) if kind == "value_error" else first["msg"]
+    return f"{_where(loc)}: {message}" if loc else message
+
+
+def _relative_image_path(value: str) -> str:
     pure = PurePosixPath(value)
     if pure.is_absolute() or ".." in pure.parts or "\\" in value:
-        raise fail(f"{where} = {value!r} must be a relative path inside the benchmark folder")
+        raise ValueError(f"{value!r} must be a relative path inside the benchmark folder")
     if ROI_SEPARATOR in value:
-        raise fail(f"{where} = {value!r} must not contain {ROI_SEPARATOR!r}")
+        raise ValueError(f"{value!r} must not contain {ROI_SEPARATOR!r}")
     return value
 
 
-def _image_list(value: Any, where: str, fail: _Fail) -> list[str]:
-    if not isinstance(value, Sequence) or isinstance(value, str):
-        raise fail(f"{where} must be a list of image paths")
-    return [_image_path(item, f"{where}[{i}]", fail) for i, item in enumerate(value)]
+#: An image path relative to the benchmark folder.
+_ImagePath = Annotated[str, Field(min_length=1), AfterValidator(_relative_image_path)]
+#: A row of a homography.
+_Row = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 
 
-def _query(
-    entry: Any,
-    where: str,
-    in_database: frozenset[str],
-    queries_in_database: bool,
-    fail: _Fail,
-) -> BenchmarkQuery:
-    if not isinstance(entry, Mapping):
-        raise fail(f"{where} must be a JSON object")
-    for key in ("image", "relevant"):
-        if key not in entry:
-            raise fail(f"{where}: missing key {key!r}")
-    image = _image_path(entry["image"], f"{where}.image", fail)
-    if queries_in_database and image not in in_database:
-        raise fail(f"{where}.image {image!r} is not in 'database' although 'queries_in_database' is true")
-
-    relevant = _image_list(entry["relevant"], f"{where}.relevant", fail)
-    junk_raw = entry.get("junk", [])
-    junk = _image_list([] if junk_raw is None else junk_raw, f"{where}.junk", fail)
-    for field, images in (("relevant", relevant), ("junk", junk)):
-        for image_path in images:
-            if image_path not in in_database:
-                raise fail(f"{where}.{field} image {image_path!r} is not in 'database'")
-    if not relevant:
-        raise fail(f"{where}.relevant is empty")
-    overlap = sorted(set(relevant) & set(junk))
-    if overlap:
-        raise fail(f"{where}: {overlap[0]!r} is both relevant and junk")
-
-    return BenchmarkQuery(
-        image=image,
-        relevant=tuple(dict.fromkeys(relevant)),
-        junk=tuple(dict.fromkeys(junk)),
-        roi=_roi(entry.get("roi"), f"{where}.roi", fail),
-    )
+class _Model(BaseModel):
+    # JSON types only: no "1" for 1, no 1 for true, no booleans for numbers. Unknown keys are ignored.
+    model_config = ConfigDict(strict=True, frozen=True)
 
 
-def _roi(value: Any, where: str, fail: _Fail) -> tuple[float, float, float, float] | None:
-    if value is None:
-        return None
-    if (
-        not isinstance(value, Sequence)
-        or isinstance(value, str)
-        or len(value) != 4
-        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-    ):
-        raise fail(f"{where} must be null or [x0, y0, x1, y1], got {value!r}")
-    x0, y0, x1, y1 = (float(v) for v in value)
-    if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
-        raise fail(f"{where} must be finite, got {value!r}")
-    if x0 < 0 or y0 < 0 or not (x0 < x1 and y0 < y1):
-        raise fail(f"{where} must satisfy 0 <= x0 < x1 and 0 <= y0 < y1, got {value!r}")
-    return (x0, y0, x1, y1)
+class _Query(_Model):
+    """One entry of ``queries``."""
+
+    image: _ImagePath
+    relevant: list[_ImagePath] = Field(min_length=1)
+    junk: list[_ImagePath] | None = []  # null → []
+    roi: list[FiniteFloat] | None = None
+
+    @field_validator("relevant", "junk")
+    @classmethod
+    def _collapse_duplicates(cls, images: list[str] | None) -> list[str]:
+        return list(dict.fromkeys(images or []))
+
+    @field_validator("roi")
+    @classmethod
+    def _check_roi(cls, roi: list[float] | None) -> list[float] | None:
+        region = parse_roi(roi)  # RoiError is a ValueError: four numbers, x0 < x1, y0 < y1
+        if region is not None and (region[0] < 0 or region[1] < 0):
+            raise ValueError(f"must satisfy 0 <= x0 < x1 and 0 <= y0 < y1, got {roi!r}")
+        return roi
+
+    @model_validator(mode="after")
+    def _junk_not_relevant(self) -> _Query:
+        overlap = [image for image in self.relevant if image in self.junk]
+        if overlap:
+            raise ValueError(f"{overlap[0]!r} is both relevant and junk")
+        return self
 
 
-def _homography(entry: Any, where: str, known_images: frozenset[str], fail: _Fail) -> HomographyPair:
-    if not isinstance(entry, Mapping):
-        raise fail(f"{where} must be a JSON object")
-    for key in ("src", "dst", "H"):
-        if key not in entry:
-            raise fail(f"{where}: missing key {key!r}")
-    src = _image_path(entry["src"], f"{where}.src", fail)
-    dst = _image_path(entry["dst"], f"{where}.dst", fail)
-    for field, image in (("src", src), ("dst", dst)):
-        if image not in known_images:
-            raise fail(f"{where}.{field} image {image!r} is neither in 'database' nor a query")
-    try:
-        H = np.array(entry["H"], dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise fail(f"{where}.H must be a 3x3 matrix of numbers") from error
-    if H.shape != (3, 3):
-        raise fail(f"{where}.H must be a 3x3 matrix, got shape {H.shape}")
-    if not np.all(np.isfinite(H)):
-        raise fail(f"{where}.H must be finite")
-    if abs(float(np.linalg.det(H))) <= 1e-12 * float(np.abs(H).max()) ** 3:
-        raise fail(f"{where}.H is singular")
+class _Homography(_Model):
+    """One entry of ``homographies``."""
+
+    src: _ImagePath
+    dst: _ImagePath
+    H: Annotated[list[_Row], Field(min_length=3, max_length=3)]
+
+    @field_validator("H")
+    @classmethod
+    def _non_singular(cls, rows: list[list[float]]) -> list[list[float]]:
+        matrix = np.array(rows, dtype=np.float64)
+        if abs(float(np.linalg.det(matrix))) <= 1e-12 * float(np.abs(matrix).max()) ** 3:
+            raise ValueError("matrix is singular")
+        return rows
+
+
+class _BenchmarkFile(_Model):
+    """The whole file; cross-field rules (images known, queries in the database) checked last."""
+
+    name: str = Field(min_length=1)
+    queries_in_database: StrictBool
+    database: list[_ImagePath] = Field(min_length=1)
+    queries: list[_Query] = Field(min_length=1)
+    homographies: list[_Homography] | None = None
+
+    @field_validator("database")
+    @classmethod
+    def _unique(cls, database: list[str]) -> list[str]:
+        repeated = [image for image, count in Counter(database).items() if count > 1]
+        if repeated:
+            raise ValueError(f"lists {repeated[0]!r} more than once")
+        return database
+
+    @model_validator(mode="after")
+    def _images_known(self) -> _BenchmarkFile:
+        database = frozenset(self.database)
+        for i, query in enumerate(self.queries):
+            if self.queries_in_database and query.image not in database:
+                raise ValueError(
+                    f"queries[{i}].image: {query.image!r} is not in 'database' although 'queries_in_database' is true"
+                )
+            for field, images in (("relevant", query.relevant), ("junk", query.junk)):
+                outside = [image for image in images if image not in database]
+                if outside:
+                    raise ValueError(f"queries[{i}].{field}: {outside[0]!r} is not in 'database'")
+        known = database | {query.image for query in self.queries}
+        for i, pair in enumerate(self.homographies or ()):
+            for field, image in (("src", pair.src), ("dst", pair.dst)):
+                if image not in known:
+                    raise ValueError(f"homographies[{i}].{field}: {image!r} is neither in 'database' nor a query")
+        return self
+
+
+def _homography_pair(pair: _Homography) -> HomographyPair:
+    H = np.array(pair.H, dtype=np.float64)
     H.setflags(write=False)
-    return HomographyPair(src=src, dst=dst, H=H)
+    return HomographyPair(src=pair.src, dst=pair.dst, H=H)

@@ -64,7 +64,10 @@ def load_snapshot(reader: IndexReader, num_words: int, previous: IndexSnapshot |
     generation, epoch = reader.generation(), reader.epoch()
     if previous is not None and previous.generation == generation:
         return previous
-    if previous is None or previous.epoch != epoch:
+    # A `previous` newer than the reader (published by a later transaction) cannot be
+    # rolled back incrementally: read everything.
+    incremental = previous is not None and previous.epoch == epoch and previous.generation < generation
+    if previous is None or not incremental:
         weighting = reader.stored_weighting()
         idf = idf_or_uniform(weighting, num_words)
         if idf.shape != (num_words,):
@@ -79,7 +82,7 @@ def load_snapshot(reader: IndexReader, num_words: int, previous: IndexSnapshot |
     new_l1, new_l2, new_alive = np.zeros(size), np.zeros(size), np.zeros(size, bool)
     new_l1[: alive.size], new_l2[: alive.size], new_alive[: alive.size] = norm_l1, norm_l2, alive
     new_l1[rows.pks], new_l2[rows.pks], new_alive[rows.pks] = rows.norm_l1, rows.norm_l2, ~rows.deleted
-    if previous is not None and previous.epoch == epoch:
+    if previous is not None and incremental:
         deleted = reader.deleted_since(previous.generation)
         new_alive[deleted[deleted < size]] = False
     new_alive[0] = False  # pks start at 1

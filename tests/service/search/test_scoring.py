@@ -349,7 +349,9 @@ def test_num_postings_is_the_summed_posting_length(index: Index) -> None:
     assert index.store.num_segments() > 1
     words = np.unique(index.entries["img2"].words)
     weighted = words[index.idf()[words] > 0]
-    assert 0 < weighted.size < words.size or index.weighting is not STOP_LIST
+    assert weighted.size > 0
+    if index.weighting == STOP_LIST:
+        assert weighted.size < words.size  # the stop words' postings are not read
     ranking = _rank(index, words, shortlist=100)
     # One posting per image and word, whatever the segments: only the weighted words are read.
     assert ranking.num_postings == int(index.store.document_frequencies(weighted).sum())
@@ -383,9 +385,9 @@ def test_unknown_norm_is_refused(index: Index) -> None:
     query = query_vector(np.array([1, 2], np.int32), np.ones(NUM_WORDS), index.weighting, Norm.L2)
     with pytest.raises(ValueError):
         score_postings(query, np.zeros(1, np.int64), np.ones(1, np.int64), np.ones(1, np.int64),
-                       np.ones(2), np.ones(2, bool), index.weighting, "cosine")  # type: ignore[arg-type]
+                       np.ones(2), np.ones(2, bool), index.weighting, "cosine")
     with pytest.raises(ValueError):
-        _rank(index, index.entries["img0"].words, "l3")  # type: ignore[arg-type]
+        _rank(index, index.entries["img0"].words, "l3")
 
 
 def test_query_vector_drops_words_of_weight_zero() -> None:
@@ -431,6 +433,7 @@ def test_a_snapshot_holds_the_stored_state_read_only(index: Index) -> None:
 
 def test_a_snapshot_follows_new_images_and_deletions(index: Index, monkeypatch: pytest.MonkeyPatch) -> None:
     before = _snapshot(index)
+    old_pk = index.pk("img2")
     index.add([_entry("new", [50, 51, 52], np.random.default_rng(4))])
     index.delete("img2")
     seen: list[int] = []
@@ -444,12 +447,8 @@ def test_a_snapshot_follows_new_images_and_deletions(index: Index, monkeypatch: 
     after = _snapshot(index, before)
     assert seen == [before.alive.size - 1]  # only the images added since are read
     assert after.alive[index.pk("new")] and not after.alive[0]
-    with index.store.read() as reader:
-        old_pk = next(pk for pk, r in reader.images_by_pk(list(range(1, before.alive.size))).items()
-                      if r.image_id == "img2")
-    assert before.alive[old_pk] and not after.alive[old_pk]
+    assert before.alive[old_pk] and not after.alive[old_pk]  # the old snapshot is untouched
     assert after.num_alive == before.num_alive
-    assert before.alive[old_pk]  # the old snapshot is untouched
     _assert_same_state(after, _snapshot(index))  # incremental = loaded afresh
 
 

@@ -111,12 +111,12 @@ def _assert_ordered(result: SearchResult, options: SearchOptions) -> None:
 
 # -- options ----------------------------------------------------------------------------------
 def test_search_options_coerce_strings_and_refuse_bad_values() -> None:
-    options = SearchOptions(verify="hough", matching="words")  # type: ignore[arg-type]
+    options = SearchOptions(verify="hough", matching="words")
     assert options.verify is VerifyMode.HOUGH and options.matching is MatchingMode.WORDS
     assert SearchOptions().verify is VerifyMode.RANSAC and SearchOptions().matching is MatchingMode.DESCRIPTORS
     for bad in ({"verify": "magic"}, {"matching": "magic"}, {"top_k": 0}, {"shortlist": 0}):
         with pytest.raises(ValueError):
-            SearchOptions(**bad)  # type: ignore[arg-type]
+            SearchOptions(**bad)
 
 
 def test_min_inliers_belongs_to_the_verification_options() -> None:
@@ -153,7 +153,7 @@ def test_order_candidates_of_nothing() -> None:
 # -- end to end ----------------------------------------------------------------------------
 @pytest.mark.parametrize("verify", VERIFY_MODES)
 def test_a_warped_copy_finds_its_original(index: VisualIndex, warped_query: bytes, verify: str) -> None:
-    options = SearchOptions(verify=verify)  # type: ignore[arg-type]
+    options = SearchOptions(verify=verify)
     result = index.search(warped_query, options)
     assert result.hits and isinstance(result.hits[0], Hit)
     top = result.hits[0]
@@ -210,7 +210,7 @@ def test_transform_is_in_original_query_pixels_when_the_query_is_shrunk(
         return original(*args, **kwargs)
 
     monkeypatch.setattr(search_module, "verify_matches", spy)
-    result = shrinking_index.search(data, SearchOptions(verify=verify))  # type: ignore[arg-type]
+    result = shrinking_index.search(data, SearchOptions(verify=verify))
     assert scales and all(s == pytest.approx(400 / 1120) for s in scales)  # fitted in detection px
     assert (result.query_width, result.query_height) == (1120, 840)
     assert result.num_query_features == features.num_features > 50
@@ -266,7 +266,7 @@ def test_the_same_photo_at_4032_and_1008_px_gets_the_same_top_hit(
     (shrunk to 1024 px for extraction) verifies like the 1008 px one. (With tolerances in
     original query pixels, the 4032 px query keeps about a fifth of the inliers.)"""
     small, large = photo_queries
-    options = SearchOptions(verify=verify)  # type: ignore[arg-type]
+    options = SearchOptions(verify=verify)
     at_1008 = photo_index.search(small, options)
     at_4032 = photo_index.search(large, options)
     assert (at_4032.query_width, at_4032.query_height) == (4032, 3024)
@@ -282,12 +282,12 @@ def test_the_same_photo_at_4032_and_1008_px_gets_the_same_top_hit(
 def test_jpeg_query(index: VisualIndex) -> None:
     query = _warp(textured_scene(101), PERSPECTIVE, (W, H))
     data = cv2.imencode(".jpg", query, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
-    top = index.search(data, SearchOptions(verify="ransac")).hits[0]  # type: ignore[arg-type]
+    top = index.search(data, SearchOptions(verify="ransac")).hits[0]
     assert top.image_id == _name(101) and _corner_error(top.query_from_db, PERSPECTIVE) < 3.0
 
 
 def test_top_k_and_timing(index: VisualIndex, warped_query: bytes) -> None:
-    result = index.search(warped_query, SearchOptions(top_k=2, verify="ransac"))  # type: ignore[arg-type]
+    result = index.search(warped_query, SearchOptions(top_k=2, verify="ransac"))
     assert len(result.hits) == 2
     assert {"decode_extract", "quantize", "rank", "verify", "total"} <= set(result.timing_ms)
     assert all(v >= 0 for v in result.timing_ms.values())
@@ -295,14 +295,14 @@ def test_top_k_and_timing(index: VisualIndex, warped_query: bytes) -> None:
 
 
 def test_unreachable_min_inliers_means_no_transform(index: VisualIndex, warped_query: bytes) -> None:
-    options = SearchOptions(verify="ransac", verification=VerificationOptions(min_inliers=10_000))  # type: ignore[arg-type]
+    options = SearchOptions(verify="ransac", verification=VerificationOptions(min_inliers=10_000))
     result = index.search(warped_query, options)
     assert result.hits[0].image_id == _name(102)  # bag-of-words order still finds it
     assert all(h.query_from_db is None and h.num_inliers == 0 for h in result.hits)
 
 
 def test_search_features_equals_search(index: VisualIndex, warped_query: bytes) -> None:
-    options = SearchOptions(verify="hough")  # type: ignore[arg-type]
+    options = SearchOptions(verify="hough")
     by_bytes = index.search(warped_query, options)
     by_features = index.search_features(index.extract(warped_query), options)
     assert [h.image_id for h in by_bytes.hits] == [h.image_id for h in by_features.hits]
@@ -331,7 +331,7 @@ def test_roi_search_uses_only_the_features_inside_it(index: VisualIndex, two_sce
     monkeypatch.setattr(search_module, "verify_matches", spy)
     roi = (330.0, 5.0, 640.0, 235.0)
     features = index.extract(two_scene_query)
-    result = index.search(two_scene_query, SearchOptions(verify="ransac"), roi=roi)  # type: ignore[arg-type]
+    result = index.search(two_scene_query, SearchOptions(verify="ransac"), roi=roi)
     assert result.num_query_features == features.within(roi).num_features < features.num_features
     assert seen
     for keypoints in seen:
@@ -347,7 +347,7 @@ def test_roi_search_uses_only_the_features_inside_it(index: VisualIndex, two_sce
 def test_roi_selects_which_object_is_searched(index: VisualIndex, two_scene_query: bytes,
                                               roi: tuple[float, float, float, float], expected: int) -> None:
     for verify in VERIFY_MODES:
-        result = index.search(two_scene_query, SearchOptions(verify=verify), roi=roi)  # type: ignore[arg-type]
+        result = index.search(two_scene_query, SearchOptions(verify=verify), roi=roi)
         assert result.hits[0].image_id == _name(expected)
 
 
@@ -362,7 +362,7 @@ def test_a_deleted_image_is_never_returned(index: VisualIndex, warped_query: byt
     assert copy.search(warped_query).hits[0].image_id == _name(102)
     assert copy.delete(_name(102)) and not copy.delete(_name(102))
     for verify in VERIFY_MODES:
-        result = copy.search(warped_query, SearchOptions(verify=verify, top_k=len(SEEDS)))  # type: ignore[arg-type]
+        result = copy.search(warped_query, SearchOptions(verify=verify, top_k=len(SEEDS)))
         assert _name(102) not in [h.image_id for h in result.hits]
         assert len(result.hits) == len(SEEDS) - 1  # every other image, none lost
         assert all(h.query_from_db is None for h in result.hits)
@@ -404,7 +404,7 @@ def test_searches_stay_consistent_while_another_thread_writes(index: VisualIndex
             shared.add_entry(replace(extras[i % 6], image_id=f"extra{i % 4}.png"))  # new, or a replacement
             shared.delete(f"extra{(i + 2) % 4}.png")
             cycles[0] += 1
-            if i % 3 == 2:
+            if i % 3 == 1:
                 shared.prepare()
                 cycles[1] += 1
             i += 1
@@ -413,7 +413,7 @@ def test_searches_stay_consistent_while_another_thread_writes(index: VisualIndex
         for n in range(15):
             expected, features = list(queries.items())[(worker + n) % len(queries)]
             verify = "ransac" if n % 5 == 0 else "none"
-            options = SearchOptions(top_k=top_k, verify=verify)  # type: ignore[arg-type]
+            options = SearchOptions(top_k=top_k, verify=verify)
             result = shared.search_features(features, options)
             assert len(result.hits) == top_k, [h.image_id for h in result.hits]
             assert result.hits[0].image_id == expected
@@ -431,8 +431,8 @@ def test_searches_stay_consistent_while_another_thread_writes(index: VisualIndex
         finally:
             done.set()
         writer.result()
-    assert cycles[0] >= 3 and cycles[1] >= 1, cycles  # the writes really interleaved
-    assert shared.store.generation() > generation + 3
+    assert cycles[0] >= 2 and cycles[1] >= 1, cycles  # the writes really interleaved
+    assert shared.store.generation() >= generation + 6  # 2 adds, 2 deletes, freeze + compact
     assert time.perf_counter() - start < 30
     shared.close()
 
@@ -451,7 +451,7 @@ def test_opening_an_index_for_search_writes_nothing(index: VisualIndex, warped_q
     generation = index.store.generation()
     opened = VisualIndex.open(path)
     for verify in VERIFY_MODES:
-        assert opened.search(warped_query, SearchOptions(verify=verify)).hits[0].image_id == _name(102)  # type: ignore[arg-type]
+        assert opened.search(warped_query, SearchOptions(verify=verify)).hits[0].image_id == _name(102)
     opened.search(warped_query, roi=(0, 0, 160, 240))
     stats = opened.stats()
     assert stats["generation"] == generation and stats["images"] == len(SEEDS)
@@ -465,9 +465,9 @@ def test_opening_an_index_for_search_writes_nothing(index: VisualIndex, warped_q
 
 def test_unknown_verification_is_refused(index: VisualIndex, warped_query: bytes) -> None:
     with pytest.raises(ValueError):
-        index.search(warped_query, SearchOptions(verify="magic"))  # type: ignore[arg-type]
+        index.search(warped_query, SearchOptions(verify="magic"))
     with pytest.raises(ValueError):
-        index.search(warped_query, SearchOptions(matching="magic"))  # type: ignore[arg-type]
+        index.search(warped_query, SearchOptions(matching="magic"))
 
 
 # -- descriptor codes ------------------------------------------------------------------------
@@ -485,8 +485,8 @@ def test_the_index_keeps_a_code_per_feature(index: VisualIndex) -> None:
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
 def test_descriptor_matching_finds_more_inliers_than_shared_words(index: VisualIndex, warped_query: bytes,
                                                                   verify: str) -> None:
-    by_codes = index.search(warped_query, SearchOptions(verify=verify, matching="descriptors")).hits[0]  # type: ignore[arg-type]
-    by_words = index.search(warped_query, SearchOptions(verify=verify, matching="words")).hits[0]  # type: ignore[arg-type]
+    by_codes = index.search(warped_query, SearchOptions(verify=verify, matching="descriptors")).hits[0]
+    by_words = index.search(warped_query, SearchOptions(verify=verify, matching="words")).hits[0]
     assert by_codes.image_id == by_words.image_id == _name(102)
     assert by_codes.num_inliers > by_words.num_inliers
     assert _corner_error(by_codes.query_from_db, PERSPECTIVE) < 3.0
@@ -500,7 +500,7 @@ def test_an_index_without_codes_falls_back_to_words(tmp_path: Path, warped_query
     assert plain.require_tree().code is None
     assert plain.store.descriptor_codes([r.pk for r in plain.store.list_images(0, 10)]) == {}
     default = plain.search(warped_query, SearchOptions())
-    words = plain.search(warped_query, SearchOptions(matching="words"))  # type: ignore[arg-type]
+    words = plain.search(warped_query, SearchOptions(matching="words"))
     assert default.hits[0].image_id == _name(102)
     assert [(h.image_id, h.num_inliers) for h in default.hits] == [(h.image_id, h.num_inliers) for h in words.hits]
     plain.close()
@@ -525,12 +525,12 @@ def test_an_index_without_vocabulary_cannot_be_searched(tmp_path: Path, warped_q
 
 
 def test_a_featureless_query_finds_nothing(index: VisualIndex) -> None:
-    result = index.search(encode_png(np.full((H, W), 128, np.uint8)), SearchOptions(verify="ransac"))  # type: ignore[arg-type]
+    result = index.search(encode_png(np.full((H, W), 128, np.uint8)), SearchOptions(verify="ransac"))
     assert result.hits == [] and result.num_query_features == 0
 
 
 def test_shortlist_smaller_than_top_k(index: VisualIndex, warped_query: bytes) -> None:
-    result = index.search(warped_query, SearchOptions(verify="ransac", top_k=5, shortlist=1))  # type: ignore[arg-type]
+    result = index.search(warped_query, SearchOptions(verify="ransac", top_k=5, shortlist=1))
     assert len(result.hits) == 5
     assert result.hits[0].image_id == _name(102) and result.hits[0].query_from_db is not None
     assert all(h.query_from_db is None for h in result.hits[1:])  # only the shortlist is verified
