@@ -7,7 +7,10 @@ and the matching in-memory `IndexSnapshot`; `VisualIndex.search` supplies both.
 
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
@@ -23,7 +26,8 @@ from viewfinder.service.search.region import Roi
 from viewfinder.service.search.scoring import (Norm, Ranking, ScoringOptions, query_vector, score_postings,
                                                top_candidates)
 from viewfinder.service.search.snapshot import IndexSnapshot
-from viewfinder.service.search.verification import VerificationOptions, project_outline, verify_matches
+from viewfinder.service.search.verification import (Verification, VerificationOptions, project_outline,
+                                                    verify_matches)
 from viewfinder.storage.catalogue import ImageRecord
 from viewfinder.storage.index_store import IndexReader
 
@@ -121,10 +125,11 @@ def rank(reader: IndexReader, snapshot: IndexSnapshot, query_words: np.ndarray, 
 
 def run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree, weighting: WeightingOptions,
               features: Features, options: SearchOptions = SearchOptions(), roi: Roi | None = None,
-              extract_ms: float = 0.0) -> SearchResult:
+              extract_ms: float = 0.0, executor: Executor | None = None) -> SearchResult:
     """Answer one query with its `features`, everything read through `reader`.
 
-    `snapshot` must be the scoring state of the state `reader` sees.
+    `snapshot` must be the scoring state of the state `reader` sees; `executor`, when
+    given, verifies candidates in parallel (OpenCV and NumPy release the GIL).
     """
     if roi is not None:
         features = features.within(roi)
@@ -146,20 +151,57 @@ def run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree
     if verifying and pks.size:
         candidates = [int(pk) for pk in pks[: options.shortlist] if int(pk) in records]
         matches = _tentative_matches(reader, tree, features, words, candidates, options)
-        for i, pk in enumerate(pks[: options.shortlist]):
-            record = records.get(int(pk))
-            if record is None or int(pk) not in matches:
-                continue
-            db_kp, pair = matches[int(pk)]
-            result = verify_matches(options.verify.value, features.keypoints, db_kp, pair,
-                                    (record.width, record.height), options.verification, features.scale)
-            num_inliers[i], transforms[i] = result.num_inliers, result.query_from_db
+        position = {int(pk): i for i, pk in enumerate(pks)}
+        found = verify_candidates(
+            [(pk, *matches[pk], (records[pk].width, records[pk].height)) for pk in candidates if pk in matches],
+            options, features, executor)
+        for pk, result in found.items():
+            num_inliers[position[pk]], transforms[position[pk]] = result.num_inliers, result.query_from_db
     timing["verify"] = (time.perf_counter() - t) * 1e3
     order, score = order_candidates(bow, num_inliers, options.min_inliers)
     hits = [_hit(records[int(pks[i])], float(score[i]), float(bow[i]), int(num_inliers[i]), transforms[i],
                  options.min_inliers) for i in order[: options.top_k] if int(pks[i]) in records]
     timing["total"] = extract_ms + sum(v for k, v in timing.items() if k != "decode_extract")
     return SearchResult(hits, timing, features.num_features, features.width, features.height)
+
+
+#: A candidate to verify: pk, its keypoints `(M, 4)`, tentative matches `(K, 2)`, `(width, height)`.
+Candidate = tuple[int, np.ndarray, np.ndarray, tuple[int, int]]
+
+
+def verify_candidates(candidates: Sequence[Candidate], options: SearchOptions, features: Features,
+                      executor: Executor | None = None) -> dict[int, Verification]:
+    """Verify candidates, skipping those that cannot reach the top `options.top_k`.
+
+    A candidate's inliers are at most its tentative matches, and a verified hit's score is
+    its inliers plus a bag-of-words score below 1. So candidates are verified in waves, most
+    matches first, and once `top_k` hits are verified with at least `t` inliers, a candidate
+    with `m + 1 < t` matches can only rank below all of them and is left unverified: the
+    top `top_k` are exactly those of verifying everything. Results are as verifying each
+    candidate on its own, in any order (the verifiers are deterministic).
+    """
+    ordered = sorted(candidates, key=lambda c: -len(c[2]))
+    verified: list[int] = []
+    out: dict[int, Verification] = {}
+
+    def one(candidate: Candidate) -> tuple[int, Verification]:
+        pk, db_keypoints, pairs, size = candidate
+        return pk, verify_matches(options.verify.value, features.keypoints, db_keypoints, pairs, size,
+                                  options.verification, features.scale)
+
+    wave = max(8, 4 * (os.cpu_count() or 1))  # candidates per wave: keeps every thread busy
+    for start in range(0, len(ordered), wave):
+        batch = ordered[start:start + wave]
+        if len(verified) >= options.top_k:
+            bar = sorted(verified, reverse=True)[options.top_k - 1]
+            batch = [c for c in batch if len(c[2]) + 1 >= bar]
+            if not batch:
+                break
+        for pk, result in (executor.map(one, batch) if executor is not None else map(one, batch)):
+            out[pk] = result
+            if result.num_inliers >= options.min_inliers:
+                verified.append(result.num_inliers)
+    return out
 
 
 def _hit(record: ImageRecord, score: float, bow: float, num_inliers: int, transform: np.ndarray | None,

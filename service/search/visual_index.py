@@ -23,8 +23,10 @@ serialised within the process by a lock, and across processes by the database.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -91,10 +93,13 @@ def freeze_weighting(store: IndexStore, num_words: int, weighting: WeightingOpti
 class VisualIndex:
     """One index, opened on a location (a SQLite path or an SQLAlchemy URL)."""
 
-    def __init__(self, store: IndexStore, limits: DecodeOptions = DecodeOptions()) -> None:
+    def __init__(self, store: IndexStore, limits: DecodeOptions = DecodeOptions(), verify_threads: int = 0) -> None:
         """Prefer `open` and `create`. `limits` supplies the input limits (`max_pixels`,
-        `min_side`) of whoever serves the index; everything else comes from the index."""
+        `min_side`) of whoever serves the index; everything else comes from the index.
+        `verify_threads` verify a query's candidates in parallel (0 = one per core)."""
         self.store = store
+        threads = verify_threads or os.cpu_count() or 1
+        self._verifier = ThreadPoolExecutor(threads, thread_name_prefix="verify") if threads > 1 else None
         self._limits = limits
         self._tree: VocabularyTree | None = None
         self._settings = IndexSettings().with_limits(limits)
@@ -128,6 +133,8 @@ class VisualIndex:
         return cls(IndexStore(location, create=True), limits)
 
     def close(self) -> None:
+        if self._verifier is not None:
+            self._verifier.shutdown()
         self.store.close()
 
     def __enter__(self) -> VisualIndex:
@@ -260,7 +267,7 @@ class VisualIndex:
         tree = self.require_tree()
         with self.store.read() as reader:
             return run_query(reader, self._snapshot_for(reader), tree, self.weighting, features, options, roi,
-                             extract_ms)
+                             extract_ms, self._verifier)
 
     def live_image_ids(self) -> set[str]:
         return self.store.live_image_ids()
