@@ -69,3 +69,20 @@ def bench_ranking(
                                       code_dims=code_dims, seed=seed)
     result = run_ranking_benchmark(options, workdir, progress=True)
     typer.echo(json.dumps(result))
+
+
+@bench.command("build")
+def bench_build(
+    images_dir: Path = typer.Argument(..., help="Folder of images to build an index of."),
+    workers: int = typer.Option(0, help="Extraction processes (0 = one per core)."),
+    workdir: Optional[Path] = typer.Option(None, help="Where to put the indexes (default: a temporary folder)."),
+    quiet: bool = QuietOption,
+) -> None:
+    """Build throughput against pure SIFT extraction of a folder; prints a JSON line last."""
+    from viewfinder.indexer.build import BuildOptions
+    from viewfinder.service.evaluation.build_benchmark import BuildBenchmarkOptions, run_build_benchmark
+
+    with reported_errors():
+        result = run_build_benchmark(images_dir, BuildBenchmarkOptions(build=BuildOptions(workers=workers)),
+                                     workdir, progress=not quiet)
+    typer.echo(json.dumps(result))
