@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -26,7 +27,8 @@ from tqdm import tqdm
 from viewfinder.indexer.decode import ImageDecodeError
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
 from viewfinder.indexer.features import Features, extract_features
-from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, prepare_entry
+from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, entry_from_features, prepare_entry
+from viewfinder.indexer.thumbnail import make_thumbnail
 from viewfinder.indexer.vocabulary import VocabularyOptions, VocabularyTree, sample_descriptors, train_vocabulary
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.storage.catalogue import NewImage
@@ -119,23 +121,58 @@ def _read(path: Path) -> bytes:
         return f.read()
 
 
-def _index_one(item: tuple[str, str]) -> NewImage | tuple[str, str]:
-    image_id, path = item
+def save_features(path: Path, features: Features, **extra: float) -> None:
+    """Write `features` (and scalar `extra` values) to an `.npz` file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, keypoints=features.keypoints, descriptors=features.descriptors,
+             size=np.array([features.width, features.height]), scale=np.array([features.scale]),
+             **{k: np.array([v]) for k, v in extra.items()})
+
+
+def load_features(path: Path) -> tuple[Features, dict[str, float]]:
+    """What `save_features` wrote: the features and the `extra` values."""
+    with np.load(path) as z:
+        extra = {k: float(z[k][0]) for k in z.files if k not in ("keypoints", "descriptors", "size", "scale")}
+        scale = float(z["scale"][0]) if "scale" in z.files else 1.0
+        return Features(z["keypoints"], z["descriptors"], int(z["size"][0]), int(z["size"][1]), scale), extra
+
+
+def _failure(image_id: str, exc: Exception) -> tuple[str, str]:
+    if isinstance(exc, (ImageDecodeError, OSError)):
+        return image_id, str(exc)
+    return image_id, f"{type(exc).__name__}: {exc}"
+
+
+def _index_one(item: tuple[str, str, str]) -> NewImage | tuple[str, str]:
+    """One image's entry; from its features cached by the training pass when there are."""
+    image_id, path, cached = item
     try:
         assert _worker_tree is not None
-        return prepare_entry(image_id, _read(Path(path)), _worker_tree, _worker_options, source_path=path)
-    except (ImageDecodeError, OSError) as exc:
-        return image_id, str(exc)
+        data = _read(Path(path))
+        if not cached:
+            return prepare_entry(image_id, data, _worker_tree, _worker_options, source_path=path)
+        features, _ = load_features(Path(cached))
+        thumbnail = make_thumbnail(data, _worker_options.thumbnail_side) if _worker_options.thumbnails else None
+        return entry_from_features(image_id, features, _worker_tree, path, thumbnail_jpeg=thumbnail)
     except Exception as exc:  # noqa: BLE001 — one bad file must not stop the job
-        return image_id, f"{type(exc).__name__}: {exc}"
+        return _failure(image_id, exc)
 
 
-def _descriptors_one(item: tuple[str, str]) -> np.ndarray | tuple[str, str]:
-    image_id, path = item
+def _training_sample_one(item: tuple[str, str, str, int, int]) -> np.ndarray | tuple[str, str]:
+    """Extract one training image, keep its features in `cache` (when given) for the
+    indexing pass, and return a seeded sample of at most `quota` of its descriptors."""
+    image_id, path, cache, seed, quota = item
     try:
-        return extract_features(_read(Path(path)), _worker_options.features).descriptors
+        features = extract_features(_read(Path(path)), _worker_options.features)
     except Exception as exc:  # noqa: BLE001
-        return image_id, str(exc)
+        return _failure(image_id, exc)
+    if cache:
+        save_features(Path(cache), features)
+    descriptors = features.descriptors
+    if descriptors.shape[0] > quota:
+        chosen = np.random.default_rng(seed).choice(descriptors.shape[0], quota, replace=False)
+        descriptors = descriptors[np.sort(chosen)]
+    return descriptors
 
 
 def _features_one(item: tuple[str, str]) -> tuple[Features | str, float]:
@@ -157,7 +194,7 @@ def extract_many(paths: Sequence[Path], options: IndexingOptions = IndexingOptio
                     desc=desc, unit="img", disable=not progress)
 
 
-def _parallel(fn, items: Sequence[tuple[str, str]], workers: int, tree: VocabularyTree | None,
+def _parallel(fn, items: Sequence[tuple], workers: int, tree: VocabularyTree | None,
               options: IndexingOptions) -> Iterator:
     workers = workers or os.cpu_count() or 1
     if workers == 1:
@@ -176,16 +213,26 @@ def _parallel(fn, items: Sequence[tuple[str, str]], workers: int, tree: Vocabula
 
 # -- jobs ------------------------------------------------------------------------------
 def train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
-                progress: bool = True) -> VocabularyTree:
+                progress: bool = True, cache: Path | None = None) -> VocabularyTree:
     """Train the vocabulary on a seeded sample of `files` and store it in the index, with
-    the settings (`options.indexing`, `options.weighting`) its images will be indexed with."""
+    the settings (`options.indexing`, `options.weighting`) its images will be indexed with.
+
+    Memory is bounded by `max_training_descriptors`: each worker returns a seeded sample
+    of at most `max_training_descriptors / len(sample)` descriptors of its image, never
+    all of them. With `cache`, every sampled image's features are also written there
+    (`<cache>/<position>.npz`, in sample order), so that indexing need not extract them
+    again.
+    """
     rng = np.random.default_rng(options.vocabulary.seed)
     sample = list(files)
     if len(sample) > options.train_images:
         sample = [sample[i] for i in sorted(rng.choice(len(sample), options.train_images, replace=False))]
-    items = [(image_id, str(path)) for image_id, path in sample]
+    quota = max(1, -(-options.vocabulary.max_training_descriptors // max(len(sample), 1)))
+    seeds = rng.integers(2**31 - 1, size=len(sample))
+    items = [(image_id, str(path), str(cache / f"{i}.npz") if cache else "", int(seeds[i]), quota)
+             for i, (image_id, path) in enumerate(sample)]
     descriptor_sets = []
-    for result in tqdm(_parallel(_descriptors_one, items, options.workers, None, options.indexing),
+    for result in tqdm(_parallel(_training_sample_one, items, options.workers, None, options.indexing),
                        total=len(items), desc="features for vocabulary", unit="img", disable=not progress):
         if isinstance(result, np.ndarray):
             descriptor_sets.append(result)
@@ -208,17 +255,29 @@ def build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options:
     """Index every `(image_id, path)` not yet in the index; train a vocabulary first if
     the index has none. Images are extracted with the settings the index records (for a
     new index, `options.indexing`). Safe to interrupt and re-run."""
+    with tempfile.TemporaryDirectory(prefix="viewfinder-features-") as cache:
+        return _build_index(target, files, options, progress, Path(cache))
+
+
+def _build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions, progress: bool,
+                 cache: Path) -> BuildSummary:
     start = time.perf_counter()
     summary = BuildSummary()
     tree = target.tree
+    cached: dict[str, str] = {}
     if tree is None:
         if not files:
             raise ValueError("no images to train a vocabulary on")
-        tree = train_index(target, files, options, progress)
+        # A sample that is the whole collection is extracted once, for training and indexing.
+        reuse = len(files) <= options.train_images
+        tree = train_index(target, files, options, progress, cache if reuse else None)
+        if reuse:  # the sample is `files`, in order; an image that failed has no file
+            cached = {image_id: str(cache / f"{i}.npz") for i, (image_id, _) in enumerate(files)
+                      if (cache / f"{i}.npz").exists()}
         summary.trained = True
     indexing = target.settings.indexing
     done = target.live_image_ids()
-    pending = [(image_id, str(path)) for image_id, path in files if image_id not in done]
+    pending = [(image_id, str(path), cached.get(image_id, "")) for image_id, path in files if image_id not in done]
     summary.skipped = len(files) - len(pending)
     batch: list[NewImage] = []
     bar = tqdm(total=len(pending), desc="indexing", unit="img", disable=not progress)

@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from viewfinder.indexer.build import BuildOptions, extract_many
+from viewfinder.indexer.build import BuildOptions, extract_many, load_features, save_features
 from viewfinder.indexer.indexing import IndexingOptions
 from viewfinder.indexer.features import Features
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
@@ -67,21 +67,15 @@ def query_features(benchmarks: list[Benchmark], workdir: Path, indexing: Indexin
     for name, path in wanted.items():
         cache = _cache_path(workdir, name)
         if cache.exists():
-            with np.load(cache) as z:
-                scale = float(z["scale"][0]) if "scale" in z.files else 1.0
-                out[name] = (Features(z["keypoints"], z["descriptors"], int(z["size"][0]), int(z["size"][1]), scale),
-                             float(z["seconds"][0]))
+            features, extra = load_features(cache)
+            out[name] = (features, extra["seconds"])
         else:
             missing.append(name)
     results = extract_many([wanted[n] for n in missing], indexing, workers, progress, desc="query features")
     for name, (features, seconds) in zip(missing, results):
         if isinstance(features, str):
             raise ValueError(f"query {name} cannot be read: {features}")
-        cache = _cache_path(workdir, name)
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(cache, keypoints=features.keypoints, descriptors=features.descriptors,
-                 size=np.array([features.width, features.height]), seconds=np.array([seconds]),
-                 scale=np.array([features.scale]))
+        save_features(_cache_path(workdir, name), features, seconds=seconds)
         out[name] = (features, seconds)
     return out
 

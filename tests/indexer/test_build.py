@@ -315,3 +315,62 @@ def test_an_in_process_build_leaves_opencv_threads_alone(built_index, scene_fold
         build_folder(index, scene_folder, BUILD_OPTIONS, progress=False)
         assert cv2.getNumThreads() == 3
 
+
+
+# -- training: bounded memory, one extraction ------------------------------------------------
+def test_training_keeps_a_per_image_quota_of_descriptors(scene_folder, new_index, monkeypatch):
+    import viewfinder.indexer.build as build_module
+
+    seen = {}
+    original = build_module.train_vocabulary
+
+    def spy(descriptors, options, progress=False):
+        seen["count"] = descriptors.shape[0]
+        return original(descriptors, options, progress)
+
+    monkeypatch.setattr(build_module, "train_vocabulary", spy)
+    budget = 800
+    options = replace(BUILD_OPTIONS, vocabulary=replace(BUILD_OPTIONS.vocabulary, max_training_descriptors=budget))
+    sets = []
+    original_sample = build_module._training_sample_one
+
+    def sample_spy(item):
+        result = original_sample(item)
+        sets.append(result)
+        return result
+
+    monkeypatch.setattr(build_module, "_training_sample_one", sample_spy)
+    build_folder(new_index, scene_folder, options, progress=False)
+    quota = -(-budget // NUM_SCENES)
+    assert len(sets) == NUM_SCENES and all(s.shape[0] <= quota for s in sets)
+    assert any(s.shape[0] == quota for s in sets)  # scenes have more features than the quota
+    assert seen["count"] <= budget
+
+
+def test_a_collection_that_is_its_own_training_sample_is_extracted_once(built_index, scene_folder, tmp_path,
+                                                                        monkeypatch):
+    """Training extracts every image; indexing then reuses those features: one
+    extraction per image, and the same entries as extracting again."""
+    import viewfinder.indexer.build as build_module
+
+    calls = []
+    original = build_module.extract_features
+
+    def counting(data, options):
+        calls.append(len(data))
+        return original(data, options)
+
+    monkeypatch.setattr(build_module, "extract_features", counting)
+    monkeypatch.setattr("viewfinder.indexer.indexing.extract_features", counting)
+    with VisualIndex.create(tmp_path / "once.sqlite") as once:
+        summary = build_folder(once, scene_folder, BUILD_OPTIONS, progress=False)
+        assert summary.trained and summary.indexed == NUM_SCENES
+        assert len(calls) == NUM_SCENES
+        assert once.store.thumbnail(SCENE_IDS[0])[:2] == b"\xff\xd8"  # thumbnails all the same
+        with _index_with_tree(tmp_path / "again.sqlite", once) as again:
+            build_folder(again, scene_folder, BUILD_OPTIONS, progress=False)
+            assert len(calls) == 2 * NUM_SCENES  # without training: extracted while indexing
+            reused, extracted = _words_by_id(once.store), _words_by_id(again.store)
+    assert reused.keys() == extracted.keys() == set(SCENE_IDS)
+    for image_id in reused:
+        np.testing.assert_array_equal(reused[image_id], extracted[image_id])
