@@ -120,12 +120,13 @@ class VisualIndex:
         store = IndexStore(location, create=False)
         try:
             index = cls(store, limits)
-            if require_vocabulary:
-                index.require_tree()
-            return index
         except Exception:
             store.close()
             raise
+        if require_vocabulary and index.tree is None:
+            index.close()
+            index.require_tree()  # raises, saying what to do
+        return index
 
     @classmethod
     def create(cls, location: str | Path, limits: DecodeOptions = DecodeOptions()) -> VisualIndex:
