@@ -8,14 +8,31 @@ The tree is held as flat arrays so that quantisation descends all descriptors at
 
 Node 0 is the root. A node whose training set is too small to split becomes a leaf above
 the maximum depth, so leaves may sit at different depths.
+
+Training (`train_vocabulary`) runs one k-means per node, level by level, with the engine of
+`VocabularyOptions.kmeans`:
+
+- `"faiss"` (default): faiss k-means (k-means++ seeding, Lloyd iterations in C++) on at most
+  `branching × max_points_per_centre` sampled members of a node, then every member is
+  assigned to its nearest centre. Much faster than scikit-learn on the ~10⁵ small nodes of
+  a deep tree, whose cost is per-call overhead. Falls back to `"sklearn"` (with a warning)
+  when faiss is not installed.
+- `"sklearn"`: one scikit-learn `KMeans` per node on all its members, seeded in breadth-first
+  order from the options' seed: the trees trained before the faiss engine, bit for bit.
+
+Both are deterministic for a given seed; the two engines give different trees.
 """
 
 from __future__ import annotations
 
 import io
-from collections import deque
 import json
-from dataclasses import asdict, dataclass
+import os
+import warnings
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -37,6 +54,8 @@ class VocabularyOptions:
     kmeans_iterations: int = 20  # Lloyd iterations per node
     min_descriptors_to_split: int = 0  # a node with fewer descriptors stays a leaf; 0 → branching + 1
     seed: int = 0  # seeds the sample and every k-means
+    kmeans: str = "faiss"  # k-means engine: "faiss", or "sklearn" (slow; the trees of before faiss)
+    max_points_per_centre: int = 256  # faiss: a node's k-means fits ≤ branching × this many members; 0 = all
 
 
 @dataclass(frozen=True)
@@ -169,7 +188,9 @@ class VocabularyTree:
             if version != VOCABULARY_FORMAT_VERSION:
                 raise ValueError(f"vocabulary format {version} is not supported "
                                  f"(expected {VOCABULARY_FORMAT_VERSION})")
-            options = VocabularyOptions(**json.loads(z["options"].tobytes().decode()))
+            fields = json.loads(z["options"].tobytes().decode())
+            fields.setdefault("kmeans", "sklearn")  # a tree stored before the faiss engine
+            options = VocabularyOptions(**fields)
             code = DescriptorCode.from_bytes(z["code"].tobytes()) if "code" in z.files else None
             return cls(z["centers"], z["children"], z["words"], options, code)
 
@@ -183,19 +204,40 @@ def sample_descriptors(descriptor_sets: list[np.ndarray], max_count: int,
     return np.ascontiguousarray(all_desc, dtype=np.float32)
 
 
+#: Engines of `VocabularyOptions.kmeans`.
+KMEANS_ENGINES = ("faiss", "sklearn")
+
+#: faiss: a node with at least this many members × branching is clustered on all threads
+#: (OpenMP inside faiss), one node at a time; smaller nodes, most of a tree, are clustered
+#: one thread each, several nodes at once, in batches of about `_BATCH_MEMBERS` members.
+_OPENMP_MIN_DISTANCES = 1 << 21
+_BATCH_MEMBERS = 1 << 15
+#: Members assigned per faiss search on a node fitted on a sample (bounds the gathered copy).
+_ASSIGN_CHUNK = 1 << 16
+
+#: `split_level(nodes, members)`: the `(labels, centres)` of each node's k-means, in order.
+_SplitLevel = Callable[[list[int], list[np.ndarray]], Iterator[tuple[np.ndarray, np.ndarray]]]
+
+
 def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = VocabularyOptions(),
                      progress: bool = False) -> VocabularyTree:
     """Train a vocabulary tree by recursive k-means on `(N, D) float32` descriptors.
 
-    Each node's descriptors are split by scikit-learn k-means (k-means++ seeding) into
-    `branching` clusters, breadth first, down to `depth` levels (Nistér & Stewénius 2006,
-    §3). Deterministic for a given `options.seed`.
-    """
-    from sklearn.cluster import KMeans  # imported here: scikit-learn costs seconds to import
+    Each node's descriptors are split into `branching` clusters, breadth first, down to
+    `depth` levels (Nistér & Stewénius 2006, §3), by the engine of `options.kmeans` (see the
+    module docstring). Deterministic for a given `options.seed` and engine, whatever the
+    number of threads. The returned tree's options name the engine actually used
+    (`"sklearn"` after a fallback).
 
+    The progress bar counts descriptor-levels: each descriptor once per level it is
+    clustered at, and all its remaining levels at once when its node stops splitting, so
+    the total is descriptors × depth.
+    """
     k, depth = options.branching, options.depth
     if k < 2 or depth < 1:
         raise ValueError("branching must be ≥ 2 and depth ≥ 1")
+    if options.kmeans not in KMEANS_ENGINES:
+        raise ValueError(f"kmeans must be one of {KMEANS_ENGINES}, got {options.kmeans!r}")
     rng = np.random.default_rng(options.seed)
     x = descriptors
     if x.shape[0] > options.max_training_descriptors:
@@ -203,41 +245,225 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
     x = np.ascontiguousarray(x, dtype=np.float32)
     if x.shape[0] < k:
         raise ValueError(f"need at least {k} descriptors to train a vocabulary, got {x.shape[0]}")
-    min_split = options.min_descriptors_to_split or k + 1
+    # A node of fewer than k descriptors cannot be split into k clusters.
+    min_split = max(options.min_descriptors_to_split or k + 1, k)
 
-    centers: list[np.ndarray] = [x.mean(axis=0)]
-    children: list[list[int]] = [[]]
-    level_of = [0]
-    queue: deque[tuple[int, np.ndarray]] = deque([(0, np.arange(x.shape[0]))])
-    bar = tqdm(total=x.shape[0] * depth, desc="vocabulary", unit="desc", disable=not progress,
-               unit_scale=True)
-    while queue:
-        node, members = queue.popleft()
-        level = level_of[node]
-        if level >= depth or members.size < min_split:
-            bar.update(members.size * (depth - level))
-            continue
-        km = KMeans(n_clusters=k, n_init=1, max_iter=options.kmeans_iterations,
-                    random_state=int(rng.integers(2**31 - 1)))
-        labels = km.fit_predict(x[members])
-        bar.update(members.size)
-        for c in range(k):
-            child_members = members[labels == c]
-            if child_members.size == 0:
-                continue
-            child = len(centers)
-            centers.append(km.cluster_centers_[c])
-            children.append([])
-            level_of.append(level + 1)
-            children[node].append(child)
-            queue.append((child, child_members))
-    bar.close()
+    engine, faiss = options.kmeans, None
+    if engine == "faiss":
+        try:
+            import faiss  # imported here, like scikit-learn: both cost seconds to import
+        except ImportError:
+            warnings.warn("faiss is not installed: the vocabulary is trained with scikit-learn, "
+                          "which is much slower (pip install faiss-cpu)", RuntimeWarning, stacklevel=2)
+            engine = "sklearn"
+    options = replace(options, kmeans=engine)
 
-    num_nodes = len(centers)
-    child_table = np.full((num_nodes, k), -1, np.int32)
-    for node, kids in enumerate(children):
-        child_table[node, : len(kids)] = kids
-    is_leaf = child_table[:, 0] < 0
-    words = np.full(num_nodes, -1, np.int32)
+    bar = tqdm(total=x.shape[0] * depth, desc=f"vocabulary {k}^{depth} ({engine}), descriptor-levels",
+               unit="desc", disable=not progress, unit_scale=True)
+    with ExitStack() as stack:
+        stack.callback(bar.close)
+        if faiss is not None:
+            split_level = stack.enter_context(_FaissKMeans(faiss, x, options)).split_level
+        else:
+            split_level = _sklearn_kmeans(x, options, rng)
+        centers, children = _grow(x, k, depth, min_split, split_level, bar)
+    is_leaf = children[:, 0] < 0
+    words = np.full(children.shape[0], -1, np.int32)
     words[is_leaf] = np.arange(int(is_leaf.sum()), dtype=np.int32)
-    return VocabularyTree(np.asarray(centers, np.float32), child_table, words, options)
+    return VocabularyTree(centers, children, words, options)
+
+
+def _grow(x: np.ndarray, k: int, depth: int, min_split: int, split_level: _SplitLevel,
+          bar: tqdm) -> tuple[np.ndarray, np.ndarray]:
+    """Grow the tree breadth first, one level at a time: `(centers, children)` arrays.
+
+    A level is held as one permutation of the descriptors, node after node, with the
+    members per node; node ids are given in breadth-first order, so a level's nodes have
+    consecutive ids and children have larger ids than their parent.
+    """
+    centres: list[np.ndarray] = [x.mean(axis=0, keepdims=True)]
+    parents: list[int] = []
+    rows: list[np.ndarray] = []
+    perm = np.arange(x.shape[0])  # the level's descriptors, node after node
+    sizes = np.array([x.shape[0]])  # descriptors per node of the level
+    first = 0  # id of the level's first node
+    next_id = 1
+    for level in range(depth):
+        splits = sizes >= min_split
+        bar.update(int(sizes[~splits].sum()) * (depth - level))  # leaves above the maximum depth
+        if not splits.any():
+            break
+        bounds = np.concatenate([[0], np.cumsum(sizes)]).tolist()
+        nodes = np.flatnonzero(splits).tolist()
+        members = [perm[bounds[i]:bounds[i + 1]] for i in nodes]
+        child_perm = np.empty(int(sizes[splits].sum()), np.int64)
+        child_sizes: list[np.ndarray] = []
+        offset, level_first = 0, next_id
+        results = split_level([first + i for i in nodes], members)
+        for i, node_members, (labels, node_centres) in zip(nodes, members, results):
+            counts = np.bincount(labels, minlength=k)
+            child_perm[offset:offset + node_members.size] = node_members[np.argsort(labels, kind="stable")]
+            offset += node_members.size
+            used = np.flatnonzero(counts)  # an empty cluster makes no child
+            row = np.full(k, -1, np.int32)
+            row[:used.size] = np.arange(next_id, next_id + used.size)
+            next_id += used.size
+            parents.append(first + i)
+            rows.append(row)
+            child_sizes.append(counts[used])
+            centres.append(np.asarray(node_centres, np.float32)[used])
+            bar.update(node_members.size)
+        perm, sizes, first = child_perm, np.concatenate(child_sizes), level_first
+    children = np.full((next_id, k), -1, np.int32)
+    if rows:
+        children[parents] = np.stack(rows)
+    return np.concatenate(centres).astype(np.float32, copy=False), children
+
+
+def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Generator) -> _SplitLevel:
+    """scikit-learn k-means (k-means++ seeding) of each node on all its members, one node
+    at a time, seeded from `rng` in breadth-first order: the trees of before faiss."""
+    from sklearn.cluster import KMeans  # imported here: scikit-learn costs seconds to import
+
+    def split_level(nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for node_members in members:
+            km = KMeans(n_clusters=options.branching, n_init=1, max_iter=options.kmeans_iterations,
+                        random_state=int(rng.integers(2**31 - 1)))
+            labels = km.fit_predict(x if node_members.size == x.shape[0] else x[node_members])
+            yield labels, km.cluster_centers_
+
+    return split_level
+
+
+class _FaissKMeans:
+    """faiss k-means of the nodes: k-means++ seeding, then at most `kmeans_iterations` Lloyd
+    steps (fewer once the objective stops changing) on at most
+    `branching × max_points_per_centre` of a node's members, sampled with a seed drawn
+    from the options' seed and the node id; then every member goes to its nearest centre.
+
+    Each node's result depends on nothing else, so nodes are clustered in parallel: large
+    ones one at a time on all threads, small ones one thread each in a thread pool (faiss
+    releases the GIL). The threads are the cores that threadpoolctl-style limits allow;
+    faiss's OpenMP setting is restored on exit.
+    """
+
+    def __init__(self, faiss, x: np.ndarray, options: VocabularyOptions):
+        self.faiss, self.x, self.options = faiss, x, options
+        cp = faiss.ClusteringParameters()
+        cp.niter = options.kmeans_iterations
+        cp.min_points_per_centroid = 1  # small nodes are normal in a tree: no warning
+        cp.max_points_per_centroid = 1 << 30  # sampling is done here, reproducibly
+        # Recent faiss seeds by k-means++ itself; with older faiss the same D² sampling runs in numpy.
+        self.native_plusplus = hasattr(faiss, "ClusteringInitMethod_KMEANS_PLUS_PLUS")
+        if self.native_plusplus:
+            cp.init_method = faiss.ClusteringInitMethod_KMEANS_PLUS_PLUS
+        self.cp = cp
+        per_centre = options.max_points_per_centre
+        self.cap = options.branching * per_centre if per_centre > 0 else 0
+        self.threads = _thread_budget()
+        self.pool: ThreadPoolExecutor | None = None
+
+    def __enter__(self) -> "_FaissKMeans":
+        self.saved_threads = self.faiss.omp_get_max_threads()
+        if self.threads > 1:
+            self.pool = ThreadPoolExecutor(self.threads, thread_name_prefix="vocabulary")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+        self.faiss.omp_set_num_threads(self.saved_threads)
+
+    def split_level(self, nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        k = self.options.branching
+        large = [m.size * k >= _OPENMP_MIN_DISTANCES for m in members]
+        self.faiss.omp_set_num_threads(self.threads)
+        done = {i: self._split(nodes[i], members[i]) for i in range(len(nodes)) if large[i]}
+        small = [i for i in range(len(nodes)) if not large[i]]
+        batches, batch, batch_members = [], [], 0
+        for i in small:
+            batch.append(i)
+            batch_members += members[i].size
+            if batch_members >= _BATCH_MEMBERS:
+                batches.append(batch)
+                batch, batch_members = [], 0
+        if batch:
+            batches.append(batch)
+        work = [([nodes[i] for i in b], [members[i] for i in b]) for b in batches]
+        if self.pool is not None and len(batches) > 1:
+            batch_results = self.pool.map(self._split_batch, work)
+        else:
+            batch_results = map(self._split_batch, work)
+        small_results = (result for results in batch_results for result in results)
+        for i in range(len(nodes)):
+            yield done.pop(i) if large[i] else next(small_results)
+
+    def _split_batch(self, work: tuple[list[int], list[np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        self.faiss.omp_set_num_threads(1)  # OpenMP's setting is per thread
+        index = self.faiss.IndexFlatL2(self.x.shape[1])
+        return [self._split(node, node_members, index) for node, node_members in zip(*work)]
+
+    def _split(self, node: int, members: np.ndarray, index=None) -> tuple[np.ndarray, np.ndarray]:
+        faiss, x, k = self.faiss, self.x, self.options.branching
+        index = index if index is not None else faiss.IndexFlatL2(x.shape[1])
+        seed = _node_seed(self.options.seed, node)
+        sampled = 0 < self.cap < members.size
+        rng = np.random.default_rng(seed) if sampled or not self.native_plusplus else None
+        fit = members[np.sort(rng.choice(members.size, self.cap, replace=False))] if sampled else members
+        xs = x if fit.size == x.shape[0] else x[fit]  # the root: no copy of everything
+        clustering = faiss.Clustering(x.shape[1], k, self.cp)
+        clustering.seed = seed
+        if not self.native_plusplus:
+            faiss.copy_array_to_vector(_kmeans_plusplus(xs, k, rng).ravel(), clustering.centroids)
+        index.reset()
+        clustering.train(xs, index)  # leaves the final centres in the index
+        if sampled:
+            labels = np.empty(members.size, np.int64)
+            for start in range(0, members.size, _ASSIGN_CHUNK):
+                chunk = members[start:start + _ASSIGN_CHUNK]
+                labels[start:start + chunk.size] = index.search(x[chunk], 1)[1][:, 0]
+        else:
+            labels = index.search(xs, 1)[1][:, 0]
+        return labels, faiss.vector_float_to_array(clustering.centroids).reshape(k, x.shape[1])
+
+
+def _kmeans_plusplus(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """`(k, D)` seeds by D² sampling (Arthur & Vassilvitskii 2007) of `(n ≥ k, D)` points."""
+    n = x.shape[0]
+    sq = np.einsum("nd,nd->n", x, x)
+    seeds = np.empty((k, x.shape[1]), np.float32)
+    closest = np.full(n, np.inf, np.float32)
+    pick = int(rng.integers(n))
+    for c in range(k):
+        seeds[c] = x[pick]
+        np.minimum(closest, np.maximum(sq + sq[pick] - 2.0 * (x @ x[pick]), 0.0), out=closest)
+        cumulative = np.cumsum(closest, dtype=np.float64)
+        if cumulative[-1] > 0:
+            pick = min(int(np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right")), n - 1)
+        else:  # every point already is a seed
+            pick = int(rng.integers(n))
+    return seeds
+
+
+def _node_seed(seed: int, node: int) -> int:
+    """A 31-bit seed for the k-means of `node`, mixed from the training seed (splitmix64)."""
+    mask = (1 << 64) - 1
+    z = (seed * 0x9E3779B97F4A7C15 + (node + 1) * 0xD1B54A32D192ED03) & mask
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & mask
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+    return (z ^ (z >> 31)) & 0x7FFFFFFF
+
+
+def _thread_budget() -> int:
+    """Threads for faiss: the usable cores, capped by the current limits of the BLAS and
+    OpenMP libraries already loaded (`threadpoolctl.threadpool_limits`, `OMP_NUM_THREADS`…)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    try:
+        from threadpoolctl import threadpool_info
+        limits = [int(info["num_threads"]) for info in threadpool_info() if info.get("num_threads")]
+    except Exception:  # threadpoolctl (a scikit-learn dependency) missing or failing: no limit
+        limits = []
+    return max(1, min([cores, *limits]))

@@ -86,3 +86,40 @@ def bench_build(
         result = run_build_benchmark(images_dir, BuildBenchmarkOptions(build=BuildOptions(workers=workers)),
                                      workdir, progress=not quiet)
     typer.echo(json.dumps(result))
+
+
+@bench.command("scale")
+def bench_scale(
+    benchmarks: list[Path] = typer.Argument(..., help="benchmark.json files (or their folders)."),
+    distractors: int = typer.Option(..., "--distractors", min=0, help="Distractor images added to the index."),
+    workdir: Path = typer.Option(..., "--workdir", help="Folder for the index, the distractor pool and cached "
+                                                        "query features (reused by a re-run with the same "
+                                                        "benchmarks, --distractors and --seed)."),
+    report: Path = typer.Option(..., "--report", help="Write the JSON report here."),
+    verify: VerifyMode = VerifyOption,
+    seed: int = typer.Option(0, help="Seed of the distractors (and of the demo-photo pool views)."),
+    distractor_images: Optional[Path] = typer.Option(
+        None, "--distractor-images", help="A folder of photos unrelated to the benchmarks to draw the distractors' "
+                                          "descriptors from (default: views of scikit-image's photos)."),
+    workers: int = typer.Option(0, min=0, help="Extraction and distractor processes (0 = one per core)."),
+    quiet: bool = QuietOption,
+) -> None:
+    """Quality, speed and size of one index of the benchmarks plus N synthetic distractors
+    made of real RootSIFT descriptors; prints a summary and writes eval's report plus sizes
+    per table, build times and peak memory."""
+    from dataclasses import replace
+
+    from viewfinder.indexer.build import BuildOptions
+    from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, write_report
+    from viewfinder.service.evaluation.scale_benchmark import (ScaleBenchmarkOptions, format_summary,
+                                                               run_scale_benchmark)
+    from viewfinder.service.search.query import SearchOptions
+
+    options = ScaleBenchmarkOptions(num_distractors=distractors, seed=seed,
+                                    search=replace(SearchOptions(top_k=RANKING_LENGTH), verify=verify),
+                                    build=BuildOptions(workers=workers), distractor_images=distractor_images)
+    with reported_errors():
+        result = run_scale_benchmark(benchmarks, workdir, options, progress=not quiet)
+        write_report(result, report)
+    typer.echo(format_summary(result))
+    typer.echo(f"report: {report}")

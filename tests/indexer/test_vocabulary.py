@@ -295,3 +295,187 @@ def test_assign_cells_adds_the_nearest_other_cells(tree, random_descriptors):
         assert list(cells[i, 1:]) == others[:2]
     np.testing.assert_array_equal(tree.assign_cells(x, words, 2, 1)[:, 0], cells[:, 0])
     assert tree.assign_cells(x[:0], words[:0], 2, 2).shape[0] == 0
+
+
+# -- k-means engines -------------------------------------------------------------------------
+def _paths(tree: VocabularyTree, x: np.ndarray) -> np.ndarray:
+    """`(N, depth + 1)` node of each descriptor at each level by greedy descent with float64
+    distances (−1 below its leaf)."""
+    centres = tree.centers.astype(np.float64)
+    paths = np.full((len(x), tree.options.depth + 1), -1, np.int64)
+    for i, d in enumerate(x.astype(np.float64)):
+        node, level = 0, 0
+        paths[i, 0] = 0
+        while tree.words[node] < 0:
+            kids = tree.children[node][tree.children[node] >= 0]
+            node = int(kids[np.argmin(((centres[kids] - d) ** 2).sum(axis=1))])
+            level += 1
+            paths[i, level] = node
+    return paths
+
+
+def _quantisation_mse(tree: VocabularyTree, x: np.ndarray) -> float:
+    leaf_of_word = np.empty(tree.num_words, np.int64)
+    leaf_of_word[tree.words[tree.words >= 0]] = np.flatnonzero(tree.words >= 0)
+    return float(((x - tree.centers[leaf_of_word[tree.quantize(x)]]) ** 2).sum(axis=1).mean())
+
+
+def _same_tree(a: VocabularyTree, b: VocabularyTree) -> bool:
+    return (a.centers.shape == b.centers.shape and np.array_equal(a.centers, b.centers)
+            and np.array_equal(a.children, b.children) and np.array_equal(a.words, b.words))
+
+
+def test_the_default_engine_is_faiss(tree):
+    pytest.importorskip("faiss")
+    assert VocabularyOptions().kmeans == "faiss" and tree.options.kmeans == "faiss"
+
+
+def test_faiss_training_is_deterministic_for_a_seed(random_descriptors):
+    pytest.importorskip("faiss")
+    options = VocabularyOptions(branching=4, depth=3, seed=7, kmeans="faiss")
+    a = train_vocabulary(random_descriptors, options)
+    assert _same_tree(a, train_vocabulary(random_descriptors, options))
+    assert not _same_tree(a, train_vocabulary(random_descriptors, VocabularyOptions(
+        branching=4, depth=3, seed=8, kmeans="faiss")))
+
+
+def test_faiss_training_does_not_depend_on_the_thread_count(random_descriptors, monkeypatch):
+    faiss = pytest.importorskip("faiss")
+    from viewfinder.indexer import vocabulary
+
+    # Small thresholds so that this small tree uses both paths: the top nodes on OpenMP
+    # threads, the others in batches of a few nodes on the thread pool.
+    monkeypatch.setattr(vocabulary, "_OPENMP_MIN_DISTANCES", 1000)
+    monkeypatch.setattr(vocabulary, "_BATCH_MEMBERS", 50)
+    options = VocabularyOptions(branching=3, depth=4, seed=4, kmeans="faiss")
+    one = train_vocabulary(random_descriptors, options)  # under the autouse one-thread limit
+    before = faiss.omp_get_max_threads()
+    with threadpool_limits(limits=2):
+        assert _same_tree(one, train_vocabulary(random_descriptors, options))
+    assert faiss.omp_get_max_threads() == before  # faiss's OpenMP setting is restored
+
+
+def test_faiss_tree_is_consistent_with_greedy_descent(random_descriptors):
+    """Run to convergence on all members: every training descriptor sits under the nearest
+    of its parent's children at every level, every node holds the descriptors that descend
+    into it and its centre is their mean (a k-means fixed point at every node)."""
+    pytest.importorskip("faiss")
+    x = random_descriptors
+    tree = train_vocabulary(x, VocabularyOptions(branching=3, depth=4, seed=2, kmeans_iterations=200,
+                                                 max_points_per_centre=0, kmeans="faiss"))
+    paths = _paths(tree, x)
+    counts = np.bincount(paths[paths >= 0], minlength=len(tree.words))
+    assert counts[0] == len(x) and np.all(counts > 0)  # no node without training descriptors
+    for node in range(1, len(tree.words)):
+        on_path = (paths == node).any(axis=1)
+        np.testing.assert_allclose(tree.centers[node], x[on_path].mean(axis=0), atol=1e-5)
+    # Leaf counts from the tree's own quantiser match, and children partition their parent.
+    leaves = np.flatnonzero(tree.words >= 0)
+    np.testing.assert_array_equal(np.bincount(tree.quantize(x), minlength=tree.num_words),
+                                  counts[leaves[np.argsort(tree.words[leaves])]])
+    inner = np.flatnonzero(tree.words < 0)
+    for node in inner:
+        kids = tree.children[node][tree.children[node] >= 0]
+        assert counts[kids].sum() == counts[node]
+
+
+def test_faiss_sampled_fit_still_assigns_every_member(random_descriptors):
+    """With a small `max_points_per_centre` nodes are fitted on a sample, but children are
+    made from all members: every leaf is reached by training descriptors."""
+    pytest.importorskip("faiss")
+    x = random_descriptors
+    tree = train_vocabulary(x, VocabularyOptions(branching=3, depth=4, seed=1, max_points_per_centre=20,
+                                                 kmeans="faiss"))
+    counts = np.bincount(tree.quantize(x), minlength=tree.num_words)
+    assert np.all(counts > 0) and counts.sum() == len(x)
+    assert 27 < tree.num_words <= 81
+
+
+def test_faiss_quantises_about_as_well_as_sklearn(random_descriptors):
+    pytest.importorskip("faiss")
+    x = random_descriptors
+    errors = {engine: _quantisation_mse(train_vocabulary(x, VocabularyOptions(
+        branching=4, depth=3, seed=3, kmeans=engine)), x) for engine in ("faiss", "sklearn")}
+    assert errors["faiss"] <= 1.10 * errors["sklearn"], errors
+
+
+def test_sklearn_engine_seeds_each_node_in_breadth_first_order(random_descriptors):
+    """`kmeans="sklearn"` is the engine of before faiss: the root's k-means is scikit-learn's,
+    seeded by the first draw of the options' seed."""
+    from sklearn.cluster import KMeans
+
+    options = VocabularyOptions(branching=4, depth=1, seed=5, kmeans="sklearn")
+    tree = train_vocabulary(random_descriptors, options)
+    assert tree.options.kmeans == "sklearn"
+    km = KMeans(n_clusters=4, n_init=1, max_iter=options.kmeans_iterations,
+                random_state=int(np.random.default_rng(5).integers(2**31 - 1))).fit(random_descriptors)
+    np.testing.assert_array_equal(tree.centers[1:], km.cluster_centers_.astype(np.float32))
+    deeper = VocabularyOptions(branching=3, depth=3, seed=5, kmeans="sklearn")
+    assert _same_tree(train_vocabulary(random_descriptors, deeper), train_vocabulary(random_descriptors, deeper))
+
+
+def test_training_falls_back_to_sklearn_without_faiss(random_descriptors, monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "faiss", None)  # `import faiss` raises ImportError
+    options = VocabularyOptions(branching=3, depth=2, seed=6)
+    with pytest.warns(RuntimeWarning, match="faiss"):
+        tree = train_vocabulary(random_descriptors, options)
+    assert tree.options.kmeans == "sklearn"
+    assert _same_tree(tree, train_vocabulary(random_descriptors, VocabularyOptions(
+        branching=3, depth=2, seed=6, kmeans="sklearn")))
+
+
+def test_unknown_engine_raises(random_descriptors):
+    with pytest.raises(ValueError, match="kmeans"):
+        train_vocabulary(random_descriptors, VocabularyOptions(branching=3, depth=2, kmeans="torch"))
+
+
+def test_a_tree_stored_before_the_engines_reads_as_sklearn(tree):
+    with np.load(io.BytesIO(tree.to_bytes())) as z:
+        fields = json.loads(z["options"].tobytes().decode())
+    del fields["kmeans"], fields["max_points_per_centre"]
+    old = _rewrite(tree.to_bytes(), options=np.frombuffer(json.dumps(fields).encode(), np.uint8))
+    assert VocabularyTree.from_bytes(old).options.kmeans == "sklearn"
+
+
+@pytest.mark.parametrize("engine", ["faiss", "sklearn"])
+def test_progress_counts_each_descriptor_once_per_level(random_descriptors, monkeypatch, engine):
+    if engine == "faiss":
+        pytest.importorskip("faiss")
+    from viewfinder.indexer import vocabulary
+
+    bars = []
+
+    class Recorder:
+        def __init__(self, total, **kwargs):
+            self.total, self.n, self.kwargs = total, 0, kwargs
+            bars.append(self)
+
+        def update(self, n):
+            self.n += n
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(vocabulary, "tqdm", Recorder)
+    x = random_descriptors[:600]
+    train_vocabulary(x, VocabularyOptions(branching=3, depth=5, min_descriptors_to_split=40, kmeans=engine),
+                     progress=True)
+    (bar,) = bars
+    assert bar.total == bar.n == 600 * 5
+    assert "descriptor-levels" in bar.kwargs["desc"]
+
+
+def test_faiss_without_native_kmeans_plusplus_seeds_in_numpy(random_descriptors, monkeypatch):
+    """Older faiss has no k-means++ of its own: the seeds are then drawn in numpy."""
+    faiss = pytest.importorskip("faiss")
+    if hasattr(faiss, "ClusteringInitMethod_KMEANS_PLUS_PLUS"):
+        monkeypatch.delattr(faiss, "ClusteringInitMethod_KMEANS_PLUS_PLUS")
+    x, labels, _ = _clusters(4, 60, seed=0)
+    tree = train_vocabulary(x, VocabularyOptions(branching=4, depth=1, kmeans="faiss"))
+    words = tree.quantize(x)
+    assert all(len(set(words[labels == c].tolist())) == 1 for c in range(4))
+    assert len(set(words.tolist())) == 4  # well-separated clusters found: D² seeding
+    options = VocabularyOptions(branching=3, depth=4, seed=2, max_points_per_centre=40, kmeans="faiss")
+    a = train_vocabulary(random_descriptors, options)
+    assert _same_tree(a, train_vocabulary(random_descriptors, options))
+    assert np.all(np.bincount(a.quantize(random_descriptors), minlength=a.num_words) > 0)

@@ -46,7 +46,7 @@ def running_server(index: Path, workers: int = 1, env: dict[str, str] | None = N
     port = free_port()
     environment = {k: v for k, v in os.environ.items() if not k.startswith("VIEWFINDER_")}
     environment.update(env or {})
-    command = [sys.executable, "-c", "from service.cli import app; app()", "serve", "--index", str(index),
+    command = [sys.executable, "-c", "from viewfinder.service.cli import app; app()", "serve", "--index", str(index),
                "--host", "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning"]
     log = tempfile.TemporaryFile()  # a file, not a pipe: nothing blocks if the server logs a lot
     process = subprocess.Popen(command, env=environment, stdout=log, stderr=subprocess.STDOUT)
