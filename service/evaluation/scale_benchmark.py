@@ -315,7 +315,8 @@ def generate_distractors(indices: Sequence[int], seed: int, pool: DistractorPool
 
 @dataclass
 class DistractorSummary:
-    """What adding the distractors took (seconds)."""
+    """What adding the distractors took (seconds). Generation runs in worker processes while
+    this process writes, so `generate_write_seconds` is the longer of the two, about."""
 
     added: int = 0
     pool_images: int = 0
@@ -594,7 +595,8 @@ def format_summary(report: dict[str, Any]) -> str:
         lines.append(f"build {b['total']:.0f} s: benchmark images {b['benchmark_images']:.0f} s "
                      f"(vocabulary trained: {b['trained_vocabulary']}), distractors {b['distractors']:.0f} s "
                      f"({_fmt(b['distractor_share'], 2)} of it; pool {d['pool_seconds']:.0f} s, "
-                     f"{_fmt(d['images_per_s'], 1)} img/s generated and written)"
+                     f"{_fmt(d['images_per_s'], 1)} img/s generated and written, of which writing "
+                     f"{d['write_seconds']:.0f} s, prepare {d['prepare_seconds']:.0f} s)"
                      + ("" if b["built_now"] else " — index reused"))
     else:
         lines.append("build: index reused (no build record)")

@@ -17,9 +17,9 @@ from viewfinder.indexer.features import extract_features
 from viewfinder.indexer.indexing import IndexingOptions
 from viewfinder.service.cli import app
 from viewfinder.service.evaluation.evaluate import STAGES
-from viewfinder.service.evaluation.scale_benchmark import (DistractorOptions, DistractorPool, ScaleBenchmarkOptions, demo_pool,
-                                                           distractor_entry, distractor_features, distractor_id,
-                                                           format_summary, generate_distractors,
+from viewfinder.service.evaluation.scale_benchmark import (DistractorOptions, DistractorPool, ScaleBenchmarkOptions,
+                                                           demo_pool, distractor_entry, distractor_features,
+                                                           distractor_id, format_summary, generate_distractors,
                                                            run_scale_benchmark)
 from viewfinder.service.search.query import SearchOptions, VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
@@ -82,7 +82,8 @@ def test_the_index_holds_the_benchmark_images_and_the_distractors(first_run: tup
     assert report["num_distractors"] == NUM_DISTRACTORS
 
 
-def test_distractors_follow_the_pool_and_have_unit_rootsift_rows(first_run: tuple[Path, dict]) -> None:
+def test_stored_distractors_have_pool_counts_random_geometry_codes_and_thumbnails(
+        first_run: tuple[Path, dict]) -> None:
     workdir, report = first_run
     counts = report["build_seconds"]["detail"]["distractors"]["pool_feature_counts"]
     with VisualIndex.open(workdir / "index.sqlite") as index:
