@@ -12,13 +12,16 @@ the maximum depth, so leaves may sit at different depths.
 Training (`train_vocabulary`) runs one k-means per node, level by level, with the engine of
 `VocabularyOptions.kmeans`:
 
-- `"faiss"` (default): faiss k-means (k-means++ seeding, Lloyd iterations in C++) on at most
+- `"faiss"`: faiss k-means (k-means++ seeding, Lloyd iterations in C++) on at most
   `branching × max_points_per_centre` sampled members of a node, then every member is
   assigned to its nearest centre. Much faster than scikit-learn on the ~10⁵ small nodes of
   a deep tree, whose cost is per-call overhead. Falls back to `"sklearn"` (with a warning)
   when faiss is not installed.
-- `"sklearn"`: one scikit-learn `KMeans` per node on all its members, seeded in breadth-first
-  order from the options' seed: the trees trained before the faiss engine, bit for bit.
+- `"sklearn"` (default): one scikit-learn `KMeans` per node on all its members, seeded in
+  breadth-first order from the options' seed: the trees trained before the faiss engine,
+  bit for bit. It stays the default until faiss trees match its retrieval quality: on the
+  288 images of the shared benchmarks a faiss tree gave UKBench N-S 3.957 after
+  verification against 3.979.
 
 Both are deterministic for a given seed; the two engines give different trees.
 """
@@ -54,7 +57,7 @@ class VocabularyOptions:
     kmeans_iterations: int = 20  # Lloyd iterations per node
     min_descriptors_to_split: int = 0  # a node with fewer descriptors stays a leaf; 0 → branching + 1
     seed: int = 0  # seeds the sample and every k-means
-    kmeans: str = "faiss"  # k-means engine: "faiss", or "sklearn" (slow; the trees of before faiss)
+    kmeans: str = "sklearn"  # k-means engine: "sklearn", or "faiss" (much faster, slightly weaker trees so far)
     max_points_per_centre: int = 256  # faiss: a node's k-means fits ≤ branching × this many members; 0 = all
 
 
@@ -329,7 +332,7 @@ def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Ge
         for node_members in members:
             km = KMeans(n_clusters=options.branching, n_init=1, max_iter=options.kmeans_iterations,
                         random_state=int(rng.integers(2**31 - 1)))
-            labels = km.fit_predict(x if node_members.size == x.shape[0] else x[node_members])
+            labels = km.fit_predict(x[node_members])  # a copy, as before: bit-for-bit the same fits
             yield labels, km.cluster_centers_
 
     return split_level

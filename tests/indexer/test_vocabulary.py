@@ -325,9 +325,8 @@ def _same_tree(a: VocabularyTree, b: VocabularyTree) -> bool:
             and np.array_equal(a.children, b.children) and np.array_equal(a.words, b.words))
 
 
-def test_the_default_engine_is_faiss(tree):
-    pytest.importorskip("faiss")
-    assert VocabularyOptions().kmeans == "faiss" and tree.options.kmeans == "faiss"
+def test_the_default_engine_is_scikit_learn(tree):
+    assert VocabularyOptions().kmeans == "sklearn" and tree.options.kmeans == "sklearn"
 
 
 def test_faiss_training_is_deterministic_for_a_seed(random_descriptors):
@@ -416,7 +415,7 @@ def test_sklearn_engine_seeds_each_node_in_breadth_first_order(random_descriptor
 
 def test_training_falls_back_to_sklearn_without_faiss(random_descriptors, monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "faiss", None)  # `import faiss` raises ImportError
-    options = VocabularyOptions(branching=3, depth=2, seed=6)
+    options = VocabularyOptions(branching=3, depth=2, seed=6, kmeans="faiss")
     with pytest.warns(RuntimeWarning, match="faiss"):
         tree = train_vocabulary(random_descriptors, options)
     assert tree.options.kmeans == "sklearn"
