@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from viewfinder.indexer.build import BuildOptions, extract_many, load_features, save_features
 from viewfinder.indexer.indexing import IndexingOptions
+from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.features import Features
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
 from viewfinder.service.evaluation.metrics import (corner_error, mean_interpolated_curve, precision_recall_curve,
@@ -147,26 +148,10 @@ def _evaluate(benchmarks: list[Benchmark], index: VisualIndex, workdir: Path, op
     features = query_features(benchmarks, workdir, index.settings.indexing, options.build.workers, progress)
     outcomes = run_queries(benchmarks, index, features, options.search, progress)
 
-    report: dict[str, Any] = {"benchmarks": {}, "settings": {
-        "verify": options.search.verify.value, "shortlist": options.search.shortlist,
-        "min_inliers": options.search.min_inliers, "norm": options.search.scoring.norm.value,
-        "matching": options.search.matching.value if tree.code is not None else "words",
-        "vocabulary_words": tree.num_words, "ranking_length": RANKING_LENGTH}}
-    curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for b in benchmarks:
-        rows = outcomes[b.name]
-        entry = {}
-        for stage in ("bow", "verified"):
-            rankings = [getattr(o, stage) for o in rows]
-            summary = summarise(b, rankings, qualified=True)
-            if b.homographies:
-                summary.update(summarise_homographies(homography_errors(b, rows)) if stage == "verified"
-                               else {"homography_within_5px": None, "mean_corner_error_px": None})
-            else:
-                summary.update({"homography_within_5px": None})
-            entry[stage] = summary
-            curves[f"{b.name} {stage}"] = _mean_curve(b, rankings)
-        report["benchmarks"][b.name] = entry
+    report: dict[str, Any] = {"benchmarks": benchmark_figures(benchmarks, outcomes),
+                              "settings": search_settings(options.search, tree)}
+    curves = {f"{b.name} {stage}": _mean_curve(b, [getattr(o, stage) for o in outcomes[b.name]])
+              for b in benchmarks for stage in ("bow", "verified")}
     all_rows = [o for rows in outcomes.values() for o in rows]
     report["timing_ms"] = {stage: percentiles([o.timing_ms[stage] for o in all_rows]) for stage in STAGES}
     size = store.size_bytes()
@@ -178,6 +163,32 @@ def _evaluate(benchmarks: list[Benchmark], index: VisualIndex, workdir: Path, op
     if plot_path:
         plot_precision_recall(curves, plot_path)
     return report
+
+
+def search_settings(options: SearchOptions, tree: VocabularyTree) -> dict[str, Any]:
+    """The `settings` of a report: how the queries were answered."""
+    return {"verify": options.verify.value, "shortlist": options.shortlist, "min_inliers": options.min_inliers,
+            "norm": options.scoring.norm.value,
+            "matching": options.matching.value if tree.code is not None else "words",
+            "vocabulary_words": tree.num_words, "ranking_length": RANKING_LENGTH}
+
+
+def benchmark_figures(benchmarks: list[Benchmark], outcomes: dict[str, list[QueryOutcome]]) -> dict[str, Any]:
+    """`name → {bow, verified} → metrics` of a report (see the README for the metrics)."""
+    out: dict[str, Any] = {}
+    for b in benchmarks:
+        rows = outcomes[b.name]
+        entry = {}
+        for stage in ("bow", "verified"):
+            summary = summarise(b, [getattr(o, stage) for o in rows], qualified=True)
+            if b.homographies:
+                summary.update(summarise_homographies(homography_errors(b, rows)) if stage == "verified"
+                               else {"homography_within_5px": None, "mean_corner_error_px": None})
+            else:
+                summary.update({"homography_within_5px": None})
+            entry[stage] = summary
+        out[b.name] = entry
+    return out
 
 
 def _mean_curve(b: Benchmark, rankings: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:

@@ -58,9 +58,8 @@ from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
 from viewfinder.service.evaluation.demo_collection import (DEMO_PHOTOS, DemoCollectionOptions, load_photo,
                                                            random_homography)
-from viewfinder.service.evaluation.evaluate import (RANKING_LENGTH, STAGES, homography_errors, percentiles,
-                                                    query_features, run_queries)
-from viewfinder.service.evaluation.metrics import summarise, summarise_homographies
+from viewfinder.service.evaluation.evaluate import (RANKING_LENGTH, STAGES, benchmark_figures, percentiles,
+                                                   query_features, run_queries, search_settings)
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.catalogue import NewImage
@@ -497,26 +496,11 @@ def _run(benchmarks: list[Benchmark], files: list[tuple[str, Path]], distractor_
     features = query_features(benchmarks, workdir, index.settings.indexing, options.build.workers, progress)
     outcomes = run_queries(benchmarks, index, features, options.search, progress)
 
-    report: dict[str, Any] = {"benchmarks": {}, "settings": {
-        "verify": options.search.verify.value, "shortlist": options.search.shortlist,
-        "min_inliers": options.search.min_inliers, "norm": options.search.scoring.norm.value,
-        "matching": options.search.matching.value if tree.code is not None else "words",
-        "vocabulary_words": tree.num_words, "ranking_length": RANKING_LENGTH,
+    report: dict[str, Any] = {"benchmarks": benchmark_figures(benchmarks, outcomes), "settings": {
+        **search_settings(options.search, tree),
         "num_distractors": len(distractor_ids), "seed": options.seed,
         "distractor_source": manifest["config"]["distractor_source"],
         "noise_sigma": options.distractors.noise_sigma}}
-    for b in benchmarks:
-        rows = outcomes[b.name]
-        entry = {}
-        for stage in ("bow", "verified"):
-            summary = summarise(b, [getattr(o, stage) for o in rows], qualified=True)
-            if b.homographies:
-                summary.update(summarise_homographies(homography_errors(b, rows)) if stage == "verified"
-                               else {"homography_within_5px": None, "mean_corner_error_px": None})
-            else:
-                summary.update({"homography_within_5px": None})
-            entry[stage] = summary
-        report["benchmarks"][b.name] = entry
     all_rows = [o for rows in outcomes.values() for o in rows]
     report["timing_ms"] = {stage: percentiles([o.timing_ms[stage] for o in all_rows]) for stage in STAGES}
 
