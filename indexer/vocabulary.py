@@ -12,9 +12,9 @@ the maximum depth, so leaves may sit at different depths.
 Training (`train_vocabulary`) runs one k-means per node, level by level, with the engine of
 `VocabularyOptions.kmeans`:
 
-- `"faiss"`: faiss k-means (k-means++ seeding, Lloyd iterations in C++) on at most
-  `branching × max_points_per_centre` sampled members of a node, then every member is
-  assigned to its nearest centre. Much faster than scikit-learn on the ~10⁵ small nodes of
+- `"faiss"`: faiss k-means (scikit-learn's greedy k-means++ seeding, in numpy; Lloyd
+  iterations in C++) on at most `branching × max_points_per_centre` sampled members of a
+  node, then every member is assigned to its nearest centre. Much faster than scikit-learn on the ~10⁵ small nodes of
   a deep tree, whose cost is per-call overhead. Falls back to `"sklearn"` (with a warning)
   when faiss is not installed.
 - `"sklearn"` (default): one scikit-learn `KMeans` per node on all its members, seeded in
@@ -33,7 +33,6 @@ import json
 import os
 import warnings
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, replace
 from functools import cached_property
@@ -211,10 +210,9 @@ def sample_descriptors(descriptor_sets: list[np.ndarray], max_count: int,
 KMEANS_ENGINES = ("faiss", "sklearn")
 
 #: faiss: a node with at least this many members × branching is clustered on all threads
-#: (OpenMP inside faiss), one node at a time; smaller nodes, most of a tree, are clustered
-#: one thread each, several nodes at once, in batches of about `_BATCH_MEMBERS` members.
-_OPENMP_MIN_DISTANCES = 1 << 21
-_BATCH_MEMBERS = 1 << 15
+#: (OpenMP inside faiss); smaller nodes, nearly all of a tree, on one thread, as their cost
+#: is per-call overhead that OpenMP's start-up and barriers would only add to.
+_OPENMP_MIN_DISTANCES = 1 << 20
 #: Members assigned per faiss search on a node fitted on a sample (bounds the gathered copy).
 _ASSIGN_CHUNK = 1 << 16
 
@@ -339,15 +337,17 @@ def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Ge
 
 
 class _FaissKMeans:
-    """faiss k-means of the nodes: k-means++ seeding, then at most `kmeans_iterations` Lloyd
-    steps (fewer once the objective stops changing) on at most
+    """faiss k-means of the nodes: greedy k-means++ seeds (`_kmeans_plusplus`), then at most
+    `kmeans_iterations` Lloyd steps (fewer once the objective stops changing) on at most
     `branching × max_points_per_centre` of a node's members, sampled with a seed drawn
     from the options' seed and the node id; then every member goes to its nearest centre.
 
-    Each node's result depends on nothing else, so nodes are clustered in parallel: large
-    ones one at a time on all threads, small ones one thread each in a thread pool (faiss
-    releases the GIL). The threads are the cores that threadpoolctl-style limits allow;
-    faiss's OpenMP setting is restored on exit.
+    The seeding matters: with faiss's own (plain) k-means++ the trees are 3 times faster
+    to train but quantise held-out descriptors slightly worse than scikit-learn's.
+
+    Large nodes run on all the threads that threadpoolctl-style limits allow, small ones
+    on one; faiss's OpenMP setting is restored on exit. A node's result does not depend on
+    the number of threads.
     """
 
     def __init__(self, faiss, x: np.ndarray, options: VocabularyOptions):
@@ -356,68 +356,41 @@ class _FaissKMeans:
         cp.niter = options.kmeans_iterations
         cp.min_points_per_centroid = 1  # small nodes are normal in a tree: no warning
         cp.max_points_per_centroid = 1 << 30  # sampling is done here, reproducibly
-        # Recent faiss seeds by k-means++ itself; with older faiss the same D² sampling runs in numpy.
-        self.native_plusplus = hasattr(faiss, "ClusteringInitMethod_KMEANS_PLUS_PLUS")
-        if self.native_plusplus:
-            cp.init_method = faiss.ClusteringInitMethod_KMEANS_PLUS_PLUS
-        self.cp = cp
+        self.cp = cp  # seeds are given: faiss's own initialisation never runs
         per_centre = options.max_points_per_centre
         self.cap = options.branching * per_centre if per_centre > 0 else 0
         self.threads = _thread_budget()
-        self.pool: ThreadPoolExecutor | None = None
+        self.current_threads = -1
 
     def __enter__(self) -> "_FaissKMeans":
         self.saved_threads = self.faiss.omp_get_max_threads()
-        if self.threads > 1:
-            self.pool = ThreadPoolExecutor(self.threads, thread_name_prefix="vocabulary")
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(cancel_futures=True)
         self.faiss.omp_set_num_threads(self.saved_threads)
 
+    def _use_threads(self, threads: int) -> None:
+        if threads != self.current_threads:
+            self.faiss.omp_set_num_threads(threads)
+            self.current_threads = threads
+
     def split_level(self, nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        k = self.options.branching
-        large = [m.size * k >= _OPENMP_MIN_DISTANCES for m in members]
-        self.faiss.omp_set_num_threads(self.threads)
-        done = {i: self._split(nodes[i], members[i]) for i in range(len(nodes)) if large[i]}
-        small = [i for i in range(len(nodes)) if not large[i]]
-        batches, batch, batch_members = [], [], 0
-        for i in small:
-            batch.append(i)
-            batch_members += members[i].size
-            if batch_members >= _BATCH_MEMBERS:
-                batches.append(batch)
-                batch, batch_members = [], 0
-        if batch:
-            batches.append(batch)
-        work = [([nodes[i] for i in b], [members[i] for i in b]) for b in batches]
-        if self.pool is not None and len(batches) > 1:
-            batch_results = self.pool.map(self._split_batch, work)
-        else:
-            batch_results = map(self._split_batch, work)
-        small_results = (result for results in batch_results for result in results)
-        for i in range(len(nodes)):
-            yield done.pop(i) if large[i] else next(small_results)
+        index = self.faiss.IndexFlatL2(self.x.shape[1])  # holds a node's centres while it is split
+        for node, node_members in zip(nodes, members):
+            large = node_members.size * self.options.branching >= _OPENMP_MIN_DISTANCES
+            self._use_threads(self.threads if large else 1)
+            yield self._split(node, node_members, index)
 
-    def _split_batch(self, work: tuple[list[int], list[np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
-        self.faiss.omp_set_num_threads(1)  # OpenMP's setting is per thread
-        index = self.faiss.IndexFlatL2(self.x.shape[1])
-        return [self._split(node, node_members, index) for node, node_members in zip(*work)]
-
-    def _split(self, node: int, members: np.ndarray, index=None) -> tuple[np.ndarray, np.ndarray]:
+    def _split(self, node: int, members: np.ndarray, index) -> tuple[np.ndarray, np.ndarray]:
         faiss, x, k = self.faiss, self.x, self.options.branching
-        index = index if index is not None else faiss.IndexFlatL2(x.shape[1])
         seed = _node_seed(self.options.seed, node)
+        rng = np.random.default_rng(seed)
         sampled = 0 < self.cap < members.size
-        rng = np.random.default_rng(seed) if sampled or not self.native_plusplus else None
         fit = members[np.sort(rng.choice(members.size, self.cap, replace=False))] if sampled else members
         xs = x if fit.size == x.shape[0] else x[fit]  # the root: no copy of everything
         clustering = faiss.Clustering(x.shape[1], k, self.cp)
         clustering.seed = seed
-        if not self.native_plusplus:
-            faiss.copy_array_to_vector(_kmeans_plusplus(xs, k, rng).ravel(), clustering.centroids)
+        faiss.copy_array_to_vector(_kmeans_plusplus(xs, k, rng).ravel(), clustering.centroids)
         index.reset()
         clustering.train(xs, index)  # leaves the final centres in the index
         if sampled:
@@ -431,20 +404,28 @@ class _FaissKMeans:
 
 
 def _kmeans_plusplus(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """`(k, D)` seeds by D² sampling (Arthur & Vassilvitskii 2007) of `(n ≥ k, D)` points."""
-    n = x.shape[0]
+    """`(k, D)` seeds of `(n ≥ k, D)` points by greedy k-means++, as scikit-learn's: D²
+    sampling (Arthur & Vassilvitskii 2007) where each seed is the best, by the potential it
+    leaves, of 2 + ⌊ln k⌋ draws."""
+    n, trials = x.shape[0], 2 + int(np.log(k))
     sq = np.einsum("nd,nd->n", x, x)
     seeds = np.empty((k, x.shape[1]), np.float32)
-    closest = np.full(n, np.inf, np.float32)
-    pick = int(rng.integers(n))
-    for c in range(k):
-        seeds[c] = x[pick]
-        np.minimum(closest, np.maximum(sq + sq[pick] - 2.0 * (x @ x[pick]), 0.0), out=closest)
+    first = int(rng.integers(n))
+    seeds[0] = x[first]
+    closest = np.maximum(sq + sq[first] - 2.0 * (x @ x[first]), 0.0)  # squared distance to the seeds
+    for c in range(1, k):
         cumulative = np.cumsum(closest, dtype=np.float64)
         if cumulative[-1] > 0:
-            pick = min(int(np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right")), n - 1)
+            draws = np.searchsorted(cumulative, rng.random(trials) * cumulative[-1], side="right")
+            candidates = np.minimum(draws, n - 1)
         else:  # every point already is a seed
-            pick = int(rng.integers(n))
+            candidates = rng.integers(n, size=trials)
+        d = (sq[candidates, None] + sq) - 2.0 * (x[candidates] @ x.T)
+        np.maximum(d, 0.0, out=d)
+        np.minimum(d, closest, out=d)  # each candidate's new distances to the seeds
+        best = int(np.argmin(d.sum(axis=1)))
+        closest = d[best]
+        seeds[c] = x[candidates[best]]
     return seeds
 
 

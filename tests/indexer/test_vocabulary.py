@@ -342,10 +342,8 @@ def test_faiss_training_does_not_depend_on_the_thread_count(random_descriptors, 
     faiss = pytest.importorskip("faiss")
     from viewfinder.indexer import vocabulary
 
-    # Small thresholds so that this small tree uses both paths: the top nodes on OpenMP
-    # threads, the others in batches of a few nodes on the thread pool.
+    # A small threshold so that the upper nodes of this small tree run on OpenMP threads.
     monkeypatch.setattr(vocabulary, "_OPENMP_MIN_DISTANCES", 1000)
-    monkeypatch.setattr(vocabulary, "_BATCH_MEMBERS", 50)
     options = VocabularyOptions(branching=3, depth=4, seed=4, kmeans="faiss")
     one = train_vocabulary(random_descriptors, options)  # under the autouse one-thread limit
     before = faiss.omp_get_max_threads()
@@ -464,17 +462,25 @@ def test_progress_counts_each_descriptor_once_per_level(random_descriptors, monk
     assert "descriptor-levels" in bar.kwargs["desc"]
 
 
-def test_faiss_without_native_kmeans_plusplus_seeds_in_numpy(random_descriptors, monkeypatch):
-    """Older faiss has no k-means++ of its own: the seeds are then drawn in numpy."""
+def test_faiss_trees_do_not_depend_on_faiss_having_its_own_kmeans_plusplus(random_descriptors,
+                                                                          monkeypatch):
+    """The seeds are drawn in numpy, so faiss versions with and without their own k-means++
+    give the same tree."""
     faiss = pytest.importorskip("faiss")
-    if hasattr(faiss, "ClusteringInitMethod_KMEANS_PLUS_PLUS"):
-        monkeypatch.delattr(faiss, "ClusteringInitMethod_KMEANS_PLUS_PLUS")
-    x, labels, _ = _clusters(4, 60, seed=0)
-    tree = train_vocabulary(x, VocabularyOptions(branching=4, depth=1, kmeans="faiss"))
-    words = tree.quantize(x)
-    assert all(len(set(words[labels == c].tolist())) == 1 for c in range(4))
-    assert len(set(words.tolist())) == 4  # well-separated clusters found: D² seeding
     options = VocabularyOptions(branching=3, depth=4, seed=2, max_points_per_centre=40, kmeans="faiss")
     a = train_vocabulary(random_descriptors, options)
+    for name in ("ClusteringInitMethod_KMEANS_PLUS_PLUS", "ClusteringInitMethod_AFK_MC2"):
+        if hasattr(faiss, name):
+            monkeypatch.delattr(faiss, name)
     assert _same_tree(a, train_vocabulary(random_descriptors, options))
-    assert np.all(np.bincount(a.quantize(random_descriptors), minlength=a.num_words) > 0)
+
+
+def test_greedy_kmeans_plusplus_seeds_are_distinct_points_of_every_cluster():
+    from viewfinder.indexer.vocabulary import _kmeans_plusplus
+
+    x, labels, _ = _clusters(6, 30, seed=5)
+    seeds = _kmeans_plusplus(x, 6, np.random.default_rng(0))
+    rows = [int(np.flatnonzero((x == s).all(axis=1))[0]) for s in seeds]  # each seed is a point
+    assert sorted(labels[rows].tolist()) == list(range(6))  # one in each well-separated cluster
+    same = np.ones((12, 4), np.float32)
+    assert np.array_equal(_kmeans_plusplus(same, 3, np.random.default_rng(0)), np.ones((3, 4)))
