@@ -412,7 +412,7 @@ def _kmeans_plusplus(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndar
     seeds = np.empty((k, x.shape[1]), np.float32)
     first = int(rng.integers(n))
     seeds[0] = x[first]
-    closest = np.maximum(sq + sq[first] - 2.0 * (x @ x[first]), 0.0)  # squared distance to the seeds
+    closest = np.maximum(sq + sq[first] - 2.0 * _products(x[first:first + 1], x)[0], 0.0)  # to the seeds
     for c in range(1, k):
         cumulative = np.cumsum(closest, dtype=np.float64)
         if cumulative[-1] > 0:
@@ -420,13 +420,20 @@ def _kmeans_plusplus(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndar
             candidates = np.minimum(draws, n - 1)
         else:  # every point already is a seed
             candidates = rng.integers(n, size=trials)
-        d = (sq[candidates, None] + sq) - 2.0 * (x[candidates] @ x.T)
+        d = (sq[candidates, None] + sq) - 2.0 * _products(x[candidates], x)
         np.maximum(d, 0.0, out=d)
         np.minimum(d, closest, out=d)  # each candidate's new distances to the seeds
         best = int(np.argmin(d.sum(axis=1)))
         closest = d[best]
         seeds[c] = x[candidates[best]]
     return seeds
+
+
+def _products(rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """`(t, n)` dot products of `(t, D)` rows with `(n, D)` points on this thread alone:
+    BLAS would spread the larger products over its threads, which costs several times more
+    than it saves at these sizes, the more so on a busy machine."""
+    return rows @ x.T if x.shape[0] < 1024 else np.einsum("td,nd->tn", rows, x)
 
 
 def _node_seed(seed: int, node: int) -> int:
