@@ -215,6 +215,10 @@ KMEANS_ENGINES = ("faiss", "sklearn")
 _OPENMP_MIN_DISTANCES = 1 << 20
 #: Members assigned per faiss search on a node fitted on a sample (bounds the gathered copy).
 _ASSIGN_CHUNK = 1 << 16
+#: Seeding a node of at most this many points starts from the table of all their distances.
+_SEEDING_TABLE_MAX = 48
+#: Matrix products of at most this many multiply-adds, which OpenBLAS runs on one thread.
+_MATMUL_MAX_WORK = 1 << 18
 
 #: `split_level(nodes, members)`: the `(labels, centres)` of each node's k-means, in order.
 _SplitLevel = Callable[[list[int], list[np.ndarray]], Iterator[tuple[np.ndarray, np.ndarray]]]
@@ -342,8 +346,8 @@ class _FaissKMeans:
     `branching × max_points_per_centre` of a node's members, sampled with a seed drawn
     from the options' seed and the node id; then every member goes to its nearest centre.
 
-    The seeding matters: with faiss's own (plain) k-means++ the trees are 3 times faster
-    to train but quantise held-out descriptors slightly worse than scikit-learn's.
+    The seeding matters: with faiss's own (plain) k-means++ the trees train about twice as
+    fast but quantise held-out descriptors slightly worse than scikit-learn's.
 
     Large nodes run on all the threads that threadpoolctl-style limits allow, small ones
     on one; faiss's OpenMP setting is restored on exit. A node's result does not depend on
@@ -375,22 +379,30 @@ class _FaissKMeans:
             self.current_threads = threads
 
     def split_level(self, nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        k = self.options.branching
         index = self.faiss.IndexFlatL2(self.x.shape[1])  # holds a node's centres while it is split
-        for node, node_members in zip(nodes, members):
-            large = node_members.size * self.options.branching >= _OPENMP_MIN_DISTANCES
+        # The seeding's uniform draws of all the level's nodes at once, from the options' seed
+        # and the level's first node (a generator per node would cost more than its seeding).
+        uniforms = np.random.default_rng([_node_seed(self.options.seed, nodes[0]), nodes[0]]).random(
+            (len(nodes), k, _seeding_trials(k)))
+        for node, node_members, node_uniforms in zip(nodes, members, uniforms):
+            large = node_members.size * k >= _OPENMP_MIN_DISTANCES
             self._use_threads(self.threads if large else 1)
-            yield self._split(node, node_members, index)
+            yield self._split(node, node_members, node_uniforms, index)
 
-    def _split(self, node: int, members: np.ndarray, index) -> tuple[np.ndarray, np.ndarray]:
+    def _split(self, node: int, members: np.ndarray, uniforms: np.ndarray, index) -> tuple[np.ndarray, np.ndarray]:
         faiss, x, k = self.faiss, self.x, self.options.branching
         seed = _node_seed(self.options.seed, node)
-        rng = np.random.default_rng(seed)
         sampled = 0 < self.cap < members.size
-        fit = members[np.sort(rng.choice(members.size, self.cap, replace=False))] if sampled else members
+        if sampled:
+            rng = np.random.default_rng(seed)
+            fit = members[np.sort(rng.choice(members.size, self.cap, replace=False))]
+        else:
+            fit = members
         xs = x if fit.size == x.shape[0] else x[fit]  # the root: no copy of everything
         clustering = faiss.Clustering(x.shape[1], k, self.cp)
         clustering.seed = seed
-        faiss.copy_array_to_vector(_kmeans_plusplus(xs, k, rng).ravel(), clustering.centroids)
+        faiss.copy_array_to_vector(_kmeans_plusplus(xs, uniforms).ravel(), clustering.centroids)
         index.reset()
         clustering.train(xs, index)  # leaves the final centres in the index
         if sampled:
@@ -403,37 +415,49 @@ class _FaissKMeans:
         return labels, faiss.vector_float_to_array(clustering.centroids).reshape(k, x.shape[1])
 
 
-def _kmeans_plusplus(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+def _seeding_trials(k: int) -> int:
+    """Draws per seed of greedy k-means++: scikit-learn's 2 + ⌊ln k⌋."""
+    return 2 + int(np.log(k))
+
+
+def _kmeans_plusplus(x: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
     """`(k, D)` seeds of `(n ≥ k, D)` points by greedy k-means++, as scikit-learn's: D²
     sampling (Arthur & Vassilvitskii 2007) where each seed is the best, by the potential it
-    leaves, of 2 + ⌊ln k⌋ draws."""
-    n, trials = x.shape[0], 2 + int(np.log(k))
+    leaves, of `trials` draws; `uniforms` `(k, trials)` in [0, 1) make the draws."""
+    n = x.shape[0]
     sq = np.einsum("nd,nd->n", x, x)
-    seeds = np.empty((k, x.shape[1]), np.float32)
-    first = int(rng.integers(n))
-    seeds[0] = x[first]
-    closest = np.maximum(sq + sq[first] - 2.0 * _products(x[first:first + 1], x)[0], 0.0)  # to the seeds
-    for c in range(1, k):
-        cumulative = np.cumsum(closest, dtype=np.float64)
+    # Small nodes, most of them: all squared distances at once, then each step only looks up.
+    table = np.maximum(sq[:, None] + sq - 2.0 * _products(x, x), 0.0) if n <= _SEEDING_TABLE_MAX else None
+
+    def distances(rows: np.ndarray) -> np.ndarray:
+        if table is not None:
+            return table[rows]
+        return np.maximum((sq[rows, None] + sq) - 2.0 * _products(x[rows], x), 0.0)
+
+    picks = [min(int(uniforms[0, 0] * n), n - 1)]
+    closest = distances(np.array(picks))[0]  # squared distance of each point to the seeds
+    wide = np.float64 if n > 4096 else None  # float32 sums are exact enough for small nodes
+    for draws in uniforms[1:]:
+        cumulative = closest.cumsum(dtype=wide)
         if cumulative[-1] > 0:
-            draws = np.searchsorted(cumulative, rng.random(trials) * cumulative[-1], side="right")
-            candidates = np.minimum(draws, n - 1)
+            candidates = cumulative.searchsorted(draws * cumulative[-1], side="right")
         else:  # every point already is a seed
-            candidates = rng.integers(n, size=trials)
-        d = (sq[candidates, None] + sq) - 2.0 * _products(x[candidates], x)
-        np.maximum(d, 0.0, out=d)
-        np.minimum(d, closest, out=d)  # each candidate's new distances to the seeds
-        best = int(np.argmin(d.sum(axis=1)))
+            candidates = (draws * n).astype(np.int64)
+        np.minimum(candidates, n - 1, out=candidates)
+        d = np.minimum(distances(candidates), closest)  # each candidate's new distances to the seeds
+        best = int(d.sum(axis=1).argmin())
         closest = d[best]
-        seeds[c] = x[candidates[best]]
-    return seeds
+        picks.append(int(candidates[best]))
+    return x[picks]
 
 
 def _products(rows: np.ndarray, x: np.ndarray) -> np.ndarray:
     """`(t, n)` dot products of `(t, D)` rows with `(n, D)` points on this thread alone:
     BLAS would spread the larger products over its threads, which costs several times more
     than it saves at these sizes, the more so on a busy machine."""
-    return rows @ x.T if x.shape[0] < 1024 else np.einsum("td,nd->tn", rows, x)
+    if rows.shape[0] * x.shape[0] * x.shape[1] <= _MATMUL_MAX_WORK:
+        return rows @ x.T
+    return np.einsum("td,nd->tn", rows, x)
 
 
 def _node_seed(seed: int, node: int) -> int:

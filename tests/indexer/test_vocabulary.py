@@ -478,9 +478,11 @@ def test_faiss_trees_do_not_depend_on_faiss_having_its_own_kmeans_plusplus(rando
 def test_greedy_kmeans_plusplus_seeds_are_distinct_points_of_every_cluster():
     from viewfinder.indexer.vocabulary import _kmeans_plusplus
 
-    x, labels, _ = _clusters(6, 30, seed=5)
-    seeds = _kmeans_plusplus(x, 6, np.random.default_rng(0))
-    rows = [int(np.flatnonzero((x == s).all(axis=1))[0]) for s in seeds]  # each seed is a point
-    assert sorted(labels[rows].tolist()) == list(range(6))  # one in each well-separated cluster
+    rng = np.random.default_rng(0)
+    for n in (30, 300):  # the small nodes' table of distances, and the larger nodes' products
+        x, labels, _ = _clusters(6, n // 6, seed=5)
+        seeds = _kmeans_plusplus(x, rng.random((6, 3)))
+        rows = [int(np.flatnonzero((x == s).all(axis=1))[0]) for s in seeds]  # each seed is a point
+        assert sorted(labels[rows].tolist()) == list(range(6))  # one in each well-separated cluster
     same = np.ones((12, 4), np.float32)
-    assert np.array_equal(_kmeans_plusplus(same, 3, np.random.default_rng(0)), np.ones((3, 4)))
+    assert np.array_equal(_kmeans_plusplus(same, rng.random((3, 3))), np.ones((3, 4)))
