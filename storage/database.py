@@ -73,7 +73,11 @@ def open_engine(location: str | Path, create: bool = True) -> Engine:
         event.listen(engine, "connect", partial(_configure_sqlite, create=create))
         event.listen(engine, "begin", _begin_sqlite)
     if create:
-        metadata.create_all(engine)
+        try:
+            metadata.create_all(engine)
+        except Exception:
+            engine.dispose()
+            raise
     return engine
 
 

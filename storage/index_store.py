@@ -252,11 +252,11 @@ class IndexStore(_Reads):
         if not create and path is not None and not path.exists():
             raise IndexStoreError(f"no index at {location}")
         # Opening without `create` only reads: a search never writes to the index.
-        self.engine = open_engine(location, create=False)
         try:
-            if create:
-                self.engine.dispose()
-                self.engine = open_engine(location, create=True)
+            self.engine = open_engine(location, create=create)
+        except DatabaseError as exc:
+            raise IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}") from exc
+        try:
             with (self.engine.begin() if create else self.engine.connect()) as conn:
                 version = _get_meta(conn, "schema_version")
                 if version is None and create:
