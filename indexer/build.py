@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from viewfinder.indexer.decode import ImageDecodeError
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
+from viewfinder.indexer.hamming import HammingOptions
 from viewfinder.indexer.features import Features, extract_features
 from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, entry_from_features, prepare_entry
 from viewfinder.indexer.thumbnail import make_thumbnail
@@ -50,6 +51,8 @@ class BuildOptions:
     weighting: WeightingOptions = WeightingOptions()  # tf-idf (fixed when the index is created)
     # Per-feature descriptor codes for verification (trained with the vocabulary); None = none.
     descriptor_code: DescriptorCodeOptions | None = DescriptorCodeOptions()
+    # Hamming-embedding signatures in the inverted file; None keeps plain tf-idf postings.
+    hamming: HammingOptions | None = HammingOptions()
 
 
 class BuildTarget(Protocol):
@@ -240,6 +243,8 @@ def train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options:
     tree = train_vocabulary(descriptors, options.vocabulary, progress=progress)
     if options.descriptor_code is not None:
         tree = replace(tree, code=train_descriptor_code(descriptors, options.descriptor_code))
+    if options.hamming is not None:
+        tree = tree.with_hamming(descriptors, options.hamming)
     target.set_vocabulary(tree, IndexSettings(options.indexing, options.weighting))
     return tree
 

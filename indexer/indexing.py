@@ -15,7 +15,7 @@ from typing import Any
 
 from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.features import FeatureOptions, Features, extract_features
-from viewfinder.indexer.thumbnail import make_thumbnail
+from viewfinder.indexer.thumbnail import THUMBNAIL_SIDE, make_thumbnail
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.storage.catalogue import NewImage
@@ -27,7 +27,7 @@ class IndexingOptions:
 
     features: FeatureOptions = FeatureOptions()  # decoding and SIFT
     thumbnails: bool = True  # keep a small JPEG per image for the web page
-    thumbnail_side: int = 256  # px
+    thumbnail_side: int = THUMBNAIL_SIDE  # px
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,9 @@ def prepare_entry(image_id: str, data: bytes, tree: VocabularyTree,
 def entry_from_features(image_id: str, features: Features, tree: VocabularyTree,
                         source_path: str | None = None, metadata: dict[str, Any] | None = None,
                         thumbnail_jpeg: bytes | None = None) -> NewImage:
+    words = tree.quantize(features.descriptors)
     return NewImage(image_id=image_id, width=features.width, height=features.height,
-                    keypoints=features.keypoints, words=tree.quantize(features.descriptors),
+                    keypoints=features.keypoints, words=words,
                     source_path=source_path, metadata=metadata or {}, thumbnail_jpeg=thumbnail_jpeg,
-                    codes=tree.code.encode(features.descriptors) if tree.code is not None else None)
+                    codes=tree.code.encode(features.descriptors) if tree.code is not None else None,
+                    signatures=tree.signatures(features.descriptors, words))

@@ -7,7 +7,15 @@ import io
 from PIL import Image, ImageOps
 
 
-def make_thumbnail(data: bytes, max_side: int = 256, quality: int = 80) -> bytes | None:
+#: Longer side (px) of a thumbnail: the web page shows hits at 96 × 72 CSS px, sharp on a
+#: 2× screen at this size.
+THUMBNAIL_SIDE = 192
+#: JPEG quality of a thumbnail. On the shared benchmarks' photos a 192 px, quality-75,
+#: Huffman-optimised JPEG averages 6.1 kB against 11.3 kB at 256 px and quality 80.
+THUMBNAIL_QUALITY = 75
+
+
+def make_thumbnail(data: bytes, max_side: int = THUMBNAIL_SIDE, quality: int = THUMBNAIL_QUALITY) -> bytes | None:
     """A JPEG of at most `max_side` px on its longer side, EXIF orientation applied;
     None when the bytes cannot be decoded (decoding errors are reported by `decode_image`)."""
     try:
@@ -24,7 +32,7 @@ def make_thumbnail(data: bytes, max_side: int = 256, quality: int = 80) -> bytes
                 image = background
         image.thumbnail((max_side, max_side))
         out = io.BytesIO()
-        image.save(out, "JPEG", quality=quality)
+        image.save(out, "JPEG", quality=quality, optimize=True)
         return out.getvalue()
     except Exception:  # noqa: BLE001 — a preview is optional; the index entry is not
         return None

@@ -41,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from viewfinder.indexer.descriptor_code import DescriptorCode
+from viewfinder.indexer.hamming import HammingEmbedding, HammingOptions, train_hamming_embedding
 
 #: Format version of the serialised tree; bump on incompatible changes.
 VOCABULARY_FORMAT_VERSION = 1
@@ -70,6 +71,8 @@ class VocabularyTree:
     options: VocabularyOptions
     # Projection to per-feature descriptor codes, trained on the same sample; optional.
     code: DescriptorCode | None = None
+    # Per-word Hamming-embedding medians, trained on the same sample; optional.
+    hamming: HammingEmbedding | None = None
 
     @property
     def num_words(self) -> int:
@@ -140,6 +143,20 @@ class VocabularyTree:
             deeper = node_level[cell] > level
         return cell.astype(np.int32)
 
+    def with_hamming(self, descriptors: np.ndarray, options: HammingOptions = HammingOptions()) -> VocabularyTree:
+        """This tree with a Hamming embedding learnt on `(N, D)` training descriptors: per
+        word medians, falling back to the word's ancestors at levels `depth … 1` and then
+        to the whole sample (see `viewfinder.indexer.hamming`)."""
+        _, node_level = self._parents_and_levels
+        ancestors = [self.word_cells(level) for level in range(1, int(node_level.max(initial=1)) + 1)]
+        hamming = train_hamming_embedding(descriptors, self.quantize(descriptors), ancestors, options)
+        return replace(self, hamming=hamming)
+
+    def signatures(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray | None:
+        """`(N,) uint64` Hamming signatures of descriptors quantised to `words`, or None
+        when the tree has no Hamming embedding."""
+        return None if self.hamming is None else self.hamming.signatures(descriptors, words)
+
     def quantize(self, descriptors: np.ndarray, chunk: int = 8192) -> np.ndarray:
         """Visual word of each descriptor by greedy descent of the tree.
 
@@ -180,6 +197,7 @@ class VocabularyTree:
             options=np.frombuffer(json.dumps(asdict(self.options)).encode(), np.uint8),
             version=np.array([VOCABULARY_FORMAT_VERSION]),
             **({"code": np.frombuffer(self.code.to_bytes(), np.uint8)} if self.code is not None else {}),
+            **({"hamming": np.frombuffer(self.hamming.to_bytes(), np.uint8)} if self.hamming is not None else {}),
         )
         return buffer.getvalue()
 
@@ -194,7 +212,8 @@ class VocabularyTree:
             fields.setdefault("kmeans", "sklearn")  # a tree stored before the faiss engine
             options = VocabularyOptions(**fields)
             code = DescriptorCode.from_bytes(z["code"].tobytes()) if "code" in z.files else None
-            return cls(z["centers"], z["children"], z["words"], options, code)
+            hamming = HammingEmbedding.from_bytes(z["hamming"].tobytes()) if "hamming" in z.files else None
+            return cls(z["centers"], z["children"], z["words"], options, code, hamming)
 
 
 def sample_descriptors(descriptor_sets: list[np.ndarray], max_count: int,

@@ -35,7 +35,8 @@ class NewImage:
     """An image ready to be written: its record fields plus features quantised to words.
 
     `keypoints` is `(N, 4) float32` (x, y, scale, angle); `words` is `(N,) int32`;
-    `codes`, when the index keeps descriptor codes, is `(N, dims) int8`.
+    `codes`, when the index keeps descriptor codes, is `(N, dims) int8`; `signatures`,
+    when its vocabulary has a Hamming embedding, `(N,) uint64`, both in keypoint order.
     """
 
     image_id: str
@@ -47,3 +48,4 @@ class NewImage:
     metadata: dict[str, Any] = field(default_factory=dict)
     thumbnail_jpeg: bytes | None = None
     codes: Any = None
+    signatures: Any = None

@@ -19,20 +19,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import (Connection, Integer, Text, bindparam, cast, delete, func, insert, select,
-                        update)
+from sqlalchemy import (Connection, Integer, LargeBinary, Text, bindparam, cast, delete, func, insert,
+                        select, update)
 from sqlalchemy.exc import DatabaseError
 
 from viewfinder.storage import inverted_file
 from viewfinder.storage.catalogue import ImageRecord, NewImage
 from viewfinder.storage.database import database_url, insert_many, masked_url, open_engine, sqlite_file
-from viewfinder.storage.keypoint_store import pack_keypoints, unpack_keypoints
+from viewfinder.storage.keypoint_store import pack_keypoints, repack_version_2, unpack_keypoints
 from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, thumbnails,
                                        weighting)
 from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
 
-#: Version of the table layout; an index written by another version is refused.
-SCHEMA_VERSION = 2
+#: Version of the table layout; an older index is upgraded when opened for writing, any
+#: other version is refused. 3: `postings.signatures` (Hamming embedding), quantised keypoints.
+SCHEMA_VERSION = 3
 #: Meta key of the generation at which readers must reload everything (weighting frozen
 #: again, or deleted rows purged) instead of catching up incrementally.
 EPOCH_KEY = "epoch"
@@ -40,6 +41,41 @@ EPOCH_KEY = "epoch"
 #: `(l1, l2)` norms of each image of a batch, given the weighting frozen in the index
 #: (None before the first `prepare`); called inside the batch's write transaction.
 NormsFunction = Callable[["StoredWeighting | None"], Sequence[tuple[float, float]]]
+
+
+def _upgrade_2_to_3(conn: Connection, batch: int = 2000) -> None:
+    """Schema 2 → 3: postings gain a nullable `signatures` column (old rows have none) and
+    keypoint blobs are repacked in the quantised 10-byte layout."""
+    blob = LargeBinary().compile(dialect=conn.dialect)
+    conn.exec_driver_sql(f"ALTER TABLE postings ADD COLUMN signatures {blob}")
+    last = -1
+    while True:
+        rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data).where(keypoints.c.image_pk > last)
+                            .order_by(keypoints.c.image_pk).limit(batch)).all()
+        if not rows:
+            return
+        conn.execute(update(keypoints).where(keypoints.c.image_pk == bindparam("pk")),
+                     [{"pk": pk, "data": repack_version_2(data)} for pk, data in rows])
+        last = rows[-1][0]
+
+
+#: Upgrade from schema version `v` to `v + 1`, run inside one write transaction.
+_UPGRADES: dict[int, Callable[[Connection], None]] = {2: _upgrade_2_to_3}
+
+
+def _batch_signatures(batch: Sequence[NewImage]) -> np.ndarray | None:
+    """The batch's `(N,) uint64` signatures in keypoint order, or None unless every image
+    has them (a segment's postings either all carry signatures or none do)."""
+    if not batch or any(im.signatures is None for im in batch):
+        return None
+    parts = []
+    for im in batch:
+        signatures = np.asarray(im.signatures)
+        if signatures.dtype != np.uint64 or signatures.shape != (len(im.words),):
+            raise ValueError(f"signatures {signatures.dtype}{signatures.shape} of {im.image_id!r} do not "
+                             f"match its {len(im.words)} keypoints")
+        parts.append(signatures)
+    return np.concatenate(parts)
 
 
 class IndexStoreError(RuntimeError):
@@ -223,7 +259,7 @@ class _Reads:
         with self._connection() as conn:
             return inverted_file.all_document_frequencies(conn, num_words)
 
-    def read_postings(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def read_postings(self, words: np.ndarray) -> inverted_file.Postings:
         """See `inverted_file.read_postings`."""
         with self._connection() as conn:
             return inverted_file.read_postings(conn, words)
@@ -267,7 +303,16 @@ class IndexStore(_Reads):
         if version is None and not create:
             self.engine.dispose()
             raise IndexStoreError(f"{self.display_url} is not a Viewfinder index")
-        if version is not None and int(version) != SCHEMA_VERSION:
+        if version is not None and int(version) in _UPGRADES and create:
+            with self.engine.begin() as conn:
+                for step in range(int(version), SCHEMA_VERSION):
+                    _UPGRADES[step](conn)
+                _set_meta(conn, "schema_version", str(SCHEMA_VERSION))
+        elif version is not None and int(version) in _UPGRADES:
+            self.engine.dispose()
+            raise IndexStoreError(f"index schema version {version} is older than this program's "
+                                  f"({SCHEMA_VERSION}): run `viewfinder prepare` on it once to upgrade it")
+        elif version is not None and int(version) != SCHEMA_VERSION:
             self.engine.dispose()
             raise IndexStoreError(f"index schema version {version} is not supported "
                                   f"(this program reads version {SCHEMA_VERSION}); rebuild the index")
@@ -374,9 +419,9 @@ class IndexStore(_Reads):
             all_words = np.concatenate([np.asarray(im.words, np.int64) for im in batch])
             all_pks = np.concatenate([np.full(len(im.words), pk, np.int64) for pk, im in zip(pks, batch)])
             if all_words.size:
-                unique_words, offsets, post_pks, tfs = inverted_file.group_postings(all_pks, all_words)
-                inverted_file.write_segment(conn, segment, unique_words, offsets, post_pks, tfs)
-                inverted_file.add_document_frequencies(conn, unique_words, np.diff(offsets))
+                grouped = inverted_file.group_postings(all_pks, all_words, _batch_signatures(batch))
+                inverted_file.write_segment(conn, segment, grouped)
+                inverted_file.add_document_frequencies(conn, grouped.words, np.diff(grouped.offsets))
             return pks
 
     def delete_image(self, image_id: str) -> bool:

@@ -91,11 +91,14 @@ word_stats = Table(
     Column("df", Integer, nullable=False),
 )
 
-#: Inverted file: `image_pks` is `(n,) int32` sorted, `tfs` is `(n,) uint16` term counts.
+#: Inverted file: `image_pks` is `(n,) int32` sorted, `tfs` is `(n,) uint16` term counts;
+#: `signatures`, when the vocabulary has a Hamming embedding, is `(Σ tfs,) uint64`: the
+#: signature of each occurrence, image by image in `image_pks` order.
 postings = Table(
     "postings", metadata,
     Column("word_id", Integer, primary_key=True, autoincrement=False),
     Column("segment_id", Integer, primary_key=True, autoincrement=False),
     Column("image_pks", LargeBinary, nullable=False),
     Column("tfs", LargeBinary, nullable=False),
+    Column("signatures", LargeBinary, nullable=True),
 )

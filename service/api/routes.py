@@ -27,6 +27,7 @@ from viewfinder.service.api.settings import Settings
 from viewfinder.service.api.uploads import read_upload
 from viewfinder.service.search.query import MatchingMode, SearchOptions, VerifyMode
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
+from viewfinder.service.search.scoring import RankingMode
 from viewfinder.service.search.visual_index import NoFeaturesError, VisualIndex
 from viewfinder.storage.catalogue import ImageRecord
 
@@ -181,6 +182,10 @@ def search(
                         Query(description="How tentative matches are formed: nearest-neighbour "
                                           "descriptor codes (when the index keeps them) or shared "
                                           "visual words.")] = _S.matching,
+    ranking: Annotated[RankingMode,
+                       Query(description="Bag-of-words ranking: Hamming embedding (when the index's postings "
+                                         "carry signatures) or plain tf-idf.")] = (
+        RankingMode.HAMMING if _S.scoring.hamming else RankingMode.TFIDF),
 ) -> SearchResponse:
     """Find the collection images that show what the photo shows, ranked by verified score.
     `transform` maps database-image pixels into the query; `polygon` is the database
@@ -193,6 +198,7 @@ def search(
     if not data:
         raise ImageDecodeError("empty file")
     options = SearchOptions(top_k=top_k, verify=verify, matching=matching, shortlist=max(settings.shortlist, top_k),
+                            scoring=replace(_S.scoring, hamming=ranking is RankingMode.HAMMING),
                             verification=replace(_S.verification, min_inliers=min_inliers))
     with _jobs(request):
         result = _index(request).search(data, options, region)

@@ -10,10 +10,12 @@ import typer
 
 from viewfinder.service.cli.options import QuietOption, reported_errors
 from viewfinder.service.evaluation.ranking_benchmark import RankingBenchmarkOptions, run_ranking_benchmark
-from viewfinder.service.cli.query import (MatchingOption, MinInliersOption, NormOption, ShortlistOption,
-                                          VerifyOption, search_options)
-from viewfinder.service.search.query import MatchingMode, VerifyMode
-from viewfinder.service.search.scoring import Norm
+from viewfinder.service.cli.query import (MatchingOption, MinInliersOption, NormOption, RankingOption,
+                                          ShortlistOption, VerifyOption, search_options)
+from viewfinder.service.search.query import MatchingMode, SearchOptions, VerifyMode
+from viewfinder.service.search.scoring import Norm, RankingMode
+
+_S = SearchOptions()
 
 app = typer.Typer()
 _R = RankingBenchmarkOptions()
@@ -35,6 +37,7 @@ def eval_command(
     min_inliers: int = MinInliersOption,
     matching: MatchingMode = MatchingOption,
     norm: Norm = NormOption,
+    ranking: RankingMode = RankingOption,
     report: Optional[Path] = typer.Option(None, help="Write the JSON report here."),
     rankings: Optional[Path] = typer.Option(None, help="Write the verified rankings (TSV) here."),
     plot: Optional[Path] = typer.Option(None, help="Draw precision-recall curves (PNG) here."),
@@ -43,7 +46,8 @@ def eval_command(
     """Measure retrieval quality and speed on benchmarks (see the README for the metrics)."""
     from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, EvaluationOptions, evaluate, write_report
 
-    options = EvaluationOptions(search=search_options(RANKING_LENGTH, verify, shortlist, min_inliers, matching, norm))
+    options = EvaluationOptions(search=search_options(RANKING_LENGTH, verify, shortlist, min_inliers, matching, norm,
+                                                      ranking))
     with reported_errors():
         result = evaluate(benchmarks, workdir, options, rankings, plot, progress=not quiet)
         if report:
@@ -97,6 +101,7 @@ def bench_scale(
                                                         "benchmarks, --distractors and --seed)."),
     report: Path = typer.Option(..., "--report", help="Write the JSON report here."),
     verify: VerifyMode = VerifyOption,
+    ranking: RankingMode = RankingOption,
     seed: int = typer.Option(0, help="Seed of the distractors (and of the demo-photo pool views)."),
     distractor_images: Optional[Path] = typer.Option(
         None, "--distractor-images", help="A folder of photos unrelated to the benchmarks to draw the distractors' "
@@ -107,16 +112,14 @@ def bench_scale(
     """Quality, speed and size of one index of the benchmarks plus N synthetic distractors
     made of real RootSIFT descriptors; prints a summary and writes eval's report plus sizes
     per table, build times and peak memory."""
-    from dataclasses import replace
-
     from viewfinder.indexer.build import BuildOptions
     from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, write_report
     from viewfinder.service.evaluation.scale_benchmark import (ScaleBenchmarkOptions, format_summary,
                                                                run_scale_benchmark)
-    from viewfinder.service.search.query import SearchOptions
 
     options = ScaleBenchmarkOptions(num_distractors=distractors, seed=seed,
-                                    search=replace(SearchOptions(top_k=RANKING_LENGTH), verify=verify),
+                                    search=search_options(RANKING_LENGTH, verify, _S.shortlist, _S.min_inliers,
+                                                          _S.matching, _S.scoring.norm, ranking),
                                     build=BuildOptions(workers=workers), distractor_images=distractor_images)
     with reported_errors():
         result = run_scale_benchmark(benchmarks, workdir, options, progress=not quiet)

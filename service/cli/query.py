@@ -12,7 +12,7 @@ import typer
 from viewfinder.service.cli.options import IndexOption, reported_errors
 from viewfinder.service.search.query import MatchingMode, SearchOptions, SearchResult, VerifyMode
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
-from viewfinder.service.search.scoring import Norm, ScoringOptions
+from viewfinder.service.search.scoring import Norm, RankingMode
 from viewfinder.service.search.visual_index import VisualIndex
 
 app = typer.Typer()
@@ -25,13 +25,17 @@ MinInliersOption = typer.Option(_S.min_inliers, min=4, help="Inliers a verified 
 MatchingOption = typer.Option(_S.matching, help="Tentative matches: descriptor codes (when the index keeps them) "
                                                "or shared visual words.")
 NormOption = typer.Option(_S.scoring.norm, help="Bag-of-words norm.")
+RankingOption = typer.Option(RankingMode.HAMMING if _S.scoring.hamming else RankingMode.TFIDF, "--ranking",
+                             help="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
+                                  "signatures; l2 norm only) or plain tf-idf.")
 
 
 def search_options(top_k: int, verify: VerifyMode, shortlist: int, min_inliers: int, matching: MatchingMode,
-                   norm: Norm) -> SearchOptions:
+                   norm: Norm, ranking: RankingMode | None = None) -> SearchOptions:
     """Map the search flags onto `SearchOptions` (defaults live there)."""
+    hamming = _S.scoring.hamming if ranking is None else RankingMode(ranking) is RankingMode.HAMMING
     return SearchOptions(top_k=top_k, verify=verify, shortlist=shortlist, matching=matching,
-                         scoring=ScoringOptions(norm=norm),
+                         scoring=replace(_S.scoring, norm=norm, hamming=hamming),
                          verification=replace(_S.verification, min_inliers=min_inliers))
 
 
@@ -60,11 +64,12 @@ def query(
     min_inliers: int = MinInliersOption,
     matching: MatchingMode = MatchingOption,
     norm: Norm = NormOption,
+    ranking: RankingMode = RankingOption,
     roi: Optional[str] = typer.Option(None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Search the index with IMAGE and print the hits."""
-    options = search_options(top_k, verify, shortlist, min_inliers, matching, norm)
+    options = search_options(top_k, verify, shortlist, min_inliers, matching, norm, ranking)
     with reported_errors():
         data = image.read_bytes()
         with VisualIndex.open(index) as visual_index:

@@ -169,6 +169,12 @@ def search_settings(options: SearchOptions, tree: VocabularyTree) -> dict[str, A
     """The `settings` of a report: how the queries were answered."""
     return {"verify": options.verify.value, "shortlist": options.shortlist, "min_inliers": options.min_inliers,
             "norm": options.scoring.norm.value,
+            # Hamming embedding as asked for and as the tree allows (postings may still lack
+            # signatures: an index built before it ranks by tf-idf).
+            "hamming": bool(options.scoring.hamming and tree.hamming is not None
+                            and options.scoring.norm.value == "l2"),
+            "hamming_threshold": options.scoring.hamming_threshold,
+            "burstiness": options.scoring.burstiness,
             "matching": options.matching.value if tree.code is not None else "words",
             "vocabulary_words": tree.num_words, "ranking_length": RANKING_LENGTH}
 

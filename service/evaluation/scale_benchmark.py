@@ -18,7 +18,7 @@ that they load the inverted file, the shortlist and verification like real junk:
 - the number of features of each distractor is drawn from the pool images' counts;
 - geometry is random: x, y uniform over a random image size, size log-uniform, angle
   uniform;
-- each gets a ~256 px JPEG thumbnail (a jittered pool view), so the thumbnails table has
+- each gets a JPEG thumbnail of the index's size (a jittered pool view), so the thumbnails table has
   real-sized rows;
 - they are quantised with the index's tree and written through the path of a real build
   (`entry_from_features` → `VisualIndex.add_entries` in batches of `BuildOptions.batch_size`,
@@ -53,7 +53,7 @@ from tqdm import tqdm
 from viewfinder.indexer.build import BuildOptions, extract_many, find_images
 from viewfinder.indexer.features import Features
 from viewfinder.indexer.indexing import IndexingOptions, entry_from_features
-from viewfinder.indexer.thumbnail import make_thumbnail
+from viewfinder.indexer.thumbnail import THUMBNAIL_QUALITY, make_thumbnail
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
 from viewfinder.service.evaluation.demo_collection import (DEMO_PHOTOS, DemoCollectionOptions, load_photo,
@@ -91,7 +91,7 @@ class DistractorOptions:
     image_sizes: tuple[tuple[int, int], ...] = ((1024, 768), (768, 1024), (1024, 683), (683, 1024),
                                                 (1024, 576), (800, 800))
     keypoint_size: tuple[float, float] = (2.0, 60.0)  # range of the log-uniform keypoint size, px
-    thumbnail_quality: int = 80  # JPEG quality of the thumbnails (as `make_thumbnail`)
+    thumbnail_quality: int = THUMBNAIL_QUALITY  # JPEG quality of the thumbnails (as `make_thumbnail`)
     images_per_task: int = 25  # distractors generated per worker task
 
 

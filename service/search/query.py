@@ -23,7 +23,8 @@ from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.descriptor_matching import match_descriptors
 from viewfinder.service.search.matching import tentative_matches
 from viewfinder.service.search.region import Roi
-from viewfinder.service.search.scoring import (Norm, Ranking, ScoringOptions, query_vector, score_postings,
+from viewfinder.service.search.scoring import (Norm, Ranking, ScoringOptions, feature_word_positions,
+                                               query_vector, score_hamming, score_postings,
                                                top_candidates)
 from viewfinder.service.search.snapshot import IndexSnapshot
 from viewfinder.service.search.verification import (Verification, VerificationOptions, project_outline,
@@ -111,16 +112,29 @@ def order_candidates(bow_scores: np.ndarray, num_inliers: np.ndarray, min_inlier
 
 
 def rank(reader: IndexReader, snapshot: IndexSnapshot, query_words: np.ndarray, shortlist: int,
-         weighting: WeightingOptions, options: ScoringOptions = ScoringOptions()) -> Ranking:
-    """The `shortlist` best images for a query given by its `(N,) int32` visual words."""
+         weighting: WeightingOptions, options: ScoringOptions = ScoringOptions(),
+         query_signatures: np.ndarray | None = None) -> Ranking:
+    """The `shortlist` best images for a query given by its `(N,) int32` visual words.
+
+    With `query_signatures` `(N,) uint64` (the query features' Hamming signatures), and
+    when `options.hamming` is on, the norm is L2 and every posting read carries
+    signatures, images are scored by Hamming embedding; otherwise by tf-idf.
+    """
     norm = Norm(options.norm)
     query = query_vector(query_words, snapshot.idf, weighting, norm)
     if not query.words.size:
         return Ranking.empty()
-    word_index, image_pks, tfs = reader.read_postings(query.words)
-    scores = score_postings(query, word_index, image_pks, tfs, snapshot.norms(norm is Norm.L1),
-                            snapshot.alive, weighting, norm)
-    return top_candidates(scores, shortlist, int(image_pks.size))
+    postings = reader.read_postings(query.words)
+    norms = snapshot.norms(norm is Norm.L1)
+    if (options.hamming and norm is Norm.L2 and query_signatures is not None
+            and postings.signatures is not None):
+        scores = score_hamming(query, feature_word_positions(query, query_words), query_signatures,
+                               postings.word_index, postings.image_pks, postings.tfs, postings.signatures,
+                               norms, snapshot.alive, weighting, options)
+    else:
+        scores = score_postings(query, postings.word_index, postings.image_pks, postings.tfs, norms,
+                                snapshot.alive, weighting, norm)
+    return top_candidates(scores, shortlist, int(postings.image_pks.size))
 
 
 def run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree, weighting: WeightingOptions,
@@ -136,11 +150,12 @@ def run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree
     timing = {"decode_extract": extract_ms}
     t = time.perf_counter()
     words = tree.quantize(features.descriptors)
+    signatures = tree.signatures(features.descriptors, words) if options.scoring.hamming else None
     timing["quantize"] = (time.perf_counter() - t) * 1e3
     t = time.perf_counter()
     verifying = options.verify is not VerifyMode.NONE
     shortlist = max(options.top_k, options.shortlist if verifying else options.top_k)
-    ranking = rank(reader, snapshot, words, shortlist, weighting, options.scoring)
+    ranking = rank(reader, snapshot, words, shortlist, weighting, options.scoring, signatures)
     timing["rank"] = (time.perf_counter() - t) * 1e3
     t = time.perf_counter()
     pks, bow = ranking.pks, ranking.scores

@@ -7,6 +7,14 @@ eq. 5 up to an affine map). Both sides use the idf vector the index froze at its
 `prepare` (stop words weigh 0 there), so a score is exact between prepares. The cost is the
 summed length of the postings of the query's weighted words.
 
+With Hamming embedding (Jégou, Douze & Schmid, ECCV 2008, §3) the postings carry a 64-bit
+signature per occurrence and `score_hamming` replaces `score_postings`: a query feature
+and a database feature vote only when they share the word and their signatures differ in
+at most `hamming_threshold` bits, with weight `idf² · exp(−h²/σ²)` (Jégou et al., IJCV
+2010, §4); with `burstiness`, the votes of one query feature in one image are divided by
+the square root of their number (intra-image burstiness, Jégou, Douze & Schmid, CVPR 2009,
+§4.1). Scores are normalised by the images' and the query's L2 norms, as in tf-idf.
+
 Pure: arrays in, arrays out; reading the postings is the caller's.
 """
 
@@ -17,6 +25,7 @@ from enum import Enum
 
 import numpy as np
 
+from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.weighting import WeightingOptions, bag_of_words, term_weights
 
 
@@ -27,11 +36,30 @@ class Norm(str, Enum):
     L2 = "l2"
 
 
+class RankingMode(str, Enum):
+    """How the bag-of-words stage scores images (`ScoringOptions.hamming`)."""
+
+    HAMMING = "hamming"  # Hamming embedding, when the postings carry signatures
+    TFIDF = "tfidf"  # plain tf-idf
+
+
 @dataclass(frozen=True)
 class ScoringOptions:
     """Bag-of-words ranking settings."""
 
     norm: Norm = Norm.L2  # l2: cosine; l1: Σ min of L1-normalised vectors
+    # Hamming embedding, when the index's postings carry signatures (and the norm is l2).
+    hamming: bool = True
+    hamming_threshold: int = 24  # bits (of 64) two features of a word may differ in and still vote
+    hamming_sigma: float = 16.0  # σ of the vote weight exp(−h²/σ²)
+    burstiness: bool = True  # a query feature's votes in one image count √n, not n
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "norm", Norm(self.norm))
+        if not 0 <= self.hamming_threshold <= 64:
+            raise ValueError(f"hamming_threshold must be in 0..64, got {self.hamming_threshold}")
+        if not self.hamming_sigma > 0:
+            raise ValueError(f"hamming_sigma must be positive, got {self.hamming_sigma}")
 
 
 @dataclass(frozen=True)
@@ -94,6 +122,72 @@ def score_postings(query: QueryVector, word_index: np.ndarray, image_pks: np.nda
         db_weight = np.divide(db_weight, image_norms, out=np.zeros_like(db_weight), where=image_norms > 0)
         scores = np.bincount(image_pks, np.minimum(query.weights[word_index], db_weight), minlength=size)
     return np.where(alive, scores[:size], 0.0)
+
+
+def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatures: np.ndarray,
+                  word_index: np.ndarray, image_pks: np.ndarray, tfs: np.ndarray, signatures: np.ndarray,
+                  norms: np.ndarray, alive: np.ndarray, weighting: WeightingOptions,
+                  options: ScoringOptions = ScoringOptions()) -> np.ndarray:
+    """Hamming-embedding scores of every image (see the module docstring).
+
+    `feature_words` `(N,) int` is each query feature's position in `query.words` (−1 for a
+    feature whose word is not weighted) and `feature_signatures` `(N,) uint64` its
+    signature; `word_index`, `image_pks`, `tfs` `(P,)` and `signatures` `(Σ tfs,) uint64`
+    are the postings (see `read_postings`); `norms` `(num_pks,)` are the images' L2 norms
+    and `alive` `(num_pks,) bool`. Returns `(num_pks,) float64`, zero for dead images.
+
+    Cost: one XOR and popcount per (query feature, database occurrence) pair of a word.
+    """
+    size = alive.size
+    occurrence_pk = np.repeat(np.asarray(image_pks, np.int64), tfs)
+    occurrence_word = np.repeat(np.asarray(word_index, np.int64), tfs)
+    inside = occurrence_pk < size
+    inside[inside] = alive[occurrence_pk[inside]]
+    occurrence_pk, occurrence_word = occurrence_pk[inside], occurrence_word[inside]
+    occurrence_signature = np.asarray(signatures, np.uint64)[inside]
+    occurrence_posting = np.repeat(np.arange(len(tfs)), tfs)[inside]
+    # Query features grouped by word.
+    feature_words = np.asarray(feature_words, np.int64)
+    valid = np.flatnonzero(feature_words >= 0)
+    by_word = valid[np.argsort(feature_words[valid], kind="stable")]
+    per_word = np.bincount(feature_words[valid], minlength=query.words.size)
+    word_start = np.cumsum(per_word) - per_word
+    # Every (occurrence, query feature of its word) pair, occurrence by occurrence.
+    fan = per_word[occurrence_word]
+    total = int(fan.sum())
+    if total == 0:
+        return np.zeros(size)
+    pair_occurrence = np.repeat(np.arange(fan.size), fan)
+    within = np.arange(total) - np.repeat(np.cumsum(fan) - fan, fan)
+    pair_feature = by_word[np.repeat(word_start[occurrence_word], fan) + within]
+    distance = hamming_distances(occurrence_signature[pair_occurrence],
+                                 np.asarray(feature_signatures, np.uint64)[pair_feature])
+    close = distance <= options.hamming_threshold
+    pair_occurrence, within, distance = pair_occurrence[close], within[close], distance[close]
+    word = occurrence_word[pair_occurrence]
+    vote = query.idf[word] ** 2 * np.exp(-(distance.astype(np.float64) / options.hamming_sigma) ** 2)
+    pair_pk = occurrence_pk[pair_occurrence]
+    if options.burstiness:
+        # One group per (posting, query feature): the matches of a query feature in one image.
+        posting = occurrence_posting[pair_occurrence]
+        group = posting * (int(per_word.max()) + 1) + within
+        _, inverse, counts = np.unique(group, return_inverse=True, return_counts=True)
+        vote = vote / np.sqrt(counts[inverse])
+    scores = np.bincount(pair_pk, vote, minlength=size)[:size]
+    query_tf = np.bincount(feature_words[valid], minlength=query.words.size)
+    query_norm = float(np.sqrt(((term_weights(query_tf, weighting) * query.idf) ** 2).sum()))
+    denominator = norms * query_norm
+    return np.divide(scores, denominator, out=np.zeros(size), where=(denominator > 0) & alive)
+
+
+def feature_word_positions(query: QueryVector, feature_words: np.ndarray) -> np.ndarray:
+    """`(N,) int64`: each feature's position in `query.words`, −1 when its word is not
+    weighted (not in `query.words`)."""
+    feature_words = np.asarray(feature_words, np.int64)
+    if not query.words.size:
+        return np.full(feature_words.size, -1, np.int64)
+    position = np.minimum(np.searchsorted(query.words, feature_words), query.words.size - 1)
+    return np.where(query.words[position] == feature_words, position, -1)
 
 
 def top_candidates(scores: np.ndarray, k: int, num_postings: int) -> Ranking:

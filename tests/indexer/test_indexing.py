@@ -233,8 +233,12 @@ def test_add_indexes_one_image(tmp_path, scene_pngs, small_tree):
         assert record.source_path == "/p" and index.thumbnail("one")[:2] == b"\xff\xd8"
         (geometry, words), = index.store.keypoints([record.pk]).values()
         np.testing.assert_array_equal(words, entry.words)
-        np.testing.assert_array_equal(geometry[:, :2], entry.keypoints[:, :2])  # scale, angle: float16
-        np.testing.assert_allclose(geometry[:, 2:], entry.keypoints[:, 2:], rtol=1e-3)
+        # Stored quantised (`keypoint_store`): positions to 1/65535 of the largest, scale ±2 %, angle ±0.7°.
+        np.testing.assert_allclose(geometry[:, :2], entry.keypoints[:, :2],
+                                   atol=float(entry.keypoints[:, :2].max()) / 65535)
+        np.testing.assert_allclose(geometry[:, 2], entry.keypoints[:, 2], rtol=0.02)
+        turn = np.abs((geometry[:, 3] - entry.keypoints[:, 3] + 180) % 360 - 180)
+        assert turn.max() <= 0.71
         assert index.add("one", scene_pngs[1]).replaced is True
 
 
@@ -375,7 +379,7 @@ def test_prepare_merges_segments_and_purges_deleted_images(tmp_path, scene_pngs,
         assert index.store.num_segments() == 1 and not index.needs_prepare()
         live = {index.get(f"img{i}").pk for i in (0, 2, 3)}
         # Deleted images' postings, keypoints, thumbnails and records are gone.
-        _, pks, _ = index.store.read_postings(np.arange(small_tree.num_words))
+        pks = index.store.read_postings(np.arange(small_tree.num_words)).image_pks
         assert set(pks.tolist()) == live
         assert _rows(index.store, images) == _rows(index.store, keypoints) == _rows(index.store, thumbnails) == 3
         assert set(index.store.image_rows().pks.tolist()) == live

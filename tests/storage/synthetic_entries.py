@@ -50,7 +50,8 @@ def naive_postings(entries: list[NewImage], pks: list[int]) -> dict[int, dict[in
 def read_back(store: IndexStore, words) -> dict[int, dict[int, int]]:
     """word → {pk: tf} as `IndexStore.read_postings` returns them (tfs summed over segments)."""
     words = np.asarray(sorted(set(int(w) for w in words)), np.int64)
-    word_index, pks, tfs = store.read_postings(words)
+    read = store.read_postings(words)
+    word_index, pks, tfs = read.word_index, read.image_pks, read.tfs
     out: dict[int, dict[int, int]] = {}
     for i, pk, tf in zip(word_index, pks, tfs):
         per_word = out.setdefault(int(words[i]), {})

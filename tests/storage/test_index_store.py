@@ -167,7 +167,7 @@ def test_postings_read_back_as_arrays_per_word(store):
     per_batch = [{int(w) for e in part for w in e.words} for part in (entries[:5], entries[5:])]
     assert len(rows) == sum(len(words) for words in per_batch)
     assert store.num_segments() == 2
-    for word_id, _, pk_blob, tf_blob in rows:
+    for word_id, _, pk_blob, tf_blob, _ in rows:
         assert len(pk_blob) == 2 * len(tf_blob)
         assert np.all(np.diff(np.frombuffer(pk_blob, np.int32)) > 0)
 
@@ -309,8 +309,10 @@ def test_keypoints_round_trip(store):
     for pk, entry in zip(pks[1:3], entries[1:3]):
         geometry, words = got[pk]
         np.testing.assert_array_equal(words, entry.words)
-        np.testing.assert_array_equal(geometry[:, :2], entry.keypoints[:, :2])
-        np.testing.assert_allclose(geometry[:, 2:], entry.keypoints[:, 2:], rtol=2**-11, atol=1e-3)
+        # Quantised as `keypoint_store` documents (its tests bound each field).
+        np.testing.assert_allclose(geometry[:, :2], entry.keypoints[:, :2],
+                                   atol=float(entry.keypoints[:, :2].max()) / 65535)
+        np.testing.assert_allclose(geometry[:, 2], entry.keypoints[:, 2], rtol=0.02)
 
 
 def test_iter_image_words_pages_over_live_images(store):
@@ -353,6 +355,48 @@ def test_schema_version_is_written_and_checked(tmp_path):
         IndexStore(path)
     with pytest.raises(IndexStoreError):
         IndexStore(path, create=False)
+
+
+def _downgrade_to_version_2(path) -> None:
+    """Rewrite an index as schema version 2 wrote it: no `postings.signatures`, keypoints
+    as float32 positions and float16 scale and angle."""
+    from viewfinder.storage.keypoint_store import unpack_keypoints
+
+    conn = sqlite3.connect(path)
+    old = np.dtype([("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")])
+    for pk, data in conn.execute("SELECT image_pk, data FROM keypoints").fetchall():
+        geometry, words = unpack_keypoints(data)
+        records = np.empty(len(words), old)
+        records["x"], records["y"], records["scale"], records["angle"] = geometry.T
+        records["word"] = words
+        conn.execute("UPDATE keypoints SET data = ? WHERE image_pk = ?", (records.tobytes(), pk))
+    conn.execute("ALTER TABLE postings DROP COLUMN signatures")
+    conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+    conn.commit()
+    conn.close()
+
+
+def test_a_version_2_index_is_upgraded_when_opened_for_writing(tmp_path):
+    path = tmp_path / "index.sqlite"
+    store = IndexStore(path)
+    entries = random_entries(6, NUM_WORDS, seed=8)
+    pks = _add(store, entries)
+    before_geometry = store.keypoints(pks)
+    before_postings = read_back(store, range(NUM_WORDS))
+    store.close()
+    _downgrade_to_version_2(path)
+    with pytest.raises(IndexStoreError, match="prepare"):  # a reader does not write
+        IndexStore(path, create=False)
+    store = IndexStore(path)
+    assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
+    after_geometry = store.keypoints(pks)
+    for pk in pks:
+        np.testing.assert_allclose(after_geometry[pk][0], before_geometry[pk][0], rtol=0.02, atol=0.05)
+        np.testing.assert_array_equal(after_geometry[pk][1], before_geometry[pk][1])
+    assert read_back(store, range(NUM_WORDS)) == before_postings
+    assert store.read_postings(np.arange(NUM_WORDS)).signatures is None  # old rows have none
+    store.close()
+    IndexStore(path, create=False).close()
 
 
 def test_opening_a_missing_index_without_create_fails(tmp_path):

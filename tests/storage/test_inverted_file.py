@@ -33,7 +33,8 @@ def test_group_postings_matches_a_naive_loop(seed, n, max_pk, max_word):
     rng = np.random.default_rng(seed)
     pks = rng.integers(1, max_pk + 1, n)
     words = rng.integers(0, max_word + 1, n)
-    unique_words, offsets, out_pks, tfs = inverted_file.group_postings(pks, words)
+    g = inverted_file.group_postings(pks, words)
+    unique_words, offsets, out_pks, tfs = g.words, g.offsets, g.pks, g.tfs
     assert out_pks.dtype == np.int32 and tfs.dtype == np.uint16
     assert offsets.shape == (unique_words.size + 1,) and offsets[0] == 0 and offsets[-1] == out_pks.size
     assert np.all(np.diff(unique_words) > 0)
@@ -44,7 +45,8 @@ def test_group_postings_matches_a_naive_loop(seed, n, max_pk, max_word):
 
 
 def test_group_postings_of_nothing():
-    unique_words, offsets, pks, tfs = inverted_file.group_postings(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    g = inverted_file.group_postings(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    unique_words, offsets, pks, tfs = g.words, g.offsets, g.pks, g.tfs
     assert unique_words.size == 0 and pks.size == 0 and tfs.size == 0
     np.testing.assert_array_equal(offsets, [0])
 
@@ -52,7 +54,8 @@ def test_group_postings_of_nothing():
 def test_group_postings_saturates_term_counts():
     pks = np.full(70_000, 3)
     words = np.full(70_000, 9)
-    unique_words, offsets, out_pks, tfs = inverted_file.group_postings(pks, words)
+    g = inverted_file.group_postings(pks, words)
+    unique_words, offsets, out_pks, tfs = g.words, g.offsets, g.pks, g.tfs
     assert unique_words.tolist() == [9] and out_pks.tolist() == [3] and tfs.tolist() == [65535]
 
 
@@ -65,13 +68,14 @@ def engine(tmp_path):
 
 def _write(engine, segment: int, pks: np.ndarray, words: np.ndarray) -> None:
     with engine.begin() as conn:
-        inverted_file.write_segment(conn, segment, *inverted_file.group_postings(pks, words))
+        inverted_file.write_segment(conn, segment, inverted_file.group_postings(pks, words))
 
 
 def _read(engine, words) -> dict[int, list[tuple[int, int]]]:
     words = np.asarray(words, np.int64)
     with engine.connect() as conn:
-        word_index, pks, tfs = inverted_file.read_postings(conn, words)
+        read = inverted_file.read_postings(conn, words)
+    word_index, pks, tfs = read.word_index, read.image_pks, read.tfs
     assert word_index.dtype == np.int32 and pks.dtype == np.int32 and tfs.dtype == np.uint16
     out: dict[int, list[tuple[int, int]]] = defaultdict(list)
     for i, pk, tf in zip(word_index.tolist(), pks.tolist(), tfs.tolist()):
@@ -101,7 +105,8 @@ def test_postings_read_back_per_word(engine, sql_path):
 def test_read_postings_word_index_refers_to_query_positions(engine, sql_path):
     _write(engine, 1, np.array([1, 2, 2]), np.array([10, 10, 20]))
     with engine.connect() as conn:
-        word_index, pks, tfs = inverted_file.read_postings(conn, np.array([20, 99, 10]))
+        read = inverted_file.read_postings(conn, np.array([20, 99, 10]))
+    word_index, pks, tfs = read.word_index, read.image_pks, read.tfs
     got = sorted(zip(word_index.tolist(), pks.tolist(), tfs.tolist()))
     assert got == [(0, 2, 1), (2, 1, 1), (2, 2, 1)]
 
@@ -109,8 +114,8 @@ def test_read_postings_word_index_refers_to_query_positions(engine, sql_path):
 def test_read_postings_of_unknown_or_no_words(engine, sql_path):
     with engine.connect() as conn:
         for words in (np.zeros(0, np.int64), np.array([1, 2, 3])):
-            word_index, pks, tfs = inverted_file.read_postings(conn, words)
-            assert word_index.size == pks.size == tfs.size == 0
+            read = inverted_file.read_postings(conn, words)
+            assert read.word_index.size == read.image_pks.size == read.tfs.size == 0
 
 
 def test_read_postings_spans_segments_and_chunks(engine, sql_path, monkeypatch):

@@ -5,37 +5,60 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewfinder.storage.keypoint_store import KEYPOINT_DTYPE, pack_keypoints, unpack_keypoints
+from viewfinder.storage.keypoint_store import KEYPOINT_DTYPE, pack_keypoints, repack_version_2, unpack_keypoints
 
 
-def _random_geometry(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def _random_geometry(n: int, seed: int = 0, width: float = 4000) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
-    geometry = np.c_[rng.uniform(0, 4000, n), rng.uniform(0, 3000, n), rng.uniform(1.5, 200, n),
+    geometry = np.c_[rng.uniform(0, width, n), rng.uniform(0, 0.75 * width, n), rng.uniform(1.5, 200, n),
                      rng.uniform(0, 360, n)].astype(np.float32)
     return geometry, rng.integers(0, 1_000_000, n).astype(np.int32)
 
 
-def test_sixteen_bytes_per_keypoint():
-    assert KEYPOINT_DTYPE.itemsize == 16
+def test_ten_bytes_per_keypoint_and_a_header():
+    assert KEYPOINT_DTYPE.itemsize == 10
     geometry, words = _random_geometry(37)
-    assert len(pack_keypoints(geometry, words)) == 37 * 16
+    assert len(pack_keypoints(geometry, words)) == 4 + 37 * 10
 
 
-def test_round_trip_keeps_positions_and_words_exactly():
-    geometry, words = _random_geometry(500)
+@pytest.mark.parametrize("width", [300, 4000, 12000, 60000])
+def test_positions_keep_a_sixty_five_thousandth_of_the_image(width):
+    geometry, words = _random_geometry(500, width=width)
     back, back_words = unpack_keypoints(pack_keypoints(geometry, words))
     assert back.shape == (500, 4) and back.dtype == np.float32
     assert back_words.shape == (500,) and back_words.dtype == np.int32
-    np.testing.assert_array_equal(back[:, :2], geometry[:, :2])
+    step = geometry[:, :2].max() / 65535
+    assert np.abs(back[:, :2] - geometry[:, :2]).max() <= 0.51 * step + 1e-3
     np.testing.assert_array_equal(back_words, words)
 
 
-def test_round_trip_keeps_scale_and_angle_to_half_precision():
-    geometry, words = _random_geometry(500)
+def test_scale_within_two_percent_and_angle_within_a_degree():
+    geometry, words = _random_geometry(2000)
+    geometry[:3, 2] = [0.25, 1000.0, 4000.0]
     back, _ = unpack_keypoints(pack_keypoints(geometry, words))
-    # float16: 11 significant bits, i.e. relative error ≤ 2**-11.
-    np.testing.assert_allclose(back[:, 2], geometry[:, 2], rtol=2**-11)
-    np.testing.assert_allclose(back[:, 3], geometry[:, 3], rtol=2**-11, atol=1e-3)
+    np.testing.assert_allclose(back[:, 2], geometry[:, 2], rtol=0.02)
+    turn = np.abs((back[:, 3] - geometry[:, 3] + 180.0) % 360.0 - 180.0)
+    assert turn.max() <= 360 / 512 + 1e-4
+    assert ((back[:, 3] >= 0) & (back[:, 3] < 360)).all()
+
+
+def test_out_of_range_scales_and_angles_saturate_or_wrap():
+    geometry = np.array([[1, 1, 0.01, -90.0], [2, 2, 1e6, 720.0 + 45]], np.float32)
+    back, _ = unpack_keypoints(pack_keypoints(geometry, np.zeros(2, np.int32)))
+    assert back[0, 2] == pytest.approx(0.25) and back[1, 2] > 4000
+    assert back[0, 3] == pytest.approx(270.0, abs=0.71) and back[1, 3] == pytest.approx(45.0, abs=0.71)
+
+
+def test_non_finite_geometry_is_refused_and_negative_positions_clip_to_zero():
+    geometry, words = _random_geometry(3)
+    for bad in (np.nan, np.inf):
+        g = geometry.copy()
+        g[1, 0] = bad
+        with pytest.raises(ValueError):
+            pack_keypoints(g, words)
+    g = geometry.copy()
+    g[1, 0] = -0.4
+    assert unpack_keypoints(pack_keypoints(g, words))[0][1, 0] == 0.0
 
 
 def test_extreme_words_survive():
@@ -62,3 +85,13 @@ def test_unpacked_arrays_are_writable_copies():
     back, back_words = unpack_keypoints(pack_keypoints(geometry, words))
     back[0, 0] = -1.0
     back_words[0] = -1
+
+
+def test_version_2_blobs_are_repacked():
+    geometry, words = _random_geometry(50)
+    old = np.empty(50, [("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")])
+    old["x"], old["y"], old["scale"], old["angle"], old["word"] = (geometry[:, 0], geometry[:, 1], geometry[:, 2],
+                                                                    geometry[:, 3], words)
+    assert repack_version_2(old.tobytes()) == pack_keypoints(old_geometry := np.stack(
+        [old["x"], old["y"], old["scale"], old["angle"]], axis=1).astype(np.float32), words)
+    assert unpack_keypoints(repack_version_2(old.tobytes()))[0].shape == old_geometry.shape

@@ -83,7 +83,8 @@ def test_scores_stay_exact_cosines_after_20_adds_and_10_deletes_over_http(built_
         stats = client.get("/v1/stats").json()
         assert (stats["added_since_prepare"], stats["deleted_since_prepare"]) == (20, 10)
         probes = [q.path.read_bytes() for q in collection.queries[:4]]
-        answers = [client.post("/v1/search?verify=none&top_k=100", files=_files(data)).json() for data in probes]
+        answers = [client.post("/v1/search?verify=none&top_k=100&ranking=tfidf", files=_files(data)).json()
+                   for data in probes]
     with VisualIndex.open(index_copy) as index:
         for data, answer in zip(probes, answers):
             words = index.require_tree().quantize(index.extract(data).descriptors)

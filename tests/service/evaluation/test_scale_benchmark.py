@@ -134,8 +134,11 @@ def test_the_same_seed_gives_the_same_distractors_whatever_the_workers(first_run
         np.testing.assert_array_equal(a.words, b.words)
         np.testing.assert_array_equal(a.keypoints, b.keypoints)
         assert a.thumbnail_jpeg == b.thumbnail_jpeg
+        np.testing.assert_array_equal(a.signatures, b.signatures)
     np.testing.assert_array_equal(one[11].words, stored_words)  # as written by the run
-    np.testing.assert_allclose(one[11].keypoints[:, :2], stored_geometry[:, :2])
+    # Positions are stored to 1/65535 of the largest coordinate.
+    np.testing.assert_allclose(one[11].keypoints[:, :2], stored_geometry[:, :2],
+                               atol=float(one[11].keypoints[:, :2].max()) / 65535)
     other = distractor_entry(4, 11, pool, tree, IndexingOptions(), TEST_DISTRACTORS)
     assert len(other.words) != len(one[11].words) or not np.array_equal(other.words, one[11].words)
 

@@ -1,0 +1,163 @@
+"""Hamming-embedding scoring over the inverted file, checked against a direct loop over
+every (query feature, database feature) pair of a word, on an index written, deleted
+from and compacted through `IndexStore`."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from viewfinder.indexer.weighting import WeightingOptions, term_weights
+from viewfinder.service.search.query import rank
+from viewfinder.service.search.scoring import ScoringOptions
+from viewfinder.service.search.snapshot import load_snapshot
+from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
+from viewfinder.storage.catalogue import NewImage
+from viewfinder.storage.index_store import IndexStore
+
+NUM_WORDS = 40
+WEIGHTING = WeightingOptions(tf_power=0.5)
+
+
+def _signatures(rng: np.random.Generator, size: int) -> np.ndarray:
+    return rng.integers(0, 2**63, size, dtype=np.int64).astype(np.uint64) * np.uint64(2) + \
+        rng.integers(0, 2, size).astype(np.uint64)
+
+
+def _flip(rng: np.random.Generator, signatures: np.ndarray, bits: int) -> np.ndarray:
+    """`signatures` with `bits` random bits flipped in each."""
+    out = signatures.copy()
+    for i in range(out.size):
+        for b in rng.choice(64, bits, replace=False):
+            out[i] ^= np.uint64(1) << np.uint64(b)
+    return out
+
+
+def _entry(image_id: str, rng: np.random.Generator, words: np.ndarray | None = None,
+           signatures: np.ndarray | None = None) -> NewImage:
+    if words is None:
+        words = np.minimum(rng.zipf(1.4, int(rng.integers(5, 40))) - 1, NUM_WORDS - 1)
+    words = np.asarray(words, np.int32)
+    keypoints = np.c_[rng.uniform(0, 100, words.size), rng.uniform(0, 100, words.size),
+                      np.full(words.size, 3.0), np.zeros(words.size)].astype(np.float32)
+    return NewImage(image_id=image_id, width=100, height=100, keypoints=keypoints, words=words,
+                    signatures=_signatures(rng, words.size) if signatures is None else signatures)
+
+
+def _direct(entries: Sequence[NewImage], idf: np.ndarray, query_words: np.ndarray, query_sigs: np.ndarray,
+            options: ScoringOptions) -> dict[str, float]:
+    """Score of each image by the definition: a loop over every pair of a word."""
+    weighted = idf[query_words] > 0
+    q_tf = np.bincount(query_words[weighted], minlength=NUM_WORDS)
+    q_norm = np.sqrt(((term_weights(q_tf, WEIGHTING) * idf) ** 2).sum())
+    out = {}
+    for e in entries:
+        d_tf = np.bincount(e.words, minlength=NUM_WORDS)
+        d_norm = np.sqrt(((term_weights(d_tf, WEIGHTING) * idf) ** 2).sum())
+        total = 0.0
+        for qw, qs in zip(query_words[weighted], query_sigs[weighted]):
+            votes = []
+            for dw, ds in zip(e.words, e.signatures):
+                h = bin(int(qs) ^ int(ds)).count("1")
+                if dw == qw and h <= options.hamming_threshold:
+                    votes.append(idf[qw] ** 2 * np.exp(-(h / options.hamming_sigma) ** 2))
+            if votes:
+                total += sum(votes) / (np.sqrt(len(votes)) if options.burstiness else 1.0)
+        if total > 0:
+            out[e.image_id] = total / (q_norm * d_norm)
+    return out
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> IndexStore:
+    s = IndexStore(tmp_path / "index.sqlite")
+    yield s
+    s.close()
+
+
+def _add(store: IndexStore, entries: Sequence[NewImage]) -> None:
+    store.add_images(entries, entry_norms(entries, NUM_WORDS, WEIGHTING))
+
+
+def _ranked(store: IndexStore, words: np.ndarray, sigs: np.ndarray | None,
+            options: ScoringOptions) -> dict[str, float]:
+    with store.read() as reader:
+        ranking = rank(reader, load_snapshot(reader, NUM_WORDS), words, 100, WEIGHTING, options, sigs)
+    ids = {r.pk: r.image_id for r in store.images_by_pk(ranking.pks.tolist()).values()}
+    return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores)}
+
+
+@pytest.mark.parametrize("options", [ScoringOptions(), ScoringOptions(burstiness=False),
+                                     ScoringOptions(hamming_threshold=40, hamming_sigma=9.0)])
+def test_scores_equal_the_direct_loop_after_deletes_and_compaction(store, options):
+    rng = np.random.default_rng(0)
+    entries = [_entry(f"img{i}", rng) for i in range(16)]
+    # Near copies of img3's features, so that some pairs fall under every threshold.
+    q = entries[3]
+    query_words = np.concatenate([q.words, q.words[:5], [NUM_WORDS - 1]]).astype(np.int32)
+    query_sigs = np.concatenate([_flip(rng, q.signatures, 6), _flip(rng, q.signatures[:5], 20),
+                                 _signatures(rng, 1)])
+    _add(store, entries[:7])
+    _add(store, entries[7:])
+    assert store.delete_image("img5")
+    live = [e for e in entries if e.image_id != "img5"]
+    for compacted in (False, True):
+        idf = freeze_weighting(store, NUM_WORDS, WEIGHTING).idf.astype(np.float64)
+        if compacted:
+            store.compact()
+            assert store.num_segments() == 1
+        got = _ranked(store, query_words, query_sigs, options)
+        expected = _direct(live, idf, query_words, query_sigs, options)
+        assert got.keys() == expected.keys() and "img3" in got
+        for image_id, score in expected.items():
+            assert got[image_id] == pytest.approx(score, rel=1e-9)
+        assert next(iter(got)) == "img3"
+
+
+def test_signatures_survive_compaction_in_posting_order(store):
+    rng = np.random.default_rng(1)
+    entries = [_entry(f"img{i}", rng) for i in range(9)]
+    for part in (entries[:3], entries[3:6], entries[6:]):
+        _add(store, part)
+    store.delete_image("img4")
+    store.compact()
+    read = store.read_postings(np.arange(NUM_WORDS))
+    assert read.signatures is not None and read.signatures.size == int(read.tfs.sum())
+    pk_of = {store.get_image(e.image_id).pk: e for e in entries if e.image_id != "img4"}
+    start = 0
+    for w, pk, tf in zip(read.word_index, read.image_pks, read.tfs):
+        e = pk_of[int(pk)]
+        expected = sorted(e.signatures[e.words == w].tolist())
+        assert sorted(read.signatures[start:start + tf].tolist()) == expected
+        start += int(tf)
+
+
+def test_an_index_without_signatures_is_scored_by_tf_idf(store):
+    rng = np.random.default_rng(2)
+    signed = [_entry(f"img{i}", rng) for i in range(6)]
+    unsigned = [NewImage(**{**e.__dict__, "signatures": None}) for e in signed]
+    _add(store, unsigned)
+    freeze_weighting(store, NUM_WORDS, WEIGHTING)
+    words, sigs = signed[2].words, signed[2].signatures
+    plain = _ranked(store, words, None, ScoringOptions(hamming=False))
+    assert _ranked(store, words, sigs, ScoringOptions()) == plain
+    # One unsigned segment among signed ones: the words it holds have no complete
+    # signatures, so the query falls back to tf-idf rather than miss its votes.
+    _add(store, [_entry("signed", rng, words=words)])
+    freeze_weighting(store, NUM_WORDS, WEIGHTING)
+    assert store.read_postings(np.unique(words)).signatures is None
+    store.compact()
+    assert store.read_postings(np.unique(words)).signatures is None
+
+
+def test_signatures_must_match_the_keypoints(store):
+    rng = np.random.default_rng(3)
+    bad = _entry("bad", rng)
+    with pytest.raises(ValueError, match="signatures"):
+        _add(store, [NewImage(**{**bad.__dict__, "signatures": bad.signatures[:-1]})])
+    with pytest.raises(ValueError, match="signatures"):
+        _add(store, [NewImage(**{**bad.__dict__, "signatures": bad.signatures.astype(np.int64)})])
+    assert store.count_images() == 0
