@@ -390,14 +390,13 @@ class IndexStore(_Reads):
             elif len(keep) < len(norms):
                 norms = [norms[i] for i in keep]
             self._delete_live(conn, [im.image_id for im in batch], segment)
-            pks: list[int] = []
-            for im, (l1, l2) in zip(batch, norms):
-                pk = conn.execute(insert(images).values(
-                    image_id=im.image_id, source_path=im.source_path, width=int(im.width),
-                    height=int(im.height), num_features=int(len(im.words)),
-                    metadata=im.metadata or {}, added_at=now, added_generation=segment, deleted=False,
-                    norm_l1=float(l1), norm_l2=float(l2))).inserted_primary_key[0]
-                pks.append(int(pk))
+            # One multi-row INSERT … RETURNING, the pks in the batch's order.
+            rows = [dict(image_id=im.image_id, source_path=im.source_path, width=int(im.width),
+                         height=int(im.height), num_features=int(len(im.words)),
+                         metadata=im.metadata or {}, added_at=now, added_generation=segment, deleted=False,
+                         norm_l1=float(l1), norm_l2=float(l2)) for im, (l1, l2) in zip(batch, norms)]
+            pks = [int(pk) for pk in conn.execute(
+                insert(images).returning(images.c.pk, sort_by_parameter_order=True), rows).scalars()]
             insert_many(conn, keypoints, [
                 (pk, pack_keypoints(np.asarray(im.keypoints, np.float32), np.asarray(im.words, np.int32)))
                 for pk, im in zip(pks, batch)])

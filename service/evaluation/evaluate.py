@@ -175,6 +175,7 @@ def search_settings(options: SearchOptions, tree: VocabularyTree) -> dict[str, A
                             and options.scoring.norm.value == "l2"),
             "hamming_threshold": options.scoring.hamming_threshold,
             "burstiness": options.scoring.burstiness,
+            "tfidf_weight": options.scoring.tfidf_weight,
             "matching": options.matching.value if tree.code is not None else "words",
             "vocabulary_words": tree.num_words, "ranking_length": RANKING_LENGTH}
 

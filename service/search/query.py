@@ -118,7 +118,8 @@ def rank(reader: IndexReader, snapshot: IndexSnapshot, query_words: np.ndarray, 
 
     With `query_signatures` `(N,) uint64` (the query features' Hamming signatures), and
     when `options.hamming` is on, the norm is L2 and every posting read carries
-    signatures, images are scored by Hamming embedding; otherwise by tf-idf.
+    signatures, images are scored by Hamming embedding (plus `options.tfidf_weight` times
+    their tf-idf cosine); otherwise by tf-idf.
     """
     norm = Norm(options.norm)
     query = query_vector(query_words, snapshot.idf, weighting, norm)
@@ -131,6 +132,9 @@ def rank(reader: IndexReader, snapshot: IndexSnapshot, query_words: np.ndarray, 
         scores = score_hamming(query, feature_word_positions(query, query_words), query_signatures,
                                postings.word_index, postings.image_pks, postings.tfs, postings.signatures,
                                norms, snapshot.alive, weighting, options)
+        if options.tfidf_weight:
+            scores += options.tfidf_weight * score_postings(query, postings.word_index, postings.image_pks,
+                                                            postings.tfs, norms, snapshot.alive, weighting, norm)
     else:
         scores = score_postings(query, postings.word_index, postings.image_pks, postings.tfs, norms,
                                 snapshot.alive, weighting, norm)

@@ -13,7 +13,8 @@ and a database feature vote only when they share the word and their signatures d
 at most `hamming_threshold` bits, with weight `idf² · exp(−h²/σ²)` (Jégou et al., IJCV
 2010, §4); with `burstiness`, the votes of one query feature in one image are divided by
 the square root of their number (intra-image burstiness, Jégou, Douze & Schmid, CVPR 2009,
-§4.1). Scores are normalised by the images' and the query's L2 norms, as in tf-idf.
+§4.1). Scores are normalised by the images' and the query's L2 norms, as in tf-idf, and
+`tfidf_weight` times the tf-idf cosine is added (see `ScoringOptions`).
 
 Pure: arrays in, arrays out; reading the postings is the caller's.
 """
@@ -53,6 +54,10 @@ class ScoringOptions:
     hamming_threshold: int = 24  # bits (of 64) two features of a word may differ in and still vote
     hamming_sigma: float = 16.0  # σ of the vote weight exp(−h²/σ²)
     burstiness: bool = True  # a query feature's votes in one image count √n, not n
+    # With Hamming embedding, this much of the tf-idf cosine is added to each score: it keeps
+    # the weak evidence of a strongly distorted view whose descriptors all fail the Hamming
+    # test (oxford-affine's 50–60° viewpoint pairs, which no verifier can confirm either).
+    tfidf_weight: float = 0.1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "norm", Norm(self.norm))
@@ -60,6 +65,8 @@ class ScoringOptions:
             raise ValueError(f"hamming_threshold must be in 0..64, got {self.hamming_threshold}")
         if not self.hamming_sigma > 0:
             raise ValueError(f"hamming_sigma must be positive, got {self.hamming_sigma}")
+        if not self.tfidf_weight >= 0:
+            raise ValueError(f"tfidf_weight must be non-negative, got {self.tfidf_weight}")
 
 
 @dataclass(frozen=True)

@@ -90,8 +90,8 @@ def _ranked(store: IndexStore, words: np.ndarray, sigs: np.ndarray | None,
     return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores)}
 
 
-@pytest.mark.parametrize("options", [ScoringOptions(), ScoringOptions(burstiness=False),
-                                     ScoringOptions(hamming_threshold=40, hamming_sigma=9.0)])
+@pytest.mark.parametrize("options", [ScoringOptions(tfidf_weight=0), ScoringOptions(burstiness=False, tfidf_weight=0),
+                                     ScoringOptions(hamming_threshold=40, hamming_sigma=9.0, tfidf_weight=0)])
 def test_scores_equal_the_direct_loop_after_deletes_and_compaction(store, options):
     rng = np.random.default_rng(0)
     entries = [_entry(f"img{i}", rng) for i in range(16)]
@@ -115,6 +115,23 @@ def test_scores_equal_the_direct_loop_after_deletes_and_compaction(store, option
         for image_id, score in expected.items():
             assert got[image_id] == pytest.approx(score, rel=1e-9)
         assert next(iter(got)) == "img3"
+
+
+def test_the_tf_idf_share_is_added_to_the_hamming_scores(store):
+    rng = np.random.default_rng(4)
+    entries = [_entry(f"img{i}", rng) for i in range(10)]
+    _add(store, entries)
+    freeze_weighting(store, NUM_WORDS, WEIGHTING)
+    words = entries[4].words
+    sigs = _flip(rng, entries[4].signatures, 4)
+    he = _ranked(store, words, sigs, ScoringOptions(tfidf_weight=0))
+    tfidf = _ranked(store, words, sigs, ScoringOptions(hamming=False))
+    mixed = _ranked(store, words, sigs, ScoringOptions(tfidf_weight=0.25))
+    assert set(mixed) == set(he) | set(tfidf)
+    for image_id, score in mixed.items():
+        assert score == pytest.approx(he.get(image_id, 0.0) + 0.25 * tfidf.get(image_id, 0.0), rel=1e-9)
+    with pytest.raises(ValueError):
+        ScoringOptions(tfidf_weight=-1)
 
 
 def test_signatures_survive_compaction_in_posting_order(store):
