@@ -282,14 +282,16 @@ class IndexReader(_Reads):
 class IndexStore(_Reads):
     """Persistence of one index: catalogue, keypoints, vocabulary, weighting, inverted file."""
 
-    def __init__(self, location: str | Path, create: bool = True) -> None:
+    def __init__(self, location: str | Path, create: bool = True, upgrade: bool = False) -> None:
+        """Open the index at `location`; `create` makes it (or its missing tables) when
+        absent. An older schema is upgraded in place when `create` or `upgrade`, refused
+        otherwise: opening with neither only reads, so a search never writes to the index."""
         self.url = database_url(location)
         path = sqlite_file(self.url)
         if not create and path is not None and not path.exists():
             raise IndexStoreError(f"no index at {location}")
-        # Opening without `create` only reads: a search never writes to the index.
         try:
-            self.engine = open_engine(location, create=create)
+            self.engine = open_engine(location, create=create or upgrade)
         except DatabaseError as exc:
             raise IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}") from exc
         try:
@@ -303,7 +305,7 @@ class IndexStore(_Reads):
         if version is None and not create:
             self.engine.dispose()
             raise IndexStoreError(f"{self.display_url} is not a Viewfinder index")
-        if version is not None and int(version) in _UPGRADES and create:
+        if version is not None and int(version) in _UPGRADES and (create or upgrade):
             with self.engine.begin() as conn:
                 for step in range(int(version), SCHEMA_VERSION):
                     _UPGRADES[step](conn)

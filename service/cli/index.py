@@ -115,7 +115,7 @@ def prepare(index: str = IndexOption) -> None:
     Run it after many online adds or deletes: until then, scores use the weighting of the
     last prepare."""
     with reported_errors():
-        with VisualIndex.open(index) as visual_index:
+        with VisualIndex.open(index, upgrade=True) as visual_index:
             summary = visual_index.prepare()
             description = visual_index.store.describe()
     typer.echo(describe_prepare(summary))

@@ -114,10 +114,11 @@ class VisualIndex:
 
     @classmethod
     def open(cls, location: str | Path, limits: DecodeOptions = DecodeOptions(),
-             require_vocabulary: bool = True) -> VisualIndex:
-        """Open an existing index (writing nothing to it). Raises `IndexStoreError` when
-        there is none, or when it has no vocabulary and `require_vocabulary`."""
-        store = IndexStore(location, create=False)
+             require_vocabulary: bool = True, upgrade: bool = False) -> VisualIndex:
+        """Open an existing index (writing nothing to it, unless `upgrade` and its schema
+        is older than this program's). Raises `IndexStoreError` when there is none, or when
+        it has no vocabulary and `require_vocabulary`."""
+        store = IndexStore(location, create=False, upgrade=upgrade)
         try:
             index = cls(store, limits)
         except Exception:
