@@ -291,7 +291,7 @@ class IndexStore(_Reads):
         if not create and path is not None and not path.exists():
             raise IndexStoreError(f"no index at {location}")
         try:
-            self.engine = open_engine(location, create=create or upgrade)
+            self.engine = open_engine(location, create=create)  # an upgrade creates no table
         except DatabaseError as exc:
             raise IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}") from exc
         try:
