@@ -51,6 +51,8 @@ def run_build_benchmark(folder: Path, options: BuildBenchmarkOptions = BuildBenc
     failed = sum(isinstance(f, str) for f, _ in extract_many(
         [path for _, path in files], build.indexing, build.workers, progress, desc="SIFT only"))
     sift_seconds = time.perf_counter() - start
+    if workdir is not None:
+        workdir.mkdir(parents=True, exist_ok=True)  # a new folder is made, as `eval` makes its own
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         with VisualIndex.create(Path(tmp) / "trained.sqlite") as first:
             start = time.perf_counter()
