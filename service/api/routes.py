@@ -184,8 +184,7 @@ def search(
                                           "visual words.")] = _S.matching,
     ranking: Annotated[RankingMode,
                        Query(description="Bag-of-words ranking: Hamming embedding (when the index's postings "
-                                         "carry signatures) or plain tf-idf.")] = (
-        RankingMode.HAMMING if _S.scoring.hamming else RankingMode.TFIDF),
+                                         "carry signatures) or plain tf-idf.")] = _S.scoring.ranking,
 ) -> SearchResponse:
     """Find the collection images that show what the photo shows, ranked by verified score.
     `transform` maps database-image pixels into the query; `polygon` is the database
@@ -198,7 +197,7 @@ def search(
     if not data:
         raise ImageDecodeError("empty file")
     options = SearchOptions(top_k=top_k, verify=verify, matching=matching, shortlist=max(settings.shortlist, top_k),
-                            scoring=replace(_S.scoring, hamming=ranking is RankingMode.HAMMING),
+                            scoring=_S.scoring.with_ranking(ranking),
                             verification=replace(_S.verification, min_inliers=min_inliers))
     with _jobs(request):
         result = _index(request).search(data, options, region)

@@ -25,7 +25,7 @@ MinInliersOption = typer.Option(_S.min_inliers, min=4, help="Inliers a verified 
 MatchingOption = typer.Option(_S.matching, help="Tentative matches: descriptor codes (when the index keeps them) "
                                                "or shared visual words.")
 NormOption = typer.Option(_S.scoring.norm, help="Bag-of-words norm.")
-RankingOption = typer.Option(RankingMode.HAMMING if _S.scoring.hamming else RankingMode.TFIDF, "--ranking",
+RankingOption = typer.Option(_S.scoring.ranking, "--ranking",
                              help="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
                                   "signatures; l2 norm only) or plain tf-idf.")
 
@@ -33,9 +33,8 @@ RankingOption = typer.Option(RankingMode.HAMMING if _S.scoring.hamming else Rank
 def search_options(top_k: int, verify: VerifyMode, shortlist: int, min_inliers: int, matching: MatchingMode,
                    norm: Norm, ranking: RankingMode | None = None) -> SearchOptions:
     """Map the search flags onto `SearchOptions` (defaults live there)."""
-    hamming = _S.scoring.hamming if ranking is None else RankingMode(ranking) is RankingMode.HAMMING
     return SearchOptions(top_k=top_k, verify=verify, shortlist=shortlist, matching=matching,
-                         scoring=replace(_S.scoring, norm=norm, hamming=hamming),
+                         scoring=replace(_S.scoring.with_ranking(ranking or _S.scoring.ranking), norm=norm),
                          verification=replace(_S.verification, min_inliers=min_inliers))
 
 

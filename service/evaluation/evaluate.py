@@ -26,6 +26,7 @@ from viewfinder.service.evaluation.metrics import (corner_error, mean_interpolat
                              summarise, summarise_homographies)
 from viewfinder.service.evaluation.pr_plot import plot_precision_recall
 from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.scoring import Norm
 from viewfinder.service.search.visual_index import VisualIndex
 
 #: Length of each ranking that is scored and written.
@@ -172,7 +173,7 @@ def search_settings(options: SearchOptions, tree: VocabularyTree) -> dict[str, A
             # Hamming embedding as asked for and as the tree allows (postings may still lack
             # signatures: an index built before it ranks by tf-idf).
             "hamming": bool(options.scoring.hamming and tree.hamming is not None
-                            and options.scoring.norm.value == "l2"),
+                            and options.scoring.norm is Norm.L2),
             "hamming_threshold": options.scoring.hamming_threshold,
             "burstiness": options.scoring.burstiness,
             "tfidf_weight": options.scoring.tfidf_weight,

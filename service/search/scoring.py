@@ -21,7 +21,7 @@ Pure: arrays in, arrays out; reading the postings is the caller's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import numpy as np
@@ -58,6 +58,15 @@ class ScoringOptions:
     # the weak evidence of a strongly distorted view whose descriptors all fail the Hamming
     # test (oxford-affine's 50–60° viewpoint pairs, which no verifier can confirm either).
     tfidf_weight: float = 0.1
+
+    @property
+    def ranking(self) -> RankingMode:
+        """`hamming` as the mode the CLI and the HTTP API name."""
+        return RankingMode.HAMMING if self.hamming else RankingMode.TFIDF
+
+    def with_ranking(self, ranking: RankingMode | str) -> ScoringOptions:
+        """These options with `hamming` set from a `RankingMode` (or its value)."""
+        return replace(self, hamming=RankingMode(ranking) is RankingMode.HAMMING)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "norm", Norm(self.norm))
