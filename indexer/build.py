@@ -15,10 +15,11 @@ import multiprocessing as mp
 import os
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -108,15 +109,49 @@ def find_images(root: Path) -> list[tuple[str, Path]]:
 
 
 # -- worker processes -------------------------------------------------------------------
-_worker_tree: VocabularyTree | None = None
-_worker_options: IndexingOptions = IndexingOptions()
+# A build starts its worker processes once, for the training pass and the indexing pass.
+# Each task names the options of its pass and, for indexing, the folder the tree was saved
+# to (`VocabularyTree.save`): a worker maps the tree's arrays from there on its first task,
+# so that the tree is neither serialised into the pool's pipes nor copied once per worker.
+_worker_trees: dict[str, VocabularyTree] = {}
 
 
-def _init_worker(tree_bytes: bytes | None, options: IndexingOptions) -> None:
-    global _worker_tree, _worker_options
+@dataclass(frozen=True)
+class _Pass:
+    """What every task of a pass shares: its settings, and where its tree is."""
+
+    options: IndexingOptions
+    tree: str = ""  # a `VocabularyTree.save` folder, or a key of `_worker_trees`
+
+
+def _init_worker() -> None:
+    global _worker_limits
     cv2.setNumThreads(1)  # one process per core already
-    _worker_tree = VocabularyTree.from_bytes(tree_bytes) if tree_bytes else None
-    _worker_options = options
+    _worker_limits = _limit_blas_threads()  # held for the worker's life
+
+
+_worker_limits: ExitStack | None = None
+
+
+def _limit_blas_threads() -> ExitStack:
+    """Hold NumPy's BLAS to one thread (restored when the returned stack closes): worker
+    processes already fill the cores, and BLAS threads waiting for work of a (3000, 128)
+    product cost several times the product (descriptor codes, Hamming signatures)."""
+    stack = ExitStack()
+    try:
+        from threadpoolctl import threadpool_limits  # a scikit-learn dependency
+    except ImportError:
+        return stack
+    stack.enter_context(threadpool_limits(1, user_api="blas"))
+    return stack
+
+
+def _tree_of(job: _Pass) -> VocabularyTree:
+    tree = _worker_trees.get(job.tree)
+    if tree is None:
+        _worker_trees.clear()  # one tree at a time
+        tree = _worker_trees[job.tree] = VocabularyTree.load(Path(job.tree))
+    return tree
 
 
 def _read(path: Path) -> bytes:
@@ -146,27 +181,27 @@ def _failure(image_id: str, exc: Exception) -> tuple[str, str]:
     return image_id, f"{type(exc).__name__}: {exc}"
 
 
-def _index_one(item: tuple[str, str, str]) -> NewImage | tuple[str, str]:
+def _index_one(item: tuple[str, str, str, _Pass]) -> NewImage | tuple[str, str]:
     """One image's entry; from its features cached by the training pass when there are."""
-    image_id, path, cached = item
+    image_id, path, cached, job = item
     try:
-        assert _worker_tree is not None
+        tree, options = _tree_of(job), job.options
         data = _read(Path(path))
         if not cached:
-            return prepare_entry(image_id, data, _worker_tree, _worker_options, source_path=path)
+            return prepare_entry(image_id, data, tree, options, source_path=path)
         features, _ = load_features(Path(cached))
-        thumbnail = make_thumbnail(data, _worker_options.thumbnail_side) if _worker_options.thumbnails else None
-        return entry_from_features(image_id, features, _worker_tree, path, thumbnail_jpeg=thumbnail)
+        thumbnail = make_thumbnail(data, options.thumbnail_side) if options.thumbnails else None
+        return entry_from_features(image_id, features, tree, path, thumbnail_jpeg=thumbnail)
     except Exception as exc:  # noqa: BLE001 — one bad file must not stop the job
         return _failure(image_id, exc)
 
 
-def _training_sample_one(item: tuple[str, str, str, int, int]) -> np.ndarray | tuple[str, str]:
+def _training_sample_one(item: tuple[str, str, str, int, int, _Pass]) -> np.ndarray | tuple[str, str]:
     """Extract one training image, keep its features in `cache` (when given) for the
     indexing pass, and return a seeded sample of at most `quota` of its descriptors."""
-    image_id, path, cache, seed, quota = item
+    image_id, path, cache, seed, quota, job = item
     try:
-        features = extract_features(_read(Path(path)), _worker_options.features)
+        features = extract_features(_read(Path(path)), job.options.features)
     except Exception as exc:  # noqa: BLE001
         return _failure(image_id, exc)
     if cache:
@@ -178,11 +213,11 @@ def _training_sample_one(item: tuple[str, str, str, int, int]) -> np.ndarray | t
     return descriptors
 
 
-def _features_one(item: tuple[str, str]) -> tuple[Features | str, float]:
-    _, path = item
+def _features_one(item: tuple[str, _Pass]) -> tuple[Features | str, float]:
+    path, job = item
     start = time.perf_counter()
     try:
-        features: Features | str = extract_features(_read(Path(path)), _worker_options.features)
+        features: Features | str = extract_features(_read(Path(path)), job.options.features)
     except Exception as exc:  # noqa: BLE001
         features = f"{type(exc).__name__}: {exc}"
     return features, time.perf_counter() - start
@@ -192,26 +227,64 @@ def extract_many(paths: Sequence[Path], options: IndexingOptions = IndexingOptio
                  progress: bool = True, desc: str = "features") -> Iterator[tuple[Features | str, float]]:
     """Features of each file, in order, extracted in parallel: `(features or error message,
     seconds spent decoding and extracting)`."""
-    items = [(str(p), str(p)) for p in paths]
-    yield from tqdm(_parallel(_features_one, items, workers, None, options), total=len(items),
-                    desc=desc, unit="img", disable=not progress)
+    job = _Pass(options)
+    items = [(str(p), job) for p in paths]
+    with _Workers(workers) as pool:
+        yield from tqdm(pool.map(_features_one, items), total=len(items), desc=desc, unit="img",
+                        disable=not progress)
 
 
-def _parallel(fn, items: Sequence[tuple], workers: int, tree: VocabularyTree | None,
-              options: IndexingOptions) -> Iterator:
-    workers = workers or os.cpu_count() or 1
-    if workers == 1:
-        threads = cv2.getNumThreads()
-        _init_worker(tree.to_bytes() if tree else None, options)
-        try:
-            yield from map(fn, items)
-        finally:
-            cv2.setNumThreads(threads)
-        return
-    ctx = mp.get_context("spawn")  # no fork of a process holding database connections
-    with ctx.Pool(workers, initializer=_init_worker,
-                  initargs=(tree.to_bytes() if tree else None, options)) as pool:
-        yield from pool.imap(fn, items, chunksize=2)
+class _Workers:
+    """The processes a build extracts with, started on first use and kept for all its
+    passes (spawned: a process holding database connections must not fork), or this
+    process alone when `workers == 1`.
+
+    `map` yields results in the order of its items. `share(tree, folder)` makes a tree
+    available to the tasks and returns what a `_Pass` names it by: in this process the
+    tree itself; for the pool a copy saved (uncompressed) under `folder`, which every
+    worker maps instead of receiving it through a pipe.
+    """
+
+    def __init__(self, workers: int):
+        self.workers = workers or os.cpu_count() or 1
+        self._stack = ExitStack()
+        self._pool: Any = None
+        self._started = False
+
+    def __enter__(self) -> "_Workers":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    def _start(self) -> None:
+        if self._started:
+            return
+        self._started = True
+        if self.workers == 1:
+            self._stack.callback(cv2.setNumThreads, cv2.getNumThreads())
+            cv2.setNumThreads(1)
+            self._stack.enter_context(_limit_blas_threads())
+            self._stack.callback(_worker_trees.clear)
+        else:
+            ctx = mp.get_context("spawn")
+            self._pool = self._stack.enter_context(ctx.Pool(self.workers, initializer=_init_worker))
+
+    def share(self, tree: VocabularyTree, folder: Path) -> str:
+        self._start()  # the workers start up while the tree is written
+        if self._pool is None:
+            key = f"in-process:{id(tree)}"
+            _worker_trees.clear()
+            _worker_trees[key] = tree
+            return key
+        tree.save(folder)
+        return str(folder)
+
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+        self._start()
+        if self._pool is None:
+            return map(fn, items)
+        return self._pool.imap(fn, items, chunksize=1)
 
 
 # -- jobs ------------------------------------------------------------------------------
@@ -226,17 +299,24 @@ def train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options:
     (`<cache>/<position>.npz`, in sample order), so that indexing need not extract them
     again.
     """
+    with _Workers(options.workers) as pool:
+        return _train_index(target, files, options, progress, cache, pool)
+
+
+def _train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions, progress: bool,
+                 cache: Path | None, pool: _Workers) -> VocabularyTree:
     rng = np.random.default_rng(options.vocabulary.seed)
     sample = list(files)
     if len(sample) > options.train_images:
         sample = [sample[i] for i in sorted(rng.choice(len(sample), options.train_images, replace=False))]
     quota = max(1, -(-options.vocabulary.max_training_descriptors // max(len(sample), 1)))
     seeds = rng.integers(2**31 - 1, size=len(sample))
-    items = [(image_id, str(path), str(cache / f"{i}.npz") if cache else "", int(seeds[i]), quota)
+    job = _Pass(options.indexing)
+    items = [(image_id, str(path), str(cache / f"{i}.npz") if cache else "", int(seeds[i]), quota, job)
              for i, (image_id, path) in enumerate(sample)]
     descriptor_sets = []
-    for result in tqdm(_parallel(_training_sample_one, items, options.workers, None, options.indexing),
-                       total=len(items), desc="features for vocabulary", unit="img", disable=not progress):
+    for result in tqdm(pool.map(_training_sample_one, items), total=len(items), desc="features for vocabulary",
+                       unit="img", disable=not progress):
         if isinstance(result, np.ndarray):
             descriptor_sets.append(result)
     descriptors = sample_descriptors(descriptor_sets, options.vocabulary.max_training_descriptors, rng)
@@ -260,12 +340,12 @@ def build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options:
     """Index every `(image_id, path)` not yet in the index; train a vocabulary first if
     the index has none. Images are extracted with the settings the index records (for a
     new index, `options.indexing`). Safe to interrupt and re-run."""
-    with tempfile.TemporaryDirectory(prefix="viewfinder-features-") as cache:
-        return _build_index(target, files, options, progress, Path(cache))
+    with tempfile.TemporaryDirectory(prefix="viewfinder-build-") as cache, _Workers(options.workers) as pool:
+        return _build_index(target, files, options, progress, Path(cache), pool)
 
 
 def _build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions, progress: bool,
-                 cache: Path) -> BuildSummary:
+                 cache: Path, pool: _Workers) -> BuildSummary:
     start = time.perf_counter()
     summary = BuildSummary()
     tree = target.tree
@@ -275,29 +355,36 @@ def _build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options
             raise ValueError("no images to train a vocabulary on")
         # A sample that is the whole collection is extracted once, for training and indexing.
         reuse = len(files) <= options.train_images
-        tree = train_index(target, files, options, progress, cache if reuse else None)
+        features = cache / "features"
+        tree = _train_index(target, files, options, progress, features if reuse else None, pool)
         if reuse:  # the sample is `files`, in order; an image that failed has no file
-            cached = {image_id: str(cache / f"{i}.npz") for i, (image_id, _) in enumerate(files)
-                      if (cache / f"{i}.npz").exists()}
+            cached = {image_id: str(features / f"{i}.npz") for i, (image_id, _) in enumerate(files)
+                      if (features / f"{i}.npz").exists()}
         summary.trained = True
-    indexing = target.settings.indexing
     done = target.live_image_ids()
     pending = [(image_id, str(path), cached.get(image_id, "")) for image_id, path in files if image_id not in done]
     summary.skipped = len(files) - len(pending)
-    batch: list[NewImage] = []
-    bar = tqdm(total=len(pending), desc="indexing", unit="img", disable=not progress)
-    for result in _parallel(_index_one, pending, options.workers, tree, indexing):
-        if isinstance(result, NewImage):
-            batch.append(result)
-        else:
-            summary.failed.append(result)
-        if len(batch) >= options.batch_size:
-            summary.indexed += len(target.add_entries(batch))
-            batch = []
-        bar.update(1)
-    summary.indexed += len(target.add_entries(batch))
-    bar.close()
+    if pending:
+        job = _Pass(target.settings.indexing, pool.share(tree, cache / "tree"))
+        _index_pending(target, [(*item, job) for item in pending], options.batch_size, pool, summary, progress)
     if target.needs_prepare():
         target.prepare()
     summary.seconds = time.perf_counter() - start
     return summary
+
+
+def _index_pending(target: BuildTarget, items: Sequence[tuple[str, str, str, _Pass]], batch_size: int,
+                   pool: _Workers, summary: BuildSummary, progress: bool) -> None:
+    """Index `items` in batches of at most `batch_size` committed entries."""
+    batch: list[NewImage] = []
+    with tqdm(total=len(items), desc="indexing", unit="img", disable=not progress) as bar:
+        for result in pool.map(_index_one, items):
+            if isinstance(result, NewImage):
+                batch.append(result)
+            else:
+                summary.failed.append(result)
+            if len(batch) >= batch_size:
+                summary.indexed += len(target.add_entries(batch))
+                batch = []
+            bar.update(1)
+        summary.indexed += len(target.add_entries(batch))

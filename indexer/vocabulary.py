@@ -7,7 +7,8 @@ The tree is held as flat arrays so that quantisation descends all descriptors at
 - `words`    `(num_nodes,) int32`: the visual word of a leaf, −1 for an inner node.
 
 Node 0 is the root. A node whose training set is too small to split becomes a leaf above
-the maximum depth, so leaves may sit at different depths.
+the maximum depth, so leaves may sit at different depths. The maximum depth is sized to the
+training set (`VocabularyOptions.depth_for`) unless `sizing="max"`.
 
 Training (`train_vocabulary`) runs one k-means per node, level by level, with the engine of
 `VocabularyOptions.kmeans`:
@@ -33,9 +34,10 @@ import json
 import os
 import warnings
 from collections.abc import Callable, Iterator
-from contextlib import ExitStack
+from contextlib import AbstractContextManager, ExitStack, nullcontext
 from dataclasses import asdict, dataclass, replace
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -47,18 +49,58 @@ from viewfinder.indexer.hamming import HammingEmbedding, HammingOptions, train_h
 VOCABULARY_FORMAT_VERSION = 1
 
 
+#: Engines of `VocabularyOptions.kmeans`.
+KMEANS_ENGINES = ("faiss", "sklearn")
+#: `VocabularyOptions.sizing` values.
+VOCABULARY_SIZINGS = ("auto", "max")
+#: `sizing="auto"`: training descriptors per leaf of the largest tree it allows (see `depth_for`).
+AUTO_DESCRIPTORS_PER_LEAF = 4
+
+
 @dataclass(frozen=True)
 class VocabularyOptions:
     """Training settings of the vocabulary tree."""
 
     branching: int = 10  # k: children per node
-    depth: int = 6  # L: levels below the root; at most k**L leaves
+    depth: int = 6  # L: levels below the root; at most k**L leaves (with sizing "auto": the most levels)
+    # "auto": as few levels as `depth_for` needs for the training descriptors, never more
+    # than `depth`; "max": always `depth` levels.
+    sizing: str = "auto"
     max_training_descriptors: int = 1_000_000  # descriptors sampled for training
     kmeans_iterations: int = 20  # Lloyd iterations per node
     min_descriptors_to_split: int = 0  # a node with fewer descriptors stays a leaf; 0 → branching + 1
     seed: int = 0  # seeds the sample and every k-means
     kmeans: str = "sklearn"  # k-means engine: "sklearn", or "faiss" (much faster, slightly weaker trees so far)
     max_points_per_centre: int = 256  # faiss: a node's k-means fits ≤ branching × this many members; 0 = all
+
+    def __post_init__(self) -> None:
+        if self.kmeans not in KMEANS_ENGINES:
+            raise ValueError(f"kmeans must be one of {KMEANS_ENGINES}, got {self.kmeans!r}")
+        if self.sizing not in VOCABULARY_SIZINGS:
+            raise ValueError(f"sizing must be one of {VOCABULARY_SIZINGS}, got {self.sizing!r}")
+
+    def depth_for(self, num_descriptors: int) -> int:
+        """Levels of a tree trained on `num_descriptors` descriptors: with `sizing="auto"`
+        the smallest L ≤ `depth` such that k**L ≥ num_descriptors / AUTO_DESCRIPTORS_PER_LEAF;
+        with "max", `depth`.
+
+        A node of fewer than k + 1 descriptors is not split, so a tree free to grow ends
+        with about one leaf per two training descriptors (61 822 leaves for the 127 416 of
+        the 100 smvs-dvd covers), and a small collection pays for thousands of per-node
+        k-means on nodes of a few dozen descriptors. Measured on 30 smvs-dvd covers
+        (38 520 descriptors, k = 10) against their 120 phone photos: bag-of-words top-1
+        0.367 / 0.783 / 0.925 / 0.933 / 0.933 at L = 2 / 3 / 4 / 5 / 6 (L = 5 and 6 give
+        the same 13 276-leaf tree), top-1 after RANSAC 0.99–1.0 at every L; this rule picks
+        L = 4. With k = 10 it keeps the full 6 levels from 400 000 descriptors up (the 288
+        images of the shared benchmarks: about 427 000), so their tree is unchanged.
+        """
+        if self.sizing == "max":
+            return self.depth
+        wanted = num_descriptors / AUTO_DESCRIPTORS_PER_LEAF
+        levels = 1
+        while levels < self.depth and self.branching ** levels < wanted:
+            levels += 1
+        return levels
 
 
 @dataclass(frozen=True)
@@ -208,12 +250,55 @@ class VocabularyTree:
             if version != VOCABULARY_FORMAT_VERSION:
                 raise ValueError(f"vocabulary format {version} is not supported "
                                  f"(expected {VOCABULARY_FORMAT_VERSION})")
-            fields = json.loads(z["options"].tobytes().decode())
-            fields.setdefault("kmeans", "sklearn")  # a tree stored before the faiss engine
-            options = VocabularyOptions(**fields)
+            options = _options_from_json(z["options"].tobytes().decode())
             code = DescriptorCode.from_bytes(z["code"].tobytes()) if "code" in z.files else None
             hamming = HammingEmbedding.from_bytes(z["hamming"].tobytes()) if "hamming" in z.files else None
             return cls(z["centers"], z["children"], z["words"], options, code, hamming)
+
+    def save(self, folder: Path) -> None:
+        """Write the tree into `folder` (created) for `load`: every array as an uncompressed
+        `.npy` file, the options as JSON. A working copy for processes on this machine (the
+        bulk build's workers), written and read at disk speed; `to_bytes` is the stored
+        artifact."""
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, array in self._arrays().items():
+            np.save(folder / f"{name}.npy", np.ascontiguousarray(array))
+        meta = {"version": VOCABULARY_FORMAT_VERSION, "options": asdict(self.options),
+                "code_scale": self.code.scale if self.code is not None else None}
+        (folder / "tree.json").write_text(json.dumps(meta))
+
+    @classmethod
+    def load(cls, folder: Path, mmap: bool = True) -> "VocabularyTree":
+        """The tree `save` wrote to `folder`. With `mmap` the arrays are read-only maps of
+        the files: processes loading the same folder share one copy in the page cache."""
+        meta = json.loads((folder / "tree.json").read_text())
+        if meta["version"] != VOCABULARY_FORMAT_VERSION:
+            raise ValueError(f"vocabulary format {meta['version']} is not supported "
+                             f"(expected {VOCABULARY_FORMAT_VERSION})")
+        arrays = {path.stem: np.asarray(np.load(path, mmap_mode="r" if mmap else None))
+                  for path in folder.glob("*.npy")}
+        code = (DescriptorCode(arrays["code_mean"], arrays["code_components"], float(meta["code_scale"]))
+                if meta["code_scale"] is not None else None)
+        hamming = (HammingEmbedding(arrays["hamming_projection"], arrays["hamming_medians"])
+                   if "hamming_medians" in arrays else None)
+        return cls(arrays["centers"], arrays["children"], arrays["words"],
+                   _options_from_json(json.dumps(meta["options"])), code, hamming)
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        """Every array of the tree, by the file name `save` gives it."""
+        arrays = {"centers": self.centers, "children": self.children, "words": self.words}
+        if self.code is not None:
+            arrays |= {"code_mean": self.code.mean, "code_components": self.code.components}
+        if self.hamming is not None:
+            arrays |= {"hamming_projection": self.hamming.projection, "hamming_medians": self.hamming.medians}
+        return arrays
+
+
+def _options_from_json(text: str) -> VocabularyOptions:
+    fields = json.loads(text)
+    fields.setdefault("kmeans", "sklearn")  # a tree stored before the faiss engine
+    fields.setdefault("sizing", "max")  # a tree stored before automatic sizing had its full depth
+    return VocabularyOptions(**fields)
 
 
 def sample_descriptors(descriptor_sets: list[np.ndarray], max_count: int,
@@ -225,8 +310,6 @@ def sample_descriptors(descriptor_sets: list[np.ndarray], max_count: int,
     return np.ascontiguousarray(all_desc, dtype=np.float32)
 
 
-#: Engines of `VocabularyOptions.kmeans`.
-KMEANS_ENGINES = ("faiss", "sklearn")
 
 #: faiss: a node with at least this many members × branching is clustered on all threads
 #: (OpenMP inside faiss); smaller nodes, nearly all of a tree, on one thread, as their cost
@@ -248,25 +331,24 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
     """Train a vocabulary tree by recursive k-means on `(N, D) float32` descriptors.
 
     Each node's descriptors are split into `branching` clusters, breadth first, down to
-    `depth` levels (Nistér & Stewénius 2006, §3), by the engine of `options.kmeans` (see the
-    module docstring). Deterministic for a given `options.seed` and engine, whatever the
-    number of threads. The returned tree's options name the engine actually used
-    (`"sklearn"` after a fallback).
+    `options.depth_for(N)` levels (Nistér & Stewénius 2006, §3), by the engine of
+    `options.kmeans` (see the module docstring). Deterministic for a given `options.seed`
+    and engine, whatever the number of threads. The returned tree's options name the depth
+    and the engine actually used (`"sklearn"` after a fallback).
 
     The progress bar counts descriptor-levels: each descriptor once per level it is
     clustered at, and all its remaining levels at once when its node stops splitting, so
     the total is descriptors × depth.
     """
-    k, depth = options.branching, options.depth
-    if k < 2 or depth < 1:
+    if options.branching < 2 or options.depth < 1:
         raise ValueError("branching must be ≥ 2 and depth ≥ 1")
-    if options.kmeans not in KMEANS_ENGINES:
-        raise ValueError(f"kmeans must be one of {KMEANS_ENGINES}, got {options.kmeans!r}")
     rng = np.random.default_rng(options.seed)
     x = descriptors
     if x.shape[0] > options.max_training_descriptors:
         x = x[np.sort(rng.choice(x.shape[0], options.max_training_descriptors, replace=False))]
     x = np.ascontiguousarray(x, dtype=np.float32)
+    options = replace(options, depth=options.depth_for(x.shape[0]))
+    k, depth = options.branching, options.depth
     if x.shape[0] < k:
         raise ValueError(f"need at least {k} descriptors to train a vocabulary, got {x.shape[0]}")
     # A node of fewer than k descriptors cannot be split into k clusters.
@@ -346,17 +428,43 @@ def _grow(x: np.ndarray, k: int, depth: int, min_split: int, split_level: _Split
 
 def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Generator) -> _SplitLevel:
     """scikit-learn k-means (k-means++ seeding) of each node on all its members, one node
-    at a time, seeded from `rng` in breadth-first order: the trees of before faiss."""
+    at a time, seeded from `rng` in breadth-first order: the trees of before faiss.
+
+    A node of at most `_SKLEARN_CHUNK` members, nearly every node of a deep tree, is fitted
+    with OpenMP held to one thread: scikit-learn's Lloyd steps already run such a node on
+    one thread (one chunk of samples), but its other parallel regions (the inertia) would
+    wake the other threads several times per node, which costs more than the fit on a
+    busy machine. With `n_init=1` the inertia picks nothing, so the fits are the same.
+    """
     from sklearn.cluster import KMeans  # imported here: scikit-learn costs seconds to import
+
+    one_thread = _one_openmp_thread()
 
     def split_level(nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         for node_members in members:
             km = KMeans(n_clusters=options.branching, n_init=1, max_iter=options.kmeans_iterations,
                         random_state=int(rng.integers(2**31 - 1)))
-            labels = km.fit_predict(x[node_members])  # a copy, as before: bit-for-bit the same fits
+            with one_thread() if node_members.size <= _SKLEARN_CHUNK else nullcontext():
+                labels = km.fit_predict(x[node_members])  # a copy, as before: bit-for-bit the same fits
             yield labels, km.cluster_centers_
 
     return split_level
+
+
+#: Samples per chunk of scikit-learn's Lloyd iterations (`sklearn.cluster._k_means_common.CHUNK_SIZE`),
+#: which it spreads over at most one thread per chunk.
+_SKLEARN_CHUNK = 256
+
+
+def _one_openmp_thread() -> Callable[[], AbstractContextManager[object]]:
+    """A context factory that holds the loaded OpenMP runtimes to one thread (a no-op
+    without threadpoolctl, a scikit-learn dependency)."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:
+        return nullcontext
+    controller = ThreadpoolController()  # finds the libraries once; each limit only sets them
+    return lambda: controller.limit(limits=1, user_api="openmp")
 
 
 class _FaissKMeans:

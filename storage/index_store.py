@@ -33,7 +33,8 @@ from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabul
 
 #: Version of the table layout; an older index is upgraded when opened for writing, any
 #: other version is refused. 3: `postings.signatures` (Hamming embedding), quantised keypoints.
-SCHEMA_VERSION = 3
+#: 4: no `word_stats` table (document frequencies are counted from the postings at `prepare`).
+SCHEMA_VERSION = 4
 #: Meta key of the generation at which readers must reload everything (weighting frozen
 #: again, or deleted rows purged) instead of catching up incrementally.
 EPOCH_KEY = "epoch"
@@ -59,8 +60,14 @@ def _upgrade_2_to_3(conn: Connection, batch: int = 2000) -> None:
         last = rows[-1][0]
 
 
+def _upgrade_3_to_4(conn: Connection) -> None:
+    """Schema 3 → 4: the `word_stats` table of document frequencies kept up to date by every
+    write is dropped; `prepare` counts them from the postings."""
+    conn.exec_driver_sql("DROP TABLE IF EXISTS word_stats")
+
+
 #: Upgrade from schema version `v` to `v + 1`, run inside one write transaction.
-_UPGRADES: dict[int, Callable[[Connection], None]] = {2: _upgrade_2_to_3}
+_UPGRADES: dict[int, Callable[[Connection], None]] = {2: _upgrade_2_to_3, 3: _upgrade_3_to_4}
 
 
 def _batch_signatures(batch: Sequence[NewImage]) -> np.ndarray | None:
@@ -251,13 +258,20 @@ class _Reads:
             return np.array(conn.execute(select(images.c.pk).where(images.c.deleted_generation > generation))
                             .scalars().all(), np.int64)
 
-    def document_frequencies(self, words: np.ndarray) -> np.ndarray:
-        with self._connection() as conn:
-            return inverted_file.document_frequencies(conn, words)
-
     def all_document_frequencies(self, num_words: int) -> np.ndarray:
+        """`(num_words,) int64`: the number of live images each word occurs in, counted from
+        the postings (`inverted_file.document_frequencies`)."""
         with self._connection() as conn:
-            return inverted_file.all_document_frequencies(conn, num_words)
+            live = np.array(conn.execute(select(images.c.pk).where(images.c.deleted.is_(False))
+                                         .order_by(images.c.pk)).scalars().all(), np.int64)
+            return inverted_file.document_frequencies(conn, num_words, live)
+
+    def document_frequencies(self, words: np.ndarray) -> np.ndarray:
+        """`(W,) int64`: `all_document_frequencies` of `words`, in their order."""
+        words = np.asarray(words, np.int64)
+        if not words.size:
+            return np.zeros(0, np.int64)
+        return self.all_document_frequencies(int(words.max()) + 1)[words]
 
     def read_postings(self, words: np.ndarray) -> inverted_file.Postings:
         """See `inverted_file.read_postings`."""
@@ -422,7 +436,6 @@ class IndexStore(_Reads):
             if all_words.size:
                 grouped = inverted_file.group_postings(all_pks, all_words, _batch_signatures(batch))
                 inverted_file.write_segment(conn, segment, grouped)
-                inverted_file.add_document_frequencies(conn, grouped.words, np.diff(grouped.offsets))
             return pks
 
     def delete_image(self, image_id: str) -> bool:
@@ -440,11 +453,6 @@ class IndexStore(_Reads):
                 images.c.deleted.is_(False))).scalars().all()
         if not rows:
             return 0
-        words = [np.unique(unpack_keypoints(data)[1]) for data in conn.execute(
-            select(keypoints.c.data).where(keypoints.c.image_pk.in_(rows))).scalars()]
-        if words:
-            unique, counts = np.unique(np.concatenate(words), return_counts=True)
-            inverted_file.add_document_frequencies(conn, unique, -counts)
         conn.execute(update(images).where(images.c.pk.in_(rows))
                      .values(deleted=True, deleted_generation=generation))
         return len(rows)

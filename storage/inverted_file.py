@@ -1,4 +1,5 @@
-"""The inverted file: visual word → packed posting arrays, and document frequencies.
+"""The inverted file: visual word → packed posting arrays, and the document frequencies
+counted from them.
 
 Each write batch becomes a *segment*: one row per word it contains, holding the images
 (`int32`, ascending), term counts (`uint16`) and, when the vocabulary has a Hamming
@@ -12,11 +13,10 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import Connection, delete, func, insert, select, update
-from sqlalchemy.dialects import postgresql
+from sqlalchemy import Connection, delete, func, select
 
 from viewfinder.storage.database import insert_many, sqlite_connection
-from viewfinder.storage.schema import postings, word_stats
+from viewfinder.storage.schema import postings
 
 #: Bound parameters per IN (...) list; well under every backend's limit.
 _IN_CHUNK = 5000
@@ -82,105 +82,79 @@ def group_postings(image_pks: np.ndarray, words: np.ndarray, signatures: np.ndar
 def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> None:
     """Insert one segment (the output of `group_postings`)."""
     pk_bytes, tf_bytes = lists.pks.astype("<i4").tobytes(), lists.tfs.astype("<u2").tobytes()
-    offsets = lists.offsets
+    # Python ints for the slicing: numpy scalars cost several times more per row.
+    words, bounds = lists.words.tolist(), lists.offsets.tolist()
+    spans = list(zip(words, bounds[:-1], bounds[1:]))
     if lists.signatures is None:
-        rows = [(int(w), segment_id, pk_bytes[4 * offsets[i]:4 * offsets[i + 1]],
-                 tf_bytes[2 * offsets[i]:2 * offsets[i + 1]], None) for i, w in enumerate(lists.words)]
+        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], tf_bytes[2 * a:2 * b], None) for w, a, b in spans]
     else:
-        occ = lists.occurrence_offsets()[offsets]
+        occ = lists.occurrence_offsets()[lists.offsets].tolist()
         sig_bytes = lists.signatures.astype("<u8").tobytes()
-        rows = [(int(w), segment_id, pk_bytes[4 * offsets[i]:4 * offsets[i + 1]],
-                 tf_bytes[2 * offsets[i]:2 * offsets[i + 1]], sig_bytes[8 * occ[i]:8 * occ[i + 1]])
-                for i, w in enumerate(lists.words)]
+        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], tf_bytes[2 * a:2 * b], sig_bytes[8 * c:8 * e])
+                for (w, a, b), c, e in zip(spans, occ[:-1], occ[1:])]
     insert_many(conn, postings, rows)
 
 
 def read_postings(conn: Connection, words: np.ndarray) -> Postings:
-    """Postings of `words` (distinct ids); `word_index` refers to positions in `words`."""
+    """Postings of `words` (distinct ids); `word_index` refers to positions in `words`.
+
+    The blobs of all rows are joined once per column and viewed with `frombuffer` (the
+    arrays are read-only); the signatures are None when any row read has none."""
     position = {int(w): i for i, w in enumerate(words)}
-    idx_parts: list[np.ndarray] = []
-    pk_parts: list[np.ndarray] = []
-    tf_parts: list[np.ndarray] = []
-    sig_parts: list[bytes] = []
-    complete = True  # every row read carries signatures
+    rows: list = []
     raw = sqlite_connection(conn)
     for chunk in _chunks(words):
         if raw is not None:
             # The DB-API cursor avoids SQLAlchemy's per-row overhead on the hot path.
             marks = ",".join("?" * len(chunk))
-            rows = raw.execute(
-                f"SELECT word_id, image_pks, tfs, signatures FROM postings WHERE word_id IN ({marks})", chunk)
+            rows += raw.execute(
+                f"SELECT word_id, image_pks, tfs, signatures FROM postings WHERE word_id IN ({marks})",
+                chunk).fetchall()
         else:
-            rows = conn.execute(select(postings.c.word_id, postings.c.image_pks, postings.c.tfs,
-                                       postings.c.signatures).where(postings.c.word_id.in_(chunk)))
-        for word_id, pk_blob, tf_blob, sig_blob in rows:
-            pk = np.frombuffer(pk_blob, np.int32)
-            pk_parts.append(pk)
-            tf_parts.append(np.frombuffer(tf_blob, np.uint16))
-            idx_parts.append(np.full(pk.size, position[word_id], np.int32))
-            if sig_blob is None:
-                complete = False
-            elif complete:
-                sig_parts.append(sig_blob)
-    if not pk_parts:
-        return Postings.empty()
-    signatures = np.frombuffer(b"".join(sig_parts), "<u8").astype(np.uint64) if complete else None
-    return Postings(np.concatenate(idx_parts), np.concatenate(pk_parts), np.concatenate(tf_parts), signatures)
-
-
-def document_frequencies(conn: Connection, words: np.ndarray) -> np.ndarray:
-    """df of `words` as `(W,) int64`, in the same order (0 for unknown words)."""
-    out = np.zeros(len(words), np.int64)
-    position = {int(w): i for i, w in enumerate(words)}
-    raw = sqlite_connection(conn)
-    for chunk in _chunks(words):
-        if raw is not None:
-            rows = raw.execute(f"SELECT word_id, df FROM word_stats WHERE word_id IN "
-                               f"({','.join('?' * len(chunk))})", chunk)
-        else:
-            rows = conn.execute(select(word_stats.c.word_id, word_stats.c.df)
-                                .where(word_stats.c.word_id.in_(chunk)))
-        for w, df in rows:
-            out[position[w]] = df
-    return out
-
-
-def all_document_frequencies(conn: Connection, num_words: int) -> np.ndarray:
-    """df of every word `0 … num_words-1` as a dense `(num_words,) int64` array."""
-    dense = np.zeros(num_words, np.int64)
-    rows = conn.execute(select(word_stats.c.word_id, word_stats.c.df)).all()
-    if rows:
-        flat = np.fromiter((v for r in rows for v in r), np.int64, count=2 * len(rows)).reshape(-1, 2)
-        dense[flat[:, 0]] = flat[:, 1]
-    return dense
-
-
-def add_document_frequencies(conn: Connection, words: np.ndarray, deltas: np.ndarray) -> None:
-    """Add `deltas` to the df of `words` (distinct ids), creating missing rows."""
-    rows = [(int(w), int(d)) for w, d in zip(words, deltas) if d]
+            rows += conn.execute(select(postings.c.word_id, postings.c.image_pks, postings.c.tfs,
+                                        postings.c.signatures).where(postings.c.word_id.in_(chunk))).all()
     if not rows:
-        return
+        return Postings.empty()
+    pks = np.frombuffer(b"".join(r[1] for r in rows), "<i4")
+    tfs = np.frombuffer(b"".join(r[2] for r in rows), "<u2")
+    lengths = np.fromiter((len(r[1]) >> 2 for r in rows), np.int64, count=len(rows))
+    word_index = np.repeat(np.fromiter((position[r[0]] for r in rows), np.int32, count=len(rows)), lengths)
+    signatures = None
+    if all(r[3] is not None for r in rows):
+        signatures = np.frombuffer(b"".join(r[3] for r in rows), "<u8")
+    return Postings(word_index, pks, tfs, signatures)
+
+
+def document_frequencies(conn: Connection, num_words: int, live_pks: np.ndarray,
+                         words_per_pass: int = 50_000) -> np.ndarray:
+    """df of every word `0 … num_words-1` over the images `live_pks` (`(n,) int`), as a
+    dense `(num_words,) int64` array, counted from the postings (an image is in at most
+    one posting of a word, whatever the segments). Reads the vocabulary in word-id ranges
+    to bound memory: only the image arrays, never the signatures."""
+    df = np.zeros(num_words, np.int64)
+    live_pks = np.asarray(live_pks, np.int64)
+    if not live_pks.size:
+        return df
+    is_live = np.zeros(int(live_pks.max()) + 1, bool)
+    is_live[live_pks] = True
     raw = sqlite_connection(conn)
-    if raw is not None:
-        raw.executemany("INSERT INTO word_stats (word_id, df) VALUES (?, ?) "
-                        "ON CONFLICT (word_id) DO UPDATE SET df = df + excluded.df", rows)
-        return
-    if conn.dialect.name == "postgresql":
-        for start in range(0, len(rows), 50_000):
-            stmt = postgresql.insert(word_stats)
-            stmt = stmt.on_conflict_do_update(index_elements=[word_stats.c.word_id],
-                                              set_={"df": word_stats.c.df + stmt.excluded.df})
-            conn.execute(stmt, [{"word_id": w, "df": d} for w, d in rows[start:start + 50_000]])
-        return
-    existing = set()
-    for chunk in _chunks([w for w, _ in rows]):
-        existing |= set(conn.execute(select(word_stats.c.word_id)
-                                     .where(word_stats.c.word_id.in_(chunk))).scalars())
-    for w, d in rows:
-        if w in existing:
-            conn.execute(update(word_stats).where(word_stats.c.word_id == w).values(df=word_stats.c.df + d))
+    for lo in range(0, num_words, words_per_pass):
+        hi = min(lo + words_per_pass, num_words)
+        if raw is not None:
+            rows = raw.execute("SELECT word_id, image_pks FROM postings WHERE word_id >= ? AND word_id < ?",
+                               (lo, hi)).fetchall()
         else:
-            conn.execute(insert(word_stats).values(word_id=w, df=d))
+            rows = conn.execute(select(postings.c.word_id, postings.c.image_pks)
+                                .where(postings.c.word_id >= lo, postings.c.word_id < hi)).all()
+        if not rows:
+            continue
+        lengths = np.fromiter((len(r[1]) // 4 for r in rows), np.int64, count=len(rows))
+        word_all = np.repeat(np.fromiter((r[0] for r in rows), np.int64, count=len(rows)), lengths)
+        pk_all = np.frombuffer(b"".join(r[1] for r in rows), np.int32)
+        live = pk_all < is_live.size  # larger pks belong to images deleted before
+        live[live] = is_live[pk_all[live]]
+        df[lo:hi] += np.bincount(word_all[live] - lo, minlength=hi - lo)[:hi - lo]
+    return df
 
 
 def num_segments(conn: Connection) -> int:
@@ -188,17 +162,18 @@ def num_segments(conn: Connection) -> int:
 
 
 def compact(conn: Connection, live_pks: np.ndarray, segment_id: int = 0,
-            words_per_pass: int = 200_000) -> None:
+            words_per_pass: int = 200_000, bytes_per_pass: int = 256 << 20) -> None:
     """Merge every word's segments into one row and drop postings of images not in
-    `live_pks` (`(n,) int` ascending). Processes the vocabulary in word-id ranges to bound
-    memory. Signatures are kept for a word only when every segment of it has them."""
-    max_word = conn.execute(select(func.max(postings.c.word_id))).scalar()
-    if max_word is None:
+    `live_pks` (`(n,) int` ascending). Processes the vocabulary in word-id ranges of at
+    most `words_per_pass` words and about `bytes_per_pass` bytes of posting blobs (a word
+    larger than that is a range of its own), which bounds memory whatever the size of the
+    index. Signatures are kept for a word only when every segment of it has them."""
+    ranges = _word_ranges(conn, words_per_pass, bytes_per_pass)
+    if not ranges:
         return
     is_live = np.zeros(int(max(live_pks.max(initial=0), 0)) + 1, bool)
     is_live[live_pks] = True
-    for lo in range(0, int(max_word) + 1, words_per_pass):
-        hi = lo + words_per_pass
+    for lo, hi in ranges:
         raw = sqlite_connection(conn)
         if raw is not None:
             rows = raw.execute("SELECT word_id, image_pks, tfs, signatures FROM postings "
@@ -215,6 +190,29 @@ def compact(conn: Connection, live_pks: np.ndarray, segment_id: int = 0,
         # A word with any unsigned segment loses its signatures (they would not cover it).
         _rewrite(conn, segment_id, is_live, [r[:3] for r in rows if r[0] in unsigned_words], signed=False)
         _rewrite(conn, segment_id, is_live, [r for r in signed if r[0] not in unsigned_words], signed=True)
+        del rows, signed
+
+
+def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple[int, int]]:
+    """Half-open word-id ranges `[lo, hi)` covering every word with postings, each of at
+    most `max_words` ids and, unless one word alone exceeds it, `max_bytes` blob bytes."""
+    size = (func.length(postings.c.image_pks) + func.length(postings.c.tfs)
+            + func.coalesce(func.length(postings.c.signatures), 0))
+    rows = conn.execute(select(postings.c.word_id, func.sum(size)).group_by(postings.c.word_id)
+                        .order_by(postings.c.word_id)).all()
+    if not rows:
+        return []
+    words = np.fromiter((r[0] for r in rows), np.int64, count=len(rows))
+    cumulative = np.cumsum(np.fromiter((r[1] for r in rows), np.int64, count=len(rows)))
+    ranges, start = [], 0  # `start`: index into `words` of the range's first word
+    while start < words.size:
+        base = cumulative[start - 1] if start else 0
+        end = int(np.searchsorted(cumulative, base + max_bytes, "right"))  # words fitting the budget
+        end = max(end, start + 1)
+        end = min(end, int(np.searchsorted(words, words[start] + max_words)))
+        ranges.append((int(words[start]), int(words[end - 1]) + 1))
+        start = end
+    return ranges
 
 
 def _rewrite(conn: Connection, segment_id: int, is_live: np.ndarray, rows: Sequence[Sequence],

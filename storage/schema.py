@@ -84,13 +84,6 @@ weighting = Table(
     Column("created_at", DateTime(timezone=True), nullable=False),
 )
 
-#: Document frequency of each visual word over the live images.
-word_stats = Table(
-    "word_stats", metadata,
-    Column("word_id", Integer, primary_key=True, autoincrement=False),
-    Column("df", Integer, nullable=False),
-)
-
 #: Inverted file: `image_pks` is `(n,) int32` sorted, `tfs` is `(n,) uint16` term counts;
 #: `signatures`, when the vocabulary has a Hamming embedding, is `(Σ tfs,) uint64`: the
 #: signature of each occurrence, image by image in `image_pks` order.

@@ -24,6 +24,7 @@ from viewfinder.service.api.errors import ApiError, install_error_handlers
 from viewfinder.service.api.schemas import Health
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.api.uploads import MULTIPART_OVERHEAD, UploadLimitMiddleware
+from viewfinder.service.search.query import single_threaded_blas
 from viewfinder.service.search.visual_index import VisualIndex
 
 
@@ -54,7 +55,8 @@ def create_app(settings: Settings, index: VisualIndex | None = None) -> FastAPI:
         # Images decoded and searched at once: the work is CPU-bound, one per core.
         app.state.jobs = threading.BoundedSemaphore(settings.max_parallel_jobs or os.cpu_count() or 1)
         try:
-            yield
+            with single_threaded_blas():  # small products: see `single_threaded_blas`
+                yield
         finally:
             if index is None:
                 opened.close()

@@ -59,18 +59,23 @@ def eval_command(
 def bench_ranking(
     num_images: int = typer.Option(_R.num_images, help="Synthetic images in the index."),
     words_per_image: int = typer.Option(_R.words_per_image, help="Visual words per image."),
-    num_words: int = typer.Option(_R.num_words, help="Vocabulary size (0 = the default tree's k**L)."),
+    num_words: int = typer.Option(_R.num_words, help="Vocabulary size (0 = the measured index's 156,014)."),
     num_queries: int = typer.Option(_R.num_queries, help="Queries timed."),
-    zipf: float = typer.Option(_R.zipf, help="Zipf exponent of word frequencies."),
+    law: str = typer.Option(_R.law, help="Word frequencies: measured (a real index's) or zipf."),
+    zipf: float = typer.Option(_R.zipf, help="Zipf exponent of word frequencies, with --law zipf."),
+    ranking: RankingMode = RankingOption,
     code_dims: int = typer.Option(_R.code_dims, min=0, max=128,
                                   help="Descriptor-code bytes per feature stored (0 = none)."),
     workdir: Optional[Path] = typer.Option(None, help="Where to put the index (default: a temporary folder)."),
-    seed: int = typer.Option(_R.seed, help="Seed of the synthetic words and geometry."),
+    seed: int = typer.Option(_R.seed, help="Seed of the synthetic words, signatures and geometry."),
+    in_memory: bool = typer.Option(False, "--in-memory",
+                                   help="Write nothing: time scoring alone on postings generated in memory."),
 ) -> None:
     """Ranking latency and index size on a synthetic index; prints a JSON line last."""
     options = RankingBenchmarkOptions(num_images=num_images, words_per_image=words_per_image,
-                                      num_words=num_words, num_queries=num_queries, zipf=zipf,
-                                      code_dims=code_dims, seed=seed)
+                                      num_words=num_words, num_queries=num_queries, law=law, zipf=zipf,
+                                      hamming=RankingMode(ranking) is RankingMode.HAMMING,
+                                      code_dims=code_dims, seed=seed, in_memory=in_memory)
     result = run_ranking_benchmark(options, workdir, progress=True)
     typer.echo(json.dumps(result))
 
@@ -80,15 +85,20 @@ def bench_build(
     images_dir: Path = typer.Argument(..., help="Folder of images to build an index of."),
     workers: int = typer.Option(0, help="Extraction processes (0 = one per core)."),
     workdir: Optional[Path] = typer.Option(None, help="Where to put the indexes (default: a temporary folder)."),
+    vocabulary_size: str = typer.Option("auto", "--vocabulary-size",
+                                        help="auto|max, as for `viewfinder build`."),
+    kmeans: str = typer.Option("sklearn", "--kmeans", help="sklearn|faiss, as for `viewfinder build`."),
     quiet: bool = QuietOption,
 ) -> None:
     """Build throughput against pure SIFT extraction of a folder; prints a JSON line last."""
     from viewfinder.indexer.build import BuildOptions
+    from viewfinder.indexer.vocabulary import VocabularyOptions
     from viewfinder.service.evaluation.build_benchmark import BuildBenchmarkOptions, run_build_benchmark
 
     with reported_errors():
-        result = run_build_benchmark(images_dir, BuildBenchmarkOptions(build=BuildOptions(workers=workers)),
-                                     workdir, progress=not quiet)
+        vocabulary = VocabularyOptions(sizing=vocabulary_size, kmeans=kmeans)
+        options = BuildBenchmarkOptions(build=BuildOptions(workers=workers, vocabulary=vocabulary))
+        result = run_build_benchmark(images_dir, options, workdir, progress=not quiet)
     typer.echo(json.dumps(result))
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 
 import typer
@@ -18,13 +19,30 @@ from viewfinder.service.search.visual_index import PrepareSummary, VisualIndex
 app = typer.Typer()
 
 
+class VocabularySize(str, Enum):
+    """`VocabularyOptions.sizing`: how deep the tree is grown."""
+
+    AUTO = "auto"  # sized to the collection, at most --depth levels
+    MAX = "max"  # always --depth levels (at most branching^depth leaves)
+
+
+class KMeansEngine(str, Enum):
+    """`VocabularyOptions.kmeans`."""
+
+    SKLEARN = "sklearn"
+    FAISS = "faiss"
+
+
 def build_options(branching: int, depth: int, max_keypoints: int, max_side: int, workers: int,
-                  batch_size: int, seed: int, code_dims: int) -> BuildOptions:
+                  batch_size: int, seed: int, code_dims: int,
+                  vocabulary_size: VocabularySize = VocabularySize(VocabularyOptions().sizing),
+                  kmeans: KMeansEngine = KMeansEngine(VocabularyOptions().kmeans)) -> BuildOptions:
     """Map command-line flags onto the options dataclasses (defaults live there)."""
     return BuildOptions(
         batch_size=batch_size, workers=workers,
         descriptor_code=DescriptorCodeOptions(dims=code_dims, seed=seed) if code_dims > 0 else None,
-        vocabulary=VocabularyOptions(branching=branching, depth=depth, seed=seed),
+        vocabulary=VocabularyOptions(branching=branching, depth=depth, seed=seed,
+                                     sizing=VocabularySize(vocabulary_size).value, kmeans=KMeansEngine(kmeans).value),
         indexing=IndexingOptions(features=FeatureOptions(max_keypoints=max_keypoints,
                                                          decode=DecodeOptions(max_side=max_side))))
 
@@ -32,7 +50,15 @@ def build_options(branching: int, depth: int, max_keypoints: int, max_side: int,
 _D = BuildOptions()
 # Flags shared by `build` and `train` (typer option declarations can be reused).
 BranchingOption = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k.")
-DepthOption = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L.")
+DepthOption = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L (the most levels with "
+                                                     "--vocabulary-size auto).")
+VocabularySizeOption = typer.Option(
+    _D.vocabulary.sizing, "--vocabulary-size",
+    help="auto: the smallest depth (at most --depth) whose branching^depth leaves are at least a quarter "
+         "of the training descriptors (with branching 10: 4 levels for 38 520 descriptors, 6 from 400 000); "
+         "max: always --depth levels.")
+KMeansOption = typer.Option(_D.vocabulary.kmeans, "--kmeans",
+                            help="k-means engine of the vocabulary: sklearn (default trees) or faiss (much faster).")
 MaxKeypointsOption = typer.Option(_D.indexing.features.max_keypoints,
                                   help="SIFT keypoints kept per image (a new index records it).")
 MaxSideOption = typer.Option(_D.indexing.features.decode.max_side,
@@ -62,13 +88,16 @@ def build(
     batch_size: int = typer.Option(_D.batch_size, help="Images per committed transaction."),
     seed: int = SeedOption,
     code_dims: int = CodeDimsOption,
+    vocabulary_size: VocabularySize = VocabularySizeOption,
+    kmeans: KMeansEngine = KMeansOption,
     quiet: bool = QuietOption,
 ) -> None:
     """Index every image under IMAGES_DIR (training the vocabulary first if needed).
 
     Re-running skips images already indexed; an interrupted run resumes. An existing index
     keeps the extraction settings it records."""
-    options = build_options(branching, depth, max_keypoints, max_side, workers, batch_size, seed, code_dims)
+    options = build_options(branching, depth, max_keypoints, max_side, workers, batch_size, seed, code_dims,
+                            vocabulary_size, kmeans)
     with reported_errors():
         files = find_images(images_dir)
         with VisualIndex.create(index) as visual_index:
@@ -93,10 +122,13 @@ def train(
     workers: int = WorkersOption,
     seed: int = SeedOption,
     code_dims: int = CodeDimsOption,
+    vocabulary_size: VocabularySize = VocabularySizeOption,
+    kmeans: KMeansEngine = KMeansOption,
     quiet: bool = QuietOption,
 ) -> None:
     """Train the vocabulary tree only (on a sample of IMAGES_DIR) and store it in the index."""
-    options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed, code_dims)
+    options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed, code_dims,
+                            vocabulary_size, kmeans)
     with reported_errors():
         files = find_images(images_dir)
         if not files:
@@ -105,7 +137,8 @@ def train(
             if visual_index.tree is not None:
                 fail("the index already has a vocabulary")
             tree = train_index(visual_index, files, options, progress=not quiet)
-    typer.echo(f"vocabulary: {tree.num_words} words (k={branching}, L={depth})")
+    typer.echo(f"vocabulary: {tree.num_words} words (k={tree.options.branching}, L={tree.options.depth}, "
+               f"{tree.options.kmeans})")
 
 
 @app.command()

@@ -68,7 +68,8 @@ def run_build_benchmark(folder: Path, options: BuildBenchmarkOptions = BuildBenc
     sift_rate = (n - failed) / sift_seconds
     build_rate = indexed.indexed / without_training
     return {"folder": str(folder), "images": n, "failed": failed, "workers": build.workers,
-            "vocabulary_words": tree.num_words,
+            "vocabulary_words": tree.num_words, "vocabulary_depth": tree.options.depth,
+            "vocabulary_kmeans": tree.options.kmeans,
             "sift_seconds": round(sift_seconds, 2), "sift_images_per_s": round(sift_rate, 2),
             "build_seconds": round(without_training, 2), "build_images_per_s": round(build_rate, 2),
             "ratio": round(build_rate / sift_rate, 3),

@@ -1,16 +1,44 @@
 """Ranking latency at scale on a synthetic index (`viewfinder bench ranking`).
 
 Fills a temporary index with `num_images` synthetic images of `words_per_image` visual
-words drawn from a Zipf law over the vocabulary (word frequencies in natural images and in
-visual vocabularies are heavy-tailed; Sivic & Zisserman 2003 §4.1), written and prepared
-through the same storage path as a real build (batched segments, norms, the frozen
-weighting, compaction, and random descriptor codes of the default width so the size on
-disk is a real index's), then times `rank` — posting reads, tf-idf scoring and the top-K
-shortlist, in one read transaction per query — for fresh queries drawn from the same law.
+words, written and prepared through the same storage path as a real build (batched
+segments, norms, the frozen weighting and stop list, compaction, and random descriptor
+codes of the default width so the size on disk is a real index's), then times `rank` —
+posting reads, Hamming-embedding scoring (the default ranking; `hamming=False` for plain
+tf-idf) and the top-K shortlist, in one read transaction per query — for fresh queries of
+`words_per_image` words drawn from the same law. Everything is materialised: every image's
+words, keypoints, codes and a 64-bit signature per occurrence. With `in_memory` nothing
+is written: each query's postings are generated in memory from the same laws and only the
+scoring and shortlist are timed (for sizes whose index does not fit the machine: 10⁶
+images × 1,500 words would take ≈ 87 GB).
+
+What makes the figure realistic is what a query reads, so both laws below are measured
+on a real index (`bench scale` with 100,000 distractors: 100,288 images, 156,014 words with postings, 988 features
+and 930 postings per image, the default tree and weighting):
+
+- Word frequencies (`law="measured"`, the default): the rank-frequency curve of that
+  index, kept as `MEASURED_WORD_LAW` (knots of `log p` against `log rank`, interpolated,
+  stretched in rank to `num_words`). It is far flatter than Zipf's `s = 1` at the head
+  (local exponent ≈ 0.5 up to rank 10⁴, then a cut-off: 93 % of the occurrences fall in
+  the top 50,000 words), so its postings are much longer: a real 100k-image query reads
+  ≈ 1.4 · 10⁶ postings, Zipf `s = 1` over 10⁶ words ≈ 3.5 · 10⁵. `law="zipf"` draws
+  `P(rank r) ∝ r^-zipf` instead. The default vocabulary is the measured index's 156,014
+  words (the leaves a trained default tree has), not the tree's nominal `k^L`. That
+  index's distractors are perturbed views of 120 demo photos, which may concentrate
+  its words more than a varied collection would.
+- Signatures: each word has a random centre; a database occurrence is its word's centre
+  with each bit flipped with probability `flip_probability`, a query feature is the
+  centre, so a (query feature, occurrence) pair of a word differs in Binomial(64, p) bits.
+  `p = 113/256` makes P(h ≤ 24), the share of pairs passing the Hamming test, 17.3 %; the
+  real index's is 16.8 % (2.1 · 10⁷ pairs of 12 benchmark queries; mean distance 29.2).
+
+The report gives the postings and occurrences a query reads, the share of its pairs that
+passed the Hamming test, the build time, bytes per image and the peak RSS of the process.
 """
 
 from __future__ import annotations
 
+import resource
 import tempfile
 import time
 from dataclasses import dataclass
@@ -21,14 +49,27 @@ import numpy as np
 from tqdm import tqdm
 
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
-from viewfinder.indexer.vocabulary import VocabularyOptions
-from viewfinder.indexer.weighting import WeightingOptions
+from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
 from viewfinder.service.search.query import SearchOptions, rank
-from viewfinder.service.search.scoring import ScoringOptions
+from viewfinder.service.search.scoring import (ScoringOptions, feature_word_positions, query_vector, score_hamming,
+                                               score_postings, top_candidates)
 from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexStore
+
+
+#: Rank-frequency law of a real index's words: `(rank, share of the occurrences)` knots of
+#: the 156,014 words of a 100,288-image index (default tree and weighting; see the module
+#: docstring), interpolated linearly in log-log.
+MEASURED_WORD_LAW = ((1, 4.084e-03), (2, 2.234e-03), (3, 1.935e-03), (5, 1.540e-03), (8, 1.333e-03),
+                     (13, 1.122e-03), (23, 7.211e-04), (38, 5.466e-04), (64, 3.703e-04), (108, 2.760e-04),
+                     (181, 1.983e-04), (305, 1.464e-04), (512, 1.082e-04), (862, 8.443e-05), (1449, 6.680e-05),
+                     (2437, 5.301e-05), (4099, 4.137e-05), (6893, 3.122e-05), (11594, 2.212e-05),
+                     (19499, 1.416e-05), (32794, 7.620e-06), (55155, 2.745e-06), (92763, 3.330e-07),
+                     (156014, 1.009e-08))
+#: Vocabulary of that index (words with postings).
+MEASURED_NUM_WORDS = 156_014
 
 
 @dataclass(frozen=True)
@@ -37,36 +78,91 @@ class RankingBenchmarkOptions:
 
     num_images: int = 100_000  # images in the index
     words_per_image: int = 1000  # visual words (features) per image
-    num_words: int = 0  # vocabulary size; 0 = the default tree's branching ** depth
+    num_words: int = 0  # vocabulary size; 0 = MEASURED_NUM_WORDS
     num_queries: int = 200  # timed queries (after 10 warm-up queries)
-    zipf: float = 1.0  # exponent s of P(rank r) ∝ r^-s
+    law: str = "measured"  # word frequencies: "measured" (MEASURED_WORD_LAW) or "zipf"
+    zipf: float = 1.0  # exponent s of P(rank r) ∝ r^-s, with law="zipf"
+    hamming: bool = True  # signatures and Hamming-embedding ranking; False: tf-idf, no signatures
+    flip_probability: float = 113 / 256  # per bit, occurrence vs its word's centre (a multiple of 1/256)
     shortlist: int = SearchOptions.shortlist  # candidates returned by each ranking (a search's)
     batch_images: int = 10_000  # images per written segment
     code_dims: int = DescriptorCodeOptions().dims  # bytes of descriptor code per feature (0 = none)
     seed: int = 0
+    # Write nothing: generate each query's postings in memory from the same laws and time
+    # the scoring and shortlist alone (for sizes whose index does not fit the machine).
+    in_memory: bool = False
+
+    def __post_init__(self) -> None:
+        if self.law not in ("measured", "zipf"):
+            raise ValueError(f"law must be 'measured' or 'zipf', got {self.law!r}")
+        if not 0 <= self.flip_probability <= 1:
+            raise ValueError(f"flip_probability must be in [0, 1], got {self.flip_probability}")
+
+
+def measured_law(num_words: int) -> np.ndarray:
+    """`(num_words,) float64` word probabilities by frequency rank: `MEASURED_WORD_LAW`
+    stretched in rank to `num_words` words."""
+    knots = np.asarray(MEASURED_WORD_LAW, np.float64)
+    ranks = np.arange(1, num_words + 1) * (MEASURED_NUM_WORDS / num_words)
+    p = np.exp(np.interp(np.log(np.clip(ranks, 1, MEASURED_NUM_WORDS)), np.log(knots[:, 0]), np.log(knots[:, 1])))
+    return p / p.sum()
+
+
+def word_sampler(probability: np.ndarray, rng: np.random.Generator):
+    """A function drawing `(n,) int32` word ids with the `(num_words,)` `probability` of
+    each word id."""
+    cdf = np.cumsum(probability / probability.sum())
+
+    def draw(n: int) -> np.ndarray:
+        return np.minimum(np.searchsorted(cdf, rng.random(n)), cdf.size - 1).astype(np.int32)
+
+    return draw
+
+
+def word_probabilities(p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """`(num_words,)` probability of each word id, given `p` by frequency rank: the rank
+    of each word id is a random permutation."""
+    out = np.empty(p.size)
+    out[rng.permutation(p.size)] = p / p.sum()
+    return out
+
+
+def law_sampler(p: np.ndarray, rng: np.random.Generator):
+    """A function drawing `(n,) int32` word ids with probabilities `p` by frequency rank
+    (`word_probabilities`)."""
+    return word_sampler(word_probabilities(p, rng), rng)
+
+
+def flip_noise(size: int, probability: float, rng: np.random.Generator) -> np.ndarray:
+    """`(size,) uint64` whose bits are independently 1 with `probability` rounded to a
+    multiple of 1/256: from its binary digits, least significant first, `x ← x | r`
+    for a 1 and `x ← x & r` for a 0, `r` uniform random words."""
+    k = int(round(probability * 256))
+    x = np.zeros(size, np.uint64)
+    for bit in range(8):
+        r = rng.integers(0, 2**64, size, dtype=np.uint64)
+        x = (x | r) if (k >> bit) & 1 else (x & r)
+    return x if k < 256 else ~np.zeros(size, np.uint64)
 
 
 def zipf_sampler(num_words: int, exponent: float, rng: np.random.Generator):
     """A function drawing `(n,) int32` word ids with Zipf-distributed frequencies; the
     frequency rank of each word id is a random permutation."""
-    p = 1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** exponent
-    cdf = np.cumsum(p / p.sum())
-    word_of_rank = rng.permutation(num_words).astype(np.int32)
-
-    def draw(n: int) -> np.ndarray:
-        ranks = np.minimum(np.searchsorted(cdf, rng.random(n)), num_words - 1)
-        return word_of_rank[ranks]
-
-    return draw
+    return law_sampler(1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** exponent, rng)
 
 
 def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOptions(),
                           workdir: Path | None = None, progress: bool = True) -> dict[str, Any]:
-    vocab = VocabularyOptions()
-    num_words = options.num_words or vocab.branching ** vocab.depth
+    num_words = options.num_words or MEASURED_NUM_WORDS
     rng = np.random.default_rng(options.seed)
-    draw = zipf_sampler(num_words, options.zipf, rng)
+    p = (measured_law(num_words) if options.law == "measured"
+         else 1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** options.zipf)
+    probability = word_probabilities(p, rng)
+    draw = word_sampler(probability, rng)
+    centres = rng.integers(0, 2**64, num_words, dtype=np.uint64)  # each word's signature centre
     weighting = WeightingOptions()
+    if options.in_memory:
+        return _run_in_memory(options, num_words, probability, draw, centres, rng, weighting)
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         store = IndexStore(Path(tmp) / "bench.sqlite")
         build_start = time.perf_counter()
@@ -75,6 +171,8 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
         for start in range(0, options.num_images, options.batch_images):
             count = min(options.batch_images, options.num_images - start)
             words = draw(count * n).reshape(count, n)
+            signatures = ((centres[words] ^ flip_noise(count * n, options.flip_probability, rng).reshape(count, n))
+                          if options.hamming else [None] * count)
             geometry = np.empty((count, n, 4), np.float32)
             geometry[..., 0] = rng.random((count, n)) * 1024
             geometry[..., 1] = rng.random((count, n)) * 768
@@ -83,8 +181,9 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
             codes = (rng.integers(-127, 128, (count, n, options.code_dims), dtype=np.int8)
                      if options.code_dims else [None] * count)
             entries = [NewImage(f"synthetic/{start + i:07d}", 1024, 768, geometry[i], words[i],
-                                codes=codes[i]) for i in range(count)]
+                                codes=codes[i], signatures=signatures[i]) for i in range(count)]
             store.add_images(entries, entry_norms(entries, num_words, weighting))
+            del entries, words, signatures, geometry, codes
             bar.update(count)
         bar.close()
         freeze_weighting(store, num_words, weighting)
@@ -94,22 +193,129 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
 
         with store.read() as reader:
             snapshot = load_snapshot(reader, num_words)
-        scoring = ScoringOptions()
-        latencies, postings = [], []
+        scoring = ScoringOptions(hamming=options.hamming)
+        latencies, postings, occurrences, passed, pairs = [], [], [], [], []
         for i in range(options.num_queries + 10):
             query = draw(n)
+            query_signatures = centres[query] if options.hamming else None
             t = time.perf_counter()
             with store.read() as reader:
                 result = rank(reader, load_snapshot(reader, num_words, snapshot), query, options.shortlist,
-                              weighting, scoring)
+                              weighting, scoring, query_signatures)
             elapsed = (time.perf_counter() - t) * 1e3
             if i >= 10:
                 latencies.append(elapsed)
                 postings.append(result.num_postings)
+            if i < 10 and options.hamming:  # outside the timing: what the warm-up queries read
+                read, tested, close = _pairs(store, snapshot, query, query_signatures, weighting, scoring)
+                occurrences.append(read)
+                pairs.append(tested)
+                passed.append(close)
         store.close()
     lat = np.asarray(latencies)
     return {"num_images": options.num_images, "words_per_image": n, "num_words": num_words,
-            "zipf": options.zipf, "num_queries": options.num_queries, "code_dims": options.code_dims,
+            "law": options.law, "zipf": options.zipf if options.law == "zipf" else None,
+            "ranking": scoring.ranking.value, "num_queries": options.num_queries, "code_dims": options.code_dims,
+            "materialised": "every image, word, keypoint, code" + (" and signature" if options.hamming else ""),
             "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
+            "postings_per_query": {"mean": int(np.mean(postings)), "p50": int(np.percentile(postings, 50)),
+                                   "max": int(np.max(postings))},
             "mean_postings_per_query": int(np.mean(postings)),
-            "bytes_per_image": round(size / options.num_images, 1), "build_seconds": round(build_seconds, 1)}
+            "occurrences_per_query": int(np.mean(occurrences)) if occurrences else None,
+            "pairs_per_query": int(np.mean(pairs)) if pairs else None,
+            "hamming_pass_share": round(float(np.sum(passed) / max(np.sum(pairs), 1)), 4) if pairs else None,
+            "flip_probability": options.flip_probability if options.hamming else None,
+            "bytes_per_image": round(size / options.num_images, 1), "build_seconds": round(build_seconds, 1),
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+
+
+def _pairs(store: IndexStore, snapshot: Any, query: np.ndarray, query_signatures: np.ndarray,
+           weighting: WeightingOptions, scoring: ScoringOptions) -> tuple[int, int, int]:
+    """Occurrences a query reads, its (query feature, occurrence) pairs of a word, and
+    how many of them pass the Hamming test."""
+    vector = query_vector(query, snapshot.idf, weighting, scoring.norm)
+    postings = store.read_postings(vector.words)
+    if postings.signatures is None:
+        return 0, 0, 0
+    positions = feature_word_positions(vector, query)
+    per_word = np.bincount(positions[positions >= 0], minlength=vector.words.size)
+    occurrence_word = np.repeat(postings.word_index, postings.tfs)
+    close = 0
+    for k in range(int(per_word.max(initial=0))):
+        # Each word's k-th query feature against the occurrences of its word.
+        kth = np.full(vector.words.size, -1, np.int64)
+        order = np.argsort(positions, kind="stable")
+        order = order[positions[order] >= 0]
+        first = np.searchsorted(positions[order], np.arange(vector.words.size))
+        has = per_word > k
+        kth[has] = order[first[has] + k]
+        mine = kth[occurrence_word] >= 0
+        distance = np.bitwise_count(postings.signatures[mine] ^ query_signatures[kth[occurrence_word[mine]]])
+        close += int(np.count_nonzero(distance <= scoring.hamming_threshold))
+    return int(postings.signatures.size), int(per_word[occurrence_word].sum()), close
+
+
+def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability: np.ndarray, draw: Any,
+                   centres: np.ndarray, rng: np.random.Generator, weighting: WeightingOptions) -> dict[str, Any]:
+    """`rank` without the posting read, on postings generated in memory (nothing is written).
+
+    An image holds word `w` with probability `1 − exp(−n p_w)` (Poisson occurrences), so the
+    df of `w` is that share of `num_images`, the idf is the one `prepare` would freeze from
+    those df (stop list included), and a query's posting of `w` lists random images at
+    that rate, with tf 2 at the Poisson rate of more than one occurrence (tf 1 otherwise).
+    Signatures follow the module's model. Every image is given the expected L2 norm (the
+    cost does not depend on the norms). Timed: `score_hamming` (or `score_postings`) and
+    the top-K shortlist, per query.
+    """
+    n, size = options.words_per_image, options.num_images
+    rate = n * probability  # expected occurrences of each word in an image
+    presence = -np.expm1(-rate)
+    df = np.rint(presence * size).astype(np.int64)
+    idf = frozen_idf(df, size, weighting).astype(np.float64)
+    norm = float(np.sqrt((rate * idf ** 2).sum()))  # f(tf)² = tf for the default tf^0.5
+    norms, alive = np.full(size, norm), np.ones(size, bool)
+    more = np.divide(presence - rate * np.exp(-rate), presence, out=np.zeros(num_words), where=presence > 0)
+    scoring = ScoringOptions(hamming=options.hamming)
+    latencies, postings, occurrences = [], [], []
+    for i in range(options.num_queries + 2):
+        query = draw(n)
+        vector = query_vector(query, idf, weighting, scoring.norm)
+        pk_parts, tf_parts, index_parts = [], [], []
+        for j, w in enumerate(vector.words):
+            gaps = rng.geometric(max(presence[w], 1.0 / size), int(1.2 * df[w]) + 16)
+            pks = np.cumsum(gaps) - 1
+            pks = pks[pks < size].astype(np.int32)
+            pk_parts.append(pks)
+            tf_parts.append(np.where(rng.random(pks.size) < more[w], 2, 1).astype(np.uint16))
+            index_parts.append(np.full(pks.size, j, np.int32))
+        pks, tfs, word_index = np.concatenate(pk_parts), np.concatenate(tf_parts), np.concatenate(index_parts)
+        t = time.perf_counter()
+        if options.hamming:
+            occurrence_words = np.repeat(vector.words[word_index], tfs)
+            signatures = centres[occurrence_words] ^ flip_noise(occurrence_words.size, options.flip_probability, rng)
+            del occurrence_words
+            t = time.perf_counter()
+            scores = score_hamming(vector, feature_word_positions(vector, query), centres[query], word_index, pks,
+                                   tfs, signatures, norms, alive, weighting, scoring)
+        else:
+            scores = score_postings(vector, word_index, pks, tfs, norms, alive, weighting, scoring.norm)
+        top_candidates(scores, options.shortlist, pks.size)
+        elapsed = (time.perf_counter() - t) * 1e3
+        if i >= 2:  # two warm-up queries
+            latencies.append(elapsed)
+            postings.append(pks.size)
+            occurrences.append(int(tfs.sum()))
+    lat = np.asarray(latencies)
+    return {"num_images": size, "words_per_image": n, "num_words": num_words, "law": options.law,
+            "zipf": options.zipf if options.law == "zipf" else None, "ranking": scoring.ranking.value,
+            "num_queries": options.num_queries,
+            "materialised": "nothing written: each query's postings generated in memory; timed: scoring and "
+                            "the top-K shortlist, not the posting read",
+            "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
+            "postings_per_query": {"mean": int(np.mean(postings)), "p50": int(np.percentile(postings, 50)),
+                                   "max": int(np.max(postings))},
+            "mean_postings_per_query": int(np.mean(postings)),
+            "occurrences_per_query": int(np.mean(occurrences)),
+            "flip_probability": options.flip_probability if options.hamming else None,
+            "stop_words": int(np.count_nonzero((df > 0) & (idf == 0))),
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}

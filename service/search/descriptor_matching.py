@@ -93,9 +93,15 @@ def match_descriptors(
     db_local = np.arange(db_cells.size) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     d_order = np.lexsort((db_owner, db_cells))
     q_order = np.argsort(row_cells, kind="stable")
-    q_codes = np.asarray(query_codes, np.float32)
-    q_sq = np.einsum("nd,nd->n", q_codes, q_codes)
-    d_sq = np.einsum("nd,nd->n", db_codes, db_codes)
+    # Rows and columns gathered once in cell order, so that each cell is a slice. The
+    # columns carry −2× their codes: a product then gives −2 q·d directly.
+    q_feature = row_feature[q_order]
+    q_rows = np.asarray(query_codes, np.float32)[q_feature]
+    q_sq = np.einsum("nd,nd->n", q_rows, q_rows)
+    d_cols = db_codes[d_order]
+    d_sq = np.einsum("nd,nd->n", d_cols, d_cols)
+    d_cols *= -2.0
+    d_owner = db_owner[d_order]
 
     q_sorted, d_sorted = row_cells[q_order], db_cells[d_order]
     cells = np.intersect1d(q_sorted, d_sorted)
@@ -103,31 +109,32 @@ def match_descriptors(
     d_lo, d_hi = np.searchsorted(d_sorted, cells), np.searchsorted(d_sorted, cells, "right")
     ratio_sq = options.ratio ** 2
     found_q, found_d, found_dist = [], [], []
-    for a, b, c, e in zip(q_lo, q_hi, d_lo, d_hi):
+    for a, b, c, e in zip(q_lo.tolist(), q_hi.tolist(), d_lo.tolist(), d_hi.tolist()):
         if b - a < 2:  # no second neighbour: the ratio test cannot pass
             continue
-        fi, di = row_feature[q_order[a:b]], d_order[c:e]
-        dist = q_codes[fi] @ db_codes[di].T  # (n, t) squared distances, built in place
-        dist *= -2.0
-        dist += q_sq[fi, None]
-        dist += d_sq[None, di]
+        dist = q_rows[a:b] @ d_cols[c:e].T  # (n, t): −2 q·d, then + ‖q‖², + ‖d‖² below
+        dist += q_sq[a:b, None]
         nearest = np.argmin(dist, axis=0)  # query row nearest to each db column
         columns = np.arange(dist.shape[1])
         best = dist[nearest, columns]
         dist[nearest, columns] = np.inf
         second = dist.min(axis=0)
         dist[nearest, columns] = best
-        passes = best < ratio_sq * second
+        column_sq = d_sq[c:e]
+        best = best + column_sq  # squared distances
+        passes = best < ratio_sq * (second + column_sq)
         # Nearest db column of each query row within each candidate (columns are grouped
         # by candidate inside the cell).
-        owner = db_owner[di]
-        starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+        dist += column_sq[None, :]
+        owner = d_owner[c:e]
+        change = owner[1:] != owner[:-1]
+        starts = np.flatnonzero(np.r_[True, change])
         row_min = np.minimum.reduceat(dist, starts, axis=1)  # (n, segments)
-        segment = np.cumsum(np.r_[False, owner[1:] != owner[:-1]])
+        segment = np.cumsum(np.r_[False, change])
         mutual = best <= row_min[nearest, segment]
         keep = np.flatnonzero(passes & mutual)
-        found_q.append(fi[nearest[keep]])
-        found_d.append(di[keep])
+        found_q.append(q_feature[a + nearest[keep]])
+        found_d.append(d_order[c + keep])
         found_dist.append(best[keep])
     if not found_q:
         return out

@@ -14,7 +14,7 @@ at most `hamming_threshold` bits, with weight `idf² · exp(−h²/σ²)` (Jégo
 2010, §4); with `burstiness`, the votes of one query feature in one image are divided by
 the square root of their number (intra-image burstiness, Jégou, Douze & Schmid, CVPR 2009,
 §4.1). Scores are normalised by the images' and the query's L2 norms, as in tf-idf, and
-`tfidf_weight` times the tf-idf cosine is added (see `ScoringOptions`).
+`tfidf_weight` times the tf-idf cosine is added in the same pass (see `ScoringOptions`).
 
 Pure: arrays in, arrays out; reading the postings is the caller's.
 """
@@ -26,7 +26,6 @@ from enum import Enum
 
 import numpy as np
 
-from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.weighting import WeightingOptions, bag_of_words, term_weights
 
 
@@ -144,56 +143,118 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
                   word_index: np.ndarray, image_pks: np.ndarray, tfs: np.ndarray, signatures: np.ndarray,
                   norms: np.ndarray, alive: np.ndarray, weighting: WeightingOptions,
                   options: ScoringOptions = ScoringOptions()) -> np.ndarray:
-    """Hamming-embedding scores of every image (see the module docstring).
+    """Hamming-embedding scores of every image plus `options.tfidf_weight` times their
+    tf-idf cosine (see the module docstring), in one pass over the postings.
 
     `feature_words` `(N,) int` is each query feature's position in `query.words` (−1 for a
     feature whose word is not weighted) and `feature_signatures` `(N,) uint64` its
-    signature; `word_index`, `image_pks`, `tfs` `(P,)` and `signatures` `(Σ tfs,) uint64`
-    are the postings (see `read_postings`); `norms` `(num_pks,)` are the images' L2 norms
-    and `alive` `(num_pks,) bool`. Returns `(num_pks,) float64`, zero for dead images.
+    signature; `word_index`, `image_pks`, `tfs` `(P,)` and `signatures` `(O,) uint64`
+    (`O = Σ tfs`) are the postings (see `read_postings`); `norms` `(num_pks,)` are the
+    images' L2 norms and `alive` `(num_pks,) bool`. Pks past `num_pks` are ignored.
+    Returns `(num_pks,) float64`, zero for dead images.
 
-    Cost: one XOR and popcount per (query feature, database occurrence) pair of a word.
+    Cost: one XOR and popcount per (query feature, database occurrence) pair of a word,
+    and otherwise work in `P`, in the pairs that pass the Hamming test and in the runs of
+    equal `word_index` (a word's postings come as one run per stored row). Pairs are
+    formed in levels: level `k` pairs every occurrence of a word with the word's `k`-th
+    query feature, so level 0 is a broadcast over the runs, not a fan-out, and only words
+    with several query features reach level 1. Within a level the passing pairs come in
+    occurrence order, so the votes of one query feature in one image (one posting) are
+    contiguous, and burstiness is a run-length sum, not a sort. The votes and the tf-idf
+    share accumulate per posting; one `bincount` turns them into the images' scores.
     """
     size = alive.size
-    occurrence_pk = np.repeat(np.asarray(image_pks, np.int64), tfs)
-    occurrence_word = np.repeat(np.asarray(word_index, np.int64), tfs)
-    inside = occurrence_pk < size
-    inside[inside] = alive[occurrence_pk[inside]]
-    occurrence_pk, occurrence_word = occurrence_pk[inside], occurrence_word[inside]
-    occurrence_signature = np.asarray(signatures, np.uint64)[inside]
-    occurrence_posting = np.repeat(np.arange(len(tfs)), tfs)[inside]
-    # Query features grouped by word.
+    num_postings = int(np.size(tfs))
     feature_words = np.asarray(feature_words, np.int64)
     valid = np.flatnonzero(feature_words >= 0)
+    if not valid.size or not num_postings:
+        return np.zeros(size)
+    word_index, tfs = np.asarray(word_index), np.asarray(tfs)
+    signatures = np.asarray(signatures, np.uint64)
+    feature_signatures = np.asarray(feature_signatures, np.uint64)
+    # Query features grouped by word: the k-th feature of word w is by_word[word_start[w] + k].
     by_word = valid[np.argsort(feature_words[valid], kind="stable")]
     per_word = np.bincount(feature_words[valid], minlength=query.words.size)
     word_start = np.cumsum(per_word) - per_word
-    # Every (occurrence, query feature of its word) pair, occurrence by occurrence.
-    fan = per_word[occurrence_word]
-    total = int(fan.sum())
-    if total == 0:
-        return np.zeros(size)
-    pair_occurrence = np.repeat(np.arange(fan.size), fan)
-    within = np.arange(total) - np.repeat(np.cumsum(fan) - fan, fan)
-    pair_feature = by_word[np.repeat(word_start[occurrence_word], fan) + within]
-    distance = hamming_distances(occurrence_signature[pair_occurrence],
-                                 np.asarray(feature_signatures, np.uint64)[pair_feature])
-    close = distance <= options.hamming_threshold
-    pair_occurrence, within, distance = pair_occurrence[close], within[close], distance[close]
-    word = occurrence_word[pair_occurrence]
-    vote = query.idf[word] ** 2 * np.exp(-(distance.astype(np.float64) / options.hamming_sigma) ** 2)
-    pair_pk = occurrence_pk[pair_occurrence]
-    if options.burstiness:
-        # One group per (posting, query feature): the matches of a query feature in one image.
-        posting = occurrence_posting[pair_occurrence]
-        group = posting * (int(per_word.max()) + 1) + within
-        _, inverse, counts = np.unique(group, return_inverse=True, return_counts=True)
-        vote = vote / np.sqrt(counts[inverse])
-    scores = np.bincount(pair_pk, vote, minlength=size)[:size]
-    query_tf = np.bincount(feature_words[valid], minlength=query.words.size)
-    query_norm = float(np.sqrt(((term_weights(query_tf, weighting) * query.idf) ** 2).sum()))
-    denominator = norms * query_norm
-    return np.divide(scores, denominator, out=np.zeros(size), where=(denominator > 0) & alive)
+    # The query's L2 norm (each weighted word has a feature: `per_word` is the query's tf).
+    query_norm = float(np.sqrt(((term_weights(per_word, weighting) * query.idf) ** 2).sum()))
+    # Runs of postings of one word: their first posting, word, postings and occurrences.
+    run_start = np.r_[0, np.flatnonzero(word_index[1:] != word_index[:-1]) + 1]
+    run_word = word_index[run_start].astype(np.int64)
+    run_postings = np.diff(np.r_[run_start, num_postings])
+    # Postings of tf > 1 (few), for f(tf) and to map occurrences to postings.
+    single = signatures.size == num_postings  # every tf is 1: occurrence i is posting i
+    multiple = None if single else np.flatnonzero(tfs > 1)
+    if multiple is None:
+        run_occurrences = run_postings
+    else:
+        extra = tfs[multiple].astype(np.int64) - 1  # occurrences past a posting's first
+        extra_before = np.cumsum(extra) - extra
+        multiple_first = multiple + extra_before  # first occurrence of each tf > 1 posting
+        run_occurrences = run_postings + np.bincount(np.searchsorted(run_start, multiple, side="right") - 1,
+                                                     extra, minlength=run_start.size).astype(np.int64)
+    run_first_occurrence = np.cumsum(run_occurrences) - run_occurrences
+    # Per posting: the tf-idf share first; the posting's votes are added to it below.
+    if options.tfidf_weight:
+        tf_weight = term_weights(np.arange(max(int(tfs.max()), 1) + 1), weighting)  # f(tf) by lookup
+        word_share = options.tfidf_weight * query.weights * query.idf
+        posting_weight = np.repeat(word_share[run_word] * tf_weight[1], run_postings)
+        if multiple is not None:
+            posting_weight[multiple] = word_share[word_index[multiple]] * tf_weight[tfs[multiple]]
+    else:
+        posting_weight = np.zeros(num_postings)
+    vote_of_distance = np.exp(-(np.arange(options.hamming_threshold + 1) / options.hamming_sigma) ** 2)
+    word_vote = query.idf ** 2 / query_norm
+
+    def add_votes(occurrence: np.ndarray, distance: np.ndarray) -> None:
+        """Add the votes of the passing pairs of one level (ascending `occurrence`) to
+        their postings. Sorted `occurrence` is merged with the (few) run and tf > 1
+        boundaries by `searchsorted` of the boundaries, not of the occurrences."""
+        if not occurrence.size:
+            return
+        per_run = np.diff(np.r_[np.searchsorted(occurrence, run_first_occurrence), occurrence.size])
+        vote = np.repeat(word_vote[run_word], per_run) * vote_of_distance[distance]
+        if multiple is None:
+            posting_weight[occurrence] += vote  # occurrence i is posting i
+            return
+        # i: the last tf > 1 posting starting at or before each occurrence (−1: none);
+        # the occurrence is inside it, or past it and shifted by the extras up to it.
+        passed = np.bincount(np.searchsorted(occurrence, multiple_first), minlength=occurrence.size + 1)
+        i = np.cumsum(passed[:occurrence.size]) - 1
+        j = np.maximum(i, 0)
+        inside = (i >= 0) & (occurrence <= multiple_first[j] + extra[j])
+        posting = np.where(inside, multiple[j], occurrence - np.where(i >= 0, extra_before[j] + extra[j], 0))
+        if options.burstiness:
+            first = np.flatnonzero(np.r_[True, posting[1:] != posting[:-1]])
+            count = np.diff(np.r_[first, posting.size])
+            posting_weight[posting[first]] += np.add.reduceat(vote, first) / np.sqrt(count)
+        else:
+            np.add.at(posting_weight, posting, vote)
+
+    threshold = options.hamming_threshold
+    # Level 0: every occurrence against the first query feature of its word (the Hamming
+    # distance of `indexer.hamming.hamming_distances`, XOR-ed in place).
+    first_feature = by_word[np.minimum(word_start, by_word.size - 1)]
+    query_signature = np.repeat(feature_signatures[first_feature[run_word]], run_occurrences)
+    distance = np.bitwise_count(np.bitwise_xor(signatures, query_signature, out=query_signature))
+    featureless = per_word[run_word] == 0  # (none when the postings are of the query's words)
+    if featureless.any():
+        distance[np.repeat(featureless, run_occurrences)] = threshold + 1
+    occurrence = np.flatnonzero(distance <= threshold)
+    add_votes(occurrence, distance[occurrence])
+    # Levels 1…: the runs of words with more query features.
+    runs = np.flatnonzero(per_word[run_word] > 1)
+    for k in range(1, int(per_word.max())):
+        runs = runs[per_word[run_word[runs]] > k]
+        length = run_occurrences[runs]
+        occurrence = np.arange(int(length.sum())) + np.repeat(run_first_occurrence[runs] - (np.cumsum(length) - length),
+                                                              length)
+        query_signature = np.repeat(feature_signatures[by_word[word_start[run_word[runs]] + k]], length)
+        distance = np.bitwise_count(np.bitwise_xor(signatures[occurrence], query_signature, out=query_signature))
+        close = np.flatnonzero(distance <= threshold)
+        add_votes(occurrence[close], distance[close])
+    scores = np.bincount(image_pks, posting_weight, minlength=size)[:size]
+    return np.divide(scores, norms, out=np.zeros(size), where=(norms > 0) & alive)
 
 
 def feature_word_positions(query: QueryVector, feature_words: np.ndarray) -> np.ndarray:

@@ -7,14 +7,24 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from sqlalchemy import Engine, func, inspect, select
+from sqlalchemy import Column, Engine, Integer, MetaData, Table, func, inspect, select
 
 from viewfinder.storage import database
 from viewfinder.storage.database import database_url, insert_many, open_engine, sqlite_connection
-from viewfinder.storage.schema import metadata, word_stats
+from viewfinder.storage.schema import metadata
 
-TABLES = {"meta", "descriptor_codes", "images", "keypoints", "thumbnails", "vocabulary", "weighting", "word_stats",
-          "postings"}
+TABLES = {"meta", "descriptor_codes", "images", "keypoints", "thumbnails", "vocabulary", "weighting", "postings"}
+
+#: A two-column table of the tests' own, made beside the index's tables.
+scratch = Table("scratch", MetaData(), Column("key", Integer, primary_key=True, autoincrement=False),
+                Column("value", Integer, nullable=False))
+
+
+@contextmanager
+def _with_scratch(target) -> Iterator[Engine]:
+    with _opened(target) as engine:
+        scratch.create(engine, checkfirst=True)
+        yield engine
 
 
 @contextmanager
@@ -73,10 +83,10 @@ def test_open_engine_without_create_makes_no_tables(tmp_path):
 
 
 def test_reopening_keeps_existing_tables_and_rows(tmp_path):
-    with _opened(tmp_path / "index.sqlite") as engine, engine.begin() as conn:
-        insert_many(conn, word_stats, [(1, 3)])
+    with _with_scratch(tmp_path / "index.sqlite") as engine, engine.begin() as conn:
+        insert_many(conn, scratch, [(1, 3)])
     with _opened(tmp_path / "index.sqlite") as engine, engine.connect() as conn:
-        assert conn.execute(select(word_stats.c.df)).scalar_one() == 3
+        assert conn.execute(select(scratch.c.value)).scalar_one() == 3
 
 
 def test_in_memory_url_works():
@@ -95,19 +105,19 @@ def test_insert_many_inserts_every_row_across_chunks(tmp_path, monkeypatch, fast
     if not fast_path:
         monkeypatch.setattr(database, "sqlite_connection", lambda conn: None)
     rows = [(w, w % 7 + 1) for w in range(50_000 + 123)] if fast_path else [(w, 2) for w in range(300)]
-    with _opened(tmp_path / "index.sqlite") as engine:
+    with _with_scratch(tmp_path / "index.sqlite") as engine:
         with engine.begin() as conn:
-            insert_many(conn, word_stats, rows)
+            insert_many(conn, scratch, rows)
         with engine.connect() as conn:
-            assert conn.execute(select(func.count()).select_from(word_stats)).scalar_one() == len(rows)
-            assert conn.execute(select(func.sum(word_stats.c.df))).scalar_one() == sum(r[1] for r in rows)
+            assert conn.execute(select(func.count()).select_from(scratch)).scalar_one() == len(rows)
+            assert conn.execute(select(func.sum(scratch.c.value))).scalar_one() == sum(r[1] for r in rows)
 
 
 def test_insert_many_shares_the_transaction(tmp_path):
-    with _opened(tmp_path / "index.sqlite") as engine:
+    with _with_scratch(tmp_path / "index.sqlite") as engine:
         with pytest.raises(RuntimeError):
             with engine.begin() as conn:
-                insert_many(conn, word_stats, [(1, 1), (2, 2)])
+                insert_many(conn, scratch, [(1, 1), (2, 2)])
                 raise RuntimeError("abort")
         with engine.connect() as conn:
-            assert conn.execute(select(func.count()).select_from(word_stats)).scalar_one() == 0
+            assert conn.execute(select(func.count()).select_from(scratch)).scalar_one() == 0

@@ -399,6 +399,26 @@ def test_a_version_2_index_is_upgraded_when_opened_for_writing(tmp_path):
     IndexStore(path, create=False).close()
 
 
+def test_a_version_3_index_loses_its_document_frequency_table(tmp_path):
+    path = tmp_path / "index.sqlite"
+    store = IndexStore(path)
+    entries = random_entries(5, NUM_WORDS, seed=3)
+    _add(store, entries)
+    store.close()
+    with sqlite3.connect(path) as conn:
+        conn.execute("CREATE TABLE word_stats (word_id INTEGER PRIMARY KEY, df INTEGER NOT NULL)")
+        conn.execute("INSERT INTO word_stats VALUES (1, 99)")
+        conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+    with pytest.raises(IndexStoreError, match="prepare"):
+        IndexStore(path, create=False)
+    store = IndexStore(path, create=False, upgrade=True)
+    assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
+    np.testing.assert_array_equal(store.all_document_frequencies(NUM_WORDS), naive_df(entries, NUM_WORDS))
+    store.close()
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("SELECT name FROM sqlite_master WHERE name = 'word_stats'").fetchall() == []
+
+
 def test_opening_a_missing_index_without_create_fails(tmp_path):
     with pytest.raises(IndexStoreError):
         IndexStore(tmp_path / "missing.sqlite", create=False)
@@ -457,7 +477,8 @@ def test_a_failed_batch_leaves_no_trace_for_another_connection(tmp_path):
     with sqlite3.connect(path) as raw:
         assert raw.execute("SELECT image_id FROM images").fetchall() == [("a",)]
         assert raw.execute("SELECT count(*) FROM keypoints").fetchone() == (1,)
-        assert raw.execute("SELECT word_id, df FROM word_stats").fetchall() == [(1, 1)]
+        assert raw.execute("SELECT word_id, image_pks FROM postings").fetchall() == [
+            (1, np.array([1], "<i4").tobytes())]
 
 
 # -- concurrent writers -------------------------------------------------------------------------

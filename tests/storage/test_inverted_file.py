@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 
 from viewfinder.storage import inverted_file
 from viewfinder.storage.database import open_engine
-from viewfinder.storage.schema import postings, word_stats
+from viewfinder.storage.schema import postings
 
 
 def _naive_group(pks: np.ndarray, words: np.ndarray) -> dict[int, list[tuple[int, int]]]:
@@ -130,39 +130,30 @@ def test_read_postings_spans_segments_and_chunks(engine, sql_path, monkeypatch):
         assert inverted_file.num_segments(conn) == 3
 
 
-def test_document_frequencies_accumulate_and_go_down(engine, sql_path):
-    with engine.begin() as conn:
-        inverted_file.add_document_frequencies(conn, np.array([1, 2, 3]), np.array([1, 2, 0]))
-        inverted_file.add_document_frequencies(conn, np.array([2, 5]), np.array([3, 1]))
-        inverted_file.add_document_frequencies(conn, np.array([1, 5]), np.array([-1, -1]))
+@pytest.mark.parametrize("words_per_pass", [50_000, 3])
+def test_document_frequencies_count_live_images_over_segments(engine, words_per_pass):
+    batches = [(np.array([1, 1, 2, 2, 2]), np.array([3, 5, 3, 3, 9])), (np.array([4, 6]), np.array([5, 3]))]
+    for s, (pks, words) in enumerate(batches, start=1):
+        _write(engine, s, pks, words)
     with engine.connect() as conn:
-        np.testing.assert_array_equal(
-            inverted_file.document_frequencies(conn, np.array([5, 1, 2, 3, 4])), [0, 0, 5, 0, 0])
-        np.testing.assert_array_equal(inverted_file.all_document_frequencies(conn, 7), [0, 0, 5, 0, 0, 0, 0])
-        # A zero delta writes nothing.
-        assert conn.execute(select(func.count()).select_from(word_stats)
-                            .where(word_stats.c.word_id == 3)).scalar_one() == 0
+        df = inverted_file.document_frequencies(conn, 12, np.array([1, 2, 4, 6]), words_per_pass)
+        np.testing.assert_array_equal(df, [0, 0, 0, 3, 0, 2, 0, 0, 0, 1, 0, 0])
+        # Images 2 and 6 deleted; pks past the live ones count as deleted too.
+        df = inverted_file.document_frequencies(conn, 12, np.array([1, 4]), words_per_pass)
+        np.testing.assert_array_equal(df, [0, 0, 0, 1, 0, 2, 0, 0, 0, 0, 0, 0])
 
 
-def test_a_word_whose_df_fell_to_zero_can_come_back(engine, sql_path, request):
-    """A word seen, then deleted everywhere (df row left at 0), then seen again."""
-    with engine.begin() as conn:
-        inverted_file.add_document_frequencies(conn, np.array([4]), np.array([1]))
-    with engine.begin() as conn:
-        inverted_file.add_document_frequencies(conn, np.array([4]), np.array([-1]))
-    with engine.begin() as conn:
-        inverted_file.add_document_frequencies(conn, np.array([4]), np.array([1]))
+def test_document_frequencies_of_an_empty_index(engine):
     with engine.connect() as conn:
-        assert inverted_file.document_frequencies(conn, np.array([4])).tolist() == [1]
-
-
-def test_all_document_frequencies_of_an_empty_index(engine):
+        np.testing.assert_array_equal(inverted_file.document_frequencies(conn, 4, np.array([1, 2])), np.zeros(4))
+        _write(engine, 1, np.array([1]), np.array([2]))
     with engine.connect() as conn:
-        np.testing.assert_array_equal(inverted_file.all_document_frequencies(conn, 4), np.zeros(4))
+        np.testing.assert_array_equal(inverted_file.document_frequencies(conn, 4, np.array([], np.int64)),
+                                      np.zeros(4))
 
 
-@pytest.mark.parametrize("words_per_pass", [200_000, 7])
-def test_compact_merges_segments_and_drops_dead_images(engine, sql_path, words_per_pass):
+@pytest.mark.parametrize("words_per_pass, bytes_per_pass", [(200_000, 256 << 20), (7, 256 << 20), (200_000, 40)])
+def test_compact_merges_segments_and_drops_dead_images(engine, sql_path, words_per_pass, bytes_per_pass):
     rng = np.random.default_rng(8)
     batches = [(rng.integers(10 * s + 1, 10 * s + 10, 400), rng.integers(0, 60, 400)) for s in range(4)]
     for s, (pks, words) in enumerate(batches, start=1):
@@ -171,7 +162,7 @@ def test_compact_merges_segments_and_drops_dead_images(engine, sql_path, words_p
     all_words = np.concatenate([b[1] for b in batches])
     live = np.array(sorted(set(all_pks.tolist()) - {3, 15, 22, 39}), np.int64)
     with engine.begin() as conn:
-        inverted_file.compact(conn, live, words_per_pass=words_per_pass)
+        inverted_file.compact(conn, live, words_per_pass=words_per_pass, bytes_per_pass=bytes_per_pass)
     keep = np.isin(all_pks, live)
     expected = _naive_group(all_pks[keep], all_words[keep])
     assert _read(engine, np.arange(60)) == expected
@@ -181,6 +172,17 @@ def test_compact_merges_segments_and_drops_dead_images(engine, sql_path, words_p
     assert sorted(r[0] for r in rows) == sorted(expected)  # one row per word, none empty
     for _, blob in rows:
         assert np.all(np.diff(np.frombuffer(blob, np.int32)) > 0)
+
+
+def test_word_ranges_cover_every_word_within_both_budgets(engine):
+    _write(engine, 1, np.array([1, 2, 3, 1, 1, 2]), np.array([0, 0, 0, 4, 9, 30]))
+    _write(engine, 2, np.array([5]), np.array([4]))
+    with engine.connect() as conn:
+        assert inverted_file._word_ranges(conn, 100, 1 << 20) == [(0, 31)]
+        assert inverted_file._word_ranges(conn, 10, 1 << 20) == [(0, 10), (30, 31)]
+        # Word 0 alone (3 images: 18 bytes) exceeds 10 bytes and is a range of its own.
+        assert inverted_file._word_ranges(conn, 100, 10) == [(0, 1), (4, 5), (9, 10), (30, 31)]
+        assert inverted_file._word_ranges(conn, 100, 30) == [(0, 5), (9, 31)]
 
 
 def test_compact_drops_images_above_the_largest_live_pk(engine, sql_path):

@@ -178,3 +178,25 @@ def test_signatures_must_match_the_keypoints(store):
     with pytest.raises(ValueError, match="signatures"):
         _add(store, [NewImage(**{**bad.__dict__, "signatures": bad.signatures.astype(np.int64)})])
     assert store.count_images() == 0
+
+
+@pytest.mark.parametrize("options", [ScoringOptions(tfidf_weight=0), ScoringOptions(burstiness=False, tfidf_weight=0)])
+def test_scores_equal_the_direct_loop_when_every_tf_is_one(store, options):
+    # Distinct words per image: each posting is one occurrence (the scoring's fast path).
+    rng = np.random.default_rng(5)
+    entries = [_entry(f"img{i}", rng, words=rng.choice(NUM_WORDS, int(rng.integers(5, 30)), replace=False))
+               for i in range(12)]
+    q = entries[2]
+    query_words = np.concatenate([q.words, q.words[:4], q.words[:2]]).astype(np.int32)
+    query_sigs = np.concatenate([_flip(rng, q.signatures, 5), _flip(rng, q.signatures[:4], 12),
+                                 _flip(rng, q.signatures[:2], 22)])
+    _add(store, entries[:5])
+    _add(store, entries[5:])
+    idf = freeze_weighting(store, NUM_WORDS, WEIGHTING).idf.astype(np.float64)
+    read = store.read_postings(np.unique(query_words))
+    assert int(read.tfs.max()) == 1
+    got = _ranked(store, query_words, query_sigs, options)
+    expected = _direct(entries, idf, query_words, query_sigs, options)
+    assert got.keys() == expected.keys() and next(iter(got)) == "img2"
+    for image_id, score in expected.items():
+        assert got[image_id] == pytest.approx(score, rel=1e-9)
