@@ -8,10 +8,10 @@ from PIL import Image, ImageOps
 
 
 #: Longer side (px) of a thumbnail: the web page shows hits at 96 × 72 CSS px, sharp on a
-#: 2× screen at this size.
-THUMBNAIL_SIDE = 192
-#: JPEG quality of a thumbnail. On the shared benchmarks' photos a 192 px, quality-75,
-#: Huffman-optimised JPEG averages 6.1 kB against 11.3 kB at 256 px and quality 80.
+#: 1.67× screen at this size.
+THUMBNAIL_SIDE = 160
+#: JPEG quality of a thumbnail. On 120 of the shared benchmarks' photos a Huffman-optimised
+#: quality-75 JPEG averages 4.6 kB at 160 px, 6.1 kB at 192 px (11.3 kB at 256 px, quality 80).
 THUMBNAIL_QUALITY = 75
 
 

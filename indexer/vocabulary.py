@@ -263,9 +263,10 @@ class VocabularyTree:
         folder.mkdir(parents=True, exist_ok=True)
         for name, array in self._arrays().items():
             np.save(folder / f"{name}.npy", np.ascontiguousarray(array))
-        meta = {"version": VOCABULARY_FORMAT_VERSION, "options": asdict(self.options),
-                "code_scale": self.code.scale if self.code is not None else None}
+        meta = {"version": VOCABULARY_FORMAT_VERSION, "options": asdict(self.options)}
         (folder / "tree.json").write_text(json.dumps(meta))
+        if self.code is not None:
+            (folder / "code.bin").write_bytes(self.code.to_bytes())
 
     @classmethod
     def load(cls, folder: Path, mmap: bool = True) -> "VocabularyTree":
@@ -277,8 +278,8 @@ class VocabularyTree:
                              f"(expected {VOCABULARY_FORMAT_VERSION})")
         arrays = {path.stem: np.asarray(np.load(path, mmap_mode="r" if mmap else None))
                   for path in folder.glob("*.npy")}
-        code = (DescriptorCode(arrays["code_mean"], arrays["code_components"], float(meta["code_scale"]))
-                if meta["code_scale"] is not None else None)
+        code_file = folder / "code.bin"
+        code = DescriptorCode.from_bytes(code_file.read_bytes()) if code_file.exists() else None
         hamming = (HammingEmbedding(arrays["hamming_projection"], arrays["hamming_medians"])
                    if "hamming_medians" in arrays else None)
         return cls(arrays["centers"], arrays["children"], arrays["words"],
@@ -287,8 +288,6 @@ class VocabularyTree:
     def _arrays(self) -> dict[str, np.ndarray]:
         """Every array of the tree, by the file name `save` gives it."""
         arrays = {"centers": self.centers, "children": self.children, "words": self.words}
-        if self.code is not None:
-            arrays |= {"code_mean": self.code.mean, "code_components": self.code.components}
         if self.hamming is not None:
             arrays |= {"hamming_projection": self.hamming.projection, "hamming_medians": self.hamming.medians}
         return arrays

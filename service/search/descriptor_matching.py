@@ -64,8 +64,8 @@ def match_descriptors(
         query_cells: ``(N,)`` integer cell of each query feature, or ``(N, a)``: the ``a``
             cells each query feature is searched in (multiple assignment, Jégou, Douze &
             Schmid, ECCV 2008 §3.3).
-        query_codes: ``(N, d) int8`` code of each query feature.
-        candidates: per database image, ``(cells (M_j,), codes (M_j, d) int8)``.
+        query_codes: ``(N, d)`` code of each query feature, as `DescriptorCode.decode` gives it.
+        candidates: per database image, ``(cells (M_j,), codes (M_j, d))``, decoded likewise.
         options: only ``ratio`` is read here; ``cell_level`` and ``query_cells`` are
             applied by the caller, which chooses the cells (see
             :meth:`viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`).

@@ -153,43 +153,26 @@ def _vote(
     return _Votes(bins=keys, bin_counts=np.bincount(keys), match_index=index, width_px=width_px)
 
 
-def pose_agreement(query_keypoints: np.ndarray, db_keypoints: np.ndarray, matches: np.ndarray,
-                   options: HoughOptions = HoughOptions()) -> int:
-    """The most tentative matches that agree on rotation and scale: the fullest bin of
-    a 2-D histogram of ``(θ, log₂ s)`` with the widths of the 4-D pose histogram, each
-    match voting into its 2 closest bins per dimension, as in :func:`verify_hough`.
-
-    Any group of matches whose rotations lie within one orientation bin width and whose
-    scale changes lie within one scale bin width shares a bin, so this is at least the
-    size of every such group. A model of ``n`` inliers whose local rotation and scale
-    vary less than that over the object (a similarity, an affine map or a moderate
-    perspective) has ``pose_agreement ≥ n``. Costs a few array passes over the matches:
-    a cheap bound to reject hopeless candidates before robust fitting.
+def pose_peak(query_keypoints: np.ndarray, db_keypoints: np.ndarray, matches: np.ndarray,
+              db_size: tuple[float, float], options: HoughOptions = HoughOptions()) -> int:
+    """Votes in the fullest bin of the 4-D pose histogram of :func:`verify_hough` (16 votes
+    per match, at most one per bin): the most tentative matches that agree on one
+    similarity pose within a bin's widths. A cheap bound to reject hopeless candidates
+    before robust fitting: random matches spread their votes over thousands of bins.
 
     Args:
         query_keypoints, db_keypoints: ``(N, 4)`` / ``(M, 4)`` ``[x, y, size, angle_deg]``
             rows.
         matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
+        db_size: database image ``(width, height)``, pixels.
         options: bin widths and the scale-ratio limit.
     """
     matches = np.asarray(matches).reshape(-1, 2)
     if not len(matches):
         return 0
-    q = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]]
-    d = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = q[:, 2] / d[:, 2]
-    valid = np.isfinite(scale) & np.isfinite(q[:, 3]) & np.isfinite(d[:, 3])
-    valid &= (scale <= options.max_scale_ratio) & (scale >= 1.0 / options.max_scale_ratio)
-    if not valid.any():
-        return 0
-    num_angle_bins = max(1, int(round(360.0 / options.angle_bin_deg)))
-    rotation_deg = np.mod(q[valid, 3] - d[valid, 3], 360.0)
-    angle_bins = np.mod(_closest_two(rotation_deg * num_angle_bins / 360.0), num_angle_bins)  # (K', 2)
-    scale_bins = _closest_two(np.log2(scale[valid]) / options.scale_bin_log2)
-    scale_bins -= scale_bins.min()
-    keys = (scale_bins[:, :, None] * num_angle_bins + angle_bins[:, None, :]).ravel()
-    return int(np.bincount(keys).max())
+    votes = _vote(np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]],
+                  np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]], db_size, options)
+    return int(votes.bin_counts.max()) if votes.bin_counts.size else 0
 
 
 def _peaks(bin_counts: np.ndarray, options: HoughOptions) -> np.ndarray:

@@ -291,7 +291,7 @@ def _tentative_matches(reader: IndexReader, tree: VocabularyTree, features: Feat
         matching = options.verification.descriptor_matching
         cells = tree.word_cells(matching.cell_level)
         query_cells = tree.assign_cells(features.descriptors, words, matching.cell_level, matching.query_cells)
-        found = match_descriptors(query_cells, code.encode(features.descriptors),
-                                  [(cells[geometry[pk][1]], codes[pk]) for pk in coded], matching)
+        found = match_descriptors(query_cells, code.decode(code.encode(features.descriptors)),
+                                  [(cells[geometry[pk][1]], code.decode(codes[pk])) for pk in coded], matching)
         out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found)})
     return out

@@ -16,7 +16,7 @@ import numpy as np
 from viewfinder.service.search.descriptor_matching import DescriptorMatchingOptions
 from viewfinder.service.search.geometry import (PlausibilityOptions, Verification, is_plausible, project_outline,
                               project_points, refine_homography, reprojection_errors)
-from viewfinder.service.search.hough import HoughOptions, pose_agreement, verify_hough
+from viewfinder.service.search.hough import HoughOptions, pose_peak, verify_hough
 from viewfinder.service.search.matching import MatchingOptions, tentative_matches
 from viewfinder.service.search.ransac import RansacOptions, verify_ransac
 
@@ -39,9 +39,11 @@ class VerificationOptions:
     hough: HoughOptions = field(default_factory=HoughOptions)
     # A model with fewer inliers than this is reported as no model; matches.
     min_inliers: int = 12
-    # Skip the robust fit of a candidate whose tentative matches cannot hold `min_inliers`
-    # that agree on rotation and scale (`hough.pose_agreement`): most junk candidates of a
-    # large collection, at the cost of a few array passes each.
+    # Before a RANSAC fit, skip a candidate whose fullest 4-D Hough pose bin
+    # (`hough.pose_peak`) holds fewer than `min_inliers` matches. Among 100,000
+    # distractors, junk candidates brought a median of 166 tentative matches and of 6 votes
+    # in their fullest bin, while every verified candidate sampled had at least 0.92 times
+    # its inliers there (see the README's figures).
     prefilter: bool = True
 
 
@@ -115,8 +117,8 @@ def verify_matches(
     matches = np.asarray(matches).reshape(-1, 2)
     if len(matches) < options.min_inliers:  # cannot reach the acceptance bar
         return Verification.none(len(matches))
-    if options.prefilter and pose_agreement(query_keypoints, db_keypoints, matches,
-                                            options.hough) < options.min_inliers:
+    if (method == "ransac" and options.prefilter
+            and pose_peak(query_keypoints, db_keypoints, matches, db_size, options.hough) < options.min_inliers):
         return Verification.none(len(matches))
     to_detection = _detection_frame(query_scale)
     detected = np.array(query_keypoints, np.float32, copy=True)

@@ -108,7 +108,7 @@ def test_build_folder_indexes_every_image(built_index, scene_folder):
     assert tree.options == BUILD_OPTIONS.vocabulary and tree.num_words <= 64
     assert tree.code is not None and tree.code.dims == BUILD_OPTIONS.descriptor_code.dims
     codes = index.store.descriptor_codes([record.pk])[record.pk]
-    assert codes.shape == (record.num_features, tree.code.dims)
+    assert codes.shape == (record.num_features, tree.code.width)
     # A new index records the build's settings, and keeps them (another opening sees them).
     expected = IndexSettings(BUILD_OPTIONS.indexing, BUILD_OPTIONS.weighting)
     assert index.settings == expected

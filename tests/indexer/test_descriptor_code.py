@@ -73,3 +73,59 @@ def test_too_little_training_data_or_wrong_width_raises(descriptors):
     code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
     with pytest.raises(ValueError):
         code.encode(np.zeros((3, 64), np.float32))
+
+
+# -- 4-bit codes ------------------------------------------------------------------------------
+def test_four_bit_codes_pack_two_components_per_byte(descriptors):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=16, bits=4))
+    out = code.encode(descriptors[:100])
+    assert out.dtype == np.int8 and out.shape == (100, 8) and code.width == 8
+    assert np.asarray(code.scale).shape == (16,)
+    values = code.decode(out)
+    assert values.shape == (100, 16)
+    # Every component's own coverage quantile fits: each saturates rarely.
+    levels = np.rint(values * code.scale)
+    assert np.all(np.abs(levels) <= 7)
+    assert np.all(np.mean(np.abs(code.decode(code.encode(descriptors)) * code.scale) >= 7, axis=0) < 0.01)
+
+
+def test_four_bit_decode_is_the_rounded_projection(descriptors):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8, bits=4))
+    y = (descriptors[:300] - code.mean) @ code.components.T
+    expected = np.clip(np.rint(y * code.scale), -7, 7) / code.scale
+    np.testing.assert_allclose(code.decode(code.encode(descriptors[:300])), expected, rtol=1e-6)
+
+
+def test_four_bit_codes_keep_nearest_neighbours_and_round_trip(descriptors):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=32, bits=4))
+    rng = np.random.default_rng(5)
+    base = descriptors[:200]
+    noisy = base + 0.01 * rng.standard_normal(base.shape).astype(np.float32)
+    a, b = code.decode(code.encode(noisy)), code.decode(code.encode(base))
+    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    assert np.mean(d.argmin(axis=1) == np.arange(200)) > 0.9
+    again = DescriptorCode.from_bytes(code.to_bytes())
+    assert again.bits == 4 and np.array_equal(again.scale, code.scale)
+    assert np.array_equal(again.encode(descriptors), code.encode(descriptors))
+
+
+def test_eight_bit_decode_is_the_code_values(descriptors):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
+    out = code.encode(descriptors[:10])
+    assert np.array_equal(code.decode(out), out.astype(np.float32))
+
+
+def test_a_version_1_code_still_loads(descriptors):
+    import io
+
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
+    buffer = io.BytesIO()
+    np.savez(buffer, version=np.int64(1), mean=code.mean, components=code.components, scale=np.float64(code.scale))
+    old = DescriptorCode.from_bytes(buffer.getvalue())
+    assert old.bits == 8 and np.array_equal(old.encode(descriptors), code.encode(descriptors))
+
+
+@pytest.mark.parametrize("kwargs", [{"bits": 2}, {"bits": 4, "dims": 7}])
+def test_invalid_widths_raise(kwargs):
+    with pytest.raises(ValueError):
+        DescriptorCodeOptions(**kwargs)

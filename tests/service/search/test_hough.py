@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from synthetic_matches import DB_SIZE, PERSPECTIVE, SIMILARITY, assert_recovers, corner_error, make_scene
 
-from viewfinder.service.search.hough import HoughOptions, pose_agreement, verify_hough
+from viewfinder.service.search.hough import HoughOptions, pose_peak, verify_hough
 from viewfinder.service.search.verification import VerificationOptions, verify, verify_matches
 
 
@@ -82,34 +82,22 @@ def test_invalid_keypoint_scales_are_ignored() -> None:
     assert corner_error(result.query_from_db, SIMILARITY) < 1.0
 
 
-# -- pose agreement: the prefilter before robust fitting ------------------------------------
+# -- pose peak: the prefilter before robust fitting -----------------------------------------
 @pytest.mark.parametrize("truth", [SIMILARITY, PERSPECTIVE], ids=["similarity", "perspective"])
-def test_pose_agreement_holds_every_inlier_of_a_moderate_view(truth: np.ndarray) -> None:
+def test_pose_peak_holds_most_inliers_of_a_moderate_view(truth: np.ndarray) -> None:
     scene = make_scene(truth, 11, num=200, outlier_fraction=0.5)
-    assert pose_agreement(scene.query_keypoints, scene.db_keypoints, scene.matches) >= scene.is_inlier.sum()
+    peak = pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
+    assert peak >= 0.9 * scene.is_inlier.sum()
 
 
-@pytest.mark.parametrize("angle_deg", [0.5, 14.9, 15.1, 359.5])
-def test_pose_agreement_across_bin_and_wrap_boundaries(angle_deg: float) -> None:
-    a = np.radians(angle_deg)
-    truth = np.array([[np.cos(a), -np.sin(a), 300.0], [np.sin(a), np.cos(a), 250.0], [0, 0, 1]])
-    scene = make_scene(truth, 12, num=50, outlier_fraction=0.0)
-    assert pose_agreement(scene.query_keypoints, scene.db_keypoints, scene.matches) == 50
+def test_pose_peak_of_random_matches_is_small() -> None:
+    scene = make_scene(SIMILARITY, 13, num=100, outlier_fraction=1.0)
+    assert pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE) < VerificationOptions().min_inliers
 
 
-def test_pose_agreement_of_random_matches_is_small() -> None:
-    scene = make_scene(SIMILARITY, 13, num=60, outlier_fraction=1.0)
-    # 60 random poses over 12 orientation and ~5 scale bins, 4 votes each.
-    assert pose_agreement(scene.query_keypoints, scene.db_keypoints, scene.matches) < 20
-
-
-def test_pose_agreement_ignores_invalid_scales_and_empty_input() -> None:
+def test_pose_peak_of_no_match_is_zero() -> None:
     scene = make_scene(SIMILARITY, 14, num=30, outlier_fraction=0.0)
-    db = scene.db_keypoints.copy()
-    db[:10, 2] = 0.0  # no scale ratio
-    db[10:15, 2] = np.nan
-    assert pose_agreement(scene.query_keypoints, db, scene.matches) == 15
-    assert pose_agreement(scene.query_keypoints, db, np.empty((0, 2), np.int32)) == 0
+    assert pose_peak(scene.query_keypoints, scene.db_keypoints, np.empty((0, 2), np.int32), DB_SIZE) == 0
 
 
 def test_prefilter_skips_the_fit_of_hopeless_matches_only(monkeypatch) -> None:
@@ -118,8 +106,8 @@ def test_prefilter_skips_the_fit_of_hopeless_matches_only(monkeypatch) -> None:
     fits = []
     real = verification.verify_ransac
     monkeypatch.setattr(verification, "verify_ransac", lambda *a, **k: fits.append(1) or real(*a, **k))
-    junk = make_scene(SIMILARITY, 15, num=40, outlier_fraction=1.0)
-    assert len(junk.matches) >= 12 > pose_agreement(junk.query_keypoints, junk.db_keypoints, junk.matches)
+    junk = make_scene(SIMILARITY, 15, num=60, outlier_fraction=1.0)
+    assert len(junk.matches) >= 12 > pose_peak(junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE)
     for prefilter, expected_fits in ((True, 0), (False, 1)):
         fits.clear()
         result = verify_matches("ransac", junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE,
