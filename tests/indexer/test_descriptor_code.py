@@ -1,4 +1,5 @@
-"""Descriptor codes: PCA projection to int8, nearest neighbours kept, serialisation."""
+"""Descriptor codes: PCA projection to 8 or 4 bits per component, nearest neighbours kept,
+serialisation."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import numpy as np
 import pytest
 
 from viewfinder.indexer.descriptor_code import DescriptorCode, DescriptorCodeOptions, train_descriptor_code
+
+EIGHT_BITS = DescriptorCodeOptions(bits=8)
 
 
 @pytest.fixture(scope="module")
@@ -17,8 +20,8 @@ def descriptors() -> np.ndarray:
     return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
 
 
-def test_codes_are_int8_with_the_chosen_width(descriptors):
-    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=16))
+def test_eight_bit_codes_are_int8_with_the_chosen_width(descriptors):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=16, bits=8))
     out = code.encode(descriptors[:100])
     assert out.dtype == np.int8 and out.shape == (100, 16)
     assert code.dims == 16 and code.components.shape == (16, 128)
@@ -28,8 +31,8 @@ def test_codes_are_int8_with_the_chosen_width(descriptors):
     assert np.mean(np.abs(code.encode(descriptors)) == 127) < 0.01
 
 
-def test_codes_keep_nearest_neighbours(descriptors):
-    code = train_descriptor_code(descriptors)
+def test_eight_bit_codes_keep_nearest_neighbours(descriptors):
+    code = train_descriptor_code(descriptors, EIGHT_BITS)
     rng = np.random.default_rng(5)
     base = descriptors[:200]
     noisy = base + 0.01 * rng.standard_normal(base.shape).astype(np.float32)
@@ -38,14 +41,15 @@ def test_codes_keep_nearest_neighbours(descriptors):
     assert np.mean(d.argmin(axis=1) == np.arange(200)) > 0.95
 
 
-def test_encoding_is_chunked_consistently(descriptors):
-    code = train_descriptor_code(descriptors)
+@pytest.mark.parametrize("bits", [4, 8])
+def test_encoding_is_chunked_consistently(descriptors, bits):
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(bits=bits))
     assert np.array_equal(code.encode(descriptors, chunk=333), code.encode(descriptors))
-    assert code.encode(np.zeros((0, 128), np.float32)).shape == (0, code.dims)
+    assert code.encode(np.zeros((0, 128), np.float32)).shape == (0, code.width)
 
 
 def test_round_trip_and_version(descriptors):
-    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8, bits=8))
     again = DescriptorCode.from_bytes(code.to_bytes())
     assert again.scale == code.scale
     assert np.array_equal(again.encode(descriptors), code.encode(descriptors))
@@ -110,7 +114,7 @@ def test_four_bit_codes_keep_nearest_neighbours_and_round_trip(descriptors):
 
 
 def test_eight_bit_decode_is_the_code_values(descriptors):
-    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8, bits=8))
     out = code.encode(descriptors[:10])
     assert np.array_equal(code.decode(out), out.astype(np.float32))
 
@@ -118,7 +122,7 @@ def test_eight_bit_decode_is_the_code_values(descriptors):
 def test_a_version_1_code_still_loads(descriptors):
     import io
 
-    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8))
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8, bits=8))
     buffer = io.BytesIO()
     np.savez(buffer, version=np.int64(1), mean=code.mean, components=code.components, scale=np.float64(code.scale))
     old = DescriptorCode.from_bytes(buffer.getvalue())

@@ -196,7 +196,7 @@ def test_prepare_entry_keeps_a_code_per_feature(scene_pngs, small_tree):
     features = extract_features(scene_pngs[1])
     tree = replace(small_tree, code=train_descriptor_code(features.descriptors, DescriptorCodeOptions(dims=16)))
     entry = prepare_entry("b", scene_pngs[1], tree, NO_THUMBS)
-    assert entry.codes.shape == (features.num_features, 16) and entry.codes.dtype == np.int8
+    assert entry.codes.shape == (features.num_features, tree.code.width) and entry.codes.dtype == np.int8
     np.testing.assert_array_equal(entry.codes, tree.code.encode(features.descriptors))
 
 

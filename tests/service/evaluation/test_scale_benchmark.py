@@ -100,7 +100,7 @@ def test_stored_distractors_have_pool_counts_random_geometry_codes_and_thumbnail
         thumb = index.thumbnail(distractors[0].image_id)
         assert thumb is not None and thumb[:2] == b"\xff\xd8" and len(thumb) > 2000  # a real-sized JPEG
         assert index.store.descriptor_codes([distractors[0].pk])[distractors[0].pk].shape == (
-            distractors[0].num_features, 32)
+            distractors[0].num_features, index.require_tree().code.width)
 
 
 def test_distractor_descriptors_are_noisy_pool_rows_of_unit_norm(pool: DistractorPool) -> None:

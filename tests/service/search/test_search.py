@@ -478,7 +478,7 @@ def test_the_index_keeps_a_code_per_feature(index: VisualIndex) -> None:
     codes = index.store.descriptor_codes([r.pk for r in records])
     geometry = index.store.keypoints([r.pk for r in records])
     for r in records:
-        assert codes[r.pk].shape == (r.num_features, tree.code.dims)
+        assert codes[r.pk].shape == (r.num_features, tree.code.width)
         assert codes[r.pk].shape[0] == geometry[r.pk][0].shape[0]
 
 
