@@ -35,7 +35,7 @@ class NewImage:
     """An image ready to be written: its record fields plus features quantised to words.
 
     `keypoints` is `(N, 4) float32` (x, y, scale, angle); `words` is `(N,) int32`;
-    `codes`, when the index keeps descriptor codes, is `(N, dims) int8`; `signatures`,
+    `codes`, when the index keeps descriptor codes, is `(N, width) int8` (bytes per feature); `signatures`,
     when its vocabulary has a Hamming embedding, `(N,) uint64`, both in keypoint order.
     """
 

@@ -220,7 +220,7 @@ class _Reads:
         return out
 
     def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
-        """Descriptor codes `(N, dims) int8` of each image in `pks` that has them."""
+        """Descriptor codes `(N, width) int8` (bytes per feature) of each image in `pks` that has them."""
         out = {}
         with self._connection() as conn:
             for chunk in _in_chunks(pks):

@@ -48,7 +48,8 @@ keypoints = Table(
     Column("data", LargeBinary, nullable=False),
 )
 
-#: Per-image descriptor codes: `(N, dims) int8`, row-major, rows in keypoint order.
+#: Per-image descriptor codes: `(N, dims) int8` bytes, row-major, rows in keypoint order; `dims` is
+#: the bytes per feature (the code's width: components, or components / 2 for 4-bit codes).
 descriptor_codes = Table(
     "descriptor_codes", metadata,
     Column("image_pk", Integer, ForeignKey("images.pk", ondelete="CASCADE"), primary_key=True),
