@@ -135,26 +135,49 @@ def document_frequencies(conn: Connection, num_words: int, live_pks: np.ndarray,
     live_pks = np.asarray(live_pks, np.int64)
     if not live_pks.size:
         return df
-    is_live = np.zeros(int(live_pks.max()) + 1, bool)
-    is_live[live_pks] = True
-    raw = sqlite_connection(conn)
+    is_live = _live_table(live_pks)
     for lo in range(0, num_words, words_per_pass):
         hi = min(lo + words_per_pass, num_words)
-        if raw is not None:
-            rows = raw.execute("SELECT word_id, image_pks FROM postings WHERE word_id >= ? AND word_id < ?",
-                               (lo, hi)).fetchall()
-        else:
-            rows = conn.execute(select(postings.c.word_id, postings.c.image_pks)
-                                .where(postings.c.word_id >= lo, postings.c.word_id < hi)).all()
+        rows = _rows_in_range(conn, lo, hi, ("word_id", "image_pks"))
         if not rows:
             continue
-        lengths = np.fromiter((len(r[1]) // 4 for r in rows), np.int64, count=len(rows))
-        word_all = np.repeat(np.fromiter((r[0] for r in rows), np.int64, count=len(rows)), lengths)
-        pk_all = np.frombuffer(b"".join(r[1] for r in rows), np.int32)
-        live = pk_all < is_live.size  # larger pks belong to images deleted before
-        live[live] = is_live[pk_all[live]]
+        word_all, pk_all = _flat_postings(rows)
+        live = _alive(pk_all, is_live)
         df[lo:hi] += np.bincount(word_all[live] - lo, minlength=hi - lo)[:hi - lo]
     return df
+
+
+def _live_table(live_pks: np.ndarray) -> np.ndarray:
+    """`(max pk + 1,) bool`: True at the pks of `live_pks`."""
+    is_live = np.zeros(int(max(live_pks.max(initial=0), 0)) + 1, bool)
+    is_live[live_pks] = True
+    return is_live
+
+
+def _alive(pks: np.ndarray, is_live: np.ndarray) -> np.ndarray:
+    """`(P,) bool`: which of `pks` are live; pks past `is_live` belong to deleted images."""
+    keep = np.zeros(pks.size, bool)
+    known = pks < is_live.size
+    keep[known] = is_live[pks[known]]
+    return keep
+
+
+def _rows_in_range(conn: Connection, lo: int, hi: int, columns: tuple[str, ...]) -> list:
+    """`columns` of the posting rows of words `lo ≤ word_id < hi`."""
+    raw = sqlite_connection(conn)
+    if raw is not None:
+        return raw.execute(f"SELECT {', '.join(columns)} FROM postings WHERE word_id >= ? AND word_id < ?",
+                           (lo, hi)).fetchall()
+    return list(conn.execute(select(*(postings.c[c] for c in columns))
+                             .where(postings.c.word_id >= lo, postings.c.word_id < hi)).all())
+
+
+def _flat_postings(rows: Sequence[Sequence]) -> tuple[np.ndarray, np.ndarray]:
+    """`(P,) int64` words and `(P,) int32` image pks of `rows` (`word_id, image_pks, …`),
+    posting by posting."""
+    lengths = np.fromiter((len(r[1]) // 4 for r in rows), np.int64, count=len(rows))
+    word_all = np.repeat(np.fromiter((r[0] for r in rows), np.int64, count=len(rows)), lengths)
+    return word_all, np.frombuffer(b"".join(r[1] for r in rows), np.int32)
 
 
 def num_segments(conn: Connection) -> int:
@@ -171,17 +194,9 @@ def compact(conn: Connection, live_pks: np.ndarray, segment_id: int = 0,
     ranges = _word_ranges(conn, words_per_pass, bytes_per_pass)
     if not ranges:
         return
-    is_live = np.zeros(int(max(live_pks.max(initial=0), 0)) + 1, bool)
-    is_live[live_pks] = True
+    is_live = _live_table(live_pks)
     for lo, hi in ranges:
-        raw = sqlite_connection(conn)
-        if raw is not None:
-            rows = raw.execute("SELECT word_id, image_pks, tfs, signatures FROM postings "
-                               "WHERE word_id >= ? AND word_id < ?", (lo, hi)).fetchall()
-        else:
-            rows = conn.execute(select(postings.c.word_id, postings.c.image_pks, postings.c.tfs,
-                                       postings.c.signatures)
-                                .where(postings.c.word_id >= lo, postings.c.word_id < hi)).all()
+        rows = _rows_in_range(conn, lo, hi, ("word_id", "image_pks", "tfs", "signatures"))
         if not rows:
             continue
         conn.execute(delete(postings).where(postings.c.word_id >= lo, postings.c.word_id < hi))
@@ -221,14 +236,9 @@ def _rewrite(conn: Connection, segment_id: int, is_live: np.ndarray, rows: Seque
     row per word, without the postings of images that are not live."""
     if not rows:
         return
-    lengths = np.fromiter((len(r[1]) // 4 for r in rows), np.int64, count=len(rows))
-    word_all = np.repeat(np.fromiter((r[0] for r in rows), np.int64, count=len(rows)), lengths)
-    pk_all = np.frombuffer(b"".join(r[1] for r in rows), np.int32)
+    word_all, pk_all = _flat_postings(rows)
     tf_all = np.frombuffer(b"".join(r[2] for r in rows), np.uint16)
-    keep = np.zeros(pk_all.size, bool)
-    known = pk_all < is_live.size  # larger pks belong to deleted images
-    keep[known] = is_live[pk_all[known]]
-    order = np.flatnonzero(keep)
+    order = np.flatnonzero(_alive(pk_all, is_live))
     order = order[np.lexsort((pk_all[order], word_all[order]))]
     signatures = None
     if signed:

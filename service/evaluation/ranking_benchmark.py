@@ -49,6 +49,7 @@ import numpy as np
 from tqdm import tqdm
 
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
+from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
 from viewfinder.service.search.query import SearchOptions, rank
 from viewfinder.service.search.scoring import (ScoringOptions, feature_word_positions, query_vector, score_hamming,
@@ -240,17 +241,18 @@ def _pairs(store: IndexStore, snapshot: Any, query: np.ndarray, query_signatures
     positions = feature_word_positions(vector, query)
     per_word = np.bincount(positions[positions >= 0], minlength=vector.words.size)
     occurrence_word = np.repeat(postings.word_index, postings.tfs)
+    # Query features grouped by word: the k-th of word w is order[first[w] + k].
+    order = np.argsort(positions, kind="stable")
+    order = order[positions[order] >= 0]
+    first = np.searchsorted(positions[order], np.arange(vector.words.size))
     close = 0
     for k in range(int(per_word.max(initial=0))):
         # Each word's k-th query feature against the occurrences of its word.
         kth = np.full(vector.words.size, -1, np.int64)
-        order = np.argsort(positions, kind="stable")
-        order = order[positions[order] >= 0]
-        first = np.searchsorted(positions[order], np.arange(vector.words.size))
         has = per_word > k
         kth[has] = order[first[has] + k]
         mine = kth[occurrence_word] >= 0
-        distance = np.bitwise_count(postings.signatures[mine] ^ query_signatures[kth[occurrence_word[mine]]])
+        distance = hamming_distances(postings.signatures[mine], query_signatures[kth[occurrence_word[mine]]])
         close += int(np.count_nonzero(distance <= scoring.hamming_threshold))
     return int(postings.signatures.size), int(per_word[occurrence_word].sum()), close
 
