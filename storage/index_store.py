@@ -26,15 +26,17 @@ from sqlalchemy.exc import DatabaseError
 from viewfinder.storage import inverted_file
 from viewfinder.storage.catalogue import ImageRecord, NewImage
 from viewfinder.storage.database import database_url, insert_many, masked_url, open_engine, sqlite_file
-from viewfinder.storage.keypoint_store import pack_keypoints, repack_version_2, unpack_keypoints
-from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, thumbnails,
+from viewfinder.storage.keypoint_store import (MAX_WORDS, pack_keypoints, repack_version_2, repack_version_4,
+                                               unpack_keypoints)
+from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, postings, thumbnails,
                                        weighting)
 from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
 
 #: Version of the table layout; an older index is upgraded when opened for writing, any
 #: other version is refused. 3: `postings.signatures` (Hamming embedding), quantised keypoints.
 #: 4: no `word_stats` table (document frequencies are counted from the postings at `prepare`).
-SCHEMA_VERSION = 4
+#: 5: one-byte term counts in the postings (`inverted_file.encode_tfs`), 9-byte keypoint records.
+SCHEMA_VERSION = 5
 #: Meta key of the generation at which readers must reload everything (weighting frozen
 #: again, or deleted rows purged) instead of catching up incrementally.
 EPOCH_KEY = "epoch"
@@ -49,15 +51,7 @@ def _upgrade_2_to_3(conn: Connection, batch: int = 2000) -> None:
     keypoint blobs are repacked in the quantised 10-byte layout."""
     blob = LargeBinary().compile(dialect=conn.dialect)
     conn.exec_driver_sql(f"ALTER TABLE postings ADD COLUMN signatures {blob}")
-    last = -1
-    while True:
-        rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data).where(keypoints.c.image_pk > last)
-                            .order_by(keypoints.c.image_pk).limit(batch)).all()
-        if not rows:
-            return
-        conn.execute(update(keypoints).where(keypoints.c.image_pk == bindparam("pk")),
-                     [{"pk": pk, "data": repack_version_2(data)} for pk, data in rows])
-        last = rows[-1][0]
+    _rewrite_keypoints(conn, repack_version_2, batch)
 
 
 def _upgrade_3_to_4(conn: Connection) -> None:
@@ -66,8 +60,41 @@ def _upgrade_3_to_4(conn: Connection) -> None:
     conn.exec_driver_sql("DROP TABLE IF EXISTS word_stats")
 
 
+def _upgrade_4_to_5(conn: Connection, batch: int = 2000, words_per_pass: int = 20_000) -> None:
+    """Schema 4 → 5: keypoint records lose a byte (24-bit words) and the term counts of the
+    postings, `uint16` until now, take one byte where they fit (`inverted_file.encode_tfs`)."""
+    _rewrite_keypoints(conn, repack_version_4, batch)
+    top = conn.execute(select(func.max(postings.c.word_id))).scalar_one()
+    for lo in range(0, -1 if top is None else int(top) + 1, words_per_pass):
+        rows = conn.execute(select(postings.c.word_id, postings.c.segment_id, postings.c.tfs)
+                            .where(postings.c.word_id >= lo, postings.c.word_id < lo + words_per_pass)).all()
+        if rows:
+            conn.execute(update(postings).where(postings.c.word_id == bindparam("w"),
+                                                postings.c.segment_id == bindparam("s")),
+                         [{"w": w, "s": seg, "tfs": _one_byte_tfs(blob)} for w, seg, blob in rows])
+
+
+def _one_byte_tfs(old: bytes) -> bytes:
+    """A schema-4 `tfs` blob (`uint16` counts) in the coding of schema 5."""
+    tfs = np.frombuffer(old, "<u2")
+    return inverted_file.encode_tfs(tfs, np.array([0, tfs.size]))[0] if tfs.size else old
+
+
+def _rewrite_keypoints(conn: Connection, repack: Callable[[bytes], bytes], batch: int) -> None:
+    """Replace every keypoint blob by `repack(blob)`, `batch` images at a time."""
+    last = -1
+    while True:
+        rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data).where(keypoints.c.image_pk > last)
+                            .order_by(keypoints.c.image_pk).limit(batch)).all()
+        if not rows:
+            return
+        conn.execute(update(keypoints).where(keypoints.c.image_pk == bindparam("pk")),
+                     [{"pk": pk, "data": repack(data)} for pk, data in rows])
+        last = rows[-1][0]
+
+
 #: Upgrade from schema version `v` to `v + 1`, run inside one write transaction.
-_UPGRADES: dict[int, Callable[[Connection], None]] = {2: _upgrade_2_to_3, 3: _upgrade_3_to_4}
+_UPGRADES: dict[int, Callable[[Connection], None]] = {2: _upgrade_2_to_3, 3: _upgrade_3_to_4, 4: _upgrade_4_to_5}
 
 
 def _batch_signatures(batch: Sequence[NewImage]) -> np.ndarray | None:
@@ -375,6 +402,9 @@ class IndexStore(_Reads):
     def save_vocabulary(self, artifact: VocabularyArtifact, settings: dict[str, str] | None = None) -> None:
         """Store the vocabulary, and with it the `settings` meta values that must never
         disagree with it (how the images are extracted and weighted), in one transaction."""
+        if artifact.num_words > MAX_WORDS:
+            raise IndexStoreError(f"a vocabulary of {artifact.num_words} words is larger than an index "
+                                  f"can hold ({MAX_WORDS}); train a smaller tree")
         with self.engine.begin() as conn:
             self._bump_generation(conn)
             if _live_count(conn) > 0:

@@ -2,9 +2,10 @@
 counted from them.
 
 Each write batch becomes a *segment*: one row per word it contains, holding the images
-(`int32`, ascending), term counts (`uint16`) and, when the vocabulary has a Hamming
-embedding, each occurrence's 64-bit signature. A query reads all segments of its words
-with one statement; `compact` merges segments and drops deleted images.
+(`int32`, ascending), term counts (`uint8`, or `uint16` for a row with a count past 255:
+see `encode_tfs`) and, when the vocabulary has a Hamming embedding, each occurrence's
+64-bit signature. A query reads all segments of its words with one statement; `compact`
+merges segments and drops deleted images.
 """
 
 from __future__ import annotations
@@ -79,19 +80,51 @@ def group_postings(image_pks: np.ndarray, words: np.ndarray, signatures: np.ndar
     return PostingLists(unique_words, offsets, pks, counts.astype(np.uint16), sorted_signatures)
 
 
+def encode_tfs(tfs: np.ndarray, offsets: np.ndarray) -> list[bytes]:
+    """The `tfs` blob of each row: `(P,) int` term counts of the rows
+    `tfs[offsets[i]:offsets[i+1]]` (`(R+1,) int`, no empty row), as `uint8` when every
+    count of the row is below 256 (nearly every row: a word seldom recurs in an image) and
+    as `uint16` otherwise. A row's length in images (its `image_pks` blob's bytes / 4)
+    tells the two apart (`decode_tfs`)."""
+    tfs = np.asarray(tfs)
+    starts, ends = offsets[:-1], offsets[1:]
+    wide = np.maximum.reduceat(tfs, starts) > 0xFF if tfs.size else np.zeros(0, bool)
+    narrow_bytes = np.minimum(tfs, 0xFF).astype("u1").tobytes()
+    wide_bytes = tfs.astype("<u2").tobytes()
+    # Python ints for the slicing: numpy scalars cost several times more per row.
+    return [wide_bytes[2 * a:2 * b] if w else narrow_bytes[a:b]
+            for a, b, w in zip(starts.tolist(), ends.tolist(), wide.tolist())]
+
+
+def decode_tfs(blobs: Sequence[bytes], counts: np.ndarray) -> np.ndarray:
+    """Inverse of `encode_tfs`: the rows' blobs and `(R,) int` image counts →
+    `(Σ counts,) uint16` term counts, row after row."""
+    counts = np.asarray(counts, np.int64)
+    lengths = np.fromiter(map(len, blobs), np.int64, count=len(blobs))
+    wide = lengths != counts
+    if not wide.any():
+        return np.frombuffer(b"".join(blobs), "u1").astype(np.uint16)
+    flags = wide.tolist()
+    tfs = np.empty(int(counts.sum()), np.uint16)
+    posting_wide = np.repeat(wide, counts)
+    tfs[posting_wide] = np.frombuffer(b"".join(b for b, w in zip(blobs, flags) if w), "<u2")
+    tfs[~posting_wide] = np.frombuffer(b"".join(b for b, w in zip(blobs, flags) if not w), "u1")
+    return tfs
+
+
 def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> None:
     """Insert one segment (the output of `group_postings`)."""
-    pk_bytes, tf_bytes = lists.pks.astype("<i4").tobytes(), lists.tfs.astype("<u2").tobytes()
+    pk_bytes, tf_blobs = lists.pks.astype("<i4").tobytes(), encode_tfs(lists.tfs, lists.offsets)
     # Python ints for the slicing: numpy scalars cost several times more per row.
     words, bounds = lists.words.tolist(), lists.offsets.tolist()
-    spans = list(zip(words, bounds[:-1], bounds[1:]))
+    spans = list(zip(words, bounds[:-1], bounds[1:], tf_blobs))
     if lists.signatures is None:
-        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], tf_bytes[2 * a:2 * b], None) for w, a, b in spans]
+        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], t, None) for w, a, b, t in spans]
     else:
         occ = lists.occurrence_offsets()[lists.offsets].tolist()
         sig_bytes = lists.signatures.astype("<u8").tobytes()
-        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], tf_bytes[2 * a:2 * b], sig_bytes[8 * c:8 * e])
-                for (w, a, b), c, e in zip(spans, occ[:-1], occ[1:])]
+        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], t, sig_bytes[8 * c:8 * e])
+                for (w, a, b, t), c, e in zip(spans, occ[:-1], occ[1:])]
     insert_many(conn, postings, rows)
 
 
@@ -116,8 +149,8 @@ def read_postings(conn: Connection, words: np.ndarray) -> Postings:
     if not rows:
         return Postings.empty()
     pks = np.frombuffer(b"".join(r[1] for r in rows), "<i4")
-    tfs = np.frombuffer(b"".join(r[2] for r in rows), "<u2")
     lengths = np.fromiter((len(r[1]) >> 2 for r in rows), np.int64, count=len(rows))
+    tfs = decode_tfs([r[2] for r in rows], lengths)
     word_index = np.repeat(np.fromiter((position[r[0]] for r in rows), np.int32, count=len(rows)), lengths)
     signatures = None
     if all(r[3] is not None for r in rows):
@@ -141,7 +174,7 @@ def document_frequencies(conn: Connection, num_words: int, live_pks: np.ndarray,
         rows = _rows_in_range(conn, lo, hi, ("word_id", "image_pks"))
         if not rows:
             continue
-        word_all, pk_all = _flat_postings(rows)
+        word_all, pk_all, _ = _flat_postings(rows)
         live = _alive(pk_all, is_live)
         df[lo:hi] += np.bincount(word_all[live] - lo, minlength=hi - lo)[:hi - lo]
     return df
@@ -172,12 +205,12 @@ def _rows_in_range(conn: Connection, lo: int, hi: int, columns: tuple[str, ...])
                              .where(postings.c.word_id >= lo, postings.c.word_id < hi)).all())
 
 
-def _flat_postings(rows: Sequence[Sequence]) -> tuple[np.ndarray, np.ndarray]:
-    """`(P,) int64` words and `(P,) int32` image pks of `rows` (`word_id, image_pks, …`),
-    posting by posting."""
-    lengths = np.fromiter((len(r[1]) // 4 for r in rows), np.int64, count=len(rows))
+def _flat_postings(rows: Sequence[Sequence]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(P,) int64` words, `(P,) int32` image pks and `(P,) int64` image counts per row of
+    `rows` (`word_id, image_pks, …`), posting by posting."""
+    lengths = np.fromiter((len(r[1]) >> 2 for r in rows), np.int64, count=len(rows))
     word_all = np.repeat(np.fromiter((r[0] for r in rows), np.int64, count=len(rows)), lengths)
-    return word_all, np.frombuffer(b"".join(r[1] for r in rows), np.int32)
+    return word_all, np.frombuffer(b"".join(r[1] for r in rows), np.int32), lengths
 
 
 def num_segments(conn: Connection) -> int:
@@ -236,8 +269,8 @@ def _rewrite(conn: Connection, segment_id: int, is_live: np.ndarray, rows: Seque
     row per word, without the postings of images that are not live."""
     if not rows:
         return
-    word_all, pk_all = _flat_postings(rows)
-    tf_all = np.frombuffer(b"".join(r[2] for r in rows), np.uint16)
+    word_all, pk_all, lengths = _flat_postings(rows)
+    tf_all = decode_tfs([r[2] for r in rows], lengths)
     order = np.flatnonzero(_alive(pk_all, is_live))
     order = order[np.lexsort((pk_all[order], word_all[order]))]
     signatures = None

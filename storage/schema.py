@@ -85,7 +85,8 @@ weighting = Table(
     Column("created_at", DateTime(timezone=True), nullable=False),
 )
 
-#: Inverted file: `image_pks` is `(n,) int32` sorted, `tfs` is `(n,) uint16` term counts;
+#: Inverted file: `image_pks` is `(n,) int32` sorted, `tfs` the n term counts (`uint8`, or
+#: `uint16` when one is past 255: `inverted_file.encode_tfs`);
 #: `signatures`, when the vocabulary has a Hamming embedding, is `(Σ tfs,) uint64`: the
 #: signature of each occurrence, image by image in `image_pks` order.
 postings = Table(

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
+from viewfinder.storage import inverted_file
 from viewfinder.storage.index_store import SCHEMA_VERSION, IndexStore, IndexStoreError
+from viewfinder.storage.keypoint_store import KEYPOINT_DTYPE
 from viewfinder.storage.schema import descriptor_codes, images, keypoints, postings, thumbnails
 from viewfinder.storage.vocabulary_store import VocabularyArtifact
 from synthetic_entries import make_entry, naive_df, naive_postings, random_entries, read_back
@@ -168,7 +170,7 @@ def test_postings_read_back_as_arrays_per_word(store):
     assert len(rows) == sum(len(words) for words in per_batch)
     assert store.num_segments() == 2
     for word_id, _, pk_blob, tf_blob, _ in rows:
-        assert len(pk_blob) == 2 * len(tf_blob)
+        assert len(pk_blob) == 4 * len(tf_blob)  # no count past 255 here: one byte each
         assert np.all(np.diff(np.frombuffer(pk_blob, np.int32)) > 0)
 
 
@@ -336,6 +338,12 @@ def test_vocabulary_save_and_load(store):
     assert isinstance(artifact.created_at, datetime)
 
 
+def test_a_vocabulary_past_the_keypoint_word_range_is_refused(store):
+    with pytest.raises(IndexStoreError, match="smaller tree"):
+        store.save_vocabulary(VocabularyArtifact(b"huge", 1, 17 ** 6, {"branching": 17, "depth": 6}))
+    assert store.load_vocabulary() is None
+
+
 def test_vocabulary_cannot_change_once_images_are_indexed(store):
     store.save_vocabulary(VocabularyArtifact(b"tree", 1, 10, {}))
     _add(store, [make_entry("a", [1])])
@@ -357,12 +365,37 @@ def test_schema_version_is_written_and_checked(tmp_path):
         IndexStore(path, create=False)
 
 
+def _two_byte_tfs(conn: sqlite3.Connection) -> None:
+    """Posting term counts as schemas 2–4 wrote them: `uint16`."""
+    for word, segment, pks, tfs in conn.execute(
+            "SELECT word_id, segment_id, image_pks, tfs FROM postings").fetchall():
+        old = inverted_file.decode_tfs([tfs], [len(pks) // 4]).astype("<u2").tobytes()
+        conn.execute("UPDATE postings SET tfs = ? WHERE word_id = ? AND segment_id = ?", (old, word, segment))
+
+
+def _downgrade_to_version_4(path) -> None:
+    """Rewrite an index as schema version 4 wrote it: `uint16` term counts, 10-byte
+    keypoint records (word as `int32`)."""
+    old = np.dtype([("x", "<u2"), ("y", "<u2"), ("scale", "u1"), ("angle", "u1"), ("word", "<i4")])
+    with sqlite3.connect(path) as conn:
+        for pk, data in conn.execute("SELECT image_pk, data FROM keypoints").fetchall():
+            current = np.frombuffer(data, KEYPOINT_DTYPE, offset=4)
+            records = np.empty(current.size, old)
+            for name in ("x", "y", "scale", "angle"):
+                records[name] = current[name]
+            records["word"] = current["word_low"].astype(np.int32) | current["word_high"].astype(np.int32) << 16
+            conn.execute("UPDATE keypoints SET data = ? WHERE image_pk = ?", (data[:4] + records.tobytes(), pk))
+        _two_byte_tfs(conn)
+        conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
+
+
 def _downgrade_to_version_2(path) -> None:
     """Rewrite an index as schema version 2 wrote it: no `postings.signatures`, keypoints
-    as float32 positions and float16 scale and angle."""
+    as float32 positions and float16 scale and angle, `uint16` term counts."""
     from viewfinder.storage.keypoint_store import unpack_keypoints
 
     conn = sqlite3.connect(path)
+    _two_byte_tfs(conn)
     old = np.dtype([("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")])
     for pk, data in conn.execute("SELECT image_pk, data FROM keypoints").fetchall():
         geometry, words = unpack_keypoints(data)
@@ -399,12 +432,48 @@ def test_a_version_2_index_is_upgraded_when_opened_for_writing(tmp_path):
     IndexStore(path, create=False).close()
 
 
+def test_a_version_4_index_is_repacked_when_prepared(tmp_path):
+    path = tmp_path / "index.sqlite"
+    store = IndexStore(path)
+    rng = np.random.default_rng(12)
+    entries = [replace(e, signatures=rng.integers(0, 2**63, e.words.size, dtype=np.uint64))
+               for e in random_entries(8, NUM_WORDS, seed=12)]
+    pks = _add(store, entries[:4]) + _add(store, entries[4:])
+    before_geometry = store.keypoints(pks)
+    before_postings = read_back(store, range(NUM_WORDS))
+    before_signatures = store.read_postings(np.arange(NUM_WORDS)).signatures
+    store.close()
+    def sizes() -> tuple[int, int]:
+        with sqlite3.connect(path) as conn:
+            return conn.execute("SELECT (SELECT SUM(LENGTH(data)) FROM keypoints), "
+                                "(SELECT SUM(LENGTH(tfs)) FROM postings)").fetchone()
+
+    current_sizes = sizes()
+    _downgrade_to_version_4(path)
+    old_sizes = sizes()
+    assert old_sizes[0] > current_sizes[0] and old_sizes[1] > current_sizes[1]
+    with pytest.raises(IndexStoreError, match="prepare"):
+        IndexStore(path, create=False)
+    store = IndexStore(path, create=False, upgrade=True)
+    assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
+    assert sizes() == current_sizes
+    after_geometry = store.keypoints(pks)
+    for pk in pks:
+        np.testing.assert_array_equal(after_geometry[pk][0], before_geometry[pk][0])
+        np.testing.assert_array_equal(after_geometry[pk][1], before_geometry[pk][1])
+    assert read_back(store, range(NUM_WORDS)) == before_postings
+    assert before_signatures is not None
+    np.testing.assert_array_equal(store.read_postings(np.arange(NUM_WORDS)).signatures, before_signatures)
+    store.close()
+
+
 def test_a_version_3_index_loses_its_document_frequency_table(tmp_path):
     path = tmp_path / "index.sqlite"
     store = IndexStore(path)
     entries = random_entries(5, NUM_WORDS, seed=3)
     _add(store, entries)
     store.close()
+    _downgrade_to_version_4(path)
     with sqlite3.connect(path) as conn:
         conn.execute("CREATE TABLE word_stats (word_id INTEGER PRIMARY KEY, df INTEGER NOT NULL)")
         conn.execute("INSERT INTO word_stats VALUES (1, 99)")

@@ -44,6 +44,55 @@ def test_group_postings_matches_a_naive_loop(seed, n, max_pk, max_word):
     assert int(tfs.sum()) == n
 
 
+def _rows_of(tfs_per_row: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    tfs = np.array([t for row in tfs_per_row for t in row], np.uint16)
+    return tfs, np.cumsum([0] + [len(row) for row in tfs_per_row])
+
+
+@pytest.mark.parametrize("tfs_per_row", [
+    [[1]],
+    [[1, 2, 3], [5]],
+    [[255, 1]],  # 255 still fits a byte
+    [[256]],  # one count past a byte makes the row two bytes per count
+    [[1, 300, 2], [2, 5, 9], [65535, 1], [4]],
+    [[7, 7], [1000, 1000]],
+])
+def test_term_counts_take_one_byte_where_they_fit_and_decode_exactly(tfs_per_row):
+    tfs, offsets = _rows_of(tfs_per_row)
+    blobs = inverted_file.encode_tfs(tfs, offsets)
+    assert [len(b) for b in blobs] == [len(row) * (1 if max(row) <= 255 else 2) for row in tfs_per_row]
+    counts = [len(row) for row in tfs_per_row]
+    back = inverted_file.decode_tfs(blobs, counts)
+    assert back.dtype == np.uint16
+    np.testing.assert_array_equal(back, tfs)
+    # Any subset of rows, in any order, decodes on its own.
+    order = list(range(len(blobs)))[::-1]
+    np.testing.assert_array_equal(inverted_file.decode_tfs([blobs[i] for i in order], [counts[i] for i in order]),
+                                  np.concatenate([tfs_per_row[i] for i in order]))
+
+
+def test_random_term_count_rows_round_trip():
+    rng = np.random.default_rng(11)
+    rows = [rng.integers(1, rng.choice([3, 256, 257, 65536]), rng.integers(1, 40)).tolist() for _ in range(300)]
+    tfs, offsets = _rows_of(rows)
+    np.testing.assert_array_equal(inverted_file.decode_tfs(inverted_file.encode_tfs(tfs, offsets),
+                                                           [len(r) for r in rows]), tfs)
+    assert inverted_file.encode_tfs(np.zeros(0, np.uint16), np.array([0])) == []
+    assert inverted_file.decode_tfs([], []).size == 0
+
+
+def test_a_term_count_past_a_byte_survives_the_segment_and_compaction(engine):
+    pks = np.r_[np.full(300, 4), [5, 6]]
+    words = np.r_[np.full(300, 2), [2, 3]]
+    _write(engine, 1, pks, words)
+    _write(engine, 2, np.array([9]), np.array([2]))
+    expected = {2: [(4, 300), (5, 1), (9, 1)], 3: [(6, 1)]}
+    assert _read(engine, np.arange(5)) == expected
+    with engine.begin() as conn:
+        inverted_file.compact(conn, np.array([4, 5, 6, 9]))
+    assert _read(engine, np.arange(5)) == expected
+
+
 def test_group_postings_of_nothing():
     g = inverted_file.group_postings(np.zeros(0, np.int64), np.zeros(0, np.int64))
     unique_words, offsets, pks, tfs = g.words, g.offsets, g.pks, g.tfs
@@ -180,9 +229,10 @@ def test_word_ranges_cover_every_word_within_both_budgets(engine):
     with engine.connect() as conn:
         assert inverted_file._word_ranges(conn, 100, 1 << 20) == [(0, 31)]
         assert inverted_file._word_ranges(conn, 10, 1 << 20) == [(0, 10), (30, 31)]
-        # Word 0 alone (3 images: 18 bytes) exceeds 10 bytes and is a range of its own.
-        assert inverted_file._word_ranges(conn, 100, 10) == [(0, 1), (4, 5), (9, 10), (30, 31)]
-        assert inverted_file._word_ranges(conn, 100, 30) == [(0, 5), (9, 31)]
+        # Blob bytes per word: 0 → 15 (3 images), 4 → 10 (two segments), 9 → 5, 30 → 5.
+        # Word 0 alone exceeds 9 bytes and is a range of its own.
+        assert inverted_file._word_ranges(conn, 100, 9) == [(0, 1), (4, 5), (9, 10), (30, 31)]
+        assert inverted_file._word_ranges(conn, 100, 25) == [(0, 5), (9, 31)]
 
 
 def test_compact_drops_images_above_the_largest_live_pk(engine, sql_path):

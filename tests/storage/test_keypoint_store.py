@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewfinder.storage.keypoint_store import KEYPOINT_DTYPE, pack_keypoints, repack_version_2, unpack_keypoints
+from viewfinder.storage.keypoint_store import (KEYPOINT_DTYPE, MAX_WORDS, pack_keypoints, repack_version_2,
+                                               repack_version_4, unpack_keypoints)
 
 
 def _random_geometry(n: int, seed: int = 0, width: float = 4000) -> tuple[np.ndarray, np.ndarray]:
@@ -15,10 +16,10 @@ def _random_geometry(n: int, seed: int = 0, width: float = 4000) -> tuple[np.nda
     return geometry, rng.integers(0, 1_000_000, n).astype(np.int32)
 
 
-def test_ten_bytes_per_keypoint_and_a_header():
-    assert KEYPOINT_DTYPE.itemsize == 10
+def test_nine_bytes_per_keypoint_and_a_header():
+    assert KEYPOINT_DTYPE.itemsize == 9
     geometry, words = _random_geometry(37)
-    assert len(pack_keypoints(geometry, words)) == 4 + 37 * 10
+    assert len(pack_keypoints(geometry, words)) == 4 + 37 * 9
 
 
 @pytest.mark.parametrize("width", [300, 4000, 12000, 60000])
@@ -61,10 +62,13 @@ def test_non_finite_geometry_is_refused_and_negative_positions_clip_to_zero():
     assert unpack_keypoints(pack_keypoints(g, words))[0][1, 0] == 0.0
 
 
-def test_extreme_words_survive():
-    geometry, _ = _random_geometry(3)
-    words = np.array([0, 2**31 - 1, 123456789], np.int32)
+def test_extreme_words_survive_and_words_past_24_bits_are_refused():
+    geometry, _ = _random_geometry(4)
+    words = np.array([0, MAX_WORDS - 1, 65535, 65536], np.int32)
     np.testing.assert_array_equal(unpack_keypoints(pack_keypoints(geometry, words))[1], words)
+    for bad in (MAX_WORDS, -1):
+        with pytest.raises(ValueError, match="visual words"):
+            pack_keypoints(geometry, np.array([0, 1, 2, bad], np.int64))
 
 
 def test_empty():
@@ -87,11 +91,24 @@ def test_unpacked_arrays_are_writable_copies():
     back_words[0] = -1
 
 
-def test_version_2_blobs_are_repacked():
+def test_version_2_blobs_are_repacked_in_the_version_4_layout_then_the_current_one():
     geometry, words = _random_geometry(50)
     old = np.empty(50, [("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")])
     old["x"], old["y"], old["scale"], old["angle"], old["word"] = (geometry[:, 0], geometry[:, 1], geometry[:, 2],
                                                                     geometry[:, 3], words)
-    assert repack_version_2(old.tobytes()) == pack_keypoints(old_geometry := np.stack(
-        [old["x"], old["y"], old["scale"], old["angle"]], axis=1).astype(np.float32), words)
-    assert unpack_keypoints(repack_version_2(old.tobytes()))[0].shape == old_geometry.shape
+    version_4 = repack_version_2(old.tobytes())
+    assert len(version_4) == 4 + 50 * 10
+    old_geometry = np.stack([old["x"], old["y"], old["scale"], old["angle"]], axis=1).astype(np.float32)
+    assert repack_version_4(version_4) == pack_keypoints(old_geometry, words)
+    assert repack_version_2(b"") == repack_version_4(b"") == b""
+
+
+def test_version_4_blobs_keep_their_codes_and_words():
+    geometry, words = _random_geometry(40)
+    current = pack_keypoints(geometry, words)
+    step, records = current[:4], np.frombuffer(current, KEYPOINT_DTYPE, offset=4)
+    old = np.empty(40, [("x", "<u2"), ("y", "<u2"), ("scale", "u1"), ("angle", "u1"), ("word", "<i4")])
+    for name in ("x", "y", "scale", "angle"):
+        old[name] = records[name]
+    old["word"] = words
+    assert repack_version_4(step + old.tobytes()) == current
