@@ -14,6 +14,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack
@@ -30,10 +31,12 @@ from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_desc
 from viewfinder.indexer.hamming import HammingOptions
 from viewfinder.indexer.features import Features, extract_features
 from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, entry_from_features, prepare_entry
+from viewfinder.indexer.thread_limits import one_thread
 from viewfinder.indexer.thumbnail import make_thumbnail
-from viewfinder.indexer.vocabulary import VocabularyOptions, VocabularyTree, sample_descriptors, train_vocabulary
+from viewfinder.indexer.vocabulary import (TaskMap, VocabularyOptions, VocabularyTree, import_kmeans,
+                                           sample_descriptors, train_vocabulary)
 from viewfinder.indexer.weighting import WeightingOptions
-from viewfinder.storage.catalogue import NewImage
+from viewfinder.storage.catalogue import MAX_IMAGE_ID_LENGTH, NewImage, is_storable_image_id
 
 #: File name endings treated as images (case-insensitive).
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp", ".ppm",
@@ -127,23 +130,10 @@ class _Pass:
 def _init_worker() -> None:
     global _worker_limits
     cv2.setNumThreads(1)  # one process per core already
-    _worker_limits = _limit_blas_threads()  # held for the worker's life
+    _worker_limits = one_thread("blas")  # held for the worker's life (see `indexer.thread_limits`)
 
 
-_worker_limits: ExitStack | None = None
-
-
-def _limit_blas_threads() -> ExitStack:
-    """Hold NumPy's BLAS to one thread (restored when the returned stack closes): worker
-    processes already fill the cores, and BLAS threads waiting for work of a (3000, 128)
-    product cost several times the product (descriptor codes, Hamming signatures)."""
-    stack = ExitStack()
-    try:
-        from threadpoolctl import threadpool_limits  # a scikit-learn dependency
-    except ImportError:
-        return stack
-    stack.enter_context(threadpool_limits(1, user_api="blas"))
-    return stack
+_worker_limits: Any = None
 
 
 def _tree_of(job: _Pass) -> VocabularyTree:
@@ -264,7 +254,7 @@ class _Workers:
         if self.workers == 1:
             self._stack.callback(cv2.setNumThreads, cv2.getNumThreads())
             cv2.setNumThreads(1)
-            self._stack.enter_context(_limit_blas_threads())
+            self._stack.enter_context(one_thread("blas"))
             self._stack.callback(_worker_trees.clear)
         else:
             ctx = mp.get_context("spawn")
@@ -285,6 +275,11 @@ class _Workers:
         if self._pool is None:
             return map(fn, items)
         return self._pool.imap(fn, items, chunksize=1)
+
+    def processes(self) -> TaskMap | None:
+        """`map` when tasks run in the pool's processes; None when they run in this one."""
+        self._start()
+        return self.map if self._pool is not None else None
 
 
 # -- jobs ------------------------------------------------------------------------------
@@ -314,17 +309,25 @@ def _train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options
     job = _Pass(options.indexing)
     items = [(image_id, str(path), str(cache / f"{i}.npz") if cache else "", int(seeds[i]), quota, job)
              for i, (image_id, path) in enumerate(sample)]
+    results = pool.map(_training_sample_one, items)  # the workers start (and copy the environment) first
+    # The k-means engine takes seconds to import: here, while this process waits for the workers.
+    engine = threading.Thread(target=import_kmeans, args=(options.vocabulary.kmeans,), daemon=True)
+    engine.start()
     descriptor_sets = []
-    for result in tqdm(pool.map(_training_sample_one, items), total=len(items), desc="features for vocabulary",
-                       unit="img", disable=not progress):
+    for result in tqdm(results, total=len(items), desc="features for vocabulary", unit="img", disable=not progress):
         if isinstance(result, np.ndarray):
             descriptor_sets.append(result)
+    engine.join()
     descriptors = sample_descriptors(descriptor_sets, options.vocabulary.max_training_descriptors, rng)
-    tree = train_vocabulary(descriptors, options.vocabulary, progress=progress)
-    if options.descriptor_code is not None:
-        tree = replace(tree, code=train_descriptor_code(descriptors, options.descriptor_code))
-    if options.hamming is not None:
-        tree = tree.with_hamming(descriptors, options.hamming)
+    tree = train_vocabulary(descriptors, options.vocabulary, progress=progress, map_tasks=pool.processes())
+    # One BLAS thread, as in the workers: the same bits, and BLAS threads waiting for work
+    # cost several times these products on a busy machine (6.8 s instead of 0.3 s for the
+    # descriptor code of 38 520 descriptors on 2 cores at load 7).
+    with one_thread("blas"):
+        if options.descriptor_code is not None:
+            tree = replace(tree, code=train_descriptor_code(descriptors, options.descriptor_code))
+        if options.hamming is not None:
+            tree = tree.with_hamming(descriptors, options.hamming)
     target.set_vocabulary(tree, IndexSettings(options.indexing, options.weighting))
     return tree
 
@@ -348,6 +351,14 @@ def _build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options
                  cache: Path, pool: _Workers) -> BuildSummary:
     start = time.perf_counter()
     summary = BuildSummary()
+    # A name no backend can store as an image id (an undecodable file name, a path past
+    # the id length) fails alone instead of stopping the build at its batch.
+    unstorable = [image_id for image_id, _ in files if not is_storable_image_id(image_id)]
+    if unstorable:
+        summary.failed += [(image_id.encode("utf-8", "backslashreplace").decode("utf-8"),
+                            f"its name cannot be an image id (1–{MAX_IMAGE_ID_LENGTH} characters of valid "
+                            "Unicode without NUL)") for image_id in unstorable]
+        files = [(image_id, path) for image_id, path in files if is_storable_image_id(image_id)]
     tree = target.tree
     cached: dict[str, str] = {}
     if tree is None:

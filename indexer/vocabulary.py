@@ -22,9 +22,13 @@ Training (`train_vocabulary`) runs one k-means per node, level by level, with th
   breadth-first order from the options' seed: the trees trained before the faiss engine,
   bit for bit. It stays the default until faiss trees match its retrieval quality: on the
   288 images of the shared benchmarks a faiss tree gave UKBench N-S 3.957 after
-  verification against 3.979.
+  verification against 3.979. Given a process pool (the bulk build's), it fits the many
+  small nodes of a level in the pool's processes: the same tree, bit for bit.
 
-Both are deterministic for a given seed; the two engines give different trees.
+Both are deterministic for a given seed; the two engines give different trees. A
+scikit-learn node of more than 256 members sums its Lloyd chunks per OpenMP thread, so its
+centres (not its labels) also depend, in the last bits, on the training process's OpenMP
+thread count; faiss trees do not.
 """
 
 from __future__ import annotations
@@ -32,18 +36,23 @@ from __future__ import annotations
 import io
 import json
 import os
+import sys
+import tempfile
+import threading
 import warnings
-from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager, ExitStack, nullcontext
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import ExitStack, nullcontext
 from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from viewfinder.indexer.descriptor_code import DescriptorCode
 from viewfinder.indexer.hamming import HammingEmbedding, HammingOptions, train_hamming_embedding
+from viewfinder.indexer.thread_limits import one_thread, one_thread_factory
 
 #: Format version of the serialised tree; bump on incompatible changes.
 VOCABULARY_FORMAT_VERSION = 1
@@ -321,19 +330,27 @@ _SEEDING_TABLE_MAX = 48
 #: Matrix products of at most this many multiply-adds, which OpenBLAS runs on one thread.
 _MATMUL_MAX_WORK = 1 << 18
 
+#: `map_tasks(fn, items)`: `fn(item)` of each item, in order, computed in other processes of
+#: this machine (a process pool's `imap`); `fn` is a module-level function.
+TaskMap = Callable[[Callable[[Any], Any], Sequence[Any]], Iterator[Any]]
+
 #: `split_level(nodes, members)`: the `(labels, centres)` of each node's k-means, in order.
 _SplitLevel = Callable[[list[int], list[np.ndarray]], Iterator[tuple[np.ndarray, np.ndarray]]]
 
 
 def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = VocabularyOptions(),
-                     progress: bool = False) -> VocabularyTree:
+                     progress: bool = False, map_tasks: TaskMap | None = None) -> VocabularyTree:
     """Train a vocabulary tree by recursive k-means on `(N, D) float32` descriptors.
 
     Each node's descriptors are split into `branching` clusters, breadth first, down to
     `options.depth_for(N)` levels (Nistér & Stewénius 2006, §3), by the engine of
     `options.kmeans` (see the module docstring). Deterministic for a given `options.seed`
-    and engine, whatever the number of threads. The returned tree's options name the depth
-    and the engine actually used (`"sklearn"` after a fallback).
+    and engine (and, for scikit-learn, OpenMP thread count). The returned tree's options
+    name the depth and the engine actually used (`"sklearn"` after a fallback).
+
+    With `map_tasks` (a process pool of this machine, such as the bulk build's), the
+    scikit-learn engine fits each level's small nodes in the pool's processes, which read
+    the training descriptors from a temporary `.npy` file; the tree is the same, bit for bit.
 
     The progress bar counts descriptor-levels: each descriptor once per level it is
     clustered at, and all its remaining levels at once when its node stops splitting, so
@@ -346,6 +363,8 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
     if x.shape[0] > options.max_training_descriptors:
         x = x[np.sort(rng.choice(x.shape[0], options.max_training_descriptors, replace=False))]
     x = np.ascontiguousarray(x, dtype=np.float32)
+    if not all(np.isfinite(x[i:i + _ASSIGN_CHUNK]).all() for i in range(0, x.shape[0], _ASSIGN_CHUNK)):
+        raise ValueError("descriptors must be finite")  # checked once here, not by every node's k-means
     options = replace(options, depth=options.depth_for(x.shape[0]))
     k, depth = options.branching, options.depth
     if x.shape[0] < k:
@@ -355,9 +374,8 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
 
     engine, faiss = options.kmeans, None
     if engine == "faiss":
-        try:
-            import faiss  # imported here, like scikit-learn: both cost seconds to import
-        except ImportError:
+        faiss = import_kmeans("faiss")  # imported here, like scikit-learn: both cost seconds to import
+        if faiss is None:
             warnings.warn("faiss is not installed: the vocabulary is trained with scikit-learn, "
                           "which is much slower (pip install faiss-cpu)", RuntimeWarning, stacklevel=2)
             engine = "sklearn"
@@ -370,7 +388,13 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
         if faiss is not None:
             split_level = stack.enter_context(_FaissKMeans(faiss, x, options)).split_level
         else:
-            split_level = _sklearn_kmeans(x, options, rng)
+            folder = None
+            if map_tasks is not None:
+                folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="viewfinder-vocabulary-")))
+            split_level = _sklearn_kmeans(x, options, rng, map_tasks, folder)
+            # k-means++'s distances are BLAS products of a few rows: BLAS threads cost more than
+            # they save (several times the product on a busy machine), and give the same bits.
+            stack.enter_context(one_thread("blas"))
         centers, children = _grow(x, k, depth, min_split, split_level, bar)
     is_leaf = children[:, 0] < 0
     words = np.full(children.shape[0], -1, np.int32)
@@ -425,45 +449,180 @@ def _grow(x: np.ndarray, k: int, depth: int, min_split: int, split_level: _Split
     return np.concatenate(centres).astype(np.float32, copy=False), children
 
 
-def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Generator) -> _SplitLevel:
-    """scikit-learn k-means (k-means++ seeding) of each node on all its members, one node
-    at a time, seeded from `rng` in breadth-first order: the trees of before faiss.
+def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Generator,
+                    map_tasks: TaskMap | None, folder: Path | None) -> _SplitLevel:
+    """scikit-learn k-means (k-means++ seeding) of each node on all its members, seeded from
+    `rng` in breadth-first order: the trees of before faiss, bit for bit.
 
-    A node of at most `_SKLEARN_CHUNK` members, nearly every node of a deep tree, is fitted
-    with OpenMP held to one thread: scikit-learn's Lloyd steps already run such a node on
-    one thread (one chunk of samples), but its other parallel regions (the inertia) would
-    wake the other threads several times per node, which costs more than the fit on a
-    busy machine. With `n_init=1` the inertia picks nothing, so the fits are the same.
+    A node of more than `_SKLEARN_CHUNK` members is fitted here on this process's OpenMP
+    threads, as it always was: scikit-learn sums its Lloyd chunks per thread, so its centres
+    depend on the thread count. The smaller ones, nearly every node of a deep tree, do not
+    (one chunk, one thread), and with `map_tasks` they are fitted in the pool's processes
+    (`_fit_nodes`), batched, reading the training descriptors from `folder`; without it,
+    here. Either way they run with OpenMP held to one thread: scikit-learn's other parallel
+    regions (the inertia) would wake the other threads several times per node, which costs
+    more than the fit on a busy machine, and with `n_init=1` the inertia picks nothing.
+    When this process's k-means runs on one thread anyway, every node goes to the pool.
     """
-    from sklearn.cluster import KMeans  # imported here: scikit-learn costs seconds to import
-
-    one_thread = _one_openmp_thread()
+    kmeans = _SklearnFit()
+    threaded = _sklearn_threads() > 1
+    path = ""
+    if map_tasks is not None and folder is not None:
+        path = str(folder / "descriptors.npy")
+        np.save(path, x)
 
     def split_level(nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        for node_members in members:
-            km = KMeans(n_clusters=options.branching, n_init=1, max_iter=options.kmeans_iterations,
-                        random_state=int(rng.integers(2**31 - 1)))
-            with one_thread() if node_members.size <= _SKLEARN_CHUNK else nullcontext():
-                labels = km.fit_predict(x[node_members])  # a copy, as before: bit-for-bit the same fits
-            yield labels, km.cluster_centers_
+        # All the level's seeds first, one draw per node in breadth-first order, as ever.
+        seeds = [int(rng.integers(2**31 - 1)) for _ in members]
+        pooled = [i for i, m in enumerate(members) if path and (m.size <= _SKLEARN_CHUNK or not threaded)]
+        if not pooled or len(pooled) < _POOL_MIN_NODES:
+            for node_members, seed in zip(members, seeds):
+                yield kmeans.fit(x, node_members, seed, options)
+            return
+        is_pooled = np.zeros(len(members), bool)
+        is_pooled[pooled] = True
+        # The large nodes first, on all threads, while the pool waits; then the pool.
+        here = {i: kmeans.fit(x, members[i], seeds[i], options) for i in np.flatnonzero(~is_pooled).tolist()}
+        tasks = [_NodeTask(path, options.branching, options.kmeans_iterations,
+                           np.concatenate([members[i] for i in batch]),
+                           np.array([members[i].size for i in batch]), [seeds[i] for i in batch])
+                 for batch in _batches([members[i].size for i in pooled], pooled)]
+        fitted = (result for results in map_tasks(_fit_nodes, tasks) for result in results)
+        for i in range(len(members)):
+            yield next(fitted) if is_pooled[i] else here.pop(i)
 
     return split_level
+
+
+@dataclass(frozen=True)
+class _NodeTask:
+    """Nodes for `_fit_nodes`: the `.npy` file of the training descriptors, and each node's
+    members (`(sum of sizes,) int64` rows of it, node after node) and k-means seed."""
+
+    path: str
+    branching: int
+    iterations: int
+    members: np.ndarray
+    sizes: np.ndarray
+    seeds: list[int]
+
+
+def _fit_nodes(task: _NodeTask) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`(labels, centres)` of each node of `task`, fitted as `_SklearnFit.fit` does here (in a
+    pool's process: the descriptors are mapped from the file, not sent)."""
+    global _process_fit
+    x = np.asarray(np.load(task.path, mmap_mode="r"))
+    options = VocabularyOptions(branching=task.branching, kmeans_iterations=task.iterations)
+    kmeans = _process_fit = _process_fit or _SklearnFit()
+    bounds = np.concatenate([[0], np.cumsum(task.sizes)]).tolist()
+    return [kmeans.fit(x, task.members[bounds[j]:bounds[j + 1]], seed, options, one_thread=True)
+            for j, seed in enumerate(task.seeds)]
+
+
+#: A pool process's `_SklearnFit`, made on its first task.
+_process_fit: _SklearnFit | None = None
+
+
+def _batches(sizes: list[int], items: list[int]) -> Iterator[list[int]]:
+    """`items` in consecutive batches of at most `_TASK_MEMBERS` members (the sum of their
+    `sizes`) and `_TASK_NODES` items, at least one item each: a pool task costs a fraction
+    of a millisecond, a node's fit several."""
+    batch: list[int] = []
+    total = 0
+    for size, item in zip(sizes, items):
+        if batch and (total + size > _TASK_MEMBERS or len(batch) >= _TASK_NODES):
+            yield batch
+            batch, total = [], 0
+        batch.append(item)
+        total += size
+    if batch:
+        yield batch
+
+
+#: A level's small nodes go to the pool when there are at least this many: a pool's process
+#: imports scikit-learn on its first task (about 2 s of CPU time each), which is worth it
+#: only for a few seconds of fits (about 5 ms per node) or more.
+_POOL_MIN_NODES = 2000
+#: A pool task fits consecutive small nodes of at most this many members in all…
+_TASK_MEMBERS = 4096
+#: … and at most this many nodes.
+_TASK_NODES = 64
+
+
+class _SklearnFit:
+    """One node's scikit-learn k-means, in this process.
+
+    scikit-learn's input checks are skipped (`assume_finite`, `skip_parameter_validation`:
+    the descriptors are checked once by `train_vocabulary`), and `KMeans` works in place on
+    the gathered copy of the node's members (`copy_x=False`) instead of copying it again;
+    neither changes a bit of the fit.
+    """
+
+    def __init__(self) -> None:
+        self.KMeans = import_kmeans("sklearn")
+        import sklearn
+        self.config = lambda: sklearn.config_context(assume_finite=True, skip_parameter_validation=True)
+        self.one_thread = one_thread_factory("openmp")
+
+    def fit(self, x: np.ndarray, members: np.ndarray, seed: int, options: VocabularyOptions,
+            one_thread: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """`(labels, centres)`: `(n,) int32` and `(branching, D) float32` of `x[members]`.
+        One OpenMP thread for a node of at most `_SKLEARN_CHUNK` members (or with
+        `one_thread`), else this process's threads."""
+        km = self.KMeans(n_clusters=options.branching, n_init=1, max_iter=options.kmeans_iterations,
+                         random_state=seed, copy_x=False)
+        single = one_thread or members.size <= _SKLEARN_CHUNK
+        with self.config(), self.one_thread() if single else nullcontext():
+            labels = km.fit_predict(x[members])
+        return labels, km.cluster_centers_
+
+
+def import_kmeans(engine: str) -> Any:
+    """Import the k-means engine `engine` ("sklearn" or "faiss"), which takes seconds, if it
+    is not yet: the bulk build calls it while features are extracted. Returns scikit-learn's
+    `KMeans` class or the faiss module (None when faiss is not installed).
+
+    scikit-learn's OpenMP runtime is loaded with its idle threads set to sleep rather than
+    spin (`OMP_WAIT_POLICY=PASSIVE` during the import, unless the policy is set already or
+    the runtime loaded): a node's k-means enters dozens of short parallel regions, and on a
+    busy machine a spinning thread takes the core from the one with work. Measured on 2
+    cores at load 7: 20 ms instead of 220 ms per 374-member node on 2 threads; the fits are
+    the same, bit for bit.
+    """
+    if engine == "faiss":
+        try:
+            import faiss
+        except ImportError:
+            return None
+        return faiss
+    if "OMP_WAIT_POLICY" in os.environ or "sklearn" in sys.modules:
+        from sklearn.cluster import KMeans
+        return KMeans
+    with _import_lock:  # the environment is the process's: one import changes it at a time
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+        try:
+            from sklearn.cluster import KMeans
+        finally:
+            os.environ.pop("OMP_WAIT_POLICY", None)
+    return KMeans
+
+
+_import_lock = threading.Lock()
+
+
+def _sklearn_threads() -> int:
+    """The OpenMP threads scikit-learn's k-means runs on in this process (its own rule: the
+    OpenMP limit, at most the physical cores)."""
+    try:
+        from sklearn.utils._openmp_helpers import _openmp_effective_n_threads
+    except ImportError:  # another scikit-learn: assume threads, which keeps large nodes here
+        return 2
+    return int(_openmp_effective_n_threads())
 
 
 #: Samples per chunk of scikit-learn's Lloyd iterations (`sklearn.cluster._k_means_common.CHUNK_SIZE`),
 #: which it spreads over at most one thread per chunk.
 _SKLEARN_CHUNK = 256
-
-
-def _one_openmp_thread() -> Callable[[], AbstractContextManager[object]]:
-    """A context factory that holds the loaded OpenMP runtimes to one thread (a no-op
-    without threadpoolctl, a scikit-learn dependency)."""
-    try:
-        from threadpoolctl import ThreadpoolController
-    except ImportError:
-        return nullcontext
-    controller = ThreadpoolController()  # finds the libraries once; each limit only sets them
-    return lambda: controller.limit(limits=1, user_api="openmp")
 
 
 class _FaissKMeans:

@@ -20,15 +20,17 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import (Connection, Integer, LargeBinary, Text, bindparam, cast, delete, func, insert,
-                        select, update)
-from sqlalchemy.exc import DatabaseError
+                        literal, select, update)
+from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
 
 from viewfinder.storage import inverted_file
-from viewfinder.storage.catalogue import ImageRecord, NewImage
-from viewfinder.storage.database import database_url, insert_many, masked_url, open_engine, sqlite_file
+from viewfinder.storage.catalogue import (ImageRecord, NewImage, check_storable, is_storable_image_id,
+                                          is_storable_text)
+from viewfinder.storage.database import (database_url, insert_many, masked_url, open_engine, sqlite_file, upsert,
+                                        write_transaction)
 from viewfinder.storage.keypoint_store import (MAX_WORDS, pack_keypoints, repack_version_2, repack_version_4,
                                                unpack_keypoints)
-from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, postings, thumbnails,
+from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, metadata, postings, thumbnails,
                                        weighting)
 from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
 
@@ -40,6 +42,13 @@ SCHEMA_VERSION = 5
 #: Meta key of the generation at which readers must reload everything (weighting frozen
 #: again, or deleted rows purged) instead of catching up incrementally.
 EPOCH_KEY = "epoch"
+
+#: Largest value of a signed 64-bit SQL integer (PostgreSQL's `bigint`, SQLite's INTEGER):
+#: page offsets and sizes a caller gives are clamped to it, since a larger one is an error on both.
+MAX_SQL_INTEGER = 2**63 - 1
+#: Largest value of an `Integer` column on PostgreSQL (`integer`, 32 bits): generations
+#: and pks compared with those columns are clamped to it (none stored is larger).
+MAX_INTEGER_COLUMN = 2**31 - 1
 
 #: `(l1, l2)` norms of each image of a batch, given the weighting frozen in the index
 #: (None before the first `prepare`); called inside the batch's write transaction.
@@ -136,12 +145,24 @@ class ImageRows:
 
 
 def _get_meta(conn: Connection, key: str) -> str | None:
+    if not is_storable_text(key):
+        return None  # no such key can have been stored
     return conn.execute(select(meta.c.value).where(meta.c.key == key)).scalar()
 
 
 def _set_meta(conn: Connection, key: str, value: str) -> None:
-    if conn.execute(update(meta).where(meta.c.key == key).values(value=value)).rowcount == 0:
-        conn.execute(insert(meta).values(key=key, value=value))
+    if not (is_storable_text(key) and is_storable_text(value)):
+        raise ValueError(f"meta value {key!r} = {value!r} cannot be stored: it must be valid Unicode without NUL")
+    upsert(conn, meta, {"key": key, "value": value}, {"value": value})
+
+
+def _sql_integer(value: int, largest: int = MAX_SQL_INTEGER) -> int:
+    """`value` (an offset, size, generation or pk, ≥ 0) clamped to `largest`: a larger
+    bound parameter is an error on both backends (SQLite past 64 bits, PostgreSQL past its
+    column type), where it could only mean "past everything stored"."""
+    if value < 0:
+        raise ValueError(f"{value} is negative")
+    return min(int(value), largest)
 
 
 def _live_count(conn: Connection) -> int:
@@ -197,6 +218,7 @@ class _Reads:
     def count_changes_since(self, generation: int) -> tuple[int, int]:
         """`(added, deleted)`: images added and deleted (replacements count in both) by
         writes after `generation`; both count rows that are still stored."""
+        generation = _sql_integer(generation, MAX_INTEGER_COLUMN)
         with self._connection() as conn:
             deleted = conn.execute(select(func.count()).select_from(images)
                                    .where(images.c.deleted_generation > generation)).scalar_one()
@@ -210,6 +232,9 @@ class _Reads:
                                     .where(images.c.deleted.is_(False))).scalars())
 
     def get_image(self, image_id: str) -> ImageRecord | None:
+        """The live image `image_id`, or None (also for an id no image can have)."""
+        if not is_storable_image_id(image_id):
+            return None
         with self._connection() as conn:
             row = conn.execute(select(images).where(images.c.image_id == image_id,
                                                     images.c.deleted.is_(False))).first()
@@ -227,12 +252,15 @@ class _Reads:
         return out
 
     def list_images(self, offset: int = 0, limit: int = 100) -> list[ImageRecord]:
+        """Live images `offset … offset + limit` (any sizes ≥ 0) in pk order."""
         with self._connection() as conn:
-            rows = conn.execute(select(images).where(images.c.deleted.is_(False))
-                                .order_by(images.c.pk).offset(offset).limit(limit)).all()
+            rows = conn.execute(select(images).where(images.c.deleted.is_(False)).order_by(images.c.pk)
+                                .offset(_sql_integer(offset)).limit(_sql_integer(limit))).all()
             return [ImageRecord.from_row(r) for r in rows]
 
     def thumbnail(self, image_id: str) -> bytes | None:
+        if not is_storable_image_id(image_id):
+            return None
         with self._connection() as conn:
             return conn.execute(select(thumbnails.c.jpeg).join(images, images.c.pk == thumbnails.c.image_pk)
                                 .where(images.c.image_id == image_id, images.c.deleted.is_(False))).scalar()
@@ -273,6 +301,7 @@ class _Reads:
 
     def image_rows(self, after_pk: int = 0) -> ImageRows:
         """Scoring state of the images with pk > `after_pk` (deleted ones included)."""
+        after_pk = _sql_integer(after_pk, MAX_INTEGER_COLUMN)
         with self._connection() as conn:
             rows = conn.execute(select(images.c.pk, images.c.norm_l1, images.c.norm_l2, images.c.deleted)
                                 .where(images.c.pk > after_pk).order_by(images.c.pk)).all()
@@ -281,6 +310,7 @@ class _Reads:
 
     def deleted_since(self, generation: int) -> np.ndarray:
         """`(n,) int64` pks of the images deleted (or replaced) by writes after `generation`."""
+        generation = _sql_integer(generation, MAX_INTEGER_COLUMN)
         with self._connection() as conn:
             return np.array(conn.execute(select(images.c.pk).where(images.c.deleted_generation > generation))
                             .scalars().all(), np.int64)
@@ -328,26 +358,38 @@ class IndexStore(_Reads):
         absent. An older schema is upgraded in place when `create` or `upgrade`, refused
         otherwise: opening with neither only reads, so a search never writes to the index."""
         self.url = database_url(location)
-        path = sqlite_file(self.url)
+        try:
+            path = sqlite_file(self.url)
+        except (ArgumentError, ValueError) as exc:
+            raise IndexStoreError(f"{self.display_url} is not a usable database URL: {exc}") from exc
         if not create and path is not None and not path.exists():
             raise IndexStoreError(f"no index at {location}")
         try:
             self.engine = open_engine(location, create=create)  # an upgrade creates no table
         except DatabaseError as exc:
-            raise IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}") from exc
+            raise self._open_error(exc, path) from exc
+        except (ArgumentError, NoSuchModuleError, ValueError) as exc:  # a URL SQLAlchemy cannot use
+            raise IndexStoreError(f"{self.display_url} is not a usable database URL: {exc}") from exc
+        except ImportError as exc:  # the URL's driver is not installed
+            raise IndexStoreError(f"cannot open {self.display_url}: {exc} (for PostgreSQL, install "
+                                  "viewfinder[postgres])") from exc
         try:
-            with (self.engine.begin() if create else self.engine.connect()) as conn:
+            with (write_transaction(self.engine) if create else self.engine.connect()) as conn:
+                if create:  # a new index gets this program's version, once however many open it
+                    upsert(conn, meta, {"key": "schema_version", "value": str(SCHEMA_VERSION)}, None)
                 version = _get_meta(conn, "schema_version")
-                if version is None and create:
-                    _set_meta(conn, "schema_version", str(SCHEMA_VERSION))
         except DatabaseError as exc:
             self.engine.dispose()
-            raise IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}") from exc
+            raise self._open_error(exc, path) from exc
         if version is None and not create:
             self.engine.dispose()
             raise IndexStoreError(f"{self.display_url} is not a Viewfinder index")
         if version is not None and int(version) in _UPGRADES and (create or upgrade):
-            with self.engine.begin() as conn:
+            with write_transaction(self.engine) as conn:
+                # Serialised with every writer, another process's upgrade included: the
+                # version is read again under the lock, so each step runs once.
+                self._bump_generation(conn)
+                version = _get_meta(conn, "schema_version")
                 for step in range(int(version), SCHEMA_VERSION):
                     _UPGRADES[step](conn)
                 _set_meta(conn, "schema_version", str(SCHEMA_VERSION))
@@ -359,6 +401,13 @@ class IndexStore(_Reads):
             self.engine.dispose()
             raise IndexStoreError(f"index schema version {version} is not supported "
                                   f"(this program reads version {SCHEMA_VERSION}); rebuild the index")
+
+    def _open_error(self, exc: DatabaseError, path: Path | None) -> IndexStoreError:
+        """What opening failed on, in words (the URL masked, as everywhere)."""
+        if isinstance(exc, OperationalError) and path is None:
+            # A server: most often it cannot be reached, or refuses the login.
+            return IndexStoreError(f"cannot open the index at {self.display_url}: {exc.orig}")
+        return IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}")
 
     def close(self) -> None:
         self.engine.dispose()
@@ -386,12 +435,13 @@ class IndexStore(_Reads):
     _get_meta = staticmethod(_get_meta)  # a seam for tests that interleave two writers
 
     def _bump_generation(self, conn: Connection) -> int:
-        # The first statement of every write transaction, and an UPDATE: it takes SQLite's
-        # write lock before anything is read, so concurrent writers get distinct values.
-        bumped = (update(meta).where(meta.c.key == "generation")
-                  .values(value=cast(cast(meta.c.value, Integer) + 1, Text)))
-        if conn.execute(bumped).rowcount == 0:
-            conn.execute(insert(meta).values(key="generation", value="1"))
+        # The first statement of every write transaction, and a write: it takes SQLite's
+        # write lock, and PostgreSQL's lock on the generation row, before anything is read,
+        # so concurrent writers are serialised and get distinct values. (Writes therefore
+        # run in PostgreSQL's default READ COMMITTED: each statement after it sees what
+        # the previous writer committed.)
+        upsert(conn, meta, {"key": "generation", "value": "1"},
+               {"value": cast(cast(meta.c.value, Integer) + 1, Text)})
         return int(self._get_meta(conn, "generation") or 0)
 
     def set_meta(self, key: str, value: str) -> None:
@@ -425,6 +475,8 @@ class IndexStore(_Reads):
         """
         if not batch:
             return []
+        for im in batch:
+            check_storable(im)
         last = {im.image_id: i for i, im in enumerate(batch)}  # a repeated id: the last wins
         keep = sorted(last.values())
         batch = [batch[i] for i in keep]
@@ -470,12 +522,15 @@ class IndexStore(_Reads):
 
     def delete_image(self, image_id: str) -> bool:
         """Remove an image from every future result; False when it is not indexed."""
+        if not is_storable_image_id(image_id):
+            return False  # no image has that id: nothing to write
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)
             return self._delete_live(conn, [image_id], generation) > 0
 
     @staticmethod
     def _delete_live(conn: Connection, image_ids: Sequence[str], generation: int) -> int:
+        image_ids = [i for i in image_ids if is_storable_image_id(i)]  # no image has another id
         rows: list[int] = []
         for start in range(0, len(image_ids), 5000):
             rows += conn.execute(select(images.c.pk).where(
@@ -545,7 +600,13 @@ class IndexStore(_Reads):
             raw.close()
 
     def size_bytes(self) -> int | None:
-        """Bytes on disk (SQLite file plus its WAL); None for server databases."""
+        """Bytes on disk: the SQLite file plus its WAL, or on PostgreSQL the index's tables
+        with their indexes and TOAST data (`pg_total_relation_size`); None for in-memory
+        SQLite and other servers."""
+        if self.engine.dialect.name == "postgresql":
+            sizes = [func.pg_total_relation_size(literal(table.name)) for table in metadata.sorted_tables]
+            with self.engine.connect() as conn:
+                return int(conn.execute(select(sum(sizes[1:], sizes[0]))).scalar_one())
         path = sqlite_file(self.url)
         if path is None:
             return None

@@ -206,8 +206,8 @@ def _rows_in_range(conn: Connection, lo: int, hi: int, columns: tuple[str, ...])
 
 
 def _flat_postings(rows: Sequence[Sequence]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`(P,) int64` words, `(P,) int32` image pks and `(P,) int64` image counts per row of
-    `rows` (`word_id, image_pks, …`), posting by posting."""
+    """`(P,) int64` words and `(P,) int32` image pks of `rows` (`word_id, image_pks, …`),
+    posting by posting, and `(R,) int64` the rows' image counts."""
     lengths = np.fromiter((len(r[1]) >> 2 for r in rows), np.int64, count=len(rows))
     word_all = np.repeat(np.fromiter((r[0] for r in rows), np.int64, count=len(rows)), lengths)
     return word_all, np.frombuffer(b"".join(r[1] for r in rows), np.int32), lengths

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import threading
 import uuid
 from dataclasses import replace
@@ -77,12 +78,25 @@ def parse_image_id(value: str | None, default: str) -> str:
     return value
 
 
+def _no_constant(name: str) -> Any:
+    raise ApiError(422, "invalid_request", f"metadata is not valid JSON: {name} is not a JSON value")
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # 1e400: valid JSON, but no float holds it
+        raise ApiError(422, "invalid_request", f"metadata: {text} is out of range of a 64-bit float")
+    return value
+
+
 def parse_metadata(value: str | None) -> dict[str, Any]:
-    """The `metadata` form field: a JSON object (absent or empty → `{}`)."""
+    """The `metadata` form field: a JSON object (absent or empty → `{}`). Python's parser
+    also takes `NaN` and `Infinity`, which JSON has no token for, and reads `1e400` as
+    infinity: they are refused (no database's JSON type, nor any response, could carry them)."""
     if value is None or value.strip() == "":
         return {}
     try:
-        parsed = json.loads(value)
+        parsed = json.loads(value, parse_constant=_no_constant, parse_float=_finite)
     except json.JSONDecodeError as exc:
         raise ApiError(422, "invalid_request", f"metadata is not valid JSON: {exc.msg}") from exc
     if not isinstance(parsed, dict):

@@ -23,8 +23,9 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", frozen=True)
 
-    # Index file (SQLite path) or SQLAlchemy URL; it must already hold a vocabulary.
-    index: str = ""
+    # Index file (SQLite path) or SQLAlchemy URL; it must already hold a vocabulary. Kept
+    # out of the settings' repr (a URL may carry a password), as are the API keys.
+    index: str = Field("", repr=False)
     # Interface to listen on.
     host: str = "127.0.0.1"
     # TCP port to listen on.
@@ -32,7 +33,7 @@ class Settings(BaseSettings):
     # uvicorn worker processes; each opens the index and serves any request.
     workers: int = Field(1, ge=1)
     # Comma-separated API keys; when empty, writes need no key.
-    api_keys: str = ""
+    api_keys: str = Field("", repr=False)
     # Whether searches and reads are allowed without a key when keys are configured.
     public_search: bool = True
     # Largest accepted upload, bytes (checked while the body is read).

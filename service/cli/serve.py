@@ -14,6 +14,7 @@ from viewfinder.service.api.settings import ENV_PREFIX, Settings
 from viewfinder.service.cli.options import fail, reported_errors
 from viewfinder.service.evaluation.demo_collection import make_demo_collection
 from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.storage.database import masked_url
 
 app = typer.Typer()
 
@@ -104,7 +105,7 @@ def demo(
         with VisualIndex.create(location) as visual_index:
             summary = visual_index.build(files, options, progress=True)
     typer.echo(f"indexed {summary.indexed}, already indexed {summary.skipped}, "
-               f"failed {len(summary.failed)} in {summary.seconds:.1f} s; index: {location}")
+               f"failed {len(summary.failed)} in {summary.seconds:.1f} s; index: {masked_url(location)}")
     if no_serve:
         return
     settings = settings_from_flags(index=location, host=host, port=port)

@@ -32,8 +32,10 @@ and 930 postings per image, the default tree and weighting):
   `p = 113/256` makes P(h ≤ 24), the share of pairs passing the Hamming test, 17.3 %; the
   real index's is 16.8 % (2.1 · 10⁷ pairs of 12 benchmark queries; mean distance 29.2).
 
-The report gives the postings and occurrences a query reads, the share of its pairs that
-passed the Hamming test, the build time, bytes per image and the peak RSS of the process.
+The report gives the latency percentiles (wall clock, and CPU time of the process: on a
+shared machine the wall clock also counts the time other processes held the cores), the
+postings and occurrences a query reads, the share of its pairs that passed the Hamming
+test, the build time, bytes per image and the peak RSS of the process.
 """
 
 from __future__ import annotations
@@ -195,17 +197,18 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
         with store.read() as reader:
             snapshot = load_snapshot(reader, num_words)
         scoring = ScoringOptions(hamming=options.hamming)
-        latencies, postings, occurrences, passed, pairs = [], [], [], [], []
+        latencies, cpu, postings, occurrences, passed, pairs = [], [], [], [], [], []
         for i in range(options.num_queries + 10):
             query = draw(n)
             query_signatures = centres[query] if options.hamming else None
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             with store.read() as reader:
                 result = rank(reader, load_snapshot(reader, num_words, snapshot), query, options.shortlist,
                               weighting, scoring, query_signatures)
-            elapsed = (time.perf_counter() - t) * 1e3
+            elapsed, elapsed_cpu = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
             if i >= 10:
                 latencies.append(elapsed)
+                cpu.append(elapsed_cpu)
                 postings.append(result.num_postings)
             if i < 10 and options.hamming:  # outside the timing: what the warm-up queries read
                 read, tested, close = _pairs(store, snapshot, query, query_signatures, weighting, scoring)
@@ -219,6 +222,7 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
             "ranking": scoring.ranking.value, "num_queries": options.num_queries, "code_dims": options.code_dims,
             "materialised": "every image, word, keypoint, code" + (" and signature" if options.hamming else ""),
             "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
+            **_cpu_percentiles(cpu),
             "postings_per_query": {"mean": int(np.mean(postings)), "p50": int(np.percentile(postings, 50)),
                                    "max": int(np.max(postings))},
             "mean_postings_per_query": int(np.mean(postings)),
@@ -228,6 +232,13 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
             "flip_probability": options.flip_probability if options.hamming else None,
             "bytes_per_image": round(size / options.num_images, 1), "build_seconds": round(build_seconds, 1),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+
+
+def _cpu_percentiles(cpu_ms: list[float]) -> dict[str, float]:
+    """p50 and p95 of the CPU time of this process per query (ms): on a shared machine the
+    wall-clock figures also count the time other processes held the cores."""
+    return {"p50_cpu_ms": round(float(np.percentile(cpu_ms, 50)), 3),
+            "p95_cpu_ms": round(float(np.percentile(cpu_ms, 95)), 3)}
 
 
 def _pairs(store: IndexStore, snapshot: Any, query: np.ndarray, query_signatures: np.ndarray,
@@ -278,7 +289,7 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
     norms, alive = np.full(size, norm), np.ones(size, bool)
     more = np.divide(presence - rate * np.exp(-rate), presence, out=np.zeros(num_words), where=presence > 0)
     scoring = ScoringOptions(hamming=options.hamming)
-    latencies, postings, occurrences = [], [], []
+    latencies, cpu, postings, occurrences = [], [], [], []
     for i in range(options.num_queries + 2):
         query = draw(n)
         vector = query_vector(query, idf, weighting, scoring.norm)
@@ -291,20 +302,21 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
             tf_parts.append(np.where(rng.random(pks.size) < more[w], 2, 1).astype(np.uint16))
             index_parts.append(np.full(pks.size, j, np.int32))
         pks, tfs, word_index = np.concatenate(pk_parts), np.concatenate(tf_parts), np.concatenate(index_parts)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         if options.hamming:
             occurrence_words = np.repeat(vector.words[word_index], tfs)
             signatures = centres[occurrence_words] ^ flip_noise(occurrence_words.size, options.flip_probability, rng)
             del occurrence_words
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             scores = score_hamming(vector, feature_word_positions(vector, query), centres[query], word_index, pks,
                                    tfs, signatures, norms, alive, weighting, scoring)
         else:
             scores = score_postings(vector, word_index, pks, tfs, norms, alive, weighting, scoring.norm)
         top_candidates(scores, options.shortlist, pks.size)
-        elapsed = (time.perf_counter() - t) * 1e3
+        elapsed, elapsed_cpu = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
         if i >= 2:  # two warm-up queries
             latencies.append(elapsed)
+            cpu.append(elapsed_cpu)
             postings.append(pks.size)
             occurrences.append(int(tfs.sum()))
     lat = np.asarray(latencies)
@@ -314,6 +326,7 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
             "materialised": "nothing written: each query's postings generated in memory; timed: scoring and "
                             "the top-K shortlist, not the posting read",
             "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
+            **_cpu_percentiles(cpu),
             "postings_per_query": {"mean": int(np.mean(postings)), "p50": int(np.percentile(postings, 50)),
                                    "max": int(np.max(postings))},
             "mean_postings_per_query": int(np.mean(postings)),

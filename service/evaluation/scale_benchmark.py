@@ -53,6 +53,7 @@ from tqdm import tqdm
 from viewfinder.indexer.build import BuildOptions, extract_many, find_images
 from viewfinder.indexer.features import Features
 from viewfinder.indexer.indexing import IndexingOptions, entry_from_features
+from viewfinder.indexer.thread_limits import one_thread
 from viewfinder.indexer.thumbnail import THUMBNAIL_QUALITY, make_thumbnail
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
@@ -287,9 +288,7 @@ def _init_generator(seed: int, pool: DistractorPool, tree_bytes: bytes, indexing
                     options: DistractorOptions) -> None:
     global _worker_state
     cv2.setNumThreads(1)  # one process per core already
-    from threadpoolctl import threadpool_limits  # installed with scikit-learn
-
-    threadpool_limits(1)  # nor BLAS threads: they would oversubscribe the cores
+    one_thread(None)  # nor BLAS or OpenMP threads, for the worker's life: they would oversubscribe the cores
     _worker_state = (seed, pool, VocabularyTree.from_bytes(tree_bytes), indexing, options)
 
 

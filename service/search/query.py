@@ -8,11 +8,9 @@ and the matching in-memory `IndexSnapshot`; `VisualIndex.search` supplies both.
 from __future__ import annotations
 
 import os
-import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from concurrent.futures import Executor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
@@ -20,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from viewfinder.indexer.features import Features
+from viewfinder.indexer.thread_limits import SharedOneThread
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.descriptor_matching import match_descriptors
@@ -141,42 +140,12 @@ def rank(reader: IndexReader, snapshot: IndexSnapshot, query_words: np.ndarray, 
     return top_candidates(scores, shortlist, int(postings.image_pks.size))
 
 
-class _SingleThreadedBlas:
-    """BLAS on one thread while any user is inside (reference-counted, since the limit is
-    process-wide and users may overlap in threads). OpenBLAS was seen to ignore a limit
-    set from a thread other than the main one after an earlier one was restored, so the
-    HTTP server holds it from its main thread for its whole life (its lifespan), and the
-    queries' own uses, in worker threads, nest inside that."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._users = 0
-        self._limiter: Any = None
-
-    @contextmanager
-    def __call__(self) -> Iterator[None]:
-        with self._lock:
-            if self._users == 0:
-                from threadpoolctl import threadpool_limits
-
-                self._limiter = threadpool_limits(limits=1, user_api="blas")
-            self._users += 1
-        try:
-            yield
-        finally:
-            with self._lock:
-                self._users -= 1
-                if self._users == 0:
-                    self._limiter.restore_original_limits()
-                    self._limiter = None
-
-
 #: A query's matrix products are small (tens of query rows against a cell's codes), so BLAS
 #: threads only add their start-up and spinning to every product, and they contend with
 #: the verification threads and other queries for the same cores: on a busy 2-core machine a
 #: `(60, 32) @ (32, 1900)` float32 product measured 35 ms with OpenBLAS's threads against
 #: 1.5 ms on one. Queries run inside `single_threaded_blas()`.
-single_threaded_blas = _SingleThreadedBlas()
+single_threaded_blas = SharedOneThread("blas")
 
 
 def run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree, weighting: WeightingOptions,

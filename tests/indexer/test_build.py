@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 from sqlalchemy import Table, func, select
+from threadpoolctl import threadpool_limits
 
 from viewfinder.indexer.build import (BuildSummary, build_folder, build_index, extract_many, find_images,
                                       train_index)
@@ -29,9 +30,9 @@ SCENE_IDS = [f"scene{i:02d}.png" for i in range(NUM_SCENES)]
 
 
 @pytest.fixture
-def new_index(tmp_path) -> Iterator[VisualIndex]:
-    """An empty index, without a vocabulary."""
-    with VisualIndex.create(tmp_path / "index.sqlite") as index:
+def new_index(index_location) -> Iterator[VisualIndex]:
+    """An empty index, without a vocabulary, on each backend."""
+    with VisualIndex.create(index_location) as index:
         yield index
 
 
@@ -175,9 +176,9 @@ def test_undecodable_files_are_reported_and_do_not_abort(tmp_path, new_index):
     assert (again.indexed, again.skipped, len(again.failed)) == (0, 4, 3)
 
 
-def test_two_worker_processes_give_the_same_index(built_index, scene_folder, tmp_path):
+def test_two_worker_processes_give_the_same_index(built_index, scene_folder, index_location):
     built = built_index[0]
-    with _index_with_tree(tmp_path / "parallel.sqlite", built) as index:
+    with _index_with_tree(index_location, built) as index:
         summary = build_folder(index, scene_folder, replace(BUILD_OPTIONS, workers=2, batch_size=3),
                                progress=False)
         assert (summary.indexed, summary.failed, summary.trained) == (NUM_SCENES, [], False)
@@ -188,12 +189,40 @@ def test_two_worker_processes_give_the_same_index(built_index, scene_folder, tmp
             np.testing.assert_array_equal(parallel[image_id], serial[image_id])
 
 
-def test_an_existing_index_keeps_the_extraction_settings_it_records(built_index, scene_folder, tmp_path):
+def test_two_worker_processes_train_the_same_vocabulary(scene_folder, tmp_path, monkeypatch):
+    """The workers fit the vocabulary's small k-means nodes: the tree of an in-process build
+    (with the same OpenMP threads here: scikit-learn's larger nodes depend on them)."""
+    import viewfinder.indexer.build as build_module
+    from viewfinder.indexer import vocabulary
+
+    monkeypatch.setattr(vocabulary, "_POOL_MIN_NODES", 1)
+    tasks = []
+    processes = build_module._Workers.processes
+
+    def counting(self):
+        pool_map = processes(self)
+        return None if pool_map is None else lambda fn, items: tasks.extend(items) or pool_map(fn, items)
+
+    monkeypatch.setattr(build_module._Workers, "processes", counting)
+    vocabulary.import_kmeans("sklearn")  # loaded before the limit, so that it applies to its OpenMP
+    trees = {}
+    with threadpool_limits(limits=1):
+        for workers in (1, 2):
+            with VisualIndex.create(tmp_path / f"{workers}.sqlite") as index:
+                summary = build_folder(index, scene_folder, replace(BUILD_OPTIONS, workers=workers), progress=False)
+                assert (summary.trained, summary.indexed) == (True, NUM_SCENES)
+                trees[workers] = index.tree
+            assert bool(tasks) == (workers == 2)
+    for name in ("centers", "children", "words"):
+        np.testing.assert_array_equal(getattr(trees[2], name), getattr(trees[1], name))
+
+
+def test_an_existing_index_keeps_the_extraction_settings_it_records(built_index, scene_folder, index_location):
     """The build extracts with the index's settings, not with the options it is given."""
     recorded = IndexSettings(IndexingOptions(features=FeatureOptions(max_keypoints=120), thumbnails=False),
                              BUILD_OPTIONS.weighting)
     asked = replace(BUILD_OPTIONS, indexing=IndexingOptions(features=FeatureOptions(max_keypoints=30)))
-    with _index_with_tree(tmp_path / "index.sqlite", built_index[0], recorded) as index:
+    with _index_with_tree(index_location, built_index[0], recorded) as index:
         summary = build_folder(index, scene_folder, asked, progress=False)
         assert summary.indexed == NUM_SCENES and not summary.trained
         assert index.settings == recorded
@@ -202,11 +231,11 @@ def test_an_existing_index_keeps_the_extraction_settings_it_records(built_index,
         assert _rows(index.store, thumbnails) == 0
 
 
-def test_resume_after_images_went_missing(built_index, scene_folder, tmp_path):
+def test_resume_after_images_went_missing(built_index, scene_folder, index_location):
     """Batches of 2; some images disappear from the index (as if their batches had never
     committed); a re-run indexes exactly those, once, and its prepare purges the rows of
     the deleted ones."""
-    with _index_with_tree(tmp_path / "index.sqlite", built_index[0]) as index:
+    with _index_with_tree(index_location, built_index[0]) as index:
         options = replace(BUILD_OPTIONS, batch_size=2)
         first = build_folder(index, scene_folder, options, progress=False)
         assert first.indexed == NUM_SCENES
@@ -222,10 +251,10 @@ def test_resume_after_images_went_missing(built_index, scene_folder, tmp_path):
         assert index.store.num_segments() == 1 and not index.needs_prepare()
 
 
-def test_resume_after_an_interrupted_run(built_index, scene_folder, tmp_path, monkeypatch):
+def test_resume_after_an_interrupted_run(built_index, scene_folder, index_location, monkeypatch):
     """The job is killed while writing its third batch: the first two batches stay
     committed, the third leaves nothing, and a re-run finishes the job."""
-    index = _index_with_tree(tmp_path / "index.sqlite", built_index[0])
+    index = _index_with_tree(index_location, built_index[0])
     options = replace(BUILD_OPTIONS, batch_size=2)
     calls = {"n": 0}
     original = VisualIndex.add_entries
@@ -259,15 +288,28 @@ def test_build_index_without_files_or_vocabulary(new_index):
     assert new_index.tree is None
 
 
-def test_build_index_with_explicit_ids(built_index, scene_folder, tmp_path):
-    with _index_with_tree(tmp_path / "index.sqlite", built_index[0]) as index:
+def test_build_index_with_explicit_ids(built_index, scene_folder, index_location):
+    with _index_with_tree(index_location, built_index[0]) as index:
         files = [("first", scene_folder / "scene00.png"), ("second", scene_folder / "scene01.png")]
         summary = build_index(index, files, BUILD_OPTIONS, progress=False)
         assert summary.indexed == 2 and index.live_image_ids() == {"first", "second"}
 
 
-def test_visual_index_build_is_build_index(built_index, scene_folder, tmp_path):
-    with _index_with_tree(tmp_path / "index.sqlite", built_index[0]) as index:
+def test_ids_no_backend_can_store_fail_alone(built_index, scene_folder, index_location):
+    with _index_with_tree(index_location, built_index[0]) as index:
+        files = [("bad\udcff.png", scene_folder / "scene00.png"), ("nul\x00.png", scene_folder / "scene01.png"),
+                 ("x" * 1025, scene_folder / "scene02.png"), ("good", scene_folder / "scene03.png")]
+        summary = build_index(index, files, BUILD_OPTIONS, progress=False)
+        assert summary.indexed == 1 and index.live_image_ids() == {"good"}
+        failed = dict(summary.failed)
+        assert set(failed) == {"bad\\udcff.png", "nul\x00.png", "x" * 1025}  # printable: no lone surrogate
+        assert all("cannot be an image id" in reason for reason in failed.values())
+        for image_id in failed:
+            image_id.encode("utf-8")
+
+
+def test_visual_index_build_is_build_index(built_index, scene_folder, index_location):
+    with _index_with_tree(index_location, built_index[0]) as index:
         summary = index.build(find_images(scene_folder), BUILD_OPTIONS, progress=False)
         assert (summary.indexed, summary.trained) == (NUM_SCENES, False)
         assert _words_by_id(index.store).keys() == set(SCENE_IDS) and not index.needs_prepare()
@@ -324,9 +366,9 @@ def test_training_keeps_a_per_image_quota_of_descriptors(scene_folder, new_index
     seen = {}
     original = build_module.train_vocabulary
 
-    def spy(descriptors, options, progress=False):
+    def spy(descriptors, options, progress=False, **kwargs):
         seen["count"] = descriptors.shape[0]
-        return original(descriptors, options, progress)
+        return original(descriptors, options, progress, **kwargs)
 
     monkeypatch.setattr(build_module, "train_vocabulary", spy)
     budget = 800

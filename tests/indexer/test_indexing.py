@@ -30,9 +30,9 @@ SETTINGS = IndexSettings(NO_THUMBS, WeightingOptions(tf_power=1.0))
 
 
 @pytest.fixture
-def index(tmp_path, small_tree) -> Iterator[VisualIndex]:
-    """A new index with the small vocabulary, recording `SETTINGS`."""
-    with VisualIndex.create(tmp_path / "index.sqlite") as visual_index:
+def index(index_location, small_tree) -> Iterator[VisualIndex]:
+    """A new index with the small vocabulary, recording `SETTINGS`, on each backend."""
+    with VisualIndex.create(index_location) as visual_index:
         visual_index.set_vocabulary(small_tree, SETTINGS)
         yield visual_index
 
@@ -113,8 +113,8 @@ def test_with_limits_keeps_the_index_max_side_and_takes_the_caller_limits():
 
 
 # -- recording a vocabulary -----------------------------------------------------------
-def test_vocabulary_and_settings_are_recorded_and_seen_by_another_opening(tmp_path, small_tree):
-    path = tmp_path / "index.sqlite"
+def test_vocabulary_and_settings_are_recorded_and_seen_by_another_opening(index_location, small_tree):
+    path = index_location
     settings = IndexSettings(IndexingOptions(features=FeatureOptions(max_keypoints=300,
                                                                      decode=DecodeOptions(max_side=500)),
                                              thumbnails=False),
@@ -144,8 +144,8 @@ def test_settings_cannot_change_once_images_are_indexed(index, scene_pngs, small
         assert reopened.settings == SETTINGS
 
 
-def test_an_index_without_vocabulary(tmp_path, scene_pngs):
-    path = tmp_path / "empty.sqlite"
+def test_an_index_without_vocabulary(index_location, scene_pngs):
+    path = index_location
     with VisualIndex.create(path) as empty:
         assert empty.tree is None
         with pytest.raises(IndexStoreError):
@@ -222,8 +222,8 @@ def test_the_index_prepares_entries_with_its_recorded_settings(tmp_path, scene_p
 
 
 # -- adding, replacing, deleting --------------------------------------------------------
-def test_add_indexes_one_image(tmp_path, scene_pngs, small_tree):
-    with VisualIndex.create(tmp_path / "index.sqlite") as index:
+def test_add_indexes_one_image(index_location, scene_pngs, small_tree):
+    with VisualIndex.create(index_location) as index:
         index.set_vocabulary(small_tree, IndexSettings())  # with thumbnails
         outcome = index.add("one", scene_pngs[0], metadata={"title": "t"}, source_path="/p")
         entry = prepare_entry("one", scene_pngs[0], small_tree)

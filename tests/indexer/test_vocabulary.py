@@ -486,3 +486,62 @@ def test_greedy_kmeans_plusplus_seeds_are_distinct_points_of_every_cluster():
         assert sorted(labels[rows].tolist()) == list(range(6))  # one in each well-separated cluster
     same = np.ones((12, 4), np.float32)
     assert np.array_equal(_kmeans_plusplus(same, rng.random((3, 3))), np.ones((3, 4)))
+
+
+# -- scikit-learn on a process pool ----------------------------------------------------------------
+def test_sklearn_trees_are_the_same_fitted_on_a_process_pool(scene_pngs, monkeypatch):
+    """With a pool, a level's nodes of at most 256 members (every node when k-means runs on
+    one OpenMP thread) are fitted in its processes: the tree is the serial one, bit for bit."""
+    from viewfinder.indexer import vocabulary
+    from viewfinder.indexer.build import _Workers
+    from viewfinder.indexer.features import extract_features
+
+    vocabulary.import_kmeans("sklearn")  # loads its OpenMP runtime, so that the limits below apply to it
+    x = np.concatenate([extract_features(data).descriptors for data in scene_pngs])
+    options = VocabularyOptions(branching=4, depth=4, sizing="max", seed=3)
+    monkeypatch.setattr(vocabulary, "_POOL_MIN_NODES", 1)
+    with _Workers(2) as pool:
+        for threads in (1, 2):  # all nodes in the pool; the nodes of more than 256 members here
+            tasks = []
+
+            def counting(fn, items):
+                tasks.extend(items)
+                return pool.map(fn, items)
+
+            with threadpool_limits(limits=threads, user_api="openmp"):
+                serial = train_vocabulary(x, options)
+                pooled = train_vocabulary(x, options, map_tasks=counting)
+                threaded = vocabulary._sklearn_threads() > 1  # 1 on a machine of one core
+            assert tasks, threads
+            assert _same_tree(serial, pooled), threads
+            fitted = sum(len(task.seeds) for task in tasks)
+            inner = int((serial.words < 0).sum())
+            assert 0 < fitted < inner if threaded else fitted == inner
+
+
+def test_node_batches_are_consecutive_and_bounded():
+    from viewfinder.indexer.vocabulary import _TASK_MEMBERS, _TASK_NODES, _batches
+
+    sizes = [30] * 200 + [5000, 10, 4000, 100]
+    batches = list(_batches(sizes, list(range(len(sizes)))))
+    assert [i for batch in batches for i in batch] == list(range(len(sizes)))
+    assert all(batch and (len(batch) == 1 or sum(sizes[i] for i in batch) <= _TASK_MEMBERS) for batch in batches)
+    assert max(len(batch) for batch in batches) == _TASK_NODES
+    assert list(_batches([], [])) == []
+
+
+def test_importing_scikit_learn_leaves_the_environment_alone():
+    import os
+
+    from viewfinder.indexer.vocabulary import import_kmeans
+
+    before = os.environ.get("OMP_WAIT_POLICY")
+    assert import_kmeans("sklearn").__name__ == "KMeans"
+    assert os.environ.get("OMP_WAIT_POLICY") == before
+
+
+def test_training_refuses_descriptors_that_are_not_finite(random_descriptors):
+    x = random_descriptors.copy()
+    x[7, 3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        train_vocabulary(x, VocabularyOptions(branching=3, depth=2))

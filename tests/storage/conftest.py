@@ -1,4 +1,4 @@
-"""Fixtures of the storage tests: empty indexes, and both SQL code paths."""
+"""Fixtures of the storage tests: empty indexes on every backend, and both SQL code paths."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ from viewfinder.storage.index_store import IndexStore
 
 
 @pytest.fixture
-def store(tmp_path) -> Iterator[IndexStore]:
-    s = IndexStore(tmp_path / "index.sqlite")
+def store(index_location: str) -> Iterator[IndexStore]:
+    """An empty index on each backend (`backend`)."""
+    s = IndexStore(index_location)
     yield s
     s.close()
 
@@ -25,3 +26,13 @@ def sql_path(request, monkeypatch) -> str:
         monkeypatch.setattr(database, "sqlite_connection", lambda conn: None)
         monkeypatch.setattr(inverted_file, "sqlite_connection", lambda conn: None)
     return request.param
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The DB-API fast path is SQLite's: a PostgreSQL case of it would repeat the portable one."""
+    dropped = [item for item in items if getattr(item, "callspec", None) is not None
+               and item.callspec.params.get("backend") == "postgresql"
+               and item.callspec.params.get("sql_path") == "raw"]
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = [item for item in items if item not in dropped]

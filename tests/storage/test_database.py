@@ -10,7 +10,7 @@ import pytest
 from sqlalchemy import Column, Engine, Integer, MetaData, Table, func, inspect, select
 
 from viewfinder.storage import database
-from viewfinder.storage.database import database_url, insert_many, open_engine, sqlite_connection
+from viewfinder.storage.database import database_url, insert_many, masked_url, open_engine, sqlite_connection
 from viewfinder.storage.schema import metadata
 
 TABLES = {"meta", "descriptor_codes", "images", "keypoints", "thumbnails", "vocabulary", "weighting", "postings"}
@@ -77,15 +77,22 @@ def test_every_pooled_connection_is_configured(tmp_path):
             assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
 
 
+def test_open_engine_creates_every_table_on_each_backend(index_location):
+    with _opened(index_location) as engine:
+        assert set(inspect(engine).get_table_names()) == TABLES
+    with _opened(index_location) as engine:  # a second time: nothing to create, nothing fails
+        assert set(inspect(engine).get_table_names()) == TABLES
+
+
 def test_open_engine_without_create_makes_no_tables(tmp_path):
     with _opened(tmp_path / "empty.sqlite", create=False) as engine:
         assert inspect(engine).get_table_names() == []
 
 
-def test_reopening_keeps_existing_tables_and_rows(tmp_path):
-    with _with_scratch(tmp_path / "index.sqlite") as engine, engine.begin() as conn:
+def test_reopening_keeps_existing_tables_and_rows(index_location):
+    with _with_scratch(index_location) as engine, engine.begin() as conn:
         insert_many(conn, scratch, [(1, 3)])
-    with _opened(tmp_path / "index.sqlite") as engine, engine.connect() as conn:
+    with _opened(index_location) as engine, engine.connect() as conn:
         assert conn.execute(select(scratch.c.value)).scalar_one() == 3
 
 
@@ -101,11 +108,13 @@ def test_sqlite_connection_is_the_dbapi_connection(tmp_path):
 
 
 @pytest.mark.parametrize("fast_path", [True, False])
-def test_insert_many_inserts_every_row_across_chunks(tmp_path, monkeypatch, fast_path):
+def test_insert_many_inserts_every_row_across_chunks(index_location, backend, monkeypatch, fast_path):
+    """On PostgreSQL both cases take the portable path (it has no other); the large one
+    crosses a chunk there too."""
     if not fast_path:
         monkeypatch.setattr(database, "sqlite_connection", lambda conn: None)
     rows = [(w, w % 7 + 1) for w in range(50_000 + 123)] if fast_path else [(w, 2) for w in range(300)]
-    with _with_scratch(tmp_path / "index.sqlite") as engine:
+    with _with_scratch(index_location) as engine:
         with engine.begin() as conn:
             insert_many(conn, scratch, rows)
         with engine.connect() as conn:
@@ -113,11 +122,27 @@ def test_insert_many_inserts_every_row_across_chunks(tmp_path, monkeypatch, fast
             assert conn.execute(select(func.sum(scratch.c.value))).scalar_one() == sum(r[1] for r in rows)
 
 
-def test_insert_many_shares_the_transaction(tmp_path):
-    with _with_scratch(tmp_path / "index.sqlite") as engine:
+def test_insert_many_shares_the_transaction(index_location):
+    with _with_scratch(index_location) as engine:
         with pytest.raises(RuntimeError):
             with engine.begin() as conn:
                 insert_many(conn, scratch, [(1, 1), (2, 2)])
                 raise RuntimeError("abort")
         with engine.connect() as conn:
             assert conn.execute(select(func.count()).select_from(scratch)).scalar_one() == 0
+
+
+@pytest.mark.parametrize("url", [
+    "postgresql+psycopg://user:hunter2@db:5432/vf", "postgresql+psycopg://user:p%40ss:w0rd@db/vf",
+    "postgresql://user:pa@ss@db/vf", "postgresql+psycopg://user:hunter2@db:notaport/vf",
+    "postgresql+psycopg://db/vf?sslmode=require&password=hunter2"])
+def test_masked_url_hides_every_form_of_password(url: str) -> None:
+    masked = masked_url(url)
+    assert "hunter2" not in masked and "ss@db" not in masked and "w0rd" not in masked and "***" in masked
+    assert masked.split("://")[0] == url.split("://")[0] and "db" in masked
+
+
+def test_masked_url_keeps_paths_and_urls_without_password() -> None:
+    for location in ("index.sqlite", "/data/index.sqlite", "sqlite:////data/index.sqlite",
+                     "postgresql+psycopg://user@db/vf"):
+        assert masked_url(location) == location

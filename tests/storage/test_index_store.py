@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import sqlite3
 from dataclasses import replace
-from datetime import datetime
+from datetime import datetime, timedelta, timezone
 
 import numpy as np
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import create_engine, func, inspect, make_url, select
 
 from viewfinder.storage import inverted_file
+from viewfinder.storage.database import database_url
 from viewfinder.storage.index_store import SCHEMA_VERSION, IndexStore, IndexStoreError
 from viewfinder.storage.keypoint_store import KEYPOINT_DTYPE
 from viewfinder.storage.schema import descriptor_codes, images, keypoints, postings, thumbnails
@@ -248,12 +249,12 @@ def test_generation_changes_on_every_write(store):
     assert seen == sorted(seen)
 
 
-def test_generation_persists_across_reopening(tmp_path):
-    store = IndexStore(tmp_path / "index.sqlite")
+def test_generation_persists_across_reopening(index_location):
+    store = IndexStore(index_location)
     _add(store, [make_entry("a", [1])])
     generation = store.generation()
     store.close()
-    again = IndexStore(tmp_path / "index.sqlite", create=False)
+    again = IndexStore(index_location, create=False)
     assert again.generation() == generation and again.count_images() == 1
     again.close()
 
@@ -353,8 +354,8 @@ def test_vocabulary_cannot_change_once_images_are_indexed(store):
 
 
 # -- opening --------------------------------------------------------------------------------
-def test_schema_version_is_written_and_checked(tmp_path):
-    path = tmp_path / "index.sqlite"
+def test_schema_version_is_written_and_checked(index_location):
+    path = index_location
     store = IndexStore(path)
     assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
     store.set_meta("schema_version", str(SCHEMA_VERSION + 1))
@@ -494,11 +495,27 @@ def test_opening_a_missing_index_without_create_fails(tmp_path):
     assert not (tmp_path / "missing.sqlite").exists()
 
 
-def test_describe(store):
+def test_an_empty_database_is_not_an_index_and_is_left_empty(postgres_url):
+    with pytest.raises(IndexStoreError, match="not a Viewfinder index") as caught:
+        IndexStore(postgres_url, create=False)
+    assert make_url(postgres_url).password not in str(caught.value)
+    engine = create_engine(postgres_url)
+    try:
+        assert inspect(engine).get_table_names() == []
+    finally:
+        engine.dispose()
+
+
+def test_describe(store, backend):
     _add(store, [make_entry("a", [1, 2, 3])])
     info = store.describe()
     assert info["images"] == 1 and info["features"] == 3 and info["segments"] == 1
-    assert info["url"].startswith("sqlite:///") and info["bytes"] > 0
+    assert info["bytes"] > 0
+    if backend == "sqlite":
+        assert info["url"].startswith("sqlite:///")
+    else:  # a server's URL, its password masked
+        assert info["url"].startswith("postgresql+psycopg://viewfinder:***@")
+        assert make_url(store.url).password not in str(info)
 
 
 def test_an_in_memory_index_has_no_size():
@@ -534,31 +551,34 @@ def test_a_batch_that_fails_midway_leaves_nothing_behind(store):
     assert store.count_images() == 4
 
 
-def test_a_failed_batch_leaves_no_trace_for_another_connection(tmp_path):
-    path = tmp_path / "index.sqlite"
-    store = IndexStore(path)
+def test_a_failed_batch_leaves_no_trace_for_another_connection(index_location):
+    store = IndexStore(index_location)
     _add(store, [make_entry("a", [1])])
     bad = make_entry("b", [1, 2])
     bad = type(bad)(**{**bad.__dict__, "keypoints": bad.keypoints[:1]})
     with pytest.raises(ValueError):
         store.add_images([make_entry("c", [3]), bad], [(1, 1), (1, 1)])
     store.close()
-    with sqlite3.connect(path) as raw:
-        assert raw.execute("SELECT image_id FROM images").fetchall() == [("a",)]
-        assert raw.execute("SELECT count(*) FROM keypoints").fetchone() == (1,)
-        assert raw.execute("SELECT word_id, image_pks FROM postings").fetchall() == [
-            (1, np.array([1], "<i4").tobytes())]
+    other = create_engine(database_url(index_location))  # another engine: its own connections
+    try:
+        with other.connect() as conn:
+            assert conn.execute(select(images.c.image_id)).all() == [("a",)]
+            assert conn.execute(select(func.count()).select_from(keypoints)).scalar_one() == 1
+            (pk,) = conn.execute(select(images.c.pk)).scalars()
+            assert [tuple(r) for r in conn.execute(select(postings.c.word_id, postings.c.image_pks))] == [
+                (1, np.array([pk], "<i4").tobytes())]
+    finally:
+        other.dispose()
 
 
 # -- concurrent writers -------------------------------------------------------------------------
-def test_two_writers_racing_get_distinct_generations(tmp_path):
+def test_two_writers_racing_get_distinct_generations(index_location):
     """Writer A reads the generation, then writer B commits a whole batch, then A goes on.
     Each committed write must still change the generation (readers poll it) and A's
     segment must not collide with B's."""
     import threading
 
-    path = tmp_path / "index.sqlite"
-    store_a, store_b = IndexStore(path), IndexStore(path)
+    store_a, store_b = IndexStore(index_location), IndexStore(index_location)
     start = store_a.generation()
     a_has_read, b_done = threading.Event(), threading.Event()
     original = IndexStore._get_meta
@@ -627,10 +647,10 @@ def _row_counts(store: IndexStore) -> dict[str, int]:
                 for t in (images, keypoints, descriptor_codes, thumbnails)}
 
 
-def test_compaction_purges_deleted_images_and_gives_the_space_back(tmp_path):
-    """Half the images deleted, then compacted: their rows are gone and the file shrinks."""
+def test_compaction_purges_deleted_images_and_gives_the_space_back(index_location, backend):
+    """Half the images deleted, then compacted: their rows are gone and (SQLite) the file shrinks."""
     rng = np.random.default_rng(5)
-    store = IndexStore(tmp_path / "index.sqlite")
+    store = IndexStore(index_location)
     entries = []
     for i in range(60):
         words = rng.integers(0, NUM_WORDS, 800).astype(np.int32)
@@ -647,7 +667,8 @@ def test_compaction_purges_deleted_images_and_gives_the_space_back(tmp_path):
     assert _row_counts(store) == {"images": 30, "keypoints": 30, "descriptor_codes": 30, "thumbnails": 30}
     assert store.deleted_since(0).size == 0 and store.count_images() == 30
     after = store.size_bytes()
-    assert after < 0.6 * full, (full, after)  # … the purge gives the pages back to the file system
+    if backend == "sqlite":  # (PostgreSQL's autovacuum reclaims dead rows later)
+        assert after < 0.6 * full, (full, after)  # … the purge gives the pages back to the file system
     assert store.live_image_ids() == {f"img{i:02d}" for i in range(1, 60, 2)}
     store.close()
 
@@ -675,3 +696,148 @@ def test_a_url_password_is_never_shown(tmp_path):
     from viewfinder.storage.database import masked_url
 
     assert masked_url("postgresql+psycopg://user:hunter2@db:5432/vf") == "postgresql+psycopg://user:***@db:5432/vf"
+
+
+# -- what every backend stores alike ----------------------------------------------------------
+#: Ids no image can have: PostgreSQL's text types refuse NUL, no driver encodes a lone
+#: surrogate (Python's name for an undecodable byte of a file name), and the column holds
+#: 1024 characters.
+UNSTORABLE_IDS = ["\x00", "a\x00b", "bad\udcff", "x" * 1025, ""]
+
+
+@pytest.mark.parametrize("image_id", UNSTORABLE_IDS)
+def test_a_lookup_of_an_id_no_image_can_have_finds_nothing(store, image_id):
+    _add(store, [make_entry("a", [1, 2])])
+    generation = store.generation()
+    assert store.get_image(image_id) is None
+    assert store.thumbnail(image_id) is None
+    assert store.delete_image(image_id) is False
+    assert store.get_meta(image_id) is None
+    assert store.generation() == generation and store.live_image_ids() == {"a"}
+
+
+@pytest.mark.parametrize("image_id", UNSTORABLE_IDS)
+def test_an_image_no_backend_can_store_is_refused_and_nothing_is_written(store, image_id):
+    _add(store, [make_entry("a", [1, 2])])
+    before = _snapshot(store)
+    with pytest.raises(ValueError, match="cannot be stored"):
+        _add(store, [make_entry("b", [3]), make_entry(image_id, [4])])
+    assert _snapshot(store) == before
+
+
+@pytest.mark.parametrize("fields", [{"source_path": "/data/a\x00.jpg"}, {"source_path": "/data/\udcff.jpg"},
+                                    {"metadata": {"score": float("nan")}}, {"metadata": {"x": [float("inf")]}},
+                                    {"metadata": {"when": datetime(2020, 1, 1)}}])
+def test_a_record_no_backend_can_store_is_refused(store, fields):
+    with pytest.raises(ValueError, match="cannot be stored|not storable JSON"):
+        _add(store, [make_entry("a", [1], **fields)])
+    assert store.count_images() == 0
+
+
+def test_the_longest_id_and_any_unicode_in_metadata_round_trip(store):
+    longest = "é" * 1024
+    metadata = {"nul": "a\x00b", "emoji": "📷", "big": 2**70, "tiny": 5e-324, "nested": {"list": [1, None, True]}}
+    _add(store, [make_entry(longest, [1], metadata=metadata, source_path="/données/é.jpg")])
+    record = store.get_image(longest)
+    assert record.image_id == longest and record.metadata == metadata and record.source_path == "/données/é.jpg"
+
+
+@pytest.mark.parametrize("offset, limit", [(2**63, 10), (10**30, 10), (0, 10**30), (2**63 - 1, 2**63 - 1)])
+def test_pages_past_any_sql_integer_are_empty_or_whole(store, offset, limit):
+    _add(store, random_entries(3, NUM_WORDS, seed=1))
+    assert [r.image_id for r in store.list_images(offset, limit)] == (["img0", "img1", "img2"] if offset == 0 else [])
+    assert store.count_changes_since(10**30) == (0, 0) and store.deleted_since(10**30).size == 0
+    assert store.image_rows(after_pk=10**30).pks.size == 0
+
+
+def test_a_negative_page_is_refused(store):
+    with pytest.raises(ValueError, match="negative"):
+        store.list_images(-1, 10)
+
+
+def test_meta_values_no_backend_can_store_are_refused(store):
+    with pytest.raises(ValueError, match="cannot be stored"):
+        store.set_meta("note", "a\x00b")
+    assert store.get_meta("note") is None
+
+
+def test_two_stores_creating_one_index_at_once_both_succeed(index_location):
+    """Two processes (here threads, each with its own engine) opening a new index together:
+    the tables, the schema version and the first generation are each made once."""
+    import threading
+
+    stores, errors = [], []
+    barrier = threading.Barrier(4)
+
+    def create():
+        barrier.wait()
+        try:
+            store = IndexStore(index_location)
+            store.set_meta("opened", "yes")
+            stores.append(store)
+        except BaseException as exc:  # noqa: BLE001 — reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=create) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    assert not errors, errors
+    assert stores[0].get_meta("schema_version") == str(SCHEMA_VERSION) and stores[0].generation() == 4
+    for store in stores:
+        store.close()
+
+
+def test_concurrent_adds_of_one_id_and_deletes_leave_one_consistent_index(index_location):
+    """Four stores (as four processes would) add, replace and delete the same ids at once:
+    every write is serialised by the generation, so each id has at most one live row, and
+    the document frequencies match the images that are live."""
+    import threading
+
+    stores = [IndexStore(index_location) for _ in range(4)]
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(len(stores))
+
+    def work(n: int, store: IndexStore) -> None:
+        barrier.wait()
+        try:
+            for i in range(12):
+                image_id = f"shared{i % 3}"
+                _add(store, [make_entry(image_id, [n, 10 + i, 40 + (i * n) % 30])])
+                if (i + n) % 4 == 0:
+                    store.delete_image(f"shared{(i + 1) % 3}")
+        except BaseException as exc:  # noqa: BLE001 — reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(n, s)) for n, s in enumerate(stores)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=120)
+    assert not errors, errors
+    store = stores[0]
+    live = _live_rows(store)
+    assert len(live) == len({image_id for _, image_id in live}), live  # one live row per id
+    assert store.generation() >= 48
+    words = {pk: ws for pk, ws in store.iter_image_words()}
+    assert sorted(words) == sorted(pk for pk, _ in live)
+    expected = np.zeros(NUM_WORDS, np.int64)
+    for ws in words.values():
+        expected[np.unique(ws)] += 1
+    np.testing.assert_array_equal(_all_df(store), expected)
+    for s in stores:
+        s.close()
+
+
+def test_times_come_back_in_utc_whatever_the_session_time_zone(backend, index_location):
+    """PostgreSQL answers `timestamptz` in the session's zone (here Tokyo's), SQLite without a zone."""
+    location = index_location if backend == "sqlite" else index_location + "?options=-c%20timezone%3DAsia/Tokyo"
+    store = IndexStore(location)
+    before = datetime.now(timezone.utc)
+    _add(store, [make_entry("a", [1])])
+    added = store.get_image("a").added_at
+    assert added.utcoffset() == timedelta(0) and added.tzinfo is not None
+    assert abs((added - before).total_seconds()) < 60
+    assert store.list_images()[0].added_at == added
+    store.close()

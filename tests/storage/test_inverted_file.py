@@ -109,8 +109,9 @@ def test_group_postings_saturates_term_counts():
 
 
 @pytest.fixture
-def engine(tmp_path):
-    e = open_engine(tmp_path / "index.sqlite")
+def engine(index_location):
+    """The tables of a new index on each backend."""
+    e = open_engine(index_location)
     yield e
     e.dispose()
 

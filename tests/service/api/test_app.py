@@ -34,9 +34,9 @@ def app_client(index: Path, raise_server_exceptions: bool = True, **settings: An
 
 
 @pytest.fixture(scope="module")
-def client(built_index: BuiltIndex) -> Iterator[TestClient]:
+def client(shared_index: str) -> Iterator[TestClient]:
     """Read-only: used by tests that do not change the index."""
-    with app_client(built_index.path) as c:
+    with app_client(shared_index) as c:
         yield c
 
 
@@ -262,6 +262,43 @@ def test_unknown_image_is_404(client: TestClient) -> None:
     _error(client.get("/v1/images/nope.jpg"), 404, "not_found")
     _error(client.get("/v1/images/nope.jpg/thumbnail"), 404, "not_found")
     _error(client.get("/v1/nothing-here"), 404)
+
+
+#: Paths naming ids no image can have: NUL (PostgreSQL's text refuses it), bytes that are not
+#: UTF-8, an encoded surrogate, an id longer than the catalogue holds.
+IMPOSSIBLE_IDS = ["%00", "a%00b", "dir/%00/x", "%FF", "%ED%A0%80", "x" * 1100]
+
+
+@pytest.mark.parametrize("path", IMPOSSIBLE_IDS)
+def test_an_id_no_image_can_have_is_404_on_every_backend(client: TestClient, writable: TestClient, path: str) -> None:
+    _error(client.get(f"/v1/images/{path}"), 404, "not_found")
+    _error(client.get(f"/v1/images/{path}/thumbnail"), 404, "not_found")
+    _error(writable.delete(f"/v1/images/{path}"), 404, "not_found")
+
+
+@pytest.mark.parametrize("offset", [2**31, 2**63, 10**30])
+def test_a_page_past_every_integer_is_empty(client: TestClient, offset: int) -> None:
+    page = client.get("/v1/images", params={"offset": offset, "limit": 5})
+    assert page.status_code == 200, page.text
+    assert page.json()["images"] == [] and page.json()["offset"] == offset
+
+
+@pytest.mark.parametrize("metadata", ['{"score": NaN}', '{"x": [Infinity]}', '{"y": -Infinity}', '{"z": 1e400}'])
+def test_metadata_json_has_no_nan_or_infinity(writable: TestClient, built_index: BuiltIndex, metadata: str) -> None:
+    response = writable.post("/v1/images", files=_files(_query(built_index).path.read_bytes()),
+                             data={"image_id": "nan", "metadata": metadata})
+    assert _error(response, 422, "invalid_request")["message"].startswith("metadata")
+    _error(writable.get("/v1/images/nan"), 404)
+
+
+def test_metadata_keeps_any_unicode_and_large_numbers_on_every_backend(writable: TestClient,
+                                                                        built_index: BuiltIndex) -> None:
+    metadata = {"nul": "a\u0000b", "emoji": "📷", "big": 2**70, "small": 5e-324, "nested": [{"k": None}]}
+    added = writable.post("/v1/images", files=_files(_query(built_index).path.read_bytes()),
+                          data={"image_id": "odd/é 📷", "metadata": json.dumps(metadata)})
+    assert added.status_code == 201, added.text
+    record = writable.get("/v1/images/odd/é 📷")
+    assert record.status_code == 200 and record.json()["metadata"] == metadata
 
 
 # -- other endpoints ---------------------------------------------------------------------

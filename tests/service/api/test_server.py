@@ -61,7 +61,7 @@ def test_bad_uploads_never_get_a_5xx(index_copy: Path, built_index: BuiltIndex) 
 
 
 def test_workers_see_every_write_at_their_next_request(index_copy: Path, built_index: BuiltIndex) -> None:
-    """Two worker processes on one SQLite file: searches run while images are added, and
+    """Two worker processes on one index: searches run while images are added, and
     every request after a write's response sees it, whichever worker answers."""
     queries = {q.image_id: q for q in built_index.collection.queries}
     photo = queries["moon.jpg"].path.read_bytes()

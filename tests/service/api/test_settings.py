@@ -77,3 +77,10 @@ def test_serve_command(monkeypatch: pytest.MonkeyPatch, built_index: BuiltIndex,
     monkeypatch.delenv("VIEWFINDER_INDEX")
     unset = CliRunner().invoke(app, ["serve"])
     assert unset.exit_code == 2 and "no index given" in unset.output
+
+
+def test_the_settings_never_show_the_index_password_or_the_keys() -> None:
+    settings = Settings(index="postgresql+psycopg://vf:hunter2@db/vf", api_keys="k3y-one,k3y-two")
+    for text in (repr(settings), str(settings)):
+        assert "hunter2" not in text and "k3y" not in text
+    assert settings.index.endswith("@db/vf") and settings.key_list == ("k3y-one", "k3y-two")

@@ -19,6 +19,7 @@ def test_reports_latency_and_size(tmp_path):
     result = _run(tmp_path)
     assert result["num_images"] == 300 and result["code_dims"] == 32
     assert 0 < result["p50_ms"] <= result["p95_ms"]
+    assert 0 < result["p50_cpu_ms"] <= result["p95_cpu_ms"]
     assert result["mean_postings_per_query"] > 0
     # 40 features × (16-byte keypoint record + 32-byte code) is a floor for the size.
     assert result["bytes_per_image"] > 40 * (16 + 32)
@@ -71,6 +72,7 @@ def test_in_memory_mode_writes_nothing_and_reads_the_postings_the_law_implies(tm
     result = run_ranking_benchmark(options, tmp_path, progress=False)
     assert result["materialised"].startswith("nothing written") and list(tmp_path.iterdir()) == []
     assert 0 < result["p50_ms"] <= result["p95_ms"]
+    assert 0 < result["p50_cpu_ms"] <= result["p95_cpu_ms"]
     p = measured_law(2000)
     presence = -np.expm1(-100 * p)
     kept = presence <= 0.05  # the default stop list drops the words of df above 5 %

@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from postgres_server import copy_index_rows
 from synthetic_scenes import SCENE_SIZE, copy_index, encode_png, textured_scene, write_scenes
 from threadpoolctl import threadpool_limits
 
@@ -357,8 +358,36 @@ def test_an_empty_roi_finds_nothing(index: VisualIndex, two_scene_query: bytes) 
 
 
 # -- index changes and errors ------------------------------------------------------------------
-def test_a_deleted_image_is_never_returned(index: VisualIndex, warped_query: bytes, tmp_path: Path) -> None:
-    copy = copy_index(index, tmp_path / "copy.sqlite")
+@pytest.fixture
+def copy_location(index: VisualIndex, backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> str:
+    """A private copy of the shared index on each backend; → its location."""
+    if backend == "sqlite":
+        copy_index(index, tmp_path / "copy.sqlite").close()
+        return str(tmp_path / "copy.sqlite")
+    url = request.getfixturevalue("postgres_url")
+    copy_index_rows(index.store.url, url)
+    return url
+
+
+def test_a_copy_on_postgresql_answers_as_the_sqlite_index(index: VisualIndex, warped_query: bytes,
+                                                          two_scene_query: bytes, postgres_url: str) -> None:
+    """The same index on PostgreSQL ranks and verifies every query alike: same hits, same
+    inliers, the same scores up to the order floating-point sums are taken in."""
+    copy_index_rows(index.store.url, postgres_url)
+    with VisualIndex.open(postgres_url) as copy:
+        for verify in VERIFY_MODES:
+            for query in (warped_query, two_scene_query):
+                options = SearchOptions(verify=verify, top_k=len(SEEDS))
+                expected, got = index.search(query, options), copy.search(query, options)
+                assert [(h.image_id, h.num_inliers) for h in got.hits] == \
+                    [(h.image_id, h.num_inliers) for h in expected.hits]
+                np.testing.assert_allclose([h.score for h in got.hits], [h.score for h in expected.hits],
+                                           rtol=1e-9)
+        assert copy.stats() | {"index_bytes": None} == index.stats() | {"index_bytes": None}
+
+
+def test_a_deleted_image_is_never_returned(index: VisualIndex, warped_query: bytes, copy_location: str) -> None:
+    copy = VisualIndex.open(copy_location)
     assert copy.search(warped_query).hits[0].image_id == _name(102)
     assert copy.delete(_name(102)) and not copy.delete(_name(102))
     for verify in VERIFY_MODES:
@@ -371,10 +400,10 @@ def test_a_deleted_image_is_never_returned(index: VisualIndex, warped_query: byt
     copy.close()
 
 
-def test_a_search_sees_an_image_added_by_another_instance(index: VisualIndex, tmp_path: Path) -> None:
-    """A reader's snapshot follows writes made through another `VisualIndex` on the file."""
-    copy = copy_index(index, tmp_path / "copy.sqlite")
-    reader = VisualIndex.open(tmp_path / "copy.sqlite")
+def test_a_search_sees_an_image_added_by_another_instance(copy_location: str) -> None:
+    """A reader's snapshot follows writes made through another `VisualIndex` on the index."""
+    copy = VisualIndex.open(copy_location)
+    reader = VisualIndex.open(copy_location)
     query = encode_png(_warp(textured_scene(250), PERSPECTIVE, (W, H)))
     assert _name(250) not in [h.image_id for h in reader.search(query).hits]
     copy.add(_name(250), encode_png(textured_scene(250)))
@@ -385,11 +414,11 @@ def test_a_search_sees_an_image_added_by_another_instance(index: VisualIndex, tm
     copy.close()
 
 
-def test_searches_stay_consistent_while_another_thread_writes(index: VisualIndex, tmp_path: Path) -> None:
+def test_searches_stay_consistent_while_another_thread_writes(copy_location: str) -> None:
     """8 threads search one `VisualIndex` while a writer adds, replaces and deletes other
     images and prepares: each search sees one state of the index (exactly `top_k` live hits,
     the right image first, scores ordered as `order_candidates` orders them)."""
-    shared = copy_index(index, tmp_path / "shared.sqlite")
+    shared = VisualIndex.open(copy_location)
     top_k = len(SEEDS) - 1  # the writer never deletes the scenes: always more live images
     queries: dict[str, Features] = {
         _name(seed): shared.extract(encode_png(_warp(textured_scene(seed), PERSPECTIVE, (W, H))))

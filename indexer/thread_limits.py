@@ -1,0 +1,62 @@
+"""Thread limits of the native libraries behind NumPy, scikit-learn and faiss (BLAS,
+OpenMP), through threadpoolctl.
+
+The products of this engine are small (a cell's codes against tens of query rows, a node's
+k-means, a (3000, 128) projection), and it runs several processes or threads per core
+already: library threads waiting for work cost several times such a product on a busy
+machine (a `(60, 32) @ (32, 1900)` float32 product measured 35 ms with OpenBLAS's two
+threads against 1.5 ms on one). So the bulk build's workers, the vocabulary's small nodes,
+the distractor generators and every query hold these libraries to one thread.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
+from typing import Any
+
+from threadpoolctl import ThreadpoolController, threadpool_limits
+
+
+def one_thread(user_api: str | None = "blas") -> Any:
+    """Hold the loaded libraries of `user_api` ("blas", "openmp"; None: all) to one thread
+    from now until the returned limiter's context exits (or `restore_original_limits()`)."""
+    return threadpool_limits(limits=1, user_api=user_api)
+
+
+def one_thread_factory(user_api: str | None = "blas") -> Callable[[], AbstractContextManager[object]]:
+    """`one_thread` for a limit entered many times (once per k-means node): the libraries
+    loaded now are found once, and each call only sets their thread counts."""
+    controller = ThreadpoolController()
+    return lambda: controller.limit(limits=1, user_api=user_api)
+
+
+class SharedOneThread:
+    """`one_thread(user_api)` while any user is inside, reference-counted: the limit is
+    process-wide, and users may overlap in threads (queries served concurrently).
+
+    OpenBLAS was seen to ignore a limit set from a thread other than the main one after an
+    earlier one had been restored, so a server holds it from its main thread for its whole
+    life (its lifespan), and the queries' own uses, in worker threads, nest inside that."""
+
+    def __init__(self, user_api: str | None = "blas") -> None:
+        self.user_api = user_api
+        self._lock = threading.Lock()
+        self._users = 0
+        self._limiter: Any = None
+
+    @contextmanager
+    def __call__(self) -> Iterator[None]:
+        with self._lock:
+            if self._users == 0:
+                self._limiter = one_thread(self.user_api)
+            self._users += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._users -= 1
+                if self._users == 0:
+                    self._limiter.restore_original_limits()
+                    self._limiter = None
