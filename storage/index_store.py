@@ -30,7 +30,7 @@ from viewfinder.storage.database import (database_url, insert_many, masked_url, 
                                         write_transaction)
 from viewfinder.storage.keypoint_store import (MAX_WORDS, pack_keypoints, repack_version_2, repack_version_4,
                                                unpack_keypoints)
-from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, metadata, postings, thumbnails,
+from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, metadata, thumbnails,
                                        weighting)
 from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
 
@@ -73,20 +73,7 @@ def _upgrade_4_to_5(conn: Connection, batch: int = 2000, words_per_pass: int = 2
     """Schema 4 → 5: keypoint records lose a byte (24-bit words) and the term counts of the
     postings, `uint16` until now, take one byte where they fit (`inverted_file.encode_tfs`)."""
     _rewrite_keypoints(conn, repack_version_4, batch)
-    top = conn.execute(select(func.max(postings.c.word_id))).scalar_one()
-    for lo in range(0, -1 if top is None else int(top) + 1, words_per_pass):
-        rows = conn.execute(select(postings.c.word_id, postings.c.segment_id, postings.c.tfs)
-                            .where(postings.c.word_id >= lo, postings.c.word_id < lo + words_per_pass)).all()
-        if rows:
-            conn.execute(update(postings).where(postings.c.word_id == bindparam("w"),
-                                                postings.c.segment_id == bindparam("s")),
-                         [{"w": w, "s": seg, "tfs": _one_byte_tfs(blob)} for w, seg, blob in rows])
-
-
-def _one_byte_tfs(old: bytes) -> bytes:
-    """A schema-4 `tfs` blob (`uint16` counts) in the coding of schema 5."""
-    tfs = np.frombuffer(old, "<u2")
-    return inverted_file.encode_tfs(tfs, np.array([0, tfs.size]))[0] if tfs.size else old
+    inverted_file.recode_two_byte_tfs(conn, words_per_pass)
 
 
 def _rewrite_keypoints(conn: Connection, repack: Callable[[bytes], bytes], batch: int) -> None:

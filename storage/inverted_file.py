@@ -14,7 +14,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import Connection, delete, func, select
+from sqlalchemy import Connection, bindparam, delete, func, select, update
 
 from viewfinder.storage.database import insert_many, sqlite_connection
 from viewfinder.storage.schema import postings
@@ -110,6 +110,21 @@ def decode_tfs(blobs: Sequence[bytes], counts: np.ndarray) -> np.ndarray:
     tfs[posting_wide] = np.frombuffer(b"".join(b for b, w in zip(blobs, flags) if w), "<u2")
     tfs[~posting_wide] = np.frombuffer(b"".join(b for b, w in zip(blobs, flags) if not w), "u1")
     return tfs
+
+
+def recode_two_byte_tfs(conn: Connection, words_per_pass: int = 20_000) -> None:
+    """Rewrite every row's `tfs` blob, `uint16` counts as schemas 2–4 wrote them, in the
+    coding of `encode_tfs`; `words_per_pass` word ids at a time."""
+    top = conn.execute(select(func.max(postings.c.word_id))).scalar_one()
+    for lo in range(0, -1 if top is None else int(top) + 1, words_per_pass):
+        rows = _rows_in_range(conn, lo, lo + words_per_pass, ("word_id", "segment_id", "tfs"))
+        if not rows:
+            continue
+        counts = np.fromiter((len(r[2]) >> 1 for r in rows), np.int64, count=len(rows))
+        blobs = encode_tfs(np.frombuffer(b"".join(r[2] for r in rows), "<u2"), np.r_[0, np.cumsum(counts)])
+        conn.execute(update(postings).where(postings.c.word_id == bindparam("w"),
+                                            postings.c.segment_id == bindparam("s")),
+                     [{"w": r[0], "s": r[1], "tfs": blob} for r, blob in zip(rows, blobs)])
 
 
 def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> None:
