@@ -184,6 +184,47 @@ class VocabularyTree:
         order = np.argsort(np.take_along_axis(d, nearest, axis=1), axis=1)
         return nodes[np.take_along_axis(nearest, order, axis=1)].astype(np.int32)
 
+    def nearby_words(self, descriptors: np.ndarray, words: np.ndarray, count: int,
+                     ratio: float) -> tuple[np.ndarray, np.ndarray]:
+        """Multiple assignment (Jégou, Douze & Schmid, ECCV 2008, §5): further words for
+        `(N, D)` descriptors quantised to `(N,)` `words`, among the sibling leaves of each
+        word, at most `count − 1` per descriptor, nearest first, each no farther from the
+        descriptor than `ratio` times its own word's centre.
+
+        Returns `(feature (M,) int64, word (M,) int32)`: descriptor `feature[i]` is also
+        assigned to `word[i]`, grouped by descriptor. Greedy descent has already compared
+        the descriptor with every sibling of its leaf, so these are the leaves it nearly fell
+        into; leaves under another parent are not searched.
+        """
+        words = np.asarray(words, np.int64)
+        empty = (np.zeros(0, np.int64), np.zeros(0, np.int32))
+        if count <= 1 or not words.size:
+            return empty
+        parent, _ = self._parents_and_levels
+        node = self._leaf_of_word[words]
+        kids = self.children[np.maximum(parent[node], 0)]  # (N, k) siblings and the leaf itself
+        valid = (kids >= 0) & (self.words[np.maximum(kids, 0)] >= 0) & (parent[node] >= 0)[:, None]
+        safe = np.where(valid, kids, 0)
+        x = np.asarray(descriptors, np.float32)
+        d = self._center_sq_norms[safe] - 2.0 * np.einsum("nkd,nd->nk", self.centers[safe], x)
+        d += np.einsum("nd,nd->n", x, x)[:, None]
+        own = np.take_along_axis(d, np.argmax(kids == node[:, None], axis=1)[:, None], axis=1)
+        near = valid & (kids != node[:, None]) & (d <= (ratio ** 2) * np.maximum(own, 0.0))
+        d = np.where(near, d, np.inf)
+        take = min(count - 1, kids.shape[1])
+        order = np.argsort(d, axis=1, kind="stable")[:, :take]
+        chosen = np.take_along_axis(near, order, 1)
+        feature, column = np.nonzero(chosen)
+        return feature.astype(np.int64), self.words[kids[feature, order[feature, column]]].astype(np.int32)
+
+    @cached_property
+    def _leaf_of_word(self) -> np.ndarray:
+        """`(num_words,) int64`: the node of each word."""
+        leaves = np.flatnonzero(self.words >= 0)
+        out = np.zeros(self.num_words, np.int64)
+        out[self.words[leaves]] = leaves
+        return out
+
     def _word_cells(self, level: int) -> np.ndarray:
         parent, node_level = self._parents_and_levels
         cell = np.flatnonzero(self.words >= 0)

@@ -45,7 +45,7 @@ SEARCH_ROUTE = "/v1/search"
 #: Environment variable of prometheus-client's multiprocess mode (a folder shared by workers).
 MULTIPROCESS_ENV = "PROMETHEUS_MULTIPROC_DIR"
 #: Search stages reported in `timing_ms`, in order.
-SEARCH_STAGES = ("decode_extract", "quantize", "rank", "verify", "total")
+SEARCH_STAGES = ("decode_extract", "quantize", "rank", "verify", "expand", "total")
 #: Bucket bounds of the request and stage histograms, seconds (1 ms to 30 s).
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 #: Largest response body read for its error code or timings, bytes (the JSON ones are small).

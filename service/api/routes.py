@@ -311,6 +311,9 @@ def search(
                                                     "results.")] = True,
     verified_only: Annotated[bool, Query(description="Only hits confirmed by spatial verification (none "
                                                      "with `verify=none`).")] = False,
+    expand: Annotated[bool, Query(description="Query expansion: rank again with the features of the best "
+                                              "verified hits added, and verify the new candidates (no effect "
+                                              "with `verify=none`).")] = _S.expand,
     filters: Annotated[list[str] | None, Query(alias="filter", max_length=MAX_FILTER_TERMS,
                                               description="`key:value`, repeatable: only images whose metadata "
                                                           "has every such top-level key with that value "
@@ -331,7 +334,8 @@ def search(
     options = SearchOptions(top_k=top_k, verify=verify, matching=matching, shortlist=max(settings.shortlist, top_k),
                             scoring=_S.scoring.with_ranking(ranking),
                             verification=replace(_S.verification, min_inliers=min_inliers),
-                            metadata_filter=parse_filters(filters), verified_only=verified_only)
+                            metadata_filter=parse_filters(filters), verified_only=verified_only,
+                            expand=expand)
     if image_id is not None:
         if upload is not None:
             raise ApiError(422, "invalid_request", "give either an image or image_id, not both")

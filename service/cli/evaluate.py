@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import enum
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -31,6 +32,11 @@ class ReportFormat(str, enum.Enum):
     TABLE = "table"  # the summary table only (the JSON report with --report)
 
 
+def with_max_postings(options: SearchOptions, max_postings: int) -> SearchOptions:
+    """`options` with the ranking's posting cap set to `max_postings`."""
+    return replace(options, scoring=replace(options.scoring, max_postings=max_postings))
+
+
 @bench.callback()
 def bench_group() -> None:
     """Speed benchmarks."""
@@ -50,6 +56,12 @@ def eval_command(
     matching: MatchingMode = MatchingOption,
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
+    expand: bool = typer.Option(True, "--expand/--no-expand",
+                                help="Query expansion from the verified hits (on by default here; see `query`)."),
+    ranking_length: Optional[int] = typer.Option(
+        None, "--ranking-length", min=1,
+        help="Images ranked per query (default: the whole collection, verified hits first by inliers, then every "
+             "other image by bag-of-words score). mAP_at_100 in the report is the mAP of the rankings cut at 100."),
     report: Optional[Path] = typer.Option(None, help="Write the JSON report here."),
     rankings: Optional[Path] = typer.Option(None, help="Write the verified rankings (TSV) here."),
     plot: Optional[Path] = typer.Option(None, help="Draw precision-recall curves (PNG) here."),
@@ -66,7 +78,7 @@ def eval_command(
     from viewfinder.service.evaluation.report_table import eval_header, format_table
 
     options = EvaluationOptions(search=search_options(RANKING_LENGTH, verify, shortlist, min_inliers, matching, norm,
-                                                      ranking))
+                                                      ranking, expand), ranking_length=ranking_length)
     with reported_errors():
         result = evaluate(benchmarks, workdir, options, rankings, plot, progress=not quiet, index_location=index,
                           html_path=html)
@@ -96,12 +108,16 @@ def bench_ranking(
     seed: int = typer.Option(_R.seed, help="Seed of the synthetic words, signatures and geometry."),
     in_memory: bool = typer.Option(False, "--in-memory",
                                    help="Write nothing: time scoring alone on postings generated in memory."),
+    max_postings: int = typer.Option(_R.max_postings, min=0,
+                                     help="The ranking's cap on postings read per query, rarest words first "
+                                          "(0 = none)."),
 ) -> None:
     """Ranking latency and index size on a synthetic index; prints a JSON line last."""
     options = RankingBenchmarkOptions(num_images=num_images, words_per_image=words_per_image,
                                       num_words=num_words, num_queries=num_queries, law=law, zipf=zipf,
                                       hamming=RankingMode(ranking) is RankingMode.HAMMING,
-                                      code_dims=code_dims, seed=seed, in_memory=in_memory)
+                                      code_dims=code_dims, seed=seed, in_memory=in_memory,
+                                      max_postings=max_postings)
     result = run_ranking_benchmark(options, workdir, progress=True)
     typer.echo(json.dumps(result))
 
@@ -143,6 +159,9 @@ def bench_scale(
         None, "--distractor-images", help="A folder of photos unrelated to the benchmarks to draw the distractors' "
                                           "descriptors from (default: views of scikit-image's photos)."),
     workers: int = typer.Option(0, min=0, help="Extraction and distractor processes (0 = one per core)."),
+    max_postings: int = typer.Option(_S.scoring.max_postings, min=0,
+                                     help="The ranking's cap on postings read per query (0 = none); a cap of "
+                                          "c·N here reads the share of words c·10·N reads at ten times N images."),
     quiet: bool = QuietOption,
 ) -> None:
     """Quality, speed and size of one index of the benchmarks plus N synthetic distractors
@@ -154,8 +173,9 @@ def bench_scale(
                                                                run_scale_benchmark)
 
     options = ScaleBenchmarkOptions(num_distractors=distractors, seed=seed,
-                                    search=search_options(RANKING_LENGTH, verify, _S.shortlist, _S.min_inliers,
-                                                          _S.matching, _S.scoring.norm, ranking),
+                                    search=with_max_postings(search_options(RANKING_LENGTH, verify, _S.shortlist,
+                                                                            _S.min_inliers, _S.matching,
+                                                                            _S.scoring.norm, ranking), max_postings),
                                     build=BuildOptions(workers=workers), distractor_images=distractor_images)
     with reported_errors():
         result = run_scale_benchmark(benchmarks, workdir, options, progress=not quiet)

@@ -40,13 +40,17 @@ RankingOption = typer.Option(_S.scoring.ranking, "--ranking",
                              help="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
                                   "signatures; l2 norm only) or plain tf-idf.")
 
+ExpandOption = typer.Option(_S.expand, "--expand",
+                            help="Query expansion: rank again with the features of the best verified hits "
+                                 "added, and verify the new candidates (needs --verify ransac or hough).")
+
 
 def search_options(top_k: int, verify: VerifyMode, shortlist: int, min_inliers: int, matching: MatchingMode,
-                   norm: Norm, ranking: RankingMode | None = None) -> SearchOptions:
+                   norm: Norm, ranking: RankingMode | None = None, expand: bool = _S.expand) -> SearchOptions:
     """Map the search flags onto `SearchOptions` (defaults live there)."""
     return SearchOptions(top_k=top_k, verify=verify, shortlist=shortlist, matching=matching,
                          scoring=replace(_S.scoring.with_ranking(ranking or _S.scoring.ranking), norm=norm),
-                         verification=replace(_S.verification, min_inliers=min_inliers))
+                         verification=replace(_S.verification, min_inliers=min_inliers), expand=expand)
 
 
 def _roi(value: Optional[str]) -> Optional[Roi]:
@@ -176,6 +180,7 @@ def query(
     matching: MatchingMode = MatchingOption,
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
+    expand: bool = ExpandOption,
     roi: Optional[str] = typer.Option(None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."),
     as_json: bool = typer.Option(False, "--json", help="One JSON object per photo, shaped as the HTTP search "
                                                        "response, with the photo's path in query.path."),
@@ -190,7 +195,7 @@ def query(
     if as_json and as_tsv:
         raise typer.BadParameter("choose one of --json and --tsv")
     output = OutputFormat.JSON if as_json else OutputFormat.TSV if as_tsv else OutputFormat.TABLE
-    options = search_options(top_k, verify, shortlist, min_inliers, matching, norm, ranking)
+    options = search_options(top_k, verify, shortlist, min_inliers, matching, norm, ranking, expand)
     with reported_errors():
         paths = list(images or []) + (read_list(list_file) if list_file is not None else [])
         if not paths:

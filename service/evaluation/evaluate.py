@@ -31,17 +31,31 @@ from viewfinder.service.search.query import SearchOptions, VerifyMode
 from viewfinder.service.search.scoring import Norm
 from viewfinder.service.search.visual_index import VisualIndex
 
-#: Length of each ranking that is scored and written.
+#: Length of the rankings of `viewfinder bench scale` and of `eval --ranking-length`'s
+#: earlier default; `eval` now ranks the whole collection and also reports its metrics
+#: on the rankings cut at this length (`mAP_at_100`).
 RANKING_LENGTH = 100
 STAGES = ("decode_extract", "quantize", "rank", "verify", "total")
+#: Stages a query runs only with some options (`expand`).
+OPTIONAL_STAGES = ("expand",)
 
 
 @dataclass(frozen=True)
 class EvaluationOptions:
     """Settings of an evaluation run."""
 
-    search: SearchOptions = SearchOptions(top_k=RANKING_LENGTH)  # verification mode, shortlist…
+    # Verification mode, shortlist…; query expansion is on: an evaluation ranks far more
+    # than a search shows, and expansion is what finds the rest of a long relevant list.
+    search: SearchOptions = SearchOptions(top_k=RANKING_LENGTH, expand=True)
     build: BuildOptions = BuildOptions()  # how the index is built when missing
+    # Images ranked per query; None ranks the whole collection (the Oxford/Paris protocol):
+    # the verified hits first by inliers, then every other image with a positive
+    # bag-of-words score by that score.
+    ranking_length: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.ranking_length is not None and self.ranking_length < 1:
+            raise ValueError(f"ranking_length must be at least 1, got {self.ranking_length}")
 
 
 MODES = ("bow", "verified")
@@ -94,11 +108,12 @@ def query_features(benchmarks: list[Benchmark], workdir: Path, indexing: Indexin
 
 
 def run_queries(benchmarks: list[Benchmark], index: VisualIndex, features: dict[str, tuple[Features, float]],
-                options: SearchOptions, progress: bool) -> dict[str, list[QueryOutcome]]:
-    """Every query of every benchmark, searched without and with verification: `name → outcomes`
-    in query order."""
-    bow_options = replace(options, verify=VerifyMode.NONE, top_k=RANKING_LENGTH)
-    verified_options = replace(options, top_k=RANKING_LENGTH)
+                options: SearchOptions, progress: bool,
+                ranking_length: int = RANKING_LENGTH) -> dict[str, list[QueryOutcome]]:
+    """Every query of every benchmark, searched without and with verification, each ranking
+    `ranking_length` images: `name → outcomes` in query order."""
+    bow_options = replace(options, verify=VerifyMode.NONE, top_k=ranking_length)
+    verified_options = replace(options, top_k=ranking_length)
     out: dict[str, list[QueryOutcome]] = {}
     total = sum(len(b.queries) for b in benchmarks)
     bar = progress_bar(total=total, desc=f"queries ({options.verify.value})", unit="q", enabled=progress)
@@ -153,6 +168,12 @@ def is_ukbench_style(benchmark: Benchmark) -> bool:
         len({q.image, *q.relevant}) == NS_SCORE_DEPTH for q in benchmark.queries)
 
 
+def stage_percentiles(rows: list[QueryOutcome]) -> dict[str, dict[str, float]]:
+    """p50 and p95 of each stage of the verified searches `rows`, optional stages when run."""
+    stages = STAGES + tuple(s for s in OPTIONAL_STAGES if any(s in o.timing_ms for o in rows))
+    return {stage: percentiles([o.timing_ms.get(stage, 0.0) for o in rows]) for stage in stages}
+
+
 def percentiles(values: list[float]) -> dict[str, float]:
     a = np.asarray(values, np.float64)
     return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))} if a.size else {}
@@ -189,14 +210,15 @@ def _evaluate(benchmarks: list[Benchmark], index: VisualIndex, workdir: Path, op
         raise ValueError("the index holds other images; use a new --workdir (or an empty --index)")
     tree = index.require_tree()
     features = query_features(benchmarks, workdir, index.settings.indexing, options.build.workers, progress)
+    length = options.ranking_length or max(store.count_images(), 1)
     queries_start = time.perf_counter()
-    outcomes = run_queries(benchmarks, index, features, options.search, progress)
+    outcomes = run_queries(benchmarks, index, features, options.search, progress, length)
     query_seconds = time.perf_counter() - queries_start
 
-    report: dict[str, Any] = {"benchmarks": benchmark_figures(benchmarks, outcomes),
-                              "settings": search_settings(options.search, tree)}
+    report: dict[str, Any] = {"benchmarks": benchmark_figures(benchmarks, outcomes, cut=RANKING_LENGTH),
+                              "settings": search_settings(options.search, tree, options.ranking_length)}
     all_rows = [o for rows in outcomes.values() for o in rows]
-    report["timing_ms"] = {stage: percentiles([o.timing_ms[stage] for o in all_rows]) for stage in STAGES}
+    report["timing_ms"] = stage_percentiles(all_rows)
     size = store.size_bytes()
     report["index"] = {"images": store.count_images(), "bytes": size,
                        "bytes_per_image": (size / max(store.count_images(), 1)) if size else None,
@@ -228,8 +250,10 @@ def benchmark_curves(benchmarks: list[Benchmark], outcomes: dict[str, list[Query
     return curves
 
 
-def search_settings(options: SearchOptions, tree: VocabularyTree) -> dict[str, Any]:
-    """The `settings` of a report: how the queries were answered."""
+def search_settings(options: SearchOptions, tree: VocabularyTree,
+                    ranking_length: int | None = RANKING_LENGTH) -> dict[str, Any]:
+    """The `settings` of a report: how the queries were answered (`ranking_length` None:
+    the whole collection, reported as "all")."""
     return {"verify": options.verify.value, "shortlist": options.shortlist, "min_inliers": options.min_inliers,
             "norm": options.scoring.norm.value,
             # Hamming embedding as asked for and as the tree allows (postings may still lack
@@ -238,19 +262,28 @@ def search_settings(options: SearchOptions, tree: VocabularyTree) -> dict[str, A
                             and options.scoring.norm is Norm.L2),
             "hamming_threshold": options.scoring.hamming_threshold,
             "burstiness": options.scoring.burstiness,
+            "inter_burstiness": options.scoring.inter_burstiness,
             "tfidf_weight": options.scoring.tfidf_weight,
+            "multiple_assignment": options.scoring.multiple_assignment,
+            "max_postings": options.scoring.max_postings,
             "matching": options.matching.value if tree.code is not None else "words",
-            "vocabulary_words": tree.num_words, "ranking_length": RANKING_LENGTH}
+            "expand": options.expand, "expansion_hits": options.expansion.hits,
+            "vocabulary_words": tree.num_words,
+            "ranking_length": "all" if ranking_length is None else ranking_length}
 
 
-def benchmark_figures(benchmarks: list[Benchmark], outcomes: dict[str, list[QueryOutcome]]) -> dict[str, Any]:
-    """`name → {bow, verified} → metrics` of a report (see the README for the metrics)."""
+def benchmark_figures(benchmarks: list[Benchmark], outcomes: dict[str, list[QueryOutcome]],
+                      cut: int | None = None) -> dict[str, Any]:
+    """`name → {bow, verified} → metrics` of a report (see the README for the metrics); with
+    `cut`, also `mAP_at_<cut>`, the mAP of the rankings cut at `cut` images."""
     out: dict[str, Any] = {}
     for b in benchmarks:
         rows = outcomes[b.name]
         entry = {}
         for stage in MODES:
             summary = summarise(b, [getattr(o, stage) for o in rows], qualified=True)
+            if cut is not None:
+                summary[f"mAP_at_{cut}"] = summarise(b, [getattr(o, stage)[:cut] for o in rows], qualified=True)["mAP"]
             if not is_ukbench_style(b):
                 summary["ns_score"] = None  # a count in the top 4 means nothing for other group sizes
             if b.homographies:

@@ -55,7 +55,7 @@ from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
 from viewfinder.service.search.query import SearchOptions, rank
 from viewfinder.service.search.scoring import (ScoringOptions, feature_word_positions, query_vector, score_hamming,
-                                               score_postings, top_candidates)
+                                               score_postings, top_candidates, within_budget)
 from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
@@ -94,6 +94,7 @@ class RankingBenchmarkOptions:
     # Write nothing: generate each query's postings in memory from the same laws and time
     # the scoring and shortlist alone (for sizes whose index does not fit the machine).
     in_memory: bool = False
+    max_postings: int = ScoringOptions().max_postings  # the ranking's cap on postings read per query (0: none)
 
     def __post_init__(self) -> None:
         if self.law not in ("measured", "zipf"):
@@ -196,7 +197,7 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
 
         with store.read() as reader:
             snapshot = load_snapshot(reader, num_words)
-        scoring = ScoringOptions(hamming=options.hamming)
+        scoring = ScoringOptions(hamming=options.hamming, max_postings=options.max_postings)
         latencies, cpu, postings, occurrences, passed, pairs = [], [], [], [], [], []
         for i in range(options.num_queries + 10):
             query = draw(n)
@@ -288,11 +289,12 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
     norm = float(np.sqrt((rate * idf ** 2).sum()))  # f(tf)² = tf for the default tf^0.5
     norms, alive = np.full(size, norm), np.ones(size, bool)
     more = np.divide(presence - rate * np.exp(-rate), presence, out=np.zeros(num_words), where=presence > 0)
-    scoring = ScoringOptions(hamming=options.hamming)
-    latencies, cpu, postings, occurrences = [], [], [], []
+    scoring = ScoringOptions(hamming=options.hamming, max_postings=options.max_postings)
+    latencies, cpu, postings, occurrences, words_read = [], [], [], [], []
     for i in range(options.num_queries + 2):
         query = draw(n)
-        vector = query_vector(query, idf, weighting, scoring.norm)
+        weighted = query_vector(query, idf, weighting, scoring.norm)
+        vector = within_budget(weighted, size, scoring.max_postings)
         pk_parts, tf_parts, index_parts = [], [], []
         for j, w in enumerate(vector.words):
             gaps = rng.geometric(max(presence[w], 1.0 / size), int(1.2 * df[w]) + 16)
@@ -319,6 +321,7 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
             cpu.append(elapsed_cpu)
             postings.append(pks.size)
             occurrences.append(int(tfs.sum()))
+            words_read.append(vector.words.size / max(weighted.words.size, 1))
     lat = np.asarray(latencies)
     return {"num_images": size, "words_per_image": n, "num_words": num_words, "law": options.law,
             "zipf": options.zipf if options.law == "zipf" else None, "ranking": scoring.ranking.value,
@@ -331,6 +334,7 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
                                    "max": int(np.max(postings))},
             "mean_postings_per_query": int(np.mean(postings)),
             "occurrences_per_query": int(np.mean(occurrences)),
+            "max_postings": options.max_postings, "share_of_words_read": round(float(np.mean(words_read)), 4),
             "flip_probability": options.flip_probability if options.hamming else None,
             "stop_words": int(np.count_nonzero((df > 0) & (idf == 0))),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}

@@ -59,8 +59,8 @@ from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
 from viewfinder.service.evaluation.demo_collection import (DEMO_PHOTOS, DemoCollectionOptions, load_photo,
                                                            random_homography)
-from viewfinder.service.evaluation.evaluate import (RANKING_LENGTH, STAGES, benchmark_figures, percentiles,
-                                                   query_features, run_queries, search_settings)
+from viewfinder.service.evaluation.evaluate import (RANKING_LENGTH, benchmark_figures, query_features, run_queries,
+                                                   search_settings, stage_percentiles)
 from viewfinder.service.evaluation.report_table import format_number, format_table
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
@@ -506,7 +506,7 @@ def _run(benchmarks: list[Benchmark], files: list[tuple[str, Path]], distractor_
         "distractor_source": manifest["config"]["distractor_source"],
         "noise_sigma": options.distractors.noise_sigma}}
     all_rows = [o for rows in outcomes.values() for o in rows]
-    report["timing_ms"] = {stage: percentiles([o.timing_ms[stage] for o in all_rows]) for stage in STAGES}
+    report["timing_ms"] = stage_percentiles(all_rows)
 
     num_images = store.count_images()
     size = store.size_bytes()

@@ -154,11 +154,12 @@ def _vote(
 
 
 def pose_peak(query_keypoints: np.ndarray, db_keypoints: np.ndarray, matches: np.ndarray,
-              db_size: tuple[float, float], options: HoughOptions = HoughOptions()) -> int:
-    """Votes in the fullest bin of the 4-D pose histogram of :func:`verify_hough` (16 votes
-    per match, at most one per bin): the most tentative matches that agree on one
-    similarity pose within a bin's widths. A cheap bound to reject hopeless candidates
-    before robust fitting: random matches spread their votes over thousands of bins.
+              db_size: tuple[float, float], options: HoughOptions = HoughOptions()) -> np.ndarray:
+    """The tentative matches in the fullest bin of the 4-D pose histogram of
+    :func:`verify_hough` (16 votes per match, at most one per bin): the most matches that
+    agree on one similarity pose within a bin's widths. Their number is a cheap bound to
+    reject hopeless candidates before robust fitting (random matches spread their votes
+    over thousands of bins), and they are a consistent group to seed a fit with.
 
     Args:
         query_keypoints, db_keypoints: ``(N, 4)`` / ``(M, 4)`` ``[x, y, size, angle_deg]``
@@ -166,13 +167,19 @@ def pose_peak(query_keypoints: np.ndarray, db_keypoints: np.ndarray, matches: np
         matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
         db_size: database image ``(width, height)``, pixels.
         options: bin widths and the scale-ratio limit.
+
+    Returns:
+        ``(P,) int64`` sorted indices into ``matches``; empty when none votes.
     """
     matches = np.asarray(matches).reshape(-1, 2)
     if not len(matches):
-        return 0
+        return np.zeros(0, np.int64)
     votes = _vote(np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]],
                   np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]], db_size, options)
-    return int(votes.bin_counts.max()) if votes.bin_counts.size else 0
+    if not votes.bin_counts.size:
+        return np.zeros(0, np.int64)
+    in_peak = np.flatnonzero(votes.bins == int(np.argmax(votes.bin_counts)))
+    return np.unique(votes.match_index[in_peak // 16]).astype(np.int64)
 
 
 def _peaks(bin_counts: np.ndarray, options: HoughOptions) -> np.ndarray:

@@ -26,17 +26,19 @@ from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.descriptor_matching import match_descriptors
 from viewfinder.service.search.matching import tentative_matches
 from viewfinder.service.search.metadata_filter import MetadataFilter
-from viewfinder.service.search.query_terms import (QueryTerms, features_terms, indexed_image_terms,
+from viewfinder.service.search.expansion import ExpansionOptions, expansion_hits, features_in_view
+from viewfinder.service.search.query_terms import (IndexedFeatures, QueryTerms, features_terms, indexed_image_terms,
                                                    signatures_in_postings)
 from viewfinder.service.search.region import Roi
-from viewfinder.service.search.scoring import (Norm, Ranking, ScoringOptions, feature_word_positions,
-                                               query_vector, score_hamming, score_postings,
-                                               top_candidates)
+from viewfinder.service.search.scoring import (Norm, QueryVector, Ranking, ScoringOptions,
+                                               feature_word_positions, query_vector, score_hamming,
+                                               score_postings, top_candidates, within_budget)
 from viewfinder.service.search.snapshot import IndexSnapshot
 from viewfinder.service.search.verification import (Verification, VerificationOptions, project_outline,
                                                     verify_matches)
 from viewfinder.storage.catalogue import ImageRecord
 from viewfinder.storage.index_store import IndexReader
+from viewfinder.storage.inverted_file import Postings
 
 
 class VerifyMode(str, Enum):
@@ -72,6 +74,10 @@ class SearchOptions:
     # shortlist taken from those that pass (their records are read anyway, in one query).
     filter_pool: int = 2000
     verified_only: bool = False  # leave out hits that verification did not confirm
+    # Average query expansion from the verified hits (`viewfinder.service.search.expansion`):
+    # rank again with their features added, verify the new shortlist's unverified candidates.
+    expand: bool = False
+    expansion: ExpansionOptions = ExpansionOptions()
 
     def __post_init__(self) -> None:
         # Plain strings are accepted and checked: ValueError names the bad value.
@@ -126,33 +132,55 @@ def order_candidates(bow_scores: np.ndarray, num_inliers: np.ndarray, min_inlier
 
 def rank(reader: IndexReader, snapshot: IndexSnapshot, query_words: np.ndarray, shortlist: int,
          weighting: WeightingOptions, options: ScoringOptions = ScoringOptions(),
-         query_signatures: np.ndarray | None = None, own_pk: int | None = None) -> Ranking:
-    """The `shortlist` best images for a query given by its `(N,) int32` visual words.
+         query_signatures: np.ndarray | None = None, indexed: Sequence[IndexedFeatures] = ()) -> Ranking:
+    """The `shortlist` best images for a query given by its `(N,) int32` visual words and
+    the `indexed` features of images already in the index (an indexed image searched for,
+    or the verified hits of query expansion), whose words join the query's.
 
-    With `query_signatures` `(N,) uint64` (the query features' Hamming signatures), and
-    when `options.hamming` is on, the norm is L2 and every posting read carries
-    signatures, images are scored by Hamming embedding (plus `options.tfidf_weight` times
-    their tf-idf cosine); otherwise by tf-idf. A query that is the indexed image `own_pk`
-    takes its signatures from its own postings, among those read.
+    With `query_signatures` `(N,) uint64` (the query features' Hamming signatures, not
+    needed when `N = 0`), and when `options.hamming` is on, the norm is L2 and every
+    posting read carries signatures, images are scored by Hamming embedding (plus
+    `options.tfidf_weight` times their tf-idf cosine); otherwise by tf-idf. The `indexed`
+    features take their signatures from their images' postings, among those read. At most
+    `options.max_postings` postings are read, of the rarest words (`within_budget`).
     """
     norm = Norm(options.norm)
-    query = query_vector(query_words, snapshot.idf, weighting, norm)
+    query_words = np.asarray(query_words)
+    words = np.concatenate([query_words, *(f.kept_words for f in indexed)]) if indexed else query_words
+    query = within_budget(query_vector(words, snapshot.idf, weighting, norm), snapshot.num_images,
+                          options.max_postings)
     if not query.words.size:
         return Ranking.empty()
     postings = reader.read_postings(query.words)
     norms = snapshot.norms(norm is Norm.L1)
-    if query_signatures is None and own_pk is not None and options.hamming and norm is Norm.L2:
-        query_signatures = signatures_in_postings(postings, own_pk, feature_word_positions(query, query_words))
-    if (options.hamming and norm is Norm.L2 and query_signatures is not None
-            and postings.signatures is not None):
+    signatures = None
+    if options.hamming and norm is Norm.L2 and postings.signatures is not None:
+        signatures = _ranking_signatures(postings, query, query_words, query_signatures, indexed)
+    positions = feature_word_positions(query, words)
+    if signatures is not None:
         # One pass: the Hamming votes plus `options.tfidf_weight` times the tf-idf cosine.
-        scores = score_hamming(query, feature_word_positions(query, query_words), query_signatures,
-                               postings.word_index, postings.image_pks, postings.tfs, postings.signatures,
-                               norms, snapshot.alive, weighting, options)
+        scores = score_hamming(query, positions, signatures, postings.word_index, postings.image_pks,
+                               postings.tfs, postings.signatures, norms, snapshot.alive, weighting, options)
     else:
         scores = score_postings(query, postings.word_index, postings.image_pks, postings.tfs, norms,
                                 snapshot.alive, weighting, norm)
     return top_candidates(scores, shortlist, int(postings.image_pks.size))
+
+
+def _ranking_signatures(postings: Postings, query: QueryVector, query_words: np.ndarray,
+                        query_signatures: np.ndarray | None,
+                        indexed: Sequence[IndexedFeatures]) -> np.ndarray | None:
+    """The signatures of the query's features then of every `indexed` feature, in the
+    order of `rank`'s words; None when one of them is not known."""
+    if query_words.size and query_signatures is None:
+        return None
+    parts = [np.asarray(query_signatures, np.uint64)] if query_words.size else []
+    for features in indexed:
+        own = signatures_in_postings(postings, features.pk, feature_word_positions(query, features.words))
+        if own is None:
+            return None
+        parts.append(own[features.keep])
+    return np.concatenate(parts) if parts else np.zeros(0, np.uint64)
 
 
 #: A query's matrix products are small (tens of query rows against a cell's codes), so BLAS
@@ -184,8 +212,15 @@ def _run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTre
     t = time.perf_counter()
     words = tree.quantize(features.descriptors)
     signatures = tree.signatures(features.descriptors, words) if options.scoring.hamming else None
+    extra_words = extra_signatures = None
+    if options.scoring.multiple_assignment > 1:
+        feature, extra_words = tree.nearby_words(features.descriptors, words, options.scoring.multiple_assignment,
+                                                 options.scoring.assignment_ratio)
+        if signatures is not None:
+            extra_signatures = tree.signatures(features.descriptors[feature], extra_words)
     timing["quantize"] = (time.perf_counter() - t) * 1e3
-    return run_terms(reader, snapshot, tree, weighting, features_terms(features, words, signatures), options,
+    return run_terms(reader, snapshot, tree, weighting,
+                     features_terms(features, words, signatures, extra_words, extra_signatures), options,
                      timing, executor)
 
 
@@ -210,35 +245,62 @@ def run_indexed_query(reader: IndexReader, snapshot: IndexSnapshot, tree: Vocabu
 def run_terms(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree, weighting: WeightingOptions,
               terms: QueryTerms, options: SearchOptions, timing: dict[str, float],
               executor: Executor | None = None, exclude: frozenset[int] = frozenset()) -> SearchResult:
-    """Rank, filter, verify and order for a quantised query (`terms`); `timing` holds the
-    stages already run; images of pk in `exclude` are never hits."""
+    """Rank, filter, verify (and with `options.expand`, expand, rank and verify again) and
+    order for a quantised query (`terms`); `timing` holds the stages already run; images of
+    pk in `exclude` are never hits."""
     t = time.perf_counter()
     verifying = options.verify is not VerifyMode.NONE
     shortlist = max(options.top_k, options.shortlist if verifying else options.top_k)
     pool = max(shortlist, options.filter_pool) if options.metadata_filter else shortlist
-    ranking = rank(reader, snapshot, terms.words, pool + len(exclude), weighting, options.scoring,
-                   terms.signatures, terms.own_pk)
+    if terms.own_pk is None:
+        words, signatures, indexed = terms.ranking_words, terms.ranking_signatures, ()
+    else:  # an indexed image: its words and signatures are its postings'
+        words, signatures, indexed = np.zeros(0, np.int32), None, (IndexedFeatures.every(terms.own_pk, terms.words),)
+
+    def ranked(extra: Sequence[IndexedFeatures] = ()) -> Ranking:
+        return rank(reader, snapshot, words, pool + len(exclude), weighting, options.scoring, signatures,
+                    (*indexed, *extra))
+
+    def shortlisted(ranking: Ranking) -> tuple[np.ndarray, np.ndarray, dict[int, ImageRecord]]:
+        """The best `shortlist` candidates that pass the filter: pks, scores, records."""
+        # One read serves the filter, verification (image sizes) and the hits.
+        records = reader.images_by_pk(ranking.pks.tolist(), live_only=True)
+        pks, bow = ranking.pks, ranking.scores
+        if exclude or options.metadata_filter:
+            keep = np.array([int(pk) not in exclude and int(pk) in records
+                             and options.metadata_filter.matches(records[int(pk)].metadata) for pk in pks], bool)
+            pks, bow = pks[keep][:shortlist], bow[keep][:shortlist]
+        return pks, bow, records
+
+    ranking = ranked()
     timing["rank"] = (time.perf_counter() - t) * 1e3
     t = time.perf_counter()
-    pks, bow = ranking.pks, ranking.scores
-    # One read serves the filter, verification (image sizes) and the hits.
-    records = reader.images_by_pk(pks.tolist(), live_only=True)
-    if exclude or options.metadata_filter:
-        keep = np.array([int(pk) not in exclude and int(pk) in records
-                         and options.metadata_filter.matches(records[int(pk)].metadata) for pk in pks], bool)
-        pks, bow = pks[keep][:shortlist], bow[keep][:shortlist]
-    num_inliers = np.zeros(pks.size, np.int64)
-    transforms: list[np.ndarray | None] = [None] * pks.size
-    if verifying and pks.size:
-        candidates = [int(pk) for pk in pks[: options.shortlist] if int(pk) in records]
-        matches = _tentative_matches(reader, tree, terms, candidates, options)
-        position = {int(pk): i for i, pk in enumerate(pks)}
-        found = verify_candidates(
-            [(pk, *matches[pk], (records[pk].width, records[pk].height)) for pk in candidates if pk in matches],
-            options, terms, executor)
-        for pk, result in found.items():
-            num_inliers[position[pk]], transforms[position[pk]] = result.num_inliers, result.query_from_db
+    pks, bow, records = shortlisted(ranking)
+    found: dict[int, Verification] = {}
+    if verifying:
+        found = _verify_shortlist(reader, tree, terms, pks, records, options, executor)
     timing["verify"] = (time.perf_counter() - t) * 1e3
+    num_inliers = np.array([found[int(pk)].num_inliers if int(pk) in found else 0 for pk in pks], np.int64)
+    if verifying and options.expand:
+        t = time.perf_counter()
+        sources = expansion_hits(num_inliers, options.min_inliers, options.expansion.hits)
+        if sources.size:
+            extra = _expansion_features(reader, terms, [int(pks[i]) for i in sources],
+                                        [found[int(pks[i])].query_from_db for i in sources], options.expansion)
+            first_pks, first_bow = pks, bow
+            pks, bow, more = shortlisted(ranked(extra))
+            records.update(more)
+            # The expanded shortlist's candidates not verified yet.
+            new = np.array([pk for pk in pks[: options.shortlist].tolist() if pk not in found], np.int64)
+            found.update(_verify_shortlist(reader, tree, terms, new, records, options, executor))
+            # Verified hits of the first ranking that the expanded one left out stay hits.
+            expanded = set(pks.tolist())
+            left_out = np.array([i for i, pk in enumerate(first_pks.tolist()) if pk in found and pk not in expanded
+                                 and found[pk].num_inliers >= options.min_inliers], np.int64)
+            pks, bow = np.r_[pks, first_pks[left_out]], np.r_[bow, first_bow[left_out]]
+            num_inliers = np.array([found[int(pk)].num_inliers if int(pk) in found else 0 for pk in pks], np.int64)
+        timing["expand"] = (time.perf_counter() - t) * 1e3
+    transforms = [found[int(pk)].query_from_db if int(pk) in found else None for pk in pks]
     order, score = order_candidates(bow, num_inliers, options.min_inliers)
     hits = [_hit(records[int(pks[i])], float(score[i]), float(bow[i]), int(num_inliers[i]), transforms[i],
                  options.min_inliers) for i in (order if options.verified_only else order[: options.top_k])
@@ -247,6 +309,35 @@ def run_terms(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree
         hits = [h for h in hits if h.verified]
     timing["total"] = sum(v for k, v in timing.items())
     return SearchResult(hits[: options.top_k], timing, terms.num_features, terms.width, terms.height)
+
+
+def _verify_shortlist(reader: IndexReader, tree: VocabularyTree, terms: QueryTerms, pks: np.ndarray,
+                      records: dict[int, ImageRecord], options: SearchOptions,
+                      executor: Executor | None) -> dict[int, Verification]:
+    """Verification of the first `options.shortlist` of the candidates `pks`, by pk."""
+    candidates = [int(pk) for pk in pks[: options.shortlist] if int(pk) in records]
+    if not candidates:
+        return {}
+    matches = _tentative_matches(reader, tree, terms, candidates, options)
+    return verify_candidates(
+        [(pk, *matches[pk], (records[pk].width, records[pk].height)) for pk in candidates if pk in matches],
+        options, terms, executor)
+
+
+def _expansion_features(reader: IndexReader, terms: QueryTerms, pks: list[int], transforms: list[np.ndarray],
+                        options: ExpansionOptions) -> list[IndexedFeatures]:
+    """The features of the verified hits `pks` that their `transforms` (query_from_db) map
+    inside the query image (`viewfinder.service.search.expansion`)."""
+    stored = reader.keypoints(pks)
+    out = []
+    for pk, transform in zip(pks, transforms):
+        if pk not in stored or transform is None or pk == terms.own_pk:
+            continue
+        geometry, words = stored[pk]
+        keep = features_in_view(geometry, transform, terms.width, terms.height, options.margin)
+        if keep.size:
+            out.append(IndexedFeatures(pk, words, keep))
+    return out
 
 
 #: A candidate to verify: pk, its keypoints `(M, 4)`, tentative matches `(K, 2)`, `(width, height)`.

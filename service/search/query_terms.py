@@ -38,6 +38,19 @@ class QueryTerms:
     descriptors: np.ndarray | None = None
     codes: np.ndarray | None = None
     own_pk: int | None = None
+    # Multiple assignment: further (word, signature) entries of the query's features for ranking.
+    extra_words: np.ndarray | None = None
+    extra_signatures: np.ndarray | None = None
+
+    @property
+    def ranking_words(self) -> np.ndarray:
+        return self.words if self.extra_words is None else np.concatenate([self.words, self.extra_words])
+
+    @property
+    def ranking_signatures(self) -> np.ndarray | None:
+        if self.signatures is None or self.extra_signatures is None:
+            return self.signatures
+        return np.concatenate([self.signatures, self.extra_signatures])
 
     @property
     def num_features(self) -> int:
@@ -66,10 +79,31 @@ def indexed_image_terms(reader: IndexReader, pk: int, record: ImageRecord, max_s
                       detection_scale(record.width, record.height, max_side), codes=codes, own_pk=pk)
 
 
-def features_terms(features: Features, words: np.ndarray, signatures: np.ndarray | None) -> QueryTerms:
+def features_terms(features: Features, words: np.ndarray, signatures: np.ndarray | None,
+                   extra_words: np.ndarray | None = None, extra_signatures: np.ndarray | None = None) -> QueryTerms:
     """The terms of an upload's `features`, quantised to `words`."""
     return QueryTerms(features.keypoints, words, signatures, features.width, features.height, features.scale,
-                      descriptors=features.descriptors)
+                      descriptors=features.descriptors, extra_words=extra_words, extra_signatures=extra_signatures)
+
+
+@dataclass(frozen=True)
+class IndexedFeatures:
+    """Features of an indexed image that join a query's ranking: the image `pk`, all its
+    words `(M,) int32` in keypoint order and `keep` `(K,) int64`, the features that join.
+    Their signatures are read from the image's own postings (`signatures_in_postings`),
+    which need every feature of a kept word: hence all the words, not only the kept ones."""
+
+    pk: int
+    words: np.ndarray
+    keep: np.ndarray
+
+    @classmethod
+    def every(cls, pk: int, words: np.ndarray) -> IndexedFeatures:
+        return cls(pk, np.asarray(words), np.arange(np.size(words)))
+
+    @property
+    def kept_words(self) -> np.ndarray:
+        return self.words[self.keep]
 
 
 def signatures_in_postings(postings: Postings, pk: int, positions: np.ndarray) -> np.ndarray | None:

@@ -48,6 +48,14 @@ class RansacOptions:
     refine: bool = True
     # Most least-squares rounds of the polishing step; rounds.
     refine_iterations: int = 5
+    # When the homography fit gives no model or an implausible one, fit an affine map
+    # instead (then polished as above on every match), on the matches of the fullest Hough
+    # pose bin when the caller has them (`verify_matches` with its prefilter): few true
+    # matches among many false ones let the 8-dof sample fold into an implausible model,
+    # and the pose bin holds them nearly without the false ones, so the fit is quick. Two
+    # smvs-dvd covers among 100,000 distractors had 20 matches in that bin and an
+    # implausible MAGSAC homography, and verified this way.
+    affine_fallback: bool = True
 
     def __post_init__(self) -> None:
         if self.model not in RANSAC_MODELS:
@@ -60,6 +68,7 @@ def verify_ransac(
     matches: np.ndarray,
     db_size: tuple[float, float],
     options: RansacOptions = RansacOptions(),
+    fallback_seed: np.ndarray | None = None,
 ) -> Verification:
     """Fit a transform from the database image to the query by robust sampling.
 
@@ -70,12 +79,16 @@ def verify_ransac(
         matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
         db_size: database image ``(width, height)``, pixels.
         options: estimator settings.
+        fallback_seed: ``(P,)`` indices into ``matches`` that the affine fallback fits
+            (``RansacOptions.affine_fallback``), e.g. the fullest Hough pose bin's; every
+            match when None.
 
     Returns:
         A :class:`~service.geometry.Verification` over the ``K`` matches. No model
         (zero inliers) when there are too few matches for a minimal sample (4 for a
         homography, 3 for an affine map), when the estimator fails, or when the model is
-        not plausible.
+        not plausible (a homography's failure is first retried with an affine map, see
+        ``RansacOptions.affine_fallback``).
     """
     matches = np.asarray(matches).reshape(-1, 2)
     num_matches = len(matches)
@@ -85,33 +98,12 @@ def verify_ransac(
 
     query_xy = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0], :2]
     db_xy = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1], :2]
-    try:
-        if options.model == "homography":
-            model, _ = cv2.findHomography(
-                db_xy,
-                query_xy,
-                options.method,
-                options.threshold_px,
-                maxIters=options.max_iters,
-                confidence=options.confidence,
-            )
-        else:
-            affine, _ = cv2.estimateAffine2D(
-                db_xy,
-                query_xy,
-                method=options.method,
-                ransacReprojThreshold=options.threshold_px,
-                maxIters=options.max_iters,
-                confidence=options.confidence,
-            )
-            model = None if affine is None else np.vstack([affine, [0.0, 0.0, 1.0]])
-    except cv2.error:
-        # Degenerate input (for example all points coincident) is an expected failure.
-        return Verification.none(num_matches)
-    if model is None or not np.all(np.isfinite(model)) or abs(model[2, 2]) < 1e-12:
-        return Verification.none(num_matches)
-    query_from_db = np.asarray(model, dtype=np.float64) / model[2, 2]
-    if not is_plausible(query_from_db, db_size[0], db_size[1]):
+    query_from_db = _robust_fit(options.model, db_xy, query_xy, db_size, options)
+    if query_from_db is None and options.model == "homography" and options.affine_fallback:
+        seed = np.arange(num_matches) if fallback_seed is None else np.asarray(fallback_seed, np.int64)
+        if seed.size >= 3:
+            query_from_db = _robust_fit("affine", db_xy[seed], query_xy[seed], db_size, options)
+    if query_from_db is None:
         return Verification.none(num_matches)
 
     if options.refine:
@@ -123,3 +115,25 @@ def verify_ransac(
     return Verification(
         num_inliers=int(inliers.sum()), query_from_db=query_from_db, inliers=inliers
     )
+
+
+def _robust_fit(model: str, db_xy: np.ndarray, query_xy: np.ndarray, db_size: tuple[float, float],
+                options: RansacOptions) -> np.ndarray | None:
+    """The plausible `(3, 3)` query_from_db that OpenCV's robust estimator fits to the
+    `(K, 2)` point pairs with a `model` ("homography" or "affine"), or None."""
+    try:
+        if model == "homography":
+            fitted, _ = cv2.findHomography(db_xy, query_xy, options.method, options.threshold_px,
+                                           maxIters=options.max_iters, confidence=options.confidence)
+        else:
+            affine, _ = cv2.estimateAffine2D(db_xy, query_xy, method=options.method,
+                                             ransacReprojThreshold=options.threshold_px,
+                                             maxIters=options.max_iters, confidence=options.confidence)
+            fitted = None if affine is None else np.vstack([affine, [0.0, 0.0, 1.0]])
+    except cv2.error:
+        # Degenerate input (for example all points coincident) is an expected failure.
+        return None
+    if fitted is None or not np.all(np.isfinite(fitted)) or abs(fitted[2, 2]) < 1e-12:
+        return None
+    query_from_db = np.asarray(fitted, dtype=np.float64) / fitted[2, 2]
+    return query_from_db if is_plausible(query_from_db, db_size[0], db_size[1]) else None

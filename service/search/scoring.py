@@ -13,8 +13,13 @@ and a database feature vote only when they share the word and their signatures d
 at most `hamming_threshold` bits, with weight `idf² · exp(−h²/σ²)` (Jégou et al., IJCV
 2010, §4); with `burstiness`, the votes of one query feature in one image are divided by
 the square root of their number (intra-image burstiness, Jégou, Douze & Schmid, CVPR 2009,
-§4.1). Scores are normalised by the images' and the query's L2 norms, as in tf-idf, and
+§4.1), and with `inter_burstiness` one of a vote's two idf factors becomes the query
+feature's own, `ln(N / n)` for a feature that votes in `n` of the `N` images (inter-image
+burstiness, same paper, §4.2: a feature matching everywhere is as weak as a frequent word).
+Scores are normalised by the images' and the query's L2 norms, as in tf-idf, and
 `tfidf_weight` times the tf-idf cosine is added in the same pass (see `ScoringOptions`).
+`within_budget` caps a query's cost: past `max_postings`, its most frequent words are left
+out.
 
 Pure: arrays in, arrays out; reading the postings is the caller's.
 """
@@ -53,10 +58,21 @@ class ScoringOptions:
     hamming_threshold: int = 24  # bits (of 64) two features of a word may differ in and still vote
     hamming_sigma: float = 16.0  # σ of the vote weight exp(−h²/σ²)
     burstiness: bool = True  # a query feature's votes in one image count √n, not n
+    # Inter-image burstiness: a query feature that votes in n of the N images weighs
+    # log(N / n) instead of its word's idf in one of its votes' two idf factors.
+    inter_burstiness: bool = True
     # With Hamming embedding, this much of the tf-idf cosine is added to each score: it keeps
     # the weak evidence of a strongly distorted view whose descriptors all fail the Hamming
     # test (oxford-affine's 50–60° viewpoint pairs, which no verifier can confirm either).
     tfidf_weight: float = 0.1
+    # Multiple assignment of the query's descriptors: each also votes in up to this many − 1
+    # sibling leaves no farther than `assignment_ratio` times its own word's centre.
+    multiple_assignment: int = 1
+    assignment_ratio: float = 1.2
+    # A cap on a query's cost: it reads the postings of its rarest words only, as many as
+    # add up to at most this many postings (0: every weighted word). Reached only past
+    # about 2.5·10⁵ images (a real photo reads about 12 postings per indexed image).
+    max_postings: int = 3_000_000
 
     @property
     def ranking(self) -> RankingMode:
@@ -75,6 +91,10 @@ class ScoringOptions:
             raise ValueError(f"hamming_sigma must be positive, got {self.hamming_sigma}")
         if not self.tfidf_weight >= 0:
             raise ValueError(f"tfidf_weight must be non-negative, got {self.tfidf_weight}")
+        if self.multiple_assignment < 1 or not self.assignment_ratio >= 1:
+            raise ValueError("multiple_assignment must be at least 1 and assignment_ratio at least 1")
+        if self.max_postings < 0:
+            raise ValueError(f"max_postings must be non-negative, got {self.max_postings}")
 
 
 @dataclass(frozen=True)
@@ -111,6 +131,25 @@ def query_vector(query_words: np.ndarray, idf_of_word: np.ndarray, weighting: We
     words, word_idf, q = words[keep], word_idf[keep], q[keep]
     total = np.abs(q).sum() if Norm(norm) is Norm.L1 else np.sqrt((q * q).sum())
     return QueryVector(words, word_idf, q / total if total > 0 else q)
+
+
+def within_budget(query: QueryVector, num_images: int, max_postings: int) -> QueryVector:
+    """`query` without its most frequent words, so that the postings it reads add up to at
+    most `max_postings`; every word when `max_postings` is 0.
+
+    A word's postings are its df, `num_images · e^(−idf)` under the frozen idf (`ln(N / df)`).
+    Words are kept rarest first: the frequent words a budget drops weigh least (`idf²`);
+    it is a stop list decided per query by its cost.
+    """
+    if not max_postings or not query.words.size:
+        return query
+    df = num_images * np.exp(-query.idf)
+    if df.sum() <= max_postings:
+        return query
+    order = np.argsort(-query.idf, kind="stable")
+    keep = np.zeros(query.words.size, bool)
+    keep[order[np.cumsum(df[order]) <= max_postings]] = True
+    return QueryVector(query.words[keep], query.idf[keep], query.weights[keep])
 
 
 def score_postings(query: QueryVector, word_index: np.ndarray, image_pks: np.ndarray, tfs: np.ndarray,
@@ -205,8 +244,11 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
         posting_weight = np.zeros(num_postings)
     vote_of_distance = np.exp(-(np.arange(options.hamming_threshold + 1) / options.hamming_sigma) ** 2)
     word_vote = query.idf ** 2 / query_norm
+    # With inter-image burstiness the votes of each (query feature, posting) pair are kept
+    # until every level is done, to count the images each query feature votes in.
+    pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (posting, vote, feature)
 
-    def add_votes(occurrence: np.ndarray, distance: np.ndarray) -> None:
+    def add_votes(occurrence: np.ndarray, distance: np.ndarray, level: int) -> None:
         """Add the votes of the passing pairs of one level (ascending `occurrence`) to
         their postings. Sorted `occurrence` is merged with the (few) run boundaries by
         `searchsorted` of the boundaries, not of the occurrences."""
@@ -214,16 +256,22 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
             return
         per_run = np.diff(np.r_[np.searchsorted(occurrence, run_first_occurrence), occurrence.size])
         vote = np.repeat(word_vote[run_word], per_run) * vote_of_distance[distance]
-        if posting_of is None:
-            posting_weight[occurrence] += vote  # occurrence i is posting i
-            return
-        posting = posting_of[occurrence]
-        if options.burstiness:
-            first = np.flatnonzero(np.r_[True, posting[1:] != posting[:-1]])
-            count = np.diff(np.r_[first, posting.size])
-            posting_weight[posting[first]] += np.add.reduceat(vote, first) / np.sqrt(count)
+        if posting_of is None:  # occurrence i is posting i: one pair per (feature, posting)
+            posting = occurrence
         else:
-            np.add.at(posting_weight, posting, vote)
+            posting = posting_of[occurrence]
+            first = np.flatnonzero(np.r_[True, posting[1:] != posting[:-1]])
+            vote = np.add.reduceat(vote, first)
+            if options.burstiness:
+                vote /= np.sqrt(np.diff(np.r_[first, posting.size]))
+            if options.inter_burstiness:  # the entries of each run, now one per posting
+                per_run = np.diff(np.r_[np.searchsorted(first, np.cumsum(per_run) - per_run), first.size])
+            posting = posting[first]
+        if not options.inter_burstiness:
+            posting_weight[posting] += vote  # one entry per posting at a level
+            return
+        feature = np.repeat(by_word[np.minimum(word_start[run_word] + level, by_word.size - 1)], per_run)
+        pending.append((posting, vote, feature))
 
     threshold = options.hamming_threshold
     # Level 0: every occurrence against the first query feature of its word (the Hamming
@@ -235,7 +283,7 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
     if featureless.any():
         distance[np.repeat(featureless, run_occurrences)] = threshold + 1
     occurrence = np.flatnonzero(distance <= threshold)
-    add_votes(occurrence, distance[occurrence])
+    add_votes(occurrence, distance[occurrence], 0)
     # Levels 1…: the runs of words with more query features.
     runs = np.flatnonzero(per_word[run_word] > 1)
     for k in range(1, int(per_word.max())):
@@ -246,7 +294,20 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
         query_signature = np.repeat(feature_signatures[by_word[word_start[run_word[runs]] + k]], length)
         distance = np.bitwise_count(np.bitwise_xor(signatures[occurrence], query_signature, out=query_signature))
         close = np.flatnonzero(distance <= threshold)
-        add_votes(occurrence[close], distance[close])
+        add_votes(occurrence[close], distance[close], k)
+    if pending:
+        # Inter-image burstiness: one of a vote's two idf factors becomes the query
+        # feature's own, log(N / n), n the images the feature votes in.
+        posting, vote, feature = (np.concatenate(parts) for parts in zip(*pending))
+        pks = np.asarray(image_pks)[posting]
+        live = pks < size
+        live[live] = alive[pks[live]]  # deleted images' postings stay until compaction: not counted
+        images = max(int(np.count_nonzero(alive)), 1)
+        voted_in = np.bincount(feature[live], minlength=feature_words.size)
+        feature_idf = np.log(images / np.maximum(voted_in, 1))
+        word_idf = query.idf[feature_words[feature]]
+        scale = np.divide(np.maximum(feature_idf[feature], 0.0), word_idf, out=np.zeros(vote.size), where=word_idf > 0)
+        posting_weight += np.bincount(posting, vote * scale, minlength=num_postings)
     scores = np.bincount(image_pks, posting_weight, minlength=size)[:size]
     return np.divide(scores, norms, out=np.zeros(size), where=(norms > 0) & alive)
 

@@ -39,6 +39,11 @@ class IndexSnapshot:
     def num_alive(self) -> int:
         return int(np.count_nonzero(self.alive))
 
+    @property
+    def num_images(self) -> int:
+        """Live images when the idf was frozen (those its df count), else live images now."""
+        return self.weighting.num_images if self.weighting is not None else self.num_alive
+
     def norms(self, l1: bool) -> np.ndarray:
         return self.norm_l1 if l1 else self.norm_l2
 

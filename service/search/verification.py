@@ -117,15 +117,17 @@ def verify_matches(
     matches = np.asarray(matches).reshape(-1, 2)
     if len(matches) < options.min_inliers:  # cannot reach the acceptance bar
         return Verification.none(len(matches))
-    if (method == "ransac" and options.prefilter
-            and pose_peak(query_keypoints, db_keypoints, matches, db_size, options.hough) < options.min_inliers):
-        return Verification.none(len(matches))
+    seed = None
+    if method == "ransac" and options.prefilter:
+        seed = pose_peak(query_keypoints, db_keypoints, matches, db_size, options.hough)
+        if seed.size < options.min_inliers:
+            return Verification.none(len(matches))
     to_detection = _detection_frame(query_scale)
     detected = np.array(query_keypoints, np.float32, copy=True)
     detected[:, :2] = detected[:, :2] * query_scale + to_detection[0, 2]
     detected[:, 2] *= query_scale
     if method == "ransac":
-        result = verify_ransac(detected, db_keypoints, matches, db_size, options.ransac)
+        result = verify_ransac(detected, db_keypoints, matches, db_size, options.ransac, fallback_seed=seed)
     else:
         result = verify_hough(detected, db_keypoints, matches, db_size, options.hough,
                               min_peak_votes=options.min_inliers if options.prefilter else 0)

@@ -540,3 +540,28 @@ def test_training_refuses_descriptors_that_are_not_finite(random_descriptors):
     x[7, 3] = np.nan
     with pytest.raises(ValueError, match="finite"):
         train_vocabulary(x, VocabularyOptions(branching=3, depth=2))
+
+
+def test_nearby_words_are_the_nearest_sibling_leaves_within_the_ratio(tree, random_descriptors):
+    x = random_descriptors[:400]
+    words = tree.quantize(x)
+    parent, _ = tree._parents_and_levels
+    leaf_of_word = {int(w): int(n) for n, w in enumerate(tree.words) if w >= 0}
+    centre = {w: tree.centers[n] for w, n in leaf_of_word.items()}
+    feature, extra = tree.nearby_words(x, words, count=3, ratio=1.3)
+    assert feature.size and np.all(np.diff(feature) >= 0)  # grouped by descriptor
+    assert np.bincount(feature).max() <= 2
+    for f, w in zip(feature.tolist(), extra.tolist()):
+        own = int(words[f])
+        assert w != own and parent[leaf_of_word[w]] == parent[leaf_of_word[own]]  # siblings
+        assert np.linalg.norm(x[f] - centre[w]) <= 1.3 * np.linalg.norm(x[f] - centre[own]) * (1 + 1e-4)
+    # Nearest first, and what a wider ratio adds includes what a narrower one gave.
+    for f in np.unique(feature)[:50].tolist():
+        chosen = extra[feature == f].tolist()
+        d = [np.linalg.norm(x[f] - centre[w]) for w in chosen]
+        assert d == sorted(d)
+    wide_feature, _ = tree.nearby_words(x, words, count=3, ratio=3.0)
+    assert set(feature.tolist()) <= set(wide_feature.tolist())
+    # One word per descriptor asks for no others; ratio 1 admits only exact ties.
+    assert tree.nearby_words(x, words, count=1, ratio=2.0)[0].size == 0
+    assert tree.nearby_words(x, words, count=3, ratio=1.0)[0].size == 0

@@ -7,10 +7,13 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from viewfinder.indexer.build import BuildOptions, build_folder
 from viewfinder.indexer.vocabulary import VocabularyOptions
 from viewfinder.service.evaluation.demo_collection import DemoCollection, DemoCollectionOptions, make_demo_collection
 from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.storage.catalogue import ImageRecord
 
 #: Photos of the test collection (a subset of the demo's, enough texture to verify).
 TEST_PHOTOS = ("astronaut", "camera", "chelsea", "coffee", "coins", "hubble_deep_field",
@@ -36,6 +39,18 @@ def build_demo_index(root: Path) -> BuiltIndex:
                                progress=False)
     assert summary.indexed == len(TEST_PHOTOS) and not summary.failed
     return BuiltIndex(collection, path)
+
+
+def described_afresh(index: VisualIndex, built: BuiltIndex, name: str) -> tuple[ImageRecord, np.ndarray, np.ndarray]:
+    """The record of the indexed photo `name`, and the words and signatures of its features
+    computed again from the photo file, as an upload of it would have them."""
+    features = index.extract((built.collection.images_dir / name).read_bytes())
+    tree = index.require_tree()
+    words = tree.quantize(features.descriptors)
+    signatures = tree.signatures(features.descriptors, words)
+    record = index.get(name)
+    assert record is not None and signatures is not None
+    return record, words, signatures
 
 
 def copy_index(source: Path, folder: Path) -> Path:

@@ -77,6 +77,15 @@ def test_the_conveniences_on_a_live_server(index_copy: str, built_index: BuiltIn
         assert _ids(verified) == [h["image_id"] for h in hits if h["verified"]]
         assert all(h["verified"] for h in verified.json()["results"])
 
+        # Query expansion keeps every verified hit and reports its stage; a bad value is a 422.
+        expanded = client.post("/v1/search", content=photo, headers={"Content-Type": "image/jpeg"},
+                               params={"expand": "true"})
+        assert {h["image_id"] for h in hits if h["verified"]} <= {h["image_id"] for h in expanded.json()["results"]
+                                                                 if h["verified"]}
+        assert "expand" in expanded.json()["timing_ms"] and "expand" not in raw.json()["timing_ms"]
+        _error(client.post("/v1/search", content=photo, headers={"Content-Type": "image/jpeg"},
+                           params={"expand": "maybe"}), 422)
+
         # Search by an indexed image: no upload; the image itself is left out unless asked for.
         by_id = client.post("/v1/search", params={"image_id": "coins.jpg", "top_k": 5})
         assert _ids(by_id)[0] == "copies/coins" and "coins.jpg" not in _ids(by_id)

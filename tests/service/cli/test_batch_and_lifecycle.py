@@ -67,6 +67,16 @@ def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(built_inde
         assert record["timing_ms"] and all(v >= 0 for v in record["timing_ms"].values())
 
 
+def test_expand_finds_the_same_first_hit_and_times_the_expansion(built_index: BuiltIndex) -> None:
+    queries = _queries(built_index, 2)
+    plain = _run("query", *queries, "--index", built_index.path, "--top-k", TOP_K, "--json")
+    expanded = _run("query", *queries, "--index", built_index.path, "--top-k", TOP_K, "--json", "--expand")
+    assert plain.exit_code == 0 and expanded.exit_code == 0, expanded.output
+    for before, after in zip(map(json.loads, plain.stdout.splitlines()), map(json.loads, expanded.stdout.splitlines())):
+        assert after["results"][0]["image_id"] == before["results"][0]["image_id"]
+        assert "expand" in after["timing_ms"] and "expand" not in before["timing_ms"]
+
+
 def test_tsv_has_five_columns_and_no_header(built_index: BuiltIndex) -> None:
     queries = _queries(built_index, 2)
     result = _run("query", *queries, "--index", built_index.path, "--top-k", TOP_K, "--tsv")
@@ -226,7 +236,8 @@ def test_prepare_prints_a_readable_summary(writable_index: Path) -> None:
 
 
 def test_the_new_commands_show_their_choices_and_options() -> None:
-    query_help = _run("query", "--help").stdout
+    # Wide enough that no choice list is wrapped across lines.
+    query_help = CliRunner().invoke(app, ["query", "--help"], terminal_width=200).stdout
     for option in ("--list", "--json", "--tsv", "none|ransac|hough"):
         assert option in query_help
     build_help = _run("build", "--help").stdout

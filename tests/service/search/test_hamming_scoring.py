@@ -12,7 +12,7 @@ import pytest
 
 from viewfinder.indexer.weighting import WeightingOptions, term_weights
 from viewfinder.service.search.query import rank
-from viewfinder.service.search.scoring import ScoringOptions
+from viewfinder.service.search.scoring import Norm, ScoringOptions, query_vector, within_budget
 from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
@@ -53,17 +53,26 @@ def _direct(entries: Sequence[NewImage], idf: np.ndarray, query_words: np.ndarra
     weighted = idf[query_words] > 0
     q_tf = np.bincount(query_words[weighted], minlength=NUM_WORDS)
     q_norm = np.sqrt(((term_weights(q_tf, WEIGHTING) * idf) ** 2).sum())
+
+    def passes(qw: int, qs: int, e: NewImage) -> bool:
+        return any(dw == qw and bin(int(qs) ^ int(ds)).count("1") <= options.hamming_threshold
+                   for dw, ds in zip(e.words, e.signatures))
+
+    # Inter-image burstiness: each query feature's own idf, from the images it votes in.
+    feature_idf = [np.log(len(entries) / max(sum(passes(qw, qs, e) for e in entries), 1))
+                   for qw, qs in zip(query_words[weighted], query_sigs[weighted])]
     out = {}
     for e in entries:
         d_tf = np.bincount(e.words, minlength=NUM_WORDS)
         d_norm = np.sqrt(((term_weights(d_tf, WEIGHTING) * idf) ** 2).sum())
         total = 0.0
-        for qw, qs in zip(query_words[weighted], query_sigs[weighted]):
+        for i, (qw, qs) in enumerate(zip(query_words[weighted], query_sigs[weighted])):
             votes = []
+            weight = idf[qw] * feature_idf[i] if options.inter_burstiness else idf[qw] ** 2
             for dw, ds in zip(e.words, e.signatures):
                 h = bin(int(qs) ^ int(ds)).count("1")
                 if dw == qw and h <= options.hamming_threshold:
-                    votes.append(idf[qw] ** 2 * np.exp(-(h / options.hamming_sigma) ** 2))
+                    votes.append(weight * np.exp(-(h / options.hamming_sigma) ** 2))
             if votes:
                 total += sum(votes) / (np.sqrt(len(votes)) if options.burstiness else 1.0)
         if total > 0:
@@ -91,7 +100,11 @@ def _ranked(store: IndexStore, words: np.ndarray, sigs: np.ndarray | None,
 
 
 @pytest.mark.parametrize("options", [ScoringOptions(tfidf_weight=0), ScoringOptions(burstiness=False, tfidf_weight=0),
-                                     ScoringOptions(hamming_threshold=40, hamming_sigma=9.0, tfidf_weight=0)])
+                                     ScoringOptions(hamming_threshold=40, hamming_sigma=9.0, tfidf_weight=0),
+                                     ScoringOptions(burstiness=False, hamming_threshold=40, tfidf_weight=0),
+                                     ScoringOptions(inter_burstiness=True, tfidf_weight=0),
+                                     ScoringOptions(inter_burstiness=True, burstiness=False, hamming_threshold=40,
+                                                    tfidf_weight=0)])
 def test_scores_equal_the_direct_loop_after_deletes_and_compaction(store, options):
     rng = np.random.default_rng(0)
     entries = [_entry(f"img{i}", rng) for i in range(16)]
@@ -200,3 +213,28 @@ def test_scores_equal_the_direct_loop_when_every_tf_is_one(store, options):
     assert got.keys() == expected.keys() and next(iter(got)) == "img2"
     for image_id, score in expected.items():
         assert got[image_id] == pytest.approx(score, rel=1e-9)
+
+
+def test_a_posting_budget_reads_the_rarest_words_only(store):
+    rng = np.random.default_rng(7)
+    entries = [_entry(f"img{i}", rng) for i in range(30)]
+    _add(store, entries)
+    idf = freeze_weighting(store, NUM_WORDS, WEIGHTING).idf.astype(np.float64)
+    words = np.concatenate([e.words[:6] for e in entries[:8]]).astype(np.int32)
+    signatures = np.concatenate([e.signatures[:6] for e in entries[:8]])
+    with store.read() as reader:
+        snapshot = load_snapshot(reader, NUM_WORDS)
+        full = rank(reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=0), signatures)
+        capped = rank(reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=full.num_postings // 3),
+                      signatures)
+        roomy = rank(reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=full.num_postings),
+                     signatures)
+    assert 0 < capped.num_postings <= full.num_postings // 3
+    assert roomy.num_postings == full.num_postings and np.array_equal(roomy.scores, full.scores)
+    # What the cap keeps: the rarest words, whose postings fit it.
+    vector = query_vector(words, idf, WEIGHTING, Norm.L2)
+    kept = within_budget(vector, 30, full.num_postings // 3)
+    assert kept.words.size < vector.words.size
+    assert kept.idf.min() >= np.setdiff1d(vector.idf, kept.idf).max()
+    assert (30 * np.exp(-kept.idf)).sum() <= full.num_postings // 3 + 1e-6
+    assert within_budget(vector, 30, 0) is vector

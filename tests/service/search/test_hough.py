@@ -87,17 +87,19 @@ def test_invalid_keypoint_scales_are_ignored() -> None:
 def test_pose_peak_holds_most_inliers_of_a_moderate_view(truth: np.ndarray) -> None:
     scene = make_scene(truth, 11, num=200, outlier_fraction=0.5)
     peak = pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
-    assert peak >= 0.9 * scene.is_inlier.sum()
+    assert peak.size >= 0.9 * scene.is_inlier.sum()
+    # The fullest bin's matches are the true ones: a consistent group to seed a fit with.
+    assert np.all(np.diff(peak) > 0) and scene.is_inlier[peak].mean() >= 0.95
 
 
 def test_pose_peak_of_random_matches_is_small() -> None:
     scene = make_scene(SIMILARITY, 13, num=100, outlier_fraction=1.0)
-    assert pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE) < VerificationOptions().min_inliers
+    assert pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE).size < VerificationOptions().min_inliers
 
 
 def test_pose_peak_of_no_match_is_zero() -> None:
     scene = make_scene(SIMILARITY, 14, num=30, outlier_fraction=0.0)
-    assert pose_peak(scene.query_keypoints, scene.db_keypoints, np.empty((0, 2), np.int32), DB_SIZE) == 0
+    assert pose_peak(scene.query_keypoints, scene.db_keypoints, np.empty((0, 2), np.int32), DB_SIZE).size == 0
 
 
 @pytest.mark.parametrize("method", ["ransac", "hough"])
@@ -110,7 +112,7 @@ def test_prefilter_skips_the_fit_of_hopeless_matches_only(monkeypatch, method: s
     real = getattr(module, name)
     monkeypatch.setattr(module, name, lambda *a, **k: fits.append(1) or real(*a, **k))
     junk = make_scene(SIMILARITY, 15, num=60, outlier_fraction=1.0)
-    assert len(junk.matches) >= 12 > pose_peak(junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE)
+    assert len(junk.matches) >= 12 > pose_peak(junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE).size
     for prefilter in (True, False):
         fits.clear()
         result = verify_matches(method, junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE,

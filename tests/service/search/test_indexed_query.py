@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from demo_index import BuiltIndex, copy_index
+from demo_index import BuiltIndex, copy_index, described_afresh
 
 from viewfinder.service.search.metadata_filter import FilterError, MetadataFilter, parse_filter
 from viewfinder.service.search.query import SearchOptions, VerifyMode
@@ -44,14 +44,9 @@ def test_an_indexed_image_finds_its_copy_and_itself_unless_excluded(index_with_c
 
 
 def test_an_indexed_image_reads_its_own_signatures_back_from_its_postings(built_index: BuiltIndex) -> None:
-    photo = (built_index.collection.images_dir / "coins.jpg").read_bytes()
     with VisualIndex.open(built_index.path) as index:
         tree = index.require_tree()
-        features = index.extract(photo)
-        words = tree.quantize(features.descriptors)
-        expected = tree.signatures(features.descriptors, words)
-        record = index.get("coins.jpg")
-        assert record is not None and expected is not None
+        record, words, expected = described_afresh(index, built_index, "coins.jpg")
         with index.store.read() as reader:
             stored_words = reader.keypoints([record.pk])[record.pk][1]
             idf = idf_or_uniform(reader.stored_weighting(), tree.num_words)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from synthetic_matches import DB_SIZE, PERSPECTIVE, SIMILARITY, assert_recovers, corner_error, make_scene
 
+from viewfinder.service.search.hough import pose_peak
 from viewfinder.service.search.ransac import RansacOptions, verify_ransac
 from viewfinder.service.search.verification import VerificationOptions, verify
 
@@ -65,3 +66,28 @@ def test_unknown_model_is_misuse() -> None:
     with pytest.raises(ValueError):
         RansacOptions(model="similarity")
 
+
+
+def test_the_affine_fallback_verifies_what_a_folded_homography_loses() -> None:
+    """7 % true matches: MAGSAC's 8-dof samples mostly fold into implausible homographies,
+    the 6-dof affine fallback finds the object, and what it finds is the true transform."""
+    without = with_fallback = seeded = 0
+    for seed in range(30):
+        scene = make_scene(SIMILARITY, seed, num=200, outlier_fraction=0.93)
+        plain = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE,
+                              RansacOptions(affine_fallback=False))
+        # Seeded with the fullest pose bin's matches, as `verify_matches` does after its prefilter.
+        peak = pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
+        from_peak = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE,
+                                  fallback_seed=peak)
+        seeded += from_peak.num_inliers >= 8
+        result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
+        without += plain.num_inliers >= 8
+        if result.num_inliers >= 8:
+            with_fallback += 1
+            # Its inliers are the true matches, and it puts the object where it is.
+            assert result.inliers[~scene.is_inlier].sum() <= 2
+            centre = np.array([DB_SIZE[0] / 2, DB_SIZE[1] / 2, 1.0])
+            found, truth = result.query_from_db @ centre, SIMILARITY @ centre
+            assert np.linalg.norm(found[:2] / found[2] - truth[:2]) < 10.0
+    assert with_fallback >= without + 10 and seeded >= without + 10
