@@ -160,8 +160,8 @@ def bench_scale(
                                           "descriptors from (default: views of scikit-image's photos)."),
     workers: int = typer.Option(0, min=0, help="Extraction and distractor processes (0 = one per core)."),
     max_postings: int = typer.Option(_S.scoring.max_postings, min=0,
-                                     help="The ranking's cap on postings read per query (0 = none); a cap of "
-                                          "c·N here reads the share of words c·10·N reads at ten times N images."),
+                                     help="The ranking's cap on postings read per query (0 = none). A tenth of "
+                                          "a cap shows what that cap does at ten times as many images."),
     quiet: bool = QuietOption,
 ) -> None:
     """Quality, speed and size of one index of the benchmarks plus N synthetic distractors

@@ -220,7 +220,7 @@ def _run_query(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTre
             extra_signatures = tree.signatures(features.descriptors[feature], extra_words)
     timing["quantize"] = (time.perf_counter() - t) * 1e3
     return run_terms(reader, snapshot, tree, weighting,
-                     features_terms(features, words, signatures, extra_words, extra_signatures), options,
+                     features_terms(features, words, signatures, extra_words, extra_signatures, roi), options,
                      timing, executor)
 
 
@@ -327,14 +327,14 @@ def _verify_shortlist(reader: IndexReader, tree: VocabularyTree, terms: QueryTer
 def _expansion_features(reader: IndexReader, terms: QueryTerms, pks: list[int], transforms: list[np.ndarray],
                         options: ExpansionOptions) -> list[IndexedFeatures]:
     """The features of the verified hits `pks` that their `transforms` (query_from_db) map
-    inside the query image (`viewfinder.service.search.expansion`)."""
+    inside the part of the query searched (`viewfinder.service.search.expansion`)."""
     stored = reader.keypoints(pks)
     out = []
     for pk, transform in zip(pks, transforms):
         if pk not in stored or transform is None or pk == terms.own_pk:
             continue
         geometry, words = stored[pk]
-        keep = features_in_view(geometry, transform, terms.width, terms.height, options.margin)
+        keep = features_in_view(geometry, transform, terms.view, options.margin)
         if keep.size:
             out.append(IndexedFeatures(pk, words, keep))
     return out

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from viewfinder.indexer.features import Features
+from viewfinder.service.search.region import Roi
 from viewfinder.storage.catalogue import ImageRecord
 from viewfinder.storage.index_store import IndexReader
 from viewfinder.storage.inverted_file import Postings
@@ -41,6 +42,12 @@ class QueryTerms:
     # Multiple assignment: further (word, signature) entries of the query's features for ranking.
     extra_words: np.ndarray | None = None
     extra_signatures: np.ndarray | None = None
+    region: Roi | None = None  # the part of the photo searched (query px); None: all of it
+
+    @property
+    def view(self) -> Roi:
+        """The part of the query searched, `(x0, y0, x1, y1)` query pixels."""
+        return self.region if self.region is not None else (0.0, 0.0, float(self.width), float(self.height))
 
     @property
     def ranking_words(self) -> np.ndarray:
@@ -80,10 +87,12 @@ def indexed_image_terms(reader: IndexReader, pk: int, record: ImageRecord, max_s
 
 
 def features_terms(features: Features, words: np.ndarray, signatures: np.ndarray | None,
-                   extra_words: np.ndarray | None = None, extra_signatures: np.ndarray | None = None) -> QueryTerms:
-    """The terms of an upload's `features`, quantised to `words`."""
+                   extra_words: np.ndarray | None = None, extra_signatures: np.ndarray | None = None,
+                   region: Roi | None = None) -> QueryTerms:
+    """The terms of an upload's `features` (those inside `region`, when given), quantised to `words`."""
     return QueryTerms(features.keypoints, words, signatures, features.width, features.height, features.scale,
-                      descriptors=features.descriptors, extra_words=extra_words, extra_signatures=extra_signatures)
+                      descriptors=features.descriptors, extra_words=extra_words, extra_signatures=extra_signatures,
+                      region=region)
 
 
 @dataclass(frozen=True)

@@ -18,14 +18,17 @@ from viewfinder.service.search.visual_index import VisualIndex
 
 def test_features_in_view_keeps_what_the_transform_maps_inside_the_query() -> None:
     keypoints = np.array([[10, 10, 1, 0], [90, 50, 1, 0], [150, 20, 1, 0], [50, 120, 1, 0]], np.float32)
-    assert features_in_view(keypoints, np.eye(3), 100, 100).tolist() == [0, 1]
+    whole = (0.0, 0.0, 100.0, 100.0)
+    assert features_in_view(keypoints, np.eye(3), whole).tolist() == [0, 1]
     shift = np.array([[1, 0, -60], [0, 1, 0], [0, 0, 1]], np.float64)  # db x − 60 = query x
-    assert features_in_view(keypoints, shift, 100, 100).tolist() == [1, 2]
-    assert features_in_view(keypoints, np.eye(3), 100, 100, margin=0.25).tolist() == [0, 1, 3]
+    assert features_in_view(keypoints, shift, whole).tolist() == [1, 2]
+    assert features_in_view(keypoints, np.eye(3), whole, margin=0.25).tolist() == [0, 1, 3]
+    # A region of the query: only what falls in it.
+    assert features_in_view(keypoints, np.eye(3), (50.0, 0.0, 200.0, 60.0)).tolist() == [1, 2]
     # A point the homography sends to infinity is not in view.
     vanishing = np.array([[1, 0, 0], [0, 1, 0], [-0.01, 0, 1]], np.float64)
-    assert 1 not in features_in_view(np.array([[100, 5, 1, 0]], np.float32), vanishing, 100, 100).tolist()
-    assert features_in_view(np.zeros((0, 4), np.float32), np.eye(3), 10, 10).size == 0
+    assert features_in_view(np.array([[100, 5, 1, 0]], np.float32), vanishing, whole).size == 0
+    assert features_in_view(np.zeros((0, 4), np.float32), np.eye(3), whole).size == 0
 
 
 def test_expansion_hits_are_the_verified_candidates_with_most_inliers() -> None:
