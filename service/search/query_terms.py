@@ -51,12 +51,16 @@ class QueryTerms:
 
     @property
     def ranking_words(self) -> np.ndarray:
+        """The words the query ranks with: its own, then those of multiple assignment."""
         return self.words if self.extra_words is None else np.concatenate([self.words, self.extra_words])
 
     @property
     def ranking_signatures(self) -> np.ndarray | None:
-        if self.signatures is None or self.extra_signatures is None:
+        """The signatures of `ranking_words`, None when some are not known."""
+        if self.extra_words is None:
             return self.signatures
+        if self.signatures is None or self.extra_signatures is None:
+            return None
         return np.concatenate([self.signatures, self.extra_signatures])
 
     @property

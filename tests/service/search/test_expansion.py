@@ -93,3 +93,15 @@ def test_expand_keeps_every_verified_hit_and_times_the_expansion(index_with_copy
     assert "expand" not in unverified.timing_ms  # nothing verified: nothing to expand with
     assert by_image is not None and "coins.jpg" not in [h.image_id for h in by_image.hits]
     assert {h.image_id for h in by_image.hits if h.verified} >= verified - {"coins.jpg"}
+
+
+def test_multiple_assignment_ranks_with_the_extra_words(built_index: BuiltIndex) -> None:
+    photo = (built_index.collection.images_dir / "coins.jpg").read_bytes()
+    with VisualIndex.open(built_index.path) as index:
+        plain = index.search(photo, SearchOptions(top_k=5, verify="none"))
+        assigned = index.search(photo, SearchOptions(
+            top_k=5, verify="none", scoring=replace(SearchOptions().scoring, multiple_assignment=3,
+                                                    assignment_ratio=2.0)))
+    assert plain.hits[0].image_id == assigned.hits[0].image_id == "coins.jpg"
+    # Its scores are not the plain ones: the extra words voted.
+    assert [h.bow_score for h in assigned.hits] != [h.bow_score for h in plain.hits]
