@@ -179,10 +179,7 @@ class Client:
             return  # not acknowledged: its outcome is unknown, and it is not checked
         with self.ledger.lock:
             self.ledger.added[image_id] = time.monotonic()
-        fetched = timed(self.ledger, "get", lambda: self.other(replica).get(image_path(image_id)), (200, 404))
-        if fetched is not None and fetched.status_code == 404:
-            with self.ledger.lock:
-                self.ledger.stale_reads += 1
+        self.read_back(replica, image_id, stale_status=404)
         with self.ledger.lock:
             self.ledger.deletable.append(image_id)
 
@@ -194,8 +191,13 @@ class Client:
             return
         with self.ledger.lock:
             self.ledger.deleted[image_id] = time.monotonic()
+        self.read_back(replica, image_id, stale_status=200)
+
+    def read_back(self, replica: int, image_id: str, stale_status: int) -> None:
+        """Get `image_id` from another replica than the one just written to, and count a
+        stale read when it answers `stale_status` (404 after an add, 200 after a delete)."""
         fetched = timed(self.ledger, "get", lambda: self.other(replica).get(image_path(image_id)), (200, 404))
-        if fetched is not None and fetched.status_code == 200:
+        if fetched is not None and fetched.status_code == stale_status:
             with self.ledger.lock:
                 self.ledger.stale_reads += 1
 

@@ -261,10 +261,14 @@ def run_terms(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree
         return rank(reader, snapshot, words, pool + len(exclude), weighting, options.scoring, signatures,
                     (*indexed, *extra))
 
-    def shortlisted(ranking: Ranking) -> tuple[np.ndarray, np.ndarray, dict[int, ImageRecord]]:
-        """The best `shortlist` candidates that pass the filter: pks, scores, records."""
+    def shortlisted(ranking: Ranking, known: dict[int, ImageRecord] | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray, dict[int, ImageRecord]]:
+        """The best `shortlist` candidates that pass the filter: pks, scores, and the
+        records `known` plus those read of the others."""
         # One read serves the filter, verification (image sizes) and the hits.
-        records = reader.images_by_pk(ranking.pks.tolist(), live_only=True)
+        known = known or {}
+        records = {**known, **reader.images_by_pk([pk for pk in ranking.pks.tolist() if pk not in known],
+                                                  live_only=True)}
         pks, bow = ranking.pks, ranking.scores
         if exclude or options.metadata_filter:
             keep = np.array([int(pk) not in exclude and int(pk) in records
@@ -280,7 +284,11 @@ def run_terms(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree
     if verifying:
         found = _verify_shortlist(reader, tree, terms, pks, records, options, executor)
     timing["verify"] = (time.perf_counter() - t) * 1e3
-    num_inliers = np.array([found[int(pk)].num_inliers if int(pk) in found else 0 for pk in pks], np.int64)
+
+    def inliers_of(candidates: np.ndarray) -> np.ndarray:
+        return np.array([found[pk].num_inliers if pk in found else 0 for pk in candidates.tolist()], np.int64)
+
+    num_inliers = inliers_of(pks)
     if verifying and options.expand:
         t = time.perf_counter()
         sources = expansion_hits(num_inliers, options.min_inliers, options.expansion.hits)
@@ -288,8 +296,7 @@ def run_terms(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree
             extra = _expansion_features(reader, terms, [int(pks[i]) for i in sources],
                                         [found[int(pks[i])].query_from_db for i in sources], options.expansion)
             first_pks, first_bow = pks, bow
-            pks, bow, more = shortlisted(ranked(extra))
-            records.update(more)
+            pks, bow, records = shortlisted(ranked(extra), records)
             # The expanded shortlist's candidates not verified yet.
             new = np.array([pk for pk in pks[: options.shortlist].tolist() if pk not in found], np.int64)
             found.update(_verify_shortlist(reader, tree, terms, new, records, options, executor))
@@ -298,7 +305,7 @@ def run_terms(reader: IndexReader, snapshot: IndexSnapshot, tree: VocabularyTree
             left_out = np.array([i for i, pk in enumerate(first_pks.tolist()) if pk in found and pk not in expanded
                                  and found[pk].num_inliers >= options.min_inliers], np.int64)
             pks, bow = np.r_[pks, first_pks[left_out]], np.r_[bow, first_bow[left_out]]
-            num_inliers = np.array([found[int(pk)].num_inliers if int(pk) in found else 0 for pk in pks], np.int64)
+            num_inliers = inliers_of(pks)
         timing["expand"] = (time.perf_counter() - t) * 1e3
     transforms = [found[int(pk)].query_from_db if int(pk) in found else None for pk in pks]
     order, score = order_candidates(bow, num_inliers, options.min_inliers)
