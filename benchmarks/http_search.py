@@ -37,19 +37,23 @@ def percentile(values: list[float], q: float) -> float:
 
 
 def load_queries(benchmark_path: Path, id_prefix: str | None) -> tuple[str, list[dict]]:
-    benchmark_path = benchmark_path / "benchmark.json" if benchmark_path.is_dir() else benchmark_path
+    benchmark_path = (
+        benchmark_path / "benchmark.json" if benchmark_path.is_dir() else benchmark_path
+    )
     spec = json.loads(benchmark_path.read_text())
     prefix = f"{spec['name']}/" if id_prefix is None else id_prefix
     root = benchmark_path.parent
     queries = []
     for q in spec["queries"]:
-        queries.append({
-            "path": root / q["image"],
-            "self": prefix + q["image"] if spec.get("queries_in_database") else None,
-            "relevant": {prefix + r for r in q["relevant"]},
-            "junk": {prefix + j for j in q.get("junk", [])},
-            "roi": q.get("roi"),
-        })
+        queries.append(
+            {
+                "path": root / q["image"],
+                "self": prefix + q["image"] if spec.get("queries_in_database") else None,
+                "relevant": {prefix + r for r in q["relevant"]},
+                "junk": {prefix + j for j in q.get("junk", [])},
+                "roi": q.get("roi"),
+            }
+        )
     return spec["name"], queries
 
 
@@ -59,29 +63,48 @@ def run_query(client: httpx.Client, query: dict, params: dict[str, str]) -> dict
     if query["roi"]:
         request_params["roi"] = ",".join(str(v) for v in query["roi"])
     start = time.perf_counter()
-    response = client.post("/v1/search", params=request_params, files={"file": (query["path"].name, data)})
+    response = client.post(
+        "/v1/search", params=request_params, files={"file": (query["path"].name, data)}
+    )
     latency_ms = (time.perf_counter() - start) * 1e3
     if response.status_code != 200:
-        return {"ok": False, "status": response.status_code, "latency_ms": latency_ms, "error": response.text[:200]}
+        return {
+            "ok": False,
+            "status": response.status_code,
+            "latency_ms": latency_ms,
+            "error": response.text[:200],
+        }
     body = response.json()
-    ranked = [r["image_id"] for r in body["results"] if r["image_id"] not in query["junk"]
-              and r["image_id"] != query["self"]]
-    return {"ok": True, "status": 200, "latency_ms": latency_ms, "hit": bool(ranked) and ranked[0] in query["relevant"],
-            "server_ms": body["timing_ms"].get("total", float("nan")),
-            "verified_first": bool(body["results"]) and body["results"][0]["polygon"] is not None}
+    ranked = [
+        r["image_id"]
+        for r in body["results"]
+        if r["image_id"] not in query["junk"] and r["image_id"] != query["self"]
+    ]
+    return {
+        "ok": True,
+        "status": 200,
+        "latency_ms": latency_ms,
+        "hit": bool(ranked) and ranked[0] in query["relevant"],
+        "server_ms": body["timing_ms"].get("total", float("nan")),
+        "verified_first": bool(body["results"]) and body["results"][0]["polygon"] is not None,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("benchmark", type=Path, help="benchmark.json (or its folder)")
     parser.add_argument("--url", default="http://127.0.0.1:8000", help="server base URL")
-    parser.add_argument("--id-prefix", default=None, help="prefix of the database image ids (default: '<name>/')")
+    parser.add_argument(
+        "--id-prefix", default=None, help="prefix of the database image ids (default: '<name>/')"
+    )
     parser.add_argument("--top-k", type=int, default=10, help="hits asked for per query")
     parser.add_argument("--verify", default="ransac", choices=("none", "ransac", "hough"))
     parser.add_argument("--concurrency", type=int, default=1, help="requests in flight at once")
     parser.add_argument("--limit", type=int, default=0, help="only the first N queries (0 = all)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed requests sent first")
-    parser.add_argument("--api-key", default=None, help="sent as a Bearer token when searches need one")
+    parser.add_argument(
+        "--api-key", default=None, help="sent as a Bearer token when searches need one"
+    )
     args = parser.parse_args(argv)
 
     name, queries = load_queries(args.benchmark, args.id_prefix)
@@ -89,7 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         queries = queries[: args.limit]
     params = {"top_k": str(args.top_k), "verify": args.verify}
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
-    limits = httpx.Limits(max_connections=args.concurrency, max_keepalive_connections=args.concurrency)
+    limits = httpx.Limits(
+        max_connections=args.concurrency, max_keepalive_connections=args.concurrency
+    )
     with httpx.Client(base_url=args.url, timeout=120.0, headers=headers, limits=limits) as client:
         stats = client.get("/v1/stats").raise_for_status().json()
         for query in queries[: args.warmup]:
@@ -97,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         started = time.perf_counter()
         results: list[dict] = []
         with ThreadPoolExecutor(max_workers=args.concurrency) as pool:
-            for i, result in enumerate(pool.map(lambda q: run_query(client, q, params), queries), start=1):
+            for i, result in enumerate(
+                pool.map(lambda q: run_query(client, q, params), queries), start=1
+            ):
                 results.append(result)
                 if i % 50 == 0 or i == len(queries):
                     hits = sum(r.get("hit", False) for r in results)
@@ -115,10 +142,15 @@ def main(argv: list[str] | None = None) -> int:
         "queries": len(results),
         "errors": sum(not r["ok"] for r in results),
         "precision_at_1": sum(r.get("hit", False) for r in results) / max(len(results), 1),
-        "first_hit_verified": sum(r.get("verified_first", False) for r in results) / max(len(results), 1),
-        "latency_ms": {"p50": percentile(latencies, 50), "p95": percentile(latencies, 95),
-                       "p99": percentile(latencies, 99), "mean": statistics.fmean(latencies) if latencies else None,
-                       "max": max(latencies, default=None)},
+        "first_hit_verified": sum(r.get("verified_first", False) for r in results)
+        / max(len(results), 1),
+        "latency_ms": {
+            "p50": percentile(latencies, 50),
+            "p95": percentile(latencies, 95),
+            "p99": percentile(latencies, 99),
+            "mean": statistics.fmean(latencies) if latencies else None,
+            "max": max(latencies, default=None),
+        },
         "server_total_ms_p50": percentile(server, 50),
         "throughput_qps": len(results) / wall_s if wall_s > 0 else None,
     }

@@ -71,8 +71,10 @@ def load_photos(images: Path | None, workdir: Path) -> Photos:
     from viewfinder.service.evaluation.demo_collection import make_demo_collection
 
     collection = make_demo_collection(workdir)
-    return Photos([(image_id, path.read_bytes()) for image_id, path in find_images(collection.images_dir)],
-                  [(q.image_id, q.path.read_bytes()) for q in collection.queries])
+    return Photos(
+        [(image_id, path.read_bytes()) for image_id, path in find_images(collection.images_dir)],
+        [(q.image_id, q.path.read_bytes()) for q in collection.queries],
+    )
 
 
 def image_path(image_id: str) -> str:
@@ -84,11 +86,19 @@ class Ledger:
     """Everything the run did and saw, shared by the client threads."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
-    added: dict[str, float] = field(default_factory=dict)  # id → monotonic time its add was acknowledged
+    added: dict[str, float] = field(
+        default_factory=dict
+    )  # id → monotonic time its add was acknowledged
     deleted: dict[str, float] = field(default_factory=dict)  # id → when its delete was acknowledged
-    deletable: list[str] = field(default_factory=list)  # acknowledged, not deleted, no delete in flight
-    uncertain: set[str] = field(default_factory=set)  # a delete failed: the outcome is unknown, not checked
-    latencies: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))  # kind → ms
+    deletable: list[str] = field(
+        default_factory=list
+    )  # acknowledged, not deleted, no delete in flight
+    uncertain: set[str] = field(
+        default_factory=set
+    )  # a delete failed: the outcome is unknown, not checked
+    latencies: dict[str, list[float]] = field(
+        default_factory=lambda: defaultdict(list)
+    )  # kind → ms
     errors: Counter = field(default_factory=Counter)  # kind → failed requests
     error_samples: list[str] = field(default_factory=list)
     stale_reads: int = 0
@@ -120,18 +130,32 @@ def timed(ledger: Ledger, kind: str, send, expected: tuple[int, ...]) -> httpx.R
         ledger.record(kind, (time.perf_counter() - start) * 1e3, False, repr(exc))
         return None
     ok = response.status_code in expected
-    ledger.record(kind, (time.perf_counter() - start) * 1e3, ok, f"{response.status_code} {response.text[:200]}")
+    ledger.record(
+        kind,
+        (time.perf_counter() - start) * 1e3,
+        ok,
+        f"{response.status_code} {response.text[:200]}",
+    )
     return response if ok else None
 
 
 class Client:
     """One simulated user: a connection to each replica and its own random stream."""
 
-    def __init__(self, number: int, urls: list[str], photos: Photos, ledger: Ledger, args: argparse.Namespace,
-                 run: str) -> None:
+    def __init__(
+        self,
+        number: int,
+        urls: list[str],
+        photos: Photos,
+        ledger: Ledger,
+        args: argparse.Namespace,
+        run: str,
+    ) -> None:
         self.rng = random.Random(args.seed * 1000 + number)
         headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
-        self.replicas = [httpx.Client(base_url=url, timeout=args.timeout, headers=headers) for url in urls]
+        self.replicas = [
+            httpx.Client(base_url=url, timeout=args.timeout, headers=headers) for url in urls
+        ]
         self.photos, self.ledger, self.args = photos, ledger, args
         self.prefix = f"load/{run}/{number}-"
         self.num_added = 0
@@ -149,7 +173,11 @@ class Client:
         while time.monotonic() < deadline:
             replica = self.rng.randrange(len(self.replicas))
             if self.rng.random() < self.args.write_ratio:
-                target = self.ledger.take_deletable(self.rng) if self.rng.random() < self.args.delete_share else None
+                target = (
+                    self.ledger.take_deletable(self.rng)
+                    if self.rng.random() < self.args.delete_share
+                    else None
+                )
                 if target is not None:
                     self.delete(replica, target)
                 else:
@@ -160,9 +188,16 @@ class Client:
     def search(self, replica: int) -> None:
         name, data = self.rng.choice(self.photos.search)
         sent = time.monotonic()
-        response = timed(self.ledger, "search", lambda: self.replicas[replica].post(
-            "/v1/search", params={"top_k": self.args.top_k, "verify": self.args.verify},
-            files={"file": (name, data)}), (200,))
+        response = timed(
+            self.ledger,
+            "search",
+            lambda: self.replicas[replica].post(
+                "/v1/search",
+                params={"top_k": self.args.top_k, "verify": self.args.verify},
+                files={"file": (name, data)},
+            ),
+            (200,),
+        )
         if response is not None:
             hits = [hit["image_id"] for hit in response.json()["results"]]
             with self.ledger.lock:
@@ -172,9 +207,16 @@ class Client:
         name, data = self.rng.choice(self.photos.add)
         image_id = f"{self.prefix}{self.num_added}"
         self.num_added += 1
-        response = timed(self.ledger, "add", lambda: self.replicas[replica].post(
-            "/v1/images", files={"file": (name, data)},
-            data={"image_id": image_id, "metadata": json.dumps({"photo": name})}), (201,))
+        response = timed(
+            self.ledger,
+            "add",
+            lambda: self.replicas[replica].post(
+                "/v1/images",
+                files={"file": (name, data)},
+                data={"image_id": image_id, "metadata": json.dumps({"photo": name})},
+            ),
+            (201,),
+        )
         if response is None:
             return  # not acknowledged: its outcome is unknown, and it is not checked
         with self.ledger.lock:
@@ -184,7 +226,12 @@ class Client:
             self.ledger.deletable.append(image_id)
 
     def delete(self, replica: int, image_id: str) -> None:
-        response = timed(self.ledger, "delete", lambda: self.replicas[replica].delete(image_path(image_id)), (204,))
+        response = timed(
+            self.ledger,
+            "delete",
+            lambda: self.replicas[replica].delete(image_path(image_id)),
+            (204,),
+        )
         if response is None:
             with self.ledger.lock:  # unknown outcome: neither checked nor deleted again
                 self.ledger.uncertain.add(image_id)
@@ -196,7 +243,9 @@ class Client:
     def read_back(self, replica: int, image_id: str, stale_status: int) -> None:
         """Get `image_id` from another replica than the one just written to, and count a
         stale read when it answers `stale_status` (404 after an add, 200 after a delete)."""
-        fetched = timed(self.ledger, "get", lambda: self.other(replica).get(image_path(image_id)), (200, 404))
+        fetched = timed(
+            self.ledger, "get", lambda: self.other(replica).get(image_path(image_id)), (200, 404)
+        )
         if fetched is not None and fetched.status_code == stale_status:
             with self.ledger.lock:
                 self.ledger.stale_reads += 1
@@ -211,13 +260,17 @@ def listed_ids(client: httpx.Client, prefix: str, page_size: int = 500) -> set[s
         if response.status_code != 200:
             return None
         page = response.json()
-        found |= {image["image_id"] for image in page["images"] if image["image_id"].startswith(prefix)}
+        found |= {
+            image["image_id"] for image in page["images"] if image["image_id"].startswith(prefix)
+        }
         offset += len(page["images"])
         if not page["images"] or offset >= page["total"]:
             return found
 
 
-def check(urls: list[str], photos: Photos, ledger: Ledger, args: argparse.Namespace, run: str) -> dict:
+def check(
+    urls: list[str], photos: Photos, ledger: Ledger, args: argparse.Namespace, run: str
+) -> dict:
     """The consistency figures, read back from every replica after the run."""
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
     replicas = [httpx.Client(base_url=url, timeout=args.timeout, headers=headers) for url in urls]
@@ -235,24 +288,38 @@ def check(urls: list[str], photos: Photos, ledger: Ledger, args: argparse.Namesp
     def search(job: tuple[httpx.Client, tuple[str, bytes]]) -> list[str] | None:
         client, photo = job
         try:
-            response = client.post("/v1/search", params={"top_k": args.top_k, "verify": args.verify},
-                                   files={"file": photo})
+            response = client.post(
+                "/v1/search",
+                params={"top_k": args.top_k, "verify": args.verify},
+                files={"file": photo},
+            )
         except httpx.HTTPError:
             return None
-        return [hit["image_id"] for hit in response.json()["results"]] if response.status_code == 200 else None
+        return (
+            [hit["image_id"] for hit in response.json()["results"]]
+            if response.status_code == 200
+            else None
+        )
 
     with ThreadPoolExecutor(args.clients) as pool:
         survivors = list(pool.map(status, [(c, i) for c in replicas for i in surviving]))
         gone = list(pool.map(status, [(c, i) for c in replicas for i in deleted]))
         sent = time.monotonic()
-        final = list(pool.map(search, [(c, photo) for c in replicas for photo in photos.search[: args.final_searches]]))
+        final = list(
+            pool.map(
+                search,
+                [(c, photo) for c in replicas for photo in photos.search[: args.final_searches]],
+            )
+        )
     lost = sum(s == 404 for s in survivors)  # any other failure is a check error, below
     returned = sum(s == 200 for s in gone)
     failures["get"] += sum(s not in (200, 404) for s in survivors + gone)
     failures["search"] += sum(hits is None for hits in final)
     # A hit on a deleted id in a search sent after the delete was acknowledged.
     searches = ledger.searches + [(sent, hits) for hits in final if hits is not None]
-    returned_in_search = sum(1 for at, hits in searches for i in hits if i in ledger.deleted and at > ledger.deleted[i])
+    returned_in_search = sum(
+        1 for at, hits in searches for i in hits if i in ledger.deleted and at > ledger.deleted[i]
+    )
     # How often the run's own images were hits at all: the check above has teeth only if so.
     own_hits = sum(1 for _, hits in searches for i in hits if i.startswith(f"load/{run}/"))
     listed_missing = listed_deleted = 0
@@ -268,11 +335,15 @@ def check(urls: list[str], photos: Photos, ledger: Ledger, args: argparse.Namesp
             replicas[0].delete(image_path(image_id))
     for client in replicas:
         client.close()
-    return {"lost_acknowledged_adds": lost + listed_missing,
-            "deleted_returned": returned_in_search + returned + listed_deleted,
-            "deleted_in_search_results": returned_in_search, "added_in_search_results": own_hits,
-            "check_errors": sum(failures.values()),
-            "checked_ids": {"surviving": len(surviving), "deleted": len(deleted)}, "final_searches": len(final)}
+    return {
+        "lost_acknowledged_adds": lost + listed_missing,
+        "deleted_returned": returned_in_search + returned + listed_deleted,
+        "deleted_in_search_results": returned_in_search,
+        "added_in_search_results": own_hits,
+        "check_errors": sum(failures.values()),
+        "checked_ids": {"surviving": len(surviving), "deleted": len(deleted)},
+        "final_searches": len(final),
+    }
 
 
 def percentiles(values: list[float]) -> dict[str, float | None]:
@@ -284,20 +355,38 @@ def percentiles(values: list[float]) -> dict[str, float | None]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--url", action="append", required=True, help="a replica's base URL (repeat for each)")
+    parser.add_argument(
+        "--url", action="append", required=True, help="a replica's base URL (repeat for each)"
+    )
     parser.add_argument("--clients", type=int, default=16, help="concurrent clients (threads)")
-    parser.add_argument("--seconds", type=float, default=60.0, help="how long the clients send requests")
-    parser.add_argument("--write-ratio", type=float, default=0.2, help="share of requests that are writes")
-    parser.add_argument("--delete-share", type=float, default=0.5,
-                        help="share of the writes that delete an image this run added (when there is one)")
-    parser.add_argument("--images", type=Path, default=None, help="folder of photos (default: the demo collection)")
+    parser.add_argument(
+        "--seconds", type=float, default=60.0, help="how long the clients send requests"
+    )
+    parser.add_argument(
+        "--write-ratio", type=float, default=0.2, help="share of requests that are writes"
+    )
+    parser.add_argument(
+        "--delete-share",
+        type=float,
+        default=0.5,
+        help="share of the writes that delete an image this run added (when there is one)",
+    )
+    parser.add_argument(
+        "--images", type=Path, default=None, help="folder of photos (default: the demo collection)"
+    )
     parser.add_argument("--top-k", type=int, default=50, help="hits asked for per search")
     parser.add_argument("--verify", default="ransac", choices=("none", "ransac", "hough"))
-    parser.add_argument("--final-searches", type=int, default=8, help="photos searched on every replica at the end")
+    parser.add_argument(
+        "--final-searches", type=int, default=8, help="photos searched on every replica at the end"
+    )
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds a request may take")
     parser.add_argument("--seed", type=int, default=0, help="seeds each client's choices")
-    parser.add_argument("--api-key", default=None, help="sent as a Bearer token (writes need one when keys are set)")
-    parser.add_argument("--keep", action="store_true", help="leave the images the run added in the index")
+    parser.add_argument(
+        "--api-key", default=None, help="sent as a Bearer token (writes need one when keys are set)"
+    )
+    parser.add_argument(
+        "--keep", action="store_true", help="leave the images the run added in the index"
+    )
     args = parser.parse_args(argv)
 
     with tempfile.TemporaryDirectory(prefix="viewfinder-load-") as workdir:
@@ -305,8 +394,11 @@ def main(argv: list[str] | None = None) -> int:
     run = uuid.uuid4().hex[:8]
     ledger = Ledger()
     clients = [Client(n, args.url, photos, ledger, args, run) for n in range(args.clients)]
-    print(f"{args.clients} clients on {len(args.url)} replicas for {args.seconds:g} s "
-          f"({len(photos.add)} photos to add, {len(photos.search)} to search with)", file=sys.stderr)
+    print(
+        f"{args.clients} clients on {len(args.url)} replicas for {args.seconds:g} s "
+        f"({len(photos.add)} photos to add, {len(photos.search)} to search with)",
+        file=sys.stderr,
+    )
     started = time.monotonic()
     threads = [threading.Thread(target=c.run, args=(started + args.seconds,)) for c in clients]
     for thread in threads:
@@ -328,18 +420,29 @@ def main(argv: list[str] | None = None) -> int:
         "stale_reads": ledger.stale_reads,
         "throughput_rps": round(len(every) / elapsed, 2),
         **percentiles(every),
-        "per_kind": {kind: {"requests": len(values), "errors": ledger.errors[kind], **percentiles(values)}
-                     for kind, values in sorted(ledger.latencies.items())},
+        "per_kind": {
+            kind: {"requests": len(values), "errors": ledger.errors[kind], **percentiles(values)}
+            for kind, values in sorted(ledger.latencies.items())
+        },
         "acknowledged": {"adds": len(ledger.added), "deletes": len(ledger.deleted)},
         **consistency,
-        "replicas": len(args.url), "clients": args.clients, "seconds": round(elapsed, 1),
-        "write_ratio": args.write_ratio, "verify": args.verify, "top_k": args.top_k,
+        "replicas": len(args.url),
+        "clients": args.clients,
+        "seconds": round(elapsed, 1),
+        "write_ratio": args.write_ratio,
+        "verify": args.verify,
+        "top_k": args.top_k,
     }
     for sample in ledger.error_samples:
         print(f"error: {sample}", file=sys.stderr)
     print(json.dumps(summary))
-    failed = (summary["errors"] or summary["lost_acknowledged_adds"] or summary["deleted_returned"]
-              or summary["stale_reads"] or summary["check_errors"])
+    failed = (
+        summary["errors"]
+        or summary["lost_acknowledged_adds"]
+        or summary["deleted_returned"]
+        or summary["stale_reads"]
+        or summary["check_errors"]
+    )
     return 1 if failed else 0
 
 

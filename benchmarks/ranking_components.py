@@ -25,27 +25,52 @@ from dataclasses import replace
 from pathlib import Path
 
 from viewfinder.service.evaluation.benchmark import load_benchmark
-from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, benchmark_figures, query_features, run_queries
+from viewfinder.service.evaluation.evaluate import (
+    RANKING_LENGTH,
+    benchmark_figures,
+    query_features,
+    run_queries,
+)
 from viewfinder.service.search.query import SearchOptions, VerifyMode
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
 #: Hamming embedding with nothing else: the base every variant adds to.
 _HE = ScoringOptions(burstiness=False, inter_burstiness=False, tfidf_weight=0.0)
-_BEFORE = replace(_HE, burstiness=True, tfidf_weight=0.1)  # the ranking before inter-image burstiness
+_BEFORE = replace(
+    _HE, burstiness=True, tfidf_weight=0.1
+)  # the ranking before inter-image burstiness
 #: name → (description, scoring options, expand)
 VARIANTS = {
     "tfidf": ("tf-idf alone (`--ranking tfidf`)", replace(_HE, hamming=False), False),
     "he": ("Hamming embedding (HE) alone", _HE, False),
     "he+intra": ("HE + intra-image burstiness", replace(_HE, burstiness=True), False),
     "he+inter": ("HE + inter-image burstiness", replace(_HE, inter_burstiness=True), False),
-    "he+intra+inter": ("HE + both burstiness terms", replace(_HE, burstiness=True, inter_burstiness=True), False),
-    "he+intra+tfidf": ("HE + intra-image burstiness + 0.1 × tf-idf (the ranking before inter-image burstiness)",
-                       _BEFORE, False),
-    "default": ("HE + both burstiness terms + 0.1 × tf-idf (the default ranking)", ScoringOptions(), False),
-    "default+ma2": ("the default + multiple assignment to 2 leaves", replace(ScoringOptions(), multiple_assignment=2),
-                    False),
-    "he+intra+tfidf+expand": ("the ranking before inter-image burstiness + query expansion", _BEFORE, True),
+    "he+intra+inter": (
+        "HE + both burstiness terms",
+        replace(_HE, burstiness=True, inter_burstiness=True),
+        False,
+    ),
+    "he+intra+tfidf": (
+        "HE + intra-image burstiness + 0.1 × tf-idf (the ranking before inter-image burstiness)",
+        _BEFORE,
+        False,
+    ),
+    "default": (
+        "HE + both burstiness terms + 0.1 × tf-idf (the default ranking)",
+        ScoringOptions(),
+        False,
+    ),
+    "default+ma2": (
+        "the default + multiple assignment to 2 leaves",
+        replace(ScoringOptions(), multiple_assignment=2),
+        False,
+    ),
+    "he+intra+tfidf+expand": (
+        "the ranking before inter-image burstiness + query expansion",
+        _BEFORE,
+        True,
+    ),
     "default+expand": ("the default + query expansion", ScoringOptions(), True),
 }
 
@@ -56,8 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("benchmarks", type=Path, nargs="+")
     parser.add_argument("--index", help="the index (default: WORKDIR/index.sqlite)")
     parser.add_argument("--verify", choices=("ransac", "hough"), default="ransac")
-    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of: " + ", ".join(VARIANTS))
-    parser.add_argument("--bow-only", default="", help="variants whose verified figures are skipped")
+    parser.add_argument(
+        "--variants", default=",".join(VARIANTS), help="comma-separated, of: " + ", ".join(VARIANTS)
+    )
+    parser.add_argument(
+        "--bow-only", default="", help="variants whose verified figures are skipped"
+    )
     parser.add_argument("--json", type=Path, help="write the figures here")
     args = parser.parse_args(argv)
     names = [n for n in args.variants.split(",") if n]
@@ -68,17 +97,25 @@ def main(argv: list[str] | None = None) -> int:
     benchmarks = [load_benchmark(p) for p in args.benchmarks]
     location = args.index or args.workdir / "index.sqlite"
     if args.index is None and not Path(location).exists():
-        parser.error(f"{location} does not exist: run `viewfinder eval … --workdir {args.workdir}` first")
+        parser.error(
+            f"{location} does not exist: run `viewfinder eval … --workdir {args.workdir}` first"
+        )
     results = {}
     with VisualIndex.open(location) as index:
-        features = query_features(benchmarks, args.workdir, index.settings.indexing, 2, progress=False)
+        features = query_features(
+            benchmarks, args.workdir, index.settings.indexing, 2, progress=False
+        )
         length = max(index.store.count_images(), 1)
         for name in names:
             _, scoring, expand = VARIANTS[name]
             verify = VerifyMode.NONE if name in bow_only else VerifyMode(args.verify)
-            options = SearchOptions(top_k=RANKING_LENGTH, verify=verify, scoring=scoring, expand=expand)
+            options = SearchOptions(
+                top_k=RANKING_LENGTH, verify=verify, scoring=scoring, expand=expand
+            )
             start = time.perf_counter()
-            outcomes = run_queries(benchmarks, index, features, options, progress=False, ranking_length=length)
+            outcomes = run_queries(
+                benchmarks, index, features, options, progress=False, ranking_length=length
+            )
             figures = benchmark_figures(benchmarks, outcomes, cut=RANKING_LENGTH)
             if name in bow_only:
                 for entry in figures.values():
@@ -113,8 +150,10 @@ def format_markdown(results: dict[str, dict], benchmarks: list) -> str:
                 if e is not None and e.get("ns_score") is not None:
                     row.append(f"N-S {e['ns_score']:.3f}, mAP {_cell(e, 'mAP')}")
                 else:
-                    row.append(f"mAP {_cell(e, 'mAP')} (@100 {_cell(e, 'mAP_at_100')})"
-                               + (f", P@1 {_cell(e, 'precision_at_1')}" if e is not None else ""))
+                    row.append(
+                        f"mAP {_cell(e, 'mAP')} (@100 {_cell(e, 'mAP_at_100')})"
+                        + (f", P@1 {_cell(e, 'precision_at_1')}" if e is not None else "")
+                    )
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 

@@ -120,13 +120,21 @@ def main(argv):
                 continue
             aps.append(ap)
         m = sum(aps) / len(aps) if aps else float("nan")
-        print(f"{data.get('name', folder)}\tfolder={folder}\tqueries={len(aps)}\tmissing={len(missing)}\tmAP={m:.6f}")
+        print(
+            f"{data.get('name', folder)}\tfolder={folder}\tqueries={len(aps)}\tmissing={len(missing)}\tmAP={m:.6f}"
+        )
         if missing:
             shown = ", ".join(missing[:3]) + (" ..." if len(missing) > 3 else "")
-            print(f"warning: {len(missing)} queries of {folder} absent from the rankings (scored 0): {shown}", file=sys.stderr)
+            print(
+                f"warning: {len(missing)} queries of {folder} absent from the rankings (scored 0): {shown}",
+                file=sys.stderr,
+            )
     unused = sorted(set(rankings) - used)
     if unused:
-        print(f"note: {len(unused)} queries in the rankings belong to no given benchmark, e.g. {unused[0]}", file=sys.stderr)
+        print(
+            f"note: {len(unused)} queries in the rankings belong to no given benchmark, e.g. {unused[0]}",
+            file=sys.stderr,
+        )
     return 0
 
 

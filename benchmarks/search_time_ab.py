@@ -33,8 +33,13 @@ from viewfinder.service.search.visual_index import VisualIndex
 
 _S = SearchOptions()
 #: The defaults before inter-image burstiness, the posting cap and the affine fallback.
-EARLIER = replace(_S, scoring=replace(_S.scoring, inter_burstiness=False, max_postings=0),
-                  verification=replace(_S.verification, ransac=replace(_S.verification.ransac, affine_fallback=False)))
+EARLIER = replace(
+    _S,
+    scoring=replace(_S.scoring, inter_burstiness=False, max_postings=0),
+    verification=replace(
+        _S.verification, ransac=replace(_S.verification.ransac, affine_fallback=False)
+    ),
+)
 STAGES = ("quantize", "rank", "verify", "expand")
 
 
@@ -43,22 +48,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("workdir", type=Path)
     parser.add_argument("benchmarks", type=Path, nargs="+")
     parser.add_argument("--index")
-    parser.add_argument("--queries", type=int, default=0, help="a seeded sample of this many queries (0 = all)")
+    parser.add_argument(
+        "--queries", type=int, default=0, help="a seeded sample of this many queries (0 = all)"
+    )
     parser.add_argument("--verify", choices=("ransac", "hough"), default="ransac")
     parser.add_argument("--top-k", type=int, default=_S.top_k)
     parser.add_argument("--shortlist", type=int, default=_S.shortlist)
-    parser.add_argument("--expand", action="store_true", help="the default setting with query expansion")
+    parser.add_argument(
+        "--expand", action="store_true", help="the default setting with query expansion"
+    )
     args = parser.parse_args(argv)
     benchmarks = [load_benchmark(p) for p in args.benchmarks]
-    settings = {name: replace(options, verify=VerifyMode(args.verify), top_k=args.top_k, shortlist=args.shortlist)
-                for name, options in (("earlier", EARLIER), ("default", replace(_S, expand=args.expand)))}
+    settings = {
+        name: replace(
+            options, verify=VerifyMode(args.verify), top_k=args.top_k, shortlist=args.shortlist
+        )
+        for name, options in (("earlier", EARLIER), ("default", replace(_S, expand=args.expand)))
+    }
     with VisualIndex.open(args.index or args.workdir / "index.sqlite") as index:
-        features = query_features(benchmarks, args.workdir, index.settings.indexing, 2, progress=False)
+        features = query_features(
+            benchmarks, args.workdir, index.settings.indexing, 2, progress=False
+        )
         queries = [(b.qualify(q.image), q.roi) for b in benchmarks for q in b.queries]
         if args.queries:
             queries = random.Random(0).sample(queries, min(args.queries, len(queries)))
         times: dict[str, list[float]] = {name: [] for name in settings}
-        stages: dict[str, dict[str, list[float]]] = {name: {stage: [] for stage in STAGES} for name in settings}
+        stages: dict[str, dict[str, list[float]]] = {
+            name: {stage: [] for stage in STAGES} for name in settings
+        }
         for i, (name, roi) in enumerate(queries):
             order = list(settings) if i % 2 == 0 else list(reversed(settings))
             for setting in order:
@@ -66,15 +83,30 @@ def main(argv: list[str] | None = None) -> int:
                 times[setting].append(sum(result.timing_ms.get(stage, 0.0) for stage in STAGES))
                 for stage in STAGES:
                     stages[setting][stage].append(result.timing_ms.get(stage, 0.0))
-    figures = {name: {"p50": round(float(np.percentile(t, 50)), 1), "p95": round(float(np.percentile(t, 95)), 1)}
-               for name, t in times.items()}
-    per_stage = {name: {stage: round(float(np.percentile(t, 50)), 1) for stage, t in by_stage.items()}
-                 for name, by_stage in stages.items()}
-    print(json.dumps({"queries": len(queries), "expand": args.expand, "after_extraction_ms": figures,
-                      "stage_p50_ms": per_stage,
-                      "ratio_p50": round(figures["default"]["p50"] / figures["earlier"]["p50"], 3),
-                      "ratio_p95": round(figures["default"]["p95"] / figures["earlier"]["p95"], 3),
-                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}))
+    figures = {
+        name: {
+            "p50": round(float(np.percentile(t, 50)), 1),
+            "p95": round(float(np.percentile(t, 95)), 1),
+        }
+        for name, t in times.items()
+    }
+    per_stage = {
+        name: {stage: round(float(np.percentile(t, 50)), 1) for stage, t in by_stage.items()}
+        for name, by_stage in stages.items()
+    }
+    print(
+        json.dumps(
+            {
+                "queries": len(queries),
+                "expand": args.expand,
+                "after_extraction_ms": figures,
+                "stage_p50_ms": per_stage,
+                "ratio_p50": round(figures["default"]["p50"] / figures["earlier"]["p50"], 3),
+                "ratio_p95": round(figures["default"]["p95"] / figures["earlier"]["p95"], 3),
+                "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            }
+        )
+    )
     return 0
 
 

@@ -37,7 +37,6 @@ sys.path[:0] = [str(TESTS / "service" / "api"), str(TESTS)]
 from live_server import running_server  # noqa: E402  (the tests' real `viewfinder serve` process)
 from mounts import fill, immutable, read_only_view, tmpfs  # noqa: E402  (the tests' mounts, root only)
 
-
 #: `viewfinder` as this interpreter runs it.
 VIEWFINDER = [sys.executable, "-c", "from viewfinder.service.cli import app; app()"]
 
@@ -55,10 +54,19 @@ class Probe:
         self.answers: list[dict[str, Any]] = []
 
     def _record(self, what: str, response: httpx.Response, started: float) -> httpx.Response:
-        body = response.json() if response.headers.get("content-type", "").startswith("application/json") else {}
+        body = (
+            response.json()
+            if response.headers.get("content-type", "").startswith("application/json")
+            else {}
+        )
         error = body.get("error", {}) if isinstance(body, dict) else {}
-        answer = {"what": what, "status": response.status_code, "code": error.get("code"),
-                  "message": error.get("message"), "ms": round((time.perf_counter() - started) * 1e3, 1)}
+        answer = {
+            "what": what,
+            "status": response.status_code,
+            "code": error.get("code"),
+            "message": error.get("message"),
+            "ms": round((time.perf_counter() - started) * 1e3, 1),
+        }
         if what == "search" and response.status_code == 200:
             answer["top_hit"] = body["results"][0]["image_id"] if body["results"] else None
         self.answers.append(answer)
@@ -67,19 +75,28 @@ class Probe:
 
     def add(self, image_id: str) -> httpx.Response:
         started = time.perf_counter()
-        return self._record(f"add {image_id}", self.client.post(
-            "/v1/images", files={"file": ("photo.jpg", self.image)}, data={"image_id": image_id}), started)
+        return self._record(
+            f"add {image_id}",
+            self.client.post(
+                "/v1/images", files={"file": ("photo.jpg", self.image)}, data={"image_id": image_id}
+            ),
+            started,
+        )
 
     def search(self) -> httpx.Response:
         started = time.perf_counter()
-        return self._record("search", self.client.post("/v1/search", files={"file": ("q.jpg", self.query)}), started)
+        return self._record(
+            "search", self.client.post("/v1/search", files={"file": ("q.jpg", self.query)}), started
+        )
 
     def list(self) -> httpx.Response:
         started = time.perf_counter()
         return self._record("list", self.client.get("/v1/images", params={"limit": 5}), started)
 
 
-def full_disk(index: Path, workdir: Path, size_mb: int, image: bytes, query: bytes) -> dict[str, Any]:
+def full_disk(
+    index: Path, workdir: Path, size_mb: int, image: bytes, query: bytes
+) -> dict[str, Any]:
     with tmpfs(workdir / "tmpfs", size_mb) as disk:
         copy = Path(shutil.copy(index, disk / "index.sqlite"))
         with running_server(copy, timeout=300) as server:
@@ -95,17 +112,27 @@ def full_disk(index: Path, workdir: Path, size_mb: int, image: bytes, query: byt
             checks = {
                 "add_before_full_201": ok_before == 201,
                 "adds_while_full_507": all(r.status_code == 507 for r in full),
-                "507_has_message": all(r.json()["error"]["code"] == "insufficient_storage" for r in full),
+                "507_has_message": all(
+                    r.json()["error"]["code"] == "insufficient_storage" for r in full
+                ),
                 "searches_while_full_200": all(r.status_code == 200 for r in searches),
                 "list_while_full_200": listed.status_code == 200,
                 "add_after_freeing_201": after.status_code == 201,
-                "no_traceback": all("Traceback" not in r.text for r in [*full, *searches, listed, after]),
+                "no_traceback": all(
+                    "Traceback" not in r.text for r in [*full, *searches, listed, after]
+                ),
             }
-            return {"filler_bytes": filler_bytes, "free_bytes_when_full": free, "answers": probe.answers,
-                    "checks": checks}
+            return {
+                "filler_bytes": filler_bytes,
+                "free_bytes_when_full": free,
+                "answers": probe.answers,
+                "checks": checks,
+            }
 
 
-def read_only(index: Path, workdir: Path, image: bytes, query: bytes, query_path: Path) -> dict[str, Any]:
+def read_only(
+    index: Path, workdir: Path, image: bytes, query: bytes, query_path: Path
+) -> dict[str, Any]:
     source = workdir / "ro-source"
     shutil.rmtree(source, ignore_errors=True)
     source.mkdir(parents=True)
@@ -116,10 +143,16 @@ def read_only(index: Path, workdir: Path, image: bytes, query: bytes, query_path
         served = mount / "index.sqlite"
         results["read_only_mount"] = _serve_read_only(served, image, query)
         started = time.perf_counter()
-        cli = subprocess.run([*VIEWFINDER, "query", str(query_path),
-                              "--index", str(served), "--top-k", "3"], capture_output=True, text=True)
-        results["read_only_mount"]["cli_query"] = {"exit": cli.returncode, "ms": round((time.perf_counter() - started)
-                                                                                      * 1e3), "output": cli.stdout}
+        cli = subprocess.run(
+            [*VIEWFINDER, "query", str(query_path), "--index", str(served), "--top-k", "3"],
+            capture_output=True,
+            text=True,
+        )
+        results["read_only_mount"]["cli_query"] = {
+            "exit": cli.returncode,
+            "ms": round((time.perf_counter() - started) * 1e3),
+            "output": cli.stdout,
+        }
         results["read_only_mount"]["checks"]["cli_query_works"] = cli.returncode == 0
     copy.chmod(0o644)
     with immutable(copy):
@@ -134,20 +167,32 @@ def _serve_read_only(index: Path, image: bytes, query: bytes) -> dict[str, Any]:
         listed = probe.list()
         adds = [probe.add("on-read-only")]
         deleted = server.client().delete("/v1/images/astronaut.jpg")
-        probe.answers.append({"what": "delete astronaut.jpg", "status": deleted.status_code,
-                              "code": deleted.json()["error"]["code"] if deleted.status_code >= 400 else None})
-        return {"answers": probe.answers, "checks": {
-            "searches_200": all(r.status_code == 200 for r in searches),
-            "list_200": listed.status_code == 200,
-            "add_503_read_only": all(r.status_code == 503 and r.json()["error"]["code"] == "read_only" for r in adds),
-            "delete_503_read_only": deleted.status_code == 503,
-        }}
+        probe.answers.append(
+            {
+                "what": "delete astronaut.jpg",
+                "status": deleted.status_code,
+                "code": deleted.json()["error"]["code"] if deleted.status_code >= 400 else None,
+            }
+        )
+        return {
+            "answers": probe.answers,
+            "checks": {
+                "searches_200": all(r.status_code == 200 for r in searches),
+                "list_200": listed.status_code == 200,
+                "add_503_read_only": all(
+                    r.status_code == 503 and r.json()["error"]["code"] == "read_only" for r in adds
+                ),
+                "delete_503_read_only": deleted.status_code == 503,
+            },
+        }
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/viewfinder-faults"))
-    parser.add_argument("--size-mb", type=int, default=20, help="Size of the tmpfs holding the index, MiB.")
+    parser.add_argument(
+        "--size-mb", type=int, default=20, help="Size of the tmpfs holding the index, MiB."
+    )
     args = parser.parse_args()
     demo = args.workdir / "demo"
     if not (demo / "index.sqlite").exists():
@@ -155,9 +200,18 @@ def main() -> int:
     images = sorted((demo / "images").iterdir())
     queries = sorted((demo / "queries").iterdir())
     image, query = images[0].read_bytes(), queries[0]
-    report = {"full_disk": full_disk(demo / "index.sqlite", args.workdir, args.size_mb, image, query.read_bytes()),
-              **read_only(demo / "index.sqlite", args.workdir, image, query.read_bytes(), query)}
-    failed = [f"{part}.{name}" for part, result in report.items() for name, ok in result["checks"].items() if not ok]
+    report = {
+        "full_disk": full_disk(
+            demo / "index.sqlite", args.workdir, args.size_mb, image, query.read_bytes()
+        ),
+        **read_only(demo / "index.sqlite", args.workdir, image, query.read_bytes(), query),
+    }
+    failed = [
+        f"{part}.{name}"
+        for part, result in report.items()
+        for name, ok in result["checks"].items()
+        if not ok
+    ]
     report["failed_checks"] = failed
     print(json.dumps(report))
     return 1 if failed else 0

@@ -32,7 +32,11 @@ def main() -> None:
     from viewfinder.indexer.vocabulary import VocabularyOptions, train_vocabulary
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("images", nargs="?", default=str(Path(__file__).resolve().parents[2] / "shared" / "benchmarks"))
+    parser.add_argument(
+        "images",
+        nargs="?",
+        default=str(Path(__file__).resolve().parents[2] / "shared" / "benchmarks"),
+    )
     parser.add_argument("--images", dest="num_images", type=int, default=240)
     parser.add_argument("--descriptors", type=int, default=2_000_000)
     parser.add_argument("--kmeans", choices=("sklearn", "faiss"), default="sklearn")
@@ -44,26 +48,49 @@ def main() -> None:
     if not paths:
         raise SystemExit(f"no images under {args.images}")
     rng = np.random.default_rng(args.seed)
-    paths = [paths[i] for i in sorted(rng.choice(len(paths), min(args.num_images, len(paths)), replace=False))]
+    paths = [
+        paths[i]
+        for i in sorted(rng.choice(len(paths), min(args.num_images, len(paths)), replace=False))
+    ]
     start = time.perf_counter()
-    real = np.concatenate([f.descriptors for f, _ in extract_many(paths, workers=args.workers, progress=False)
-                           if not isinstance(f, str)])
+    real = np.concatenate(
+        [
+            f.descriptors
+            for f, _ in extract_many(paths, workers=args.workers, progress=False)
+            if not isinstance(f, str)
+        ]
+    )
     extract_seconds = time.perf_counter() - start
     x = real[rng.integers(real.shape[0], size=args.descriptors)]
     x += rng.normal(scale=0.01, size=x.shape).astype(np.float32)
     np.maximum(x, 0, out=x)
     x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-    options = VocabularyOptions(max_training_descriptors=args.descriptors, kmeans=args.kmeans, seed=args.seed)
+    options = VocabularyOptions(
+        max_training_descriptors=args.descriptors, kmeans=args.kmeans, seed=args.seed
+    )
     with _Workers(args.workers) as pool:
         start = time.perf_counter()
         tree = train_vocabulary(x, options, progress=False, map_tasks=pool.processes())
         train_seconds = time.perf_counter() - start
-    print(json.dumps({"images": len(paths), "real_descriptors": int(real.shape[0]), "descriptors": int(x.shape[0]),
-                      "kmeans": tree.options.kmeans, "extract_seconds": round(extract_seconds, 1),
-                      "train_seconds": round(train_seconds, 1), "leaves": int(tree.num_words),
-                      "nodes": int(tree.centers.shape[0]), "depth": int(tree.options.depth),
-                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-                      "peak_rss_mb_largest_worker": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)}))
+    print(
+        json.dumps(
+            {
+                "images": len(paths),
+                "real_descriptors": int(real.shape[0]),
+                "descriptors": int(x.shape[0]),
+                "kmeans": tree.options.kmeans,
+                "extract_seconds": round(extract_seconds, 1),
+                "train_seconds": round(train_seconds, 1),
+                "leaves": int(tree.num_words),
+                "nodes": int(tree.centers.shape[0]),
+                "depth": int(tree.options.depth),
+                "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                "peak_rss_mb_largest_worker": round(
+                    resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1
+                ),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

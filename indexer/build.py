@@ -31,20 +31,45 @@ import numpy as np
 
 from viewfinder.indexer.decode import ImageDecodeError
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
-from viewfinder.indexer.hamming import HammingOptions
 from viewfinder.indexer.features import Features, extract_features
-from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, entry_from_features, prepare_entry
+from viewfinder.indexer.hamming import HammingOptions
+from viewfinder.indexer.indexing import (
+    IndexingOptions,
+    IndexSettings,
+    entry_from_features,
+    prepare_entry,
+)
 from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.thread_limits import one_thread
 from viewfinder.indexer.thumbnail import make_thumbnail
-from viewfinder.indexer.vocabulary import (TaskMap, VocabularyOptions, VocabularyTree, import_kmeans,
-                                           sample_descriptors, train_vocabulary)
+from viewfinder.indexer.vocabulary import (
+    TaskMap,
+    VocabularyOptions,
+    VocabularyTree,
+    import_kmeans,
+    sample_descriptors,
+    train_vocabulary,
+)
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.storage.catalogue import NewImage, image_id_problem, is_storable_image_id
 
 #: File name endings treated as images (case-insensitive).
-IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp", ".ppm",
-                            ".pgm", ".pbm", ".pnm", ".gif"})
+IMAGE_SUFFIXES = frozenset(
+    {
+        ".jpg",
+        ".jpeg",
+        ".png",
+        ".webp",
+        ".tif",
+        ".tiff",
+        ".bmp",
+        ".ppm",
+        ".pgm",
+        ".pbm",
+        ".pnm",
+        ".gif",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -168,17 +193,28 @@ def _read(path: Path) -> bytes:
 def save_features(path: Path, features: Features, **extra: float) -> None:
     """Write `features` (and scalar `extra` values) to an `.npz` file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, keypoints=features.keypoints, descriptors=features.descriptors,
-             size=np.array([features.width, features.height]), scale=np.array([features.scale]),
-             **{k: np.array([v]) for k, v in extra.items()})
+    np.savez(
+        path,
+        keypoints=features.keypoints,
+        descriptors=features.descriptors,
+        size=np.array([features.width, features.height]),
+        scale=np.array([features.scale]),
+        **{k: np.array([v]) for k, v in extra.items()},
+    )
 
 
 def load_features(path: Path) -> tuple[Features, dict[str, float]]:
     """What `save_features` wrote: the features and the `extra` values."""
     with np.load(path) as z:
-        extra = {k: float(z[k][0]) for k in z.files if k not in ("keypoints", "descriptors", "size", "scale")}
+        extra = {
+            k: float(z[k][0])
+            for k in z.files
+            if k not in ("keypoints", "descriptors", "size", "scale")
+        }
         scale = float(z["scale"][0]) if "scale" in z.files else 1.0
-        return Features(z["keypoints"], z["descriptors"], int(z["size"][0]), int(z["size"][1]), scale), extra
+        return Features(
+            z["keypoints"], z["descriptors"], int(z["size"][0]), int(z["size"][1]), scale
+        ), extra
 
 
 def _failure(image_id: str, exc: Exception) -> tuple[str, str]:
@@ -202,7 +238,9 @@ def _index_one(item: tuple[str, str, str, _Pass]) -> NewImage | tuple[str, str]:
         return _failure(image_id, exc)
 
 
-def _training_sample_one(item: tuple[str, str, str, int, int, _Pass]) -> np.ndarray | tuple[str, str]:
+def _training_sample_one(
+    item: tuple[str, str, str, int, int, _Pass],
+) -> np.ndarray | tuple[str, str]:
     """Extract one training image, keep its features in `cache` (when given) for the
     indexing pass, and return a seeded sample of at most `quota` of its descriptors."""
     image_id, path, cache, seed, quota, job = item
@@ -229,8 +267,13 @@ def _features_one(item: tuple[str, _Pass]) -> tuple[Features | str, float]:
     return features, time.perf_counter() - start
 
 
-def extract_many(paths: Sequence[Path], options: IndexingOptions = IndexingOptions(), workers: int = 0,
-                 progress: bool = True, desc: str = "features") -> Iterator[tuple[Features | str, float]]:
+def extract_many(
+    paths: Sequence[Path],
+    options: IndexingOptions = IndexingOptions(),
+    workers: int = 0,
+    progress: bool = True,
+    desc: str = "features",
+) -> Iterator[tuple[Features | str, float]]:
     """Features of each file, in order, extracted in parallel: `(features or error message,
     seconds spent decoding and extracting)`."""
     job = _Pass(options)
@@ -238,7 +281,9 @@ def extract_many(paths: Sequence[Path], options: IndexingOptions = IndexingOptio
     with _Workers(workers) as pool:
         with progress_bar(total=len(items), desc=desc, unit="img", enabled=progress) as bar:
             for result in pool.map(_features_one, items):
-                bar.update(1)  # before handing it on: a caller that stops at the last one sees 100 %
+                bar.update(
+                    1
+                )  # before handing it on: a caller that stops at the last one sees 100 %
                 yield result
 
 
@@ -249,7 +294,7 @@ class WorkerPool(Protocol):
     #: Whether the tasks see this process's files (the tree's folder, the feature cache).
     shares_files: bool
 
-    def __enter__(self) -> "WorkerPool": ...
+    def __enter__(self) -> WorkerPool: ...
 
     def __exit__(self, *exc: object) -> None: ...
 
@@ -291,7 +336,7 @@ class _Workers:
         self._pool: Any = None
         self._started = False
 
-    def __enter__(self) -> "_Workers":
+    def __enter__(self) -> _Workers:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -333,8 +378,13 @@ class _Workers:
 
 
 # -- jobs ------------------------------------------------------------------------------
-def train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
-                progress: bool = True, cache: Path | None = None) -> VocabularyTree:
+def train_index(
+    target: BuildTarget,
+    files: Sequence[tuple[str, Path]],
+    options: BuildOptions = BuildOptions(),
+    progress: bool = True,
+    cache: Path | None = None,
+) -> VocabularyTree:
     """Train the vocabulary on a seeded sample of `files` and store it in the index, with
     the settings (`options.indexing`, `options.weighting`) its images will be indexed with.
 
@@ -349,31 +399,48 @@ def train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options:
         return _train_index(target, files, options, progress, cache, pool)
 
 
-def _train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions, progress: bool,
-                 cache: Path | None, pool: WorkerPool) -> VocabularyTree:
+def _train_index(
+    target: BuildTarget,
+    files: Sequence[tuple[str, Path]],
+    options: BuildOptions,
+    progress: bool,
+    cache: Path | None,
+    pool: WorkerPool,
+) -> VocabularyTree:
     if cache is not None and not pool.shares_files:
         raise ValueError("a remote cluster's workers cannot write a feature cache on this machine")
     rng = np.random.default_rng(options.vocabulary.seed)
     sample = list(files)
     if len(sample) > options.train_images:
-        sample = [sample[i] for i in sorted(rng.choice(len(sample), options.train_images, replace=False))]
+        sample = [
+            sample[i] for i in sorted(rng.choice(len(sample), options.train_images, replace=False))
+        ]
     quota = max(1, -(-options.vocabulary.max_training_descriptors // max(len(sample), 1)))
     seeds = rng.integers(2**31 - 1, size=len(sample))
     job = _Pass(options.indexing)
-    items = [(image_id, str(path), str(cache / f"{i}.npz") if cache else "", int(seeds[i]), quota, job)
-             for i, (image_id, path) in enumerate(sample)]
-    results = pool.map(_training_sample_one, items)  # the workers start (and copy the environment) first
+    items = [
+        (image_id, str(path), str(cache / f"{i}.npz") if cache else "", int(seeds[i]), quota, job)
+        for i, (image_id, path) in enumerate(sample)
+    ]
+    results = pool.map(
+        _training_sample_one, items
+    )  # the workers start (and copy the environment) first
     # The k-means engine takes seconds to import: here, while this process waits for the workers.
     engine = threading.Thread(target=import_kmeans, args=(options.vocabulary.kmeans,), daemon=True)
     engine.start()
     descriptor_sets = []
-    for result in progress_bar(results, total=len(items), desc="features for vocabulary", unit="img",
-                               enabled=progress):
+    for result in progress_bar(
+        results, total=len(items), desc="features for vocabulary", unit="img", enabled=progress
+    ):
         if isinstance(result, np.ndarray):
             descriptor_sets.append(result)
     engine.join()
-    descriptors = sample_descriptors(descriptor_sets, options.vocabulary.max_training_descriptors, rng)
-    tree = train_vocabulary(descriptors, options.vocabulary, progress=progress, map_tasks=pool.processes())
+    descriptors = sample_descriptors(
+        descriptor_sets, options.vocabulary.max_training_descriptors, rng
+    )
+    tree = train_vocabulary(
+        descriptors, options.vocabulary, progress=progress, map_tasks=pool.processes()
+    )
     # One BLAS thread, as in the workers: the same bits, and BLAS threads waiting for work
     # cost several times these products on a busy machine (6.8 s instead of 0.3 s for the
     # descriptor code of 38 520 descriptors on 2 cores at load 7).
@@ -386,31 +453,52 @@ def _train_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options
     return tree
 
 
-def build_folder(target: BuildTarget, root: Path, options: BuildOptions = BuildOptions(),
-                 progress: bool = True) -> BuildSummary:
+def build_folder(
+    target: BuildTarget, root: Path, options: BuildOptions = BuildOptions(), progress: bool = True
+) -> BuildSummary:
     """Index every image under `root`, named by its path relative to `root`."""
     return build_index(target, find_images(root), options, progress)
 
 
-def build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
-                progress: bool = True) -> BuildSummary:
+def build_index(
+    target: BuildTarget,
+    files: Sequence[tuple[str, Path]],
+    options: BuildOptions = BuildOptions(),
+    progress: bool = True,
+) -> BuildSummary:
     """Index every `(image_id, path)` not yet in the index; train a vocabulary first if
     the index has none. Images are extracted with the settings the index records (for a
     new index, `options.indexing`). Safe to interrupt and re-run."""
-    with tempfile.TemporaryDirectory(prefix="viewfinder-build-") as cache, worker_pool(options) as pool:
+    with (
+        tempfile.TemporaryDirectory(prefix="viewfinder-build-") as cache,
+        worker_pool(options) as pool,
+    ):
         return _build_index(target, files, options, progress, Path(cache), pool)
 
 
-def _build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options: BuildOptions, progress: bool,
-                 cache: Path, pool: WorkerPool) -> BuildSummary:
+def _build_index(
+    target: BuildTarget,
+    files: Sequence[tuple[str, Path]],
+    options: BuildOptions,
+    progress: bool,
+    cache: Path,
+    pool: WorkerPool,
+) -> BuildSummary:
     start = time.perf_counter()
     summary = BuildSummary()
     # A name no backend can store as an image id (an undecodable file name, a path past
     # the id length) fails alone instead of stopping the build at its batch.
-    unstorable = [(image_id, problem) for image_id, _ in files if (problem := image_id_problem(image_id))]
+    unstorable = [
+        (image_id, problem) for image_id, _ in files if (problem := image_id_problem(image_id))
+    ]
     if unstorable:
-        summary.failed += [(image_id.encode("utf-8", "backslashreplace").decode("utf-8"),
-                            f"its name cannot be an image id: {problem}") for image_id, problem in unstorable]
+        summary.failed += [
+            (
+                image_id.encode("utf-8", "backslashreplace").decode("utf-8"),
+                f"its name cannot be an image id: {problem}",
+            )
+            for image_id, problem in unstorable
+        ]
         files = [(image_id, path) for image_id, path in files if is_storable_image_id(image_id)]
     tree = target.tree
     cached: dict[str, str] = {}
@@ -423,23 +511,38 @@ def _build_index(target: BuildTarget, files: Sequence[tuple[str, Path]], options
         features = cache / "features"
         tree = _train_index(target, files, options, progress, features if reuse else None, pool)
         if reuse:  # the sample is `files`, in order; an image that failed has no file
-            cached = {image_id: str(features / f"{i}.npz") for i, (image_id, _) in enumerate(files)
-                      if (features / f"{i}.npz").exists()}
+            cached = {
+                image_id: str(features / f"{i}.npz")
+                for i, (image_id, _) in enumerate(files)
+                if (features / f"{i}.npz").exists()
+            }
         summary.trained = True
     done = target.live_image_ids()
-    pending = [(image_id, str(path), cached.get(image_id, "")) for image_id, path in files if image_id not in done]
+    pending = [
+        (image_id, str(path), cached.get(image_id, ""))
+        for image_id, path in files
+        if image_id not in done
+    ]
     summary.skipped = len(files) - len(pending)
     if pending:
         job = _Pass(target.settings.indexing, pool.share(tree, cache / "tree"))
-        _index_pending(target, [(*item, job) for item in pending], options.batch_size, pool, summary, progress)
+        _index_pending(
+            target, [(*item, job) for item in pending], options.batch_size, pool, summary, progress
+        )
     if target.needs_prepare():
         target.prepare()
     summary.seconds = time.perf_counter() - start
     return summary
 
 
-def _index_pending(target: BuildTarget, items: Sequence[tuple[str, str, str, _Pass]], batch_size: int,
-                   pool: WorkerPool, summary: BuildSummary, progress: bool) -> None:
+def _index_pending(
+    target: BuildTarget,
+    items: Sequence[tuple[str, str, str, _Pass]],
+    batch_size: int,
+    pool: WorkerPool,
+    summary: BuildSummary,
+    progress: bool,
+) -> None:
     """Index `items` in batches of at most `batch_size` committed entries."""
     batch: list[NewImage] = []
     with progress_bar(total=len(items), desc="indexing", unit="img", enabled=progress) as bar:

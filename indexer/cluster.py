@@ -40,7 +40,9 @@ try:
     import dask
     from distributed import Client, Future, KilledWorker, LocalCluster, WorkerPlugin
 except ImportError as exc:  # the `cluster` extra is not installed
-    raise RuntimeError("a build on a Dask cluster needs Dask: pip install 'viewfinder[cluster]'") from exc
+    raise RuntimeError(
+        "a build on a Dask cluster needs Dask: pip install 'viewfinder[cluster]'"
+    ) from exc
 
 #: `--cluster local:N`: a cluster of N worker processes on this machine.
 LOCAL_PREFIX = "local:"
@@ -63,12 +65,14 @@ def parse_cluster(spec: str) -> tuple[str, int]:
     """`(scheduler address, 0)` for an address such as `tcp://host:8786`, `("", N)` for
     `local:N`; ValueError for anything else."""
     if spec.startswith(LOCAL_PREFIX):
-        workers = spec[len(LOCAL_PREFIX):]
+        workers = spec[len(LOCAL_PREFIX) :]
         if not workers.isdigit() or int(workers) < 1:
             raise ValueError(f"--cluster {spec!r}: local:N needs a number of workers N ≥ 1")
         return "", int(workers)
     if "://" not in spec:
-        raise ValueError(f"--cluster {spec!r} is neither a scheduler address (tcp://host:8786) nor local:N")
+        raise ValueError(
+            f"--cluster {spec!r} is neither a scheduler address (tcp://host:8786) nor local:N"
+        )
     return spec, 0
 
 
@@ -105,8 +109,13 @@ class ClusterWorkers:
     worker process (`None` forgets it).
     """
 
-    def __init__(self, spec: str, prepare_worker: Callable[[], None],
-                 install_tree: Callable[[str, Any], None], resubmissions: int = RESUBMISSIONS):
+    def __init__(
+        self,
+        spec: str,
+        prepare_worker: Callable[[], None],
+        install_tree: Callable[[str, Any], None],
+        resubmissions: int = RESUBMISSIONS,
+    ):
         self.address, self.num_local_workers = parse_cluster(spec)
         #: Whether the tasks see this process's files: true of a local cluster only.
         self.shares_files = self.num_local_workers > 0
@@ -116,7 +125,7 @@ class ClusterWorkers:
         self._client: Client | None = None
         self._in_flight = MIN_TASKS_IN_FLIGHT
 
-    def __enter__(self) -> "ClusterWorkers":
+    def __enter__(self) -> ClusterWorkers:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -131,16 +140,26 @@ class ClusterWorkers:
             # OpenMP runtime this process loads afterwards for the vocabulary's k-means, whose
             # larger nodes depend on it. The tasks hold their own threads to one
             # (`prepare_worker`, `one_thread`), as in the process pool.
-            with dask.config.set({f"distributed.nanny.pre-spawn-environ.{name}": None for name in THREAD_VARIABLES}):
-                cluster = self._stack.enter_context(LocalCluster(
-                    n_workers=self.num_local_workers, threads_per_worker=1, processes=True, dashboard_address=None))
+            with dask.config.set(
+                {f"distributed.nanny.pre-spawn-environ.{name}": None for name in THREAD_VARIABLES}
+            ):
+                cluster = self._stack.enter_context(
+                    LocalCluster(
+                        n_workers=self.num_local_workers,
+                        threads_per_worker=1,
+                        processes=True,
+                        dashboard_address=None,
+                    )
+                )
             client = self._stack.enter_context(Client(cluster))
             client.wait_for_workers(self.num_local_workers)
         else:
             client = self._stack.enter_context(Client(self.address))
         self._client = client
         self._register(_RunOnEachWorker(self._prepare_worker))
-        self._in_flight = max(MIN_TASKS_IN_FLIGHT, TASKS_PER_THREAD * sum(client.nthreads().values()))
+        self._in_flight = max(
+            MIN_TASKS_IN_FLIGHT, TASKS_PER_THREAD * sum(client.nthreads().values())
+        )
         return client
 
     def _register(self, plugin: WorkerPlugin) -> str:
@@ -149,7 +168,9 @@ class ClusterWorkers:
         assert client is not None
         name = f"viewfinder-{uuid.uuid4().hex}"
         client.register_plugin(plugin, name=name)
-        if not self.num_local_workers:  # a remote cluster outlives the build; a local one goes with it
+        if (
+            not self.num_local_workers
+        ):  # a remote cluster outlives the build; a local one goes with it
             self._stack.callback(_unregister, client, name)
         return name
 
@@ -183,8 +204,9 @@ class ClusterWorkers:
         assert self._client is not None
         return self._client.submit(fn, item, pure=False, priority=priority)
 
-    def _in_order(self, fn: Callable[[Any], Any], todo: Iterator[Any],
-                  pending: deque[tuple[Any, Future]]) -> Iterator[Any]:
+    def _in_order(
+        self, fn: Callable[[Any], Any], todo: Iterator[Any], pending: deque[tuple[Any, Future]]
+    ) -> Iterator[Any]:
         while pending:
             item, future = pending.popleft()
             pending.extend((more, self._submit(fn, more)) for more in islice(todo, 1))

@@ -17,7 +17,6 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-
 # Our own header check (`DecodeOptions.max_pixels`) is the decompression-bomb guard; Pillow's
 # process-wide one would otherwise cap every configured limit at its own ≈ 89 Mpx.
 Image.MAX_IMAGE_PIXELS = None
@@ -94,7 +93,9 @@ def decode_image(data: bytes, options: DecodeOptions = DecodeOptions()) -> Decod
                     f"image of {width}×{height} px exceeds the limit of {options.max_pixels} pixels"
                 )
             orientation = image.getexif().get(0x0112, 1)
-            oriented_w, oriented_h = (height, width) if orientation in (5, 6, 7, 8) else (width, height)
+            oriented_w, oriented_h = (
+                (height, width) if orientation in (5, 6, 7, 8) else (width, height)
+            )
             if options.max_side and image.format == "JPEG":
                 # DCT-domain downscaling: decodes a large JPEG several times faster.
                 factor = max(oriented_w, oriented_h) / options.max_side
@@ -110,9 +111,20 @@ def decode_image(data: bytes, options: DecodeOptions = DecodeOptions()) -> Decod
     except UnidentifiedImageError as exc:
         # Pillow's message names the file object it read (`<_io.BytesIO object at 0x…>`).
         raise ImageDecodeError("cannot decode image: not a known image format") from exc
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError,
-            Image.DecompressionBombWarning, EOFError, TypeError, IndexError, KeyError) as exc:
-        raise ImageDecodeError(f"cannot decode image: {_without_reprs(str(exc)) or type(exc).__name__}") from exc
+    except (
+        OSError,
+        SyntaxError,
+        ValueError,
+        Image.DecompressionBombError,
+        Image.DecompressionBombWarning,
+        EOFError,
+        TypeError,
+        IndexError,
+        KeyError,
+    ) as exc:
+        raise ImageDecodeError(
+            f"cannot decode image: {_without_reprs(str(exc)) or type(exc).__name__}"
+        ) from exc
     if min(oriented_w, oriented_h) < options.min_side:
         raise ImageDecodeError(
             f"image of {oriented_w}×{oriented_h} px is smaller than {options.min_side} px on a side"
@@ -125,4 +137,6 @@ def decode_image(data: bytes, options: DecodeOptions = DecodeOptions()) -> Decod
         size = (max(1, round(grey.shape[1] * factor)), max(1, round(grey.shape[0] * factor)))
         grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
     scale = grey.shape[1] / oriented_w
-    return DecodedImage(grey=np.ascontiguousarray(grey), width=oriented_w, height=oriented_h, scale=scale)
+    return DecodedImage(
+        grey=np.ascontiguousarray(grey), width=oriented_w, height=oriented_h, scale=scale
+    )

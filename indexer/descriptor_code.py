@@ -82,18 +82,22 @@ class DescriptorCode:
         """``(N, D)`` descriptors → ``(N, width) int8`` codes."""
         descriptors = np.asarray(descriptors, np.float32)
         if descriptors.ndim != 2 or descriptors.shape[1] != self.mean.shape[0]:
-            raise ValueError(f"expected (N, {self.mean.shape[0]}) descriptors, got {descriptors.shape}")
+            raise ValueError(
+                f"expected (N, {self.mean.shape[0]}) descriptors, got {descriptors.shape}"
+            )
         limit = (1 << (self.bits - 1)) - 1
         scale = np.asarray(self.scale, np.float32)
         out = np.empty((descriptors.shape[0], self.width), np.int8)
         for start in range(0, descriptors.shape[0], chunk):
-            y = (descriptors[start:start + chunk] - self.mean) @ self.components.T
+            y = (descriptors[start : start + chunk] - self.mean) @ self.components.T
             q = np.clip(np.rint(y * scale), -limit, limit)
             if self.bits == 8:
-                out[start:start + chunk] = q
+                out[start : start + chunk] = q
             else:
                 nibbles = (q + 8).astype(np.uint8)
-                out[start:start + chunk] = ((nibbles[:, 0::2] << 4) | nibbles[:, 1::2]).view(np.int8)
+                out[start : start + chunk] = ((nibbles[:, 0::2] << 4) | nibbles[:, 1::2]).view(
+                    np.int8
+                )
         return out
 
     def decode(self, codes: np.ndarray) -> np.ndarray:
@@ -113,32 +117,48 @@ class DescriptorCode:
 
     def to_bytes(self) -> bytes:
         buffer = io.BytesIO()
-        np.savez(buffer, version=np.int64(DESCRIPTOR_CODE_FORMAT_VERSION), mean=self.mean,
-                 components=self.components, scale=np.asarray(self.scale, np.float64),
-                 bits=np.int64(self.bits))
+        np.savez(
+            buffer,
+            version=np.int64(DESCRIPTOR_CODE_FORMAT_VERSION),
+            mean=self.mean,
+            components=self.components,
+            scale=np.asarray(self.scale, np.float64),
+            bits=np.int64(self.bits),
+        )
         return buffer.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> "DescriptorCode":
+    def from_bytes(cls, data: bytes) -> DescriptorCode:
         with np.load(io.BytesIO(data)) as z:
             version = int(z["version"])
             if version not in (1, DESCRIPTOR_CODE_FORMAT_VERSION):
                 raise ValueError(f"unsupported descriptor code format {version}")
             bits = int(z["bits"]) if "bits" in z.files else 8
             scale = z["scale"]
-            return cls(z["mean"].astype(np.float32), z["components"].astype(np.float32),
-                       float(scale) if scale.ndim == 0 else scale.astype(np.float32), bits)
+            return cls(
+                z["mean"].astype(np.float32),
+                z["components"].astype(np.float32),
+                float(scale) if scale.ndim == 0 else scale.astype(np.float32),
+                bits,
+            )
 
 
-def train_descriptor_code(descriptors: np.ndarray,
-                          options: DescriptorCodeOptions = DescriptorCodeOptions()) -> DescriptorCode:
+def train_descriptor_code(
+    descriptors: np.ndarray, options: DescriptorCodeOptions = DescriptorCodeOptions()
+) -> DescriptorCode:
     """Fit the projection on ``(N, D)`` training descriptors (``N >= dims``)."""
     from sklearn.decomposition import PCA  # imported here: scikit-learn costs seconds to import
 
     descriptors = np.asarray(descriptors, np.float32)
-    if descriptors.ndim != 2 or descriptors.shape[0] < options.dims or descriptors.shape[1] < options.dims:
-        raise ValueError(f"need at least {options.dims} descriptors of at least {options.dims} "
-                         f"dimensions to train a descriptor code, got {descriptors.shape}")
+    if (
+        descriptors.ndim != 2
+        or descriptors.shape[0] < options.dims
+        or descriptors.shape[1] < options.dims
+    ):
+        raise ValueError(
+            f"need at least {options.dims} descriptors of at least {options.dims} "
+            f"dimensions to train a descriptor code, got {descriptors.shape}"
+        )
     pca = PCA(n_components=options.dims, random_state=options.seed).fit(descriptors)
     projected = np.abs(pca.transform(descriptors))
     mean, components = pca.mean_.astype(np.float32), pca.components_.astype(np.float32)

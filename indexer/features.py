@@ -50,12 +50,14 @@ class Features:
     def num_features(self) -> int:
         return int(self.keypoints.shape[0])
 
-    def within(self, roi: tuple[float, float, float, float]) -> "Features":
+    def within(self, roi: tuple[float, float, float, float]) -> Features:
         """The features whose keypoint lies inside `roi = (x0, y0, x1, y1)` (original px)."""
         x0, y0, x1, y1 = roi
         x, y = self.keypoints[:, 0], self.keypoints[:, 1]
         keep = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
-        return Features(self.keypoints[keep], self.descriptors[keep], self.width, self.height, self.scale)
+        return Features(
+            self.keypoints[keep], self.descriptors[keep], self.width, self.height, self.scale
+        )
 
 
 def root_sift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -81,11 +83,18 @@ def extract_from_grey(image: DecodedImage, options: FeatureOptions = FeatureOpti
     """Detect and describe SIFT features in a decoded image."""
     keypoints, descriptors = _sift(options).detectAndCompute(image.grey, None)
     if descriptors is None or not keypoints:
-        return Features(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32),
-                        image.width, image.height, image.scale)
+        return Features(
+            np.zeros((0, 4), np.float32),
+            np.zeros((0, 128), np.float32),
+            image.width,
+            image.height,
+            image.scale,
+        )
     if options.max_keypoints and len(keypoints) > options.max_keypoints:
         # OpenCV may return a few more than asked (ties, extra orientations).
-        order = np.argsort([-kp.response for kp in keypoints], kind="stable")[: options.max_keypoints]
+        order = np.argsort([-kp.response for kp in keypoints], kind="stable")[
+            : options.max_keypoints
+        ]
         keypoints = [keypoints[i] for i in order]
         descriptors = descriptors[order]
     geometry = np.array([(kp.pt[0], kp.pt[1], kp.size, kp.angle) for kp in keypoints], np.float32)

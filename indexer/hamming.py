@@ -58,13 +58,17 @@ class HammingEmbedding:
     def num_words(self) -> int:
         return int(self.medians.shape[0])
 
-    def signatures(self, descriptors: np.ndarray, words: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    def signatures(
+        self, descriptors: np.ndarray, words: np.ndarray, chunk: int = 65536
+    ) -> np.ndarray:
         """`(N, D)` descriptors quantised to `(N,)` words → `(N,) uint64` signatures
         (bit `i` is bit `i` of the integer)."""
         descriptors = np.asarray(descriptors, np.float32)
         words = np.asarray(words, np.int64)
         if descriptors.ndim != 2 or descriptors.shape[1] != self.projection.shape[1]:
-            raise ValueError(f"expected (N, {self.projection.shape[1]}) descriptors, got {descriptors.shape}")
+            raise ValueError(
+                f"expected (N, {self.projection.shape[1]}) descriptors, got {descriptors.shape}"
+            )
         if words.shape != (descriptors.shape[0],):
             raise ValueError(f"expected {descriptors.shape[0]} words, got shape {words.shape}")
         out = np.empty(descriptors.shape[0], np.uint64)
@@ -76,8 +80,12 @@ class HammingEmbedding:
 
     def to_bytes(self) -> bytes:
         buffer = io.BytesIO()
-        np.savez(buffer, version=np.int64(HAMMING_FORMAT_VERSION), projection=self.projection,
-                 medians=self.medians.astype(np.float16))
+        np.savez(
+            buffer,
+            version=np.int64(HAMMING_FORMAT_VERSION),
+            projection=self.projection,
+            medians=self.medians.astype(np.float16),
+        )
         return buffer.getvalue()
 
     @classmethod
@@ -110,7 +118,9 @@ def random_projection(dims: int, seed: int) -> np.ndarray:
     return np.ascontiguousarray(q[:, :SIGNATURE_BITS].T, np.float32)
 
 
-def group_medians(values: np.ndarray, groups: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
+def group_medians(
+    values: np.ndarray, groups: np.ndarray, num_groups: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Median of each column of `values` `(N, B)` within each group `(N,)` in `0…num_groups-1`.
 
     Returns `(medians (num_groups, B) float32, counts (num_groups,) int64)`; the medians of
@@ -136,8 +146,12 @@ def group_medians(values: np.ndarray, groups: np.ndarray, num_groups: int) -> tu
     return medians, counts
 
 
-def train_hamming_embedding(descriptors: np.ndarray, words: np.ndarray, ancestors: list[np.ndarray],
-                            options: HammingOptions = HammingOptions()) -> HammingEmbedding:
+def train_hamming_embedding(
+    descriptors: np.ndarray,
+    words: np.ndarray,
+    ancestors: list[np.ndarray],
+    options: HammingOptions = HammingOptions(),
+) -> HammingEmbedding:
     """Learn the per-word medians of the projected training descriptors.
 
     `descriptors` `(N, D)` are (unit-norm) training descriptors, `words` `(N,)` their
@@ -155,7 +169,11 @@ def train_hamming_embedding(descriptors: np.ndarray, words: np.ndarray, ancestor
     num_words = int(ancestors[0].shape[0])
     projection = random_projection(descriptors.shape[1], options.seed)
     projected = descriptors @ projection.T
-    overall = np.median(projected, axis=0).astype(np.float32) if projected.size else np.zeros(SIGNATURE_BITS, np.float32)
+    overall = (
+        np.median(projected, axis=0).astype(np.float32)
+        if projected.size
+        else np.zeros(SIGNATURE_BITS, np.float32)
+    )
     medians = np.tile(overall, (num_words, 1))
     settled = np.zeros(num_words, bool)
     for cells in reversed(ancestors):  # deepest first

@@ -41,7 +41,10 @@ class IndexSettings:
     KEYS = ("indexing", "weighting")
 
     def to_meta(self) -> dict[str, str]:
-        return {"indexing": json.dumps(asdict(self.indexing)), "weighting": self.weighting.to_json()}
+        return {
+            "indexing": json.dumps(asdict(self.indexing)),
+            "weighting": self.weighting.to_json(),
+        }
 
     @classmethod
     def from_meta(cls, values: Mapping[str, str | None]) -> IndexSettings:
@@ -57,27 +60,51 @@ class IndexSettings:
     def with_limits(self, limits: DecodeOptions) -> IndexSettings:
         """These settings with the caller's input limits (`max_pixels`, `min_side`): how an
         image is shrunk and described belongs to the index, what a server accepts does not."""
-        decode = replace(self.indexing.features.decode, max_pixels=limits.max_pixels,
-                         min_side=limits.min_side)
+        decode = replace(
+            self.indexing.features.decode, max_pixels=limits.max_pixels, min_side=limits.min_side
+        )
         features = replace(self.indexing.features, decode=decode)
         return replace(self, indexing=replace(self.indexing, features=features))
 
 
-def prepare_entry(image_id: str, data: bytes, tree: VocabularyTree,
-                  options: IndexingOptions = IndexingOptions(), source_path: str | None = None,
-                  metadata: dict[str, Any] | None = None) -> NewImage:
+def prepare_entry(
+    image_id: str,
+    data: bytes,
+    tree: VocabularyTree,
+    options: IndexingOptions = IndexingOptions(),
+    source_path: str | None = None,
+    metadata: dict[str, Any] | None = None,
+) -> NewImage:
     """Decode, extract and quantise one image. Raises `ImageDecodeError` for bad bytes."""
     features = extract_features(data, options.features)
-    return entry_from_features(image_id, features, tree, source_path, metadata,
-                               make_thumbnail(data, options.thumbnail_side) if options.thumbnails else None)
+    return entry_from_features(
+        image_id,
+        features,
+        tree,
+        source_path,
+        metadata,
+        make_thumbnail(data, options.thumbnail_side) if options.thumbnails else None,
+    )
 
 
-def entry_from_features(image_id: str, features: Features, tree: VocabularyTree,
-                        source_path: str | None = None, metadata: dict[str, Any] | None = None,
-                        thumbnail_jpeg: bytes | None = None) -> NewImage:
+def entry_from_features(
+    image_id: str,
+    features: Features,
+    tree: VocabularyTree,
+    source_path: str | None = None,
+    metadata: dict[str, Any] | None = None,
+    thumbnail_jpeg: bytes | None = None,
+) -> NewImage:
     words = tree.quantize(features.descriptors)
-    return NewImage(image_id=image_id, width=features.width, height=features.height,
-                    keypoints=features.keypoints, words=words,
-                    source_path=source_path, metadata=metadata or {}, thumbnail_jpeg=thumbnail_jpeg,
-                    codes=tree.code.encode(features.descriptors) if tree.code is not None else None,
-                    signatures=tree.signatures(features.descriptors, words))
+    return NewImage(
+        image_id=image_id,
+        width=features.width,
+        height=features.height,
+        keypoints=features.keypoints,
+        words=words,
+        source_path=source_path,
+        metadata=metadata or {},
+        thumbnail_jpeg=thumbnail_jpeg,
+        codes=tree.code.encode(features.descriptors) if tree.code is not None else None,
+        signatures=tree.signatures(features.descriptors, words),
+    )

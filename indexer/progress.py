@@ -31,7 +31,9 @@ def refresh_seconds() -> float:
     return TERMINAL_REFRESH_SECONDS if interactive else LOG_REFRESH_SECONDS
 
 
-def progress_bar(iterable: Iterable[T] | None = None, *, enabled: bool = True, **kwargs: Any) -> tqdm:
+def progress_bar(
+    iterable: Iterable[T] | None = None, *, enabled: bool = True, **kwargs: Any
+) -> tqdm:
     """A tqdm bar (`desc`, `total`, `unit`… as for tqdm) drawn on stderr, hidden unless
     `enabled`, redrawn at most every `refresh_seconds()`."""
     kwargs.setdefault("mininterval", refresh_seconds())

@@ -25,7 +25,9 @@ def one_thread(user_api: str | None = "blas") -> Any:
     return threadpool_limits(limits=1, user_api=user_api)
 
 
-def one_thread_factory(user_api: str | None = "blas") -> Callable[[], AbstractContextManager[object]]:
+def one_thread_factory(
+    user_api: str | None = "blas",
+) -> Callable[[], AbstractContextManager[object]]:
     """`one_thread` for a limit entered many times (once per k-means node): the libraries
     loaded now are found once, and each call only sets their thread counts."""
     controller = ThreadpoolController()

@@ -6,7 +6,6 @@ import io
 
 from PIL import Image, ImageOps
 
-
 #: Longer side (px) of a thumbnail: the web page shows hits at 96 × 72 CSS px, sharp on a
 #: 1.67× screen at this size.
 THUMBNAIL_SIDE = 160
@@ -15,7 +14,9 @@ THUMBNAIL_SIDE = 160
 THUMBNAIL_QUALITY = 75
 
 
-def make_thumbnail(data: bytes, max_side: int = THUMBNAIL_SIDE, quality: int = THUMBNAIL_QUALITY) -> bytes | None:
+def make_thumbnail(
+    data: bytes, max_side: int = THUMBNAIL_SIDE, quality: int = THUMBNAIL_QUALITY
+) -> bytes | None:
     """A JPEG of at most `max_side` px on its longer side, EXIF orientation applied;
     None when the bytes cannot be decoded (decoding errors are reported by `decode_image`)."""
     try:

@@ -71,16 +71,22 @@ class VocabularyOptions:
     """Training settings of the vocabulary tree."""
 
     branching: int = 10  # k: children per node
-    depth: int = 6  # L: levels below the root; at most k**L leaves (with sizing "auto": the most levels)
+    depth: int = (
+        6  # L: levels below the root; at most k**L leaves (with sizing "auto": the most levels)
+    )
     # "auto": as few levels as `depth_for` needs for the training descriptors, never more
     # than `depth`; "max": always `depth` levels.
     sizing: str = "auto"
     max_training_descriptors: int = 1_000_000  # descriptors sampled for training
     kmeans_iterations: int = 20  # Lloyd iterations per node
-    min_descriptors_to_split: int = 0  # a node with fewer descriptors stays a leaf; 0 → branching + 1
+    min_descriptors_to_split: int = (
+        0  # a node with fewer descriptors stays a leaf; 0 → branching + 1
+    )
     seed: int = 0  # seeds the sample and every k-means
     kmeans: str = "sklearn"  # k-means engine: "sklearn", or "faiss" (much faster, slightly weaker trees so far)
-    max_points_per_centre: int = 256  # faiss: a node's k-means fits ≤ branching × this many members; 0 = all
+    max_points_per_centre: int = (
+        256  # faiss: a node's k-means fits ≤ branching × this many members; 0 = all
+    )
 
     def __post_init__(self) -> None:
         if self.kmeans not in KMEANS_ENGINES:
@@ -107,7 +113,7 @@ class VocabularyOptions:
             return self.depth
         wanted = num_descriptors / AUTO_DESCRIPTORS_PER_LEAF
         levels = 1
-        while levels < self.depth and self.branching ** levels < wanted:
+        while levels < self.depth and self.branching**levels < wanted:
             levels += 1
         return levels
 
@@ -167,7 +173,9 @@ class VocabularyTree:
     def _cells_by_level(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         return {}
 
-    def assign_cells(self, descriptors: np.ndarray, words: np.ndarray, level: int, count: int) -> np.ndarray:
+    def assign_cells(
+        self, descriptors: np.ndarray, words: np.ndarray, level: int, count: int
+    ) -> np.ndarray:
         """`(N, count) int32` cells for `(N, D)` descriptors quantised to `words`: column 0
         is the cell of the word (`word_cells`), the others the next cells at `level` by
         distance to their centres, nearest first (multiple assignment)."""
@@ -184,8 +192,9 @@ class VocabularyTree:
         order = np.argsort(np.take_along_axis(d, nearest, axis=1), axis=1)
         return nodes[np.take_along_axis(nearest, order, axis=1)].astype(np.int32)
 
-    def nearby_words(self, descriptors: np.ndarray, words: np.ndarray, count: int,
-                     ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    def nearby_words(
+        self, descriptors: np.ndarray, words: np.ndarray, count: int, ratio: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Multiple assignment (Jégou, Douze & Schmid, ECCV 2008, §5): further words for
         `(N, D)` descriptors quantised to `(N,)` `words`, among the sibling leaves of each
         word, at most `count − 1` per descriptor, nearest first, each no farther from the
@@ -209,13 +218,15 @@ class VocabularyTree:
         d = self._center_sq_norms[safe] - 2.0 * np.einsum("nkd,nd->nk", self.centers[safe], x)
         d += np.einsum("nd,nd->n", x, x)[:, None]
         own = np.take_along_axis(d, np.argmax(kids == node[:, None], axis=1)[:, None], axis=1)
-        near = valid & (kids != node[:, None]) & (d <= (ratio ** 2) * np.maximum(own, 0.0))
+        near = valid & (kids != node[:, None]) & (d <= (ratio**2) * np.maximum(own, 0.0))
         d = np.where(near, d, np.inf)
         take = min(count - 1, kids.shape[1])
         order = np.argsort(d, axis=1, kind="stable")[:, :take]
         chosen = np.take_along_axis(near, order, 1)
         feature, column = np.nonzero(chosen)
-        return feature.astype(np.int64), self.words[kids[feature, order[feature, column]]].astype(np.int32)
+        return feature.astype(np.int64), self.words[kids[feature, order[feature, column]]].astype(
+            np.int32
+        )
 
     @cached_property
     def _leaf_of_word(self) -> np.ndarray:
@@ -235,13 +246,19 @@ class VocabularyTree:
             deeper = node_level[cell] > level
         return cell.astype(np.int32)
 
-    def with_hamming(self, descriptors: np.ndarray, options: HammingOptions = HammingOptions()) -> VocabularyTree:
+    def with_hamming(
+        self, descriptors: np.ndarray, options: HammingOptions = HammingOptions()
+    ) -> VocabularyTree:
         """This tree with a Hamming embedding learnt on `(N, D)` training descriptors: per
         word medians, falling back to the word's ancestors at levels `depth … 1` and then
         to the whole sample (see `viewfinder.indexer.hamming`)."""
         _, node_level = self._parents_and_levels
-        ancestors = [self.word_cells(level) for level in range(1, int(node_level.max(initial=1)) + 1)]
-        hamming = train_hamming_embedding(descriptors, self.quantize(descriptors), ancestors, options)
+        ancestors = [
+            self.word_cells(level) for level in range(1, int(node_level.max(initial=1)) + 1)
+        ]
+        hamming = train_hamming_embedding(
+            descriptors, self.quantize(descriptors), ancestors, options
+        )
         return replace(self, hamming=hamming)
 
     def signatures(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray | None:
@@ -258,7 +275,7 @@ class VocabularyTree:
         descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
         out = np.empty(descriptors.shape[0], np.int32)
         for start in range(0, descriptors.shape[0], chunk):
-            out[start:start + chunk] = self._descend(descriptors[start:start + chunk])
+            out[start : start + chunk] = self._descend(descriptors[start : start + chunk])
         return out
 
     @cached_property
@@ -285,24 +302,41 @@ class VocabularyTree:
         """Serialise to `.npz` bytes (arrays plus the training options as JSON)."""
         buffer = io.BytesIO()
         np.savez_compressed(
-            buffer, centers=self.centers, children=self.children, words=self.words,
+            buffer,
+            centers=self.centers,
+            children=self.children,
+            words=self.words,
             options=np.frombuffer(json.dumps(asdict(self.options)).encode(), np.uint8),
             version=np.array([VOCABULARY_FORMAT_VERSION]),
-            **({"code": np.frombuffer(self.code.to_bytes(), np.uint8)} if self.code is not None else {}),
-            **({"hamming": np.frombuffer(self.hamming.to_bytes(), np.uint8)} if self.hamming is not None else {}),
+            **(
+                {"code": np.frombuffer(self.code.to_bytes(), np.uint8)}
+                if self.code is not None
+                else {}
+            ),
+            **(
+                {"hamming": np.frombuffer(self.hamming.to_bytes(), np.uint8)}
+                if self.hamming is not None
+                else {}
+            ),
         )
         return buffer.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> "VocabularyTree":
+    def from_bytes(cls, data: bytes) -> VocabularyTree:
         with np.load(io.BytesIO(data)) as z:
             version = int(z["version"][0])
             if version != VOCABULARY_FORMAT_VERSION:
-                raise ValueError(f"vocabulary format {version} is not supported "
-                                 f"(expected {VOCABULARY_FORMAT_VERSION})")
+                raise ValueError(
+                    f"vocabulary format {version} is not supported "
+                    f"(expected {VOCABULARY_FORMAT_VERSION})"
+                )
             options = _options_from_json(z["options"].tobytes().decode())
             code = DescriptorCode.from_bytes(z["code"].tobytes()) if "code" in z.files else None
-            hamming = HammingEmbedding.from_bytes(z["hamming"].tobytes()) if "hamming" in z.files else None
+            hamming = (
+                HammingEmbedding.from_bytes(z["hamming"].tobytes())
+                if "hamming" in z.files
+                else None
+            )
             return cls(z["centers"], z["children"], z["words"], options, code, hamming)
 
     def save(self, folder: Path) -> None:
@@ -319,27 +353,43 @@ class VocabularyTree:
             (folder / "code.bin").write_bytes(self.code.to_bytes())
 
     @classmethod
-    def load(cls, folder: Path, mmap: bool = True) -> "VocabularyTree":
+    def load(cls, folder: Path, mmap: bool = True) -> VocabularyTree:
         """The tree `save` wrote to `folder`. With `mmap` the arrays are read-only maps of
         the files: processes loading the same folder share one copy in the page cache."""
         meta = json.loads((folder / "tree.json").read_text())
         if meta["version"] != VOCABULARY_FORMAT_VERSION:
-            raise ValueError(f"vocabulary format {meta['version']} is not supported "
-                             f"(expected {VOCABULARY_FORMAT_VERSION})")
-        arrays = {path.stem: np.asarray(np.load(path, mmap_mode="r" if mmap else None))
-                  for path in folder.glob("*.npy")}
+            raise ValueError(
+                f"vocabulary format {meta['version']} is not supported "
+                f"(expected {VOCABULARY_FORMAT_VERSION})"
+            )
+        arrays = {
+            path.stem: np.asarray(np.load(path, mmap_mode="r" if mmap else None))
+            for path in folder.glob("*.npy")
+        }
         code_file = folder / "code.bin"
         code = DescriptorCode.from_bytes(code_file.read_bytes()) if code_file.exists() else None
-        hamming = (HammingEmbedding(arrays["hamming_projection"], arrays["hamming_medians"])
-                   if "hamming_medians" in arrays else None)
-        return cls(arrays["centers"], arrays["children"], arrays["words"],
-                   _options_from_json(json.dumps(meta["options"])), code, hamming)
+        hamming = (
+            HammingEmbedding(arrays["hamming_projection"], arrays["hamming_medians"])
+            if "hamming_medians" in arrays
+            else None
+        )
+        return cls(
+            arrays["centers"],
+            arrays["children"],
+            arrays["words"],
+            _options_from_json(json.dumps(meta["options"])),
+            code,
+            hamming,
+        )
 
     def _arrays(self) -> dict[str, np.ndarray]:
         """Every array of the tree, by the file name `save` gives it."""
         arrays = {"centers": self.centers, "children": self.children, "words": self.words}
         if self.hamming is not None:
-            arrays |= {"hamming_projection": self.hamming.projection, "hamming_medians": self.hamming.medians}
+            arrays |= {
+                "hamming_projection": self.hamming.projection,
+                "hamming_medians": self.hamming.medians,
+            }
         return arrays
 
 
@@ -350,14 +400,16 @@ def _options_from_json(text: str) -> VocabularyOptions:
     return VocabularyOptions(**fields)
 
 
-def sample_descriptors(descriptor_sets: list[np.ndarray], max_count: int,
-                       rng: np.random.Generator) -> np.ndarray:
+def sample_descriptors(
+    descriptor_sets: list[np.ndarray], max_count: int, rng: np.random.Generator
+) -> np.ndarray:
     """Concatenate descriptor sets and draw at most `max_count` rows without replacement."""
-    all_desc = np.concatenate([d for d in descriptor_sets if len(d)] or [np.zeros((0, 128), np.float32)])
+    all_desc = np.concatenate(
+        [d for d in descriptor_sets if len(d)] or [np.zeros((0, 128), np.float32)]
+    )
     if all_desc.shape[0] > max_count:
         all_desc = all_desc[np.sort(rng.choice(all_desc.shape[0], max_count, replace=False))]
     return np.ascontiguousarray(all_desc, dtype=np.float32)
-
 
 
 #: faiss: a node with at least this many members × branching is clustered on all threads
@@ -379,8 +431,12 @@ TaskMap = Callable[[Callable[[Any], Any], Sequence[Any]], Iterator[Any]]
 _SplitLevel = Callable[[list[int], list[np.ndarray]], Iterator[tuple[np.ndarray, np.ndarray]]]
 
 
-def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = VocabularyOptions(),
-                     progress: bool = False, map_tasks: TaskMap | None = None) -> VocabularyTree:
+def train_vocabulary(
+    descriptors: np.ndarray,
+    options: VocabularyOptions = VocabularyOptions(),
+    progress: bool = False,
+    map_tasks: TaskMap | None = None,
+) -> VocabularyTree:
     """Train a vocabulary tree by recursive k-means on `(N, D) float32` descriptors.
 
     Each node's descriptors are split into `branching` clusters, breadth first, down to
@@ -404,8 +460,12 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
     if x.shape[0] > options.max_training_descriptors:
         x = x[np.sort(rng.choice(x.shape[0], options.max_training_descriptors, replace=False))]
     x = np.ascontiguousarray(x, dtype=np.float32)
-    if not all(np.isfinite(x[i:i + _ASSIGN_CHUNK]).all() for i in range(0, x.shape[0], _ASSIGN_CHUNK)):
-        raise ValueError("descriptors must be finite")  # checked once here, not by every node's k-means
+    if not all(
+        np.isfinite(x[i : i + _ASSIGN_CHUNK]).all() for i in range(0, x.shape[0], _ASSIGN_CHUNK)
+    ):
+        raise ValueError(
+            "descriptors must be finite"
+        )  # checked once here, not by every node's k-means
     options = replace(options, depth=options.depth_for(x.shape[0]))
     k, depth = options.branching, options.depth
     if x.shape[0] < k:
@@ -415,15 +475,26 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
 
     engine, faiss = options.kmeans, None
     if engine == "faiss":
-        faiss = import_kmeans("faiss")  # imported here, like scikit-learn: both cost seconds to import
+        faiss = import_kmeans(
+            "faiss"
+        )  # imported here, like scikit-learn: both cost seconds to import
         if faiss is None:
-            warnings.warn("faiss is not installed: the vocabulary is trained with scikit-learn, "
-                          "which is much slower (pip install faiss-cpu)", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                "faiss is not installed: the vocabulary is trained with scikit-learn, "
+                "which is much slower (pip install faiss-cpu)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             engine = "sklearn"
     options = replace(options, kmeans=engine)
 
-    bar = progress_bar(total=x.shape[0], desc=f"vocabulary {k}^{depth} ({engine})", unit="desc",
-                       enabled=progress, unit_scale=True)
+    bar = progress_bar(
+        total=x.shape[0],
+        desc=f"vocabulary {k}^{depth} ({engine})",
+        unit="desc",
+        enabled=progress,
+        unit_scale=True,
+    )
     with ExitStack() as stack:
         stack.callback(bar.close)
         if faiss is not None:
@@ -431,7 +502,11 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
         else:
             folder = None
             if map_tasks is not None:
-                folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="viewfinder-vocabulary-")))
+                folder = Path(
+                    stack.enter_context(
+                        tempfile.TemporaryDirectory(prefix="viewfinder-vocabulary-")
+                    )
+                )
             split_level = _sklearn_kmeans(x, options, rng, map_tasks, folder)
             # k-means++'s distances are BLAS products of a few rows: BLAS threads cost more than
             # they save (several times the product on a busy machine), and give the same bits.
@@ -445,8 +520,9 @@ def train_vocabulary(descriptors: np.ndarray, options: VocabularyOptions = Vocab
     return VocabularyTree(centers, children, words, options)
 
 
-def _grow(x: np.ndarray, k: int, depth: int, min_split: int, split_level: _SplitLevel,
-          bar: Any) -> tuple[np.ndarray, np.ndarray]:
+def _grow(
+    x: np.ndarray, k: int, depth: int, min_split: int, split_level: _SplitLevel, bar: Any
+) -> tuple[np.ndarray, np.ndarray]:
     """Grow the tree breadth first, one level at a time: `(centers, children)` arrays.
 
     A level is held as one permutation of the descriptors, node after node, with the
@@ -462,23 +538,27 @@ def _grow(x: np.ndarray, k: int, depth: int, min_split: int, split_level: _Split
     next_id = 1
     for level in range(depth):
         splits = sizes >= min_split
-        bar.update(int(sizes[~splits].sum()) * (depth - level) / depth)  # leaves above the maximum depth
+        bar.update(
+            int(sizes[~splits].sum()) * (depth - level) / depth
+        )  # leaves above the maximum depth
         if not splits.any():
             break
         bounds = np.concatenate([[0], np.cumsum(sizes)]).tolist()
         nodes = np.flatnonzero(splits).tolist()
-        members = [perm[bounds[i]:bounds[i + 1]] for i in nodes]
+        members = [perm[bounds[i] : bounds[i + 1]] for i in nodes]
         child_perm = np.empty(int(sizes[splits].sum()), np.int64)
         child_sizes: list[np.ndarray] = []
         offset, level_first = 0, next_id
         results = split_level([first + i for i in nodes], members)
         for i, node_members, (labels, node_centres) in zip(nodes, members, results):
             counts = np.bincount(labels, minlength=k)
-            child_perm[offset:offset + node_members.size] = node_members[np.argsort(labels, kind="stable")]
+            child_perm[offset : offset + node_members.size] = node_members[
+                np.argsort(labels, kind="stable")
+            ]
             offset += node_members.size
             used = np.flatnonzero(counts)  # an empty cluster makes no child
             row = np.full(k, -1, np.int32)
-            row[:used.size] = np.arange(next_id, next_id + used.size)
+            row[: used.size] = np.arange(next_id, next_id + used.size)
             next_id += used.size
             parents.append(first + i)
             rows.append(row)
@@ -492,8 +572,13 @@ def _grow(x: np.ndarray, k: int, depth: int, min_split: int, split_level: _Split
     return np.concatenate(centres).astype(np.float32, copy=False), children
 
 
-def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Generator,
-                    map_tasks: TaskMap | None, folder: Path | None) -> _SplitLevel:
+def _sklearn_kmeans(
+    x: np.ndarray,
+    options: VocabularyOptions,
+    rng: np.random.Generator,
+    map_tasks: TaskMap | None,
+    folder: Path | None,
+) -> _SplitLevel:
     """scikit-learn k-means (k-means++ seeding) of each node on all its members, seeded from
     `rng` in breadth-first order: the trees of before faiss, bit for bit.
 
@@ -514,10 +599,14 @@ def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Ge
         path = str(folder / "descriptors.npy")
         np.save(path, x)
 
-    def split_level(nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    def split_level(
+        nodes: list[int], members: list[np.ndarray]
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         # All the level's seeds first, one draw per node in breadth-first order, as ever.
         seeds = [int(rng.integers(2**31 - 1)) for _ in members]
-        pooled = [i for i, m in enumerate(members) if path and (m.size <= _SKLEARN_CHUNK or not threaded)]
+        pooled = [
+            i for i, m in enumerate(members) if path and (m.size <= _SKLEARN_CHUNK or not threaded)
+        ]
         if not pooled or len(pooled) < _POOL_MIN_NODES:
             for node_members, seed in zip(members, seeds):
                 yield kmeans.fit(x, node_members, seed, options)
@@ -525,11 +614,21 @@ def _sklearn_kmeans(x: np.ndarray, options: VocabularyOptions, rng: np.random.Ge
         is_pooled = np.zeros(len(members), bool)
         is_pooled[pooled] = True
         # The large nodes first, on all threads, while the pool waits; then the pool.
-        here = {i: kmeans.fit(x, members[i], seeds[i], options) for i in np.flatnonzero(~is_pooled).tolist()}
-        tasks = [_NodeTask(path, options.branching, options.kmeans_iterations,
-                           np.concatenate([members[i] for i in batch]),
-                           np.array([members[i].size for i in batch]), [seeds[i] for i in batch])
-                 for batch in _batches([members[i].size for i in pooled], pooled)]
+        here = {
+            i: kmeans.fit(x, members[i], seeds[i], options)
+            for i in np.flatnonzero(~is_pooled).tolist()
+        }
+        tasks = [
+            _NodeTask(
+                path,
+                options.branching,
+                options.kmeans_iterations,
+                np.concatenate([members[i] for i in batch]),
+                np.array([members[i].size for i in batch]),
+                [seeds[i] for i in batch],
+            )
+            for batch in _batches([members[i].size for i in pooled], pooled)
+        ]
         fitted = (result for results in map_tasks(_fit_nodes, tasks) for result in results)
         for i in range(len(members)):
             yield next(fitted) if is_pooled[i] else here.pop(i)
@@ -558,8 +657,10 @@ def _fit_nodes(task: _NodeTask) -> list[tuple[np.ndarray, np.ndarray]]:
     options = VocabularyOptions(branching=task.branching, kmeans_iterations=task.iterations)
     kmeans = _process_fit = _process_fit or _SklearnFit()
     bounds = np.concatenate([[0], np.cumsum(task.sizes)]).tolist()
-    return [kmeans.fit(x, task.members[bounds[j]:bounds[j + 1]], seed, options, one_thread=True)
-            for j, seed in enumerate(task.seeds)]
+    return [
+        kmeans.fit(x, task.members[bounds[j] : bounds[j + 1]], seed, options, one_thread=True)
+        for j, seed in enumerate(task.seeds)
+    ]
 
 
 #: A pool process's `_SklearnFit`, made on its first task.
@@ -604,16 +705,30 @@ class _SklearnFit:
     def __init__(self) -> None:
         self.KMeans = import_kmeans("sklearn")
         import sklearn
-        self.config = lambda: sklearn.config_context(assume_finite=True, skip_parameter_validation=True)
+
+        self.config = lambda: sklearn.config_context(
+            assume_finite=True, skip_parameter_validation=True
+        )
         self.one_thread = one_thread_factory("openmp")
 
-    def fit(self, x: np.ndarray, members: np.ndarray, seed: int, options: VocabularyOptions,
-            one_thread: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def fit(
+        self,
+        x: np.ndarray,
+        members: np.ndarray,
+        seed: int,
+        options: VocabularyOptions,
+        one_thread: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """`(labels, centres)`: `(n,) int32` and `(branching, D) float32` of `x[members]`.
         One OpenMP thread for a node of at most `_SKLEARN_CHUNK` members (or with
         `one_thread`), else this process's threads."""
-        km = self.KMeans(n_clusters=options.branching, n_init=1, max_iter=options.kmeans_iterations,
-                         random_state=seed, copy_x=False)
+        km = self.KMeans(
+            n_clusters=options.branching,
+            n_init=1,
+            max_iter=options.kmeans_iterations,
+            random_state=seed,
+            copy_x=False,
+        )
         single = one_thread or members.size <= _SKLEARN_CHUNK
         with self.config(), self.one_thread() if single else nullcontext():
             labels = km.fit_predict(x[members])
@@ -640,6 +755,7 @@ def import_kmeans(engine: str) -> Any:
         return faiss
     if "OMP_WAIT_POLICY" in os.environ or "sklearn" in sys.modules:
         from sklearn.cluster import KMeans
+
         return KMeans
     with _import_lock:  # the environment is the process's: one import changes it at a time
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
@@ -694,7 +810,7 @@ class _FaissKMeans:
         self.threads = _thread_budget()
         self.current_threads = -1
 
-    def __enter__(self) -> "_FaissKMeans":
+    def __enter__(self) -> _FaissKMeans:
         self.saved_threads = self.faiss.omp_get_max_threads()
         return self
 
@@ -706,19 +822,24 @@ class _FaissKMeans:
             self.faiss.omp_set_num_threads(threads)
             self.current_threads = threads
 
-    def split_level(self, nodes: list[int], members: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    def split_level(
+        self, nodes: list[int], members: list[np.ndarray]
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         k = self.options.branching
         index = self.faiss.IndexFlatL2(self.x.shape[1])  # holds a node's centres while it is split
         # The seeding's uniform draws of all the level's nodes at once, from the options' seed
         # and the level's first node (a generator per node would cost more than its seeding).
-        uniforms = np.random.default_rng([_node_seed(self.options.seed, nodes[0]), nodes[0]]).random(
-            (len(nodes), k, _seeding_trials(k)))
+        uniforms = np.random.default_rng(
+            [_node_seed(self.options.seed, nodes[0]), nodes[0]]
+        ).random((len(nodes), k, _seeding_trials(k)))
         for node, node_members, node_uniforms in zip(nodes, members, uniforms):
             large = node_members.size * k >= _OPENMP_MIN_DISTANCES
             self._use_threads(self.threads if large else 1)
             yield self._split(node, node_members, node_uniforms, index)
 
-    def _split(self, node: int, members: np.ndarray, uniforms: np.ndarray, index) -> tuple[np.ndarray, np.ndarray]:
+    def _split(
+        self, node: int, members: np.ndarray, uniforms: np.ndarray, index
+    ) -> tuple[np.ndarray, np.ndarray]:
         faiss, x, k = self.faiss, self.x, self.options.branching
         seed = _node_seed(self.options.seed, node)
         sampled = 0 < self.cap < members.size
@@ -736,8 +857,8 @@ class _FaissKMeans:
         if sampled:
             labels = np.empty(members.size, np.int64)
             for start in range(0, members.size, _ASSIGN_CHUNK):
-                chunk = members[start:start + _ASSIGN_CHUNK]
-                labels[start:start + chunk.size] = index.search(x[chunk], 1)[1][:, 0]
+                chunk = members[start : start + _ASSIGN_CHUNK]
+                labels[start : start + chunk.size] = index.search(x[chunk], 1)[1][:, 0]
         else:
             labels = index.search(xs, 1)[1][:, 0]
         return labels, faiss.vector_float_to_array(clustering.centroids).reshape(k, x.shape[1])
@@ -755,7 +876,11 @@ def _kmeans_plusplus(x: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
     n = x.shape[0]
     sq = np.einsum("nd,nd->n", x, x)
     # Small nodes, most of them: all squared distances at once, then each step only looks up.
-    table = np.maximum(sq[:, None] + sq - 2.0 * _products(x, x), 0.0) if n <= _SEEDING_TABLE_MAX else None
+    table = (
+        np.maximum(sq[:, None] + sq - 2.0 * _products(x, x), 0.0)
+        if n <= _SEEDING_TABLE_MAX
+        else None
+    )
 
     def distances(rows: np.ndarray) -> np.ndarray:
         if table is not None:
@@ -772,7 +897,9 @@ def _kmeans_plusplus(x: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
         else:  # every point already is a seed
             candidates = (draws * n).astype(np.int64)
         np.minimum(candidates, n - 1, out=candidates)
-        d = np.minimum(distances(candidates), closest)  # each candidate's new distances to the seeds
+        d = np.minimum(
+            distances(candidates), closest
+        )  # each candidate's new distances to the seeds
         best = int(d.sum(axis=1).argmin())
         closest = d[best]
         picks.append(int(candidates[best]))
@@ -806,6 +933,7 @@ def _thread_budget() -> int:
         cores = os.cpu_count() or 1
     try:
         from threadpoolctl import threadpool_info
+
         limits = [int(info["num_threads"]) for info in threadpool_info() if info.get("num_threads")]
     except Exception:  # threadpoolctl (a scikit-learn dependency) missing or failing: no limit
         limits = []

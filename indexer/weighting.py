@@ -25,13 +25,15 @@ class WeightingOptions:
 
     tf_power: float = 0.5  # f(tf) = tf ** tf_power; 1 = plain term frequency
     stop_fraction: float = 0.05  # words found in more than this share of the images …
-    stop_min_df: int = 100  # … and in more than this many images get weight 0 (no stop list on small indexes)
+    stop_min_df: int = (
+        100  # … and in more than this many images get weight 0 (no stop list on small indexes)
+    )
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
 
     @classmethod
-    def from_json(cls, text: str | None) -> "WeightingOptions":
+    def from_json(cls, text: str | None) -> WeightingOptions:
         return cls(**json.loads(text)) if text else cls()
 
 
@@ -51,13 +53,15 @@ def scored_words(df: np.ndarray, num_images: int, options: WeightingOptions) -> 
 def frozen_idf(df: np.ndarray, num_images: int, options: WeightingOptions) -> np.ndarray:
     """The idf vector an index freezes at `prepare`: `ln(N / df)`, 0 for stop words and for
     words no image holds. `(W,) int` document frequencies → `(W,) float32`."""
-    return np.where(scored_words(df, num_images, options), idf(df, num_images), 0.0).astype(np.float32)
+    return np.where(scored_words(df, num_images, options), idf(df, num_images), 0.0).astype(
+        np.float32
+    )
 
 
 def term_weights(tf: np.ndarray, options: WeightingOptions) -> np.ndarray:
     """`f(tf)` for `(n,)` term counts → `(n,) float64`."""
     tf = np.asarray(tf, np.float64)
-    return tf if options.tf_power == 1.0 else tf ** options.tf_power
+    return tf if options.tf_power == 1.0 else tf**options.tf_power
 
 
 def bag_of_words(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -65,13 +69,17 @@ def bag_of_words(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.unique(np.asarray(words, np.int64), return_counts=True)
 
 
-def vector_norms(tf: np.ndarray, word_idf: np.ndarray, options: WeightingOptions) -> tuple[float, float]:
+def vector_norms(
+    tf: np.ndarray, word_idf: np.ndarray, options: WeightingOptions
+) -> tuple[float, float]:
     """L1 and L2 norms of the weighted vector `f(tf) · idf` of one image."""
     v = term_weights(tf, options) * word_idf
     return float(np.abs(v).sum()), float(np.sqrt((v * v).sum()))
 
 
-def image_norms(words: np.ndarray, idf_of_word: np.ndarray, options: WeightingOptions) -> tuple[float, float]:
+def image_norms(
+    words: np.ndarray, idf_of_word: np.ndarray, options: WeightingOptions
+) -> tuple[float, float]:
     """L1 and L2 norms of an image given by its `(N,)` visual words, weighted by the
     `(num_words,)` idf vector."""
     w, tf = bag_of_words(words)

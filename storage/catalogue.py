@@ -36,7 +36,8 @@ IMAGE_ID_PATTERN = (
     r"(?!/)(?!.*/$)(?!.*//)"  # no empty segment
     r"(?!(?:.*/)?\.\.?(?:/|$))"  # no `.` or `..` segment
     r"(?!.+/thumbnail$)"  # not the thumbnail route of another id
-    rf"[^\u0000-\u001f\u007f-\u009f\\]{{1,{MAX_IMAGE_ID_LENGTH}}}$")
+    rf"[^\u0000-\u001f\u007f-\u009f\\]{{1,{MAX_IMAGE_ID_LENGTH}}}$"
+)
 
 _IMAGE_ID = re.compile(IMAGE_ID_PATTERN, re.DOTALL)
 _CONTROL = re.compile(r"[\u0000-\u001f\u007f-\u009f]")
@@ -161,7 +162,10 @@ def metadata_problem(value: object) -> str | None:
                 return f"{where}: {item} is not a JSON number"
         elif kind is int:
             # Bits first: `str` of an integer past 4300 digits raises.
-            if item.bit_length() > _MAX_INTEGER_BITS or len(str(abs(item))) > MAX_METADATA_INTEGER_DIGITS:
+            if (
+                item.bit_length() > _MAX_INTEGER_BITS
+                or len(str(abs(item))) > MAX_METADATA_INTEGER_DIGITS
+            ):
                 return f"{where}: an integer of more than {MAX_METADATA_INTEGER_DIGITS} digits"
         elif kind not in _SCALARS:
             return f"{where}: a {kind.__name__} is not a JSON value"
@@ -198,11 +202,17 @@ def metadata_from_json(text: str) -> dict[str, Any]:
     if size > MAX_METADATA_TEXT_BYTES:
         raise MetadataError(f"metadata takes {size} bytes, more than {MAX_METADATA_TEXT_BYTES}")
     try:
-        parsed = json.loads(text, parse_constant=_refuse(lambda name: f"{name} is not a JSON value"),
-                            parse_float=_finite, parse_int=_bounded_int, object_pairs_hook=_unique_keys)
+        parsed = json.loads(
+            text,
+            parse_constant=_refuse(lambda name: f"{name} is not a JSON value"),
+            parse_float=_finite,
+            parse_int=_bounded_int,
+            object_pairs_hook=_unique_keys,
+        )
     except json.JSONDecodeError as exc:
-        raise MetadataError(f"metadata is not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") \
-            from exc
+        raise MetadataError(
+            f"metadata is not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})"
+        ) from exc
     except RecursionError as exc:  # the parser's own guard, far past MAX_METADATA_DEPTH
         raise MetadataError(f"metadata: nested deeper than {MAX_METADATA_DEPTH} levels") from exc
     return check_metadata(parsed)
@@ -211,6 +221,7 @@ def metadata_from_json(text: str) -> dict[str, Any]:
 def _refuse(message: Callable[[str], str]) -> Callable[[str], Any]:
     def refuse(text: str) -> Any:
         raise MetadataError(f"metadata: {message(text)}")
+
     return refuse
 
 
@@ -223,7 +234,9 @@ def _finite(text: str) -> float:
 
 def _bounded_int(text: str) -> int:
     if len(text.lstrip("-")) > MAX_METADATA_INTEGER_DIGITS:
-        raise MetadataError(f"metadata: an integer of more than {MAX_METADATA_INTEGER_DIGITS} digits")
+        raise MetadataError(
+            f"metadata: an integer of more than {MAX_METADATA_INTEGER_DIGITS} digits"
+        )
     return int(text)
 
 
@@ -236,7 +249,7 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return result
 
 
-def check_storable(image: "NewImage") -> None:
+def check_storable(image: NewImage) -> None:
     """Raise `ValueError` unless every backend can store `image`'s record as it is and
     give it back unchanged: its id (`image_id_problem`), its source path (storable text)
     and its metadata (`metadata_problem`)."""
@@ -244,8 +257,10 @@ def check_storable(image: "NewImage") -> None:
     if problem:
         raise ValueError(f"image id {image.image_id!r} cannot be stored: {problem}")
     if image.source_path is not None and not is_storable_text(image.source_path):
-        raise ValueError(f"source path {image.source_path!r} of {image.image_id!r} cannot be stored: "
-                         "it must be valid Unicode without NUL")
+        raise ValueError(
+            f"source path {image.source_path!r} of {image.image_id!r} cannot be stored: "
+            "it must be valid Unicode without NUL"
+        )
     problem = metadata_problem(image.metadata if image.metadata is not None else {})
     if problem:
         raise MetadataError(f"metadata of {image.image_id!r} cannot be stored: {problem}")
@@ -254,7 +269,11 @@ def check_storable(image: "NewImage") -> None:
 def utc(moment: datetime) -> datetime:
     """A stored time as an aware UTC datetime, whatever the backend gives back: SQLite
     drops the zone (times are written in UTC), PostgreSQL answers in the session's zone."""
-    return moment.replace(tzinfo=timezone.utc) if moment.tzinfo is None else moment.astimezone(timezone.utc)
+    return (
+        moment.replace(tzinfo=timezone.utc)
+        if moment.tzinfo is None
+        else moment.astimezone(timezone.utc)
+    )
 
 
 @dataclass(frozen=True)
@@ -271,11 +290,18 @@ class ImageRecord:
     pk: int = 0  # internal row id, used by postings
 
     @classmethod
-    def from_row(cls, row: Row) -> "ImageRecord":
+    def from_row(cls, row: Row) -> ImageRecord:
         m = row._mapping
-        return cls(image_id=m["image_id"], width=m["width"], height=m["height"],
-                   num_features=m["num_features"], added_at=utc(m["added_at"]),
-                   source_path=m["source_path"], metadata=dict(m["metadata"] or {}), pk=m["pk"])
+        return cls(
+            image_id=m["image_id"],
+            width=m["width"],
+            height=m["height"],
+            num_features=m["num_features"],
+            added_at=utc(m["added_at"]),
+            source_path=m["source_path"],
+            metadata=dict(m["metadata"] or {}),
+            pk=m["pk"],
+        )
 
 
 @dataclass(frozen=True)

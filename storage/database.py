@@ -40,8 +40,19 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from sqlalchemy import (URL, Connection, Engine, Table, create_engine, event, insert, make_url, select, text,
-                        update)
+from sqlalchemy import (
+    URL,
+    Connection,
+    Engine,
+    Table,
+    create_engine,
+    event,
+    insert,
+    make_url,
+    select,
+    text,
+    update,
+)
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
@@ -59,7 +70,12 @@ def database_url(location: str | Path) -> str:
     if "://" in text:
         return text
     # URL parsing would end the path at `?` or `#` and decode `%`: escape those three.
-    path = str(Path(text).expanduser().resolve()).replace("%", "%25").replace("?", "%3F").replace("#", "%23")
+    path = (
+        str(Path(text).expanduser().resolve())
+        .replace("%", "%25")
+        .replace("?", "%3F")
+        .replace("#", "%23")
+    )
     return f"sqlite:///{path}"
 
 
@@ -159,8 +175,12 @@ def sqlite_access(path: Path) -> SqliteAccess:
 def _sqlite_uri(path: Path, access: SqliteAccess) -> URL:
     """An SQLAlchemy URL opening `path` through an SQLite URI filename with `access`
     (built as an object: a parsed string would lose the percent-escapes of the path)."""
-    option = {SqliteAccess.READ_ONLY: {"mode": "ro"}, SqliteAccess.IMMUTABLE: {"immutable": "1"}}[access]
-    return URL.create("sqlite", database=f"file:{quote(str(path))}", query={**option, "uri": "true"})
+    option = {SqliteAccess.READ_ONLY: {"mode": "ro"}, SqliteAccess.IMMUTABLE: {"immutable": "1"}}[
+        access
+    ]
+    return URL.create(
+        "sqlite", database=f"file:{quote(str(path))}", query={**option, "uri": "true"}
+    )
 
 
 def open_engine(location: str | Path, create: bool = True) -> Engine:
@@ -201,7 +221,9 @@ def _create_tables(engine: Engine) -> None:
         metadata.create_all(conn)
 
 
-def upsert(conn: Connection, table: Table, values: dict[str, Any], changes: dict[str, Any] | None) -> None:
+def upsert(
+    conn: Connection, table: Table, values: dict[str, Any], changes: dict[str, Any] | None
+) -> None:
     """Insert the row `values` into `table` or, when a row with its primary key exists,
     apply `changes` (column → value or SQL expression over the stored row) to that row
     (`None`: leave it as it is).
@@ -214,8 +236,11 @@ def upsert(conn: Connection, table: Table, values: dict[str, Any], changes: dict
     dialect = {"postgresql": postgresql, "sqlite": sqlite}.get(conn.dialect.name)
     if dialect is not None:
         statement = dialect.insert(table).values(**values)
-        conn.execute(statement.on_conflict_do_nothing(index_elements=keys) if changes is None
-                     else statement.on_conflict_do_update(index_elements=keys, set_=changes))
+        conn.execute(
+            statement.on_conflict_do_nothing(index_elements=keys)
+            if changes is None
+            else statement.on_conflict_do_update(index_elements=keys, set_=changes)
+        )
         return
     where = [table.c[k] == values[k] for k in keys]
     if changes is None:
@@ -240,10 +265,13 @@ def insert_many(conn: Connection, table: Table, rows: list[tuple]) -> None:
     raw = sqlite_connection(conn)
     names = [c.name for c in table.columns]
     for start in range(0, len(rows), 50_000):
-        chunk = rows[start:start + 50_000]
+        chunk = rows[start : start + 50_000]
         if raw is not None:
-            raw.executemany(f"INSERT INTO {table.name} ({', '.join(names)}) "
-                            f"VALUES ({', '.join('?' * len(names))})", chunk)
+            raw.executemany(
+                f"INSERT INTO {table.name} ({', '.join(names)}) "
+                f"VALUES ({', '.join('?' * len(names))})",
+                chunk,
+            )
         else:
             conn.execute(insert(table), [dict(zip(names, r)) for r in chunk])
 
@@ -293,7 +321,11 @@ _POSTGRES_FAULTS = {
     "58": FaultKind.UNAVAILABLE,  # system errors (I/O)
 }
 
-_OS_FAULTS = {errno.ENOSPC: FaultKind.NO_SPACE, errno.EDQUOT: FaultKind.NO_SPACE, errno.EROFS: FaultKind.READ_ONLY}
+_OS_FAULTS = {
+    errno.ENOSPC: FaultKind.NO_SPACE,
+    errno.EDQUOT: FaultKind.NO_SPACE,
+    errno.EROFS: FaultKind.READ_ONLY,
+}
 
 
 def storage_fault(exc: BaseException) -> StorageFault | None:
@@ -315,8 +347,11 @@ def _fault_of(exc: BaseException) -> StorageFault | None:
         fault = _fault_of(exc.orig)
         if fault is not None:
             return fault
-        if exc.connection_invalidated or isinstance(exc, (sa_exc.OperationalError, sa_exc.InterfaceError)) \
-                and getattr(exc.orig, "sqlstate", "") is None:
+        if (
+            exc.connection_invalidated
+            or isinstance(exc, (sa_exc.OperationalError, sa_exc.InterfaceError))
+            and getattr(exc.orig, "sqlstate", "") is None
+        ):
             return StorageFault(FaultKind.UNAVAILABLE, str(exc.orig))  # a server that went away
         return None
     if isinstance(exc, sa_exc.TimeoutError):  # no pooled connection came free in time

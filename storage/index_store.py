@@ -20,19 +20,59 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import (Connection, Integer, LargeBinary, Text, bindparam, cast, delete, func, insert,
-                        literal, select, update)
+from sqlalchemy import (
+    Connection,
+    Integer,
+    LargeBinary,
+    Text,
+    bindparam,
+    cast,
+    delete,
+    func,
+    insert,
+    literal,
+    select,
+    update,
+)
 from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
 
 from viewfinder.storage import inverted_file
-from viewfinder.storage.catalogue import (ImageRecord, MetadataError, NewImage, check_storable, is_storable_image_id,
-                                          is_storable_text, metadata_problem)
-from viewfinder.storage.database import (FaultKind, database_url, insert_many, masked_url, open_engine, sqlite_file,
-                                        storage_fault, upsert, write_transaction)
-from viewfinder.storage.keypoint_store import (MAX_WORDS, pack_keypoints, repack_version_2, repack_version_4,
-                                               unpack_keypoints)
-from viewfinder.storage.schema import (descriptor_codes, images, keypoints, meta, metadata, thumbnails,
-                                       weighting)
+from viewfinder.storage.catalogue import (
+    ImageRecord,
+    MetadataError,
+    NewImage,
+    check_storable,
+    is_storable_image_id,
+    is_storable_text,
+    metadata_problem,
+)
+from viewfinder.storage.database import (
+    FaultKind,
+    database_url,
+    insert_many,
+    masked_url,
+    open_engine,
+    sqlite_file,
+    storage_fault,
+    upsert,
+    write_transaction,
+)
+from viewfinder.storage.keypoint_store import (
+    MAX_WORDS,
+    pack_keypoints,
+    repack_version_2,
+    repack_version_4,
+    unpack_keypoints,
+)
+from viewfinder.storage.schema import (
+    descriptor_codes,
+    images,
+    keypoints,
+    meta,
+    metadata,
+    thumbnails,
+    weighting,
+)
 from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
 
 #: Version of the table layout; an older index is upgraded when opened for writing, any
@@ -81,17 +121,27 @@ def _rewrite_keypoints(conn: Connection, repack: Callable[[bytes], bytes], batch
     """Replace every keypoint blob by `repack(blob)`, `batch` images at a time."""
     last = -1
     while True:
-        rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data).where(keypoints.c.image_pk > last)
-                            .order_by(keypoints.c.image_pk).limit(batch)).all()
+        rows = conn.execute(
+            select(keypoints.c.image_pk, keypoints.c.data)
+            .where(keypoints.c.image_pk > last)
+            .order_by(keypoints.c.image_pk)
+            .limit(batch)
+        ).all()
         if not rows:
             return
-        conn.execute(update(keypoints).where(keypoints.c.image_pk == bindparam("pk")),
-                     [{"pk": pk, "data": repack(data)} for pk, data in rows])
+        conn.execute(
+            update(keypoints).where(keypoints.c.image_pk == bindparam("pk")),
+            [{"pk": pk, "data": repack(data)} for pk, data in rows],
+        )
         last = rows[-1][0]
 
 
 #: Upgrade from schema version `v` to `v + 1`, run inside one write transaction.
-_UPGRADES: dict[int, Callable[[Connection], None]] = {2: _upgrade_2_to_3, 3: _upgrade_3_to_4, 4: _upgrade_4_to_5}
+_UPGRADES: dict[int, Callable[[Connection], None]] = {
+    2: _upgrade_2_to_3,
+    3: _upgrade_3_to_4,
+    4: _upgrade_4_to_5,
+}
 
 
 def _batch_signatures(batch: Sequence[NewImage]) -> np.ndarray | None:
@@ -103,8 +153,10 @@ def _batch_signatures(batch: Sequence[NewImage]) -> np.ndarray | None:
     for im in batch:
         signatures = np.asarray(im.signatures)
         if signatures.dtype != np.uint64 or signatures.shape != (len(im.words),):
-            raise ValueError(f"signatures {signatures.dtype}{signatures.shape} of {im.image_id!r} do not "
-                             f"match its {len(im.words)} keypoints")
+            raise ValueError(
+                f"signatures {signatures.dtype}{signatures.shape} of {im.image_id!r} do not "
+                f"match its {len(im.words)} keypoints"
+            )
         parts.append(signatures)
     return np.concatenate(parts)
 
@@ -140,7 +192,9 @@ def _get_meta(conn: Connection, key: str) -> str | None:
 
 def _set_meta(conn: Connection, key: str, value: str) -> None:
     if not (is_storable_text(key) and is_storable_text(value)):
-        raise ValueError(f"meta value {key!r} = {value!r} cannot be stored: it must be valid Unicode without NUL")
+        raise ValueError(
+            f"meta value {key!r} = {value!r} cannot be stored: it must be valid Unicode without NUL"
+        )
     upsert(conn, meta, {"key": key, "value": value}, {"value": value})
 
 
@@ -154,13 +208,16 @@ def _sql_integer(value: int, largest: int = MAX_SQL_INTEGER) -> int:
 
 
 def _live_count(conn: Connection) -> int:
-    return int(conn.execute(select(func.count()).select_from(images)
-                            .where(images.c.deleted.is_(False))).scalar_one())
+    return int(
+        conn.execute(
+            select(func.count()).select_from(images).where(images.c.deleted.is_(False))
+        ).scalar_one()
+    )
 
 
 def _in_chunks(values: Sequence[int], size: int = 5000) -> Iterator[list[int]]:
     for start in range(0, len(values), size):
-        yield [int(v) for v in values[start:start + size]]
+        yield [int(v) for v in values[start : start + size]]
 
 
 class _Reads:
@@ -188,8 +245,11 @@ class _Reads:
     def stored_weighting(self) -> StoredWeighting | None:
         """The weighting frozen by the last `prepare`, or None before the first."""
         with self._connection() as conn:
-            row = conn.execute(select(weighting.c.idf, weighting.c.num_images, weighting.c.generation)
-                               .where(weighting.c.id == 1)).first()
+            row = conn.execute(
+                select(weighting.c.idf, weighting.c.num_images, weighting.c.generation).where(
+                    weighting.c.id == 1
+                )
+            ).first()
         if row is None:
             return None
         return StoredWeighting(np.frombuffer(row[0], "<f4").copy(), int(row[1]), int(row[2]))
@@ -200,32 +260,45 @@ class _Reads:
 
     def count_features(self) -> int:
         with self._connection() as conn:
-            return int(conn.execute(select(func.coalesce(func.sum(images.c.num_features), 0))
-                                    .where(images.c.deleted.is_(False))).scalar_one())
+            return int(
+                conn.execute(
+                    select(func.coalesce(func.sum(images.c.num_features), 0)).where(
+                        images.c.deleted.is_(False)
+                    )
+                ).scalar_one()
+            )
 
     def count_changes_since(self, generation: int) -> tuple[int, int]:
         """`(added, deleted)`: images added and deleted (replacements count in both) by
         writes after `generation`; both count rows that are still stored."""
         generation = _sql_integer(generation, MAX_INTEGER_COLUMN)
         with self._connection() as conn:
-            deleted = conn.execute(select(func.count()).select_from(images)
-                                   .where(images.c.deleted_generation > generation)).scalar_one()
-            added = conn.execute(select(func.count()).select_from(images)
-                                 .where(images.c.added_generation > generation)).scalar_one()
+            deleted = conn.execute(
+                select(func.count())
+                .select_from(images)
+                .where(images.c.deleted_generation > generation)
+            ).scalar_one()
+            added = conn.execute(
+                select(func.count())
+                .select_from(images)
+                .where(images.c.added_generation > generation)
+            ).scalar_one()
         return int(added), int(deleted)
 
     def live_image_ids(self) -> set[str]:
         with self._connection() as conn:
-            return set(conn.execute(select(images.c.image_id)
-                                    .where(images.c.deleted.is_(False))).scalars())
+            return set(
+                conn.execute(select(images.c.image_id).where(images.c.deleted.is_(False))).scalars()
+            )
 
     def get_image(self, image_id: str) -> ImageRecord | None:
         """The live image `image_id`, or None (also for an id no image can have)."""
         if not is_storable_image_id(image_id):
             return None
         with self._connection() as conn:
-            row = conn.execute(select(images).where(images.c.image_id == image_id,
-                                                    images.c.deleted.is_(False))).first()
+            row = conn.execute(
+                select(images).where(images.c.image_id == image_id, images.c.deleted.is_(False))
+            ).first()
             return ImageRecord.from_row(row) if row else None
 
     def images_by_pk(self, pks: Sequence[int], live_only: bool = False) -> dict[int, ImageRecord]:
@@ -242,24 +315,40 @@ class _Reads:
     def list_images(self, offset: int = 0, limit: int = 100) -> list[ImageRecord]:
         """Live images `offset … offset + limit` (any sizes ≥ 0) in pk order."""
         with self._connection() as conn:
-            rows = conn.execute(select(images).where(images.c.deleted.is_(False)).order_by(images.c.pk)
-                                .offset(_sql_integer(offset)).limit(_sql_integer(limit))).all()
+            rows = conn.execute(
+                select(images)
+                .where(images.c.deleted.is_(False))
+                .order_by(images.c.pk)
+                .offset(_sql_integer(offset))
+                .limit(_sql_integer(limit))
+            ).all()
             return [ImageRecord.from_row(r) for r in rows]
 
     def thumbnail(self, image_id: str) -> bytes | None:
         if not is_storable_image_id(image_id):
             return None
         with self._connection() as conn:
-            return conn.execute(select(thumbnails.c.jpeg).join(images, images.c.pk == thumbnails.c.image_pk)
-                                .where(images.c.image_id == image_id, images.c.deleted.is_(False))).scalar()
+            return conn.execute(
+                select(thumbnails.c.jpeg)
+                .join(images, images.c.pk == thumbnails.c.image_pk)
+                .where(images.c.image_id == image_id, images.c.deleted.is_(False))
+            ).scalar()
 
     def keypoints(self, pks: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Geometry `(N, 4) float32` and words `(N,) int32` of each image in `pks`."""
         out = {}
         with self._connection() as conn:
             for chunk in _in_chunks(pks):
-                out.update({pk: unpack_keypoints(data) for pk, data in conn.execute(
-                    select(keypoints.c.image_pk, keypoints.c.data).where(keypoints.c.image_pk.in_(chunk)))})
+                out.update(
+                    {
+                        pk: unpack_keypoints(data)
+                        for pk, data in conn.execute(
+                            select(keypoints.c.image_pk, keypoints.c.data).where(
+                                keypoints.c.image_pk.in_(chunk)
+                            )
+                        )
+                    }
+                )
         return out
 
     def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
@@ -267,9 +356,18 @@ class _Reads:
         out = {}
         with self._connection() as conn:
             for chunk in _in_chunks(pks):
-                out.update({pk: np.frombuffer(data, np.int8).reshape(-1, dims) for pk, dims, data in conn.execute(
-                    select(descriptor_codes.c.image_pk, descriptor_codes.c.dims, descriptor_codes.c.data)
-                    .where(descriptor_codes.c.image_pk.in_(chunk)))})
+                out.update(
+                    {
+                        pk: np.frombuffer(data, np.int8).reshape(-1, dims)
+                        for pk, dims, data in conn.execute(
+                            select(
+                                descriptor_codes.c.image_pk,
+                                descriptor_codes.c.dims,
+                                descriptor_codes.c.data,
+                            ).where(descriptor_codes.c.image_pk.in_(chunk))
+                        )
+                    }
+                )
         return out
 
     def iter_image_words(self, batch_size: int = 2000) -> Iterator[tuple[int, np.ndarray]]:
@@ -277,10 +375,13 @@ class _Reads:
         last = 0
         while True:
             with self._connection() as conn:
-                rows = conn.execute(select(keypoints.c.image_pk, keypoints.c.data)
-                                    .join(images, images.c.pk == keypoints.c.image_pk)
-                                    .where(keypoints.c.image_pk > last, images.c.deleted.is_(False))
-                                    .order_by(keypoints.c.image_pk).limit(batch_size)).all()
+                rows = conn.execute(
+                    select(keypoints.c.image_pk, keypoints.c.data)
+                    .join(images, images.c.pk == keypoints.c.image_pk)
+                    .where(keypoints.c.image_pk > last, images.c.deleted.is_(False))
+                    .order_by(keypoints.c.image_pk)
+                    .limit(batch_size)
+                ).all()
             if not rows:
                 return
             for pk, data in rows:
@@ -291,8 +392,11 @@ class _Reads:
         """Scoring state of the images with pk > `after_pk` (deleted ones included)."""
         after_pk = _sql_integer(after_pk, MAX_INTEGER_COLUMN)
         with self._connection() as conn:
-            rows = conn.execute(select(images.c.pk, images.c.norm_l1, images.c.norm_l2, images.c.deleted)
-                                .where(images.c.pk > after_pk).order_by(images.c.pk)).all()
+            rows = conn.execute(
+                select(images.c.pk, images.c.norm_l1, images.c.norm_l2, images.c.deleted)
+                .where(images.c.pk > after_pk)
+                .order_by(images.c.pk)
+            ).all()
         arr = np.array([(r[0], r[1], r[2], float(r[3])) for r in rows], np.float64).reshape(-1, 4)
         return ImageRows(arr[:, 0].astype(np.int64), arr[:, 1], arr[:, 2], arr[:, 3].astype(bool))
 
@@ -300,8 +404,12 @@ class _Reads:
         """`(n,) int64` pks of the images deleted (or replaced) by writes after `generation`."""
         generation = _sql_integer(generation, MAX_INTEGER_COLUMN)
         with self._connection() as conn:
-            return np.array(conn.execute(select(images.c.pk).where(images.c.deleted_generation > generation))
-                            .scalars().all(), np.int64)
+            return np.array(
+                conn.execute(select(images.c.pk).where(images.c.deleted_generation > generation))
+                .scalars()
+                .all(),
+                np.int64,
+            )
 
     def replacing(self, pks: Sequence[int]) -> set[int]:
         """Those of `pks` whose write replaced a live image of the same id (the write that
@@ -311,18 +419,32 @@ class _Reads:
         out: set[int] = set()
         with self._connection() as conn:
             for chunk in _in_chunks(pks):
-                out.update(conn.execute(
-                    select(images.c.pk).join(replaced, (replaced.c.image_id == images.c.image_id)
-                                             & (replaced.c.deleted_generation == images.c.added_generation))
-                    .where(images.c.pk.in_(chunk)).distinct()).scalars())
+                out.update(
+                    conn.execute(
+                        select(images.c.pk)
+                        .join(
+                            replaced,
+                            (replaced.c.image_id == images.c.image_id)
+                            & (replaced.c.deleted_generation == images.c.added_generation),
+                        )
+                        .where(images.c.pk.in_(chunk))
+                        .distinct()
+                    ).scalars()
+                )
         return out
 
     def all_document_frequencies(self, num_words: int) -> np.ndarray:
         """`(num_words,) int64`: the number of live images each word occurs in, counted from
         the postings (`inverted_file.document_frequencies`)."""
         with self._connection() as conn:
-            live = np.array(conn.execute(select(images.c.pk).where(images.c.deleted.is_(False))
-                                         .order_by(images.c.pk)).scalars().all(), np.int64)
+            live = np.array(
+                conn.execute(
+                    select(images.c.pk).where(images.c.deleted.is_(False)).order_by(images.c.pk)
+                )
+                .scalars()
+                .all(),
+                np.int64,
+            )
             return inverted_file.document_frequencies(conn, num_words, live)
 
     def document_frequencies(self, words: np.ndarray) -> np.ndarray:
@@ -363,7 +485,9 @@ class IndexStore(_Reads):
         try:
             path = sqlite_file(self.url)
         except (ArgumentError, ValueError) as exc:
-            raise IndexStoreError(f"{self.display_url} is not a usable database URL: {exc}") from exc
+            raise IndexStoreError(
+                f"{self.display_url} is not a usable database URL: {exc}"
+            ) from exc
         if not create and path is not None and not path.exists():
             raise IndexStoreError(f"no index at {location}")
         try:
@@ -371,14 +495,20 @@ class IndexStore(_Reads):
         except DatabaseError as exc:
             raise self._open_error(exc, path) from exc
         except (ArgumentError, NoSuchModuleError, ValueError) as exc:  # a URL SQLAlchemy cannot use
-            raise IndexStoreError(f"{self.display_url} is not a usable database URL: {exc}") from exc
+            raise IndexStoreError(
+                f"{self.display_url} is not a usable database URL: {exc}"
+            ) from exc
         except ImportError as exc:  # the URL's driver is not installed
-            raise IndexStoreError(f"cannot open {self.display_url}: {exc} (for PostgreSQL, install "
-                                  "viewfinder[postgres])") from exc
+            raise IndexStoreError(
+                f"cannot open {self.display_url}: {exc} (for PostgreSQL, install "
+                "viewfinder[postgres])"
+            ) from exc
         try:
-            with (write_transaction(self.engine) if create else self.engine.connect()) as conn:
+            with write_transaction(self.engine) if create else self.engine.connect() as conn:
                 if create:  # a new index gets this program's version, once however many open it
-                    upsert(conn, meta, {"key": "schema_version", "value": str(SCHEMA_VERSION)}, None)
+                    upsert(
+                        conn, meta, {"key": "schema_version", "value": str(SCHEMA_VERSION)}, None
+                    )
                 version = _get_meta(conn, "schema_version")
         except DatabaseError as exc:
             self.engine.dispose()
@@ -397,12 +527,16 @@ class IndexStore(_Reads):
                 _set_meta(conn, "schema_version", str(SCHEMA_VERSION))
         elif version is not None and int(version) in _UPGRADES:
             self.engine.dispose()
-            raise IndexStoreError(f"index schema version {version} is older than this program's "
-                                  f"({SCHEMA_VERSION}): run `viewfinder prepare` on it once to upgrade it")
+            raise IndexStoreError(
+                f"index schema version {version} is older than this program's "
+                f"({SCHEMA_VERSION}): run `viewfinder prepare` on it once to upgrade it"
+            )
         elif version is not None and int(version) != SCHEMA_VERSION:
             self.engine.dispose()
-            raise IndexStoreError(f"index schema version {version} is not supported "
-                                  f"(this program reads version {SCHEMA_VERSION}); rebuild the index")
+            raise IndexStoreError(
+                f"index schema version {version} is not supported "
+                f"(this program reads version {SCHEMA_VERSION}); rebuild the index"
+            )
 
     def _open_error(self, exc: DatabaseError, path: Path | None) -> IndexStoreError:
         """What opening failed on, in words (the URL masked, as everywhere)."""
@@ -410,13 +544,18 @@ class IndexStore(_Reads):
             # A server: most often it cannot be reached, or refuses the login.
             return IndexStoreError(f"cannot open the index at {self.display_url}: {exc.orig}")
         fault = storage_fault(exc)
-        unwritable = path is not None and path.exists() and not (os.access(path, os.W_OK)
-                                                                 and os.access(path.parent, os.W_OK))
+        unwritable = (
+            path is not None
+            and path.exists()
+            and not (os.access(path, os.W_OK) and os.access(path.parent, os.W_OK))
+        )
         if unwritable or (fault is not None and fault.kind is FaultKind.READ_ONLY):
             detail = fault.detail if fault else exc.orig
-            return IndexStoreError(f"the index at {self.display_url} cannot be written ({detail}): "
-                                   "it can be searched, but building, adding or preparing needs write access to it "
-                                   "and to its folder")
+            return IndexStoreError(
+                f"the index at {self.display_url} cannot be written ({detail}): "
+                "it can be searched, but building, adding or preparing needs write access to it "
+                "and to its folder"
+            )
         if fault is not None and fault.kind is not FaultKind.UNAVAILABLE:
             return IndexStoreError(f"cannot open the index at {self.display_url}: {fault.detail}")
         return IndexStoreError(f"{self.display_url} is not a Viewfinder index: {exc.orig}")
@@ -439,7 +578,9 @@ class IndexStore(_Reads):
         """One read transaction; every read through the reader sees the same snapshot."""
         with self.engine.connect() as conn:
             if conn.dialect.name == "postgresql":
-                conn = conn.execution_options(isolation_level="REPEATABLE READ", postgresql_readonly=True)
+                conn = conn.execution_options(
+                    isolation_level="REPEATABLE READ", postgresql_readonly=True
+                )
             with conn.begin():
                 yield IndexReader(conn)
 
@@ -452,8 +593,12 @@ class IndexStore(_Reads):
         # so concurrent writers are serialised and get distinct values. (Writes therefore
         # run in PostgreSQL's default READ COMMITTED: each statement after it sees what
         # the previous writer committed.)
-        upsert(conn, meta, {"key": "generation", "value": "1"},
-               {"value": cast(cast(meta.c.value, Integer) + 1, Text)})
+        upsert(
+            conn,
+            meta,
+            {"key": "generation", "value": "1"},
+            {"value": cast(cast(meta.c.value, Integer) + 1, Text)},
+        )
         return int(self._get_meta(conn, "generation") or 0)
 
     def set_meta(self, key: str, value: str) -> None:
@@ -461,24 +606,31 @@ class IndexStore(_Reads):
             self._bump_generation(conn)
             _set_meta(conn, key, value)
 
-    def save_vocabulary(self, artifact: VocabularyArtifact, settings: dict[str, str] | None = None) -> None:
+    def save_vocabulary(
+        self, artifact: VocabularyArtifact, settings: dict[str, str] | None = None
+    ) -> None:
         """Store the vocabulary, and with it the `settings` meta values that must never
         disagree with it (how the images are extracted and weighted), in one transaction."""
         if artifact.num_words > MAX_WORDS:
-            raise IndexStoreError(f"a vocabulary of {artifact.num_words} words is larger than an index "
-                                  f"can hold ({MAX_WORDS}); train a smaller tree")
+            raise IndexStoreError(
+                f"a vocabulary of {artifact.num_words} words is larger than an index "
+                f"can hold ({MAX_WORDS}); train a smaller tree"
+            )
         with self.engine.begin() as conn:
             self._bump_generation(conn)
             if _live_count(conn) > 0:
-                raise IndexStoreError("the index already holds images quantised with another "
-                                      "vocabulary; build a new index to change it")
+                raise IndexStoreError(
+                    "the index already holds images quantised with another "
+                    "vocabulary; build a new index to change it"
+                )
             save_vocabulary(conn, artifact)
             conn.execute(delete(weighting))  # a weighting frozen for another vocabulary
             for key, value in (settings or {}).items():
                 _set_meta(conn, key, value)
 
-    def add_images(self, batch: Sequence[NewImage],
-                   norms: Sequence[tuple[float, float]] | NormsFunction) -> list[int]:
+    def add_images(
+        self, batch: Sequence[NewImage], norms: Sequence[tuple[float, float]] | NormsFunction
+    ) -> list[int]:
         """Add (or replace, by `image_id`) a batch of images in one transaction.
 
         `norms[i]` is `(l1, l2)` of image i's weighted word vector, or a function giving
@@ -501,32 +653,67 @@ class IndexStore(_Reads):
                 norms = [norms[i] for i in keep]
             self._delete_live(conn, [im.image_id for im in batch], segment)
             # One multi-row INSERT … RETURNING, the pks in the batch's order.
-            rows = [dict(image_id=im.image_id, source_path=im.source_path, width=int(im.width),
-                         height=int(im.height), num_features=int(len(im.words)),
-                         metadata=im.metadata or {}, added_at=now, added_generation=segment, deleted=False,
-                         norm_l1=float(l1), norm_l2=float(l2)) for im, (l1, l2) in zip(batch, norms)]
-            pks = [int(pk) for pk in conn.execute(
-                insert(images).returning(images.c.pk, sort_by_parameter_order=True), rows).scalars()]
-            insert_many(conn, keypoints, [
-                (pk, pack_keypoints(np.asarray(im.keypoints, np.float32), np.asarray(im.words, np.int32)))
-                for pk, im in zip(pks, batch)])
+            rows = [
+                dict(
+                    image_id=im.image_id,
+                    source_path=im.source_path,
+                    width=int(im.width),
+                    height=int(im.height),
+                    num_features=int(len(im.words)),
+                    metadata=im.metadata or {},
+                    added_at=now,
+                    added_generation=segment,
+                    deleted=False,
+                    norm_l1=float(l1),
+                    norm_l2=float(l2),
+                )
+                for im, (l1, l2) in zip(batch, norms)
+            ]
+            pks = [
+                int(pk)
+                for pk in conn.execute(
+                    insert(images).returning(images.c.pk, sort_by_parameter_order=True), rows
+                ).scalars()
+            ]
+            insert_many(
+                conn,
+                keypoints,
+                [
+                    (
+                        pk,
+                        pack_keypoints(
+                            np.asarray(im.keypoints, np.float32), np.asarray(im.words, np.int32)
+                        ),
+                    )
+                    for pk, im in zip(pks, batch)
+                ],
+            )
             coded = []
             for pk, im in zip(pks, batch):
                 if im.codes is None:
                     continue
                 codes = np.ascontiguousarray(im.codes, np.int8)
                 if codes.ndim != 2 or codes.shape[0] != len(im.words):
-                    raise ValueError(f"codes {codes.shape} of {im.image_id!r} do not match its "
-                                     f"{len(im.words)} keypoints")
+                    raise ValueError(
+                        f"codes {codes.shape} of {im.image_id!r} do not match its "
+                        f"{len(im.words)} keypoints"
+                    )
                 coded.append((pk, codes))
             if coded:
-                insert_many(conn, descriptor_codes, [(pk, c.shape[1], c.tobytes()) for pk, c in coded])
-            thumbs = [{"image_pk": pk, "jpeg": im.thumbnail_jpeg}
-                      for pk, im in zip(pks, batch) if im.thumbnail_jpeg]
+                insert_many(
+                    conn, descriptor_codes, [(pk, c.shape[1], c.tobytes()) for pk, c in coded]
+                )
+            thumbs = [
+                {"image_pk": pk, "jpeg": im.thumbnail_jpeg}
+                for pk, im in zip(pks, batch)
+                if im.thumbnail_jpeg
+            ]
             if thumbs:
                 conn.execute(insert(thumbnails), thumbs)
             all_words = np.concatenate([np.asarray(im.words, np.int64) for im in batch])
-            all_pks = np.concatenate([np.full(len(im.words), pk, np.int64) for pk, im in zip(pks, batch)])
+            all_pks = np.concatenate(
+                [np.full(len(im.words), pk, np.int64) for pk, im in zip(pks, batch)]
+            )
             if all_words.size:
                 grouped = inverted_file.group_postings(all_pks, all_words, _batch_signatures(batch))
                 inverted_file.write_segment(conn, segment, grouped)
@@ -551,12 +738,16 @@ class IndexStore(_Reads):
             return None
         with self.engine.begin() as conn:
             self._bump_generation(conn)
-            changed = conn.execute(update(images).where(images.c.image_id == image_id, images.c.deleted.is_(False))
-                                   .values(metadata=metadata)).rowcount
+            changed = conn.execute(
+                update(images)
+                .where(images.c.image_id == image_id, images.c.deleted.is_(False))
+                .values(metadata=metadata)
+            ).rowcount
             if not changed:
                 return None
-            row = conn.execute(select(images).where(images.c.image_id == image_id,
-                                                    images.c.deleted.is_(False))).first()
+            row = conn.execute(
+                select(images).where(images.c.image_id == image_id, images.c.deleted.is_(False))
+            ).first()
             return ImageRecord.from_row(row) if row else None
 
     @staticmethod
@@ -564,21 +755,35 @@ class IndexStore(_Reads):
         image_ids = [i for i in image_ids if is_storable_image_id(i)]  # no image has another id
         rows: list[int] = []
         for start in range(0, len(image_ids), 5000):
-            rows += conn.execute(select(images.c.pk).where(
-                images.c.image_id.in_(list(image_ids[start:start + 5000])),
-                images.c.deleted.is_(False))).scalars().all()
+            rows += (
+                conn.execute(
+                    select(images.c.pk).where(
+                        images.c.image_id.in_(list(image_ids[start : start + 5000])),
+                        images.c.deleted.is_(False),
+                    )
+                )
+                .scalars()
+                .all()
+            )
         if not rows:
             return 0
-        conn.execute(update(images).where(images.c.pk.in_(rows))
-                     .values(deleted=True, deleted_generation=generation))
+        conn.execute(
+            update(images)
+            .where(images.c.pk.in_(rows))
+            .values(deleted=True, deleted_generation=generation)
+        )
         return len(rows)
 
     @staticmethod
     def _stored_weighting(conn: Connection) -> StoredWeighting | None:
         return IndexReader(conn).stored_weighting()
 
-    def freeze_weighting(self, num_words: int, make_idf: Callable[[np.ndarray, int], np.ndarray],
-                         image_norms: Callable[[np.ndarray, np.ndarray], tuple[float, float]]) -> StoredWeighting:
+    def freeze_weighting(
+        self,
+        num_words: int,
+        make_idf: Callable[[np.ndarray, int], np.ndarray],
+        image_norms: Callable[[np.ndarray, np.ndarray], tuple[float, float]],
+    ) -> StoredWeighting:
         """Freeze a new weighting and renormalise every live image with it, in one transaction.
 
         `make_idf(df (num_words,) int64, num_images) → (num_words,) idf` and
@@ -589,17 +794,31 @@ class IndexStore(_Reads):
             generation = self._bump_generation(conn)
             reader = IndexReader(conn)
             num_images = _live_count(conn)
-            word_idf = np.asarray(make_idf(reader.all_document_frequencies(num_words), num_images), "<f4")
-            rows = [{"b_pk": int(pk), "b_l1": l1, "b_l2": l2}
-                    for pk, words in reader.iter_image_words()
-                    for l1, l2 in [image_norms(words, word_idf)]]
-            stmt = (update(images).where(images.c.pk == bindparam("b_pk"))
-                    .values(norm_l1=bindparam("b_l1"), norm_l2=bindparam("b_l2")))
+            word_idf = np.asarray(
+                make_idf(reader.all_document_frequencies(num_words), num_images), "<f4"
+            )
+            rows = [
+                {"b_pk": int(pk), "b_l1": l1, "b_l2": l2}
+                for pk, words in reader.iter_image_words()
+                for l1, l2 in [image_norms(words, word_idf)]
+            ]
+            stmt = (
+                update(images)
+                .where(images.c.pk == bindparam("b_pk"))
+                .values(norm_l1=bindparam("b_l1"), norm_l2=bindparam("b_l2"))
+            )
             for start in range(0, len(rows), 50_000):
-                conn.execute(stmt, rows[start:start + 50_000])
+                conn.execute(stmt, rows[start : start + 50_000])
             conn.execute(delete(weighting))
-            conn.execute(insert(weighting).values(id=1, generation=generation, num_images=num_images,
-                                                  idf=word_idf.tobytes(), created_at=datetime.now(timezone.utc)))
+            conn.execute(
+                insert(weighting).values(
+                    id=1,
+                    generation=generation,
+                    num_images=num_images,
+                    idf=word_idf.tobytes(),
+                    created_at=datetime.now(timezone.utc),
+                )
+            )
             _set_meta(conn, EPOCH_KEY, str(generation))
         return StoredWeighting(word_idf.astype(np.float32), num_images, generation)
 
@@ -608,10 +827,18 @@ class IndexStore(_Reads):
         postings, keypoints, codes, thumbnails and records) and give the space back."""
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)
-            live = np.array(conn.execute(select(images.c.pk).where(images.c.deleted.is_(False))
-                                         .order_by(images.c.pk)).scalars().all(), np.int64)
+            live = np.array(
+                conn.execute(
+                    select(images.c.pk).where(images.c.deleted.is_(False)).order_by(images.c.pk)
+                )
+                .scalars()
+                .all(),
+                np.int64,
+            )
             inverted_file.compact(conn, live)
-            dead = conn.execute(select(images.c.pk).where(images.c.deleted.is_(True))).scalars().all()
+            dead = (
+                conn.execute(select(images.c.pk).where(images.c.deleted.is_(True))).scalars().all()
+            )
             for chunk in _in_chunks(dead):
                 for table in (keypoints, descriptor_codes, thumbnails):
                     conn.execute(delete(table).where(table.c.image_pk.in_(chunk)))
@@ -626,7 +853,9 @@ class IndexStore(_Reads):
         try:
             # `executescript` steps a statement to its end: the driver's `execute` would stop
             # `incremental_vacuum` after its first freed page.
-            raw.driver_connection.executescript("PRAGMA incremental_vacuum; PRAGMA wal_checkpoint(TRUNCATE);")
+            raw.driver_connection.executescript(
+                "PRAGMA incremental_vacuum; PRAGMA wal_checkpoint(TRUNCATE);"
+            )
         finally:
             raw.close()
 
@@ -635,7 +864,9 @@ class IndexStore(_Reads):
         with their indexes and TOAST data (`pg_total_relation_size`); None for in-memory
         SQLite and other servers."""
         if self.engine.dialect.name == "postgresql":
-            sizes = [func.pg_total_relation_size(literal(table.name)) for table in metadata.sorted_tables]
+            sizes = [
+                func.pg_total_relation_size(literal(table.name)) for table in metadata.sorted_tables
+            ]
             with self.engine.connect() as conn:
                 return int(conn.execute(select(sum(sizes[1:], sizes[0]))).scalar_one())
         path = sqlite_file(self.url)
@@ -644,5 +875,10 @@ class IndexStore(_Reads):
         return sum(p.stat().st_size for p in (path, Path(f"{path}-wal")) if p.exists())
 
     def describe(self) -> dict[str, Any]:
-        return {"url": self.display_url, "images": self.count_images(), "features": self.count_features(),
-                "segments": self.num_segments(), "bytes": self.size_bytes()}
+        return {
+            "url": self.display_url,
+            "images": self.count_images(),
+            "features": self.count_features(),
+            "segments": self.num_segments(),
+            "bytes": self.size_bytes(),
+        }

@@ -25,7 +25,7 @@ _IN_CHUNK = 5000
 
 def _chunks(values: Sequence[int], size: int = _IN_CHUNK) -> Iterable[list[int]]:
     for start in range(0, len(values), size):
-        yield [int(v) for v in values[start:start + size]]
+        yield [int(v) for v in values[start : start + size]]
 
 
 @dataclass(frozen=True)
@@ -59,12 +59,17 @@ class Postings:
 
     @classmethod
     def empty(cls) -> Postings:
-        return cls(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0, np.uint16),
-                   np.zeros(0, np.uint64))
+        return cls(
+            np.zeros(0, np.int32),
+            np.zeros(0, np.int32),
+            np.zeros(0, np.uint16),
+            np.zeros(0, np.uint64),
+        )
 
 
-def group_postings(image_pks: np.ndarray, words: np.ndarray, signatures: np.ndarray | None = None
-                   ) -> PostingLists:
+def group_postings(
+    image_pks: np.ndarray, words: np.ndarray, signatures: np.ndarray | None = None
+) -> PostingLists:
     """Group per-keypoint `(image_pk, word)` pairs (`(N,)` int arrays, with their `(N,)
     uint64` signatures when given) into postings sorted by word then image."""
     key = words.astype(np.int64) << 32 | image_pks.astype(np.int64)
@@ -92,8 +97,10 @@ def encode_tfs(tfs: np.ndarray, offsets: np.ndarray) -> list[bytes]:
     narrow_bytes = np.minimum(tfs, 0xFF).astype("u1").tobytes()
     wide_bytes = tfs.astype("<u2").tobytes()
     # Python ints for the slicing: numpy scalars cost several times more per row.
-    return [wide_bytes[2 * a:2 * b] if w else narrow_bytes[a:b]
-            for a, b, w in zip(starts.tolist(), ends.tolist(), wide.tolist())]
+    return [
+        wide_bytes[2 * a : 2 * b] if w else narrow_bytes[a:b]
+        for a, b, w in zip(starts.tolist(), ends.tolist(), wide.tolist())
+    ]
 
 
 def decode_tfs(blobs: Sequence[bytes], counts: np.ndarray) -> np.ndarray:
@@ -121,10 +128,15 @@ def recode_two_byte_tfs(conn: Connection, words_per_pass: int = 20_000) -> None:
         if not rows:
             continue
         counts = np.fromiter((len(r[2]) >> 1 for r in rows), np.int64, count=len(rows))
-        blobs = encode_tfs(np.frombuffer(b"".join(r[2] for r in rows), "<u2"), np.r_[0, np.cumsum(counts)])
-        conn.execute(update(postings).where(postings.c.word_id == bindparam("w"),
-                                            postings.c.segment_id == bindparam("s")),
-                     [{"w": r[0], "s": r[1], "tfs": blob} for r, blob in zip(rows, blobs)])
+        blobs = encode_tfs(
+            np.frombuffer(b"".join(r[2] for r in rows), "<u2"), np.r_[0, np.cumsum(counts)]
+        )
+        conn.execute(
+            update(postings).where(
+                postings.c.word_id == bindparam("w"), postings.c.segment_id == bindparam("s")
+            ),
+            [{"w": r[0], "s": r[1], "tfs": blob} for r, blob in zip(rows, blobs)],
+        )
 
 
 def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> None:
@@ -134,12 +146,14 @@ def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> Non
     words, bounds = lists.words.tolist(), lists.offsets.tolist()
     spans = list(zip(words, bounds[:-1], bounds[1:], tf_blobs))
     if lists.signatures is None:
-        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], t, None) for w, a, b, t in spans]
+        rows = [(w, segment_id, pk_bytes[4 * a : 4 * b], t, None) for w, a, b, t in spans]
     else:
         occ = lists.occurrence_offsets()[lists.offsets].tolist()
         sig_bytes = lists.signatures.astype("<u8").tobytes()
-        rows = [(w, segment_id, pk_bytes[4 * a:4 * b], t, sig_bytes[8 * c:8 * e])
-                for (w, a, b, t), c, e in zip(spans, occ[:-1], occ[1:])]
+        rows = [
+            (w, segment_id, pk_bytes[4 * a : 4 * b], t, sig_bytes[8 * c : 8 * e])
+            for (w, a, b, t), c, e in zip(spans, occ[:-1], occ[1:])
+        ]
     insert_many(conn, postings, rows)
 
 
@@ -157,24 +171,31 @@ def read_postings(conn: Connection, words: np.ndarray) -> Postings:
             marks = ",".join("?" * len(chunk))
             rows += raw.execute(
                 f"SELECT word_id, image_pks, tfs, signatures FROM postings WHERE word_id IN ({marks})",
-                chunk).fetchall()
+                chunk,
+            ).fetchall()
         else:
-            rows += conn.execute(select(postings.c.word_id, postings.c.image_pks, postings.c.tfs,
-                                        postings.c.signatures).where(postings.c.word_id.in_(chunk))).all()
+            rows += conn.execute(
+                select(
+                    postings.c.word_id, postings.c.image_pks, postings.c.tfs, postings.c.signatures
+                ).where(postings.c.word_id.in_(chunk))
+            ).all()
     if not rows:
         return Postings.empty()
     pks = np.frombuffer(b"".join(r[1] for r in rows), "<i4")
     lengths = np.fromiter((len(r[1]) >> 2 for r in rows), np.int64, count=len(rows))
     tfs = decode_tfs([r[2] for r in rows], lengths)
-    word_index = np.repeat(np.fromiter((position[r[0]] for r in rows), np.int32, count=len(rows)), lengths)
+    word_index = np.repeat(
+        np.fromiter((position[r[0]] for r in rows), np.int32, count=len(rows)), lengths
+    )
     signatures = None
     if all(r[3] is not None for r in rows):
         signatures = np.frombuffer(b"".join(r[3] for r in rows), "<u8")
     return Postings(word_index, pks, tfs, signatures)
 
 
-def document_frequencies(conn: Connection, num_words: int, live_pks: np.ndarray,
-                         words_per_pass: int = 50_000) -> np.ndarray:
+def document_frequencies(
+    conn: Connection, num_words: int, live_pks: np.ndarray, words_per_pass: int = 50_000
+) -> np.ndarray:
     """df of every word `0 … num_words-1` over the images `live_pks` (`(n,) int`), as a
     dense `(num_words,) int64` array, counted from the postings (an image is in at most
     one posting of a word, whatever the segments). Reads the vocabulary in word-id ranges
@@ -191,7 +212,7 @@ def document_frequencies(conn: Connection, num_words: int, live_pks: np.ndarray,
             continue
         word_all, pk_all, _ = _flat_postings(rows)
         live = _alive(pk_all, is_live)
-        df[lo:hi] += np.bincount(word_all[live] - lo, minlength=hi - lo)[:hi - lo]
+        df[lo:hi] += np.bincount(word_all[live] - lo, minlength=hi - lo)[: hi - lo]
     return df
 
 
@@ -214,10 +235,17 @@ def _rows_in_range(conn: Connection, lo: int, hi: int, columns: tuple[str, ...])
     """`columns` of the posting rows of words `lo ≤ word_id < hi`."""
     raw = sqlite_connection(conn)
     if raw is not None:
-        return raw.execute(f"SELECT {', '.join(columns)} FROM postings WHERE word_id >= ? AND word_id < ?",
-                           (lo, hi)).fetchall()
-    return list(conn.execute(select(*(postings.c[c] for c in columns))
-                             .where(postings.c.word_id >= lo, postings.c.word_id < hi)).all())
+        return raw.execute(
+            f"SELECT {', '.join(columns)} FROM postings WHERE word_id >= ? AND word_id < ?",
+            (lo, hi),
+        ).fetchall()
+    return list(
+        conn.execute(
+            select(*(postings.c[c] for c in columns)).where(
+                postings.c.word_id >= lo, postings.c.word_id < hi
+            )
+        ).all()
+    )
 
 
 def _flat_postings(rows: Sequence[Sequence]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -232,8 +260,13 @@ def num_segments(conn: Connection) -> int:
     return int(conn.execute(select(func.count(func.distinct(postings.c.segment_id)))).scalar_one())
 
 
-def compact(conn: Connection, live_pks: np.ndarray, segment_id: int = 0,
-            words_per_pass: int = 200_000, bytes_per_pass: int = 256 << 20) -> None:
+def compact(
+    conn: Connection,
+    live_pks: np.ndarray,
+    segment_id: int = 0,
+    words_per_pass: int = 200_000,
+    bytes_per_pass: int = 256 << 20,
+) -> None:
     """Merge every word's segments into one row and drop postings of images not in
     `live_pks` (`(n,) int` ascending). Processes the vocabulary in word-id ranges of at
     most `words_per_pass` words and about `bytes_per_pass` bytes of posting blobs (a word
@@ -251,18 +284,32 @@ def compact(conn: Connection, live_pks: np.ndarray, segment_id: int = 0,
         signed = [r for r in rows if r[3] is not None]
         unsigned_words = {r[0] for r in rows if r[3] is None}
         # A word with any unsigned segment loses its signatures (they would not cover it).
-        _rewrite(conn, segment_id, is_live, [r[:3] for r in rows if r[0] in unsigned_words], signed=False)
-        _rewrite(conn, segment_id, is_live, [r for r in signed if r[0] not in unsigned_words], signed=True)
+        _rewrite(
+            conn, segment_id, is_live, [r[:3] for r in rows if r[0] in unsigned_words], signed=False
+        )
+        _rewrite(
+            conn,
+            segment_id,
+            is_live,
+            [r for r in signed if r[0] not in unsigned_words],
+            signed=True,
+        )
         del rows, signed
 
 
 def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple[int, int]]:
     """Half-open word-id ranges `[lo, hi)` covering every word with postings, each of at
     most `max_words` ids and, unless one word alone exceeds it, `max_bytes` blob bytes."""
-    size = (func.length(postings.c.image_pks) + func.length(postings.c.tfs)
-            + func.coalesce(func.length(postings.c.signatures), 0))
-    rows = conn.execute(select(postings.c.word_id, func.sum(size)).group_by(postings.c.word_id)
-                        .order_by(postings.c.word_id)).all()
+    size = (
+        func.length(postings.c.image_pks)
+        + func.length(postings.c.tfs)
+        + func.coalesce(func.length(postings.c.signatures), 0)
+    )
+    rows = conn.execute(
+        select(postings.c.word_id, func.sum(size))
+        .group_by(postings.c.word_id)
+        .order_by(postings.c.word_id)
+    ).all()
     if not rows:
         return []
     words = np.fromiter((r[0] for r in rows), np.int64, count=len(rows))
@@ -270,7 +317,9 @@ def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple
     ranges, start = [], 0  # `start`: index into `words` of the range's first word
     while start < words.size:
         base = cumulative[start - 1] if start else 0
-        end = int(np.searchsorted(cumulative, base + max_bytes, "right"))  # words fitting the budget
+        end = int(
+            np.searchsorted(cumulative, base + max_bytes, "right")
+        )  # words fitting the budget
         end = max(end, start + 1)
         end = min(end, int(np.searchsorted(words, words[start] + max_words)))
         ranges.append((int(words[start]), int(words[end - 1]) + 1))
@@ -278,8 +327,9 @@ def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple
     return ranges
 
 
-def _rewrite(conn: Connection, segment_id: int, is_live: np.ndarray, rows: Sequence[Sequence],
-             signed: bool) -> None:
+def _rewrite(
+    conn: Connection, segment_id: int, is_live: np.ndarray, rows: Sequence[Sequence], signed: bool
+) -> None:
     """Write `rows` (`word_id, image_pks, tfs[, signatures]` blobs) back as one merged
     row per word, without the postings of images that are not live."""
     if not rows:

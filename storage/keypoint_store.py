@@ -17,8 +17,16 @@ from __future__ import annotations
 import numpy as np
 
 #: One keypoint record (after the 4-byte header of a blob).
-KEYPOINT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("scale", "u1"), ("angle", "u1"),
-                           ("word_low", "<u2"), ("word_high", "u1")])
+KEYPOINT_DTYPE = np.dtype(
+    [
+        ("x", "<u2"),
+        ("y", "<u2"),
+        ("scale", "u1"),
+        ("angle", "u1"),
+        ("word_low", "<u2"),
+        ("word_high", "u1"),
+    ]
+)
 #: Words a keypoint record can name: ids `0 … MAX_WORDS - 1`.
 MAX_WORDS = 1 << 24
 #: Smallest scale (px) the log-scale code represents; codes run up to MIN_SCALE·2^(255/steps).
@@ -62,7 +70,9 @@ def _quantise_geometry(keypoints: np.ndarray, records: np.ndarray) -> np.float32
     records["y"] = np.clip(np.rint(geometry[:, 1] / step), 0, 65535)
     octaves = np.log2(np.maximum(geometry[:, 2], MIN_SCALE) / MIN_SCALE)
     records["scale"] = np.clip(np.rint(octaves * SCALE_STEPS_PER_OCTAVE), 0, 255)
-    records["angle"] = np.rint(np.mod(geometry[:, 3], 360.0) * (256.0 / 360.0)).astype(np.int64) % 256
+    records["angle"] = (
+        np.rint(np.mod(geometry[:, 3], 360.0) * (256.0 / 360.0)).astype(np.int64) % 256
+    )
     return step
 
 
@@ -82,7 +92,9 @@ def unpack_keypoints(data: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 #: The 10-byte record of schema versions 3 and 4 (word as `int32`).
-_VERSION_4_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("scale", "u1"), ("angle", "u1"), ("word", "<i4")])
+_VERSION_4_DTYPE = np.dtype(
+    [("x", "<u2"), ("y", "<u2"), ("scale", "u1"), ("angle", "u1"), ("word", "<i4")]
+)
 
 
 def repack_version_4(data: bytes) -> bytes:
@@ -95,14 +107,16 @@ def repack_version_4(data: bytes) -> bytes:
     for name in ("x", "y", "scale", "angle"):
         records[name] = old[name]
     _put_words(records, old["word"])
-    return data[:_HEADER.itemsize] + records.tobytes()
+    return data[: _HEADER.itemsize] + records.tobytes()
 
 
 def repack_version_2(data: bytes) -> bytes:
     """A blob of schema version 2 (x, y float32; scale, angle float16; word int32) in the
     layout of versions 3–4 (10-byte records; `repack_version_4` takes it on)."""
-    old = np.frombuffer(data, np.dtype([("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"),
-                                        ("word", "<i4")]))
+    old = np.frombuffer(
+        data,
+        np.dtype([("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")]),
+    )
     if not old.size:
         return b""
     geometry = np.stack([old["x"], old["y"], old["scale"], old["angle"]], axis=1).astype(np.float32)

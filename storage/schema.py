@@ -9,20 +9,34 @@ compaction drops its postings and purges its rows.
 
 from __future__ import annotations
 
-from sqlalchemy import (JSON, Boolean, Column, DateTime, Float, ForeignKey, Integer,
-                        LargeBinary, MetaData, String, Table, Text)
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    Column,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Table,
+    Text,
+)
 
 metadata = MetaData()
 
 #: Key/value settings of the index: format version, write generation, weighting.
 meta = Table(
-    "meta", metadata,
+    "meta",
+    metadata,
     Column("key", String(64), primary_key=True),
     Column("value", Text, nullable=False),
 )
 
 images = Table(
-    "images", metadata,
+    "images",
+    metadata,
     Column("pk", Integer, primary_key=True, autoincrement=True),
     Column("image_id", String(1024), nullable=False, index=True),
     Column("source_path", Text, nullable=True),
@@ -43,7 +57,8 @@ images = Table(
 
 #: Per-image keypoint geometry and visual words (packed `KEYPOINT_DTYPE` records).
 keypoints = Table(
-    "keypoints", metadata,
+    "keypoints",
+    metadata,
     Column("image_pk", Integer, ForeignKey("images.pk", ondelete="CASCADE"), primary_key=True),
     Column("data", LargeBinary, nullable=False),
 )
@@ -51,7 +66,8 @@ keypoints = Table(
 #: Per-image descriptor codes: `(N, dims) int8` bytes, row-major, rows in keypoint order; `dims` is
 #: the bytes per feature (the code's width: components, or components / 2 for 4-bit codes).
 descriptor_codes = Table(
-    "descriptor_codes", metadata,
+    "descriptor_codes",
+    metadata,
     Column("image_pk", Integer, ForeignKey("images.pk", ondelete="CASCADE"), primary_key=True),
     Column("dims", Integer, nullable=False),
     Column("data", LargeBinary, nullable=False),
@@ -59,13 +75,15 @@ descriptor_codes = Table(
 
 #: Small JPEG preview per image.
 thumbnails = Table(
-    "thumbnails", metadata,
+    "thumbnails",
+    metadata,
     Column("image_pk", Integer, ForeignKey("images.pk", ondelete="CASCADE"), primary_key=True),
     Column("jpeg", LargeBinary, nullable=False),
 )
 
 vocabulary = Table(
-    "vocabulary", metadata,
+    "vocabulary",
+    metadata,
     Column("id", Integer, primary_key=True, autoincrement=True),
     Column("format_version", Integer, nullable=False),
     Column("num_words", Integer, nullable=False),
@@ -77,7 +95,8 @@ vocabulary = Table(
 #: The weighting frozen by the last `prepare`: `idf` is `(num_words,) float32` (0 for stop
 #: words), used for every image's norms and every query until the next `prepare`.
 weighting = Table(
-    "weighting", metadata,
+    "weighting",
+    metadata,
     Column("id", Integer, primary_key=True, autoincrement=False),  # always 1: one row
     Column("generation", Integer, nullable=False),  # write generation that froze it
     Column("num_images", Integer, nullable=False),  # live images it was computed over
@@ -90,7 +109,8 @@ weighting = Table(
 #: `signatures`, when the vocabulary has a Hamming embedding, is `(Σ tfs,) uint64`: the
 #: signature of each occurrence, image by image in `image_pks` order.
 postings = Table(
-    "postings", metadata,
+    "postings",
+    metadata,
     Column("word_id", Integer, primary_key=True, autoincrement=False),
     Column("segment_id", Integer, primary_key=True, autoincrement=False),
     Column("image_pks", LargeBinary, nullable=False),

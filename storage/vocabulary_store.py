@@ -23,9 +23,15 @@ class VocabularyArtifact:
 
 
 def save_vocabulary(conn: Connection, artifact: VocabularyArtifact) -> None:
-    conn.execute(insert(vocabulary).values(
-        format_version=artifact.format_version, num_words=artifact.num_words,
-        params=artifact.params, data=artifact.data, created_at=datetime.now(timezone.utc)))
+    conn.execute(
+        insert(vocabulary).values(
+            format_version=artifact.format_version,
+            num_words=artifact.num_words,
+            params=artifact.params,
+            data=artifact.data,
+            created_at=datetime.now(timezone.utc),
+        )
+    )
 
 
 def load_vocabulary(conn: Connection) -> VocabularyArtifact | None:
@@ -34,5 +40,6 @@ def load_vocabulary(conn: Connection) -> VocabularyArtifact | None:
     if row is None:
         return None
     m = row._mapping
-    return VocabularyArtifact(m["data"], m["format_version"], m["num_words"], dict(m["params"]),
-                              m["created_at"])
+    return VocabularyArtifact(
+        m["data"], m["format_version"], m["num_words"], dict(m["params"]), m["created_at"]
+    )

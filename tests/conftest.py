@@ -17,7 +17,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
 from postgres_server import REQUIRE_ENV, PostgresServer, find_binaries, start_server
 
 BACKENDS = ("sqlite", "postgresql")
@@ -27,7 +26,9 @@ _database_names = itertools.count()
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", f"{POSTGRES_MARK}: runs against the throwaway PostgreSQL server")
+    config.addinivalue_line(
+        "markers", f"{POSTGRES_MARK}: runs against the throwaway PostgreSQL server"
+    )
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -56,11 +57,16 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:  # no
     """One line saying how many PostgreSQL cases ran, so that a log shows they were not skipped."""
     counts = {}
     for outcome in ("passed", "failed", "error", "skipped"):
-        counts[outcome] = sum(1 for report in terminalreporter.stats.get(outcome, [])
-                              if POSTGRES_MARK in getattr(report, "keywords", {}) and report.when in
-                              (("setup", "call", "teardown") if outcome != "passed" else ("call",)))
+        counts[outcome] = sum(
+            1
+            for report in terminalreporter.stats.get(outcome, [])
+            if POSTGRES_MARK in getattr(report, "keywords", {})
+            and report.when in (("setup", "call", "teardown") if outcome != "passed" else ("call",))
+        )
     if any(counts.values()):
-        terminalreporter.write_line("PostgreSQL tests: " + ", ".join(f"{n} {k}" for k, n in counts.items()))
+        terminalreporter.write_line(
+            "PostgreSQL tests: " + ", ".join(f"{n} {k}" for k, n in counts.items())
+        )
 
 
 def _unavailable(reason: str) -> None:
@@ -73,7 +79,9 @@ def _unavailable(reason: str) -> None:
 def postgres_server() -> Iterator[PostgresServer]:
     """The session's throwaway PostgreSQL server, stopped (and its folder removed) at the end."""
     if find_binaries() is None:
-        _unavailable("PostgreSQL is not installed (no initdb/pg_ctl on PATH or in /usr/lib/postgresql/*/bin)")
+        _unavailable(
+            "PostgreSQL is not installed (no initdb/pg_ctl on PATH or in /usr/lib/postgresql/*/bin)"
+        )
     try:
         import psycopg  # noqa: F401
     except ImportError:
@@ -91,8 +99,10 @@ def postgres_server() -> Iterator[PostgresServer]:
 def _stop_on_sigterm():  # noqa: ANN202 — the previous handler, or None
     """Make SIGTERM (a CI job cancelled, `timeout`) end the run through the fixtures'
     finalizers, so that the server is stopped, instead of killing the process at once."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+    ):
         return None
 
     def interrupt(signum: int, _frame: object) -> None:

@@ -26,9 +26,16 @@ USER = "viewfinder"
 REQUIRE_ENV = "VIEWFINDER_REQUIRE_POSTGRES"
 #: Settings of a server whose data may be lost: no fsync, more connections than the default
 #: (every test engine keeps a small pool), no background noise.
-SERVER_SETTINGS = {"fsync": "off", "synchronous_commit": "off", "full_page_writes": "off",
-                   "max_connections": "300", "shared_buffers": "64MB", "autovacuum": "off",
-                   "log_min_messages": "warning", "timezone": "UTC"}
+SERVER_SETTINGS = {
+    "fsync": "off",
+    "synchronous_commit": "off",
+    "full_page_writes": "off",
+    "max_connections": "300",
+    "shared_buffers": "64MB",
+    "autovacuum": "off",
+    "log_min_messages": "warning",
+    "timezone": "UTC",
+}
 
 
 def find_binaries() -> Path | None:
@@ -36,11 +43,16 @@ def find_binaries() -> Path | None:
     Debian's `/usr/lib/postgresql/*/bin`; None when there is none."""
     on_path = shutil.which("pg_ctl")
     candidates = [Path(os.path.realpath(on_path)).parent] if on_path else []
-    candidates += sorted((Path(p) for p in glob.glob("/usr/lib/postgresql/*/bin")),
-                         key=lambda p: _version_key(p.parent.name), reverse=True)
+    candidates += sorted(
+        (Path(p) for p in glob.glob("/usr/lib/postgresql/*/bin")),
+        key=lambda p: _version_key(p.parent.name),
+        reverse=True,
+    )
     for folder in candidates:
-        if all((folder / name).is_file() and os.access(folder / name, os.X_OK)
-               for name in ("initdb", "pg_ctl", "postgres")):
+        if all(
+            (folder / name).is_file() and os.access(folder / name, os.X_OK)
+            for name in ("initdb", "pg_ctl", "postgres")
+        ):
             return folder
     return None
 
@@ -65,7 +77,9 @@ def _server_account() -> tuple[int, int] | None:
         except KeyError:
             continue
         return entry.pw_uid, entry.pw_gid
-    raise RuntimeError("running as root and no unprivileged account (postgres, nobody) to run PostgreSQL as")
+    raise RuntimeError(
+        "running as root and no unprivileged account (postgres, nobody) to run PostgreSQL as"
+    )
 
 
 @dataclass
@@ -90,15 +104,30 @@ class PostgresServer:
         command = [str(self.binaries / args[0]), *args[1:]]
         if self.account is not None:
             uid, gid = self.account
-            command = ["setpriv", f"--reuid={uid}", f"--regid={gid}", "--clear-groups", "--", *command]
-        return subprocess.run(command, capture_output=True, text=True, timeout=120,
-                              cwd=self.folder, env={**os.environ, "LC_ALL": "C"})
+            command = [
+                "setpriv",
+                f"--reuid={uid}",
+                f"--regid={gid}",
+                "--clear-groups",
+                "--",
+                *command,
+            ]
+        return subprocess.run(
+            command,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=self.folder,
+            env={**os.environ, "LC_ALL": "C"},
+        )
 
     def _check(self, result: subprocess.CompletedProcess, what: str) -> None:
         if result.returncode != 0:
             log = self.folder / "server.log"
             tail = log.read_text(errors="replace")[-2000:] if log.exists() else ""
-            raise RuntimeError(f"{what} failed ({result.returncode}): {result.stderr or result.stdout}\n{tail}")
+            raise RuntimeError(
+                f"{what} failed ({result.returncode}): {result.stderr or result.stdout}\n{tail}"
+            )
 
     def start(self) -> None:
         password_file = self.folder / "password"
@@ -106,15 +135,45 @@ class PostgresServer:
         if self.account is not None:
             for path in (self.folder, password_file):
                 os.chown(path, *self.account)
-        self._check(self._run("initdb", "-D", str(self.data), "-U", USER, f"--pwfile={password_file}",
-                              "--auth=scram-sha-256", "--encoding=UTF8", "--locale=C", "--no-sync"), "initdb")
+        self._check(
+            self._run(
+                "initdb",
+                "-D",
+                str(self.data),
+                "-U",
+                USER,
+                f"--pwfile={password_file}",
+                "--auth=scram-sha-256",
+                "--encoding=UTF8",
+                "--locale=C",
+                "--no-sync",
+            ),
+            "initdb",
+        )
         password_file.unlink()
         for attempt in range(3):  # another program may take the free port before the server does
-            options = " ".join(f"-c {key}={value}" for key, value in
-                               {**SERVER_SETTINGS, "listen_addresses": "127.0.0.1", "port": str(self.port),
-                                "unix_socket_directories": str(self.folder)}.items())
-            result = self._run("pg_ctl", "start", "-w", "-t", "60", "-D", str(self.data),
-                               "-l", str(self.folder / "server.log"), "-o", options)
+            options = " ".join(
+                f"-c {key}={value}"
+                for key, value in {
+                    **SERVER_SETTINGS,
+                    "listen_addresses": "127.0.0.1",
+                    "port": str(self.port),
+                    "unix_socket_directories": str(self.folder),
+                }.items()
+            )
+            result = self._run(
+                "pg_ctl",
+                "start",
+                "-w",
+                "-t",
+                "60",
+                "-D",
+                str(self.data),
+                "-l",
+                str(self.folder / "server.log"),
+                "-o",
+                options,
+            )
             if result.returncode == 0 or attempt == 2:
                 break
             self.port = _free_port()
@@ -123,7 +182,9 @@ class PostgresServer:
     def stop(self) -> None:
         try:
             if (self.data / "postmaster.pid").exists():
-                self._run("pg_ctl", "stop", "-D", str(self.data), "-m", "immediate", "-w", "-t", "60")
+                self._run(
+                    "pg_ctl", "stop", "-D", str(self.data), "-m", "immediate", "-w", "-t", "60"
+                )
         finally:
             shutil.rmtree(self.folder, ignore_errors=True)
 
@@ -131,14 +192,22 @@ class PostgresServer:
     def _admin(self):  # noqa: ANN202 — a psycopg connection
         import psycopg
 
-        return psycopg.connect(host="127.0.0.1", port=self.port, user=USER, password=self.password,
-                               dbname="postgres", autocommit=True)
+        return psycopg.connect(
+            host="127.0.0.1",
+            port=self.port,
+            user=USER,
+            password=self.password,
+            dbname="postgres",
+            autocommit=True,
+        )
 
     def create_database(self, name: str, template: str | None = None) -> str:
         """Create the database `name`, empty or a copy of the database `template` (which
         nobody may be connected to); → its URL."""
         with self._admin() as conn:
-            conn.execute(f'CREATE DATABASE "{name}"' + (f' TEMPLATE "{template}"' if template else ""))
+            conn.execute(
+                f'CREATE DATABASE "{name}"' + (f' TEMPLATE "{template}"' if template else "")
+            )
         return self.url(name)
 
     def drop_database(self, name: str) -> None:
@@ -183,8 +252,10 @@ def copy_index_rows(source: str, target: str) -> None:
                     if column.autoincrement is True and write.dialect.name == "postgresql":
                         top = write.execute(select(func.max(column))).scalar()
                         if top is not None:
-                            write.execute(text("SELECT setval(pg_get_serial_sequence(:t, :c), :v)"),
-                                          {"t": table.name, "c": column.name, "v": top})
+                            write.execute(
+                                text("SELECT setval(pg_get_serial_sequence(:t, :c), :v)"),
+                                {"t": table.name, "c": column.name, "v": top},
+                            )
     finally:
         source_engine.dispose()
         target_engine.dispose()

@@ -35,9 +35,17 @@ def textured_scene(seed: int, size: tuple[int, int] = SCENE_SIZE) -> np.ndarray:
         if kind == 0:
             cv2.circle(img, (x, y), int(rng.integers(3, 25)), c, -1)
         elif kind == 1:
-            cv2.rectangle(img, (x, y), (x + int(rng.integers(5, 40)), y + int(rng.integers(5, 40))), c, -1)
+            cv2.rectangle(
+                img, (x, y), (x + int(rng.integers(5, 40)), y + int(rng.integers(5, 40))), c, -1
+            )
         else:
-            cv2.line(img, (x, y), (int(rng.integers(0, w)), int(rng.integers(0, h))), c, int(rng.integers(1, 4)))
+            cv2.line(
+                img,
+                (x, y),
+                (int(rng.integers(0, w)), int(rng.integers(0, h))),
+                c,
+                int(rng.integers(1, 4)),
+            )
     return img
 
 

@@ -74,7 +74,9 @@ def _volume_targets(service: dict[str, Any]) -> dict[str, str]:
     return mounts
 
 
-def test_the_stack_has_a_single_container_mode_and_a_scaled_out_one(services: dict[str, dict[str, Any]]) -> None:
+def test_the_stack_has_a_single_container_mode_and_a_scaled_out_one(
+    services: dict[str, dict[str, Any]],
+) -> None:
     assert set(services) == {"viewfinder", "build-index-sqlite", "demo", "build-index"} | CLUSTER
     profiles = {name: set(s.get("profiles", [])) for name, s in services.items()}
     assert {name for name, p in profiles.items() if "cluster" in p} == CLUSTER
@@ -84,7 +86,9 @@ def test_the_stack_has_a_single_container_mode_and_a_scaled_out_one(services: di
         assert not profiles[job] & (profiles["viewfinder"] | {"cluster"}), job
 
 
-def test_every_dependency_is_enabled_whenever_its_dependent_is(services: dict[str, dict[str, Any]]) -> None:
+def test_every_dependency_is_enabled_whenever_its_dependent_is(
+    services: dict[str, dict[str, Any]],
+) -> None:
     """Compose refuses a service whose dependency's profiles are all inactive."""
     for name, service in services.items():
         for dependency in service.get("depends_on", {}):
@@ -92,8 +96,9 @@ def test_every_dependency_is_enabled_whenever_its_dependent_is(services: dict[st
             assert not theirs or set(service.get("profiles", [])) <= theirs, (name, dependency)
 
 
-def test_postgres_keeps_its_data_in_a_named_volume_and_reports_health(raw: dict[str, Any],
-                                                                     services: dict[str, dict[str, Any]]) -> None:
+def test_postgres_keeps_its_data_in_a_named_volume_and_reports_health(
+    raw: dict[str, Any], services: dict[str, dict[str, Any]]
+) -> None:
     postgres = services["postgres"]
     assert postgres["image"].startswith("postgres:")
     data = _volume_targets(postgres)["/var/lib/postgresql/data"]
@@ -102,20 +107,31 @@ def test_postgres_keeps_its_data_in_a_named_volume_and_reports_health(raw: dict[
     assert "pg_isready" in check
     environment = raw["services"]["postgres"]["environment"]
     for variable in ("POSTGRES_USER", "POSTGRES_PASSWORD", "POSTGRES_DB"):
-        assert _VARIABLE.fullmatch(environment[variable]).group(1) == variable  # from the environment…
+        assert (
+            _VARIABLE.fullmatch(environment[variable]).group(1) == variable
+        )  # from the environment…
         assert postgres["environment"][variable]  # … with a default
-    assert postgres["environment"]["POSTGRES_USER"] in check and postgres["environment"]["POSTGRES_DB"] in check
+    assert (
+        postgres["environment"]["POSTGRES_USER"] in check
+        and postgres["environment"]["POSTGRES_DB"] in check
+    )
 
 
 def _replica_index(service: dict[str, Any], postgres: dict[str, Any]) -> None:
     url = make_url(service["environment"]["VIEWFINDER_INDEX"])
-    assert url.drivername == "postgresql+psycopg" and url.host == "postgres" and url.password is None
-    assert (url.username, url.database) == (postgres["environment"]["POSTGRES_USER"],
-                                            postgres["environment"]["POSTGRES_DB"])
+    assert (
+        url.drivername == "postgresql+psycopg" and url.host == "postgres" and url.password is None
+    )
+    assert (url.username, url.database) == (
+        postgres["environment"]["POSTGRES_USER"],
+        postgres["environment"]["POSTGRES_DB"],
+    )
     assert service["environment"]["PGPASSWORD"] == postgres["environment"]["POSTGRES_PASSWORD"]
 
 
-def test_two_replicas_serve_the_postgresql_index_once_it_is_healthy(services: dict[str, dict[str, Any]]) -> None:
+def test_two_replicas_serve_the_postgresql_index_once_it_is_healthy(
+    services: dict[str, dict[str, Any]],
+) -> None:
     published = set()
     app_paths = set(create_app(Settings(index="")).openapi()["paths"])
     for name in REPLICAS:
@@ -137,10 +153,18 @@ def test_two_replicas_serve_the_postgresql_index_once_it_is_healthy(services: di
     assert len(published) == len(REPLICAS)
 
 
-def test_dask_workers_scale_and_the_build_runs_on_their_scheduler(services: dict[str, dict[str, Any]]) -> None:
-    scheduler, worker, build = services["dask-scheduler"], services["dask-worker"], services["build-index"]
+def test_dask_workers_scale_and_the_build_runs_on_their_scheduler(
+    services: dict[str, dict[str, Any]],
+) -> None:
+    scheduler, worker, build = (
+        services["dask-scheduler"],
+        services["dask-worker"],
+        services["build-index"],
+    )
     scheduler_port = _option(_command(scheduler), "--port")
-    assert _command(scheduler)[:2] == ["dask", "scheduler"] and scheduler_port in _healthcheck_text(scheduler)
+    assert _command(scheduler)[:2] == ["dask", "scheduler"] and scheduler_port in _healthcheck_text(
+        scheduler
+    )
     address = f"tcp://dask-scheduler:{scheduler_port}"
     assert _command(worker)[:2] == ["dask", "worker"] and address in _command(worker)
     assert worker["depends_on"]["dask-scheduler"]["condition"] == "service_healthy"
@@ -152,7 +176,10 @@ def test_dask_workers_scale_and_the_build_runs_on_their_scheduler(services: dict
     assert _option(command, "--cluster") == address
     index = make_url(_option(command, "--index"))
     assert index == make_url(services["viewfinder-1"]["environment"]["VIEWFINDER_INDEX"])
-    assert build["environment"]["PGPASSWORD"] == services["postgres"]["environment"]["POSTGRES_PASSWORD"]
+    assert (
+        build["environment"]["PGPASSWORD"]
+        == services["postgres"]["environment"]["POSTGRES_PASSWORD"]
+    )
     assert build["depends_on"]["postgres"]["condition"] == "service_healthy"
     assert build["depends_on"]["dask-scheduler"]["condition"] == "service_healthy"
     assert "dask-worker" in build["depends_on"]
@@ -160,8 +187,9 @@ def test_dask_workers_scale_and_the_build_runs_on_their_scheduler(services: dict
     assert _volume_targets(worker)["/images"] == _volume_targets(build)["/images"]
 
 
-def test_the_single_container_mode_serves_the_sqlite_file_its_build_writes(raw: dict[str, Any],
-                                                                          services: dict[str, dict[str, Any]]) -> None:
+def test_the_single_container_mode_serves_the_sqlite_file_its_build_writes(
+    raw: dict[str, Any], services: dict[str, dict[str, Any]]
+) -> None:
     server, build = services["viewfinder"], services["build-index-sqlite"]
     index = server["environment"]["VIEWFINDER_INDEX"]
     assert _option(_command(build), "--index") == index
@@ -172,12 +200,16 @@ def test_the_single_container_mode_serves_the_sqlite_file_its_build_writes(raw: 
     assert "build-index-sqlite" in server["environment"]["VIEWFINDER_BUILD_COMMAND"]
 
 
-def test_every_service_of_the_image_is_built_from_it_with_the_extras_it_needs(services: dict[str, dict[str, Any]]) -> None:
+def test_every_service_of_the_image_is_built_from_it_with_the_extras_it_needs(
+    services: dict[str, dict[str, Any]],
+) -> None:
     ours = {name for name, s in services.items() if name != "postgres"}
     assert {services[name]["image"] for name in ours} == {"viewfinder:latest"}
     for name in ours:
         build = services[name]["build"]
-        assert (COMPOSE_FILE.parent / build["context"] / build["dockerfile"]).resolve() == DOCKER / "Dockerfile"
+        assert (
+            COMPOSE_FILE.parent / build["context"] / build["dockerfile"]
+        ).resolve() == DOCKER / "Dockerfile"
     dockerfile = (DOCKER / "Dockerfile").read_text(encoding="utf-8")
     assert re.search(r"pip install \"?/src\[postgres,cluster\]", dockerfile)
     assert "/readyz" in dockerfile.split("HEALTHCHECK", 1)[1]
@@ -202,7 +234,9 @@ def test_docker_compose_accepts_the_file_and_resolves_the_profiles() -> None:
 
     def enabled(*profiles: str) -> set[str]:
         flags = [f for p in profiles for f in ("--profile", p)]
-        listed = subprocess.run([*compose, *flags, "config", "--services"], capture_output=True, text=True)
+        listed = subprocess.run(
+            [*compose, *flags, "config", "--services"], capture_output=True, text=True
+        )
         assert listed.returncode == 0, listed.stderr
         return set(listed.stdout.split())
 

@@ -26,7 +26,9 @@ def test_layers_contract_is_kept():
     command = _lint_imports()
     if command is None:
         pytest.skip("import-linter (lint-imports) is not installed")
-    result = subprocess.run([command, "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [command, "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "broken" in result.stdout and "0 broken" in result.stdout
 
@@ -48,15 +50,24 @@ def test_the_check_catches_an_upward_import(tmp_path):
         pytest.skip("import-linter (lint-imports) is not installed")
     namespace = tmp_path / "viewfinder"
     for package in ("storage", "indexer", "service"):
-        shutil.copytree(ROOT / package, namespace / package, ignore=shutil.ignore_patterns("__pycache__", "static"))
+        shutil.copytree(
+            ROOT / package,
+            namespace / package,
+            ignore=shutil.ignore_patterns("__pycache__", "static"),
+        )
     assert not (namespace / "__init__.py").exists()
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    (namespace / "storage" / "upward.py").write_text("import viewfinder.service.search.query  # noqa: F401\n")
+    (namespace / "storage" / "upward.py").write_text(
+        "import viewfinder.service.search.query  # noqa: F401\n"
+    )
     env = {**os.environ, "PYTHONPATH": str(tmp_path)}
-    result = subprocess.run([command, "--no-cache"], cwd=tmp_path, env=env, capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run(
+        [command, "--no-cache"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
     assert result.returncode != 0, result.stdout + result.stderr
     assert "service -> indexer -> storage BROKEN" in result.stdout, result.stdout
-    assert "viewfinder.storage.upward -> viewfinder.service.search.query" in result.stdout, result.stdout
+    assert "viewfinder.storage.upward -> viewfinder.service.search.query" in result.stdout, (
+        result.stdout
+    )
     # Only the planted import breaks anything: the other contracts still hold in the copy.
     assert "Contracts: 2 kept, 1 broken." in result.stdout, result.stdout

@@ -62,10 +62,14 @@ class AccessPolicy:
         if not self.needs_key("write" if write else "read"):
             return
         if not self.is_valid(key):
-            raise ApiError(401, "unauthorized",
-                           "a valid API key is required (Authorization: Bearer <key>)"
-                           if key is None else "invalid API key",
-                           headers={"WWW-Authenticate": "Bearer"})
+            raise ApiError(
+                401,
+                "unauthorized",
+                "a valid API key is required (Authorization: Bearer <key>)"
+                if key is None
+                else "invalid API key",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
 
     def check_origin(self, origin: str | None, host: str | None) -> None:
         """Raise a 403 `ApiError` unless a write from a page of `origin` (the `Origin`
@@ -75,23 +79,28 @@ class AccessPolicy:
             return
         if host is not None and urlsplit(origin).netloc.lower() == host.lower():
             return  # the service's own web page
-        raise ApiError(403, "cross_origin_forbidden",
-                       f"writes from web pages of {origin} are not allowed "
-                       "(list the origin in VIEWFINDER_CORS_ORIGINS to allow them)")
+        raise ApiError(
+            403,
+            "cross_origin_forbidden",
+            f"writes from web pages of {origin} are not allowed "
+            "(list the origin in VIEWFINDER_CORS_ORIGINS to allow them)",
+        )
 
 
 def _policy(request: Request) -> AccessPolicy:
     return request.app.state.access
 
 
-def require_reader(request: Request,
-                   credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
+def require_reader(
+    request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
+) -> None:
     """Dependency of the read and search endpoints."""
     _policy(request).check(credentials.credentials if credentials else None, write=False)
 
 
-def require_writer(request: Request,
-                   credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
+def require_writer(
+    request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
+) -> None:
     """Dependency of the endpoints that change the collection."""
     _policy(request).check(credentials.credentials if credentials else None, write=True)
 
@@ -125,15 +134,21 @@ class AccessMiddleware:
         access = route_access(route_for(scope["app"], scope)) if scope["type"] == "http" else None
         if access is not None:
             policy: AccessPolicy = scope["app"].state.access
-            headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+            headers = {
+                k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]
+            }
             try:
                 if access == "write":
                     policy.check_origin(headers.get("origin"), headers.get("host"))
                 policy.check(bearer_key(headers.get("authorization")), write=access == "write")
             except ApiError as exc:
                 # The body is left unread: the connection cannot carry another request.
-                extra = {"Connection": "close"} if scope["method"] in ("POST", "PUT", "PATCH") else {}
-                response = error_response(exc.status, exc.code, exc.message, {**(exc.headers or {}), **extra})
+                extra = (
+                    {"Connection": "close"} if scope["method"] in ("POST", "PUT", "PATCH") else {}
+                )
+                response = error_response(
+                    exc.status, exc.code, exc.message, {**(exc.headers or {}), **extra}
+                )
                 await response(scope, receive, send)
                 return
         await self.app(scope, receive, send)
@@ -145,9 +160,14 @@ def install_access(app: FastAPI, policy: AccessPolicy) -> None:
     app.state.access = policy
     app.add_middleware(AccessMiddleware)
     if policy.origins:
-        app.add_middleware(CORSMiddleware, allow_origins=list(policy.origins), allow_methods=["GET", "POST", "DELETE"],
-                           allow_headers=["Authorization", "Content-Type", "If-None-Match"],
-                           expose_headers=["ETag", "Retry-After", "WWW-Authenticate"], max_age=600)
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(policy.origins),
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "If-None-Match"],
+            expose_headers=["ETag", "Retry-After", "WWW-Authenticate"],
+            max_age=600,
+        )
 
 
 def document_access(schema: dict[str, Any], app: FastAPI, policy: AccessPolicy) -> dict[str, Any]:

@@ -40,9 +40,15 @@ def access_logger() -> logging.Logger:
 def access_record(scope: Scope, status: int, seconds: float) -> dict[str, object]:
     """The fields of one line."""
     client = scope.get("client")
-    return {"time": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
-            "method": scope.get("method", ""), "path": scope.get("path", ""), "route": route_template(scope),
-            "status": status, "duration_ms": round(seconds * 1e3, 3), "client": client[0] if client else None}
+    return {
+        "time": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "method": scope.get("method", ""),
+        "path": scope.get("path", ""),
+        "route": route_template(scope),
+        "status": status,
+        "duration_ms": round(seconds * 1e3, 3),
+        "client": client[0] if client else None,
+    }
 
 
 class JsonAccessLogMiddleware(HttpMiddleware):

@@ -49,7 +49,11 @@ def _version() -> str:
 
 def web_page() -> str:
     """The single-page web client (`service/static/index.html`)."""
-    return resources.files("viewfinder.service.api").joinpath("static/index.html").read_text(encoding="utf-8")
+    return (
+        resources.files("viewfinder.service.api")
+        .joinpath("static/index.html")
+        .read_text(encoding="utf-8")
+    )
 
 
 def create_app(settings: Settings, index: VisualIndex | None = None) -> FastAPI:
@@ -57,31 +61,53 @@ def create_app(settings: Settings, index: VisualIndex | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        gate = IndexGate(settings.index, input_limits(settings), settings.index_recheck_seconds,
-                         settings.build_command, index)
+        gate = IndexGate(
+            settings.index,
+            input_limits(settings),
+            settings.index_recheck_seconds,
+            settings.build_command,
+            index,
+        )
         gate.check()
         app.state.gate = gate
         # Images decoded and searched at once: the work is CPU-bound, one per core.
-        app.state.jobs = threading.BoundedSemaphore(settings.max_parallel_jobs or os.cpu_count() or 1)
+        app.state.jobs = threading.BoundedSemaphore(
+            settings.max_parallel_jobs or os.cpu_count() or 1
+        )
         try:
             with single_threaded_blas():  # small products: see `single_threaded_blas`
                 yield
         finally:
             gate.close()
 
-    app = FastAPI(title="Viewfinder", version=_version(), lifespan=lifespan,
-                  description="Find the images of a collection that show the same object or place as a "
-                              "photo, and where: a ranked list with the transform and outline of each hit. "
-                              "Errors have the body `{\"error\": {\"code\", \"message\"}}`.",
-                  docs_url=None, openapi_url="/openapi.json", redoc_url=None)
+    app = FastAPI(
+        title="Viewfinder",
+        version=_version(),
+        lifespan=lifespan,
+        description="Find the images of a collection that show the same object or place as a "
+        "photo, and where: a ranked list with the transform and outline of each hit. "
+        'Errors have the body `{"error": {"code", "message"}}`.',
+        docs_url=None,
+        openapi_url="/openapi.json",
+        redoc_url=None,
+    )
     app.state.settings = settings
     install_error_handlers(app)
-    app.add_middleware(UploadLimitMiddleware, max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD,
-                       file_limit=settings.max_upload_bytes)
+    app.add_middleware(
+        UploadLimitMiddleware,
+        max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD,
+        file_limit=settings.max_upload_bytes,
+    )
     # Each middleware added wraps the previous ones: keys and origins are checked before the
     # body is read, CORS answers preflights before them, the boundary answers any exception.
-    install_access(app, AccessPolicy(keys=settings.key_list, public_search=settings.public_search,
-                                     origins=settings.origin_list))
+    install_access(
+        app,
+        AccessPolicy(
+            keys=settings.key_list,
+            public_search=settings.public_search,
+            origins=settings.origin_list,
+        ),
+    )
     app.add_middleware(ServerErrorBoundary)
     app.add_middleware(SecurityHeadersMiddleware)
     install_metrics(app)  # outermost: counts every answer, rejections included
@@ -99,8 +125,12 @@ def create_app(settings: Settings, index: VisualIndex | None = None) -> FastAPI:
     def healthz() -> Health:
         return Health(status="ok")
 
-    @app.get("/readyz", response_model=Readiness, summary="Readiness: the index can be searched",
-             responses={503: {"model": Readiness, "description": "Not ready, and why"}})
+    @app.get(
+        "/readyz",
+        response_model=Readiness,
+        summary="Readiness: the index can be searched",
+        responses={503: {"model": Readiness, "description": "Not ready, and why"}},
+    )
     def readyz(request: Request) -> JSONResponse:
         """200 once the index is open, holds a vocabulary and answers a read; 503 with the
         reason until then (an index built meanwhile is picked up within seconds)."""

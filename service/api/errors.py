@@ -34,8 +34,8 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import Message, Receive, Scope, Send
 
-from viewfinder.service.api.asgi import HttpMiddleware
 from viewfinder.indexer.decode import ImageDecodeError, ImageTooLargeError
+from viewfinder.service.api.asgi import HttpMiddleware
 from viewfinder.service.api.route_table import request_path, route_table
 from viewfinder.service.api.schemas import ErrorBody
 from viewfinder.storage.catalogue import is_storable_image_id
@@ -45,26 +45,39 @@ logger = logging.getLogger("viewfinder.service")
 
 
 def _documented(*statuses: tuple[int, str]) -> dict[int | str, dict[str, Any]]:
-    return {status: {"model": ErrorBody, "description": description} for status, description in statuses}
+    return {
+        status: {"model": ErrorBody, "description": description} for status, description in statuses
+    }
 
 
 #: The error responses every endpoint may give, for the OpenAPI document.
 ErrorBodyResponses: dict[int | str, dict[str, Any]] = _documented(
-    (401, "Missing or invalid API key"), (404, "Unknown image"), (413, "Upload or image too large"),
-    (422, "Invalid image or parameters"), (500, "A fault of the server (the message is generic)"),
-    (503, "The index is read-only (a write), locked by another writer, cannot be reached or is not ready yet "
-          "(no index or no vocabulary: `index_not_ready`); see `Retry-After`"),
-    (507, "No space left for the index: nothing was written"))
+    (401, "Missing or invalid API key"),
+    (404, "Unknown image"),
+    (413, "Upload or image too large"),
+    (422, "Invalid image or parameters"),
+    (500, "A fault of the server (the message is generic)"),
+    (
+        503,
+        "The index is read-only (a write), locked by another writer, cannot be reached or is not ready yet "
+        "(no index or no vocabulary: `index_not_ready`); see `Retry-After`",
+    ),
+    (507, "No space left for the index: nothing was written"),
+)
 #: … and those of the endpoints that read a multipart body …
 MultipartErrorResponses = _documented((400, "The body is not valid multipart/form-data"))
 #: … and those of the endpoints that change the collection.
-WriteErrorResponses = _documented((403, "A cross-origin write from an origin not allowed (`VIEWFINDER_CORS_ORIGINS`)"))
+WriteErrorResponses = _documented(
+    (403, "A cross-origin write from an origin not allowed (`VIEWFINDER_CORS_ORIGINS`)")
+)
 
 
 class ApiError(Exception):
     """An expected failure an endpoint reports to the client."""
 
-    def __init__(self, status: int, code: str, message: str, headers: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, status: int, code: str, message: str, headers: dict[str, str] | None = None
+    ) -> None:
         super().__init__(message)
         self.status = status
         self.code = code
@@ -85,19 +98,37 @@ def image_error_message(exc: Exception) -> str:
     return _OBJECT_REPR.sub("", str(exc)).strip() or "cannot decode image"
 
 
-def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+def error_response(
+    status: int, code: str, message: str, headers: dict[str, str] | None = None
+) -> JSONResponse:
     """The JSON error body every failure uses."""
-    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+    return JSONResponse(
+        {"error": {"code": code, "message": message}}, status_code=status, headers=headers
+    )
 
 
 #: Status, code, message and `Retry-After` (seconds) of each storage fault.
 _FAULT_RESPONSES: dict[FaultKind, tuple[int, str, str, int | None]] = {
-    FaultKind.NO_SPACE: (507, "insufficient_storage", "no space is left for the index: nothing was written "
-                         "(searches and reads still work)", None),
-    FaultKind.READ_ONLY: (503, "read_only", "the index is read-only (its file, folder or database cannot be "
-                          "written): nothing was written (searches and reads still work)", None),
+    FaultKind.NO_SPACE: (
+        507,
+        "insufficient_storage",
+        "no space is left for the index: nothing was written (searches and reads still work)",
+        None,
+    ),
+    FaultKind.READ_ONLY: (
+        503,
+        "read_only",
+        "the index is read-only (its file, folder or database cannot be "
+        "written): nothing was written (searches and reads still work)",
+        None,
+    ),
     FaultKind.BUSY: (503, "busy", "the index is locked by another writer: retry shortly", 1),
-    FaultKind.UNAVAILABLE: (503, "unavailable", "the index cannot be reached or read at the moment", 5),
+    FaultKind.UNAVAILABLE: (
+        503,
+        "unavailable",
+        "the index cannot be reached or read at the moment",
+        5,
+    ),
 }
 
 
@@ -106,8 +137,12 @@ def fault_response(fault: StorageFault) -> JSONResponse:
     name files and servers)."""
     status, code, message, retry_after = _FAULT_RESPONSES[fault.kind]
     logger.warning("storage fault (%s): %s", fault.kind.value, fault.detail)
-    return error_response(status, code, message,
-                          headers={"Retry-After": str(retry_after)} if retry_after is not None else None)
+    return error_response(
+        status,
+        code,
+        message,
+        headers={"Retry-After": str(retry_after)} if retry_after is not None else None,
+    )
 
 
 def unexpected_error_response(method: str, path: str, exc: BaseException) -> JSONResponse:
@@ -131,7 +166,9 @@ def _validation_message(errors: list[dict[str, Any]]) -> str:
     parts = []
     for error in errors[:5]:
         where = ".".join(str(p) for p in error.get("loc", ()) if p not in ("body",))
-        parts.append(f"{where}: {error.get('msg', 'invalid')}" if where else str(error.get("msg", "invalid")))
+        parts.append(
+            f"{where}: {error.get('msg', 'invalid')}" if where else str(error.get("msg", "invalid"))
+        )
     return "; ".join(parts) or "invalid request"
 
 
@@ -140,9 +177,15 @@ def allowed_methods(app: Any, scope: Scope) -> list[str]:
     given an image id outside the grammar, which only ever answers 422, left out while
     another route takes the URL)."""
     path = request_path(scope)
-    matching = [(entry.methods, params.get("image_id") is None or is_storable_image_id(params["image_id"]))
-                for entry in route_table(app) for params in [entry.match(path)] if params is not None]
-    usable = [methods for methods, valid in matching if valid] or [methods for methods, _ in matching]
+    matching = [
+        (entry.methods, params.get("image_id") is None or is_storable_image_id(params["image_id"]))
+        for entry in route_table(app)
+        for params in [entry.match(path)]
+        if params is not None
+    ]
+    usable = [methods for methods, valid in matching if valid] or [
+        methods for methods, _ in matching
+    ]
     allowed = set().union(*usable)
     order = ["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"]
     return sorted(allowed, key=lambda m: order.index(m) if m in order else len(order))
@@ -209,8 +252,14 @@ class ServerErrorBoundary(HttpMiddleware):
             await self.app(scope, receive, tracked_send)
         except Exception as exc:  # noqa: BLE001 — the boundary: every exception ends here
             if started:
-                logger.error("error after the response started on %s %s", scope.get("method"), scope.get("path"),
-                             exc_info=exc)
+                logger.error(
+                    "error after the response started on %s %s",
+                    scope.get("method"),
+                    scope.get("path"),
+                    exc_info=exc,
+                )
                 return
-            response = unexpected_error_response(scope.get("method", ""), scope.get("path", ""), exc)
+            response = unexpected_error_response(
+                scope.get("method", ""), scope.get("path", ""), exc
+            )
             await response(scope, receive, send)

@@ -31,7 +31,13 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Histogram,
+    generate_latest,
+)
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.registry import Collector
@@ -47,7 +53,22 @@ MULTIPROCESS_ENV = "PROMETHEUS_MULTIPROC_DIR"
 #: Search stages reported in `timing_ms`, in order.
 SEARCH_STAGES = ("decode_extract", "quantize", "rank", "verify", "expand", "total")
 #: Bucket bounds of the request and stage histograms, seconds (1 ms to 30 s).
-LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+LATENCY_BUCKETS = (
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+    5.0,
+    10.0,
+    30.0,
+)
 #: Largest response body read for its error code or timings, bytes (the JSON ones are small).
 MAX_OBSERVED_BODY = 1 << 20
 UNMATCHED_ROUTE = "unmatched"
@@ -56,15 +77,32 @@ UNMATCHED_ROUTE = "unmatched"
 # The metrics live in a registry of their own, created once per process: several apps of
 # one process (tests, embedding) add to the same series.
 REGISTRY = CollectorRegistry(auto_describe=True)
-REQUESTS = Counter(f"{PREFIX}http_requests_total", "HTTP requests answered, by route template, method and status.",
-                   ("route", "method", "status"), registry=REGISTRY)
-REQUEST_SECONDS = Histogram(f"{PREFIX}http_request_duration_seconds", "Time to answer an HTTP request, seconds.",
-                            ("route", "method"), buckets=LATENCY_BUCKETS, registry=REGISTRY)
-SEARCH_STAGE_SECONDS = Histogram(f"{PREFIX}search_stage_seconds",
-                                 "Time of each stage of an answered search (its timing_ms), seconds.",
-                                 ("stage",), buckets=LATENCY_BUCKETS, registry=REGISTRY)
-ERRORS = Counter(f"{PREFIX}errors_total", "Error responses, by error code and status.", ("code", "status"),
-                 registry=REGISTRY)
+REQUESTS = Counter(
+    f"{PREFIX}http_requests_total",
+    "HTTP requests answered, by route template, method and status.",
+    ("route", "method", "status"),
+    registry=REGISTRY,
+)
+REQUEST_SECONDS = Histogram(
+    f"{PREFIX}http_request_duration_seconds",
+    "Time to answer an HTTP request, seconds.",
+    ("route", "method"),
+    buckets=LATENCY_BUCKETS,
+    registry=REGISTRY,
+)
+SEARCH_STAGE_SECONDS = Histogram(
+    f"{PREFIX}search_stage_seconds",
+    "Time of each stage of an answered search (its timing_ms), seconds.",
+    ("stage",),
+    buckets=LATENCY_BUCKETS,
+    registry=REGISTRY,
+)
+ERRORS = Counter(
+    f"{PREFIX}errors_total",
+    "Error responses, by error code and status.",
+    ("code", "status"),
+    registry=REGISTRY,
+)
 
 
 class IndexImagesCollector(Collector):
@@ -76,7 +114,9 @@ class IndexImagesCollector(Collector):
     def collect(self) -> Iterator[GaugeMetricFamily]:
         value = self._count()
         if value is not None:
-            yield GaugeMetricFamily(f"{PREFIX}index_images", "Images in the index (live ones).", value=value)
+            yield GaugeMetricFamily(
+                f"{PREFIX}index_images", "Images in the index (live ones).", value=value
+            )
 
 
 def route_template(scope: Scope) -> str:
@@ -140,8 +180,13 @@ class MetricsMiddleware(HttpMiddleware):
         finally:
             route = route_template(scope)
             if route != METRICS_PATH:  # scrapes are not traffic
-                record(route, scope.get("method", ""), status, time.perf_counter() - start,
-                       bytes(body) if keep else None)
+                record(
+                    route,
+                    scope.get("method", ""),
+                    status,
+                    time.perf_counter() - start,
+                    bytes(body) if keep else None,
+                )
 
 
 def exposition(index_images: Callable[[], int | None]) -> bytes:

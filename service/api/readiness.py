@@ -36,7 +36,9 @@ logger = logging.getLogger("viewfinder.service")
 class Readiness(BaseModel):
     """Answer to `GET /readyz`: 200 when ready, 503 otherwise."""
 
-    ready: bool = Field(description="Whether the index is open, holds a vocabulary and can be read.")
+    ready: bool = Field(
+        description="Whether the index is open, holds a vocabulary and can be read."
+    )
     reason: str | None = Field(None, description="Why not, and what to do (null when ready).")
 
 
@@ -54,8 +56,12 @@ class IndexNotReadyError(ApiError):
     message saying why and how to build it, `Retry-After` the time until the next attempt."""
 
     def __init__(self, message: str, retry_after_seconds: float) -> None:
-        super().__init__(503, "index_not_ready", message,
-                         {"Retry-After": str(max(1, math.ceil(retry_after_seconds)))})
+        super().__init__(
+            503,
+            "index_not_ready",
+            message,
+            {"Retry-After": str(max(1, math.ceil(retry_after_seconds)))},
+        )
 
 
 def default_build_command(location: str) -> str:
@@ -76,7 +82,9 @@ def _absent_database(exc: IndexStoreError) -> bool:
     return isinstance(exc.__cause__, ProgrammingError)
 
 
-def try_open(location: str, limits: DecodeOptions = DecodeOptions()) -> tuple[VisualIndex | None, IndexStatus]:
+def try_open(
+    location: str, limits: DecodeOptions = DecodeOptions()
+) -> tuple[VisualIndex | None, IndexStatus]:
     """Open the index at `location` for searching, if it can be searched: an open index
     holding a vocabulary and a ready status, or None and why not."""
     path = _sqlite_path(location)
@@ -88,12 +96,17 @@ def try_open(location: str, limits: DecodeOptions = DecodeOptions()) -> tuple[Vi
         index = VisualIndex.open(location, limits, require_vocabulary=False)
     except IndexStoreError as exc:
         if path is None and _absent_database(exc):
-            return None, IndexStatus(False, f"the database {masked_url(location)} holds no index yet", absent=True)
+            return None, IndexStatus(
+                False, f"the database {masked_url(location)} holds no index yet", absent=True
+            )
         return None, IndexStatus(False, str(exc), absent=False)
     except Exception as exc:  # noqa: BLE001 — a readiness check must never take the server down
         logger.warning("cannot open the index at %s", masked_url(location), exc_info=exc)
-        return None, IndexStatus(False, f"the index at {masked_url(location)} cannot be opened "
-                                        f"({type(exc).__name__})", absent=False)
+        return None, IndexStatus(
+            False,
+            f"the index at {masked_url(location)} cannot be opened ({type(exc).__name__})",
+            absent=False,
+        )
     if index.tree is None:
         index.close()
         return None, IndexStatus(False, "the index has no vocabulary yet", absent=True)
@@ -106,8 +119,14 @@ class IndexGate:
     Thread-safe: request threads call `index` and `readiness`; one of them at a time makes
     an attempt, the others answer with the last known reason."""
 
-    def __init__(self, location: str, limits: DecodeOptions = DecodeOptions(), recheck_seconds: float = 2.0,
-                 build_command: str = "", index: VisualIndex | None = None) -> None:
+    def __init__(
+        self,
+        location: str,
+        limits: DecodeOptions = DecodeOptions(),
+        recheck_seconds: float = 2.0,
+        build_command: str = "",
+        index: VisualIndex | None = None,
+    ) -> None:
         """`index`, an already open index (for embedding), is used as it is and not closed;
         otherwise the index at `location` is opened by `check` and later attempts."""
         self.location = location
@@ -116,8 +135,11 @@ class IndexGate:
         self.build_command = build_command or default_build_command(location)
         self._owned = index is None
         self._index = index if index is not None and index.tree is not None else None
-        self._status = IndexStatus(True, None, absent=False) if self._index is not None else \
-            IndexStatus(False, "the index has no vocabulary yet", absent=index is None)
+        self._status = (
+            IndexStatus(True, None, absent=False)
+            if self._index is not None
+            else IndexStatus(False, "the index has no vocabulary yet", absent=index is None)
+        )
         self._next_attempt = 0.0
         self._attempt_lock = threading.Lock()
 
@@ -146,7 +168,9 @@ class IndexGate:
         if self._index is not None or not self._owned:
             return self._status
         if not self.location:
-            self._status = IndexStatus(False, "no index is configured (--index or VIEWFINDER_INDEX)", absent=False)
+            self._status = IndexStatus(
+                False, "no index is configured (--index or VIEWFINDER_INDEX)", absent=False
+            )
             return self._status
         index, status = try_open(self.location, self.limits)
         self._next_attempt = time.monotonic() + self.recheck_seconds
@@ -189,8 +213,12 @@ class IndexGate:
             index.ping()
         except Exception as exc:  # noqa: BLE001 — any failure to read the index means not ready
             first_line = next(iter(str(exc).splitlines()), "")
-            logger.warning("the index at %s cannot be read: %s: %s", masked_url(self.location),
-                           type(exc).__name__, first_line)
+            logger.warning(
+                "the index at %s cannot be read: %s: %s",
+                masked_url(self.location),
+                type(exc).__name__,
+                first_line,
+            )
             return Readiness(ready=False, reason=f"the index cannot be read ({type(exc).__name__})")
         return Readiness(ready=True)
 

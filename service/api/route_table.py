@@ -20,6 +20,7 @@ from starlette.types import Scope
 try:  # FastAPI ≥ 0.16x keeps included routers nested: flatten them as its OpenAPI does
     from fastapi.routing import iter_route_contexts as _flatten
 except ImportError:  # pragma: no cover - older FastAPI lists every route in `app.routes`
+
     def _flatten(routes: Any) -> Any:
         return iter(routes)
 
@@ -50,9 +51,13 @@ def route_table(app: Any) -> list[RouteEntry]:
         if not path or not methods:
             continue
         original = getattr(route, "original_route", route)
-        calls = tuple(d.dependency for d in getattr(original, "dependencies", ()) if d.dependency is not None)
+        calls = tuple(
+            d.dependency for d in getattr(original, "dependencies", ()) if d.dependency is not None
+        )
         regex, path_format, _ = compile_path(path)
-        table.append(RouteEntry(regex, getattr(route, "path_format", path_format), frozenset(methods), calls))
+        table.append(
+            RouteEntry(regex, getattr(route, "path_format", path_format), frozenset(methods), calls)
+        )
     app.state.route_table = table
     return table
 
@@ -60,7 +65,7 @@ def route_table(app: Any) -> list[RouteEntry]:
 def request_path(scope: Scope) -> str:
     """The path routes are matched against (without the application's `root_path`)."""
     path, root = scope.get("path", ""), scope.get("root_path", "")
-    return path[len(root):] if root and path.startswith(root) else path
+    return path[len(root) :] if root and path.startswith(root) else path
 
 
 def route_for(app: Any, scope: Scope) -> RouteEntry | None:

@@ -24,20 +24,47 @@ from fastapi import APIRouter, Body, Depends, Query, Request, Response
 
 from viewfinder.indexer.decode import ImageDecodeError
 from viewfinder.service.api.access import require_reader, require_writer
-from viewfinder.service.api.errors import (ApiError, ErrorBodyResponses, MultipartErrorResponses, WriteErrorResponses,
-                                           not_found)
-from viewfinder.service.api.schemas import (MAX_LIMIT, MAX_MIN_INLIERS, MAX_OFFSET, MAX_TOP_K, AddedImage, ErrorBody,
-                                            ImageInfo, ImagePage, MetadataUpdate, SearchResponse, Stats,
-                                            metadata_serialisation_problem, search_response)
+from viewfinder.service.api.errors import (
+    ApiError,
+    ErrorBodyResponses,
+    MultipartErrorResponses,
+    WriteErrorResponses,
+    not_found,
+)
+from viewfinder.service.api.schemas import (
+    MAX_LIMIT,
+    MAX_MIN_INLIERS,
+    MAX_OFFSET,
+    MAX_TOP_K,
+    AddedImage,
+    ErrorBody,
+    ImageInfo,
+    ImagePage,
+    MetadataUpdate,
+    SearchResponse,
+    Stats,
+    metadata_serialisation_problem,
+    search_response,
+)
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.api.uploads import ReceivedImage, media_type, receive_image
-from viewfinder.service.search.metadata_filter import MAX_FILTER_TERMS, FilterError, MetadataFilter, parse_filter
+from viewfinder.service.search.metadata_filter import (
+    MAX_FILTER_TERMS,
+    FilterError,
+    MetadataFilter,
+    parse_filter,
+)
 from viewfinder.service.search.query import MatchingMode, SearchOptions, VerifyMode
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
 from viewfinder.service.search.scoring import RankingMode
 from viewfinder.service.search.visual_index import NoFeaturesError, VisualIndex
-from viewfinder.storage.catalogue import ImageRecord, MetadataError, image_id_problem, \
-    metadata_from_json, metadata_problem
+from viewfinder.storage.catalogue import (
+    ImageRecord,
+    MetadataError,
+    image_id_problem,
+    metadata_from_json,
+    metadata_problem,
+)
 
 router = APIRouter(prefix="/v1", responses=ErrorBodyResponses)
 
@@ -66,9 +93,15 @@ def _image_info(record: ImageRecord) -> ImageInfo:
     added_at = record.added_at
     if added_at.tzinfo is None:  # stored in UTC; SQLite drops the zone
         added_at = added_at.replace(tzinfo=timezone.utc)
-    return ImageInfo(image_id=record.image_id, width=record.width, height=record.height,
-                     num_features=record.num_features, metadata=record.metadata,
-                     added_at=added_at, thumbnail_url=thumbnail_url(record.image_id))
+    return ImageInfo(
+        image_id=record.image_id,
+        width=record.width,
+        height=record.height,
+        num_features=record.num_features,
+        metadata=record.metadata,
+        added_at=added_at,
+        thumbnail_url=thumbnail_url(record.image_id),
+    )
 
 
 def checked_id(image_id: str) -> str:
@@ -121,14 +154,27 @@ def image_request_body(fields: dict[str, dict[str, Any]], required: bool = True)
     """The OpenAPI `requestBody` of an upload: a multipart form with `file` and `fields`
     (text), or the image itself as the body."""
     binary = {"type": "string", "format": "binary"}
-    form = {"type": "object", "required": ["file"],
-            "properties": {"file": {**binary, "description": "The image (JPEG, PNG, WebP, TIFF, BMP, GIF…)."},
-                           **fields}}
+    form = {
+        "type": "object",
+        "required": ["file"],
+        "properties": {
+            "file": {**binary, "description": "The image (JPEG, PNG, WebP, TIFF, BMP, GIF…)."},
+            **fields,
+        },
+    }
     raw = {"schema": binary}
-    return {"requestBody": {"required": required, "content": {
-        "multipart/form-data": {"schema": form}, "image/*": raw, "application/octet-stream": raw},
-        "description": "The image as the `file` field of a form, or as the whole body (`Content-Type: image/…` "
-                       "or `application/octet-stream`); any other Content-Type is refused with 415."}}
+    return {
+        "requestBody": {
+            "required": required,
+            "content": {
+                "multipart/form-data": {"schema": form},
+                "image/*": raw,
+                "application/octet-stream": raw,
+            },
+            "description": "The image as the `file` field of a form, or as the whole body (`Content-Type: image/…` "
+            "or `application/octet-stream`); any other Content-Type is refused with 415.",
+        }
+    }
 
 
 #: Characters of `metadata` as a query parameter: a URL must stay within what HTTP servers
@@ -136,8 +182,10 @@ def image_request_body(fields: dict[str, dict[str, Any]], required: bool = True)
 MAX_QUERY_METADATA_LENGTH = 2048
 
 #: The errors of an endpoint that reads an image body.
-UploadErrorResponses = {**MultipartErrorResponses,
-                        415: {"model": ErrorBody, "description": "The body is neither a form nor an image"}}
+UploadErrorResponses = {
+    **MultipartErrorResponses,
+    415: {"model": ErrorBody, "description": "The body is neither a form nor an image"},
+}
 
 
 def _max_upload(request: Request) -> int:
@@ -149,33 +197,63 @@ async def added_image(request: Request) -> ReceivedImage:
     return await receive_image(request, _max_upload(request), ("image_id", "metadata"))
 
 
-@router.post("/images", status_code=201, response_model=AddedImage, dependencies=[Depends(require_writer)],
-             summary="Add or replace an image",
-             responses={**UploadErrorResponses, **WriteErrorResponses,
-                        200: {"model": AddedImage, "description": "An image of that id was replaced"}},
-             openapi_extra=image_request_body({
-                 "image_id": {"type": "string", "description": "Id to store it under; default: a new id."},
-                 "metadata": {"type": "string", "description": "A JSON object kept with the image."}}))
+@router.post(
+    "/images",
+    status_code=201,
+    response_model=AddedImage,
+    dependencies=[Depends(require_writer)],
+    summary="Add or replace an image",
+    responses={
+        **UploadErrorResponses,
+        **WriteErrorResponses,
+        200: {"model": AddedImage, "description": "An image of that id was replaced"},
+    },
+    openapi_extra=image_request_body(
+        {
+            "image_id": {
+                "type": "string",
+                "description": "Id to store it under; default: a new id.",
+            },
+            "metadata": {"type": "string", "description": "A JSON object kept with the image."},
+        }
+    ),
+)
 def add_image(
     request: Request,
     response: Response,
     upload: Annotated[ReceivedImage, Depends(added_image)],
-    image_id: Annotated[str | None, Query(description="With a raw body: the id to store it under; default: a "
-                                                      "new id. (A form sends it as a field.)")] = None,
-    metadata: Annotated[str | None, Query(max_length=MAX_QUERY_METADATA_LENGTH,
-                                          description="With a raw body: a JSON object kept with the image "
-                                                      f"(at most {MAX_QUERY_METADATA_LENGTH} characters in a "
-                                                      "URL; a form, or a PATCH, takes more). (A form sends it "
-                                                      "as a field.)")] = None,
+    image_id: Annotated[
+        str | None,
+        Query(
+            description="With a raw body: the id to store it under; default: a "
+            "new id. (A form sends it as a field.)"
+        ),
+    ] = None,
+    metadata: Annotated[
+        str | None,
+        Query(
+            max_length=MAX_QUERY_METADATA_LENGTH,
+            description="With a raw body: a JSON object kept with the image "
+            f"(at most {MAX_QUERY_METADATA_LENGTH} characters in a "
+            "URL; a form, or a PATCH, takes more). (A form sends it "
+            "as a field.)",
+        ),
+    ] = None,
 ) -> AddedImage:
     """Index an image. It is searchable, and durable, as soon as the response is sent.
     Adding an id that exists replaces that image (200 then, 201 for a new one). The image
     comes as the form field `file`, or as the whole body with `Content-Type: image/…` or
     `application/octet-stream` (then `image_id` and `metadata` are query parameters)."""
     if not upload.raw and (image_id is not None or metadata is not None):
-        raise ApiError(422, "invalid_request", "image_id and metadata are form fields when the image is a form's "
-                                               "`file` (query parameters go with a raw image body)")
-    if upload.raw:  # a query parameter, when given, is an id (no empty form field to stand for "none")
+        raise ApiError(
+            422,
+            "invalid_request",
+            "image_id and metadata are form fields when the image is a form's "
+            "`file` (query parameters go with a raw image body)",
+        )
+    if (
+        upload.raw
+    ):  # a query parameter, when given, is an id (no empty form field to stand for "none")
         image_id = checked_id(image_id) if image_id is not None else uuid.uuid4().hex
     else:
         image_id = parse_image_id(upload.fields.get("image_id"), uuid.uuid4().hex)
@@ -192,25 +270,43 @@ def add_image(
     outcome = index.add_entry(entry)
     if outcome.replaced:
         response.status_code = 200
-    return AddedImage(image_id=image_id, num_features=outcome.num_features, replaced=outcome.replaced)
+    return AddedImage(
+        image_id=image_id, num_features=outcome.num_features, replaced=outcome.replaced
+    )
 
 
-@router.get("/images", response_model=ImagePage, dependencies=[Depends(require_reader)],
-            summary="List the collection")
+@router.get(
+    "/images",
+    response_model=ImagePage,
+    dependencies=[Depends(require_reader)],
+    summary="List the collection",
+)
 def list_images(
     request: Request,
     offset: Annotated[int, Query(ge=0, le=MAX_OFFSET, description="Records to skip.")] = 0,
-    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description="Records to return (capped by the server's "
-                                                                 "`max_page_size`).")] = 50,
+    limit: Annotated[
+        int,
+        Query(
+            ge=1,
+            le=MAX_LIMIT,
+            description="Records to return (capped by the server's `max_page_size`).",
+        ),
+    ] = 50,
 ) -> ImagePage:
     limit = min(limit, _settings(request).max_page_size)
     records, total = _index(request).page(offset, limit)
-    return ImagePage(images=[_image_info(r) for r in records], total=total, offset=offset, limit=limit)
+    return ImagePage(
+        images=[_image_info(r) for r in records], total=total, offset=offset, limit=limit
+    )
 
 
-@router.get("/images/{image_id:path}/thumbnail", dependencies=[Depends(require_reader)],
-            response_class=Response, summary="Thumbnail of an image (JPEG)",
-            responses={200: {"content": {"image/jpeg": {}}}})
+@router.get(
+    "/images/{image_id:path}/thumbnail",
+    dependencies=[Depends(require_reader)],
+    response_class=Response,
+    summary="Thumbnail of an image (JPEG)",
+    responses={200: {"content": {"image/jpeg": {}}}},
+)
 def get_thumbnail(request: Request, image_id: str) -> Response:
     """A small JPEG preview (the service never keeps the originals)."""
     jpeg = _index(request).thumbnail(checked_id(image_id))
@@ -223,8 +319,12 @@ def get_thumbnail(request: Request, image_id: str) -> Response:
     return Response(jpeg, media_type="image/jpeg", headers=headers)
 
 
-@router.get("/images/{image_id:path}", response_model=ImageInfo, dependencies=[Depends(require_reader)],
-            summary="One image's record")
+@router.get(
+    "/images/{image_id:path}",
+    response_model=ImageInfo,
+    dependencies=[Depends(require_reader)],
+    summary="One image's record",
+)
 def get_image(request: Request, image_id: str) -> ImageInfo:
     record = _index(request).get(checked_id(image_id))
     if record is None:
@@ -235,16 +335,27 @@ def get_image(request: Request, image_id: str) -> ImageInfo:
 def not_a_thumbnail(request: Request, image_id: str) -> None:
     """A 405 for a write to a thumbnail's URL (`thumbnail_owner`), before any body is read."""
     if thumbnail_owner(image_id) is not None:
-        raise ApiError(405, "method_not_allowed", f"{request.method} is not allowed on a thumbnail; allowed: GET",
-                       headers={"Allow": "GET"})
+        raise ApiError(
+            405,
+            "method_not_allowed",
+            f"{request.method} is not allowed on a thumbnail; allowed: GET",
+            headers={"Allow": "GET"},
+        )
 
 
-@router.patch("/images/{image_id:path}", response_model=ImageInfo,
-              dependencies=[Depends(require_writer), Depends(not_a_thumbnail)],
-              summary="Replace an image's metadata",
-              responses={**WriteErrorResponses,
-                         400: {"model": ErrorBody, "description": "The body cannot be read as JSON"}})
-def update_image(request: Request, image_id: str, update: Annotated[MetadataUpdate, Body()]) -> ImageInfo:
+@router.patch(
+    "/images/{image_id:path}",
+    response_model=ImageInfo,
+    dependencies=[Depends(require_writer), Depends(not_a_thumbnail)],
+    summary="Replace an image's metadata",
+    responses={
+        **WriteErrorResponses,
+        400: {"model": ErrorBody, "description": "The body cannot be read as JSON"},
+    },
+)
+def update_image(
+    request: Request, image_id: str, update: Annotated[MetadataUpdate, Body()]
+) -> ImageInfo:
     """Replace the metadata of an image (the image itself stays as it is), with the rules
     of an add's metadata; answers the updated record."""
     image_id = checked_id(image_id)
@@ -257,9 +368,14 @@ def update_image(request: Request, image_id: str, update: Annotated[MetadataUpda
     return _image_info(record)
 
 
-@router.delete("/images/{image_id:path}", status_code=204, response_class=Response,
-               dependencies=[Depends(require_writer), Depends(not_a_thumbnail)], summary="Delete an image",
-               responses=WriteErrorResponses)
+@router.delete(
+    "/images/{image_id:path}",
+    status_code=204,
+    response_class=Response,
+    dependencies=[Depends(require_writer), Depends(not_a_thumbnail)],
+    summary="Delete an image",
+    responses=WriteErrorResponses,
+)
 def delete_image(request: Request, image_id: str) -> Response:
     """Remove an image; it never appears in a result again."""
     if not _index(request).delete(checked_id(image_id)):
@@ -283,43 +399,85 @@ async def search_image(request: Request) -> ReceivedImage | None:
     return await receive_image(request, _max_upload(request))
 
 
-@router.post("/search", response_model=SearchResponse, dependencies=[Depends(require_reader)],
-             summary="Search with a photo, or with an indexed image", responses={**UploadErrorResponses},
-             openapi_extra=image_request_body({}, required=False))
+@router.post(
+    "/search",
+    response_model=SearchResponse,
+    dependencies=[Depends(require_reader)],
+    summary="Search with a photo, or with an indexed image",
+    responses={**UploadErrorResponses},
+    openapi_extra=image_request_body({}, required=False),
+)
 def search(
     request: Request,
     upload: Annotated[ReceivedImage | None, Depends(search_image)],
-    top_k: Annotated[int, Query(ge=1, le=MAX_TOP_K, description="Hits returned (at most the server's "
-                                                                "`max_top_k`).")] = _S.top_k,
-    verify: Annotated[VerifyMode, Query(description="Spatial verification of the shortlist.")] = _S.verify,
-    roi: Annotated[str | None, Query(description="Region of the query to search with: x0,y0,x1,y1 "
-                                                 "(query pixels; not with `image_id`).",
-                                     examples=["0,0,640,480"])] = None,
-    min_inliers: Annotated[int, Query(ge=4, le=MAX_MIN_INLIERS,
-                                      description="Inliers a verified hit needs.")] = _S.min_inliers,
-    matching: Annotated[MatchingMode,
-                        Query(description="How tentative matches are formed: nearest-neighbour "
-                                          "descriptor codes (when the index keeps them) or shared "
-                                          "visual words.")] = _S.matching,
-    ranking: Annotated[RankingMode,
-                       Query(description="Bag-of-words ranking: Hamming embedding (when the index's postings "
-                                         "carry signatures) or plain tf-idf.")] = _S.scoring.ranking,
-    image_id: Annotated[str | None, Query(description="Search with this indexed image instead of a photo (send "
-                                                      "no body): its stored words, signatures, keypoints and "
-                                                      "descriptor codes. 404 when it is not indexed.")] = None,
-    exclude_self: Annotated[bool, Query(description="With `image_id`: leave the image itself out of the "
-                                                    "results.")] = True,
-    verified_only: Annotated[bool, Query(description="Only hits confirmed by spatial verification (none "
-                                                     "with `verify=none`).")] = False,
-    expand: Annotated[bool, Query(description="Query expansion: rank again with the features of the best "
-                                              "verified hits added, and verify the new candidates (no effect "
-                                              "with `verify=none`).")] = _S.expand,
-    filters: Annotated[list[str] | None, Query(alias="filter", max_length=MAX_FILTER_TERMS,
-                                              description="`key:value`, repeatable: only images whose metadata "
-                                                          "has every such top-level key with that value "
-                                                          "(the JSON scalar as text: `3`, `true`, `null`, a "
-                                                          "string as it is) are shortlisted and verified.",
-                                              examples=[["city:Paris"]])] = None,
+    top_k: Annotated[
+        int,
+        Query(ge=1, le=MAX_TOP_K, description="Hits returned (at most the server's `max_top_k`)."),
+    ] = _S.top_k,
+    verify: Annotated[
+        VerifyMode, Query(description="Spatial verification of the shortlist.")
+    ] = _S.verify,
+    roi: Annotated[
+        str | None,
+        Query(
+            description="Region of the query to search with: x0,y0,x1,y1 "
+            "(query pixels; not with `image_id`).",
+            examples=["0,0,640,480"],
+        ),
+    ] = None,
+    min_inliers: Annotated[
+        int, Query(ge=4, le=MAX_MIN_INLIERS, description="Inliers a verified hit needs.")
+    ] = _S.min_inliers,
+    matching: Annotated[
+        MatchingMode,
+        Query(
+            description="How tentative matches are formed: nearest-neighbour "
+            "descriptor codes (when the index keeps them) or shared "
+            "visual words."
+        ),
+    ] = _S.matching,
+    ranking: Annotated[
+        RankingMode,
+        Query(
+            description="Bag-of-words ranking: Hamming embedding (when the index's postings "
+            "carry signatures) or plain tf-idf."
+        ),
+    ] = _S.scoring.ranking,
+    image_id: Annotated[
+        str | None,
+        Query(
+            description="Search with this indexed image instead of a photo (send "
+            "no body): its stored words, signatures, keypoints and "
+            "descriptor codes. 404 when it is not indexed."
+        ),
+    ] = None,
+    exclude_self: Annotated[
+        bool, Query(description="With `image_id`: leave the image itself out of the results.")
+    ] = True,
+    verified_only: Annotated[
+        bool,
+        Query(description="Only hits confirmed by spatial verification (none with `verify=none`)."),
+    ] = False,
+    expand: Annotated[
+        bool,
+        Query(
+            description="Query expansion: rank again with the features of the best "
+            "verified hits added, and verify the new candidates (no effect "
+            "with `verify=none`)."
+        ),
+    ] = _S.expand,
+    filters: Annotated[
+        list[str] | None,
+        Query(
+            alias="filter",
+            max_length=MAX_FILTER_TERMS,
+            description="`key:value`, repeatable: only images whose metadata "
+            "has every such top-level key with that value "
+            "(the JSON scalar as text: `3`, `true`, `null`, a "
+            "string as it is) are shortlisted and verified.",
+            examples=[["city:Paris"]],
+        ),
+    ] = None,
 ) -> SearchResponse:
     """Find the collection images that show what the photo shows, ranked by verified score.
     `transform` maps database-image pixels into the query; `polygon` is the database
@@ -331,16 +489,24 @@ def search(
     if top_k > settings.max_top_k:
         raise ApiError(422, "invalid_request", f"top_k must be at most {settings.max_top_k}")
     region = query_region(roi)
-    options = SearchOptions(top_k=top_k, verify=verify, matching=matching, shortlist=max(settings.shortlist, top_k),
-                            scoring=_S.scoring.with_ranking(ranking),
-                            verification=replace(_S.verification, min_inliers=min_inliers),
-                            metadata_filter=parse_filters(filters), verified_only=verified_only,
-                            expand=expand)
+    options = SearchOptions(
+        top_k=top_k,
+        verify=verify,
+        matching=matching,
+        shortlist=max(settings.shortlist, top_k),
+        scoring=_S.scoring.with_ranking(ranking),
+        verification=replace(_S.verification, min_inliers=min_inliers),
+        metadata_filter=parse_filters(filters),
+        verified_only=verified_only,
+        expand=expand,
+    )
     if image_id is not None:
         if upload is not None:
             raise ApiError(422, "invalid_request", "give either an image or image_id, not both")
         if region is not None:
-            raise ApiError(422, "invalid_request", "roi applies to an uploaded photo, not to image_id")
+            raise ApiError(
+                422, "invalid_request", "roi applies to an uploaded photo, not to image_id"
+            )
         image_id = checked_id(image_id)
         with _jobs(request):
             found = _index(request).search_indexed(image_id, options, exclude_self)
@@ -354,6 +520,11 @@ def search(
     return search_response(result, thumbnail_url)
 
 
-@router.get("/stats", response_model=Stats, dependencies=[Depends(require_reader)], summary="Index statistics")
+@router.get(
+    "/stats",
+    response_model=Stats,
+    dependencies=[Depends(require_reader)],
+    summary="Index statistics",
+)
 def stats(request: Request) -> Stats:
     return Stats(**_index(request).stats())

@@ -8,8 +8,8 @@ pixels as in OpenCV, origin at the top-left corner.
 from __future__ import annotations
 
 import json
-from datetime import datetime
 from collections.abc import Callable
+from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, Field, TypeAdapter
@@ -51,8 +51,10 @@ class AddedImage(BaseModel):
 class MetadataUpdate(BaseModel):
     """Body of `PATCH /v1/images/{image_id}`."""
 
-    metadata: dict[str, Any] = Field(description="The image's new metadata, replacing the old (a JSON object, "
-                                                 "with the limits of an add's).")
+    metadata: dict[str, Any] = Field(
+        description="The image's new metadata, replacing the old (a JSON object, "
+        "with the limits of an add's)."
+    )
 
 
 class ImageInfo(BaseModel):
@@ -80,16 +82,22 @@ class SearchHit(BaseModel):
     """One result of a search, best first."""
 
     image_id: str
-    score: float = Field(description="Ranking score: inliers + bow_score when verified, else bow_score.")
+    score: float = Field(
+        description="Ranking score: inliers + bow_score when verified, else bow_score."
+    )
     bow_score: float = Field(description="Bag-of-words (tf-idf) similarity.")
     num_inliers: int = Field(description="Matches consistent with `transform`; 0 when unverified.")
-    verified: bool = Field(description="Spatial verification confirmed the hit (at least `min_inliers` inliers); "
-                                       "false for the bag-of-words padding and with `verify=none`.")
+    verified: bool = Field(
+        description="Spatial verification confirmed the hit (at least `min_inliers` inliers); "
+        "false for the bag-of-words padding and with `verify=none`."
+    )
     transform: list[list[float]] | None = Field(
         description="3×3 homography mapping database-image pixels (x, y, 1) into query pixels; "
-                    "null when the hit was not verified.")
+        "null when the hit was not verified."
+    )
     polygon: list[list[float]] | None = Field(
-        description="The database image's outline (4 corners, (x, y)) in query pixels; null when unverified.")
+        description="The database image's outline (4 corners, (x, y)) in query pixels; null when unverified."
+    )
     metadata: dict[str, Any]
     width: int = Field(description="Width of the database image, px.")
     height: int = Field(description="Height of the database image, px.")
@@ -97,9 +105,13 @@ class SearchHit(BaseModel):
 
 
 class QueryInfo(BaseModel):
-    width: int = Field(description="Width of the query image as seen (EXIF orientation applied), px.")
+    width: int = Field(
+        description="Width of the query image as seen (EXIF orientation applied), px."
+    )
     height: int = Field(description="Height of the query image, px.")
-    num_features: int = Field(description="Local features used (inside the roi when one was given).")
+    num_features: int = Field(
+        description="Local features used (inside the roi when one was given)."
+    )
 
 
 class SearchResponse(BaseModel):
@@ -113,28 +125,50 @@ class SearchResponse(BaseModel):
 def search_response(result: SearchResult, thumbnail_url: Callable[[str], str]) -> SearchResponse:
     """The response to a search that gave `result`; `thumbnail_url(image_id)` is each hit's
     thumbnail link."""
-    hits = [SearchHit(image_id=h.image_id, score=h.score, bow_score=h.bow_score, num_inliers=h.num_inliers,
-                      verified=h.verified,
-                      transform=h.query_from_db.tolist() if h.query_from_db is not None else None,
-                      polygon=h.polygon.tolist() if h.polygon is not None else None,
-                      metadata=h.metadata, width=h.width, height=h.height,
-                      thumbnail_url=thumbnail_url(h.image_id))
-            for h in result.hits]
-    return SearchResponse(results=hits, timing_ms={k: round(v, 3) for k, v in result.timing_ms.items()},
-                          query=QueryInfo(width=result.query_width, height=result.query_height,
-                                          num_features=result.num_query_features))
+    hits = [
+        SearchHit(
+            image_id=h.image_id,
+            score=h.score,
+            bow_score=h.bow_score,
+            num_inliers=h.num_inliers,
+            verified=h.verified,
+            transform=h.query_from_db.tolist() if h.query_from_db is not None else None,
+            polygon=h.polygon.tolist() if h.polygon is not None else None,
+            metadata=h.metadata,
+            width=h.width,
+            height=h.height,
+            thumbnail_url=thumbnail_url(h.image_id),
+        )
+        for h in result.hits
+    ]
+    return SearchResponse(
+        results=hits,
+        timing_ms={k: round(v, 3) for k, v in result.timing_ms.items()},
+        query=QueryInfo(
+            width=result.query_width,
+            height=result.query_height,
+            num_features=result.num_query_features,
+        ),
+    )
 
 
 class Stats(BaseModel):
     images: int
     features: int
     vocabulary_size: int = Field(description="Visual words of the vocabulary tree.")
-    index_bytes: int | None = Field(description="Bytes on disk (SQLite); null for database servers.")
+    index_bytes: int | None = Field(
+        description="Bytes on disk (SQLite); null for database servers."
+    )
     generation: int = Field(description="Counter that changes with every committed write.")
     prepared_generation: int | None = Field(
-        description="Write generation of the last `prepare` (which froze the weighting); null before the first.")
-    added_since_prepare: int = Field(description="Images added (replacements included) since the last prepare.")
-    deleted_since_prepare: int = Field(description="Images deleted (replaced ones included) since the last prepare.")
+        description="Write generation of the last `prepare` (which froze the weighting); null before the first."
+    )
+    added_since_prepare: int = Field(
+        description="Images added (replacements included) since the last prepare."
+    )
+    deleted_since_prepare: int = Field(
+        description="Images deleted (replaced ones included) since the last prepare."
+    )
     segments: int = Field(description="Posting segments; `prepare` merges them into one.")
 
 

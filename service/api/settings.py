@@ -72,8 +72,10 @@ class Settings(BaseSettings):
     def _strip_keys(cls, value: str) -> str:
         keys = ",".join(k.strip() for k in value.split(",") if k.strip())
         if value and not keys:  # " , ": meant to set keys, would leave writes open
-            raise ValueError(f"{ENV_PREFIX}API_KEYS={value!r} holds no key: give comma-separated keys, "
-                             "or leave it empty to let anyone write")
+            raise ValueError(
+                f"{ENV_PREFIX}API_KEYS={value!r} holds no key: give comma-separated keys, "
+                "or leave it empty to let anyone write"
+            )
         return keys
 
     @field_validator("cors_origins")
@@ -82,8 +84,10 @@ class Settings(BaseSettings):
         origins = [o.strip().rstrip("/") for o in value.split(",") if o.strip()]
         for origin in origins:
             if origin != "*" and not re.fullmatch(r"https?://[^/?#\s]+", origin):
-                raise ValueError(f"{ENV_PREFIX}CORS_ORIGINS: {origin!r} is not an origin "
-                                 "(scheme://host[:port], or *)")
+                raise ValueError(
+                    f"{ENV_PREFIX}CORS_ORIGINS: {origin!r} is not an origin "
+                    "(scheme://host[:port], or *)"
+                )
         if value.strip() and not origins:
             raise ValueError(f"{ENV_PREFIX}CORS_ORIGINS={value!r} holds no origin")
         return ",".join(origins)

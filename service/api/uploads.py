@@ -48,8 +48,12 @@ class UploadLimitMiddleware:
             return
         declared = dict(scope["headers"]).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.max_body_bytes:
-            response = error_response(413, "upload_too_large", too_large_message(self.file_limit),
-                                      headers={"Connection": "close"})
+            response = error_response(
+                413,
+                "upload_too_large",
+                too_large_message(self.file_limit),
+                headers={"Connection": "close"},
+            )
             await response(scope, receive, send)
             return
         received = 0
@@ -61,8 +65,10 @@ class UploadLimitMiddleware:
                 received += len(message.get("body", b""))
                 if received > self.max_body_bytes:
                     # FastAPI re-raises an HTTPException met while reading the body.
-                    raise HTTPException(413, {"code": "upload_too_large",
-                                              "message": too_large_message(self.file_limit)})
+                    raise HTTPException(
+                        413,
+                        {"code": "upload_too_large", "message": too_large_message(self.file_limit)},
+                    )
             return message
 
         await self.app(scope, limited_receive, send)
@@ -71,8 +77,10 @@ class UploadLimitMiddleware:
 #: Media types read as a form (no `Content-Type` reads as an empty form).
 FORM_TYPES = ("multipart/form-data", "application/x-www-form-urlencoded", "")
 #: What the 422 for a missing image says.
-MISSING_FILE = ("file: Field required (send the image as the multipart/form-data field `file`, or as the whole "
-                "body with Content-Type image/… or application/octet-stream)")
+MISSING_FILE = (
+    "file: Field required (send the image as the multipart/form-data field `file`, or as the whole "
+    "body with Content-Type image/… or application/octet-stream)"
+)
 
 
 @dataclass(frozen=True)
@@ -91,7 +99,9 @@ def media_type(request: Request) -> str:
 
 
 def is_raw_image(kind: str) -> bool:
-    return kind == "application/octet-stream" or (kind.startswith("image/") and len(kind) > len("image/"))
+    return kind == "application/octet-stream" or (
+        kind.startswith("image/") and len(kind) > len("image/")
+    )
 
 
 async def read_raw_body(request: Request, max_bytes: int) -> bytes:
@@ -130,7 +140,9 @@ async def _parse_form(request: Request) -> FormData:
         raise HTTPException(400, "There was an error parsing the body") from exc
 
 
-async def receive_image(request: Request, max_bytes: int, text_fields: Sequence[str] = ()) -> ReceivedImage:
+async def receive_image(
+    request: Request, max_bytes: int, text_fields: Sequence[str] = ()
+) -> ReceivedImage:
     """The image of a request: the `file` part of a form (and the form's `text_fields`),
     or the whole body of an `image/…` or `application/octet-stream` request. Raises a
     413 `ApiError` past `max_bytes`, a 422 for a form without `file` or one that repeats a
@@ -139,15 +151,24 @@ async def receive_image(request: Request, max_bytes: int, text_fields: Sequence[
     if is_raw_image(kind):
         return ReceivedImage(await read_raw_body(request, max_bytes), raw=True)
     if kind not in FORM_TYPES:
-        raise ApiError(415, "unsupported_media_type",
-                       f"Content-Type {kind!r} is not accepted: send multipart/form-data with the image as "
-                       "`file`, or the image itself as image/… or application/octet-stream")
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"Content-Type {kind!r} is not accepted: send multipart/form-data with the image as "
+            "`file`, or the image itself as image/… or application/octet-stream",
+        )
     form = await _parse_form(request)
     try:
         repeated = sorted({name for name in form.keys() if len(form.getlist(name)) > 1})
         if repeated:
-            raise ApiError(422, "invalid_request", "; ".join(
-                f"{name}: given {len(form.getlist(name))} times, once expected" for name in repeated))
+            raise ApiError(
+                422,
+                "invalid_request",
+                "; ".join(
+                    f"{name}: given {len(form.getlist(name))} times, once expected"
+                    for name in repeated
+                ),
+            )
         upload = form.get("file")
         if not isinstance(upload, StarletteUploadFile):
             raise ApiError(422, "invalid_request", MISSING_FILE)
@@ -155,7 +176,9 @@ async def receive_image(request: Request, max_bytes: int, text_fields: Sequence[
         for name in text_fields:
             value = form.get(name)
             if isinstance(value, StarletteUploadFile):
-                raise ApiError(422, "invalid_request", f"{name}: a text field is expected, not a file")
+                raise ApiError(
+                    422, "invalid_request", f"{name}: a text field is expected, not a file"
+                )
             if value is not None:
                 fields[name] = value
         return ReceivedImage(await _read_part(upload, max_bytes), raw=False, fields=fields)

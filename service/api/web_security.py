@@ -27,26 +27,49 @@ _INLINE = {kind: re.compile(rf"<{kind}>(.*?)</{kind}>", re.DOTALL) for kind in (
 
 def _hashes(html: str, kind: str) -> list[str]:
     """`'sha256-…'` sources of the inline `<script>` or `<style>` elements of `html`."""
-    return [f"'sha256-{base64.b64encode(hashlib.sha256(body.encode()).digest()).decode()}'"
-            for body in _INLINE[kind].findall(html)]
+    return [
+        f"'sha256-{base64.b64encode(hashlib.sha256(body.encode()).digest()).decode()}'"
+        for body in _INLINE[kind].findall(html)
+    ]
 
 
-def content_security_policy(html: str, scripts: tuple[str, ...] = (), styles: tuple[str, ...] = ()) -> str:
+def content_security_policy(
+    html: str, scripts: tuple[str, ...] = (), styles: tuple[str, ...] = ()
+) -> str:
     """The policy of one HTML page: its inline scripts and styles (by hash) and the extra
     `scripts`/`styles` sources (`'self'`, `'unsafe-inline'`…), data and blob images,
     fetches to its own origin."""
     # A hash makes browsers ignore 'unsafe-inline': give only one of them.
-    script_src = " ".join([*scripts, *([] if "'unsafe-inline'" in scripts else _hashes(html, "script"))]) or "'none'"
-    style_src = " ".join([*styles, *([] if "'unsafe-inline'" in styles else _hashes(html, "style"))]) or "'none'"
-    return "; ".join([
-        "default-src 'none'", f"script-src {script_src}", f"style-src {style_src}",
-        "img-src 'self' data: blob:", "connect-src 'self'", "base-uri 'none'", "form-action 'none'",
-        "frame-ancestors 'none'"])
+    script_src = (
+        " ".join([*scripts, *([] if "'unsafe-inline'" in scripts else _hashes(html, "script"))])
+        or "'none'"
+    )
+    style_src = (
+        " ".join([*styles, *([] if "'unsafe-inline'" in styles else _hashes(html, "style"))])
+        or "'none'"
+    )
+    return "; ".join(
+        [
+            "default-src 'none'",
+            f"script-src {script_src}",
+            f"style-src {style_src}",
+            "img-src 'self' data: blob:",
+            "connect-src 'self'",
+            "base-uri 'none'",
+            "form-action 'none'",
+            "frame-ancestors 'none'",
+        ]
+    )
 
 
-def page_headers(html: str, scripts: tuple[str, ...] = (), styles: tuple[str, ...] = ()) -> dict[str, str]:
+def page_headers(
+    html: str, scripts: tuple[str, ...] = (), styles: tuple[str, ...] = ()
+) -> dict[str, str]:
     """Headers of an HTML page: its `Content-Security-Policy` (`content_security_policy`)."""
-    return {"Content-Security-Policy": content_security_policy(html, scripts, styles), "Cache-Control": "no-cache"}
+    return {
+        "Content-Security-Policy": content_security_policy(html, scripts, styles),
+        "Cache-Control": "no-cache",
+    }
 
 
 class SecurityHeadersMiddleware(HttpMiddleware):

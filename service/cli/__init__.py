@@ -16,17 +16,32 @@ from typer.core import TyperCommand, TyperGroup
 #: Command name → (module under `viewfinder.service.cli`, its short help). The short help
 #: must equal the first line of the command's docstring (a test checks it).
 COMMANDS: dict[str, tuple[str, str]] = {
-    "build": ("index", "Index every image under IMAGES_DIR (training the vocabulary first if needed)."),
-    "train": ("index", "Train the vocabulary tree only (on a sample of IMAGES_DIR) and store it in the index."),
+    "build": (
+        "index",
+        "Index every image under IMAGES_DIR (training the vocabulary first if needed).",
+    ),
+    "train": (
+        "index",
+        "Train the vocabulary tree only (on a sample of IMAGES_DIR) and store it in the index.",
+    ),
     "prepare": ("index", "Freeze the weighting, merge posting segments and purge deleted images."),
     "stats": ("index", "Print the index's counts, size and state since the last prepare."),
     "add": ("images", "Index image files, replacing images of the same ids."),
     "delete": ("images", "Remove images from the index: they never appear in a result again."),
-    "export": ("images", "Write one JSON line per image of the index: image_id, width, height, metadata, added_at."),
+    "export": (
+        "images",
+        "Write one JSON line per image of the index: image_id, width, height, metadata, added_at.",
+    ),
     "query": ("query", "Search the index with IMAGES and print the hits."),
-    "eval": ("evaluate", "Measure retrieval quality and speed on benchmarks (see the README for the metrics)."),
+    "eval": (
+        "evaluate",
+        "Measure retrieval quality and speed on benchmarks (see the README for the metrics).",
+    ),
     "bench": ("evaluate", "Speed benchmarks."),
-    "serve": ("serve", "Serve the HTTP API and the web page on an index built with `viewfinder build`."),
+    "serve": (
+        "serve",
+        "Serve the HTTP API and the web page on an index built with `viewfinder build`.",
+    ),
     "demo": ("serve", "Index a folder (or a generated demo collection) and serve it."),
 }
 
@@ -57,8 +72,11 @@ class LazyGroup(TyperGroup):
         return super().resolve_command(ctx, args)
 
 
-app = typer.Typer(cls=LazyGroup, no_args_is_help=True,
-                  help="Viewfinder: find the images of a collection that show the same object as a photo.")
+app = typer.Typer(
+    cls=LazyGroup,
+    no_args_is_help=True,
+    help="Viewfinder: find the images of a collection that show the same object as a photo.",
+)
 
 
 def package_version() -> str:
@@ -79,7 +97,12 @@ def _print_version(value: bool) -> None:
 
 @app.callback()
 def main(
-    show_version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
-                                      help="Print the version and exit."),
+    show_version: bool = typer.Option(
+        False,
+        "--version",
+        callback=_print_version,
+        is_eager=True,
+        help="Print the version and exit.",
+    ),
 ) -> None:
     """Viewfinder: find the images of a collection that show the same object as a photo."""

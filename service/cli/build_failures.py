@@ -29,8 +29,9 @@ def load_failed(store: IndexStore) -> dict[str, str]:
     return {str(k): str(v) for k, v in record.items()} if isinstance(record, dict) else {}
 
 
-def update_failed(store: IndexStore, before: dict[str, str], failed: Iterable[tuple[str, str]],
-                  indexed: set[str]) -> dict[str, str]:
+def update_failed(
+    store: IndexStore, before: dict[str, str], failed: Iterable[tuple[str, str]], indexed: set[str]
+) -> dict[str, str]:
     """Record `before` updated with this run's `failed` `(image_id, reason)`, dropping the
     images now `indexed`; written only when it changed. Returns the new record."""
     record = {image_id: reason for image_id, reason in before.items() if image_id not in indexed}

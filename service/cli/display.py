@@ -18,16 +18,25 @@ def plural(count: int, noun: str) -> str:
 
 def describe_index(description: dict[str, Any]) -> str:
     """One line from `IndexStore.describe()`: where the index is, what it holds, its size."""
-    return (f"{description['url']}: {plural(description['images'], 'image')}, "
-            f"{plural(description['features'], 'feature')}, {plural(description['segments'], 'posting segment')}, "
-            f"{megabytes(description['bytes'])}")
+    return (
+        f"{description['url']}: {plural(description['images'], 'image')}, "
+        f"{plural(description['features'], 'feature')}, {plural(description['segments'], 'posting segment')}, "
+        f"{megabytes(description['bytes'])}"
+    )
 
 
 #: `VisualIndex.stats()` keys, in the order and with the words `describe_stats` prints them.
-_STATS_LABELS = {"images": "images", "features": "features", "vocabulary_size": "visual words",
-                 "index_bytes": "size", "generation": "write generation",
-                 "prepared_generation": "prepared at generation", "added_since_prepare": "added since prepare",
-                 "deleted_since_prepare": "deleted since prepare", "segments": "posting segments"}
+_STATS_LABELS = {
+    "images": "images",
+    "features": "features",
+    "vocabulary_size": "visual words",
+    "index_bytes": "size",
+    "generation": "write generation",
+    "prepared_generation": "prepared at generation",
+    "added_since_prepare": "added since prepare",
+    "deleted_since_prepare": "deleted since prepare",
+    "segments": "posting segments",
+}
 
 
 def describe_stats(stats: dict[str, Any]) -> list[str]:

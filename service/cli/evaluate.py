@@ -6,14 +6,23 @@ import enum
 import json
 from dataclasses import replace
 from pathlib import Path
-from typing import Optional
 
 import typer
 
 from viewfinder.service.cli.options import QuietOption, reported_errors
-from viewfinder.service.evaluation.ranking_benchmark import RankingBenchmarkOptions, run_ranking_benchmark
-from viewfinder.service.cli.query import (MatchingOption, MinInliersOption, NormOption, RankingOption,
-                                          ShortlistOption, VerifyOption, search_options)
+from viewfinder.service.cli.query import (
+    MatchingOption,
+    MinInliersOption,
+    NormOption,
+    RankingOption,
+    ShortlistOption,
+    VerifyOption,
+    search_options,
+)
+from viewfinder.service.evaluation.ranking_benchmark import (
+    RankingBenchmarkOptions,
+    run_ranking_benchmark,
+)
 from viewfinder.service.search.query import MatchingMode, SearchOptions, VerifyMode
 from viewfinder.service.search.scoring import Norm, RankingMode
 
@@ -45,43 +54,76 @@ def bench_group() -> None:
 @app.command(name="eval")
 def eval_command(
     benchmarks: list[Path] = typer.Argument(..., help="benchmark.json files (or their folders)."),
-    workdir: Path = typer.Option(..., "--workdir", help="Folder for the index and cached query features."),
-    index: Optional[str] = typer.Option(
-        None, "--index", "-i",
+    workdir: Path = typer.Option(
+        ..., "--workdir", help="Folder for the index and cached query features."
+    ),
+    index: str | None = typer.Option(
+        None,
+        "--index",
+        "-i",
         help="Build and query this index instead of WORKDIR/index.sqlite: a SQLite file or a SQLAlchemy URL "
-             "(postgresql+psycopg://user:password@host/db). It must be empty or hold these benchmarks only."),
+        "(postgresql+psycopg://user:password@host/db). It must be empty or hold these benchmarks only.",
+    ),
     verify: VerifyMode = VerifyOption,
     shortlist: int = ShortlistOption,
     min_inliers: int = MinInliersOption,
     matching: MatchingMode = MatchingOption,
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
-    expand: bool = typer.Option(True, "--expand/--no-expand",
-                                help="Query expansion from the verified hits (on by default here; see `query`)."),
-    ranking_length: Optional[int] = typer.Option(
-        None, "--ranking-length", min=1,
+    expand: bool = typer.Option(
+        True,
+        "--expand/--no-expand",
+        help="Query expansion from the verified hits (on by default here; see `query`).",
+    ),
+    ranking_length: int | None = typer.Option(
+        None,
+        "--ranking-length",
+        min=1,
         help="Images ranked per query (default: the whole collection, verified hits first by inliers, then every "
-             "other image by bag-of-words score). mAP_at_100 in the report is the mAP of the rankings cut at 100."),
-    report: Optional[Path] = typer.Option(None, help="Write the JSON report here."),
-    rankings: Optional[Path] = typer.Option(None, help="Write the verified rankings (TSV) here."),
-    plot: Optional[Path] = typer.Option(None, help="Draw precision-recall curves (PNG) here."),
-    html: Optional[Path] = typer.Option(
-        None, "--html", help="Write a self-contained HTML page here: the table, the curves and each benchmark's "
-                             "worst queries with their top hits."),
+        "other image by bag-of-words score). mAP_at_100 in the report is the mAP of the rankings cut at 100.",
+    ),
+    report: Path | None = typer.Option(None, help="Write the JSON report here."),
+    rankings: Path | None = typer.Option(None, help="Write the verified rankings (TSV) here."),
+    plot: Path | None = typer.Option(None, help="Draw precision-recall curves (PNG) here."),
+    html: Path | None = typer.Option(
+        None,
+        "--html",
+        help="Write a self-contained HTML page here: the table, the curves and each benchmark's "
+        "worst queries with their top hits.",
+    ),
     output_format: ReportFormat = typer.Option(
-        ReportFormat.JSON, "--format",
-        help="stdout: json (the report; the summary table goes to stderr unless -q) or table (the summary only)."),
+        ReportFormat.JSON,
+        "--format",
+        help="stdout: json (the report; the summary table goes to stderr unless -q) or table (the summary only).",
+    ),
     quiet: bool = QuietOption,
 ) -> None:
     """Measure retrieval quality and speed on benchmarks (see the README for the metrics)."""
-    from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, EvaluationOptions, evaluate, write_report
+    from viewfinder.service.evaluation.evaluate import (
+        RANKING_LENGTH,
+        EvaluationOptions,
+        evaluate,
+        write_report,
+    )
     from viewfinder.service.evaluation.report_table import eval_header, format_table
 
-    options = EvaluationOptions(search=search_options(RANKING_LENGTH, verify, shortlist, min_inliers, matching, norm,
-                                                      ranking, expand), ranking_length=ranking_length)
+    options = EvaluationOptions(
+        search=search_options(
+            RANKING_LENGTH, verify, shortlist, min_inliers, matching, norm, ranking, expand
+        ),
+        ranking_length=ranking_length,
+    )
     with reported_errors():
-        result = evaluate(benchmarks, workdir, options, rankings, plot, progress=not quiet, index_location=index,
-                          html_path=html)
+        result = evaluate(
+            benchmarks,
+            workdir,
+            options,
+            rankings,
+            plot,
+            progress=not quiet,
+            index_location=index,
+            html_path=html,
+        )
         if report:
             write_report(result, report)
     table = format_table(result, eval_header)
@@ -97,27 +139,45 @@ def eval_command(
 def bench_ranking(
     num_images: int = typer.Option(_R.num_images, help="Synthetic images in the index."),
     words_per_image: int = typer.Option(_R.words_per_image, help="Visual words per image."),
-    num_words: int = typer.Option(_R.num_words, help="Vocabulary size (0 = the measured index's 156,014)."),
+    num_words: int = typer.Option(
+        _R.num_words, help="Vocabulary size (0 = the measured index's 156,014)."
+    ),
     num_queries: int = typer.Option(_R.num_queries, help="Queries timed."),
     law: str = typer.Option(_R.law, help="Word frequencies: measured (a real index's) or zipf."),
     zipf: float = typer.Option(_R.zipf, help="Zipf exponent of word frequencies, with --law zipf."),
     ranking: RankingMode = RankingOption,
-    code_dims: int = typer.Option(_R.code_dims, min=0, max=128,
-                                  help="Descriptor-code bytes per feature stored (0 = none)."),
-    workdir: Optional[Path] = typer.Option(None, help="Where to put the index (default: a temporary folder)."),
+    code_dims: int = typer.Option(
+        _R.code_dims, min=0, max=128, help="Descriptor-code bytes per feature stored (0 = none)."
+    ),
+    workdir: Path | None = typer.Option(
+        None, help="Where to put the index (default: a temporary folder)."
+    ),
     seed: int = typer.Option(_R.seed, help="Seed of the synthetic words, signatures and geometry."),
-    in_memory: bool = typer.Option(False, "--in-memory",
-                                   help="Write nothing: time scoring alone on postings generated in memory."),
-    max_postings: int = typer.Option(_R.max_postings, min=0,
-                                     help="The ranking's cap on postings read per query, rarest words first "
-                                          "(0 = none)."),
+    in_memory: bool = typer.Option(
+        False,
+        "--in-memory",
+        help="Write nothing: time scoring alone on postings generated in memory.",
+    ),
+    max_postings: int = typer.Option(
+        _R.max_postings,
+        min=0,
+        help="The ranking's cap on postings read per query, rarest words first (0 = none).",
+    ),
 ) -> None:
     """Ranking latency and index size on a synthetic index; prints a JSON line last."""
-    options = RankingBenchmarkOptions(num_images=num_images, words_per_image=words_per_image,
-                                      num_words=num_words, num_queries=num_queries, law=law, zipf=zipf,
-                                      hamming=RankingMode(ranking) is RankingMode.HAMMING,
-                                      code_dims=code_dims, seed=seed, in_memory=in_memory,
-                                      max_postings=max_postings)
+    options = RankingBenchmarkOptions(
+        num_images=num_images,
+        words_per_image=words_per_image,
+        num_words=num_words,
+        num_queries=num_queries,
+        law=law,
+        zipf=zipf,
+        hamming=RankingMode(ranking) is RankingMode.HAMMING,
+        code_dims=code_dims,
+        seed=seed,
+        in_memory=in_memory,
+        max_postings=max_postings,
+    )
     result = run_ranking_benchmark(options, workdir, progress=True)
     typer.echo(json.dumps(result))
 
@@ -126,16 +186,24 @@ def bench_ranking(
 def bench_build(
     images_dir: Path = typer.Argument(..., help="Folder of images to build an index of."),
     workers: int = typer.Option(0, help="Extraction processes (0 = one per core)."),
-    workdir: Optional[Path] = typer.Option(None, help="Where to put the indexes (default: a temporary folder)."),
-    vocabulary_size: str = typer.Option("auto", "--vocabulary-size",
-                                        help="auto|max, as for `viewfinder build`."),
-    kmeans: str = typer.Option("sklearn", "--kmeans", help="sklearn|faiss, as for `viewfinder build`."),
+    workdir: Path | None = typer.Option(
+        None, help="Where to put the indexes (default: a temporary folder)."
+    ),
+    vocabulary_size: str = typer.Option(
+        "auto", "--vocabulary-size", help="auto|max, as for `viewfinder build`."
+    ),
+    kmeans: str = typer.Option(
+        "sklearn", "--kmeans", help="sklearn|faiss, as for `viewfinder build`."
+    ),
     quiet: bool = QuietOption,
 ) -> None:
     """Build throughput against pure SIFT extraction of a folder; prints a JSON line last."""
     from viewfinder.indexer.build import BuildOptions
     from viewfinder.indexer.vocabulary import VocabularyOptions
-    from viewfinder.service.evaluation.build_benchmark import BuildBenchmarkOptions, run_build_benchmark
+    from viewfinder.service.evaluation.build_benchmark import (
+        BuildBenchmarkOptions,
+        run_build_benchmark,
+    )
 
     with reported_errors():
         vocabulary = VocabularyOptions(sizing=vocabulary_size, kmeans=kmeans)
@@ -147,21 +215,35 @@ def bench_build(
 @bench.command("scale")
 def bench_scale(
     benchmarks: list[Path] = typer.Argument(..., help="benchmark.json files (or their folders)."),
-    distractors: int = typer.Option(..., "--distractors", min=0, help="Distractor images added to the index."),
-    workdir: Path = typer.Option(..., "--workdir", help="Folder for the index, the distractor pool and cached "
-                                                        "query features (reused by a re-run with the same "
-                                                        "benchmarks, --distractors and --seed)."),
+    distractors: int = typer.Option(
+        ..., "--distractors", min=0, help="Distractor images added to the index."
+    ),
+    workdir: Path = typer.Option(
+        ...,
+        "--workdir",
+        help="Folder for the index, the distractor pool and cached "
+        "query features (reused by a re-run with the same "
+        "benchmarks, --distractors and --seed).",
+    ),
     report: Path = typer.Option(..., "--report", help="Write the JSON report here."),
     verify: VerifyMode = VerifyOption,
     ranking: RankingMode = RankingOption,
     seed: int = typer.Option(0, help="Seed of the distractors (and of the demo-photo pool views)."),
-    distractor_images: Optional[Path] = typer.Option(
-        None, "--distractor-images", help="A folder of photos unrelated to the benchmarks to draw the distractors' "
-                                          "descriptors from (default: views of scikit-image's photos)."),
-    workers: int = typer.Option(0, min=0, help="Extraction and distractor processes (0 = one per core)."),
-    max_postings: int = typer.Option(_S.scoring.max_postings, min=0,
-                                     help="The ranking's cap on postings read per query (0 = none). A tenth of "
-                                          "a cap shows what that cap does at ten times as many images."),
+    distractor_images: Path | None = typer.Option(
+        None,
+        "--distractor-images",
+        help="A folder of photos unrelated to the benchmarks to draw the distractors' "
+        "descriptors from (default: views of scikit-image's photos).",
+    ),
+    workers: int = typer.Option(
+        0, min=0, help="Extraction and distractor processes (0 = one per core)."
+    ),
+    max_postings: int = typer.Option(
+        _S.scoring.max_postings,
+        min=0,
+        help="The ranking's cap on postings read per query (0 = none). A tenth of "
+        "a cap shows what that cap does at ten times as many images.",
+    ),
     quiet: bool = QuietOption,
 ) -> None:
     """Quality, speed and size of one index of the benchmarks plus N synthetic distractors
@@ -169,14 +251,30 @@ def bench_scale(
     per table, build times and peak memory."""
     from viewfinder.indexer.build import BuildOptions
     from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, write_report
-    from viewfinder.service.evaluation.scale_benchmark import (ScaleBenchmarkOptions, format_summary,
-                                                               run_scale_benchmark)
+    from viewfinder.service.evaluation.scale_benchmark import (
+        ScaleBenchmarkOptions,
+        format_summary,
+        run_scale_benchmark,
+    )
 
-    options = ScaleBenchmarkOptions(num_distractors=distractors, seed=seed,
-                                    search=with_max_postings(search_options(RANKING_LENGTH, verify, _S.shortlist,
-                                                                            _S.min_inliers, _S.matching,
-                                                                            _S.scoring.norm, ranking), max_postings),
-                                    build=BuildOptions(workers=workers), distractor_images=distractor_images)
+    options = ScaleBenchmarkOptions(
+        num_distractors=distractors,
+        seed=seed,
+        search=with_max_postings(
+            search_options(
+                RANKING_LENGTH,
+                verify,
+                _S.shortlist,
+                _S.min_inliers,
+                _S.matching,
+                _S.scoring.norm,
+                ranking,
+            ),
+            max_postings,
+        ),
+        build=BuildOptions(workers=workers),
+        distractor_images=distractor_images,
+    )
     with reported_errors():
         result = run_scale_benchmark(benchmarks, workdir, options, progress=not quiet)
         write_report(result, report)

@@ -5,14 +5,19 @@ from __future__ import annotations
 import json
 from datetime import timezone
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
 from viewfinder.service.cli.options import IndexOption, reported_errors
 from viewfinder.service.cli.query import failure_reason
 from viewfinder.service.search.visual_index import VisualIndex
-from viewfinder.storage.catalogue import ImageRecord, MetadataError, image_id_problem, metadata_from_json
+from viewfinder.storage.catalogue import (
+    ImageRecord,
+    MetadataError,
+    image_id_problem,
+    metadata_from_json,
+)
 
 app = typer.Typer()
 
@@ -20,7 +25,7 @@ app = typer.Typer()
 EXPORT_PAGE = 1000
 
 
-def _metadata(value: Optional[str]) -> dict[str, Any]:
+def _metadata(value: str | None) -> dict[str, Any]:
     """--metadata: a JSON object within the catalogue's limits (`metadata_from_json`)."""
     if value is None or not value.strip():
         return {}
@@ -34,9 +39,12 @@ def _metadata(value: Optional[str]) -> dict[str, Any]:
 def add(
     files: list[Path] = typer.Argument(..., help="Images to index."),
     index: str = IndexOption,
-    image_id: Optional[str] = typer.Option(None, "--id", help="Id to store the image under (one file only; "
-                                                              "default: its file name)."),
-    metadata: Optional[str] = typer.Option(None, metavar="JSON", help="A JSON object kept with every image added."),
+    image_id: str | None = typer.Option(
+        None, "--id", help="Id to store the image under (one file only; default: its file name)."
+    ),
+    metadata: str | None = typer.Option(
+        None, metavar="JSON", help="A JSON object kept with every image added."
+    ),
 ) -> None:
     """Index image files, replacing images of the same ids.
 
@@ -49,20 +57,26 @@ def add(
     ids = [image_id] if image_id is not None else [f.name for f in files]
     for candidate in ids:
         if problem := image_id_problem(candidate):
-            raise typer.BadParameter(f"{candidate!r} cannot be an image id: {problem}",
-                                     param_hint="--id" if image_id is not None else "FILES")
+            raise typer.BadParameter(
+                f"{candidate!r} cannot be an image id: {problem}",
+                param_hint="--id" if image_id is not None else "FILES",
+            )
     failures = 0
     with reported_errors():
         with VisualIndex.open(index) as visual_index:
             for path, new_id in zip(files, ids):
                 try:
-                    outcome = visual_index.add(new_id, path.read_bytes(), meta, source_path=str(path))
+                    outcome = visual_index.add(
+                        new_id, path.read_bytes(), meta, source_path=str(path)
+                    )
                 except (OSError, ValueError) as exc:
                     failures += 1
                     typer.echo(f"error: {path}: {failure_reason(exc)}", err=True)
                     continue
-                typer.echo(f"{'replaced' if outcome.replaced else 'added'} {outcome.image_id} "
-                           f"({outcome.num_features} features)")
+                typer.echo(
+                    f"{'replaced' if outcome.replaced else 'added'} {outcome.image_id} "
+                    f"({outcome.num_features} features)"
+                )
     if failures:
         typer.echo(f"{failures} of {len(files)} images could not be added", err=True)
         raise typer.Exit(1)
@@ -70,7 +84,9 @@ def add(
 
 @app.command()
 def delete(
-    image_ids: list[str] = typer.Argument(..., metavar="ID...", help="Ids of the images to remove."),
+    image_ids: list[str] = typer.Argument(
+        ..., metavar="ID...", help="Ids of the images to remove."
+    ),
     index: str = IndexOption,
 ) -> None:
     """Remove images from the index: they never appear in a result again.
@@ -92,15 +108,24 @@ def delete(
 
 def export_record(record: ImageRecord) -> dict[str, Any]:
     """One line of `export`: the image's id, size, metadata and when it was added (UTC)."""
-    added_at = record.added_at if record.added_at.tzinfo else record.added_at.replace(tzinfo=timezone.utc)
-    return {"image_id": record.image_id, "width": record.width, "height": record.height,
-            "metadata": record.metadata, "added_at": added_at.isoformat()}
+    added_at = (
+        record.added_at if record.added_at.tzinfo else record.added_at.replace(tzinfo=timezone.utc)
+    )
+    return {
+        "image_id": record.image_id,
+        "width": record.width,
+        "height": record.height,
+        "metadata": record.metadata,
+        "added_at": added_at.isoformat(),
+    }
 
 
 @app.command()
 def export(
     index: str = IndexOption,
-    out: Path = typer.Option(..., "--out", "-o", help="JSON-lines file to write ('-' for standard output)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="JSON-lines file to write ('-' for standard output)."
+    ),
 ) -> None:
     """Write one JSON line per image of the index: image_id, width, height, metadata, added_at.
 
@@ -108,7 +133,9 @@ def export(
     with reported_errors():
         with VisualIndex.open(index, require_vocabulary=False) as visual_index:
             to_stdout = str(out) == "-"
-            stream = typer.get_text_stream("stdout") if to_stdout else out.open("w", encoding="utf-8")
+            stream = (
+                typer.get_text_stream("stdout") if to_stdout else out.open("w", encoding="utf-8")
+            )
             try:
                 offset = 0
                 while True:

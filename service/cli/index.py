@@ -40,46 +40,83 @@ class KMeansEngine(str, Enum):
     FAISS = "faiss"
 
 
-def build_options(branching: int, depth: int, max_keypoints: int, max_side: int, workers: int,
-                  batch_size: int, seed: int, code_dims: int,
-                  vocabulary_size: VocabularySize = VocabularySize(VocabularyOptions().sizing),
-                  kmeans: KMeansEngine = KMeansEngine(VocabularyOptions().kmeans),
-                  cluster: str = BuildOptions().cluster) -> BuildOptions:
+def build_options(
+    branching: int,
+    depth: int,
+    max_keypoints: int,
+    max_side: int,
+    workers: int,
+    batch_size: int,
+    seed: int,
+    code_dims: int,
+    vocabulary_size: VocabularySize = VocabularySize(VocabularyOptions().sizing),
+    kmeans: KMeansEngine = KMeansEngine(VocabularyOptions().kmeans),
+    cluster: str = BuildOptions().cluster,
+) -> BuildOptions:
     """Map command-line flags onto the options dataclasses (defaults live there)."""
     return BuildOptions(
-        batch_size=batch_size, workers=workers, cluster=cluster,
+        batch_size=batch_size,
+        workers=workers,
+        cluster=cluster,
         descriptor_code=DescriptorCodeOptions(dims=code_dims, seed=seed) if code_dims > 0 else None,
-        vocabulary=VocabularyOptions(branching=branching, depth=depth, seed=seed,
-                                     sizing=VocabularySize(vocabulary_size).value, kmeans=KMeansEngine(kmeans).value),
-        indexing=IndexingOptions(features=FeatureOptions(max_keypoints=max_keypoints,
-                                                         decode=DecodeOptions(max_side=max_side))))
+        vocabulary=VocabularyOptions(
+            branching=branching,
+            depth=depth,
+            seed=seed,
+            sizing=VocabularySize(vocabulary_size).value,
+            kmeans=KMeansEngine(kmeans).value,
+        ),
+        indexing=IndexingOptions(
+            features=FeatureOptions(
+                max_keypoints=max_keypoints, decode=DecodeOptions(max_side=max_side)
+            )
+        ),
+    )
 
 
 _D = BuildOptions()
 # Flags shared by `build` and `train` (typer option declarations can be reused).
 BranchingOption = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k.")
-DepthOption = typer.Option(_D.vocabulary.depth, help="Vocabulary tree depth L (the most levels with "
-                                                     "--vocabulary-size auto).")
+DepthOption = typer.Option(
+    _D.vocabulary.depth,
+    help="Vocabulary tree depth L (the most levels with --vocabulary-size auto).",
+)
 VocabularySizeOption = typer.Option(
-    _D.vocabulary.sizing, "--vocabulary-size",
+    _D.vocabulary.sizing,
+    "--vocabulary-size",
     help="auto: the smallest depth (at most --depth) whose branching^depth leaves are at least a quarter "
-         "of the training descriptors (with branching 10: 4 levels for 38 520 descriptors, 6 from 400 000); "
-         "max: always --depth levels.")
-KMeansOption = typer.Option(_D.vocabulary.kmeans, "--kmeans",
-                            help="k-means engine of the vocabulary: sklearn (default trees) or faiss (much faster).")
-MaxKeypointsOption = typer.Option(_D.indexing.features.max_keypoints,
-                                  help="SIFT keypoints kept per image (a new index records it).")
-MaxSideOption = typer.Option(_D.indexing.features.decode.max_side,
-                             help="Longest side images are shrunk to, px (a new index records it).")
+    "of the training descriptors (with branching 10: 4 levels for 38 520 descriptors, 6 from 400 000); "
+    "max: always --depth levels.",
+)
+KMeansOption = typer.Option(
+    _D.vocabulary.kmeans,
+    "--kmeans",
+    help="k-means engine of the vocabulary: sklearn (default trees) or faiss (much faster).",
+)
+MaxKeypointsOption = typer.Option(
+    _D.indexing.features.max_keypoints,
+    help="SIFT keypoints kept per image (a new index records it).",
+)
+MaxSideOption = typer.Option(
+    _D.indexing.features.decode.max_side,
+    help="Longest side images are shrunk to, px (a new index records it).",
+)
 WorkersOption = typer.Option(_D.workers, help="Extraction processes (0 = one per core).")
 ClusterOption = typer.Option(
-    _D.cluster, "--cluster", metavar="ADDRESS|local:N",
+    _D.cluster,
+    "--cluster",
+    metavar="ADDRESS|local:N",
     help="Extract on a Dask cluster instead of --workers: the address of a running scheduler "
-         "(tcp://host:8786; the workers read the images at the same paths) or local:N "
-         "(N one-thread worker processes here). Needs pip install 'viewfinder[cluster]'.")
+    "(tcp://host:8786; the workers read the images at the same paths) or local:N "
+    "(N one-thread worker processes here). Needs pip install 'viewfinder[cluster]'.",
+)
 SeedOption = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training.")
-CodeDimsOption = typer.Option(_D.descriptor_code.dims if _D.descriptor_code else 0, min=0, max=128,
-                              help="Bytes of descriptor code kept per feature for matching (0 = none).")
+CodeDimsOption = typer.Option(
+    _D.descriptor_code.dims if _D.descriptor_code else 0,
+    min=0,
+    max=128,
+    help="Bytes of descriptor code kept per feature for matching (0 = none).",
+)
 
 
 def _check_cluster(cluster: str) -> None:
@@ -91,10 +128,15 @@ def _check_cluster(cluster: str) -> None:
 
 
 def describe_prepare(summary: PrepareSummary) -> str:
-    size = (f", {megabytes(summary.bytes_before)} → {megabytes(summary.bytes_after)}"
-            if summary.bytes_before is not None and summary.bytes_after is not None else "")
-    return (f"prepared: weighting frozen over {plural(summary.num_images, 'image')} "
-            f"({summary.num_weighted_words} weighted words){size} in {summary.seconds:.1f} s")
+    size = (
+        f", {megabytes(summary.bytes_before)} → {megabytes(summary.bytes_after)}"
+        if summary.bytes_before is not None and summary.bytes_after is not None
+        else ""
+    )
+    return (
+        f"prepared: weighting frozen over {plural(summary.num_images, 'image')} "
+        f"({summary.num_weighted_words} weighted words){size} in {summary.seconds:.1f} s"
+    )
 
 
 def new_sqlite_file(index: str) -> Path | None:
@@ -119,7 +161,12 @@ def removed_if_left_empty(index: str) -> Iterator[None]:
         yield
     except BaseException:
         if path.exists() and _is_empty(index):
-            for leftover in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
+            for leftover in (
+                path,
+                Path(f"{path}-wal"),
+                Path(f"{path}-shm"),
+                Path(f"{path}-journal"),
+            ):
                 leftover.unlink(missing_ok=True)
         raise
 
@@ -151,16 +198,28 @@ def build(
     vocabulary_size: VocabularySize = VocabularySizeOption,
     kmeans: KMeansEngine = KMeansOption,
     quiet: bool = QuietOption,
-    retry_failed: bool = typer.Option(False, "--retry-failed",
-                                      help="Also retry the images an earlier build could not index."),
+    retry_failed: bool = typer.Option(
+        False, "--retry-failed", help="Also retry the images an earlier build could not index."
+    ),
 ) -> None:
     """Index every image under IMAGES_DIR (training the vocabulary first if needed).
 
     Re-running skips images already indexed; an interrupted run resumes. Images an earlier
     run could not index are recorded in the index and skipped too, unless --retry-failed.
     An existing index keeps the extraction settings it records."""
-    options = build_options(branching, depth, max_keypoints, max_side, workers, batch_size, seed, code_dims,
-                            vocabulary_size, kmeans, cluster)
+    options = build_options(
+        branching,
+        depth,
+        max_keypoints,
+        max_side,
+        workers,
+        batch_size,
+        seed,
+        code_dims,
+        vocabulary_size,
+        kmeans,
+        cluster,
+    )
     with reported_errors():
         _check_cluster(cluster)
         files = find_images(images_dir)
@@ -168,19 +227,31 @@ def build(
             fail(f"no images under {images_dir}: nothing to index")
         with removed_if_left_empty(index), VisualIndex.create(index) as visual_index:
             before = load_failed(visual_index.store)
-            held = set() if retry_failed else {image_id for image_id, _ in files if image_id in before}
-            summary = visual_index.build([f for f in files if f[0] not in held], options, progress=not quiet)
-            update_failed(visual_index.store, before, summary.failed,
-                          visual_index.live_image_ids() if before else set())
+            held = (
+                set() if retry_failed else {image_id for image_id, _ in files if image_id in before}
+            )
+            summary = visual_index.build(
+                [f for f in files if f[0] not in held], options, progress=not quiet
+            )
+            update_failed(
+                visual_index.store,
+                before,
+                summary.failed,
+                visual_index.live_image_ids() if before else set(),
+            )
             description = visual_index.store.describe()
-    typer.echo(f"indexed {summary.indexed}, already indexed {summary.skipped}, "
-               f"failed {len(summary.failed)} in {summary.seconds:.1f} s"
-               + (" (vocabulary trained)" if summary.trained else ""))
+    typer.echo(
+        f"indexed {summary.indexed}, already indexed {summary.skipped}, "
+        f"failed {len(summary.failed)} in {summary.seconds:.1f} s"
+        + (" (vocabulary trained)" if summary.trained else "")
+    )
     for image_id, reason in summary.failed:
         typer.echo(f"  failed: {image_id}: {reason}")
     if held:
-        typer.echo(f"not retried: {plural(len(held), 'image')} that failed in an earlier build "
-                   f"(listed by `viewfinder stats --failed --index {index}`; retry them with --retry-failed)")
+        typer.echo(
+            f"not retried: {plural(len(held), 'image')} that failed in an earlier build "
+            f"(listed by `viewfinder stats --failed --index {index}`; retry them with --retry-failed)"
+        )
     typer.echo(f"index: {describe_index(description)}")
 
 
@@ -201,8 +272,19 @@ def train(
     quiet: bool = QuietOption,
 ) -> None:
     """Train the vocabulary tree only (on a sample of IMAGES_DIR) and store it in the index."""
-    options = build_options(branching, depth, max_keypoints, max_side, workers, _D.batch_size, seed, code_dims,
-                            vocabulary_size, kmeans, cluster)
+    options = build_options(
+        branching,
+        depth,
+        max_keypoints,
+        max_side,
+        workers,
+        _D.batch_size,
+        seed,
+        code_dims,
+        vocabulary_size,
+        kmeans,
+        cluster,
+    )
     with reported_errors():
         _check_cluster(cluster)
         files = find_images(images_dir)
@@ -212,8 +294,10 @@ def train(
             if visual_index.tree is not None:
                 fail("the index already has a vocabulary")
             tree = train_index(visual_index, files, options, progress=not quiet)
-    typer.echo(f"vocabulary: {tree.num_words} words (k={tree.options.branching}, L={tree.options.depth}, "
-               f"{tree.options.kmeans})")
+    typer.echo(
+        f"vocabulary: {tree.num_words} words (k={tree.options.branching}, L={tree.options.depth}, "
+        f"{tree.options.kmeans})"
+    )
 
 
 @app.command()
@@ -234,8 +318,12 @@ def prepare(index: str = IndexOption) -> None:
 def stats(
     index: str = IndexOption,
     as_json: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
-    failed: bool = typer.Option(False, "--failed", help="List the images builds could not index, with why "
-                                                        "(one JSON object per line with --json)."),
+    failed: bool = typer.Option(
+        False,
+        "--failed",
+        help="List the images builds could not index, with why "
+        "(one JSON object per line with --json).",
+    ),
 ) -> None:
     """Print the index's counts, size and state since the last prepare.
 
@@ -247,7 +335,11 @@ def stats(
             failures = load_failed(visual_index.store)
     if failed:
         for image_id, reason in sorted(failures.items()):
-            typer.echo(json.dumps({"image_id": image_id, "reason": reason}) if as_json else f"{image_id}: {reason}")
+            typer.echo(
+                json.dumps({"image_id": image_id, "reason": reason})
+                if as_json
+                else f"{image_id}: {reason}"
+            )
         return
     figures["build_failures"] = len(failures)
     if as_json:
@@ -256,5 +348,7 @@ def stats(
     for line in describe_stats(figures):
         typer.echo(line)
     if failures:
-        typer.echo(f"{plural(len(failures), 'image')} could not be indexed by a build "
-                   f"(list: viewfinder stats --failed --index {index})")
+        typer.echo(
+            f"{plural(len(failures), 'image')} could not be indexed by a build "
+            f"(list: viewfinder stats --failed --index {index})"
+        )

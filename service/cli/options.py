@@ -38,11 +38,15 @@ def reported_errors(*kinds: type[Exception]) -> Iterator[None]:
         fault = storage_fault(exc)
         if fault is None:
             raise
-        fail(f"the index {_FAULT_WORDS[fault.kind]} ({fault.detail.splitlines()[0] if fault.detail else fault.kind.value})")
+        fail(
+            f"the index {_FAULT_WORDS[fault.kind]} ({fault.detail.splitlines()[0] if fault.detail else fault.kind.value})"
+        )
 
 
 #: How a command's failure names each storage fault.
-_FAULT_WORDS = {FaultKind.NO_SPACE: "has no space left: nothing more was written",
-                FaultKind.READ_ONLY: "cannot be written (its file, folder or database is read-only)",
-                FaultKind.BUSY: "is locked by another writer: retry shortly",
-                FaultKind.UNAVAILABLE: "cannot be reached or read"}
+_FAULT_WORDS = {
+    FaultKind.NO_SPACE: "has no space left: nothing more was written",
+    FaultKind.READ_ONLY: "cannot be written (its file, folder or database is read-only)",
+    FaultKind.BUSY: "is locked by another writer: retry shortly",
+    FaultKind.UNAVAILABLE: "cannot be reached or read",
+}

@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 from tqdm import tqdm
@@ -33,27 +33,49 @@ _S = SearchOptions()
 VerifyOption = typer.Option(_S.verify, help="Spatial verification of the shortlist.")
 ShortlistOption = typer.Option(_S.shortlist, min=1, help="Bag-of-words candidates verified.")
 MinInliersOption = typer.Option(_S.min_inliers, min=4, help="Inliers a verified hit needs.")
-MatchingOption = typer.Option(_S.matching, help="Tentative matches: descriptor codes (when the index keeps them) "
-                                               "or shared visual words.")
+MatchingOption = typer.Option(
+    _S.matching,
+    help="Tentative matches: descriptor codes (when the index keeps them) or shared visual words.",
+)
 NormOption = typer.Option(_S.scoring.norm, help="Bag-of-words norm.")
-RankingOption = typer.Option(_S.scoring.ranking, "--ranking",
-                             help="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
-                                  "signatures; l2 norm only) or plain tf-idf.")
+RankingOption = typer.Option(
+    _S.scoring.ranking,
+    "--ranking",
+    help="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
+    "signatures; l2 norm only) or plain tf-idf.",
+)
 
-ExpandOption = typer.Option(_S.expand, "--expand",
-                            help="Query expansion: rank again with the features of the best verified hits "
-                                 "added, and verify the new candidates (needs --verify ransac or hough).")
+ExpandOption = typer.Option(
+    _S.expand,
+    "--expand",
+    help="Query expansion: rank again with the features of the best verified hits "
+    "added, and verify the new candidates (needs --verify ransac or hough).",
+)
 
 
-def search_options(top_k: int, verify: VerifyMode, shortlist: int, min_inliers: int, matching: MatchingMode,
-                   norm: Norm, ranking: RankingMode | None = None, expand: bool = _S.expand) -> SearchOptions:
+def search_options(
+    top_k: int,
+    verify: VerifyMode,
+    shortlist: int,
+    min_inliers: int,
+    matching: MatchingMode,
+    norm: Norm,
+    ranking: RankingMode | None = None,
+    expand: bool = _S.expand,
+) -> SearchOptions:
     """Map the search flags onto `SearchOptions` (defaults live there)."""
-    return SearchOptions(top_k=top_k, verify=verify, shortlist=shortlist, matching=matching,
-                         scoring=replace(_S.scoring.with_ranking(ranking or _S.scoring.ranking), norm=norm),
-                         verification=replace(_S.verification, min_inliers=min_inliers), expand=expand)
+    return SearchOptions(
+        top_k=top_k,
+        verify=verify,
+        shortlist=shortlist,
+        matching=matching,
+        scoring=replace(_S.scoring.with_ranking(ranking or _S.scoring.ranking), norm=norm),
+        verification=replace(_S.verification, min_inliers=min_inliers),
+        expand=expand,
+    )
 
 
-def _roi(value: Optional[str]) -> Optional[Roi]:
+def _roi(value: str | None) -> Roi | None:
     try:
         return parse_roi(value)
     except RoiError as exc:
@@ -112,7 +134,9 @@ def search_response(result: SearchResult, name: str) -> dict[str, Any]:
     """The JSON of the HTTP search response (`viewfinder.service.api.schemas.search_response`)
     for `result`, with the query's `path` and without `thumbnail_url`, which no server
     serves here."""
-    from viewfinder.service.api.schemas import search_response as http_response  # pydantic: only for --json
+    from viewfinder.service.api.schemas import (
+        search_response as http_response,
+    )  # pydantic: only for --json
 
     response = http_response(result, lambda _: "")
     body = response.model_dump(mode="json", exclude={"results": {"__all__": {"thumbnail_url"}}})
@@ -137,8 +161,15 @@ def _lines(result: SearchResult, name: str, output: OutputFormat, width: int) ->
         yield from _table_rows(result, name, width)
 
 
-def run_batch(visual_index: VisualIndex, inputs: list[QueryInput], options: SearchOptions, roi: Roi | None,
-              output: OutputFormat, progress: bool, echo: Callable[[str], None]) -> int:
+def run_batch(
+    visual_index: VisualIndex,
+    inputs: list[QueryInput],
+    options: SearchOptions,
+    roi: Roi | None,
+    output: OutputFormat,
+    progress: bool,
+    echo: Callable[[str], None],
+) -> int:
     """Search with every input and `echo` its lines as it is answered; failures go to
     stderr, one line each. Returns the number of inputs that failed."""
     width = max([len("query")] + [len(i.name) for i in inputs])
@@ -167,12 +198,16 @@ def run_batch(visual_index: VisualIndex, inputs: list[QueryInput], options: Sear
 
 @app.command()
 def query(
-    images: Optional[list[Path]] = typer.Argument(None, help="Query photos, or folders of them (every image "
-                                                             "under a folder)."),
+    images: list[Path] | None = typer.Argument(
+        None, help="Query photos, or folders of them (every image under a folder)."
+    ),
     index: str = IndexOption,
-    list_file: Optional[Path] = typer.Option(None, "--list", metavar="FILE",
-                                             help="Also the photos FILE names, one path a line "
-                                                  "(blank lines and # comments ignored)."),
+    list_file: Path | None = typer.Option(
+        None,
+        "--list",
+        metavar="FILE",
+        help="Also the photos FILE names, one path a line (blank lines and # comments ignored).",
+    ),
     top_k: int = typer.Option(_S.top_k, min=1, help="Hits to print per photo."),
     verify: VerifyMode = VerifyOption,
     shortlist: int = ShortlistOption,
@@ -181,11 +216,20 @@ def query(
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
     expand: bool = ExpandOption,
-    roi: Optional[str] = typer.Option(None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."),
-    as_json: bool = typer.Option(False, "--json", help="One JSON object per photo, shaped as the HTTP search "
-                                                       "response, with the photo's path in query.path."),
-    as_tsv: bool = typer.Option(False, "--tsv", help="query, rank, image_id, score, inliers: tab-separated, "
-                                                     "one hit a line, no header."),
+    roi: str | None = typer.Option(
+        None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."
+    ),
+    as_json: bool = typer.Option(
+        False,
+        "--json",
+        help="One JSON object per photo, shaped as the HTTP search "
+        "response, with the photo's path in query.path.",
+    ),
+    as_tsv: bool = typer.Option(
+        False,
+        "--tsv",
+        help="query, rank, image_id, score, inliers: tab-separated, one hit a line, no header.",
+    ),
     quiet: bool = QuietOption,
 ) -> None:
     """Search the index with IMAGES and print the hits.
@@ -202,8 +246,15 @@ def query(
             fail("no query photos: name some, or a folder, or --list FILE")
         inputs = expand_inputs(paths)
         with VisualIndex.open(index) as visual_index:
-            failures = run_batch(visual_index, inputs, options, roi,  # type: ignore[arg-type] — parsed by _roi
-                                 output, progress=not quiet and sys.stderr.isatty(), echo=typer.echo)
+            failures = run_batch(
+                visual_index,
+                inputs,
+                options,
+                roi,  # type: ignore[arg-type] — parsed by _roi
+                output,
+                progress=not quiet and sys.stderr.isatty(),
+                echo=typer.echo,
+            )
     if failures:
         typer.echo(f"{failures} of {len(inputs)} queries failed", err=True)
         raise typer.Exit(1)

@@ -36,7 +36,9 @@ def settings_from_flags(**flags: Any) -> Settings:
     with reported_errors():  # a bad VIEWFINDER_* value: its message, no traceback
         settings = Settings(**given)
     for name, value in given.items():
-        os.environ[ENV_PREFIX + name.upper()] = str(value).lower() if isinstance(value, bool) else str(value)
+        os.environ[ENV_PREFIX + name.upper()] = (
+            str(value).lower() if isinstance(value, bool) else str(value)
+        )
     return settings
 
 
@@ -54,9 +56,12 @@ def check_index(settings: Settings) -> None:
     if not status.absent:
         fail(status.reason)
     command = settings.build_command or default_build_command(settings.index)
-    typer.echo(f"warning: the index is not ready: {status.reason}. Build it first:\n    {command}\n"
-               "the server starts anyway: /readyz and searches answer 503 until the index has a "
-               "vocabulary, then it is used without a restart", err=True)
+    typer.echo(
+        f"warning: the index is not ready: {status.reason}. Build it first:\n    {command}\n"
+        "the server starts anyway: /readyz and searches answer 503 until the index has a "
+        "vocabulary, then it is used without a restart",
+        err=True,
+    )
 
 
 def log_config(settings: Settings) -> dict[str, Any]:
@@ -65,8 +70,11 @@ def log_config(settings: Settings) -> dict[str, Any]:
     from uvicorn.config import LOGGING_CONFIG
 
     config = copy.deepcopy(LOGGING_CONFIG)
-    config["loggers"]["viewfinder"] = {"handlers": ["default"], "level": settings.log_level.upper(),
-                                       "propagate": False}
+    config["loggers"]["viewfinder"] = {
+        "handlers": ["default"],
+        "level": settings.log_level.upper(),
+        "propagate": False,
+    }
     return config
 
 
@@ -75,20 +83,35 @@ def run_server(settings: Settings) -> None:
     import uvicorn
 
     if settings.workers > 1:
-        uvicorn.run("viewfinder.service.api.app:app_from_environment", factory=True, host=settings.host, port=settings.port,
-                    workers=settings.workers, log_level=settings.log_level, log_config=log_config(settings))
+        uvicorn.run(
+            "viewfinder.service.api.app:app_from_environment",
+            factory=True,
+            host=settings.host,
+            port=settings.port,
+            workers=settings.workers,
+            log_level=settings.log_level,
+            log_config=log_config(settings),
+        )
     else:
         from viewfinder.service.api.app import create_app
 
-        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
-                    log_config=log_config(settings))
+        uvicorn.run(
+            create_app(settings),
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            log_config=log_config(settings),
+        )
 
 
 @app.command()
 def serve(
-    index: str | None = typer.Option(None, "--index", "-i",
-                                        help="Index file (SQLite) or SQLAlchemy URL (env VIEWFINDER_INDEX)."),
-    host: str | None = typer.Option(None, help=f"Interface to listen on (default {_D['host'].default})."),
+    index: str | None = typer.Option(
+        None, "--index", "-i", help="Index file (SQLite) or SQLAlchemy URL (env VIEWFINDER_INDEX)."
+    ),
+    host: str | None = typer.Option(
+        None, help=f"Interface to listen on (default {_D['host'].default})."
+    ),
     port: int | None = typer.Option(None, help=f"TCP port (default {_D['port'].default})."),
     workers: int | None = typer.Option(None, help="Worker processes (default 1)."),
     log_level: str | None = typer.Option(None, help="critical, error, warning, info or debug."),
@@ -98,20 +121,31 @@ def serve(
     With no index there yet (or no vocabulary), the server starts anyway and answers 503 on
     /readyz and on searches until a build gives it one. Other settings (API keys, upload
     limits…) come from VIEWFINDER_* variables."""
-    settings = settings_from_flags(index=index, host=host, port=port, workers=workers, log_level=log_level)
+    settings = settings_from_flags(
+        index=index, host=host, port=port, workers=workers, log_level=log_level
+    )
     check_index(settings)
     run_server(settings)
 
 
 @app.command()
 def demo(
-    images: Path | None = typer.Option(None, help="Folder of images to index; default: make a demo "
-                                                     "collection from scikit-image's photos."),
-    workdir: Path = typer.Option(Path("viewfinder-demo"), help="Folder for the demo collection and index."),
-    index: str | None = typer.Option(None, "--index", "-i", help="Index file (default WORKDIR/index.sqlite)."),
+    images: Path | None = typer.Option(
+        None,
+        help="Folder of images to index; default: make a demo "
+        "collection from scikit-image's photos.",
+    ),
+    workdir: Path = typer.Option(
+        Path("viewfinder-demo"), help="Folder for the demo collection and index."
+    ),
+    index: str | None = typer.Option(
+        None, "--index", "-i", help="Index file (default WORKDIR/index.sqlite)."
+    ),
     host: str | None = typer.Option(None, help="Interface to listen on (default 127.0.0.1)."),
     port: int | None = typer.Option(None, help="TCP port (default 8000)."),
-    branching: int = typer.Option(DEMO_VOCABULARY.branching, help="Vocabulary tree branching k (new index)."),
+    branching: int = typer.Option(
+        DEMO_VOCABULARY.branching, help="Vocabulary tree branching k (new index)."
+    ),
     depth: int = typer.Option(DEMO_VOCABULARY.depth, help="Vocabulary tree depth L (new index)."),
     workers: int = typer.Option(0, help="Indexing processes (0 = one per core)."),
     no_serve: bool = typer.Option(False, "--no-serve", help="Build the index and exit."),
@@ -122,18 +156,24 @@ def demo(
     if images is None:
         collection = make_demo_collection(workdir)
         images_dir = collection.images_dir
-        typer.echo(f"demo collection: {len(collection.queries)} images in {images_dir}, "
-                   f"warped copies to search with in {collection.queries_dir}")
+        typer.echo(
+            f"demo collection: {len(collection.queries)} images in {images_dir}, "
+            f"warped copies to search with in {collection.queries_dir}"
+        )
     else:
         images_dir = images
     location = index or str(workdir / "index.sqlite")
-    options = BuildOptions(workers=workers, vocabulary=VocabularyOptions(branching=branching, depth=depth))
+    options = BuildOptions(
+        workers=workers, vocabulary=VocabularyOptions(branching=branching, depth=depth)
+    )
     with reported_errors():
         files = find_images(images_dir)
         with VisualIndex.create(location) as visual_index:
             summary = visual_index.build(files, options, progress=True)
-    typer.echo(f"indexed {summary.indexed}, already indexed {summary.skipped}, "
-               f"failed {len(summary.failed)} in {summary.seconds:.1f} s; index: {masked_url(location)}")
+    typer.echo(
+        f"indexed {summary.indexed}, already indexed {summary.skipped}, "
+        f"failed {len(summary.failed)} in {summary.seconds:.1f} s; index: {masked_url(location)}"
+    )
     if no_serve:
         return
     settings = settings_from_flags(index=location, host=host, port=port)

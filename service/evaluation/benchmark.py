@@ -69,7 +69,9 @@ class BenchmarkQuery:
     image: str  # query image path
     relevant: tuple[str, ...]  # database images showing the same object or scene
     junk: tuple[str, ...]  # database images neither rewarded nor punished
-    roi: tuple[float, float, float, float] | None  # (x0, y0, x1, y1) pixels of the query image, or whole image
+    roi: (
+        tuple[float, float, float, float] | None
+    )  # (x0, y0, x1, y1) pixels of the query image, or whole image
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,7 +85,11 @@ class HomographyPair:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, HomographyPair):
             return NotImplemented
-        return self.src == other.src and self.dst == other.dst and bool(np.array_equal(self.H, other.H))
+        return (
+            self.src == other.src
+            and self.dst == other.dst
+            and bool(np.array_equal(self.H, other.H))
+        )
 
     def __hash__(self) -> int:
         return hash((self.src, self.dst, self.H.tobytes()))
@@ -166,7 +172,9 @@ def parse_benchmark(raw: Any, root: Path, source: Path | None = None) -> Benchma
         root=root,
         database=tuple(data.database),
         queries=tuple(
-            BenchmarkQuery(image=q.image, relevant=tuple(q.relevant), junk=tuple(q.junk), roi=parse_roi(q.roi))
+            BenchmarkQuery(
+                image=q.image, relevant=tuple(q.relevant), junk=tuple(q.junk), roi=parse_roi(q.roi)
+            )
             for q in data.queries
         ),
         queries_in_database=data.queries_in_database,
@@ -184,7 +192,11 @@ def _problem(error: ValidationError) -> str:
     first = error.errors(include_url=False)[0]
     loc, kind = first["loc"], first["type"]
     if kind == "missing":
-        return f"{_where(loc[:-1])}: missing key {loc[-1]!r}" if len(loc) > 1 else f"missing key {loc[-1]!r}"
+        return (
+            f"{_where(loc[:-1])}: missing key {loc[-1]!r}"
+            if len(loc) > 1
+            else f"missing key {loc[-1]!r}"
+        )
     if kind == "model_type":
         return f"{_where(loc) or 'the top level'} must be a JSON object"
     # Our validators' own messages, without pydantic's "Value error, " prefix; cross-field ones
@@ -291,7 +303,9 @@ class _BenchmarkFile(_Model):
         for i, pair in enumerate(self.homographies or ()):
             for field, image in (("src", pair.src), ("dst", pair.dst)):
                 if image not in known:
-                    raise ValueError(f"homographies[{i}].{field}: {image!r} is neither in 'database' nor a query")
+                    raise ValueError(
+                        f"homographies[{i}].{field}: {image!r} is neither in 'database' nor a query"
+                    )
         return self
 
 

@@ -40,16 +40,24 @@ def _peak_rss_mb() -> dict[str, float]:
     return {"peak_rss_mb": round(own, 1), "peak_worker_rss_mb": round(children, 1)}
 
 
-def run_build_benchmark(folder: Path, options: BuildBenchmarkOptions = BuildBenchmarkOptions(),
-                        workdir: Path | None = None, progress: bool = True) -> dict[str, Any]:
+def run_build_benchmark(
+    folder: Path,
+    options: BuildBenchmarkOptions = BuildBenchmarkOptions(),
+    workdir: Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Time the three runs above on `folder`; returns the figures as a dict."""
     files = find_images(folder)
     if not files:
         raise ValueError(f"no images under {folder}")
     build = options.build
     start = time.perf_counter()
-    failed = sum(isinstance(f, str) for f, _ in extract_many(
-        [path for _, path in files], build.indexing, build.workers, progress, desc="SIFT only"))
+    failed = sum(
+        isinstance(f, str)
+        for f, _ in extract_many(
+            [path for _, path in files], build.indexing, build.workers, progress, desc="SIFT only"
+        )
+    )
     sift_seconds = time.perf_counter() - start
     if workdir is not None:
         workdir.mkdir(parents=True, exist_ok=True)  # a new folder is made, as `eval` makes its own
@@ -67,13 +75,21 @@ def run_build_benchmark(folder: Path, options: BuildBenchmarkOptions = BuildBenc
     n = len(files)
     sift_rate = (n - failed) / sift_seconds
     build_rate = indexed.indexed / without_training
-    return {"folder": str(folder), "images": n, "failed": failed, "workers": build.workers,
-            "vocabulary_words": tree.num_words, "vocabulary_depth": tree.options.depth,
-            "vocabulary_kmeans": tree.options.kmeans,
-            "sift_seconds": round(sift_seconds, 2), "sift_images_per_s": round(sift_rate, 2),
-            "build_seconds": round(without_training, 2), "build_images_per_s": round(build_rate, 2),
-            "ratio": round(build_rate / sift_rate, 3),
-            "build_with_training_seconds": round(with_training, 2),
-            "build_with_training_images_per_s": round(trained.indexed / with_training, 2),
-            "ratio_with_training": round(trained.indexed / with_training / sift_rate, 3),
-            **_peak_rss_mb()}
+    return {
+        "folder": str(folder),
+        "images": n,
+        "failed": failed,
+        "workers": build.workers,
+        "vocabulary_words": tree.num_words,
+        "vocabulary_depth": tree.options.depth,
+        "vocabulary_kmeans": tree.options.kmeans,
+        "sift_seconds": round(sift_seconds, 2),
+        "sift_images_per_s": round(sift_rate, 2),
+        "build_seconds": round(without_training, 2),
+        "build_images_per_s": round(build_rate, 2),
+        "ratio": round(build_rate / sift_rate, 3),
+        "build_with_training_seconds": round(with_training, 2),
+        "build_with_training_images_per_s": round(trained.indexed / with_training, 2),
+        "ratio_with_training": round(trained.indexed / with_training / sift_rate, 3),
+        **_peak_rss_mb(),
+    }

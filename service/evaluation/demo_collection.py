@@ -19,9 +19,24 @@ import numpy as np
 
 #: `skimage.data` functions whose photographs are installed with scikit-image (no download)
 #: and carry enough texture for local features.
-DEMO_PHOTOS = ("astronaut", "brick", "camera", "cell", "chelsea", "clock", "coffee", "coins",
-               "gravel", "hubble_deep_field", "immunohistochemistry", "moon", "page", "retina",
-               "rocket", "text")
+DEMO_PHOTOS = (
+    "astronaut",
+    "brick",
+    "camera",
+    "cell",
+    "chelsea",
+    "clock",
+    "coffee",
+    "coins",
+    "gravel",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "moon",
+    "page",
+    "retina",
+    "rocket",
+    "text",
+)
 
 #: Folder names inside a demo collection.
 IMAGES_DIR = "images"
@@ -77,8 +92,9 @@ def load_photo(name: str) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
 
 
-def random_homography(width: int, height: int, options: DemoCollectionOptions,
-                      rng: np.random.Generator) -> tuple[np.ndarray, tuple[int, int]]:
+def random_homography(
+    width: int, height: int, options: DemoCollectionOptions, rng: np.random.Generator
+) -> tuple[np.ndarray, tuple[int, int]]:
     """A seeded rotation, scale and perspective about the image centre, translated so the
     whole warped image fits in the returned `(width, height)` canvas (px)."""
     angle = np.radians(rng.uniform(-options.max_rotation, options.max_rotation))
@@ -115,7 +131,9 @@ def _write_jpeg(path: Path, image: np.ndarray, quality: int) -> None:
     path.write_bytes(data.tobytes())
 
 
-def make_demo_collection(folder: Path, options: DemoCollectionOptions = DemoCollectionOptions()) -> DemoCollection:
+def make_demo_collection(
+    folder: Path, options: DemoCollectionOptions = DemoCollectionOptions()
+) -> DemoCollection:
     """Write the collection and its warped queries under `folder` (created if missing).
 
     Re-running rewrites the same files (the warps are seeded). Image ids, as `build_folder`
@@ -133,12 +151,20 @@ def make_demo_collection(folder: Path, options: DemoCollectionOptions = DemoColl
         image_id = f"{name}.jpg"
         _write_jpeg(images_dir / image_id, image, options.jpeg_quality)
         h, size = random_homography(width, height, options, rng)
-        warped = cv2.warpPerspective(image, h, size, flags=cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255))
+        warped = cv2.warpPerspective(
+            image,
+            h,
+            size,
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(255, 255, 255),
+        )
         query_path = queries_dir / image_id
         _write_jpeg(query_path, warped, options.jpeg_quality)
         queries.append(DemoQuery(query_path, image_id, h))
-    truth = [{"query": q.path.name, "image_id": q.image_id, "query_from_db": q.query_from_db.tolist()}
-             for q in queries]
+    truth = [
+        {"query": q.path.name, "image_id": q.image_id, "query_from_db": q.query_from_db.tolist()}
+        for q in queries
+    ]
     (queries_dir / TRUTH_FILE).write_text(json.dumps(truth, indent=1))
     return DemoCollection(root, images_dir, queries_dir, tuple(queries))

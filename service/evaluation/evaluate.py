@@ -18,14 +18,20 @@ import numpy as np
 from PIL import Image
 
 from viewfinder.indexer.build import BuildOptions, extract_many, load_features, save_features
-from viewfinder.indexer.indexing import IndexingOptions
-from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.features import Features
+from viewfinder.indexer.indexing import IndexingOptions
 from viewfinder.indexer.progress import progress_bar
+from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
-from viewfinder.service.evaluation.metrics import (NS_SCORE_DEPTH, average_precision, corner_error,
-                                                  mean_interpolated_curve, precision_recall_curve, summarise,
-                                                  summarise_homographies)
+from viewfinder.service.evaluation.metrics import (
+    NS_SCORE_DEPTH,
+    average_precision,
+    corner_error,
+    mean_interpolated_curve,
+    precision_recall_curve,
+    summarise,
+    summarise_homographies,
+)
 from viewfinder.service.evaluation.pr_plot import PrCurve, plot_curves
 from viewfinder.service.search.query import SearchOptions, VerifyMode
 from viewfinder.service.search.scoring import Norm
@@ -71,7 +77,9 @@ class QueryOutcome:
     scores: list[float]  # verified ranking scores
     transforms: dict[str, np.ndarray]  # qualified image name → query_from_db (3, 3) float64
     timing_ms: dict[str, float]
-    polygons: dict[str, np.ndarray] = field(default_factory=dict)  # image → (4, 2) float64 outline, query px
+    polygons: dict[str, np.ndarray] = field(
+        default_factory=dict
+    )  # image → (4, 2) float64 outline, query px
     query_size: tuple[int, int] = (0, 0)  # (width, height) of the query in the pixels of `polygons`
 
 
@@ -79,8 +87,13 @@ def _cache_path(workdir: Path, name: str) -> Path:
     return workdir / "query-features" / (name.replace("#", "_") + ".npz")
 
 
-def query_features(benchmarks: list[Benchmark], workdir: Path, indexing: IndexingOptions, workers: int,
-                   progress: bool) -> dict[str, tuple[Features, float]]:
+def query_features(
+    benchmarks: list[Benchmark],
+    workdir: Path,
+    indexing: IndexingOptions,
+    workers: int,
+    progress: bool,
+) -> dict[str, tuple[Features, float]]:
     """Features (and extraction seconds) of every distinct query image, extracted with the
     index's settings `indexing` and cached on disk."""
     wanted: dict[str, Path] = {}
@@ -96,7 +109,9 @@ def query_features(benchmarks: list[Benchmark], workdir: Path, indexing: Indexin
             out[name] = (features, extra["seconds"])
         else:
             missing.append(name)
-    results = extract_many([wanted[n] for n in missing], indexing, workers, progress, desc="query features")
+    results = extract_many(
+        [wanted[n] for n in missing], indexing, workers, progress, desc="query features"
+    )
     # strict: after the last name, zip asks `results` for one more, which lets the bar and the
     # worker pool finish (a plain zip stops at `missing` and leaves the generator suspended).
     for name, (features, seconds) in zip(missing, results, strict=True):
@@ -107,29 +122,43 @@ def query_features(benchmarks: list[Benchmark], workdir: Path, indexing: Indexin
     return out
 
 
-def run_queries(benchmarks: list[Benchmark], index: VisualIndex, features: dict[str, tuple[Features, float]],
-                options: SearchOptions, progress: bool,
-                ranking_length: int = RANKING_LENGTH) -> dict[str, list[QueryOutcome]]:
+def run_queries(
+    benchmarks: list[Benchmark],
+    index: VisualIndex,
+    features: dict[str, tuple[Features, float]],
+    options: SearchOptions,
+    progress: bool,
+    ranking_length: int = RANKING_LENGTH,
+) -> dict[str, list[QueryOutcome]]:
     """Every query of every benchmark, searched without and with verification, each ranking
     `ranking_length` images: `name → outcomes` in query order."""
     bow_options = replace(options, verify=VerifyMode.NONE, top_k=ranking_length)
     verified_options = replace(options, top_k=ranking_length)
     out: dict[str, list[QueryOutcome]] = {}
     total = sum(len(b.queries) for b in benchmarks)
-    bar = progress_bar(total=total, desc=f"queries ({options.verify.value})", unit="q", enabled=progress)
+    bar = progress_bar(
+        total=total, desc=f"queries ({options.verify.value})", unit="q", enabled=progress
+    )
     for b in benchmarks:
         rows = []
         for i, q in enumerate(b.queries):
             feats, seconds = features[b.qualify(q.image)]
             bow = index.search_features(feats, bow_options, q.roi)
             ver = index.search_features(feats, verified_options, q.roi, extract_ms=seconds * 1e3)
-            rows.append(QueryOutcome(
-                name=b.query_name(i), bow=[h.image_id for h in bow.hits],
-                verified=[h.image_id for h in ver.hits], scores=[h.score for h in ver.hits],
-                transforms={h.image_id: h.query_from_db for h in ver.hits if h.query_from_db is not None},
-                timing_ms=ver.timing_ms,
-                polygons={h.image_id: h.polygon for h in ver.hits if h.polygon is not None},
-                query_size=(ver.query_width, ver.query_height)))
+            rows.append(
+                QueryOutcome(
+                    name=b.query_name(i),
+                    bow=[h.image_id for h in bow.hits],
+                    verified=[h.image_id for h in ver.hits],
+                    scores=[h.score for h in ver.hits],
+                    transforms={
+                        h.image_id: h.query_from_db for h in ver.hits if h.query_from_db is not None
+                    },
+                    timing_ms=ver.timing_ms,
+                    polygons={h.image_id: h.polygon for h in ver.hits if h.polygon is not None},
+                    query_size=(ver.query_width, ver.query_height),
+                )
+            )
             bar.update(1)
         out[b.name] = rows
     bar.close()
@@ -139,7 +168,9 @@ def run_queries(benchmarks: list[Benchmark], index: VisualIndex, features: dict[
 def homography_errors(benchmark: Benchmark, outcomes: list[QueryOutcome]) -> list[float]:
     """Corner error of each ground-truth pair, from the verified hit of `src` in the
     results of the query `dst` (inf when `src` was not verified)."""
-    by_image = {benchmark.qualify(q.image): o for q, o in zip(benchmark.queries, outcomes) if q.roi is None}
+    by_image = {
+        benchmark.qualify(q.image): o for q, o in zip(benchmark.queries, outcomes) if q.roi is None
+    }
     errors = []
     for pair in benchmark.homographies:
         outcome = by_image.get(benchmark.qualify(pair.dst))
@@ -150,14 +181,22 @@ def homography_errors(benchmark: Benchmark, outcomes: list[QueryOutcome]) -> lis
     return errors
 
 
-def query_average_precisions(benchmark: Benchmark, outcomes: list[QueryOutcome], mode: str = "verified") -> list[float]:
+def query_average_precisions(
+    benchmark: Benchmark, outcomes: list[QueryOutcome], mode: str = "verified"
+) -> list[float]:
     """Average precision of each query's ranking in `mode` ("bow" or "verified"), in query order,
     scored as the report's mAP is."""
     out = []
     for q, outcome in zip(benchmark.queries, outcomes):
         exclude = (benchmark.qualify(q.image),) if benchmark.queries_in_database else ()
-        out.append(average_precision(getattr(outcome, mode), [benchmark.qualify(r) for r in q.relevant],
-                                     [benchmark.qualify(j) for j in q.junk], exclude))
+        out.append(
+            average_precision(
+                getattr(outcome, mode),
+                [benchmark.qualify(r) for r in q.relevant],
+                [benchmark.qualify(j) for j in q.junk],
+                exclude,
+            )
+        )
     return out
 
 
@@ -165,7 +204,8 @@ def is_ukbench_style(benchmark: Benchmark) -> bool:
     """Whether the N-S score means something for `benchmark`: as in UKBench, every query is
     itself indexed and forms, with its relevant images, a group of exactly 4."""
     return benchmark.queries_in_database and all(
-        len({q.image, *q.relevant}) == NS_SCORE_DEPTH for q in benchmark.queries)
+        len({q.image, *q.relevant}) == NS_SCORE_DEPTH for q in benchmark.queries
+    )
 
 
 def stage_percentiles(rows: list[QueryOutcome]) -> dict[str, dict[str, float]]:
@@ -176,13 +216,21 @@ def stage_percentiles(rows: list[QueryOutcome]) -> dict[str, dict[str, float]]:
 
 def percentiles(values: list[float]) -> dict[str, float]:
     a = np.asarray(values, np.float64)
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))} if a.size else {}
+    return (
+        {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))} if a.size else {}
+    )
 
 
-def evaluate(benchmark_paths: list[Path], workdir: Path, options: EvaluationOptions = EvaluationOptions(),
-             rankings_path: Path | None = None, plot_path: Path | None = None,
-             progress: bool = True, index_location: str | Path | None = None,
-             html_path: Path | None = None) -> dict[str, Any]:
+def evaluate(
+    benchmark_paths: list[Path],
+    workdir: Path,
+    options: EvaluationOptions = EvaluationOptions(),
+    rankings_path: Path | None = None,
+    plot_path: Path | None = None,
+    progress: bool = True,
+    index_location: str | Path | None = None,
+    html_path: Path | None = None,
+) -> dict[str, Any]:
     """Run the whole evaluation and return the report (see the README for its keys).
 
     `plot_path` receives the precision-recall curves, `html_path` a self-contained page of
@@ -196,35 +244,55 @@ def evaluate(benchmark_paths: list[Path], workdir: Path, options: EvaluationOpti
     if len(set(names)) != len(names) or len({b.folder_name for b in benchmarks}) != len(names):
         raise ValueError("benchmarks must have distinct names and folders")
     workdir.mkdir(parents=True, exist_ok=True)
-    with VisualIndex.create(index_location if index_location is not None else workdir / "index.sqlite") as index:
-        return _evaluate(benchmarks, index, workdir, options, rankings_path, plot_path, progress, html_path)
+    with VisualIndex.create(
+        index_location if index_location is not None else workdir / "index.sqlite"
+    ) as index:
+        return _evaluate(
+            benchmarks, index, workdir, options, rankings_path, plot_path, progress, html_path
+        )
 
 
-def _evaluate(benchmarks: list[Benchmark], index: VisualIndex, workdir: Path, options: EvaluationOptions,
-              rankings_path: Path | None, plot_path: Path | None, progress: bool,
-              html_path: Path | None = None) -> dict[str, Any]:
+def _evaluate(
+    benchmarks: list[Benchmark],
+    index: VisualIndex,
+    workdir: Path,
+    options: EvaluationOptions,
+    rankings_path: Path | None,
+    plot_path: Path | None,
+    progress: bool,
+    html_path: Path | None = None,
+) -> dict[str, Any]:
     store = index.store
     files = sorted({(b.qualify(p), b.image_path(p)) for b in benchmarks for p in b.database})
     build_summary = index.build(files, options.build, progress)
     if store.count_images() != len(files) or set(store.live_image_ids()) != {f[0] for f in files}:
         raise ValueError("the index holds other images; use a new --workdir (or an empty --index)")
     tree = index.require_tree()
-    features = query_features(benchmarks, workdir, index.settings.indexing, options.build.workers, progress)
+    features = query_features(
+        benchmarks, workdir, index.settings.indexing, options.build.workers, progress
+    )
     length = options.ranking_length or max(store.count_images(), 1)
     queries_start = time.perf_counter()
     outcomes = run_queries(benchmarks, index, features, options.search, progress, length)
     query_seconds = time.perf_counter() - queries_start
 
-    report: dict[str, Any] = {"benchmarks": benchmark_figures(benchmarks, outcomes, cut=RANKING_LENGTH),
-                              "settings": search_settings(options.search, tree, options.ranking_length)}
+    report: dict[str, Any] = {
+        "benchmarks": benchmark_figures(benchmarks, outcomes, cut=RANKING_LENGTH),
+        "settings": search_settings(options.search, tree, options.ranking_length),
+    }
     all_rows = [o for rows in outcomes.values() for o in rows]
     report["timing_ms"] = stage_percentiles(all_rows)
     size = store.size_bytes()
-    report["index"] = {"images": store.count_images(), "bytes": size,
-                       "bytes_per_image": (size / max(store.count_images(), 1)) if size else None,
-                       "built_now": build_summary.indexed, "failed": build_summary.failed,
-                       "backend": store.engine.dialect.name, "build_seconds": round(build_summary.seconds, 1),
-                       "query_seconds": round(query_seconds, 1)}
+    report["index"] = {
+        "images": store.count_images(),
+        "bytes": size,
+        "bytes_per_image": (size / max(store.count_images(), 1)) if size else None,
+        "built_now": build_summary.indexed,
+        "failed": build_summary.failed,
+        "backend": store.engine.dialect.name,
+        "build_seconds": round(build_summary.seconds, 1),
+        "query_seconds": round(query_seconds, 1),
+    }
     if rankings_path:
         write_rankings(rankings_path, all_rows)
     if plot_path or html_path:
@@ -232,14 +300,17 @@ def _evaluate(benchmarks: list[Benchmark], index: VisualIndex, workdir: Path, op
     if plot_path:
         plot_curves(curves, plot_path)
     if html_path:
-        from viewfinder.service.evaluation.html_report import write_html_report  # Pillow drawing, only when asked
+        from viewfinder.service.evaluation.html_report import (
+            write_html_report,
+        )  # Pillow drawing, only when asked
 
         write_html_report(html_path, report, benchmarks, outcomes, curves, store.thumbnail)
     return report
 
 
-def benchmark_curves(benchmarks: list[Benchmark], outcomes: dict[str, list[QueryOutcome]],
-                     figures: dict[str, Any]) -> list[PrCurve]:
+def benchmark_curves(
+    benchmarks: list[Benchmark], outcomes: dict[str, list[QueryOutcome]], figures: dict[str, Any]
+) -> list[PrCurve]:
     """The mean precision-recall curve of each benchmark in each mode, with its mAP from
     `figures` (the report's `benchmarks`)."""
     curves = []
@@ -250,30 +321,38 @@ def benchmark_curves(benchmarks: list[Benchmark], outcomes: dict[str, list[Query
     return curves
 
 
-def search_settings(options: SearchOptions, tree: VocabularyTree,
-                    ranking_length: int | None = RANKING_LENGTH) -> dict[str, Any]:
+def search_settings(
+    options: SearchOptions, tree: VocabularyTree, ranking_length: int | None = RANKING_LENGTH
+) -> dict[str, Any]:
     """The `settings` of a report: how the queries were answered (`ranking_length` None:
     the whole collection, reported as "all")."""
-    return {"verify": options.verify.value, "shortlist": options.shortlist, "min_inliers": options.min_inliers,
-            "norm": options.scoring.norm.value,
-            # Hamming embedding as asked for and as the tree allows (postings may still lack
-            # signatures: an index built before it ranks by tf-idf).
-            "hamming": bool(options.scoring.hamming and tree.hamming is not None
-                            and options.scoring.norm is Norm.L2),
-            "hamming_threshold": options.scoring.hamming_threshold,
-            "burstiness": options.scoring.burstiness,
-            "inter_burstiness": options.scoring.inter_burstiness,
-            "tfidf_weight": options.scoring.tfidf_weight,
-            "multiple_assignment": options.scoring.multiple_assignment,
-            "max_postings": options.scoring.max_postings,
-            "matching": options.matching.value if tree.code is not None else "words",
-            "expand": options.expand, "expansion_hits": options.expansion.hits,
-            "vocabulary_words": tree.num_words,
-            "ranking_length": "all" if ranking_length is None else ranking_length}
+    return {
+        "verify": options.verify.value,
+        "shortlist": options.shortlist,
+        "min_inliers": options.min_inliers,
+        "norm": options.scoring.norm.value,
+        # Hamming embedding as asked for and as the tree allows (postings may still lack
+        # signatures: an index built before it ranks by tf-idf).
+        "hamming": bool(
+            options.scoring.hamming and tree.hamming is not None and options.scoring.norm is Norm.L2
+        ),
+        "hamming_threshold": options.scoring.hamming_threshold,
+        "burstiness": options.scoring.burstiness,
+        "inter_burstiness": options.scoring.inter_burstiness,
+        "tfidf_weight": options.scoring.tfidf_weight,
+        "multiple_assignment": options.scoring.multiple_assignment,
+        "max_postings": options.scoring.max_postings,
+        "matching": options.matching.value if tree.code is not None else "words",
+        "expand": options.expand,
+        "expansion_hits": options.expansion.hits,
+        "vocabulary_words": tree.num_words,
+        "ranking_length": "all" if ranking_length is None else ranking_length,
+    }
 
 
-def benchmark_figures(benchmarks: list[Benchmark], outcomes: dict[str, list[QueryOutcome]],
-                      cut: int | None = None) -> dict[str, Any]:
+def benchmark_figures(
+    benchmarks: list[Benchmark], outcomes: dict[str, list[QueryOutcome]], cut: int | None = None
+) -> dict[str, Any]:
     """`name → {bow, verified} → metrics` of a report (see the README for the metrics); with
     `cut`, also `mAP_at_<cut>`, the mAP of the rankings cut at `cut` images."""
     out: dict[str, Any] = {}
@@ -283,12 +362,19 @@ def benchmark_figures(benchmarks: list[Benchmark], outcomes: dict[str, list[Quer
         for stage in MODES:
             summary = summarise(b, [getattr(o, stage) for o in rows], qualified=True)
             if cut is not None:
-                summary[f"mAP_at_{cut}"] = summarise(b, [getattr(o, stage)[:cut] for o in rows], qualified=True)["mAP"]
+                summary[f"mAP_at_{cut}"] = summarise(
+                    b, [getattr(o, stage)[:cut] for o in rows], qualified=True
+                )["mAP"]
             if not is_ukbench_style(b):
-                summary["ns_score"] = None  # a count in the top 4 means nothing for other group sizes
+                summary["ns_score"] = (
+                    None  # a count in the top 4 means nothing for other group sizes
+                )
             if b.homographies:
-                summary.update(summarise_homographies(homography_errors(b, rows)) if stage == "verified"
-                               else {"homography_within_5px": None, "mean_corner_error_px": None})
+                summary.update(
+                    summarise_homographies(homography_errors(b, rows))
+                    if stage == "verified"
+                    else {"homography_within_5px": None, "mean_corner_error_px": None}
+                )
             else:
                 summary.update({"homography_within_5px": None})
             entry[stage] = summary
@@ -300,8 +386,11 @@ def _mean_curve(b: Benchmark, rankings: list[list[str]]) -> tuple[np.ndarray, np
     per_query = []
     for q, ranking in zip(b.queries, rankings):
         exclude = (b.qualify(q.image),) if b.queries_in_database else ()
-        per_query.append(precision_recall_curve(ranking, [b.qualify(r) for r in q.relevant],
-                                                [b.qualify(j) for j in q.junk], exclude))
+        per_query.append(
+            precision_recall_curve(
+                ranking, [b.qualify(r) for r in q.relevant], [b.qualify(j) for j in q.junk], exclude
+            )
+        )
     return mean_interpolated_curve(per_query)
 
 

@@ -84,8 +84,12 @@ class WorstQuery:
     num_relevant: int
 
 
-def worst_queries(benchmark: Benchmark, outcomes: list[QueryOutcome], count: int = NUM_WORST,
-                  num_hits: int = NUM_HITS) -> list[WorstQuery]:
+def worst_queries(
+    benchmark: Benchmark,
+    outcomes: list[QueryOutcome],
+    count: int = NUM_WORST,
+    num_hits: int = NUM_HITS,
+) -> list[WorstQuery]:
     """The `count` queries of lowest verified average precision (ties broken by the lower
     bag-of-words average precision, then query order), each with its first `num_hits`
     verified hits; the query image itself is left out of its own hits when the benchmark
@@ -103,12 +107,25 @@ def worst_queries(benchmark: Benchmark, outcomes: list[QueryOutcome], count: int
         for image_id, score in zip(outcome.verified, outcome.scores):
             if image_id == own:
                 continue
-            verdict = "relevant" if image_id in relevant else "junk" if image_id in junk else "wrong"
-            hits.append(ShownHit(len(hits) + 1, image_id, score, verdict, outcome.polygons.get(image_id)))
+            verdict = (
+                "relevant" if image_id in relevant else "junk" if image_id in junk else "wrong"
+            )
+            hits.append(
+                ShownHit(len(hits) + 1, image_id, score, verdict, outcome.polygons.get(image_id))
+            )
             if len(hits) == num_hits:
                 break
-        out.append(WorstQuery(outcome.name, benchmark.image_path(query.image), aps[i], query.roi,
-                              outcome.query_size, hits, len(relevant)))
+        out.append(
+            WorstQuery(
+                outcome.name,
+                benchmark.image_path(query.image),
+                aps[i],
+                query.roi,
+                outcome.query_size,
+                hits,
+                len(relevant),
+            )
+        )
     return out
 
 
@@ -124,7 +141,9 @@ def query_picture(query: WorstQuery, side: int = QUERY_SIDE) -> bytes:
         image = ImageOps.exif_transpose(opened).convert("RGB")
     width, height = image.size
     scale = min(1.0, side / max(width, height))
-    image = image.resize((max(1, round(width * scale)), max(1, round(height * scale))), Image.Resampling.LANCZOS)
+    image = image.resize(
+        (max(1, round(width * scale)), max(1, round(height * scale))), Image.Resampling.LANCZOS
+    )
     # Polygons are in the query's pixels as searched (EXIF applied): map them onto this image.
     qw, qh = query.query_size
     sx = image.width / qw if qw else scale
@@ -163,16 +182,26 @@ def _figures_table(benchmarks: Mapping[str, Any]) -> str:
             metrics = entry.get(mode)
             if metrics is None:
                 continue
-            cells = "".join(f"<td>{format_number(metrics.get(c.key), c.digits)}</td>" for c in columns)
-            rows.append(f"<tr><td>{html.escape(name) if mode == MODES[0] else ''}</td><td>{mode}</td>"
-                        f"<td>{metrics.get('num_queries', '')}</td>{cells}</tr>")
-    return (f'<table class="figures"><tr><th>benchmark</th><th>mode</th><th>queries</th>{head}</tr>'
-            + "".join(rows) + "</table>")
+            cells = "".join(
+                f"<td>{format_number(metrics.get(c.key), c.digits)}</td>" for c in columns
+            )
+            rows.append(
+                f"<tr><td>{html.escape(name) if mode == MODES[0] else ''}</td><td>{mode}</td>"
+                f"<td>{metrics.get('num_queries', '')}</td>{cells}</tr>"
+            )
+    return (
+        f'<table class="figures"><tr><th>benchmark</th><th>mode</th><th>queries</th>{head}</tr>'
+        + "".join(rows)
+        + "</table>"
+    )
 
 
 def _timings_table(timing_ms: Mapping[str, Mapping[str, float]]) -> str:
-    rows = "".join(f"<tr><td>{html.escape(stage)}</td><td></td><td>{format_number(v.get('p50'), 1)}</td>"
-                   f"<td>{format_number(v.get('p95'), 1)}</td></tr>" for stage, v in timing_ms.items())
+    rows = "".join(
+        f"<tr><td>{html.escape(stage)}</td><td></td><td>{format_number(v.get('p50'), 1)}</td>"
+        f"<td>{format_number(v.get('p95'), 1)}</td></tr>"
+        for stage, v in timing_ms.items()
+    )
     return f'<table class="figures"><tr><th>stage</th><th></th><th>p50 ms</th><th>p95 ms</th></tr>{rows}</table>'
 
 
@@ -185,57 +214,91 @@ def _settings_line(report: Mapping[str, Any]) -> str:
 
 def _shown_name(image_id: str, folder: str) -> str:
     """An image's name without its benchmark's folder (the section names the benchmark)."""
-    return image_id[len(folder) + 1:] if image_id.startswith(folder + "/") else image_id
+    return image_id[len(folder) + 1 :] if image_id.startswith(folder + "/") else image_id
 
 
 def _hit_html(hit: ShownHit, thumbnail: Callable[[str], bytes | None], folder: str) -> str:
     jpeg = thumbnail(hit.image_id)
-    picture = (f'<img alt="" src="{_data_uri(jpeg, "image/jpeg")}">' if jpeg else '<div class="nothumb">no thumbnail</div>')
+    picture = (
+        f'<img alt="" src="{_data_uri(jpeg, "image/jpeg")}">'
+        if jpeg
+        else '<div class="nothumb">no thumbnail</div>'
+    )
     # A verified hit's score is its inliers plus its bag-of-words score; an unverified one's is below 1.
-    how = f"verified · {hit.score:.1f}" if hit.polygon is not None else f"not verified · {hit.score:.3f}"
-    return (f'<div class="hit {hit.verdict}">{picture}<b>#{hit.rank} {hit.verdict}</b><br>{how}<br>'
-            f'<span class="id">{html.escape(_shown_name(hit.image_id, folder))}</span></div>')
+    how = (
+        f"verified · {hit.score:.1f}"
+        if hit.polygon is not None
+        else f"not verified · {hit.score:.3f}"
+    )
+    return (
+        f'<div class="hit {hit.verdict}">{picture}<b>#{hit.rank} {hit.verdict}</b><br>{how}<br>'
+        f'<span class="id">{html.escape(_shown_name(hit.image_id, folder))}</span></div>'
+    )
 
 
 def _query_html(query: WorstQuery, thumbnail: Callable[[str], bytes | None], folder: str) -> str:
     hits = "".join(_hit_html(h, thumbnail, folder) for h in query.hits) or "<p>no hit</p>"
     found = sum(h.verdict == "relevant" for h in query.hits)
-    return (f'<div class="query"><figure><img alt="" src="{_data_uri(query_picture(query), "image/jpeg")}">'
-            f"<figcaption><b>AP {query.average_precision:.3f}</b> · {found} of {query.num_relevant} relevant in the "
-            f'top {len(query.hits)}<br><span class="id">{html.escape(_shown_name(query.name, folder))}</span>'
-            "</figcaption></figure>"
-            f'<div class="hits">{hits}</div></div>')
+    return (
+        f'<div class="query"><figure><img alt="" src="{_data_uri(query_picture(query), "image/jpeg")}">'
+        f"<figcaption><b>AP {query.average_precision:.3f}</b> · {found} of {query.num_relevant} relevant in the "
+        f'top {len(query.hits)}<br><span class="id">{html.escape(_shown_name(query.name, folder))}</span>'
+        "</figcaption></figure>"
+        f'<div class="hits">{hits}</div></div>'
+    )
 
 
-def render_html(report: Mapping[str, Any], benchmarks: Sequence[Benchmark], outcomes: Mapping[str, list[QueryOutcome]],
-                curves: Sequence[PrCurve], thumbnail: Callable[[str], bytes | None],
-                num_worst: int = NUM_WORST) -> str:
+def render_html(
+    report: Mapping[str, Any],
+    benchmarks: Sequence[Benchmark],
+    outcomes: Mapping[str, list[QueryOutcome]],
+    curves: Sequence[PrCurve],
+    thumbnail: Callable[[str], bytes | None],
+    num_worst: int = NUM_WORST,
+) -> str:
     """The page of an evaluation: `report` as `evaluate` returns it, the benchmarks and their
     outcomes, their curves, and `thumbnail(image_id)` (JPEG bytes or None, as
     `IndexStore.thumbnail`)."""
     legend = "".join(f'<span style="background:{c}">{k}</span>' for k, c in COLOURS.items())
-    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-             "<title>Viewfinder evaluation</title>", f"<style>{_CSS}</style></head><body>",
-             "<h1>Viewfinder evaluation</h1>", f'<p class="settings">{_settings_line(report)}</p>',
-             _figures_table(report["benchmarks"]), "<h2>Time per query</h2>",
-             _timings_table(report.get("timing_ms", {})), "<h2>Precision-recall</h2>",
-             f'<img class="plot" alt="precision-recall curves" src="{_data_uri(plot_png(curves), "image/png")}">']
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        "<title>Viewfinder evaluation</title>",
+        f"<style>{_CSS}</style></head><body>",
+        "<h1>Viewfinder evaluation</h1>",
+        f'<p class="settings">{_settings_line(report)}</p>',
+        _figures_table(report["benchmarks"]),
+        "<h2>Time per query</h2>",
+        _timings_table(report.get("timing_ms", {})),
+        "<h2>Precision-recall</h2>",
+        f'<img class="plot" alt="precision-recall curves" src="{_data_uri(plot_png(curves), "image/png")}">',
+    ]
     for b in benchmarks:
         worst = worst_queries(b, list(outcomes[b.name]), num_worst)
         parts.append(f"<h2>{html.escape(b.name)}: the {len(worst)} worst queries</h2>")
-        parts.append(f'<p class="legend">Lowest verified average precision first; top {NUM_HITS} hits, the query '
-                     f"itself left out. Frames and outlines: {legend} <span style=\"background:{ROI_COLOUR}\">"
-                     "query region</span></p>")
+        parts.append(
+            f'<p class="legend">Lowest verified average precision first; top {NUM_HITS} hits, the query '
+            f'itself left out. Frames and outlines: {legend} <span style="background:{ROI_COLOUR}">'
+            "query region</span></p>"
+        )
         parts.extend(_query_html(q, thumbnail, b.folder_name) for q in worst)
     parts.append("</body></html>")
     return "\n".join(parts)
 
 
-def write_html_report(path: Path, report: Mapping[str, Any], benchmarks: Sequence[Benchmark],
-                      outcomes: Mapping[str, list[QueryOutcome]], curves: Sequence[PrCurve],
-                      thumbnail: Callable[[str], bytes | None], num_worst: int = NUM_WORST) -> Path:
+def write_html_report(
+    path: Path,
+    report: Mapping[str, Any],
+    benchmarks: Sequence[Benchmark],
+    outcomes: Mapping[str, list[QueryOutcome]],
+    curves: Sequence[PrCurve],
+    thumbnail: Callable[[str], bytes | None],
+    num_worst: int = NUM_WORST,
+) -> Path:
     """Write :func:`render_html` to `path` (UTF-8); returns `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(render_html(report, benchmarks, outcomes, curves, thumbnail, num_worst), encoding="utf-8")
+    path.write_text(
+        render_html(report, benchmarks, outcomes, curves, thumbnail, num_worst), encoding="utf-8"
+    )
     return path

@@ -254,7 +254,9 @@ def corner_error(
     return float(distances.mean())
 
 
-def summarise(benchmark: Benchmark, rankings: Sequence[Sequence[str]], qualified: bool = True) -> dict[str, Any]:
+def summarise(
+    benchmark: Benchmark, rankings: Sequence[Sequence[str]], qualified: bool = True
+) -> dict[str, Any]:
     """Retrieval metrics of one benchmark, averaged over its queries.
 
     Args:
@@ -274,7 +276,9 @@ def summarise(benchmark: Benchmark, rankings: Sequence[Sequence[str]], qualified
         but the N-S score, which counts it.
     """
     if len(rankings) != len(benchmark.queries):
-        raise ValueError(f"{len(rankings)} rankings for {len(benchmark.queries)} queries of {benchmark.name!r}")
+        raise ValueError(
+            f"{len(rankings)} rankings for {len(benchmark.queries)} queries of {benchmark.name!r}"
+        )
     name = benchmark.qualify if qualified else (lambda path: path)
     ap, p1, r1, r5, r10, ns = [], [], [], [], [], []
     for query, ranking in zip(benchmark.queries, rankings):

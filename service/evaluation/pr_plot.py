@@ -75,8 +75,18 @@ def plot_curves(curves: Sequence[PrCurve], path: Path, title: str = "Precision-r
         style, marker, first = MODE_STYLES.get(curve.mode, ("-", "o", 0))
         for target, label in ((axes, curve.label), (inset, None)):
             if target is not None:
-                target.plot(levels, values, label=label, color=colour, linestyle=style, linewidth=1.6,
-                            marker=marker, markersize=4.5, markevery=(first, MARK_EVERY), clip_on=target is inset)
+                target.plot(
+                    levels,
+                    values,
+                    label=label,
+                    color=colour,
+                    linestyle=style,
+                    linewidth=1.6,
+                    marker=marker,
+                    markersize=4.5,
+                    markevery=(first, MARK_EVERY),
+                    clip_on=target is inset,
+                )
     axes.set_xlim(-AXIS_MARGIN, 1.0 + AXIS_MARGIN)
     axes.set_ylim(-AXIS_MARGIN, 1.0 + AXIS_MARGIN)
     axes.set_xticks(np.linspace(0.0, 1.0, 6))
@@ -87,8 +97,13 @@ def plot_curves(curves: Sequence[PrCurve], path: Path, title: str = "Precision-r
     axes.grid(True, alpha=0.3)
     if curves:
         # Below the axes, where it cannot cover a curve.
-        axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2 if len(curves) > 1 else 1,
-                    fontsize="small", frameon=False)
+        axes.legend(
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.13),
+            ncol=2 if len(curves) > 1 else 1,
+            fontsize="small",
+            frameon=False,
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.tight_layout()
     figure.savefig(path)
@@ -103,5 +118,8 @@ def plot_precision_recall(
     """Draw one curve per label, each value ``(precision (K,), recall (K,))``, normally the
     mean interpolated curve of a benchmark's queries
     (:func:`viewfinder.service.evaluation.metrics.mean_interpolated_curve`); see :func:`plot_curves`."""
-    return plot_curves([PrCurve(label, "", precision, recall) for label, (precision, recall) in curves.items()],
-                       path, title)
+    return plot_curves(
+        [PrCurve(label, "", precision, recall) for label, (precision, recall) in curves.items()],
+        path,
+        title,
+    )

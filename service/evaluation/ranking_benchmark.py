@@ -54,23 +54,49 @@ from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
 from viewfinder.service.search.query import SearchOptions, rank
-from viewfinder.service.search.scoring import (ScoringOptions, feature_word_positions, query_vector, score_hamming,
-                                               score_postings, top_candidates, within_budget)
+from viewfinder.service.search.scoring import (
+    ScoringOptions,
+    feature_word_positions,
+    query_vector,
+    score_hamming,
+    score_postings,
+    top_candidates,
+    within_budget,
+)
 from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexStore
 
-
 #: Rank-frequency law of a real index's words: `(rank, share of the occurrences)` knots of
 #: the 156,014 words of a 100,288-image index (default tree and weighting; see the module
 #: docstring), interpolated linearly in log-log.
-MEASURED_WORD_LAW = ((1, 4.084e-03), (2, 2.234e-03), (3, 1.935e-03), (5, 1.540e-03), (8, 1.333e-03),
-                     (13, 1.122e-03), (23, 7.211e-04), (38, 5.466e-04), (64, 3.703e-04), (108, 2.760e-04),
-                     (181, 1.983e-04), (305, 1.464e-04), (512, 1.082e-04), (862, 8.443e-05), (1449, 6.680e-05),
-                     (2437, 5.301e-05), (4099, 4.137e-05), (6893, 3.122e-05), (11594, 2.212e-05),
-                     (19499, 1.416e-05), (32794, 7.620e-06), (55155, 2.745e-06), (92763, 3.330e-07),
-                     (156014, 1.009e-08))
+MEASURED_WORD_LAW = (
+    (1, 4.084e-03),
+    (2, 2.234e-03),
+    (3, 1.935e-03),
+    (5, 1.540e-03),
+    (8, 1.333e-03),
+    (13, 1.122e-03),
+    (23, 7.211e-04),
+    (38, 5.466e-04),
+    (64, 3.703e-04),
+    (108, 2.760e-04),
+    (181, 1.983e-04),
+    (305, 1.464e-04),
+    (512, 1.082e-04),
+    (862, 8.443e-05),
+    (1449, 6.680e-05),
+    (2437, 5.301e-05),
+    (4099, 4.137e-05),
+    (6893, 3.122e-05),
+    (11594, 2.212e-05),
+    (19499, 1.416e-05),
+    (32794, 7.620e-06),
+    (55155, 2.745e-06),
+    (92763, 3.330e-07),
+    (156014, 1.009e-08),
+)
 #: Vocabulary of that index (words with postings).
 MEASURED_NUM_WORDS = 156_014
 
@@ -86,7 +112,9 @@ class RankingBenchmarkOptions:
     law: str = "measured"  # word frequencies: "measured" (MEASURED_WORD_LAW) or "zipf"
     zipf: float = 1.0  # exponent s of P(rank r) ∝ r^-s, with law="zipf"
     hamming: bool = True  # signatures and Hamming-embedding ranking; False: tf-idf, no signatures
-    flip_probability: float = 113 / 256  # per bit, occurrence vs its word's centre (a multiple of 1/256)
+    flip_probability: float = (
+        113 / 256
+    )  # per bit, occurrence vs its word's centre (a multiple of 1/256)
     shortlist: int = SearchOptions.shortlist  # candidates returned by each ranking (a search's)
     batch_images: int = 10_000  # images per written segment
     code_dims: int = DescriptorCodeOptions().dims  # bytes of descriptor code per feature (0 = none)
@@ -94,7 +122,9 @@ class RankingBenchmarkOptions:
     # Write nothing: generate each query's postings in memory from the same laws and time
     # the scoring and shortlist alone (for sizes whose index does not fit the machine).
     in_memory: bool = False
-    max_postings: int = ScoringOptions().max_postings  # the ranking's cap on postings read per query (0: none)
+    max_postings: int = (
+        ScoringOptions().max_postings
+    )  # the ranking's cap on postings read per query (0: none)
 
     def __post_init__(self) -> None:
         if self.law not in ("measured", "zipf"):
@@ -108,7 +138,11 @@ def measured_law(num_words: int) -> np.ndarray:
     stretched in rank to `num_words` words."""
     knots = np.asarray(MEASURED_WORD_LAW, np.float64)
     ranks = np.arange(1, num_words + 1) * (MEASURED_NUM_WORDS / num_words)
-    p = np.exp(np.interp(np.log(np.clip(ranks, 1, MEASURED_NUM_WORDS)), np.log(knots[:, 0]), np.log(knots[:, 1])))
+    p = np.exp(
+        np.interp(
+            np.log(np.clip(ranks, 1, MEASURED_NUM_WORDS)), np.log(knots[:, 0]), np.log(knots[:, 1])
+        )
+    )
     return p / p.sum()
 
 
@@ -155,12 +189,18 @@ def zipf_sampler(num_words: int, exponent: float, rng: np.random.Generator):
     return law_sampler(1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** exponent, rng)
 
 
-def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOptions(),
-                          workdir: Path | None = None, progress: bool = True) -> dict[str, Any]:
+def run_ranking_benchmark(
+    options: RankingBenchmarkOptions = RankingBenchmarkOptions(),
+    workdir: Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     num_words = options.num_words or MEASURED_NUM_WORDS
     rng = np.random.default_rng(options.seed)
-    p = (measured_law(num_words) if options.law == "measured"
-         else 1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** options.zipf)
+    p = (
+        measured_law(num_words)
+        if options.law == "measured"
+        else 1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** options.zipf
+    )
     probability = word_probabilities(p, rng)
     draw = word_sampler(probability, rng)
     centres = rng.integers(0, 2**64, num_words, dtype=np.uint64)  # each word's signature centre
@@ -171,21 +211,42 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
         store = IndexStore(Path(tmp) / "bench.sqlite")
         build_start = time.perf_counter()
         n = options.words_per_image
-        bar = progress_bar(total=options.num_images, desc="synthetic index", unit="img", enabled=progress)
+        bar = progress_bar(
+            total=options.num_images, desc="synthetic index", unit="img", enabled=progress
+        )
         for start in range(0, options.num_images, options.batch_images):
             count = min(options.batch_images, options.num_images - start)
             words = draw(count * n).reshape(count, n)
-            signatures = ((centres[words] ^ flip_noise(count * n, options.flip_probability, rng).reshape(count, n))
-                          if options.hamming else [None] * count)
+            signatures = (
+                (
+                    centres[words]
+                    ^ flip_noise(count * n, options.flip_probability, rng).reshape(count, n)
+                )
+                if options.hamming
+                else [None] * count
+            )
             geometry = np.empty((count, n, 4), np.float32)
             geometry[..., 0] = rng.random((count, n)) * 1024
             geometry[..., 1] = rng.random((count, n)) * 768
             geometry[..., 2] = 2 + rng.random((count, n)) * 30
             geometry[..., 3] = rng.random((count, n)) * 360
-            codes = (rng.integers(-127, 128, (count, n, options.code_dims), dtype=np.int8)
-                     if options.code_dims else [None] * count)
-            entries = [NewImage(f"synthetic/{start + i:07d}", 1024, 768, geometry[i], words[i],
-                                codes=codes[i], signatures=signatures[i]) for i in range(count)]
+            codes = (
+                rng.integers(-127, 128, (count, n, options.code_dims), dtype=np.int8)
+                if options.code_dims
+                else [None] * count
+            )
+            entries = [
+                NewImage(
+                    f"synthetic/{start + i:07d}",
+                    1024,
+                    768,
+                    geometry[i],
+                    words[i],
+                    codes=codes[i],
+                    signatures=signatures[i],
+                )
+                for i in range(count)
+            ]
             store.add_images(entries, entry_norms(entries, num_words, weighting))
             del entries, words, signatures, geometry, codes
             bar.update(count)
@@ -204,46 +265,78 @@ def run_ranking_benchmark(options: RankingBenchmarkOptions = RankingBenchmarkOpt
             query_signatures = centres[query] if options.hamming else None
             t, c = time.perf_counter(), time.process_time()
             with store.read() as reader:
-                result = rank(reader, load_snapshot(reader, num_words, snapshot), query, options.shortlist,
-                              weighting, scoring, query_signatures)
+                result = rank(
+                    reader,
+                    load_snapshot(reader, num_words, snapshot),
+                    query,
+                    options.shortlist,
+                    weighting,
+                    scoring,
+                    query_signatures,
+                )
             elapsed, elapsed_cpu = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
             if i >= 10:
                 latencies.append(elapsed)
                 cpu.append(elapsed_cpu)
                 postings.append(result.num_postings)
             if i < 10 and options.hamming:  # outside the timing: what the warm-up queries read
-                read, tested, close = _pairs(store, snapshot, query, query_signatures, weighting, scoring)
+                read, tested, close = _pairs(
+                    store, snapshot, query, query_signatures, weighting, scoring
+                )
                 occurrences.append(read)
                 pairs.append(tested)
                 passed.append(close)
         store.close()
     lat = np.asarray(latencies)
-    return {"num_images": options.num_images, "words_per_image": n, "num_words": num_words,
-            "law": options.law, "zipf": options.zipf if options.law == "zipf" else None,
-            "ranking": scoring.ranking.value, "num_queries": options.num_queries, "code_dims": options.code_dims,
-            "materialised": "every image, word, keypoint, code" + (" and signature" if options.hamming else ""),
-            "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
-            **_cpu_percentiles(cpu),
-            "postings_per_query": {"mean": int(np.mean(postings)), "p50": int(np.percentile(postings, 50)),
-                                   "max": int(np.max(postings))},
-            "mean_postings_per_query": int(np.mean(postings)),
-            "occurrences_per_query": int(np.mean(occurrences)) if occurrences else None,
-            "pairs_per_query": int(np.mean(pairs)) if pairs else None,
-            "hamming_pass_share": round(float(np.sum(passed) / max(np.sum(pairs), 1)), 4) if pairs else None,
-            "flip_probability": options.flip_probability if options.hamming else None,
-            "bytes_per_image": round(size / options.num_images, 1), "build_seconds": round(build_seconds, 1),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    return {
+        "num_images": options.num_images,
+        "words_per_image": n,
+        "num_words": num_words,
+        "law": options.law,
+        "zipf": options.zipf if options.law == "zipf" else None,
+        "ranking": scoring.ranking.value,
+        "num_queries": options.num_queries,
+        "code_dims": options.code_dims,
+        "materialised": "every image, word, keypoint, code"
+        + (" and signature" if options.hamming else ""),
+        "p50_ms": round(float(np.percentile(lat, 50)), 3),
+        "p95_ms": round(float(np.percentile(lat, 95)), 3),
+        **_cpu_percentiles(cpu),
+        "postings_per_query": {
+            "mean": int(np.mean(postings)),
+            "p50": int(np.percentile(postings, 50)),
+            "max": int(np.max(postings)),
+        },
+        "mean_postings_per_query": int(np.mean(postings)),
+        "occurrences_per_query": int(np.mean(occurrences)) if occurrences else None,
+        "pairs_per_query": int(np.mean(pairs)) if pairs else None,
+        "hamming_pass_share": round(float(np.sum(passed) / max(np.sum(pairs), 1)), 4)
+        if pairs
+        else None,
+        "flip_probability": options.flip_probability if options.hamming else None,
+        "bytes_per_image": round(size / options.num_images, 1),
+        "build_seconds": round(build_seconds, 1),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    }
 
 
 def _cpu_percentiles(cpu_ms: list[float]) -> dict[str, float]:
     """p50 and p95 of the CPU time of this process per query (ms): on a shared machine the
     wall-clock figures also count the time other processes held the cores."""
-    return {"p50_cpu_ms": round(float(np.percentile(cpu_ms, 50)), 3),
-            "p95_cpu_ms": round(float(np.percentile(cpu_ms, 95)), 3)}
+    return {
+        "p50_cpu_ms": round(float(np.percentile(cpu_ms, 50)), 3),
+        "p95_cpu_ms": round(float(np.percentile(cpu_ms, 95)), 3),
+    }
 
 
-def _pairs(store: IndexStore, snapshot: Any, query: np.ndarray, query_signatures: np.ndarray,
-           weighting: WeightingOptions, scoring: ScoringOptions) -> tuple[int, int, int]:
+def _pairs(
+    store: IndexStore,
+    snapshot: Any,
+    query: np.ndarray,
+    query_signatures: np.ndarray,
+    weighting: WeightingOptions,
+    scoring: ScoringOptions,
+) -> tuple[int, int, int]:
     """Occurrences a query reads, its (query feature, occurrence) pairs of a word, and
     how many of them pass the Hamming test."""
     vector = query_vector(query, snapshot.idf, weighting, scoring.norm)
@@ -264,13 +357,22 @@ def _pairs(store: IndexStore, snapshot: Any, query: np.ndarray, query_signatures
         has = per_word > k
         kth[has] = order[first[has] + k]
         mine = kth[occurrence_word] >= 0
-        distance = hamming_distances(postings.signatures[mine], query_signatures[kth[occurrence_word[mine]]])
+        distance = hamming_distances(
+            postings.signatures[mine], query_signatures[kth[occurrence_word[mine]]]
+        )
         close += int(np.count_nonzero(distance <= scoring.hamming_threshold))
     return int(postings.signatures.size), int(per_word[occurrence_word].sum()), close
 
 
-def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability: np.ndarray, draw: Any,
-                   centres: np.ndarray, rng: np.random.Generator, weighting: WeightingOptions) -> dict[str, Any]:
+def _run_in_memory(
+    options: RankingBenchmarkOptions,
+    num_words: int,
+    probability: np.ndarray,
+    draw: Any,
+    centres: np.ndarray,
+    rng: np.random.Generator,
+    weighting: WeightingOptions,
+) -> dict[str, Any]:
     """`rank` without the posting read, on postings generated in memory (nothing is written).
 
     An image holds word `w` with probability `1 − exp(−n p_w)` (Poisson occurrences), so the
@@ -286,9 +388,11 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
     presence = -np.expm1(-rate)
     df = np.rint(presence * size).astype(np.int64)
     idf = frozen_idf(df, size, weighting).astype(np.float64)
-    norm = float(np.sqrt((rate * idf ** 2).sum()))  # f(tf)² = tf for the default tf^0.5
+    norm = float(np.sqrt((rate * idf**2).sum()))  # f(tf)² = tf for the default tf^0.5
     norms, alive = np.full(size, norm), np.ones(size, bool)
-    more = np.divide(presence - rate * np.exp(-rate), presence, out=np.zeros(num_words), where=presence > 0)
+    more = np.divide(
+        presence - rate * np.exp(-rate), presence, out=np.zeros(num_words), where=presence > 0
+    )
     scoring = ScoringOptions(hamming=options.hamming, max_postings=options.max_postings)
     latencies, cpu, postings, occurrences, words_read = [], [], [], [], []
     for i in range(options.num_queries + 2):
@@ -303,17 +407,36 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
             pk_parts.append(pks)
             tf_parts.append(np.where(rng.random(pks.size) < more[w], 2, 1).astype(np.uint16))
             index_parts.append(np.full(pks.size, j, np.int32))
-        pks, tfs, word_index = np.concatenate(pk_parts), np.concatenate(tf_parts), np.concatenate(index_parts)
+        pks, tfs, word_index = (
+            np.concatenate(pk_parts),
+            np.concatenate(tf_parts),
+            np.concatenate(index_parts),
+        )
         t, c = time.perf_counter(), time.process_time()
         if options.hamming:
             occurrence_words = np.repeat(vector.words[word_index], tfs)
-            signatures = centres[occurrence_words] ^ flip_noise(occurrence_words.size, options.flip_probability, rng)
+            signatures = centres[occurrence_words] ^ flip_noise(
+                occurrence_words.size, options.flip_probability, rng
+            )
             del occurrence_words
             t, c = time.perf_counter(), time.process_time()
-            scores = score_hamming(vector, feature_word_positions(vector, query), centres[query], word_index, pks,
-                                   tfs, signatures, norms, alive, weighting, scoring)
+            scores = score_hamming(
+                vector,
+                feature_word_positions(vector, query),
+                centres[query],
+                word_index,
+                pks,
+                tfs,
+                signatures,
+                norms,
+                alive,
+                weighting,
+                scoring,
+            )
         else:
-            scores = score_postings(vector, word_index, pks, tfs, norms, alive, weighting, scoring.norm)
+            scores = score_postings(
+                vector, word_index, pks, tfs, norms, alive, weighting, scoring.norm
+            )
         top_candidates(scores, options.shortlist, pks.size)
         elapsed, elapsed_cpu = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
         if i >= 2:  # two warm-up queries
@@ -323,18 +446,29 @@ def _run_in_memory(options: RankingBenchmarkOptions, num_words: int, probability
             occurrences.append(int(tfs.sum()))
             words_read.append(vector.words.size / max(weighted.words.size, 1))
     lat = np.asarray(latencies)
-    return {"num_images": size, "words_per_image": n, "num_words": num_words, "law": options.law,
-            "zipf": options.zipf if options.law == "zipf" else None, "ranking": scoring.ranking.value,
-            "num_queries": options.num_queries,
-            "materialised": "nothing written: each query's postings generated in memory; timed: scoring and "
-                            "the top-K shortlist, not the posting read",
-            "p50_ms": round(float(np.percentile(lat, 50)), 3), "p95_ms": round(float(np.percentile(lat, 95)), 3),
-            **_cpu_percentiles(cpu),
-            "postings_per_query": {"mean": int(np.mean(postings)), "p50": int(np.percentile(postings, 50)),
-                                   "max": int(np.max(postings))},
-            "mean_postings_per_query": int(np.mean(postings)),
-            "occurrences_per_query": int(np.mean(occurrences)),
-            "max_postings": options.max_postings, "share_of_words_read": round(float(np.mean(words_read)), 4),
-            "flip_probability": options.flip_probability if options.hamming else None,
-            "stop_words": int(np.count_nonzero((df > 0) & (idf == 0))),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    return {
+        "num_images": size,
+        "words_per_image": n,
+        "num_words": num_words,
+        "law": options.law,
+        "zipf": options.zipf if options.law == "zipf" else None,
+        "ranking": scoring.ranking.value,
+        "num_queries": options.num_queries,
+        "materialised": "nothing written: each query's postings generated in memory; timed: scoring and "
+        "the top-K shortlist, not the posting read",
+        "p50_ms": round(float(np.percentile(lat, 50)), 3),
+        "p95_ms": round(float(np.percentile(lat, 95)), 3),
+        **_cpu_percentiles(cpu),
+        "postings_per_query": {
+            "mean": int(np.mean(postings)),
+            "p50": int(np.percentile(postings, 50)),
+            "max": int(np.max(postings)),
+        },
+        "mean_postings_per_query": int(np.mean(postings)),
+        "occurrences_per_query": int(np.mean(occurrences)),
+        "max_postings": options.max_postings,
+        "share_of_words_read": round(float(np.mean(words_read)), 4),
+        "flip_probability": options.flip_probability if options.hamming else None,
+        "stop_words": int(np.count_nonzero((df > 0) & (idf == 0))),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    }

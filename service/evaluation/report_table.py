@@ -50,8 +50,13 @@ def format_number(value: Any, digits: int = 3) -> str:
 
 def table_columns(benchmarks: Mapping[str, Any]) -> list[Column]:
     """The columns shown for the report's `benchmarks`: the always-shown ones and those with a value."""
+
     def any_value(key: str) -> bool:
-        return any(entry.get(mode, {}).get(key) is not None for entry in benchmarks.values() for mode in MODES)
+        return any(
+            entry.get(mode, {}).get(key) is not None
+            for entry in benchmarks.values()
+            for mode in MODES
+        )
 
     return [c for c in COLUMNS if c.title in ALWAYS or any_value(c.key)]
 
@@ -60,7 +65,9 @@ def format_benchmarks(benchmarks: Mapping[str, Any]) -> list[str]:
     """Rows of the report's `benchmarks` (`name → mode → metrics`), with a header row."""
     columns = table_columns(benchmarks)
     width = max([len("benchmark"), *(len(n) for n in benchmarks)])
-    header = f"{'benchmark':<{width}}  {'mode':<8} {'queries':>7}" + "".join(f" {c.title:>{c.width}}" for c in columns)
+    header = f"{'benchmark':<{width}}  {'mode':<8} {'queries':>7}" + "".join(
+        f" {c.title:>{c.width}}" for c in columns
+    )
     lines = [header, "-" * len(header)]
     for name, entry in benchmarks.items():
         for mode in MODES:
@@ -68,8 +75,12 @@ def format_benchmarks(benchmarks: Mapping[str, Any]) -> list[str]:
             if metrics is None:
                 continue
             first = name if mode == MODES[0] else ""
-            lines.append(f"{first:<{width}}  {mode:<8} {metrics.get('num_queries', ''):>7}" + "".join(
-                f" {format_number(metrics.get(c.key), c.digits):>{c.width}}" for c in columns))
+            lines.append(
+                f"{first:<{width}}  {mode:<8} {metrics.get('num_queries', ''):>7}"
+                + "".join(
+                    f" {format_number(metrics.get(c.key), c.digits):>{c.width}}" for c in columns
+                )
+            )
     return lines
 
 
@@ -78,12 +89,16 @@ def format_timings(timing_ms: Mapping[str, Mapping[str, float]]) -> list[str]:
     width = max([len("stage (ms)"), *(len(s) for s in timing_ms)])
     lines = [f"{'stage (ms)':<{width}} {'p50':>8} {'p95':>8}"]
     for stage, values in timing_ms.items():
-        lines.append(f"{stage:<{width}} {format_number(values.get('p50'), 1):>8} "
-                     f"{format_number(values.get('p95'), 1):>8}")
+        lines.append(
+            f"{stage:<{width}} {format_number(values.get('p50'), 1):>8} "
+            f"{format_number(values.get('p95'), 1):>8}"
+        )
     return lines
 
 
-def format_table(report: Mapping[str, Any], header: Callable[[Mapping[str, Any]], list[str]] | None = None) -> str:
+def format_table(
+    report: Mapping[str, Any], header: Callable[[Mapping[str, Any]], list[str]] | None = None
+) -> str:
     """The summary of an evaluation report (`viewfinder eval`'s, or `bench scale`'s, which
     holds the same `benchmarks` and `timing_ms`): `header(report)`'s lines when given, the
     benchmark table, a blank line, the timings."""
@@ -101,6 +116,8 @@ def eval_header(report: Mapping[str, Any]) -> list[str]:
     if index:
         parts.append(f"{index.get('images')} images ({index.get('backend')})")
     if s:
-        parts.append(f"{s.get('vocabulary_words')} words, verify {s.get('verify')}, matching {s.get('matching')}, "
-                     f"norm {s.get('norm')}, hamming {'on' if s.get('hamming') else 'off'}")
+        parts.append(
+            f"{s.get('vocabulary_words')} words, verify {s.get('verify')}, matching {s.get('matching')}, "
+            f"norm {s.get('norm')}, hamming {'on' if s.get('hamming') else 'off'}"
+        )
     return [", ".join(parts)] if parts else []

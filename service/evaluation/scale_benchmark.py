@@ -57,10 +57,20 @@ from viewfinder.indexer.thread_limits import one_thread
 from viewfinder.indexer.thumbnail import THUMBNAIL_QUALITY, make_thumbnail
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
-from viewfinder.service.evaluation.demo_collection import (DEMO_PHOTOS, DemoCollectionOptions, load_photo,
-                                                           random_homography)
-from viewfinder.service.evaluation.evaluate import (RANKING_LENGTH, benchmark_figures, query_features, run_queries,
-                                                   search_settings, stage_percentiles)
+from viewfinder.service.evaluation.demo_collection import (
+    DEMO_PHOTOS,
+    DemoCollectionOptions,
+    load_photo,
+    random_homography,
+)
+from viewfinder.service.evaluation.evaluate import (
+    RANKING_LENGTH,
+    benchmark_figures,
+    query_features,
+    run_queries,
+    search_settings,
+    stage_percentiles,
+)
 from viewfinder.service.evaluation.report_table import format_number, format_table
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
@@ -86,14 +96,25 @@ class DistractorOptions:
     """How the descriptor pool and the distractor images are made."""
 
     pool_views: int = 120  # random views of the demo photos extracted for the pool
-    pool_max_side: tuple[int, int] = (480, 1024)  # longest side of a pool view before warping, px range
+    pool_max_side: tuple[int, int] = (
+        480,
+        1024,
+    )  # longest side of a pool view before warping, px range
     pool_crop: float = 0.55  # smallest kept share of each side of a pool view's photo, ratio
     noise_sigma: float = 0.02  # Gaussian noise added to each drawn descriptor dimension
     # Distractor image sizes (width, height) px, one drawn per image.
-    image_sizes: tuple[tuple[int, int], ...] = ((1024, 768), (768, 1024), (1024, 683), (683, 1024),
-                                                (1024, 576), (800, 800))
+    image_sizes: tuple[tuple[int, int], ...] = (
+        (1024, 768),
+        (768, 1024),
+        (1024, 683),
+        (683, 1024),
+        (1024, 576),
+        (800, 800),
+    )
     keypoint_size: tuple[float, float] = (2.0, 60.0)  # range of the log-uniform keypoint size, px
-    thumbnail_quality: int = THUMBNAIL_QUALITY  # JPEG quality of the thumbnails (as `make_thumbnail`)
+    thumbnail_quality: int = (
+        THUMBNAIL_QUALITY  # JPEG quality of the thumbnails (as `make_thumbnail`)
+    )
     images_per_task: int = 25  # distractors generated per worker task
     # Distractors written per transaction: one posting row per distinct word of a batch, so
     # larger batches write fewer rows (8.3 against 11.6 ms per image at 1 000 against 200
@@ -133,8 +154,12 @@ class DistractorPool:
 
 
 # -- the pool ---------------------------------------------------------------------------
-def demo_pool_views(num_views: int, seed: int, options: DistractorOptions = DistractorOptions(),
-                    photos: Sequence[str] = DEMO_PHOTOS) -> Iterator[np.ndarray]:
+def demo_pool_views(
+    num_views: int,
+    seed: int,
+    options: DistractorOptions = DistractorOptions(),
+    photos: Sequence[str] = DEMO_PHOTOS,
+) -> Iterator[np.ndarray]:
     """`num_views` seeded views `(H, W, 3) uint8` BGR of the scikit-image photos: each a
     random crop, shrunk to a random size and warped by `random_homography`."""
     rng = np.random.default_rng([seed, 1])
@@ -148,15 +173,24 @@ def demo_pool_views(num_views: int, seed: int, options: DistractorOptions = Dist
         h, w = photo.shape[:2]
         cw, ch = (max(16, int(round(s * rng.uniform(options.pool_crop, 1.0)))) for s in (w, h))
         x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
-        view = photo[y0:y0 + ch, x0:x0 + cw]
+        view = photo[y0 : y0 + ch, x0 : x0 + cw]
         side = rng.uniform(*options.pool_max_side)
         factor = side / max(cw, ch)
-        view = cv2.resize(view, (max(16, round(cw * factor)), max(16, round(ch * factor))),
-                          interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+        view = cv2.resize(
+            view,
+            (max(16, round(cw * factor)), max(16, round(ch * factor))),
+            interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR,
+        )
         hom, size = random_homography(view.shape[1], view.shape[0], warp, rng)
         fill = tuple(int(c) for c in rng.integers(0, 256, 3))
-        yield cv2.warpPerspective(view, hom, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                  borderValue=fill)
+        yield cv2.warpPerspective(
+            view,
+            hom,
+            size,
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=fill,
+        )
 
 
 def _preview(data: bytes, side: int) -> np.ndarray | None:
@@ -170,19 +204,30 @@ def _preview(data: bytes, side: int) -> np.ndarray | None:
 NOISE_ROWS = 1 << 16
 
 
-def _pool_from(features: Sequence[Features], previews: Sequence[np.ndarray | None], source: str,
-               seed: int) -> DistractorPool:
+def _pool_from(
+    features: Sequence[Features], previews: Sequence[np.ndarray | None], source: str, seed: int
+) -> DistractorPool:
     kept = [(f, p) for f, p in zip(features, previews) if f.num_features > 0]
     if not kept:
         raise ValueError(f"the distractor pool ({source}) has no features")
     thumbs = tuple(p for _, p in kept if p is not None) or (np.full((192, 256, 3), 128, np.uint8),)
-    return DistractorPool(np.ascontiguousarray(np.concatenate([f.descriptors for f, _ in kept]), np.float32),
-                          np.array([f.num_features for f, _ in kept], np.int64), thumbs, source,
-                          np.random.default_rng([seed, 3]).standard_normal((NOISE_ROWS, 128), dtype=np.float32))
+    return DistractorPool(
+        np.ascontiguousarray(np.concatenate([f.descriptors for f, _ in kept]), np.float32),
+        np.array([f.num_features for f, _ in kept], np.int64),
+        thumbs,
+        source,
+        np.random.default_rng([seed, 3]).standard_normal((NOISE_ROWS, 128), dtype=np.float32),
+    )
 
 
-def demo_pool(seed: int, indexing: IndexingOptions, folder: Path, options: DistractorOptions = DistractorOptions(),
-              workers: int = 0, progress: bool = False) -> DistractorPool:
+def demo_pool(
+    seed: int,
+    indexing: IndexingOptions,
+    folder: Path,
+    options: DistractorOptions = DistractorOptions(),
+    workers: int = 0,
+    progress: bool = False,
+) -> DistractorPool:
     """The pool of the seeded demo-photo views, written as JPEGs under `folder` and
     extracted with `indexing` (the index's settings) in parallel."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -197,8 +242,14 @@ def demo_pool(seed: int, indexing: IndexingOptions, folder: Path, options: Distr
     return _pool_from_files(paths, indexing, workers, progress, DEMO_SOURCE, seed)
 
 
-def folder_pool(folder: Path, indexing: IndexingOptions, seed: int = 0, workers: int = 0, progress: bool = False,
-                exclude: frozenset[Path] = frozenset()) -> DistractorPool:
+def folder_pool(
+    folder: Path,
+    indexing: IndexingOptions,
+    seed: int = 0,
+    workers: int = 0,
+    progress: bool = False,
+    exclude: frozenset[Path] = frozenset(),
+) -> DistractorPool:
     """The pool of every image under `folder` (a user's unrelated photos). Raises
     ValueError when one of them is a benchmark image (`exclude`, resolved paths)."""
     paths = [p for _, p in find_images(folder)]
@@ -210,10 +261,18 @@ def folder_pool(folder: Path, indexing: IndexingOptions, seed: int = 0, workers:
     return _pool_from_files(paths, indexing, workers, progress, str(Path(folder).resolve()), seed)
 
 
-def _pool_from_files(paths: Sequence[Path], indexing: IndexingOptions, workers: int, progress: bool,
-                     source: str, seed: int) -> DistractorPool:
+def _pool_from_files(
+    paths: Sequence[Path],
+    indexing: IndexingOptions,
+    workers: int,
+    progress: bool,
+    source: str,
+    seed: int,
+) -> DistractorPool:
     features, previews = [], []
-    for path, (result, _) in zip(paths, extract_many(paths, indexing, workers, progress, desc="distractor pool")):
+    for path, (result, _) in zip(
+        paths, extract_many(paths, indexing, workers, progress, desc="distractor pool")
+    ):
         if isinstance(result, str):
             continue  # an unreadable photo is simply not in the pool
         features.append(result)
@@ -222,8 +281,9 @@ def _pool_from_files(paths: Sequence[Path], indexing: IndexingOptions, workers: 
 
 
 # -- one distractor -----------------------------------------------------------------------
-def distractor_features(rng: np.random.Generator, pool: DistractorPool,
-                        options: DistractorOptions = DistractorOptions()) -> Features:
+def distractor_features(
+    rng: np.random.Generator, pool: DistractorPool, options: DistractorOptions = DistractorOptions()
+) -> Features:
     """One distractor's features: `n` drawn from `pool.counts`, descriptors `(n, 128)
     float32` pool rows plus N(0, σ²) noise (σ times rows of `pool.noise`), clipped at 0 and
     renormalised to unit L2,
@@ -249,47 +309,83 @@ def distractor_features(rng: np.random.Generator, pool: DistractorPool,
     return Features(keypoints, d, int(width), int(height), 1.0)
 
 
-def distractor_thumbnail(rng: np.random.Generator, pool: DistractorPool, side: int,
-                         options: DistractorOptions = DistractorOptions()) -> bytes:
+def distractor_thumbnail(
+    rng: np.random.Generator,
+    pool: DistractorPool,
+    side: int,
+    options: DistractorOptions = DistractorOptions(),
+) -> bytes:
     """A JPEG of at most `side` px: a random crop of a pool preview, maybe mirrored, tinted."""
     image = pool.thumbnails[int(rng.integers(len(pool.thumbnails)))]
     h, w = image.shape[:2]
     ch, cw = max(1, int(h * rng.uniform(0.8, 1.0))), max(1, int(w * rng.uniform(0.8, 1.0)))
     y0, x0 = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
-    image = image[y0:y0 + ch, x0:x0 + cw]
+    image = image[y0 : y0 + ch, x0 : x0 + cw]
     if rng.random() < 0.5:
         image = image[:, ::-1]
-    image = cv2.multiply(np.ascontiguousarray(image), tuple(float(g) for g in rng.uniform(0.7, 1.3, 3)) + (0.0,),
-                         dtype=cv2.CV_8U)
+    image = cv2.multiply(
+        np.ascontiguousarray(image),
+        tuple(float(g) for g in rng.uniform(0.7, 1.3, 3)) + (0.0,),
+        dtype=cv2.CV_8U,
+    )
     scale = side / max(image.shape[:2])
     if scale < 1:
-        image = cv2.resize(image, (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale))),
-                           interpolation=cv2.INTER_AREA)
-    ok, data = cv2.imencode(".jpg", np.ascontiguousarray(image), [cv2.IMWRITE_JPEG_QUALITY, options.thumbnail_quality])
+        image = cv2.resize(
+            image,
+            (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale))),
+            interpolation=cv2.INTER_AREA,
+        )
+    ok, data = cv2.imencode(
+        ".jpg", np.ascontiguousarray(image), [cv2.IMWRITE_JPEG_QUALITY, options.thumbnail_quality]
+    )
     if not ok:
         raise OSError("cannot encode a distractor thumbnail")
     return data.tobytes()
 
 
-def distractor_entry(seed: int, i: int, pool: DistractorPool, tree: VocabularyTree, indexing: IndexingOptions,
-                     options: DistractorOptions = DistractorOptions()) -> NewImage:
+def distractor_entry(
+    seed: int,
+    i: int,
+    pool: DistractorPool,
+    tree: VocabularyTree,
+    indexing: IndexingOptions,
+    options: DistractorOptions = DistractorOptions(),
+) -> NewImage:
     """Distractor `i` of `seed`, quantised with `tree`, ready for `add_entries`."""
     rng = np.random.default_rng([seed, 2, i])
     features = distractor_features(rng, pool, options)
-    thumbnail = distractor_thumbnail(rng, pool, indexing.thumbnail_side, options) if indexing.thumbnails else None
-    return entry_from_features(distractor_id(seed, i), features, tree, thumbnail_jpeg=thumbnail,
-                               metadata={"distractor": True})
+    thumbnail = (
+        distractor_thumbnail(rng, pool, indexing.thumbnail_side, options)
+        if indexing.thumbnails
+        else None
+    )
+    return entry_from_features(
+        distractor_id(seed, i),
+        features,
+        tree,
+        thumbnail_jpeg=thumbnail,
+        metadata={"distractor": True},
+    )
 
 
 # -- generation in worker processes ---------------------------------------------------------
-_worker_state: tuple[int, DistractorPool, VocabularyTree, IndexingOptions, DistractorOptions] | None = None
+_worker_state: (
+    tuple[int, DistractorPool, VocabularyTree, IndexingOptions, DistractorOptions] | None
+) = None
 
 
-def _init_generator(seed: int, pool: DistractorPool, tree_bytes: bytes, indexing: IndexingOptions,
-                    options: DistractorOptions) -> None:
+def _init_generator(
+    seed: int,
+    pool: DistractorPool,
+    tree_bytes: bytes,
+    indexing: IndexingOptions,
+    options: DistractorOptions,
+) -> None:
     global _worker_state
     cv2.setNumThreads(1)  # one process per core already
-    one_thread(None)  # nor BLAS or OpenMP threads, for the worker's life: they would oversubscribe the cores
+    one_thread(
+        None
+    )  # nor BLAS or OpenMP threads, for the worker's life: they would oversubscribe the cores
     _worker_state = (seed, pool, VocabularyTree.from_bytes(tree_bytes), indexing, options)
 
 
@@ -299,20 +395,32 @@ def _generate(indices: Sequence[int]) -> list[NewImage]:
     return [distractor_entry(seed, i, pool, tree, indexing, options) for i in indices]
 
 
-def generate_distractors(indices: Sequence[int], seed: int, pool: DistractorPool, tree: VocabularyTree,
-                         indexing: IndexingOptions, options: DistractorOptions = DistractorOptions(),
-                         workers: int = 0) -> Iterator[list[NewImage]]:
+def generate_distractors(
+    indices: Sequence[int],
+    seed: int,
+    pool: DistractorPool,
+    tree: VocabularyTree,
+    indexing: IndexingOptions,
+    options: DistractorOptions = DistractorOptions(),
+    workers: int = 0,
+) -> Iterator[list[NewImage]]:
     """Entries of the distractors `indices`, in order, in groups of `images_per_task`,
     generated by `workers` processes (0 = one per core; 1 = in this process)."""
-    tasks = [list(indices[s:s + options.images_per_task]) for s in range(0, len(indices), options.images_per_task)]
+    tasks = [
+        list(indices[s : s + options.images_per_task])
+        for s in range(0, len(indices), options.images_per_task)
+    ]
     workers = workers or os.cpu_count() or 1
     if workers == 1 or len(tasks) <= 1:
         for task in tasks:
             yield [distractor_entry(seed, i, pool, tree, indexing, options) for i in task]
         return
     ctx = mp.get_context("spawn")  # no fork of a process holding database connections
-    with ctx.Pool(workers, initializer=_init_generator,
-                  initargs=(seed, pool, tree.to_bytes(), indexing, options)) as workers_pool:
+    with ctx.Pool(
+        workers,
+        initializer=_init_generator,
+        initargs=(seed, pool, tree.to_bytes(), indexing, options),
+    ) as workers_pool:
         yield from workers_pool.imap(_generate, tasks)
 
 
@@ -334,9 +442,16 @@ class DistractorSummary:
         return self.pool_seconds + self.generate_write_seconds + self.prepare_seconds
 
 
-def add_distractors(index: VisualIndex, indices: Sequence[int], pool: DistractorPool, seed: int,
-                    options: DistractorOptions, build: BuildOptions, progress: bool,
-                    summary: DistractorSummary) -> None:
+def add_distractors(
+    index: VisualIndex,
+    indices: Sequence[int],
+    pool: DistractorPool,
+    seed: int,
+    options: DistractorOptions,
+    build: BuildOptions,
+    progress: bool,
+    summary: DistractorSummary,
+) -> None:
     """Generate and write distractors `indices` in batches of `options.write_batch`."""
     tree = index.require_tree()
     start = time.perf_counter()
@@ -350,7 +465,9 @@ def add_distractors(index: VisualIndex, indices: Sequence[int], pool: Distractor
         summary.write_seconds += time.perf_counter() - t
         batch = []
 
-    for entries in generate_distractors(indices, seed, pool, tree, index.settings.indexing, options, build.workers):
+    for entries in generate_distractors(
+        indices, seed, pool, tree, index.settings.indexing, options, build.workers
+    ):
         batch.extend(entries)
         bar.update(len(entries))
         if len(batch) >= options.write_batch:
@@ -372,12 +489,17 @@ def table_sizes(store: IndexStore) -> tuple[dict[str, int], str]:
     with store.engine.connect() as conn:
         if conn.dialect.name == "sqlite":
             try:
-                pages = conn.exec_driver_sql("SELECT name, SUM(pgsize) FROM dbstat GROUP BY name").all()
+                pages = conn.exec_driver_sql(
+                    "SELECT name, SUM(pgsize) FROM dbstat GROUP BY name"
+                ).all()
             except Exception:  # noqa: BLE001 — SQLite built without SQLITE_ENABLE_DBSTAT_VTAB
                 pages = None
             if pages is not None:
-                owner = dict(conn.exec_driver_sql(
-                    "SELECT name, tbl_name FROM sqlite_master WHERE type IN ('table', 'index')").all())
+                owner = dict(
+                    conn.exec_driver_sql(
+                        "SELECT name, tbl_name FROM sqlite_master WHERE type IN ('table', 'index')"
+                    ).all()
+                )
                 sizes: dict[str, int] = {}
                 for name, size in pages:
                     table = owner.get(name, name)
@@ -387,8 +509,14 @@ def table_sizes(store: IndexStore) -> tuple[dict[str, int], str]:
         for table in schema_metadata.sorted_tables:
             blobs = [c for c in table.columns if isinstance(c.type, LargeBinary)]
             if blobs:
-                total = sum(int(conn.execute(select(func.coalesce(func.sum(func.length(c)), 0))).scalar_one())
-                            for c in blobs)
+                total = sum(
+                    int(
+                        conn.execute(
+                            select(func.coalesce(func.sum(func.length(c)), 0))
+                        ).scalar_one()
+                    )
+                    for c in blobs
+                )
                 sizes[table.name] = total
         return dict(sorted(sizes.items(), key=lambda kv: -kv[1])), "blob_lengths"
 
@@ -402,9 +530,15 @@ def peak_rss_mb() -> dict[str, float]:
 
 # -- the job --------------------------------------------------------------------------------
 def _config(benchmarks: Sequence[Benchmark], options: ScaleBenchmarkOptions) -> dict[str, Any]:
-    source = str(Path(options.distractor_images).resolve()) if options.distractor_images else DEMO_SOURCE
-    return {"benchmarks": [b.name for b in benchmarks], "num_distractors": options.num_distractors,
-            "seed": options.seed, "distractor_source": source}
+    source = (
+        str(Path(options.distractor_images).resolve()) if options.distractor_images else DEMO_SOURCE
+    )
+    return {
+        "benchmarks": [b.name for b in benchmarks],
+        "num_distractors": options.num_distractors,
+        "seed": options.seed,
+        "distractor_source": source,
+    }
 
 
 def _check_manifest(workdir: Path, config: dict[str, Any]) -> dict[str, Any]:
@@ -415,10 +549,15 @@ def _check_manifest(workdir: Path, config: dict[str, Any]) -> dict[str, Any]:
     manifest = json.loads(path.read_text())
     recorded = manifest.get("config", {})
     if recorded != config:
-        differ = ", ".join(f"{k} {recorded.get(k)!r} (asked {config[k]!r})" for k in config
-                           if recorded.get(k) != config[k])
-        raise ValueError(f"{workdir} holds a scale benchmark index built for another configuration: {differ}; "
-                         "use a new --workdir")
+        differ = ", ".join(
+            f"{k} {recorded.get(k)!r} (asked {config[k]!r})"
+            for k in config
+            if recorded.get(k) != config[k]
+        )
+        raise ValueError(
+            f"{workdir} holds a scale benchmark index built for another configuration: {differ}; "
+            "use a new --workdir"
+        )
     return manifest
 
 
@@ -426,9 +565,12 @@ def _write_manifest(workdir: Path, manifest: dict[str, Any]) -> None:
     (workdir / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2))
 
 
-def run_scale_benchmark(benchmark_paths: Sequence[Path], workdir: Path,
-                        options: ScaleBenchmarkOptions = ScaleBenchmarkOptions(),
-                        progress: bool = True) -> dict[str, Any]:
+def run_scale_benchmark(
+    benchmark_paths: Sequence[Path],
+    workdir: Path,
+    options: ScaleBenchmarkOptions = ScaleBenchmarkOptions(),
+    progress: bool = True,
+) -> dict[str, Any]:
     """Build (or reuse) the index of the benchmarks plus the distractors in `workdir`,
     run every query and return the report (`evaluate`'s layout plus sizes, build times and
     memory; see the module docstring)."""
@@ -448,16 +590,28 @@ def run_scale_benchmark(benchmark_paths: Sequence[Path], workdir: Path,
     with VisualIndex.create(workdir / INDEX_FILE) as index:
         others = sorted(index.live_image_ids() - expected)
         if others:
-            raise ValueError(f"the work folder's index holds {len(others)} other images (such as {others[0]!r}): "
-                             "another benchmark set, seed or number of distractors; use a new --workdir")
+            raise ValueError(
+                f"the work folder's index holds {len(others)} other images (such as {others[0]!r}): "
+                "another benchmark set, seed or number of distractors; use a new --workdir"
+            )
         manifest.setdefault("config", config)
         _write_manifest(workdir, manifest)
-        return _run(benchmarks, files, distractor_ids, expected, index, workdir, options, manifest, progress)
+        return _run(
+            benchmarks, files, distractor_ids, expected, index, workdir, options, manifest, progress
+        )
 
 
-def _run(benchmarks: list[Benchmark], files: list[tuple[str, Path]], distractor_ids: list[str], expected: set[str],
-         index: VisualIndex, workdir: Path, options: ScaleBenchmarkOptions, manifest: dict[str, Any],
-         progress: bool) -> dict[str, Any]:
+def _run(
+    benchmarks: list[Benchmark],
+    files: list[tuple[str, Path]],
+    distractor_ids: list[str],
+    expected: set[str],
+    index: VisualIndex,
+    workdir: Path,
+    options: ScaleBenchmarkOptions,
+    manifest: dict[str, Any],
+    progress: bool,
+) -> dict[str, Any]:
     store = index.store
     generation_before = store.generation()
     start = time.perf_counter()
@@ -472,39 +626,73 @@ def _run(benchmarks: list[Benchmark], files: list[tuple[str, Path]], distractor_
         indexing = index.settings.indexing
         if options.distractor_images:
             exclude = frozenset(p.resolve() for _, p in files)
-            pool = folder_pool(Path(options.distractor_images), indexing, options.seed, options.build.workers,
-                               progress, exclude)
+            pool = folder_pool(
+                Path(options.distractor_images),
+                indexing,
+                options.seed,
+                options.build.workers,
+                progress,
+                exclude,
+            )
         else:
-            pool = demo_pool(options.seed, indexing, workdir / "distractor-pool" / str(options.seed),
-                             options.distractors, options.build.workers, progress)
+            pool = demo_pool(
+                options.seed,
+                indexing,
+                workdir / "distractor-pool" / str(options.seed),
+                options.distractors,
+                options.build.workers,
+                progress,
+            )
         distractors.pool_seconds = time.perf_counter() - t
         distractors.pool_images = int(pool.counts.size)
-        distractors.pool_feature_counts = {"min": int(pool.counts.min()), "median": float(np.median(pool.counts)),
-                                           "max": int(pool.counts.max())}
-        add_distractors(index, missing, pool, options.seed, options.distractors, options.build, progress,
-                        distractors)
+        distractors.pool_feature_counts = {
+            "min": int(pool.counts.min()),
+            "median": float(np.median(pool.counts)),
+            "max": int(pool.counts.max()),
+        }
+        add_distractors(
+            index,
+            missing,
+            pool,
+            options.seed,
+            options.distractors,
+            options.build,
+            progress,
+            distractors,
+        )
     if index.needs_prepare():
         t = time.perf_counter()
         index.prepare()
         distractors.prepare_seconds = time.perf_counter() - t
     live = index.live_image_ids()
     if live != expected:
-        raise ValueError(f"the work folder's index holds {len(live)} images, not the {len(expected)} expected; "
-                         "use a new --workdir")
+        raise ValueError(
+            f"the work folder's index holds {len(live)} images, not the {len(expected)} expected; "
+            "use a new --workdir"
+        )
     built_now = store.generation() != generation_before
     if built_now:
-        manifest["build"] = _build_record(build_summary, benchmark_seconds, distractors, len(missing))
+        manifest["build"] = _build_record(
+            build_summary, benchmark_seconds, distractors, len(missing)
+        )
         _write_manifest(workdir, manifest)
 
     tree = index.require_tree()
-    features = query_features(benchmarks, workdir, index.settings.indexing, options.build.workers, progress)
+    features = query_features(
+        benchmarks, workdir, index.settings.indexing, options.build.workers, progress
+    )
     outcomes = run_queries(benchmarks, index, features, options.search, progress)
 
-    report: dict[str, Any] = {"benchmarks": benchmark_figures(benchmarks, outcomes), "settings": {
-        **search_settings(options.search, tree),
-        "num_distractors": len(distractor_ids), "seed": options.seed,
-        "distractor_source": manifest["config"]["distractor_source"],
-        "noise_sigma": options.distractors.noise_sigma}}
+    report: dict[str, Any] = {
+        "benchmarks": benchmark_figures(benchmarks, outcomes),
+        "settings": {
+            **search_settings(options.search, tree),
+            "num_distractors": len(distractor_ids),
+            "seed": options.seed,
+            "distractor_source": manifest["config"]["distractor_source"],
+            "noise_sigma": options.distractors.noise_sigma,
+        },
+    }
     all_rows = [o for rows in outcomes.values() for o in rows]
     report["timing_ms"] = stage_percentiles(all_rows)
 
@@ -512,33 +700,56 @@ def _run(benchmarks: list[Benchmark], files: list[tuple[str, Path]], distractor_
     size = store.size_bytes()
     tables, method = table_sizes(store)
     total = size if size is not None else sum(tables.values())
-    report["index"] = {"images": num_images, "bytes": size,
-                       "bytes_per_image": (size / max(num_images, 1)) if size else None,
-                       "built_now": build_summary.indexed + distractors.added, "failed": build_summary.failed}
+    report["index"] = {
+        "images": num_images,
+        "bytes": size,
+        "bytes_per_image": (size / max(num_images, 1)) if size else None,
+        "built_now": build_summary.indexed + distractors.added,
+        "failed": build_summary.failed,
+    }
     report["num_images"] = num_images
     report["num_benchmark_images"] = len(files)
     report["num_distractors"] = len(distractor_ids)
-    report["index_bytes"] = {"total": total, "tables": tables, "method": method,
-                             "unaccounted": total - sum(tables.values()) if method == "dbstat" else None}
-    report["bytes_per_image"] = {"total": total / max(num_images, 1),
-                                 "tables": {k: v / max(num_images, 1) for k, v in tables.items()}}
+    report["index_bytes"] = {
+        "total": total,
+        "tables": tables,
+        "method": method,
+        "unaccounted": total - sum(tables.values()) if method == "dbstat" else None,
+    }
+    report["bytes_per_image"] = {
+        "total": total / max(num_images, 1),
+        "tables": {k: v / max(num_images, 1) for k, v in tables.items()},
+    }
     report["build_seconds"] = _build_seconds(manifest.get("build"), built_now)
     report["peak_rss_mb"] = peak_rss_mb()
     return report
 
 
-def _build_record(build_summary: Any, benchmark_seconds: float, distractors: DistractorSummary,
-                  num_added: int) -> dict[str, Any]:
-    return {"benchmark_images": {"seconds": benchmark_seconds, "trained": build_summary.trained,
-                                 "indexed": build_summary.indexed},
-            "distractors": {"seconds": distractors.seconds, "added": num_added,
-                            "pool_images": distractors.pool_images, "pool_seconds": distractors.pool_seconds,
-                            "pool_feature_counts": distractors.pool_feature_counts,
-                            "generate_write_seconds": distractors.generate_write_seconds,
-                            "write_seconds": distractors.write_seconds,
-                            "prepare_seconds": distractors.prepare_seconds,
-                            "images_per_s": (num_added / distractors.generate_write_seconds
-                                             if num_added and distractors.generate_write_seconds else None)}}
+def _build_record(
+    build_summary: Any, benchmark_seconds: float, distractors: DistractorSummary, num_added: int
+) -> dict[str, Any]:
+    return {
+        "benchmark_images": {
+            "seconds": benchmark_seconds,
+            "trained": build_summary.trained,
+            "indexed": build_summary.indexed,
+        },
+        "distractors": {
+            "seconds": distractors.seconds,
+            "added": num_added,
+            "pool_images": distractors.pool_images,
+            "pool_seconds": distractors.pool_seconds,
+            "pool_feature_counts": distractors.pool_feature_counts,
+            "generate_write_seconds": distractors.generate_write_seconds,
+            "write_seconds": distractors.write_seconds,
+            "prepare_seconds": distractors.prepare_seconds,
+            "images_per_s": (
+                num_added / distractors.generate_write_seconds
+                if num_added and distractors.generate_write_seconds
+                else None
+            ),
+        },
+    }
 
 
 def _build_seconds(record: dict[str, Any] | None, built_now: bool) -> dict[str, Any]:
@@ -547,10 +758,15 @@ def _build_seconds(record: dict[str, Any] | None, built_now: bool) -> dict[str, 
         return {"built_now": built_now}
     bench, dis = record["benchmark_images"]["seconds"], record["distractors"]["seconds"]
     total = bench + dis
-    return {"total": total, "benchmark_images": bench, "distractors": dis,
-            "distractor_share": dis / total if total else None, "built_now": built_now,
-            "trained_vocabulary": record["benchmark_images"]["trained"],
-            "detail": record}
+    return {
+        "total": total,
+        "benchmark_images": bench,
+        "distractors": dis,
+        "distractor_share": dis / total if total else None,
+        "built_now": built_now,
+        "trained_vocabulary": record["benchmark_images"]["trained"],
+        "detail": record,
+    }
 
 
 # -- the summary ----------------------------------------------------------------------------
@@ -562,25 +778,34 @@ def format_summary(report: dict[str, Any]) -> str:
     """A one-screen text summary of `report`: the table of `viewfinder eval`
     (`viewfinder.service.evaluation.report_table`), then sizes, build times and memory."""
     s = report["settings"]
-    lines = [format_table(report, lambda r: [
-        f"{r['num_images']} images ({r['num_benchmark_images']} benchmark + {r['num_distractors']} distractors, "
-        f"seed {s['seed']}), {s['vocabulary_words']} words, verify {s['verify']}, matching {s['matching']}"])]
+    lines = [
+        format_table(
+            report,
+            lambda r: [
+                f"{r['num_images']} images ({r['num_benchmark_images']} benchmark + {r['num_distractors']} distractors, "
+                f"seed {s['seed']}), {s['vocabulary_words']} words, verify {s['verify']}, matching {s['matching']}"
+            ],
+        )
+    ]
     per = report["bytes_per_image"]
-    lines.append(f"index {report['index_bytes']['total'] / 2**20:.1f} MiB, {per['total'] / 1024:.1f} KiB per image "
-                 f"({report['index_bytes']['method']}): " + ", ".join(
-                     f"{k} {v / 1024:.1f}" for k, v in per["tables"].items() if v >= 1))
+    lines.append(
+        f"index {report['index_bytes']['total'] / 2**20:.1f} MiB, {per['total'] / 1024:.1f} KiB per image "
+        f"({report['index_bytes']['method']}): "
+        + ", ".join(f"{k} {v / 1024:.1f}" for k, v in per["tables"].items() if v >= 1)
+    )
     b = report["build_seconds"]
     if "total" in b:
         d = b["detail"]["distractors"]
-        lines.append(f"build {b['total']:.0f} s: benchmark images {b['benchmark_images']:.0f} s "
-                     f"(vocabulary trained: {b['trained_vocabulary']}), distractors {b['distractors']:.0f} s "
-                     f"({_fmt(b['distractor_share'], 2)} of it; pool {d['pool_seconds']:.0f} s, "
-                     f"{_fmt(d['images_per_s'], 1)} img/s generated and written, of which writing "
-                     f"{d['write_seconds']:.0f} s, prepare {d['prepare_seconds']:.0f} s)"
-                     + ("" if b["built_now"] else " — index reused"))
+        lines.append(
+            f"build {b['total']:.0f} s: benchmark images {b['benchmark_images']:.0f} s "
+            f"(vocabulary trained: {b['trained_vocabulary']}), distractors {b['distractors']:.0f} s "
+            f"({_fmt(b['distractor_share'], 2)} of it; pool {d['pool_seconds']:.0f} s, "
+            f"{_fmt(d['images_per_s'], 1)} img/s generated and written, of which writing "
+            f"{d['write_seconds']:.0f} s, prepare {d['prepare_seconds']:.0f} s)"
+            + ("" if b["built_now"] else " — index reused")
+        )
     else:
         lines.append("build: index reused (no build record)")
     rss = report["peak_rss_mb"]
     lines.append(f"peak RSS {rss['self']:.0f} MB (largest worker {rss['largest_child']:.0f} MB)")
     return "\n".join(lines)
-

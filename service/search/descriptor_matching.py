@@ -114,7 +114,7 @@ def match_descriptors(
     cells = np.intersect1d(q_sorted, d_sorted)
     q_lo, q_hi = np.searchsorted(q_sorted, cells), np.searchsorted(q_sorted, cells, "right")
     d_lo, d_hi = np.searchsorted(d_sorted, cells), np.searchsorted(d_sorted, cells, "right")
-    ratio_sq = options.ratio ** 2
+    ratio_sq = options.ratio**2
     found_q, found_d, found_dist = [], [], []
     for a, b, c, e in zip(q_lo.tolist(), q_hi.tolist(), d_lo.tolist(), d_hi.tolist()):
         if b - a < 2:  # no second neighbour: the ratio test cannot pass

@@ -40,7 +40,9 @@ class ExpansionOptions:
             raise ValueError(f"expansion margin must be non-negative, got {self.margin}")
 
 
-def features_in_view(db_keypoints: np.ndarray, query_from_db: np.ndarray, view: Roi, margin: float = 0.0) -> np.ndarray:
+def features_in_view(
+    db_keypoints: np.ndarray, query_from_db: np.ndarray, view: Roi, margin: float = 0.0
+) -> np.ndarray:
     """Indices `(K,) int64` of the database features whose position (`db_keypoints[:, :2]`,
     `(M, ≥2)` database pixels) `query_from_db` `(3, 3)` maps inside `view`, the part of
     the query searched (`(x0, y0, x1, y1)` query pixels: the region, or the whole photo),
@@ -51,8 +53,12 @@ def features_in_view(db_keypoints: np.ndarray, query_from_db: np.ndarray, view: 
     xy = project_points(query_from_db, np.asarray(db_keypoints)[:, :2])
     dx, dy = margin * (x1 - x0), margin * (y1 - y0)
     with np.errstate(invalid="ignore"):
-        inside = ((xy[:, 0] >= x0 - dx) & (xy[:, 0] < x1 + dx)
-                  & (xy[:, 1] >= y0 - dy) & (xy[:, 1] < y1 + dy))
+        inside = (
+            (xy[:, 0] >= x0 - dx)
+            & (xy[:, 0] < x1 + dx)
+            & (xy[:, 1] >= y0 - dy)
+            & (xy[:, 1] < y1 + dy)
+        )
     return np.flatnonzero(inside)
 
 

@@ -153,8 +153,13 @@ def _vote(
     return _Votes(bins=keys, bin_counts=np.bincount(keys), match_index=index, width_px=width_px)
 
 
-def pose_peak(query_keypoints: np.ndarray, db_keypoints: np.ndarray, matches: np.ndarray,
-              db_size: tuple[float, float], options: HoughOptions = HoughOptions()) -> np.ndarray:
+def pose_peak(
+    query_keypoints: np.ndarray,
+    db_keypoints: np.ndarray,
+    matches: np.ndarray,
+    db_size: tuple[float, float],
+    options: HoughOptions = HoughOptions(),
+) -> np.ndarray:
     """The tentative matches in the fullest bin of the 4-D pose histogram of
     :func:`verify_hough` (16 votes per match, at most one per bin): the most matches that
     agree on one similarity pose within a bin's widths. Their number is a cheap bound to
@@ -174,8 +179,12 @@ def pose_peak(query_keypoints: np.ndarray, db_keypoints: np.ndarray, matches: np
     matches = np.asarray(matches).reshape(-1, 2)
     if not len(matches):
         return np.zeros(0, np.int64)
-    votes = _vote(np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]],
-                  np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]], db_size, options)
+    votes = _vote(
+        np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]],
+        np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]],
+        db_size,
+        options,
+    )
     if not votes.bin_counts.size:
         return np.zeros(0, np.int64)
     in_peak = np.flatnonzero(votes.bins == int(np.argmax(votes.bin_counts)))

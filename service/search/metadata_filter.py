@@ -43,7 +43,9 @@ class MetadataFilter:
 
     def matches(self, metadata: Mapping[str, Any]) -> bool:
         """Whether every term holds for `metadata` (see the module's docstring)."""
-        return all(key in metadata and scalar_text(metadata[key]) == value for key, value in self.terms)
+        return all(
+            key in metadata and scalar_text(metadata[key]) == value for key, value in self.terms
+        )
 
 
 def parse_filter(terms: Iterable[str]) -> MetadataFilter:
@@ -53,8 +55,12 @@ def parse_filter(terms: Iterable[str]) -> MetadataFilter:
     for term in terms:
         key, colon, value = term.partition(":")
         if not colon or not key:
-            raise FilterError(f"filter {term!r} is not key:value (a non-empty key, then ':', then the value)")
+            raise FilterError(
+                f"filter {term!r} is not key:value (a non-empty key, then ':', then the value)"
+            )
         parsed.append((key, value))
     if len(parsed) > MAX_FILTER_TERMS:
-        raise FilterError(f"at most {MAX_FILTER_TERMS} filter terms are accepted, got {len(parsed)}")
+        raise FilterError(
+            f"at most {MAX_FILTER_TERMS} filter terms are accepted, got {len(parsed)}"
+        )
     return MetadataFilter(tuple(parsed))

@@ -47,12 +47,20 @@ class QueryTerms:
     @property
     def view(self) -> Roi:
         """The part of the query searched, `(x0, y0, x1, y1)` query pixels."""
-        return self.region if self.region is not None else (0.0, 0.0, float(self.width), float(self.height))
+        return (
+            self.region
+            if self.region is not None
+            else (0.0, 0.0, float(self.width), float(self.height))
+        )
 
     @property
     def ranking_words(self) -> np.ndarray:
         """The words the query ranks with: its own, then those of multiple assignment."""
-        return self.words if self.extra_words is None else np.concatenate([self.words, self.extra_words])
+        return (
+            self.words
+            if self.extra_words is None
+            else np.concatenate([self.words, self.extra_words])
+        )
 
     @property
     def ranking_signatures(self) -> np.ndarray | None:
@@ -77,7 +85,9 @@ def detection_scale(width: int, height: int, max_side: int) -> float:
     return max(1, round(width * max_side / longest)) / width
 
 
-def indexed_image_terms(reader: IndexReader, pk: int, record: ImageRecord, max_side: int) -> QueryTerms | None:
+def indexed_image_terms(
+    reader: IndexReader, pk: int, record: ImageRecord, max_side: int
+) -> QueryTerms | None:
     """The terms of the indexed image `pk` (its `record`), read through `reader`; None when
     its keypoints are not stored. Its signatures come later, from its postings
     (`signatures_in_postings`)."""
@@ -86,17 +96,39 @@ def indexed_image_terms(reader: IndexReader, pk: int, record: ImageRecord, max_s
         return None
     geometry, words = stored
     codes = reader.descriptor_codes([pk]).get(pk)
-    return QueryTerms(geometry, words, None, record.width, record.height,
-                      detection_scale(record.width, record.height, max_side), codes=codes, own_pk=pk)
+    return QueryTerms(
+        geometry,
+        words,
+        None,
+        record.width,
+        record.height,
+        detection_scale(record.width, record.height, max_side),
+        codes=codes,
+        own_pk=pk,
+    )
 
 
-def features_terms(features: Features, words: np.ndarray, signatures: np.ndarray | None,
-                   extra_words: np.ndarray | None = None, extra_signatures: np.ndarray | None = None,
-                   region: Roi | None = None) -> QueryTerms:
+def features_terms(
+    features: Features,
+    words: np.ndarray,
+    signatures: np.ndarray | None,
+    extra_words: np.ndarray | None = None,
+    extra_signatures: np.ndarray | None = None,
+    region: Roi | None = None,
+) -> QueryTerms:
     """The terms of an upload's `features` (those inside `region`, when given), quantised to `words`."""
-    return QueryTerms(features.keypoints, words, signatures, features.width, features.height, features.scale,
-                      descriptors=features.descriptors, extra_words=extra_words, extra_signatures=extra_signatures,
-                      region=region)
+    return QueryTerms(
+        features.keypoints,
+        words,
+        signatures,
+        features.width,
+        features.height,
+        features.scale,
+        descriptors=features.descriptors,
+        extra_words=extra_words,
+        extra_signatures=extra_signatures,
+        region=region,
+    )
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from viewfinder.service.search.geometry import Verification, is_plausible, refine_homography, reprojection_errors
+from viewfinder.service.search.geometry import (
+    Verification,
+    is_plausible,
+    refine_homography,
+    reprojection_errors,
+)
 
 RANSAC_MODELS = ("homography", "affine")
 
@@ -100,7 +105,9 @@ def verify_ransac(
     db_xy = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1], :2]
     query_from_db = _robust_fit(options.model, db_xy, query_xy, db_size, options)
     if query_from_db is None and options.model == "homography" and options.affine_fallback:
-        seed = np.arange(num_matches) if fallback_seed is None else np.asarray(fallback_seed, np.int64)
+        seed = (
+            np.arange(num_matches) if fallback_seed is None else np.asarray(fallback_seed, np.int64)
+        )
         if seed.size >= 3:
             query_from_db = _robust_fit("affine", db_xy[seed], query_xy[seed], db_size, options)
     if query_from_db is None:
@@ -117,18 +124,34 @@ def verify_ransac(
     )
 
 
-def _robust_fit(model: str, db_xy: np.ndarray, query_xy: np.ndarray, db_size: tuple[float, float],
-                options: RansacOptions) -> np.ndarray | None:
+def _robust_fit(
+    model: str,
+    db_xy: np.ndarray,
+    query_xy: np.ndarray,
+    db_size: tuple[float, float],
+    options: RansacOptions,
+) -> np.ndarray | None:
     """The plausible `(3, 3)` query_from_db that OpenCV's robust estimator fits to the
     `(K, 2)` point pairs with a `model` ("homography" or "affine"), or None."""
     try:
         if model == "homography":
-            fitted, _ = cv2.findHomography(db_xy, query_xy, options.method, options.threshold_px,
-                                           maxIters=options.max_iters, confidence=options.confidence)
+            fitted, _ = cv2.findHomography(
+                db_xy,
+                query_xy,
+                options.method,
+                options.threshold_px,
+                maxIters=options.max_iters,
+                confidence=options.confidence,
+            )
         else:
-            affine, _ = cv2.estimateAffine2D(db_xy, query_xy, method=options.method,
-                                             ransacReprojThreshold=options.threshold_px,
-                                             maxIters=options.max_iters, confidence=options.confidence)
+            affine, _ = cv2.estimateAffine2D(
+                db_xy,
+                query_xy,
+                method=options.method,
+                ransacReprojThreshold=options.threshold_px,
+                maxIters=options.max_iters,
+                confidence=options.confidence,
+            )
             fitted = None if affine is None else np.vstack([affine, [0.0, 0.0, 1.0]])
     except cv2.error:
         # Degenerate input (for example all points coincident) is an expected failure.

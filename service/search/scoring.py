@@ -92,7 +92,9 @@ class ScoringOptions:
         if not self.tfidf_weight >= 0:
             raise ValueError(f"tfidf_weight must be non-negative, got {self.tfidf_weight}")
         if self.multiple_assignment < 1 or not self.assignment_ratio >= 1:
-            raise ValueError("multiple_assignment must be at least 1 and assignment_ratio at least 1")
+            raise ValueError(
+                "multiple_assignment must be at least 1 and assignment_ratio at least 1"
+            )
         if self.max_postings < 0:
             raise ValueError(f"max_postings must be non-negative, got {self.max_postings}")
 
@@ -121,8 +123,9 @@ class Ranking:
         return cls(np.zeros(0, np.int64), np.zeros(0), num_postings)
 
 
-def query_vector(query_words: np.ndarray, idf_of_word: np.ndarray, weighting: WeightingOptions,
-                 norm: Norm) -> QueryVector:
+def query_vector(
+    query_words: np.ndarray, idf_of_word: np.ndarray, weighting: WeightingOptions, norm: Norm
+) -> QueryVector:
     """The normalised query vector of `(N,)` visual words under the `(num_words,)` idf."""
     words, tf = bag_of_words(query_words)
     word_idf = np.asarray(idf_of_word, np.float64)[words] if words.size else np.zeros(0)
@@ -152,9 +155,16 @@ def within_budget(query: QueryVector, num_images: int, max_postings: int) -> Que
     return QueryVector(query.words[keep], query.idf[keep], query.weights[keep])
 
 
-def score_postings(query: QueryVector, word_index: np.ndarray, image_pks: np.ndarray, tfs: np.ndarray,
-                   norms: np.ndarray, alive: np.ndarray, weighting: WeightingOptions,
-                   norm: Norm) -> np.ndarray:
+def score_postings(
+    query: QueryVector,
+    word_index: np.ndarray,
+    image_pks: np.ndarray,
+    tfs: np.ndarray,
+    norms: np.ndarray,
+    alive: np.ndarray,
+    weighting: WeightingOptions,
+    norm: Norm,
+) -> np.ndarray:
     """Scores of every image from the postings of the query's words.
 
     `word_index`, `image_pks`, `tfs` `(P,)` are the postings (see `read_postings`;
@@ -173,15 +183,28 @@ def score_postings(query: QueryVector, word_index: np.ndarray, image_pks: np.nda
         scores = np.divide(scores, norms, out=np.zeros(size), where=norms > 0)
     else:
         image_norms = norms[image_pks]
-        db_weight = np.divide(db_weight, image_norms, out=np.zeros_like(db_weight), where=image_norms > 0)
-        scores = np.bincount(image_pks, np.minimum(query.weights[word_index], db_weight), minlength=size)
+        db_weight = np.divide(
+            db_weight, image_norms, out=np.zeros_like(db_weight), where=image_norms > 0
+        )
+        scores = np.bincount(
+            image_pks, np.minimum(query.weights[word_index], db_weight), minlength=size
+        )
     return np.where(alive, scores[:size], 0.0)
 
 
-def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatures: np.ndarray,
-                  word_index: np.ndarray, image_pks: np.ndarray, tfs: np.ndarray, signatures: np.ndarray,
-                  norms: np.ndarray, alive: np.ndarray, weighting: WeightingOptions,
-                  options: ScoringOptions = ScoringOptions()) -> np.ndarray:
+def score_hamming(
+    query: QueryVector,
+    feature_words: np.ndarray,
+    feature_signatures: np.ndarray,
+    word_index: np.ndarray,
+    image_pks: np.ndarray,
+    tfs: np.ndarray,
+    signatures: np.ndarray,
+    norms: np.ndarray,
+    alive: np.ndarray,
+    weighting: WeightingOptions,
+    options: ScoringOptions = ScoringOptions(),
+) -> np.ndarray:
     """Hamming-embedding scores of every image plus `options.tfidf_weight` times their
     tf-idf cosine (see the module docstring), in one pass over the postings.
 
@@ -231,19 +254,25 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
         # The posting of each occurrence: one int32 per occurrence, written once, so that
         # mapping the passing pairs back to their postings is a gather.
         posting_of = np.repeat(np.arange(num_postings, dtype=np.int32), tfs)
-        run_occurrences = np.diff(np.r_[np.searchsorted(posting_of, run_start), posting_of.size]).astype(np.int64)
+        run_occurrences = np.diff(
+            np.r_[np.searchsorted(posting_of, run_start), posting_of.size]
+        ).astype(np.int64)
     run_first_occurrence = np.cumsum(run_occurrences) - run_occurrences
     # Per posting: the tf-idf share first; the posting's votes are added to it below.
     if options.tfidf_weight:
-        tf_weight = term_weights(np.arange(max(int(tfs.max()), 1) + 1), weighting)  # f(tf) by lookup
+        tf_weight = term_weights(
+            np.arange(max(int(tfs.max()), 1) + 1), weighting
+        )  # f(tf) by lookup
         word_share = options.tfidf_weight * query.weights * query.idf
         posting_weight = np.repeat(word_share[run_word] * tf_weight[1], run_postings)
         if multiple is not None:
             posting_weight[multiple] = word_share[word_index[multiple]] * tf_weight[tfs[multiple]]
     else:
         posting_weight = np.zeros(num_postings)
-    vote_of_distance = np.exp(-(np.arange(options.hamming_threshold + 1) / options.hamming_sigma) ** 2)
-    word_vote = query.idf ** 2 / query_norm
+    vote_of_distance = np.exp(
+        -((np.arange(options.hamming_threshold + 1) / options.hamming_sigma) ** 2)
+    )
+    word_vote = query.idf**2 / query_norm
     # With inter-image burstiness the votes of each (query feature, posting) pair are kept
     # until every level is done, to count the images each query feature votes in.
     pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (posting, vote, feature)
@@ -265,12 +294,16 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
             if options.burstiness:
                 vote /= np.sqrt(np.diff(np.r_[first, posting.size]))
             if options.inter_burstiness:  # the entries of each run, now one per posting
-                per_run = np.diff(np.r_[np.searchsorted(first, np.cumsum(per_run) - per_run), first.size])
+                per_run = np.diff(
+                    np.r_[np.searchsorted(first, np.cumsum(per_run) - per_run), first.size]
+                )
             posting = posting[first]
         if not options.inter_burstiness:
             posting_weight[posting] += vote  # one entry per posting at a level
             return
-        feature = np.repeat(by_word[np.minimum(word_start[run_word] + level, by_word.size - 1)], per_run)
+        feature = np.repeat(
+            by_word[np.minimum(word_start[run_word] + level, by_word.size - 1)], per_run
+        )
         pending.append((posting, vote, feature))
 
     threshold = options.hamming_threshold
@@ -289,10 +322,15 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
     for k in range(1, int(per_word.max())):
         runs = runs[per_word[run_word[runs]] > k]
         length = run_occurrences[runs]
-        occurrence = np.arange(int(length.sum())) + np.repeat(run_first_occurrence[runs] - (np.cumsum(length) - length),
-                                                              length)
-        query_signature = np.repeat(feature_signatures[by_word[word_start[run_word[runs]] + k]], length)
-        distance = np.bitwise_count(np.bitwise_xor(signatures[occurrence], query_signature, out=query_signature))
+        occurrence = np.arange(int(length.sum())) + np.repeat(
+            run_first_occurrence[runs] - (np.cumsum(length) - length), length
+        )
+        query_signature = np.repeat(
+            feature_signatures[by_word[word_start[run_word[runs]] + k]], length
+        )
+        distance = np.bitwise_count(
+            np.bitwise_xor(signatures[occurrence], query_signature, out=query_signature)
+        )
         close = np.flatnonzero(distance <= threshold)
         add_votes(occurrence[close], distance[close], k)
     if pending:
@@ -306,7 +344,12 @@ def score_hamming(query: QueryVector, feature_words: np.ndarray, feature_signatu
         voted_in = np.bincount(feature[live], minlength=feature_words.size)
         feature_idf = np.log(images / np.maximum(voted_in, 1))
         word_idf = query.idf[feature_words[feature]]
-        scale = np.divide(np.maximum(feature_idf[feature], 0.0), word_idf, out=np.zeros(vote.size), where=word_idf > 0)
+        scale = np.divide(
+            np.maximum(feature_idf[feature], 0.0),
+            word_idf,
+            out=np.zeros(vote.size),
+            where=word_idf > 0,
+        )
         posting_weight += np.bincount(posting, vote * scale, minlength=num_postings)
     scores = np.bincount(image_pks, posting_weight, minlength=size)[:size]
     return np.divide(scores, norms, out=np.zeros(size), where=(norms > 0) & alive)

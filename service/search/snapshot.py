@@ -59,7 +59,9 @@ def _read_only(*arrays: np.ndarray) -> None:
         a.setflags(write=False)
 
 
-def load_snapshot(reader: IndexReader, num_words: int, previous: IndexSnapshot | None = None) -> IndexSnapshot:
+def load_snapshot(
+    reader: IndexReader, num_words: int, previous: IndexSnapshot | None = None
+) -> IndexSnapshot:
     """The snapshot of the index as `reader` sees it, reusing `previous` when it can.
 
     From `previous`, only images added after its largest pk and deletions after its
@@ -76,7 +78,9 @@ def load_snapshot(reader: IndexReader, num_words: int, previous: IndexSnapshot |
         return previous
     # A `previous` newer than the reader (published by a later transaction) cannot be
     # rolled back incrementally: read everything.
-    incremental = previous is not None and previous.epoch == epoch and previous.generation < generation
+    incremental = (
+        previous is not None and previous.epoch == epoch and previous.generation < generation
+    )
     if previous is None or not incremental:
         weighting = reader.stored_weighting()
         idf = idf_or_uniform(weighting, num_words)
@@ -91,7 +95,11 @@ def load_snapshot(reader: IndexReader, num_words: int, previous: IndexSnapshot |
     size = max(alive.size, int(rows.pks.max(initial=0)) + 1)
     new_l1, new_l2, new_alive = np.zeros(size), np.zeros(size), np.zeros(size, bool)
     new_l1[: alive.size], new_l2[: alive.size], new_alive[: alive.size] = norm_l1, norm_l2, alive
-    new_l1[rows.pks], new_l2[rows.pks], new_alive[rows.pks] = rows.norm_l1, rows.norm_l2, ~rows.deleted
+    new_l1[rows.pks], new_l2[rows.pks], new_alive[rows.pks] = (
+        rows.norm_l1,
+        rows.norm_l2,
+        ~rows.deleted,
+    )
     if previous is not None and incremental:
         deleted = reader.deleted_since(previous.generation)
         new_alive[deleted[deleted < size]] = False

@@ -14,15 +14,32 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from viewfinder.service.search.descriptor_matching import DescriptorMatchingOptions
-from viewfinder.service.search.geometry import (PlausibilityOptions, Verification, is_plausible, project_outline,
-                              project_points, refine_homography, reprojection_errors)
+from viewfinder.service.search.geometry import (
+    PlausibilityOptions,
+    Verification,
+    is_plausible,
+    project_outline,
+    project_points,
+    refine_homography,
+    reprojection_errors,
+)
 from viewfinder.service.search.hough import HoughOptions, pose_peak, verify_hough
 from viewfinder.service.search.matching import MatchingOptions, tentative_matches
 from viewfinder.service.search.ransac import RansacOptions, verify_ransac
 
-__all__ = ["PlausibilityOptions", "VERIFICATION_METHODS", "Verification", "VerificationOptions",
-           "is_plausible", "project_outline", "project_points", "refine_homography",
-           "reprojection_errors", "verify", "verify_matches"]
+__all__ = [
+    "PlausibilityOptions",
+    "VERIFICATION_METHODS",
+    "Verification",
+    "VerificationOptions",
+    "is_plausible",
+    "project_outline",
+    "project_points",
+    "refine_homography",
+    "reprojection_errors",
+    "verify",
+    "verify_matches",
+]
 
 
 @dataclass(frozen=True)
@@ -32,7 +49,9 @@ class VerificationOptions:
     # How tentative matches are formed from shared visual words.
     matching: MatchingOptions = field(default_factory=MatchingOptions)
     # How they are formed from descriptor codes, when the index keeps them.
-    descriptor_matching: DescriptorMatchingOptions = field(default_factory=DescriptorMatchingOptions)
+    descriptor_matching: DescriptorMatchingOptions = field(
+        default_factory=DescriptorMatchingOptions
+    )
     # Options of the 'ransac' verifier.
     ransac: RansacOptions = field(default_factory=RansacOptions)
     # Options of the 'hough' verifier.
@@ -83,8 +102,14 @@ def verify(
     Raises:
         ValueError: for an unknown ``method``.
     """
-    return verify_matches(method, query_keypoints, db_keypoints,
-                          tentative_matches(query_words, db_words, options.matching), db_size, options)
+    return verify_matches(
+        method,
+        query_keypoints,
+        db_keypoints,
+        tentative_matches(query_words, db_words, options.matching),
+        db_size,
+        options,
+    )
 
 
 def _detection_frame(query_scale: float) -> np.ndarray:
@@ -113,7 +138,9 @@ def verify_matches(
     whatever the upload's resolution, and the result is mapped back into query pixels.
     """
     if method not in VERIFICATION_METHODS:
-        raise ValueError(f"unknown verification method {method!r}; expected one of {VERIFICATION_METHODS}")
+        raise ValueError(
+            f"unknown verification method {method!r}; expected one of {VERIFICATION_METHODS}"
+        )
     matches = np.asarray(matches).reshape(-1, 2)
     if len(matches) < options.min_inliers:  # cannot reach the acceptance bar
         return Verification.none(len(matches))
@@ -127,10 +154,18 @@ def verify_matches(
     detected[:, :2] = detected[:, :2] * query_scale + to_detection[0, 2]
     detected[:, 2] *= query_scale
     if method == "ransac":
-        result = verify_ransac(detected, db_keypoints, matches, db_size, options.ransac, fallback_seed=seed)
+        result = verify_ransac(
+            detected, db_keypoints, matches, db_size, options.ransac, fallback_seed=seed
+        )
     else:
-        result = verify_hough(detected, db_keypoints, matches, db_size, options.hough,
-                              min_peak_votes=options.min_inliers if options.prefilter else 0)
+        result = verify_hough(
+            detected,
+            db_keypoints,
+            matches,
+            db_size,
+            options.hough,
+            min_peak_votes=options.min_inliers if options.prefilter else 0,
+        )
     if result.num_inliers < options.min_inliers or result.query_from_db is None:
         return Verification.none(len(matches))
     if query_scale == 1.0:

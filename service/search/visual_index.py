@@ -31,8 +31,8 @@ from __future__ import annotations
 import os
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -45,12 +45,22 @@ from viewfinder.indexer.features import FeatureOptions, Features, extract_featur
 from viewfinder.indexer.indexing import IndexSettings, prepare_entry
 from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
-from viewfinder.service.search.query import SearchOptions, SearchResult, run_indexed_query, run_query
+from viewfinder.service.search.query import (
+    SearchOptions,
+    SearchResult,
+    run_indexed_query,
+    run_query,
+)
 from viewfinder.service.search.region import Roi
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
 from viewfinder.storage.catalogue import ImageRecord, NewImage
-from viewfinder.storage.index_store import (IndexReader, IndexStore, IndexStoreError, NormsFunction,
-                                             StoredWeighting)
+from viewfinder.storage.index_store import (
+    IndexReader,
+    IndexStore,
+    IndexStoreError,
+    NormsFunction,
+    StoredWeighting,
+)
 from viewfinder.storage.vocabulary_store import VocabularyArtifact
 
 
@@ -78,7 +88,9 @@ class PrepareSummary:
     seconds: float
 
 
-def entry_norms(entries: Sequence[NewImage], num_words: int, weighting: WeightingOptions) -> NormsFunction:
+def entry_norms(
+    entries: Sequence[NewImage], num_words: int, weighting: WeightingOptions
+) -> NormsFunction:
     """The norms of `entries` under the weighting the index has frozen (evaluated by
     `IndexStore.add_images` inside the write transaction)."""
 
@@ -89,22 +101,31 @@ def entry_norms(entries: Sequence[NewImage], num_words: int, weighting: Weightin
     return norms
 
 
-def freeze_weighting(store: IndexStore, num_words: int, weighting: WeightingOptions) -> StoredWeighting:
+def freeze_weighting(
+    store: IndexStore, num_words: int, weighting: WeightingOptions
+) -> StoredWeighting:
     """Freeze the idf of the live images (`frozen_idf`) and renormalise them with it."""
-    return store.freeze_weighting(num_words, lambda df, n: frozen_idf(df, n, weighting),
-                                  lambda words, word_idf: image_norms(words, word_idf, weighting))
+    return store.freeze_weighting(
+        num_words,
+        lambda df, n: frozen_idf(df, n, weighting),
+        lambda words, word_idf: image_norms(words, word_idf, weighting),
+    )
 
 
 class VisualIndex:
     """One index, opened on a location (a SQLite path or an SQLAlchemy URL)."""
 
-    def __init__(self, store: IndexStore, limits: DecodeOptions = DecodeOptions(), verify_threads: int = 0) -> None:
+    def __init__(
+        self, store: IndexStore, limits: DecodeOptions = DecodeOptions(), verify_threads: int = 0
+    ) -> None:
         """Prefer `open` and `create`. `limits` supplies the input limits (`max_pixels`,
         `min_side`) of whoever serves the index; everything else comes from the index.
         `verify_threads` verify a query's candidates in parallel (0 = one per core)."""
         self.store = store
         threads = verify_threads or os.cpu_count() or 1
-        self._verifier = ThreadPoolExecutor(threads, thread_name_prefix="verify") if threads > 1 else None
+        self._verifier = (
+            ThreadPoolExecutor(threads, thread_name_prefix="verify") if threads > 1 else None
+        )
         self._limits = limits
         self._tree: VocabularyTree | None = None
         self._settings = IndexSettings().with_limits(limits)
@@ -115,11 +136,17 @@ class VisualIndex:
         if artifact is not None:
             self._tree = VocabularyTree.from_bytes(artifact.data)
             self._settings = IndexSettings.from_meta(
-                {key: store.get_meta(key) for key in IndexSettings.KEYS}).with_limits(limits)
+                {key: store.get_meta(key) for key in IndexSettings.KEYS}
+            ).with_limits(limits)
 
     @classmethod
-    def open(cls, location: str | Path, limits: DecodeOptions = DecodeOptions(),
-             require_vocabulary: bool = True, upgrade: bool = False) -> VisualIndex:
+    def open(
+        cls,
+        location: str | Path,
+        limits: DecodeOptions = DecodeOptions(),
+        require_vocabulary: bool = True,
+        upgrade: bool = False,
+    ) -> VisualIndex:
         """Open an existing index (writing nothing to it, unless `upgrade` and its schema
         is older than this program's). Raises `IndexStoreError` when there is none, or when
         it has no vocabulary and `require_vocabulary`."""
@@ -157,7 +184,9 @@ class VisualIndex:
 
     def require_tree(self) -> VocabularyTree:
         if self._tree is None:
-            raise IndexStoreError("the index has no vocabulary yet: build it first (viewfinder build)")
+            raise IndexStoreError(
+                "the index has no vocabulary yet: build it first (viewfinder build)"
+            )
         return self._tree
 
     @property
@@ -177,9 +206,11 @@ class VisualIndex:
         """Store the vocabulary and the settings every image will be indexed with."""
         with self._write_lock:
             self.store.save_vocabulary(
-                VocabularyArtifact(tree.to_bytes(), VOCABULARY_FORMAT_VERSION, tree.num_words,
-                                   asdict(tree.options)),
-                settings.to_meta())
+                VocabularyArtifact(
+                    tree.to_bytes(), VOCABULARY_FORMAT_VERSION, tree.num_words, asdict(tree.options)
+                ),
+                settings.to_meta(),
+            )
             self._tree = tree
             self._settings = settings.with_limits(self._limits)
             self._snapshot = None
@@ -189,18 +220,36 @@ class VisualIndex:
         """Features of image bytes, extracted as this index's images were."""
         return extract_features(data, self.feature_options)
 
-    def prepare_entry(self, image_id: str, data: bytes, metadata: dict[str, Any] | None = None,
-                      source_path: str | None = None) -> NewImage:
+    def prepare_entry(
+        self,
+        image_id: str,
+        data: bytes,
+        metadata: dict[str, Any] | None = None,
+        source_path: str | None = None,
+    ) -> NewImage:
         """Decode, extract and quantise one image (no write). Raises `ImageDecodeError` for
         bad bytes and `NoFeaturesError` for an image without features."""
-        entry = prepare_entry(image_id, data, self.require_tree(), self._settings.indexing,
-                              source_path=source_path, metadata=metadata)
+        entry = prepare_entry(
+            image_id,
+            data,
+            self.require_tree(),
+            self._settings.indexing,
+            source_path=source_path,
+            metadata=metadata,
+        )
         if len(entry.words) == 0:
-            raise NoFeaturesError("the image has no local features (too flat or too small) and could never be found")
+            raise NoFeaturesError(
+                "the image has no local features (too flat or too small) and could never be found"
+            )
         return entry
 
-    def add(self, image_id: str, data: bytes, metadata: dict[str, Any] | None = None,
-            source_path: str | None = None) -> AddOutcome:
+    def add(
+        self,
+        image_id: str,
+        data: bytes,
+        metadata: dict[str, Any] | None = None,
+        source_path: str | None = None,
+    ) -> AddOutcome:
         """Index `data` as `image_id`, replacing an image of that id; committed on return."""
         return self.add_entry(self.prepare_entry(image_id, data, metadata, source_path))
 
@@ -218,7 +267,9 @@ class VisualIndex:
             return self._write(entries)
 
     def _write(self, entries: Sequence[NewImage]) -> list[int]:
-        return self.store.add_images(entries, entry_norms(entries, self.require_tree().num_words, self.weighting))
+        return self.store.add_images(
+            entries, entry_norms(entries, self.require_tree().num_words, self.weighting)
+        )
 
     def update_metadata(self, image_id: str, metadata: dict[str, Any]) -> ImageRecord | None:
         """Replace the metadata of `image_id` (a `MetadataError` when it cannot be stored);
@@ -237,7 +288,9 @@ class VisualIndex:
         stored = self.store.stored_weighting()
         if stored is None:
             return True
-        return any(self.store.count_changes_since(stored.generation)) or self.store.num_segments() > 1
+        return (
+            any(self.store.count_changes_since(stored.generation)) or self.store.num_segments() > 1
+        )
 
     def prepare(self) -> PrepareSummary:
         """Freeze the weighting over the live images (idf, stop list), renormalise every
@@ -249,11 +302,20 @@ class VisualIndex:
         with self._write_lock:
             stored = freeze_weighting(self.store, num_words, weighting)
             self.store.compact()
-        return PrepareSummary(stored.num_images, int(np.count_nonzero(stored.idf)), before,
-                              self.store.size_bytes(), time.perf_counter() - start)
+        return PrepareSummary(
+            stored.num_images,
+            int(np.count_nonzero(stored.idf)),
+            before,
+            self.store.size_bytes(),
+            time.perf_counter() - start,
+        )
 
-    def build(self, files: Sequence[tuple[str, Path]], options: BuildOptions = BuildOptions(),
-              progress: bool = True) -> BuildSummary:
+    def build(
+        self,
+        files: Sequence[tuple[str, Path]],
+        options: BuildOptions = BuildOptions(),
+        progress: bool = True,
+    ) -> BuildSummary:
         """The bulk job (`viewfinder.indexer.build.build_index`) on this index."""
         return build_index(self, files, options, progress)
 
@@ -269,29 +331,55 @@ class VisualIndex:
                     self._snapshot = snapshot
         return snapshot
 
-    def search(self, data: bytes, options: SearchOptions = SearchOptions(), roi: Roi | None = None) -> SearchResult:
+    def search(
+        self, data: bytes, options: SearchOptions = SearchOptions(), roi: Roi | None = None
+    ) -> SearchResult:
         """Search with image bytes; raises `ImageDecodeError` for bad bytes."""
         start = time.perf_counter()
         features = self.extract(data)
         return self.search_features(features, options, roi, (time.perf_counter() - start) * 1e3)
 
-    def search_features(self, features: Features, options: SearchOptions = SearchOptions(),
-                        roi: Roi | None = None, extract_ms: float = 0.0) -> SearchResult:
+    def search_features(
+        self,
+        features: Features,
+        options: SearchOptions = SearchOptions(),
+        roi: Roi | None = None,
+        extract_ms: float = 0.0,
+    ) -> SearchResult:
         """Search with features extracted by `extract` (or with the same settings)."""
         tree = self.require_tree()
         with self.store.read() as reader:
-            return run_query(reader, self._snapshot_for(reader), tree, self.weighting, features, options, roi,
-                             extract_ms, self._verifier)
+            return run_query(
+                reader,
+                self._snapshot_for(reader),
+                tree,
+                self.weighting,
+                features,
+                options,
+                roi,
+                extract_ms,
+                self._verifier,
+            )
 
-    def search_indexed(self, image_id: str, options: SearchOptions = SearchOptions(),
-                       exclude_self: bool = True) -> SearchResult | None:
+    def search_indexed(
+        self, image_id: str, options: SearchOptions = SearchOptions(), exclude_self: bool = True
+    ) -> SearchResult | None:
         """Search with the indexed image `image_id`, from its stored words, signatures,
         keypoints and codes (no image bytes: see `viewfinder.service.search.query_terms`);
         the image itself is left out when `exclude_self`. None when it is not indexed."""
         tree = self.require_tree()
         with self.store.read() as reader:
-            return run_indexed_query(reader, self._snapshot_for(reader), tree, self.weighting, image_id,
-                                     self.feature_options.decode.max_side, options, exclude_self, self._verifier)
+            return run_indexed_query(
+                reader,
+                self._snapshot_for(reader),
+                tree,
+                self.weighting,
+                image_id,
+                self.feature_options.decode.max_side,
+                options,
+                exclude_self,
+                self._verifier,
+            )
 
     def live_image_ids(self) -> set[str]:
         return self.store.live_image_ids()
@@ -312,14 +400,18 @@ class VisualIndex:
         with self.store.read() as reader:
             stored = reader.stored_weighting()
             added, deleted = reader.count_changes_since(stored.generation if stored else 0)
-            return {"images": reader.count_images(), "features": reader.count_features(),
-                    "vocabulary_size": self._tree.num_words if self._tree else 0,
-                    "index_bytes": self.store.size_bytes(), "generation": reader.generation(),
-                    "prepared_generation": stored.generation if stored else None,
-                    "added_since_prepare": added, "deleted_since_prepare": deleted,
-                    "segments": reader.num_segments()}
+            return {
+                "images": reader.count_images(),
+                "features": reader.count_features(),
+                "vocabulary_size": self._tree.num_words if self._tree else 0,
+                "index_bytes": self.store.size_bytes(),
+                "generation": reader.generation(),
+                "prepared_generation": stored.generation if stored else None,
+                "added_since_prepare": added,
+                "deleted_since_prepare": deleted,
+                "segments": reader.num_segments(),
+            }
 
     def ping(self) -> None:
         """Raise when the index cannot be read."""
         self.store.generation()
-

@@ -9,13 +9,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from synthetic_scenes import (
+    BUILD_OPTIONS,
+    NUM_SCENES,
+    SMALL_VOCABULARY,
+    encode_png,
+    textured_scene,
+    write_scenes,
+)
 from threadpoolctl import threadpool_limits
 
 from viewfinder.indexer.build import BuildSummary, build_folder
 from viewfinder.indexer.features import extract_features
 from viewfinder.indexer.vocabulary import VocabularyTree, train_vocabulary
 from viewfinder.service.search.visual_index import VisualIndex
-from synthetic_scenes import BUILD_OPTIONS, NUM_SCENES, SMALL_VOCABULARY, encode_png, textured_scene, write_scenes
 
 
 @pytest.fixture(autouse=True)

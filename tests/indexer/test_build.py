@@ -14,17 +14,23 @@ import cv2
 import numpy as np
 import pytest
 from sqlalchemy import Table, func, select
+from synthetic_scenes import BUILD_OPTIONS, NUM_SCENES, copy_index, textured_scene, write_scenes
 from threadpoolctl import threadpool_limits
 
-from viewfinder.indexer.build import (BuildSummary, build_folder, build_index, extract_many, find_images,
-                                      train_index)
+from viewfinder.indexer.build import (
+    BuildSummary,
+    build_folder,
+    build_index,
+    extract_many,
+    find_images,
+    train_index,
+)
 from viewfinder.indexer.features import FeatureOptions, Features
 from viewfinder.indexer.indexing import IndexingOptions, IndexSettings
 from viewfinder.indexer.weighting import frozen_idf, image_norms
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.index_store import IndexStore
 from viewfinder.storage.schema import images, keypoints, thumbnails
-from synthetic_scenes import BUILD_OPTIONS, NUM_SCENES, copy_index, textured_scene, write_scenes
 
 SCENE_IDS = [f"scene{i:02d}.png" for i in range(NUM_SCENES)]
 
@@ -38,8 +44,14 @@ def new_index(index_location) -> Iterator[VisualIndex]:
 
 def _duplicate_live_ids(store: IndexStore) -> list[str]:
     with store.engine.connect() as conn:
-        return list(conn.execute(select(images.c.image_id).where(images.c.deleted.is_(False))
-                                 .group_by(images.c.image_id).having(func.count() > 1)).scalars())
+        return list(
+            conn.execute(
+                select(images.c.image_id)
+                .where(images.c.deleted.is_(False))
+                .group_by(images.c.image_id)
+                .having(func.count() > 1)
+            ).scalars()
+        )
 
 
 def _rows(store: IndexStore, table: Table) -> int:
@@ -60,7 +72,9 @@ def _assert_each_file_indexed_once(index: VisualIndex, ids: list[str]) -> None:
     assert _duplicate_live_ids(store) == []
 
 
-def _index_with_tree(path: Path, built: VisualIndex, settings: IndexSettings | None = None) -> VisualIndex:
+def _index_with_tree(
+    path: Path, built: VisualIndex, settings: IndexSettings | None = None
+) -> VisualIndex:
     """An empty index sharing the built index's vocabulary (no training needed), recording
     `settings` (by default the built index's)."""
     index = VisualIndex.create(path)
@@ -70,16 +84,44 @@ def _index_with_tree(path: Path, built: VisualIndex, settings: IndexSettings | N
 
 # -- finding images ---------------------------------------------------------------------
 def test_find_images_walks_folders_and_skips_non_images(tmp_path):
-    for name in ["a.png", "B.JPG", "sub/c.jpeg", "sub/deeper/d.tif", "sub/f.WebP", "x.gif", "y.bmp",
-                 "z.ppm", "w.pgm", "t.tiff", "notes.txt", "data.json", "noext", "archive.png.zip",
-                 ".hidden.png", ".cache/e.png", "sub/.git/g.jpg"]:
+    for name in [
+        "a.png",
+        "B.JPG",
+        "sub/c.jpeg",
+        "sub/deeper/d.tif",
+        "sub/f.WebP",
+        "x.gif",
+        "y.bmp",
+        "z.ppm",
+        "w.pgm",
+        "t.tiff",
+        "notes.txt",
+        "data.json",
+        "noext",
+        "archive.png.zip",
+        ".hidden.png",
+        ".cache/e.png",
+        "sub/.git/g.jpg",
+    ]:
         path = tmp_path / name
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"x")
     found = find_images(tmp_path)
     ids = [image_id for image_id, _ in found]
-    assert ids == sorted(["a.png", "B.JPG", "sub/c.jpeg", "sub/deeper/d.tif", "sub/f.WebP", "x.gif",
-                          "y.bmp", "z.ppm", "w.pgm", "t.tiff"])
+    assert ids == sorted(
+        [
+            "a.png",
+            "B.JPG",
+            "sub/c.jpeg",
+            "sub/deeper/d.tif",
+            "sub/f.WebP",
+            "x.gif",
+            "y.bmp",
+            "z.ppm",
+            "w.pgm",
+            "t.tiff",
+        ]
+    )
     assert all(path == tmp_path / image_id for image_id, path in found)
 
 
@@ -98,7 +140,12 @@ def test_find_images_needs_a_folder(tmp_path):
 def test_build_folder_indexes_every_image(built_index, scene_folder):
     index, summary = built_index
     assert isinstance(summary, BuildSummary)
-    assert (summary.indexed, summary.skipped, summary.failed, summary.trained) == (NUM_SCENES, 0, [], True)
+    assert (summary.indexed, summary.skipped, summary.failed, summary.trained) == (
+        NUM_SCENES,
+        0,
+        [],
+        True,
+    )
     assert summary.seconds > 0
     _assert_each_file_indexed_once(index, SCENE_IDS)
     record = index.get("scene03.png")
@@ -113,7 +160,10 @@ def test_build_folder_indexes_every_image(built_index, scene_folder):
     # A new index records the build's settings, and keeps them (another opening sees them).
     expected = IndexSettings(BUILD_OPTIONS.indexing, BUILD_OPTIONS.weighting)
     assert index.settings == expected
-    assert IndexSettings.from_meta({key: index.store.get_meta(key) for key in IndexSettings.KEYS}) == expected
+    assert (
+        IndexSettings.from_meta({key: index.store.get_meta(key) for key in IndexSettings.KEYS})
+        == expected
+    )
 
 
 def test_build_folder_leaves_a_prepared_index(built_index):
@@ -134,14 +184,21 @@ def test_build_folder_leaves_a_prepared_index(built_index):
     assert rows.pks.size == NUM_SCENES and not rows.deleted.any() and np.all(rows.norm_l2 > 0)
     words_of = dict(store.iter_image_words())
     for pk, l1, l2 in zip(rows.pks, rows.norm_l1, rows.norm_l2):
-        assert (l1, l2) == pytest.approx(image_norms(words_of[int(pk)], stored.idf, index.weighting))
+        assert (l1, l2) == pytest.approx(
+            image_norms(words_of[int(pk)], stored.idf, index.weighting)
+        )
 
 
 def test_a_rerun_indexes_nothing_and_writes_nothing(built_index, scene_folder, tmp_path):
     with copy_index(built_index[0], tmp_path / "copy.sqlite") as index:
         generation = index.store.generation()
         summary = build_folder(index, scene_folder, BUILD_OPTIONS, progress=False)
-        assert (summary.indexed, summary.skipped, summary.failed, summary.trained) == (0, NUM_SCENES, [], False)
+        assert (summary.indexed, summary.skipped, summary.failed, summary.trained) == (
+            0,
+            NUM_SCENES,
+            [],
+            False,
+        )
         assert index.store.generation() == generation  # not even a prepare
         _assert_each_file_indexed_once(index, SCENE_IDS)
 
@@ -168,7 +225,11 @@ def test_undecodable_files_are_reported_and_do_not_abort(tmp_path, new_index):
     options = replace(BUILD_OPTIONS, batch_size=2)
     summary = build_folder(new_index, folder, options, progress=False)
     assert summary.trained and summary.indexed == 4
-    assert sorted(image_id for image_id, _ in summary.failed) == ["broken.jpg", "empty.webp", "truncated.png"]
+    assert sorted(image_id for image_id, _ in summary.failed) == [
+        "broken.jpg",
+        "empty.webp",
+        "truncated.png",
+    ]
     assert all(isinstance(reason, str) and reason for _, reason in summary.failed)
     _assert_each_file_indexed_once(new_index, [f"scene{i:02d}.png" for i in range(4)])
     # A re-run tries the bad files again (they are not indexed) and still does not abort.
@@ -179,8 +240,9 @@ def test_undecodable_files_are_reported_and_do_not_abort(tmp_path, new_index):
 def test_two_worker_processes_give_the_same_index(built_index, scene_folder, index_location):
     built = built_index[0]
     with _index_with_tree(index_location, built) as index:
-        summary = build_folder(index, scene_folder, replace(BUILD_OPTIONS, workers=2, batch_size=3),
-                               progress=False)
+        summary = build_folder(
+            index, scene_folder, replace(BUILD_OPTIONS, workers=2, batch_size=3), progress=False
+        )
         assert (summary.indexed, summary.failed, summary.trained) == (NUM_SCENES, [], False)
         _assert_each_file_indexed_once(index, SCENE_IDS)
         serial, parallel = _words_by_id(built.store), _words_by_id(index.store)
@@ -201,7 +263,11 @@ def test_two_worker_processes_train_the_same_vocabulary(scene_folder, tmp_path, 
 
     def counting(self):
         pool_map = processes(self)
-        return None if pool_map is None else lambda fn, items: tasks.extend(items) or pool_map(fn, items)
+        return (
+            None
+            if pool_map is None
+            else lambda fn, items: tasks.extend(items) or pool_map(fn, items)
+        )
 
     monkeypatch.setattr(build_module._Workers, "processes", counting)
     vocabulary.import_kmeans("sklearn")  # loaded before the limit, so that it applies to its OpenMP
@@ -209,7 +275,9 @@ def test_two_worker_processes_train_the_same_vocabulary(scene_folder, tmp_path, 
     with threadpool_limits(limits=1):
         for workers in (1, 2):
             with VisualIndex.create(tmp_path / f"{workers}.sqlite") as index:
-                summary = build_folder(index, scene_folder, replace(BUILD_OPTIONS, workers=workers), progress=False)
+                summary = build_folder(
+                    index, scene_folder, replace(BUILD_OPTIONS, workers=workers), progress=False
+                )
                 assert (summary.trained, summary.indexed) == (True, NUM_SCENES)
                 trees[workers] = index.tree
             assert bool(tasks) == (workers == 2)
@@ -217,11 +285,17 @@ def test_two_worker_processes_train_the_same_vocabulary(scene_folder, tmp_path, 
         np.testing.assert_array_equal(getattr(trees[2], name), getattr(trees[1], name))
 
 
-def test_an_existing_index_keeps_the_extraction_settings_it_records(built_index, scene_folder, index_location):
+def test_an_existing_index_keeps_the_extraction_settings_it_records(
+    built_index, scene_folder, index_location
+):
     """The build extracts with the index's settings, not with the options it is given."""
-    recorded = IndexSettings(IndexingOptions(features=FeatureOptions(max_keypoints=120), thumbnails=False),
-                             BUILD_OPTIONS.weighting)
-    asked = replace(BUILD_OPTIONS, indexing=IndexingOptions(features=FeatureOptions(max_keypoints=30)))
+    recorded = IndexSettings(
+        IndexingOptions(features=FeatureOptions(max_keypoints=120), thumbnails=False),
+        BUILD_OPTIONS.weighting,
+    )
+    asked = replace(
+        BUILD_OPTIONS, indexing=IndexingOptions(features=FeatureOptions(max_keypoints=30))
+    )
     with _index_with_tree(index_location, built_index[0], recorded) as index:
         summary = build_folder(index, scene_folder, asked, progress=False)
         assert summary.indexed == NUM_SCENES and not summary.trained
@@ -242,9 +316,15 @@ def test_resume_after_images_went_missing(built_index, scene_folder, index_locat
         missing = ["scene01.png", "scene04.png", "scene05.png"]
         for image_id in missing:
             assert index.delete(image_id)
-        assert index.needs_prepare() and _rows(index.store, images) == NUM_SCENES  # deleted, not purged yet
+        assert (
+            index.needs_prepare() and _rows(index.store, images) == NUM_SCENES
+        )  # deleted, not purged yet
         summary = build_folder(index, scene_folder, options, progress=False)
-        assert (summary.indexed, summary.skipped, summary.failed) == (len(missing), NUM_SCENES - len(missing), [])
+        assert (summary.indexed, summary.skipped, summary.failed) == (
+            len(missing),
+            NUM_SCENES - len(missing),
+            [],
+        )
         _assert_each_file_indexed_once(index, SCENE_IDS)
         # 8 + the 3 re-indexed were written; the 3 deleted rows are gone with their keypoints.
         assert _rows(index.store, images) == _rows(index.store, keypoints) == NUM_SCENES
@@ -297,12 +377,20 @@ def test_build_index_with_explicit_ids(built_index, scene_folder, index_location
 
 def test_ids_no_backend_can_store_fail_alone(built_index, scene_folder, index_location):
     with _index_with_tree(index_location, built_index[0]) as index:
-        files = [("bad\udcff.png", scene_folder / "scene00.png"), ("nul\x00.png", scene_folder / "scene01.png"),
-                 ("x" * 1025, scene_folder / "scene02.png"), ("good", scene_folder / "scene03.png")]
+        files = [
+            ("bad\udcff.png", scene_folder / "scene00.png"),
+            ("nul\x00.png", scene_folder / "scene01.png"),
+            ("x" * 1025, scene_folder / "scene02.png"),
+            ("good", scene_folder / "scene03.png"),
+        ]
         summary = build_index(index, files, BUILD_OPTIONS, progress=False)
         assert summary.indexed == 1 and index.live_image_ids() == {"good"}
         failed = dict(summary.failed)
-        assert set(failed) == {"bad\\udcff.png", "nul\x00.png", "x" * 1025}  # printable: no lone surrogate
+        assert set(failed) == {
+            "bad\\udcff.png",
+            "nul\x00.png",
+            "x" * 1025,
+        }  # printable: no lone surrogate
         assert all("cannot be an image id" in reason for reason in failed.values())
         for image_id in failed:
             image_id.encode("utf-8")
@@ -341,7 +429,8 @@ def test_extract_many_keeps_order_and_reports_errors(scene_folder, tmp_path):
     assert isinstance(results[1][0], str) and "ImageDecodeError" in results[1][0]
     assert all(seconds >= 0 for _, seconds in results)
     assert results[0][0].num_features != results[2][0].num_features or not np.array_equal(
-        results[0][0].keypoints, results[2][0].keypoints)
+        results[0][0].keypoints, results[2][0].keypoints
+    )
 
 
 def test_scenes_are_distinct_and_textured():
@@ -358,7 +447,6 @@ def test_an_in_process_build_leaves_opencv_threads_alone(built_index, scene_fold
         assert cv2.getNumThreads() == 3
 
 
-
 # -- training: bounded memory, one extraction ------------------------------------------------
 def test_training_keeps_a_per_image_quota_of_descriptors(scene_folder, new_index, monkeypatch):
     import viewfinder.indexer.build as build_module
@@ -372,7 +460,9 @@ def test_training_keeps_a_per_image_quota_of_descriptors(scene_folder, new_index
 
     monkeypatch.setattr(build_module, "train_vocabulary", spy)
     budget = 800
-    options = replace(BUILD_OPTIONS, vocabulary=replace(BUILD_OPTIONS.vocabulary, max_training_descriptors=budget))
+    options = replace(
+        BUILD_OPTIONS, vocabulary=replace(BUILD_OPTIONS.vocabulary, max_training_descriptors=budget)
+    )
     sets = []
     original_sample = build_module._training_sample_one
 
@@ -389,8 +479,9 @@ def test_training_keeps_a_per_image_quota_of_descriptors(scene_folder, new_index
     assert seen["count"] <= budget
 
 
-def test_a_collection_that_is_its_own_training_sample_is_extracted_once(built_index, scene_folder, tmp_path,
-                                                                        monkeypatch):
+def test_a_collection_that_is_its_own_training_sample_is_extracted_once(
+    built_index, scene_folder, tmp_path, monkeypatch
+):
     """Training extracts every image; indexing then reuses those features: one
     extraction per image, and the same entries as extracting again."""
     import viewfinder.indexer.build as build_module

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from synthetic_scenes import BUILD_OPTIONS, write_scenes
 from threadpoolctl import threadpool_limits
 from typer.testing import CliRunner
 
@@ -28,7 +29,6 @@ from viewfinder.indexer import vocabulary
 from viewfinder.indexer.build import BuildOptions, build_folder
 from viewfinder.service.cli import app
 from viewfinder.service.search.visual_index import VisualIndex
-from synthetic_scenes import BUILD_OPTIONS, write_scenes
 
 dask = pytest.importorskip("dask")
 distributed = pytest.importorskip("distributed")
@@ -55,16 +55,26 @@ def _contents(path: Path) -> dict[str, object]:
         ids = {pk: r.image_id for pk, r in records.items()}
         postings = store.read_postings(np.arange(tree.num_words))
         ends = np.cumsum(postings.tfs.astype(np.int64))
-        signatures = np.split(postings.signatures, ends[:-1]) if postings.signatures is not None else []
+        signatures = (
+            np.split(postings.signatures, ends[:-1]) if postings.signatures is not None else []
+        )
         return {
             "tree": [tree.centers.tobytes(), tree.children.tobytes(), tree.words.tobytes()],
             "settings": index.settings,
             "images": {r.image_id: (r.width, r.height, r.num_features) for r in records.values()},
-            "keypoints": {ids[pk]: (geometry.tobytes(), words.tobytes())
-                          for pk, (geometry, words) in store.keypoints(list(ids)).items()},
-            "codes": {ids[pk]: codes.tobytes() for pk, codes in store.descriptor_codes(list(ids)).items()},
-            "postings": sorted((int(w), ids[int(pk)], int(tf), s.tobytes()) for w, pk, tf, s in
-                               zip(postings.word_index, postings.image_pks, postings.tfs, signatures)),
+            "keypoints": {
+                ids[pk]: (geometry.tobytes(), words.tobytes())
+                for pk, (geometry, words) in store.keypoints(list(ids)).items()
+            },
+            "codes": {
+                ids[pk]: codes.tobytes() for pk, codes in store.descriptor_codes(list(ids)).items()
+            },
+            "postings": sorted(
+                (int(w), ids[int(pk)], int(tf), s.tobytes())
+                for w, pk, tf, s in zip(
+                    postings.word_index, postings.image_pks, postings.tfs, signatures
+                )
+            ),
             "idf": store.stored_weighting().idf.tobytes(),
         }
 
@@ -118,8 +128,12 @@ def cluster() -> Iterator[distributed.Client]:
     """A client of a 2-worker `LocalCluster` on which a task whose worker dies fails at
     once with `KilledWorker` (`allowed-failures` 0), so that the build must submit it again."""
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                      dashboard_address=None) as local, distributed.Client(local) as client:
+        with (
+            distributed.LocalCluster(
+                n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+            ) as local,
+            distributed.Client(local) as client,
+        ):
             client.wait_for_workers(2)
             yield client
 
@@ -150,7 +164,9 @@ def test_a_worker_killed_mid_build_leaves_the_same_index(folder, reference, clus
     killer.start()
     _build(path, folder, replace(OPTIONS, cluster=cluster.scheduler.address))
     killer.join(timeout=5)
-    assert stored_at_kill and stored_at_kill[0] < NUM_IMAGES, "the build finished before a worker was killed"
+    assert stored_at_kill and stored_at_kill[0] < NUM_IMAGES, (
+        "the build finished before a worker was killed"
+    )
     assert not psutil.pid_exists(victim)
     _assert_same_index(path, reference)
     cluster.wait_for_workers(2)  # the nanny started another worker
@@ -160,15 +176,41 @@ def test_a_worker_killed_mid_build_leaves_the_same_index(folder, reference, clus
 @pytest.mark.skipif(os.name != "posix", reason="needs SIGKILL")
 def test_a_client_killed_mid_build_resumes_to_the_same_index(folder, reference, tmp_path):
     path = tmp_path / "killed-client.sqlite"
-    command = [sys.executable, "-c", "from viewfinder.service.cli import app; app()", "build", str(folder),
-               "--index", str(path), "--branching", "4", "--depth", "3", "--batch-size", "2",
-               "--cluster", "local:2", "--quiet"]
+    command = [
+        sys.executable,
+        "-c",
+        "from viewfinder.service.cli import app; app()",
+        "build",
+        str(folder),
+        "--index",
+        str(path),
+        "--branching",
+        "4",
+        "--depth",
+        "3",
+        "--batch-size",
+        "2",
+        "--cluster",
+        "local:2",
+        "--quiet",
+    ]
     # One BLAS/OpenMP thread, as `_build` gives the reference.
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "OPENBLAS_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+    }
+    process = subprocess.Popen(
+        command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     try:
-        stored = _wait_for(lambda: _num_stored(path) >= NUM_IMAGES // 4 or process.poll() is not None)
-        assert stored and process.poll() is None, "the build finished before it could be interrupted"
+        stored = _wait_for(
+            lambda: _num_stored(path) >= NUM_IMAGES // 4 or process.poll() is not None
+        )
+        assert stored and process.poll() is None, (
+            "the build finished before it could be interrupted"
+        )
         workers = psutil.Process(process.pid).children(recursive=True)
         assert len(workers) >= 2
         process.send_signal(signal.SIGKILL)
@@ -203,17 +245,23 @@ def test_the_cluster_is_a_scheduler_address_or_local_n():
 
 def test_a_malformed_cluster_is_refused_before_the_index_is_created(folder, tmp_path):
     index = tmp_path / "never.sqlite"
-    result = CliRunner().invoke(app, ["build", str(folder), "--index", str(index), "--cluster", "local:0", "-q"])
+    result = CliRunner().invoke(
+        app, ["build", str(folder), "--index", str(index), "--cluster", "local:0", "-q"]
+    )
     assert result.exit_code == 2 and "error:" in result.output and "local:N" in result.output
     assert not index.exists()
 
 
 def test_only_a_build_on_a_cluster_imports_dask():
-    probe = ("import sys\n"
-             "import viewfinder.service.api.app, viewfinder.service.cli.index\n"
-             "from viewfinder.indexer.build import BuildOptions, worker_pool\n"
-             "with worker_pool(BuildOptions(workers=1)):\n    pass\n"
-             "print('LOADED', sorted({m.split('.')[0] for m in sys.modules} & {'dask', 'distributed'}))\n")
-    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    probe = (
+        "import sys\n"
+        "import viewfinder.service.api.app, viewfinder.service.cli.index\n"
+        "from viewfinder.indexer.build import BuildOptions, worker_pool\n"
+        "with worker_pool(BuildOptions(workers=1)):\n    pass\n"
+        "print('LOADED', sorted({m.split('.')[0] for m in sys.modules} & {'dask', 'distributed'}))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0, result.stderr
     assert "LOADED []" in result.stdout, result.stdout

@@ -11,9 +11,15 @@ import cv2
 import numpy as np
 import pytest
 from PIL import Image
-
-from viewfinder.indexer.decode import DecodedImage, DecodeOptions, ImageDecodeError, ImageTooLargeError, decode_image
 from synthetic_scenes import textured_scene
+
+from viewfinder.indexer.decode import (
+    DecodedImage,
+    DecodeOptions,
+    ImageDecodeError,
+    ImageTooLargeError,
+    decode_image,
+)
 
 W, H = 320, 240
 FULL = DecodeOptions(max_side=0)
@@ -57,12 +63,16 @@ def test_lossless_colour_formats_decode_to_exact_grey(fmt):
     np.testing.assert_array_equal(decoded.grey, _grey_of(rgb))
 
 
-@pytest.mark.parametrize("encode", [
-    lambda g: _pil_bytes(Image.fromarray(g), "PPM"),  # Pillow writes mode L as PGM (P5)
-    lambda g: cv2.imencode(".pgm", g)[1].tobytes(),
-    lambda g: cv2.imencode(".png", g)[1].tobytes(),
-    lambda g: cv2.imencode(".tiff", g)[1].tobytes(),
-], ids=["pgm-pillow", "pgm-cv2", "png-cv2", "tiff-cv2"])
+@pytest.mark.parametrize(
+    "encode",
+    [
+        lambda g: _pil_bytes(Image.fromarray(g), "PPM"),  # Pillow writes mode L as PGM (P5)
+        lambda g: cv2.imencode(".pgm", g)[1].tobytes(),
+        lambda g: cv2.imencode(".png", g)[1].tobytes(),
+        lambda g: cv2.imencode(".tiff", g)[1].tobytes(),
+    ],
+    ids=["pgm-pillow", "pgm-cv2", "png-cv2", "tiff-cv2"],
+)
 def test_grey_formats_decode_exactly(encode):
     grey = textured_scene(3)
     data = encode(grey)
@@ -84,7 +94,9 @@ def test_lossy_formats_decode_to_close_grey(fmt, params):
 
 def test_cv2_jpeg_bytes():
     grey = textured_scene(4)
-    decoded = decode_image(cv2.imencode(".jpg", grey, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes(), FULL)
+    decoded = decode_image(
+        cv2.imencode(".jpg", grey, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes(), FULL
+    )
     assert decoded.grey.shape == (H, W) and _mean_abs(decoded.grey, grey) < 4.0
 
 
@@ -109,7 +121,9 @@ def test_exif_orientation_is_applied(orientation, turns):
 
 
 def test_orientation_with_shrinking_reports_oriented_original_size():
-    decoded = decode_image(_jpeg_with_orientation(textured_scene(5), 6), DecodeOptions(max_side=160))
+    decoded = decode_image(
+        _jpeg_with_orientation(textured_scene(5), 6), DecodeOptions(max_side=160)
+    )
     assert decoded.grey.shape == (160, 120)
     assert (decoded.width, decoded.height) == (240, 320) and decoded.scale == pytest.approx(0.5)
 
@@ -123,11 +137,15 @@ def test_png_exif_orientation_is_applied():
 
 
 # -- shrinking ------------------------------------------------------------------------------
-@pytest.mark.parametrize("max_side, shape", [(160, (120, 160)), (100, (75, 100)), (320, (240, 320)),
-                                             (1000, (240, 320)), (0, (240, 320))])
+@pytest.mark.parametrize(
+    "max_side, shape",
+    [(160, (120, 160)), (100, (75, 100)), (320, (240, 320)), (1000, (240, 320)), (0, (240, 320))],
+)
 def test_shrinks_to_max_side(max_side, shape):
     grey = textured_scene(7)
-    decoded = decode_image(cv2.imencode(".png", grey)[1].tobytes(), DecodeOptions(max_side=max_side))
+    decoded = decode_image(
+        cv2.imencode(".png", grey)[1].tobytes(), DecodeOptions(max_side=max_side)
+    )
     assert decoded.grey.shape == shape and decoded.grey.flags["C_CONTIGUOUS"]
     assert (decoded.width, decoded.height) == (W, H)
     assert decoded.scale == pytest.approx(shape[1] / W)
@@ -144,8 +162,10 @@ def test_shrinking_a_large_jpeg_matches_area_resampling():
 
 
 def test_shrinking_a_portrait_image_bounds_its_height():
-    decoded = decode_image(cv2.imencode(".png", textured_scene(9, (200, 500)))[1].tobytes(),
-                           DecodeOptions(max_side=250))
+    decoded = decode_image(
+        cv2.imencode(".png", textured_scene(9, (200, 500)))[1].tobytes(),
+        DecodeOptions(max_side=250),
+    )
     assert decoded.grey.shape == (250, 100) and decoded.scale == pytest.approx(0.5)
 
 
@@ -155,8 +175,11 @@ def test_sixteen_bit_png_is_scaled_to_eight_bits(encoder):
     rng = np.random.default_rng(1)
     values = rng.integers(0, 65536, (H, W)).astype(np.uint16)
     values[0, 0], values[0, 1] = 0, 65535
-    data = (_pil_bytes(Image.fromarray(values), "PNG") if encoder == "pillow"
-            else cv2.imencode(".png", values)[1].tobytes())
+    data = (
+        _pil_bytes(Image.fromarray(values), "PNG")
+        if encoder == "pillow"
+        else cv2.imencode(".png", values)[1].tobytes()
+    )
     decoded = decode_image(data, FULL)
     assert decoded.grey.shape == (H, W) and decoded.grey.dtype == np.uint8
     expected = (values.astype(np.float64) * 255.0 / 65535.0).astype(np.uint8)
@@ -165,7 +188,7 @@ def test_sixteen_bit_png_is_scaled_to_eight_bits(encoder):
 
 
 def test_sixteen_bit_colour_png():
-    values = (np.dstack([textured_scene(s) for s in range(3)]).astype(np.uint16) * 257)
+    values = np.dstack([textured_scene(s) for s in range(3)]).astype(np.uint16) * 257
     decoded = decode_image(cv2.imencode(".png", values)[1].tobytes(), FULL)
     assert decoded.grey.shape == (H, W) and decoded.grey.dtype == np.uint8
     assert decoded.grey.std() > 10
@@ -190,13 +213,13 @@ def test_cmyk_jpeg_shrunk():
 
 def test_palette_png_with_transparency_composites_on_white():
     index = np.zeros((H, W), np.uint8)
-    index[:, W // 2:] = 1
+    index[:, W // 2 :] = 1
     image = Image.fromarray(index, "P")
     image.putpalette([0, 0, 0, 100, 100, 100] + [0] * 762)
     data = _pil_bytes(image, "PNG", transparency=0)
     decoded = decode_image(data, FULL)
     assert np.all(decoded.grey[:, : W // 2] == 255)  # transparent black → white background
-    assert np.all(decoded.grey[:, W // 2:] == 100)
+    assert np.all(decoded.grey[:, W // 2 :] == 100)
 
 
 def test_opaque_palette_png():
@@ -211,14 +234,16 @@ def test_opaque_palette_png():
 def test_alpha_is_composited_on_white(mode):
     grey = np.full((H, W), 50, np.uint8)
     alpha = np.zeros((H, W), np.uint8)
-    alpha[:, W // 2:] = 255
-    alpha[: H // 2, W // 2:] = 128
+    alpha[:, W // 2 :] = 255
+    alpha[: H // 2, W // 2 :] = 128
     planes = [grey, grey, grey, alpha] if mode == "RGBA" else [grey, alpha]
     data = _pil_bytes(Image.fromarray(np.dstack(planes), mode), "PNG")
     decoded = decode_image(data, FULL)
     assert np.all(decoded.grey[:, : W // 2] == 255)
-    assert np.all(decoded.grey[H // 2:, W // 2:] == 50)
-    assert np.all(np.abs(decoded.grey[: H // 2, W // 2:].astype(int) - 152) <= 2)  # 50·a + 255·(1−a)
+    assert np.all(decoded.grey[H // 2 :, W // 2 :] == 50)
+    assert np.all(
+        np.abs(decoded.grey[: H // 2, W // 2 :].astype(int) - 152) <= 2
+    )  # 50·a + 255·(1−a)
 
 
 def test_one_bit_png():
@@ -243,10 +268,20 @@ def _truncated_jpeg() -> bytes:
     return data[: len(data) // 2]
 
 
-@pytest.mark.parametrize("data", [
-    b"", b"hello, world\n", b"\x00" * 1000, bytes(np.random.default_rng(0).integers(0, 256, 4096, np.uint8)),
-    b"\xff\xd8\xff\xe0", b"\x89PNG\r\n\x1a\n", b"GIF89a", b"BM",
-], ids=["empty", "text", "zeros", "random", "jpeg-magic", "png-magic", "gif-magic", "bmp-magic"])
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"",
+        b"hello, world\n",
+        b"\x00" * 1000,
+        bytes(np.random.default_rng(0).integers(0, 256, 4096, np.uint8)),
+        b"\xff\xd8\xff\xe0",
+        b"\x89PNG\r\n\x1a\n",
+        b"GIF89a",
+        b"BM",
+    ],
+    ids=["empty", "text", "zeros", "random", "jpeg-magic", "png-magic", "gif-magic", "bmp-magic"],
+)
 def test_bad_bytes_raise_image_decode_error(data):
     with pytest.raises(ImageDecodeError):
         decode_image(data)
@@ -270,11 +305,19 @@ def test_too_large_is_a_decode_error():
 def _png_header_only(width: int, height: int, bit_depth: int = 1, colour_type: int = 0) -> bytes:
     """A PNG that declares `width × height` pixels but holds almost no pixel data, so
     anything that tried to decode it would fail differently (or take very long)."""
+
     def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        return (
+            struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        )
+
     ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour_type, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
-            + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_twenty_thousand_square_png_is_refused_from_its_header():
@@ -311,7 +354,6 @@ def test_configured_pixel_limit_above_pillows_own_limit_is_honoured():
     assert "bomb" not in str(info.value), info.value
 
 
-
 @pytest.mark.parametrize("size", [(1, 1), (15, 200), (200, 15)])
 def test_too_small_raises(size):
     data = _pil_bytes(Image.new("L", size, 128), "PNG")
@@ -329,9 +371,18 @@ def test_mutated_files_only_ever_raise_image_decode_error():
     small = _rgb(30, (64, 48))
     exif = Image.Exif()
     exif[0x0112] = 6
-    samples = [_pil_bytes(Image.fromarray(small), fmt, **params) for fmt, params in [
-        ("JPEG", {"exif": exif}), ("PNG", {"exif": exif}), ("WEBP", {"exif": exif}), ("TIFF", {}),
-        ("BMP", {}), ("GIF", {}), ("PPM", {})]]
+    samples = [
+        _pil_bytes(Image.fromarray(small), fmt, **params)
+        for fmt, params in [
+            ("JPEG", {"exif": exif}),
+            ("PNG", {"exif": exif}),
+            ("WEBP", {"exif": exif}),
+            ("TIFF", {}),
+            ("BMP", {}),
+            ("GIF", {}),
+            ("PPM", {}),
+        ]
+    ]
     rng = np.random.default_rng(0)
     options = DecodeOptions(min_side=1)
     for data in samples:
@@ -344,7 +395,7 @@ def test_mutated_files_only_ever_raise_image_decode_error():
                 b = b[: int(rng.integers(1, len(b)))]
             else:
                 i = int(rng.integers(0, min(len(b), 200)))
-                b[i:i + 4] = rng.integers(0, 256, 4).astype(np.uint8).tobytes()
+                b[i : i + 4] = rng.integers(0, 256, 4).astype(np.uint8).tobytes()
             try:
                 decoded = decode_image(bytes(b), options)
             except ImageDecodeError:

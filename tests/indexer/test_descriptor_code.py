@@ -6,7 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewfinder.indexer.descriptor_code import DescriptorCode, DescriptorCodeOptions, train_descriptor_code
+from viewfinder.indexer.descriptor_code import (
+    DescriptorCode,
+    DescriptorCodeOptions,
+    train_descriptor_code,
+)
 
 EIGHT_BITS = DescriptorCodeOptions(bits=8)
 
@@ -65,7 +69,9 @@ def test_training_is_deterministic(descriptors):
     assert np.array_equal(a, b)
 
 
-@pytest.mark.parametrize("kwargs", [{"dims": 0}, {"dims": 129}, {"coverage": 0.4}, {"coverage": 1.5}])
+@pytest.mark.parametrize(
+    "kwargs", [{"dims": 0}, {"dims": 129}, {"coverage": 0.4}, {"coverage": 1.5}]
+)
 def test_invalid_options_raise(kwargs):
     with pytest.raises(ValueError):
         DescriptorCodeOptions(**kwargs)
@@ -90,7 +96,9 @@ def test_four_bit_codes_pack_two_components_per_byte(descriptors):
     # Every component's own coverage quantile fits: each saturates rarely.
     levels = np.rint(values * code.scale)
     assert np.all(np.abs(levels) <= 7)
-    assert np.all(np.mean(np.abs(code.decode(code.encode(descriptors)) * code.scale) >= 7, axis=0) < 0.01)
+    assert np.all(
+        np.mean(np.abs(code.decode(code.encode(descriptors)) * code.scale) >= 7, axis=0) < 0.01
+    )
 
 
 def test_four_bit_decode_is_the_rounded_projection(descriptors):
@@ -124,7 +132,13 @@ def test_a_version_1_code_still_loads(descriptors):
 
     code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=8, bits=8))
     buffer = io.BytesIO()
-    np.savez(buffer, version=np.int64(1), mean=code.mean, components=code.components, scale=np.float64(code.scale))
+    np.savez(
+        buffer,
+        version=np.int64(1),
+        mean=code.mean,
+        components=code.components,
+        scale=np.float64(code.scale),
+    )
     old = DescriptorCode.from_bytes(buffer.getvalue())
     assert old.bits == 8 and np.array_equal(old.encode(descriptors), code.encode(descriptors))
 

@@ -4,10 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synthetic_scenes import encode_png, textured_scene
 
 from viewfinder.indexer.decode import DecodeOptions, ImageDecodeError, decode_image
-from viewfinder.indexer.features import FeatureOptions, Features, extract_features, extract_from_grey, root_sift
-from synthetic_scenes import encode_png, textured_scene
+from viewfinder.indexer.features import (
+    FeatureOptions,
+    Features,
+    extract_features,
+    extract_from_grey,
+    root_sift,
+)
 
 FULL = FeatureOptions(decode=DecodeOptions(max_side=0))
 
@@ -24,7 +30,10 @@ def features(scene) -> Features:
 
 def test_shapes_and_dtypes(features, scene):
     assert features.num_features > 100
-    assert features.keypoints.shape == (features.num_features, 4) and features.keypoints.dtype == np.float32
+    assert (
+        features.keypoints.shape == (features.num_features, 4)
+        and features.keypoints.dtype == np.float32
+    )
     assert features.descriptors.shape == (features.num_features, 128)
     assert features.descriptors.dtype == np.float32
     assert (features.width, features.height) == (scene.shape[1], scene.shape[0])
@@ -69,7 +78,9 @@ def test_keypoints_are_in_original_pixels_when_the_image_is_shrunk(scene):
     decoded = decode_image(encode_png(big), DecodeOptions(max_side=scene.shape[1]))
     np.testing.assert_array_equal(decoded.grey, scene)  # the premise
     small = extract_features(encode_png(scene), FULL)
-    shrunk = extract_features(encode_png(big), FeatureOptions(decode=DecodeOptions(max_side=scene.shape[1])))
+    shrunk = extract_features(
+        encode_png(big), FeatureOptions(decode=DecodeOptions(max_side=scene.shape[1]))
+    )
     assert (shrunk.width, shrunk.height) == (big.shape[1], big.shape[0])
     assert shrunk.num_features == small.num_features
     np.testing.assert_allclose(shrunk.keypoints[:, :2], 2 * small.keypoints[:, :2] + 0.5, atol=1e-3)
@@ -89,7 +100,9 @@ def _blob_image(cx: float, cy: float, sigma: float, size=(640, 480)) -> np.ndarr
 def test_a_known_blob_is_found_where_it_is(max_side):
     cx, cy = 401.0, 297.0
     image = _blob_image(cx, cy, sigma=8.0)
-    found = extract_features(encode_png(image), FeatureOptions(decode=DecodeOptions(max_side=max_side)))
+    found = extract_features(
+        encode_png(image), FeatureOptions(decode=DecodeOptions(max_side=max_side))
+    )
     assert found.num_features >= 1
     distance = np.hypot(found.keypoints[:, 0] - cx, found.keypoints[:, 1] - cy)
     best = int(np.argmin(distance))
@@ -100,15 +113,19 @@ def test_a_known_blob_is_found_where_it_is(max_side):
 
 @pytest.mark.parametrize("max_side, scale", [(0, 1.0), (1024, 1.0), (320, 0.5), (160, 0.25)])
 def test_features_report_the_detection_scale(max_side, scale):
-    found = extract_features(encode_png(_blob_image(300.0, 240.0, sigma=8.0)),
-                             FeatureOptions(decode=DecodeOptions(max_side=max_side)))
+    found = extract_features(
+        encode_png(_blob_image(300.0, 240.0, sigma=8.0)),
+        FeatureOptions(decode=DecodeOptions(max_side=max_side)),
+    )
     assert found.scale == pytest.approx(scale)
     assert found.within((0, 0, 10, 10)).scale == found.scale  # a region keeps it
 
 
 def test_features_of_a_flat_shrunk_image_report_the_scale():
-    empty = extract_features(encode_png(np.full((240, 320), 128, np.uint8)),
-                             FeatureOptions(decode=DecodeOptions(max_side=160)))
+    empty = extract_features(
+        encode_png(np.full((240, 320), 128, np.uint8)),
+        FeatureOptions(decode=DecodeOptions(max_side=160)),
+    )
     assert empty.num_features == 0 and empty.scale == pytest.approx(0.5)
 
 
@@ -116,7 +133,9 @@ def test_blob_scale_is_independent_of_shrinking():
     image = _blob_image(300.0, 240.0, sigma=8.0)
     sizes = []
     for max_side in (0, 320):
-        found = extract_features(encode_png(image), FeatureOptions(decode=DecodeOptions(max_side=max_side)))
+        found = extract_features(
+            encode_png(image), FeatureOptions(decode=DecodeOptions(max_side=max_side))
+        )
         best = np.argmin(np.hypot(found.keypoints[:, 0] - 300, found.keypoints[:, 1] - 240))
         sizes.append(float(found.keypoints[best, 2]))
     assert sizes[1] == pytest.approx(sizes[0], rel=0.15)
@@ -124,7 +143,9 @@ def test_blob_scale_is_independent_of_shrinking():
 
 @pytest.mark.parametrize("cap", [1, 50, 120])
 def test_max_keypoints_is_respected(scene, features, cap):
-    capped = extract_features(encode_png(scene), FeatureOptions(max_keypoints=cap, decode=FULL.decode))
+    capped = extract_features(
+        encode_png(scene), FeatureOptions(max_keypoints=cap, decode=FULL.decode)
+    )
     assert capped.num_features == cap < features.num_features
     assert capped.descriptors.shape == (cap, 128)
     # The kept keypoints are among the uncapped ones.
@@ -133,7 +154,9 @@ def test_max_keypoints_is_respected(scene, features, cap):
 
 
 def test_zero_max_keypoints_keeps_all(scene, features):
-    unlimited = extract_features(encode_png(scene), FeatureOptions(max_keypoints=0, decode=FULL.decode))
+    unlimited = extract_features(
+        encode_png(scene), FeatureOptions(max_keypoints=0, decode=FULL.decode)
+    )
     assert unlimited.num_features >= features.num_features
 
 
@@ -188,4 +211,3 @@ def test_jpeg_with_exif_rotation_reports_viewer_coordinates():
     found = extract_features(out.getvalue(), FeatureOptions(decode=DecodeOptions(max_side=0)))
     assert (found.width, found.height) == (240, 400)
     assert np.hypot(found.keypoints[:, 0] - 100, found.keypoints[:, 1] - 300).min() < 1.5
-

@@ -5,9 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewfinder.indexer.hamming import (SIGNATURE_BITS, HammingEmbedding, HammingOptions, group_medians,
-                                        hamming_distances, pack_bits, random_projection,
-                                        train_hamming_embedding)
+from viewfinder.indexer.hamming import (
+    SIGNATURE_BITS,
+    HammingEmbedding,
+    HammingOptions,
+    group_medians,
+    hamming_distances,
+    pack_bits,
+    random_projection,
+    train_hamming_embedding,
+)
 from viewfinder.indexer.vocabulary import VocabularyOptions, VocabularyTree, train_vocabulary
 
 
@@ -31,8 +38,9 @@ def test_pack_bits_puts_column_i_in_bit_i():
     bits[0, 0] = True
     bits[1, 63] = True
     bits[2, [1, 5, 40]] = True
-    np.testing.assert_array_equal(pack_bits(bits), np.array([1, 1 << 63, (1 << 1) | (1 << 5) | (1 << 40)],
-                                                            np.uint64))
+    np.testing.assert_array_equal(
+        pack_bits(bits), np.array([1, 1 << 63, (1 << 1) | (1 << 5) | (1 << 40)], np.uint64)
+    )
 
 
 def test_hamming_distances_count_differing_bits():
@@ -54,7 +62,9 @@ def test_group_medians_match_numpy_median_per_group(seed):
         if not members.size:
             assert np.all(medians[g] == 0)
             continue
-        np.testing.assert_allclose(medians[g], members[(members.shape[0] - 1) // 2], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            medians[g], members[(members.shape[0] - 1) // 2], rtol=1e-6, atol=1e-6
+        )
 
 
 def test_bits_are_balanced_within_each_trained_word():
@@ -66,7 +76,9 @@ def test_bits_are_balanced_within_each_trained_word():
     he = train_hamming_embedding(x, words, [np.arange(3)], HammingOptions(min_samples=10))
     signatures = he.signatures(x, words)
     for w in range(3):
-        bits = np.unpackbits(signatures[words == w].view(np.uint8).reshape(-1, 8), axis=1, bitorder="little")
+        bits = np.unpackbits(
+            signatures[words == w].view(np.uint8).reshape(-1, 8), axis=1, bitorder="little"
+        )
         np.testing.assert_allclose(bits.mean(axis=0), 0.5, atol=0.03)
 
 
@@ -88,7 +100,9 @@ def test_sparse_words_fall_back_to_their_ancestor_then_to_the_sample():
     np.testing.assert_allclose(he.medians[2], parent23[0], **f16)
     np.testing.assert_allclose(he.medians[3], own3[0], **f16)
     # A word with no sample anywhere near takes the whole sample's medians.
-    lonely = train_hamming_embedding(x, np.zeros(300, np.int64), [np.array([0, 1])], HammingOptions(min_samples=20))
+    lonely = train_hamming_embedding(
+        x, np.zeros(300, np.int64), [np.array([0, 1])], HammingOptions(min_samples=20)
+    )
     np.testing.assert_allclose(lonely.medians[1], np.median(projected, axis=0), **f16)
 
 

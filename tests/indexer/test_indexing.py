@@ -9,17 +9,27 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from sqlalchemy import func, select
+from synthetic_scenes import encode_png
 
 from viewfinder.indexer.decode import DecodeOptions, ImageDecodeError
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
 from viewfinder.indexer.features import FeatureOptions, extract_features
-from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, entry_from_features, prepare_entry
+from viewfinder.indexer.indexing import (
+    IndexingOptions,
+    IndexSettings,
+    entry_from_features,
+    prepare_entry,
+)
 from viewfinder.indexer.weighting import WeightingOptions, image_norms
-from viewfinder.service.search.visual_index import (AddOutcome, NoFeaturesError, PrepareSummary, VisualIndex,
-                                                    entry_norms)
+from viewfinder.service.search.visual_index import (
+    AddOutcome,
+    NoFeaturesError,
+    PrepareSummary,
+    VisualIndex,
+    entry_norms,
+)
 from viewfinder.storage.index_store import IndexStore, IndexStoreError
 from viewfinder.storage.schema import images, keypoints, thumbnails
-from synthetic_scenes import encode_png
 
 NO_THUMBS = IndexingOptions(thumbnails=False)
 #: A weighting whose stop list bites on a handful of images: words in more than half of
@@ -37,7 +47,9 @@ def index(index_location, small_tree) -> Iterator[VisualIndex]:
         yield visual_index
 
 
-def _entries(index: VisualIndex, pngs: list[bytes], seeds: range | list[int], prefix: str = "img") -> list:
+def _entries(
+    index: VisualIndex, pngs: list[bytes], seeds: range | list[int], prefix: str = "img"
+) -> list:
     return [index.prepare_entry(f"{prefix}{i}", pngs[i]) for i in seeds]
 
 
@@ -54,21 +66,28 @@ def _direct_idf(store: IndexStore, num_words: int, weighting: WeightingOptions) 
         return np.where((df > 0) & (df <= limit), np.log(n / np.maximum(df, 1)), 0.0)
 
 
-def _direct_norms(words: np.ndarray, word_idf: np.ndarray, weighting: WeightingOptions) -> tuple[float, float]:
+def _direct_norms(
+    words: np.ndarray, word_idf: np.ndarray, weighting: WeightingOptions
+) -> tuple[float, float]:
     """L1 and L2 norms of `tf ** tf_power · idf`, from a dense count vector."""
     counts = np.bincount(words, minlength=word_idf.size).astype(float)
-    v = counts ** weighting.tf_power * np.asarray(word_idf, np.float64)
+    v = counts**weighting.tf_power * np.asarray(word_idf, np.float64)
     return float(np.abs(v).sum()), float(np.sqrt((v * v).sum()))
 
 
-def _expected_norms(store: IndexStore, word_idf: np.ndarray, weighting: WeightingOptions) -> dict[int, tuple]:
+def _expected_norms(
+    store: IndexStore, word_idf: np.ndarray, weighting: WeightingOptions
+) -> dict[int, tuple]:
     return {pk: _direct_norms(words, word_idf, weighting) for pk, words in store.iter_image_words()}
 
 
 def _stored_norms(store: IndexStore) -> dict[int, tuple[float, float]]:
     rows = store.image_rows()
-    return {int(p): (float(a), float(b))
-            for p, a, b, d in zip(rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted) if not d}
+    return {
+        int(p): (float(a), float(b))
+        for p, a, b, d in zip(rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted)
+        if not d
+    }
 
 
 def _assert_norms_equal(got: dict, expected: dict, rel: float = 1e-9) -> None:
@@ -85,10 +104,17 @@ def _rows(store: IndexStore, table) -> int:  # noqa: ANN001 — an SQLAlchemy ta
 # -- settings -------------------------------------------------------------------------
 def test_index_settings_round_trip_through_meta():
     settings = IndexSettings(
-        IndexingOptions(features=FeatureOptions(max_keypoints=700, root_sift=False,
-                                                decode=DecodeOptions(max_side=640, max_pixels=10**6, min_side=8)),
-                        thumbnails=False, thumbnail_side=128),
-        WeightingOptions(tf_power=1.0, stop_fraction=0.1, stop_min_df=3))
+        IndexingOptions(
+            features=FeatureOptions(
+                max_keypoints=700,
+                root_sift=False,
+                decode=DecodeOptions(max_side=640, max_pixels=10**6, min_side=8),
+            ),
+            thumbnails=False,
+            thumbnail_side=128,
+        ),
+        WeightingOptions(tf_power=1.0, stop_fraction=0.1, stop_min_df=3),
+    )
     meta = settings.to_meta()
     assert set(meta) == set(IndexSettings.KEYS) and all(isinstance(v, str) for v in meta.values())
     assert IndexSettings.from_meta(meta) == settings
@@ -99,36 +125,56 @@ def test_index_settings_from_missing_meta_are_the_defaults():
     assert IndexSettings.from_meta({"indexing": None, "weighting": None}) == IndexSettings()
     weighting_only = IndexSettings(weighting=WeightingOptions(tf_power=0.25)).to_meta()
     del weighting_only["indexing"]
-    assert IndexSettings.from_meta(weighting_only) == IndexSettings(weighting=WeightingOptions(tf_power=0.25))
+    assert IndexSettings.from_meta(weighting_only) == IndexSettings(
+        weighting=WeightingOptions(tf_power=0.25)
+    )
 
 
 def test_with_limits_keeps_the_index_max_side_and_takes_the_caller_limits():
-    recorded = IndexSettings(IndexingOptions(features=FeatureOptions(
-        max_keypoints=300, decode=DecodeOptions(max_side=500, max_pixels=1000, min_side=100))))
+    recorded = IndexSettings(
+        IndexingOptions(
+            features=FeatureOptions(
+                max_keypoints=300, decode=DecodeOptions(max_side=500, max_pixels=1000, min_side=100)
+            )
+        )
+    )
     limited = recorded.with_limits(DecodeOptions(max_side=4000, max_pixels=5_000_000, min_side=4))
     decode = limited.indexing.features.decode
     assert (decode.max_side, decode.max_pixels, decode.min_side) == (500, 5_000_000, 4)
-    assert limited.indexing.features.max_keypoints == 300 and limited.weighting == recorded.weighting
+    assert (
+        limited.indexing.features.max_keypoints == 300 and limited.weighting == recorded.weighting
+    )
     assert recorded.indexing.features.decode.max_pixels == 1000  # a copy, the original is untouched
 
 
 # -- recording a vocabulary -----------------------------------------------------------
-def test_vocabulary_and_settings_are_recorded_and_seen_by_another_opening(index_location, small_tree):
+def test_vocabulary_and_settings_are_recorded_and_seen_by_another_opening(
+    index_location, small_tree
+):
     path = index_location
-    settings = IndexSettings(IndexingOptions(features=FeatureOptions(max_keypoints=300,
-                                                                     decode=DecodeOptions(max_side=500)),
-                                             thumbnails=False),
-                             WeightingOptions(tf_power=1.0))
+    settings = IndexSettings(
+        IndexingOptions(
+            features=FeatureOptions(max_keypoints=300, decode=DecodeOptions(max_side=500)),
+            thumbnails=False,
+        ),
+        WeightingOptions(tf_power=1.0),
+    )
     with VisualIndex.create(path) as first:
         first.set_vocabulary(small_tree, settings)
         assert first.settings == settings and first.tree is small_tree
-        assert IndexSettings.from_meta({key: first.store.get_meta(key) for key in IndexSettings.KEYS}) == settings
+        assert (
+            IndexSettings.from_meta({key: first.store.get_meta(key) for key in IndexSettings.KEYS})
+            == settings
+        )
         artifact = first.store.load_vocabulary()
         assert artifact.num_words == small_tree.num_words and artifact.params["branching"] == 4
         limits = DecodeOptions(max_side=2000, max_pixels=1234567, min_side=5)
         with VisualIndex.open(path, limits) as second:
             np.testing.assert_array_equal(second.tree.centers, small_tree.centers)
-            assert second.tree.num_words == small_tree.num_words and second.tree.options == small_tree.options
+            assert (
+                second.tree.num_words == small_tree.num_words
+                and second.tree.options == small_tree.options
+            )
             # The index's extraction settings, the opener's input limits.
             assert second.settings == settings.with_limits(limits)
             assert second.feature_options.decode.max_side == 500
@@ -175,8 +221,14 @@ def test_opening_writes_nothing(index, scene_pngs):
 
 # -- entries ---------------------------------------------------------------------------
 def test_prepare_entry_quantises_the_features(scene_pngs, small_tree):
-    entry = prepare_entry("a.png", scene_pngs[0], small_tree, IndexingOptions(), source_path="/x/a.png",
-                          metadata={"k": 1})
+    entry = prepare_entry(
+        "a.png",
+        scene_pngs[0],
+        small_tree,
+        IndexingOptions(),
+        source_path="/x/a.png",
+        metadata={"k": 1},
+    )
     features = extract_features(scene_pngs[0])
     np.testing.assert_array_equal(entry.keypoints, features.keypoints)
     np.testing.assert_array_equal(entry.words, small_tree.quantize(features.descriptors))
@@ -188,15 +240,22 @@ def test_prepare_entry_quantises_the_features(scene_pngs, small_tree):
 
 
 def test_prepare_entry_follows_the_feature_options(scene_pngs, small_tree):
-    capped = prepare_entry("a", scene_pngs[0], small_tree, IndexingOptions(features=FeatureOptions(max_keypoints=40)))
+    capped = prepare_entry(
+        "a", scene_pngs[0], small_tree, IndexingOptions(features=FeatureOptions(max_keypoints=40))
+    )
     assert len(capped.words) == len(capped.keypoints) == 40
 
 
 def test_prepare_entry_keeps_a_code_per_feature(scene_pngs, small_tree):
     features = extract_features(scene_pngs[1])
-    tree = replace(small_tree, code=train_descriptor_code(features.descriptors, DescriptorCodeOptions(dims=16)))
+    tree = replace(
+        small_tree, code=train_descriptor_code(features.descriptors, DescriptorCodeOptions(dims=16))
+    )
     entry = prepare_entry("b", scene_pngs[1], tree, NO_THUMBS)
-    assert entry.codes.shape == (features.num_features, tree.code.width) and entry.codes.dtype == np.int8
+    assert (
+        entry.codes.shape == (features.num_features, tree.code.width)
+        and entry.codes.dtype == np.int8
+    )
     np.testing.assert_array_equal(entry.codes, tree.code.encode(features.descriptors))
 
 
@@ -213,7 +272,9 @@ def test_entry_from_features(scene_pngs, small_tree):
 
 
 def test_the_index_prepares_entries_with_its_recorded_settings(tmp_path, scene_pngs, small_tree):
-    settings = IndexSettings(IndexingOptions(features=FeatureOptions(max_keypoints=25), thumbnails=False))
+    settings = IndexSettings(
+        IndexingOptions(features=FeatureOptions(max_keypoints=25), thumbnails=False)
+    )
     with VisualIndex.create(tmp_path / "index.sqlite") as capped:
         capped.set_vocabulary(small_tree, settings)
         entry = capped.prepare_entry("a", scene_pngs[0])
@@ -231,11 +292,14 @@ def test_add_indexes_one_image(index_location, scene_pngs, small_tree):
         record = index.get("one")
         assert record.num_features == len(entry.words) > 0 and record.metadata == {"title": "t"}
         assert record.source_path == "/p" and index.thumbnail("one")[:2] == b"\xff\xd8"
-        (geometry, words), = index.store.keypoints([record.pk]).values()
+        ((geometry, words),) = index.store.keypoints([record.pk]).values()
         np.testing.assert_array_equal(words, entry.words)
         # Stored quantised (`keypoint_store`): positions to 1/65535 of the largest, scale ±2 %, angle ±0.7°.
-        np.testing.assert_allclose(geometry[:, :2], entry.keypoints[:, :2],
-                                   atol=float(entry.keypoints[:, :2].max()) / 65535)
+        np.testing.assert_allclose(
+            geometry[:, :2],
+            entry.keypoints[:, :2],
+            atol=float(entry.keypoints[:, :2].max()) / 65535,
+        )
         np.testing.assert_allclose(geometry[:, 2], entry.keypoints[:, 2], rtol=0.02)
         turn = np.abs((geometry[:, 3] - entry.keypoints[:, 3] + 180) % 360 - 180)
         assert turn.max() <= 0.71
@@ -247,7 +311,9 @@ def test_an_image_without_features_is_refused(index):
     generation = index.store.generation()
     with pytest.raises(NoFeaturesError):
         index.add("flat", flat)
-    assert index.store.count_images() == 0 and index.store.generation() == generation  # nothing written
+    assert (
+        index.store.count_images() == 0 and index.store.generation() == generation
+    )  # nothing written
 
 
 def test_add_replace_delete(index, scene_pngs, small_tree):
@@ -271,24 +337,31 @@ def test_norms_before_the_first_prepare_use_uniform_idf(index, scene_pngs, small
     index.add_entries(_entries(index, scene_pngs, range(3)))
     assert index.store.stored_weighting() is None
     ones = np.ones(small_tree.num_words)
-    _assert_norms_equal(_stored_norms(index.store), _expected_norms(index.store, ones, index.weighting))
+    _assert_norms_equal(
+        _stored_norms(index.store), _expected_norms(index.store, ones, index.weighting)
+    )
 
 
 def test_entry_norms_use_the_stored_weighting(index, scene_pngs, small_tree):
     batch = _entries(index, scene_pngs, range(2))
     norms = entry_norms(batch, small_tree.num_words, STOP_HALF)
     ones = np.ones(small_tree.num_words)
-    np.testing.assert_allclose(norms(None), [_direct_norms(e.words, ones, STOP_HALF) for e in batch], rtol=1e-12)
+    np.testing.assert_allclose(
+        norms(None), [_direct_norms(e.words, ones, STOP_HALF) for e in batch], rtol=1e-12
+    )
     index.add_entries(_entries(index, scene_pngs, range(2, 6)))
     index.prepare()
     stored = index.store.stored_weighting()
-    np.testing.assert_allclose(norms(stored), [_direct_norms(e.words, stored.idf, STOP_HALF) for e in batch],
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        norms(stored), [_direct_norms(e.words, stored.idf, STOP_HALF) for e in batch], rtol=1e-12
+    )
     assert entry_norms([], small_tree.num_words, STOP_HALF)(stored) == []
 
 
 @pytest.mark.parametrize("weighting", [WeightingOptions(tf_power=1.0), STOP_HALF])
-def test_norms_after_prepare_equal_a_direct_computation(tmp_path, scene_pngs, small_tree, weighting):
+def test_norms_after_prepare_equal_a_direct_computation(
+    tmp_path, scene_pngs, small_tree, weighting
+):
     with VisualIndex.create(tmp_path / "index.sqlite") as index:
         index.set_vocabulary(small_tree, IndexSettings(NO_THUMBS, weighting))
         index.add_entries(_entries(index, scene_pngs, range(3)))
@@ -298,7 +371,9 @@ def test_norms_after_prepare_equal_a_direct_computation(tmp_path, scene_pngs, sm
         expected_idf = _direct_idf(index.store, small_tree.num_words, weighting)
         expected = _expected_norms(index.store, expected_idf, weighting)
         stale = _stored_norms(index.store)
-        assert any(abs(stale[pk][1] - expected[pk][1]) > 1e-6 for pk in expected)  # uniform idf so far …
+        assert any(
+            abs(stale[pk][1] - expected[pk][1]) > 1e-6 for pk in expected
+        )  # uniform idf so far …
         summary = index.prepare()
         # … frozen over the 5 live images: idf and norms as computed from scratch.
         stored = index.store.stored_weighting()
@@ -306,17 +381,23 @@ def test_norms_after_prepare_equal_a_direct_computation(tmp_path, scene_pngs, sm
         np.testing.assert_allclose(stored.idf, expected_idf, rtol=1e-6)
         _assert_norms_equal(_stored_norms(index.store), expected, rel=1e-6)
         assert isinstance(summary, PrepareSummary)
-        assert summary.num_images == 5 and summary.num_weighted_words == np.count_nonzero(expected_idf)
+        assert summary.num_images == 5 and summary.num_weighted_words == np.count_nonzero(
+            expected_idf
+        )
         assert summary.bytes_after > 0 and summary.seconds >= 0
         # Words in fewer than all 5 images weigh ln(5 / df) > 0, unless above the stop limit.
         df = index.store.all_document_frequencies(small_tree.num_words)
         informative = (df > 0) & (df < 5)
         stopped = informative & (df > max(weighting.stop_fraction * 5, weighting.stop_min_df))
         assert np.all(stored.idf[stopped] == 0) and np.all(stored.idf[informative & ~stopped] > 0)
-        assert stopped.any() == (weighting is STOP_HALF)  # the stop list bites on 5 images only there
+        assert stopped.any() == (
+            weighting is STOP_HALF
+        )  # the stop list bites on 5 images only there
 
 
-def test_an_image_added_after_prepare_is_normalised_with_the_frozen_idf(index, scene_pngs, small_tree):
+def test_an_image_added_after_prepare_is_normalised_with_the_frozen_idf(
+    index, scene_pngs, small_tree
+):
     index.add_entries(_entries(index, scene_pngs, range(4)))
     index.prepare()
     frozen = index.store.stored_weighting()
@@ -331,16 +412,23 @@ def test_an_image_added_after_prepare_is_normalised_with_the_frozen_idf(index, s
     late, img0 = index.get("late").pk, index.get("img0").pk
     words_of = dict(index.store.iter_image_words())
     for pk in (late, img0):
-        assert now[pk] == pytest.approx(_direct_norms(words_of[pk], frozen.idf, index.weighting), rel=1e-9)
-    assert {pk: now[pk] for pk in before if pk in now} == {pk: before[pk] for pk in before if pk in now}
+        assert now[pk] == pytest.approx(
+            _direct_norms(words_of[pk], frozen.idf, index.weighting), rel=1e-9
+        )
+    assert {pk: now[pk] for pk in before if pk in now} == {
+        pk: before[pk] for pk in before if pk in now
+    }
     assert index.needs_prepare()
     # The next prepare freezes a new weighting over the 5 live images.
     index.prepare()
     refrozen = index.store.stored_weighting()
     assert refrozen.num_images == 5 and refrozen.generation > frozen.generation
     expected_idf = _direct_idf(index.store, small_tree.num_words, index.weighting)
-    _assert_norms_equal(_stored_norms(index.store), _expected_norms(index.store, expected_idf, index.weighting),
-                        rel=1e-6)
+    _assert_norms_equal(
+        _stored_norms(index.store),
+        _expected_norms(index.store, expected_idf, index.weighting),
+        rel=1e-6,
+    )
 
 
 def test_needs_prepare(index, scene_pngs):
@@ -381,11 +469,19 @@ def test_prepare_merges_segments_and_purges_deleted_images(tmp_path, scene_pngs,
         # Deleted images' postings, keypoints, thumbnails and records are gone.
         pks = index.store.read_postings(np.arange(small_tree.num_words)).image_pks
         assert set(pks.tolist()) == live
-        assert _rows(index.store, images) == _rows(index.store, keypoints) == _rows(index.store, thumbnails) == 3
+        assert (
+            _rows(index.store, images)
+            == _rows(index.store, keypoints)
+            == _rows(index.store, thumbnails)
+            == 3
+        )
         assert set(index.store.image_rows().pks.tolist()) == live
         expected_idf = _direct_idf(index.store, small_tree.num_words, index.weighting)
-        _assert_norms_equal(_stored_norms(index.store),
-                            _expected_norms(index.store, expected_idf, index.weighting), rel=1e-6)
+        _assert_norms_equal(
+            _stored_norms(index.store),
+            _expected_norms(index.store, expected_idf, index.weighting),
+            rel=1e-6,
+        )
 
 
 def test_stored_norms_match_image_norms(index, scene_pngs):
@@ -395,4 +491,5 @@ def test_stored_norms_match_image_norms(index, scene_pngs):
     stored = index.store.stored_weighting()
     for _, words in index.store.iter_image_words():
         assert image_norms(words, stored.idf, index.weighting) == pytest.approx(
-            _direct_norms(words, stored.idf, index.weighting), rel=1e-12)
+            _direct_norms(words, stored.idf, index.weighting), rel=1e-12
+        )

@@ -8,10 +8,17 @@ import sys
 
 import pytest
 
-from viewfinder.indexer.progress import LOG_REFRESH_SECONDS, TERMINAL_REFRESH_SECONDS, progress_bar, refresh_seconds
+from viewfinder.indexer.progress import (
+    LOG_REFRESH_SECONDS,
+    TERMINAL_REFRESH_SECONDS,
+    progress_bar,
+    refresh_seconds,
+)
 
 
-def test_bars_redraw_once_a_second_into_a_log_and_often_on_a_terminal(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_bars_redraw_once_a_second_into_a_log_and_often_on_a_terminal(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     monkeypatch.setattr(sys, "stderr", io.StringIO())
     assert refresh_seconds() == LOG_REFRESH_SECONDS == 1.0
     bar = progress_bar(total=3, desc="work")

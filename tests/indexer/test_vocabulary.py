@@ -10,12 +10,18 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from viewfinder.indexer.vocabulary import (VOCABULARY_FORMAT_VERSION, VocabularyOptions, VocabularyTree,
-                                sample_descriptors, train_vocabulary)
+from viewfinder.indexer.vocabulary import (
+    VOCABULARY_FORMAT_VERSION,
+    VocabularyOptions,
+    VocabularyTree,
+    sample_descriptors,
+    train_vocabulary,
+)
 
 
-def _clusters(num_clusters: int, per_cluster: int, seed: int, dim: int = 128, spread: float = 0.02
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _clusters(
+    num_clusters: int, per_cluster: int, seed: int, dim: int = 128, spread: float = 0.02
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points around well-separated centres: `(descriptors, labels, centres)`."""
     rng = np.random.default_rng(seed)
     centres = rng.normal(size=(num_clusters, dim))
@@ -119,7 +125,7 @@ def test_leaves_have_unique_word_ids_zero_to_w_minus_one(tree):
     is_leaf = np.all(tree.children < 0, axis=1)
     assert np.all(tree.words[~is_leaf] == -1)
     assert sorted(tree.words[is_leaf].tolist()) == list(range(tree.num_words))
-    assert tree.num_words == int(is_leaf.sum()) <= 3 ** 4
+    assert tree.num_words == int(is_leaf.sum()) <= 3**4
     assert tree.centers.dtype == np.float32 and tree.children.dtype == np.int32
     assert tree.words.dtype == np.int32 and tree.branching == 3
 
@@ -172,11 +178,14 @@ def test_training_on_the_scenes_rootsift(small_tree):
     assert 16 < small_tree.num_words <= 64
 
 
-@pytest.mark.parametrize("options, n", [
-    (VocabularyOptions(branching=1, depth=2), 100),
-    (VocabularyOptions(branching=4, depth=0), 100),
-    (VocabularyOptions(branching=4, depth=2), 3),
-])
+@pytest.mark.parametrize(
+    "options, n",
+    [
+        (VocabularyOptions(branching=1, depth=2), 100),
+        (VocabularyOptions(branching=4, depth=0), 100),
+        (VocabularyOptions(branching=4, depth=2), 3),
+    ],
+)
 def test_invalid_training_raises(options, n):
     with pytest.raises(ValueError):
         train_vocabulary(np.random.default_rng(0).random((n, 8)).astype(np.float32), options)
@@ -198,7 +207,9 @@ def test_to_bytes_from_bytes_round_trip(tree, random_descriptors):
     np.testing.assert_array_equal(back.children, tree.children)
     np.testing.assert_array_equal(back.words, tree.words)
     assert back.options == tree.options and back.num_words == tree.num_words
-    np.testing.assert_array_equal(back.quantize(random_descriptors[:200]), tree.quantize(random_descriptors[:200]))
+    np.testing.assert_array_equal(
+        back.quantize(random_descriptors[:200]), tree.quantize(random_descriptors[:200])
+    )
 
 
 def _rewrite(data: bytes, **replace) -> bytes:
@@ -225,8 +236,10 @@ def test_serialised_options_are_json(tree):
 # -- sampling ----------------------------------------------------------------------------------
 def test_sample_descriptors_draws_without_replacement():
     rng = np.random.default_rng(0)
-    sets = [np.arange(i * 100, (i + 1) * 100 * 128, 128, dtype=np.float32)[:, None].repeat(128, 1)[:50]
-            for i in range(4)]
+    sets = [
+        np.arange(i * 100, (i + 1) * 100 * 128, 128, dtype=np.float32)[:, None].repeat(128, 1)[:50]
+        for i in range(4)
+    ]
     sets.append(np.zeros((0, 128), np.float32))
     sample = sample_descriptors(sets, 120, rng)
     assert sample.shape == (120, 128) and sample.dtype == np.float32
@@ -274,10 +287,14 @@ def test_a_tree_carries_its_descriptor_code_through_serialisation(tree, random_d
 
     from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
 
-    coded = replace(tree, code=train_descriptor_code(random_descriptors, DescriptorCodeOptions(dims=8)))
+    coded = replace(
+        tree, code=train_descriptor_code(random_descriptors, DescriptorCodeOptions(dims=8))
+    )
     back = VocabularyTree.from_bytes(coded.to_bytes())
     assert back.code is not None and back.code.dims == 8
-    np.testing.assert_array_equal(back.code.encode(random_descriptors), coded.code.encode(random_descriptors))
+    np.testing.assert_array_equal(
+        back.code.encode(random_descriptors), coded.code.encode(random_descriptors)
+    )
     assert VocabularyTree.from_bytes(tree.to_bytes()).code is None
 
 
@@ -321,8 +338,12 @@ def _quantisation_mse(tree: VocabularyTree, x: np.ndarray) -> float:
 
 
 def _same_tree(a: VocabularyTree, b: VocabularyTree) -> bool:
-    return (a.centers.shape == b.centers.shape and np.array_equal(a.centers, b.centers)
-            and np.array_equal(a.children, b.children) and np.array_equal(a.words, b.words))
+    return (
+        a.centers.shape == b.centers.shape
+        and np.array_equal(a.centers, b.centers)
+        and np.array_equal(a.children, b.children)
+        and np.array_equal(a.words, b.words)
+    )
 
 
 def test_the_default_engine_is_scikit_learn(tree):
@@ -334,8 +355,12 @@ def test_faiss_training_is_deterministic_for_a_seed(random_descriptors):
     options = VocabularyOptions(branching=4, depth=3, seed=7, kmeans="faiss")
     a = train_vocabulary(random_descriptors, options)
     assert _same_tree(a, train_vocabulary(random_descriptors, options))
-    assert not _same_tree(a, train_vocabulary(random_descriptors, VocabularyOptions(
-        branching=4, depth=3, seed=8, kmeans="faiss")))
+    assert not _same_tree(
+        a,
+        train_vocabulary(
+            random_descriptors, VocabularyOptions(branching=4, depth=3, seed=8, kmeans="faiss")
+        ),
+    )
 
 
 def test_faiss_training_does_not_depend_on_the_thread_count(random_descriptors, monkeypatch):
@@ -358,8 +383,17 @@ def test_faiss_tree_is_consistent_with_greedy_descent(random_descriptors):
     into it and its centre is their mean (a k-means fixed point at every node)."""
     pytest.importorskip("faiss")
     x = random_descriptors
-    tree = train_vocabulary(x, VocabularyOptions(branching=3, depth=4, seed=2, kmeans_iterations=200,
-                                                 max_points_per_centre=0, kmeans="faiss"))
+    tree = train_vocabulary(
+        x,
+        VocabularyOptions(
+            branching=3,
+            depth=4,
+            seed=2,
+            kmeans_iterations=200,
+            max_points_per_centre=0,
+            kmeans="faiss",
+        ),
+    )
     paths = _paths(tree, x)
     counts = np.bincount(paths[paths >= 0], minlength=len(tree.words))
     assert counts[0] == len(x) and np.all(counts > 0)  # no node without training descriptors
@@ -368,8 +402,10 @@ def test_faiss_tree_is_consistent_with_greedy_descent(random_descriptors):
         np.testing.assert_allclose(tree.centers[node], x[on_path].mean(axis=0), atol=1e-5)
     # Leaf counts from the tree's own quantiser match, and children partition their parent.
     leaves = np.flatnonzero(tree.words >= 0)
-    np.testing.assert_array_equal(np.bincount(tree.quantize(x), minlength=tree.num_words),
-                                  counts[leaves[np.argsort(tree.words[leaves])]])
+    np.testing.assert_array_equal(
+        np.bincount(tree.quantize(x), minlength=tree.num_words),
+        counts[leaves[np.argsort(tree.words[leaves])]],
+    )
     inner = np.flatnonzero(tree.words < 0)
     for node in inner:
         kids = tree.children[node][tree.children[node] >= 0]
@@ -381,8 +417,9 @@ def test_faiss_sampled_fit_still_assigns_every_member(random_descriptors):
     made from all members: every leaf is reached by training descriptors."""
     pytest.importorskip("faiss")
     x = random_descriptors
-    tree = train_vocabulary(x, VocabularyOptions(branching=3, depth=4, seed=1, max_points_per_centre=20,
-                                                 kmeans="faiss"))
+    tree = train_vocabulary(
+        x, VocabularyOptions(branching=3, depth=4, seed=1, max_points_per_centre=20, kmeans="faiss")
+    )
     counts = np.bincount(tree.quantize(x), minlength=tree.num_words)
     assert np.all(counts > 0) and counts.sum() == len(x)
     assert 27 < tree.num_words <= 81
@@ -391,8 +428,12 @@ def test_faiss_sampled_fit_still_assigns_every_member(random_descriptors):
 def test_faiss_quantises_about_as_well_as_sklearn(random_descriptors):
     pytest.importorskip("faiss")
     x = random_descriptors
-    errors = {engine: _quantisation_mse(train_vocabulary(x, VocabularyOptions(
-        branching=4, depth=3, seed=3, kmeans=engine)), x) for engine in ("faiss", "sklearn")}
+    errors = {
+        engine: _quantisation_mse(
+            train_vocabulary(x, VocabularyOptions(branching=4, depth=3, seed=3, kmeans=engine)), x
+        )
+        for engine in ("faiss", "sklearn")
+    }
     assert errors["faiss"] <= 1.10 * errors["sklearn"], errors
 
 
@@ -404,26 +445,40 @@ def test_sklearn_engine_seeds_each_node_in_breadth_first_order(random_descriptor
     options = VocabularyOptions(branching=4, depth=1, seed=5, kmeans="sklearn")
     tree = train_vocabulary(random_descriptors, options)
     assert tree.options.kmeans == "sklearn"
-    km = KMeans(n_clusters=4, n_init=1, max_iter=options.kmeans_iterations,
-                random_state=int(np.random.default_rng(5).integers(2**31 - 1))).fit(random_descriptors)
+    km = KMeans(
+        n_clusters=4,
+        n_init=1,
+        max_iter=options.kmeans_iterations,
+        random_state=int(np.random.default_rng(5).integers(2**31 - 1)),
+    ).fit(random_descriptors)
     np.testing.assert_array_equal(tree.centers[1:], km.cluster_centers_.astype(np.float32))
     deeper = VocabularyOptions(branching=3, depth=3, seed=5, kmeans="sklearn")
-    assert _same_tree(train_vocabulary(random_descriptors, deeper), train_vocabulary(random_descriptors, deeper))
+    assert _same_tree(
+        train_vocabulary(random_descriptors, deeper), train_vocabulary(random_descriptors, deeper)
+    )
 
 
 def test_training_falls_back_to_sklearn_without_faiss(random_descriptors, monkeypatch):
-    monkeypatch.setitem(__import__("sys").modules, "faiss", None)  # `import faiss` raises ImportError
+    monkeypatch.setitem(
+        __import__("sys").modules, "faiss", None
+    )  # `import faiss` raises ImportError
     options = VocabularyOptions(branching=3, depth=2, seed=6, kmeans="faiss")
     with pytest.warns(RuntimeWarning, match="faiss"):
         tree = train_vocabulary(random_descriptors, options)
     assert tree.options.kmeans == "sklearn"
-    assert _same_tree(tree, train_vocabulary(random_descriptors, VocabularyOptions(
-        branching=3, depth=2, seed=6, kmeans="sklearn")))
+    assert _same_tree(
+        tree,
+        train_vocabulary(
+            random_descriptors, VocabularyOptions(branching=3, depth=2, seed=6, kmeans="sklearn")
+        ),
+    )
 
 
 def test_unknown_engine_raises(random_descriptors):
     with pytest.raises(ValueError, match="kmeans"):
-        train_vocabulary(random_descriptors, VocabularyOptions(branching=3, depth=2, kmeans="torch"))
+        train_vocabulary(
+            random_descriptors, VocabularyOptions(branching=3, depth=2, kmeans="torch")
+        )
 
 
 def test_a_tree_stored_before_the_engines_reads_as_sklearn(tree):
@@ -435,7 +490,9 @@ def test_a_tree_stored_before_the_engines_reads_as_sklearn(tree):
 
 
 @pytest.mark.parametrize("engine", ["faiss", "sklearn"])
-def test_progress_counts_descriptors_and_ends_at_their_number(random_descriptors, monkeypatch, engine):
+def test_progress_counts_descriptors_and_ends_at_their_number(
+    random_descriptors, monkeypatch, engine
+):
     if engine == "faiss":
         pytest.importorskip("faiss")
     from viewfinder.indexer import progress, vocabulary
@@ -449,20 +506,26 @@ def test_progress_counts_descriptors_and_ends_at_their_number(random_descriptors
 
     monkeypatch.setattr(vocabulary, "progress_bar", recorded)
     x = random_descriptors[:600]
-    train_vocabulary(x, VocabularyOptions(branching=3, depth=5, min_descriptors_to_split=40, kmeans=engine),
-                     progress=True)
+    train_vocabulary(
+        x,
+        VocabularyOptions(branching=3, depth=5, min_descriptors_to_split=40, kmeans=engine),
+        progress=True,
+    )
     (bar,) = bars
     assert bar.total == bar.n == 600  # descriptors, not descriptors × levels
     assert bar.unit == "desc" and "descriptor-levels" not in bar.desc
     assert "600/600" in bar.fp.getvalue()
 
 
-def test_faiss_trees_do_not_depend_on_faiss_having_its_own_kmeans_plusplus(random_descriptors,
-                                                                          monkeypatch):
+def test_faiss_trees_do_not_depend_on_faiss_having_its_own_kmeans_plusplus(
+    random_descriptors, monkeypatch
+):
     """The seeds are drawn in numpy, so faiss versions with and without their own k-means++
     give the same tree."""
     faiss = pytest.importorskip("faiss")
-    options = VocabularyOptions(branching=3, depth=4, seed=2, max_points_per_centre=40, kmeans="faiss")
+    options = VocabularyOptions(
+        branching=3, depth=4, seed=2, max_points_per_centre=40, kmeans="faiss"
+    )
     a = train_vocabulary(random_descriptors, options)
     for name in ("ClusteringInitMethod_KMEANS_PLUS_PLUS", "ClusteringInitMethod_AFK_MC2"):
         if hasattr(faiss, name):
@@ -491,7 +554,9 @@ def test_sklearn_trees_are_the_same_fitted_on_a_process_pool(scene_pngs, monkeyp
     from viewfinder.indexer.build import _Workers
     from viewfinder.indexer.features import extract_features
 
-    vocabulary.import_kmeans("sklearn")  # loads its OpenMP runtime, so that the limits below apply to it
+    vocabulary.import_kmeans(
+        "sklearn"
+    )  # loads its OpenMP runtime, so that the limits below apply to it
     x = np.concatenate([extract_features(data).descriptors for data in scene_pngs])
     options = VocabularyOptions(branching=4, depth=4, sizing="max", seed=3)
     monkeypatch.setattr(vocabulary, "_POOL_MIN_NODES", 1)
@@ -520,7 +585,10 @@ def test_node_batches_are_consecutive_and_bounded():
     sizes = [30] * 200 + [5000, 10, 4000, 100]
     batches = list(_batches(sizes, list(range(len(sizes)))))
     assert [i for batch in batches for i in batch] == list(range(len(sizes)))
-    assert all(batch and (len(batch) == 1 or sum(sizes[i] for i in batch) <= _TASK_MEMBERS) for batch in batches)
+    assert all(
+        batch and (len(batch) == 1 or sum(sizes[i] for i in batch) <= _TASK_MEMBERS)
+        for batch in batches
+    )
     assert max(len(batch) for batch in batches) == _TASK_NODES
     assert list(_batches([], [])) == []
 
@@ -554,7 +622,9 @@ def test_nearby_words_are_the_nearest_sibling_leaves_within_the_ratio(tree, rand
     for f, w in zip(feature.tolist(), extra.tolist()):
         own = int(words[f])
         assert w != own and parent[leaf_of_word[w]] == parent[leaf_of_word[own]]  # siblings
-        assert np.linalg.norm(x[f] - centre[w]) <= 1.3 * np.linalg.norm(x[f] - centre[own]) * (1 + 1e-4)
+        assert np.linalg.norm(x[f] - centre[w]) <= 1.3 * np.linalg.norm(x[f] - centre[own]) * (
+            1 + 1e-4
+        )
     # Nearest first, and what a wider ratio adds includes what a narrower one gave.
     for f in np.unique(feature)[:50].tolist():
         chosen = extra[feature == f].tolist()

@@ -6,28 +6,37 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from viewfinder.indexer.vocabulary import (AUTO_DESCRIPTORS_PER_LEAF, VocabularyOptions, VocabularyTree,
-                                           train_vocabulary)
+from viewfinder.indexer.vocabulary import (
+    AUTO_DESCRIPTORS_PER_LEAF,
+    VocabularyOptions,
+    VocabularyTree,
+    train_vocabulary,
+)
 from viewfinder.service.cli import app
 from viewfinder.service.cli.index import KMeansEngine, VocabularySize, build_options
 
 
-@pytest.mark.parametrize(("num_descriptors", "depth"), [
-    (427_000, 6),  # the 288 images of the shared benchmarks: the tree of before
-    (400_001, 6),
-    (400_000, 5),
-    (127_416, 5),  # the 100 smvs-dvd covers
-    (38_520, 4),  # 30 of them
-    (12_000, 4),
-    (4_000, 3),
-    (40, 1),
-    (0, 1),
-])
-def test_auto_depth_is_the_smallest_whose_leaves_cover_a_quarter_of_the_descriptors(num_descriptors, depth):
+@pytest.mark.parametrize(
+    ("num_descriptors", "depth"),
+    [
+        (427_000, 6),  # the 288 images of the shared benchmarks: the tree of before
+        (400_001, 6),
+        (400_000, 5),
+        (127_416, 5),  # the 100 smvs-dvd covers
+        (38_520, 4),  # 30 of them
+        (12_000, 4),
+        (4_000, 3),
+        (40, 1),
+        (0, 1),
+    ],
+)
+def test_auto_depth_is_the_smallest_whose_leaves_cover_a_quarter_of_the_descriptors(
+    num_descriptors, depth
+):
     options = VocabularyOptions()
     assert options.sizing == "auto" and options.branching == 10 and options.depth == 6
     assert options.depth_for(num_descriptors) == depth
-    assert 10 ** depth >= num_descriptors / AUTO_DESCRIPTORS_PER_LEAF or depth == options.depth
+    assert 10**depth >= num_descriptors / AUTO_DESCRIPTORS_PER_LEAF or depth == options.depth
     assert depth == 1 or 10 ** (depth - 1) < num_descriptors / AUTO_DESCRIPTORS_PER_LEAF
 
 
@@ -44,7 +53,9 @@ def test_unknown_sizing_or_engine_is_refused(fields):
 
 
 def test_training_records_the_depth_it_used():
-    x = np.random.default_rng(0).random((400, 16)).astype(np.float32)  # auto: 4**4 = 256 ≥ 400 / 4 > 4**3
+    x = (
+        np.random.default_rng(0).random((400, 16)).astype(np.float32)
+    )  # auto: 4**4 = 256 ≥ 400 / 4 > 4**3
     auto = train_vocabulary(x, VocabularyOptions(branching=4, depth=6, seed=1))
     full = train_vocabulary(x, VocabularyOptions(branching=4, depth=6, seed=1, sizing="max"))
     assert auto.options.depth == 4 and auto.options.sizing == "auto"
@@ -53,8 +64,9 @@ def test_training_records_the_depth_it_used():
 
 
 def test_save_and_load_give_the_same_tree(tmp_path):
-    from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
     from dataclasses import replace
+
+    from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
 
     x = np.random.default_rng(1).random((600, 128)).astype(np.float32)
     tree = train_vocabulary(x, VocabularyOptions(branching=3, depth=3, seed=2))
@@ -73,7 +85,9 @@ def test_flags_map_onto_the_vocabulary_options():
     default = build_options(10, 6, 3000, 1024, 0, 200, 0, 32)
     assert default.vocabulary == VocabularyOptions()
     chosen = build_options(8, 4, 3000, 1024, 0, 200, 3, 32, VocabularySize.MAX, KMeansEngine.FAISS)
-    assert chosen.vocabulary == VocabularyOptions(branching=8, depth=4, seed=3, sizing="max", kmeans="faiss")
+    assert chosen.vocabulary == VocabularyOptions(
+        branching=8, depth=4, seed=3, sizing="max", kmeans="faiss"
+    )
 
 
 @pytest.mark.parametrize("command", ["build", "train"])
@@ -82,8 +96,19 @@ def test_build_and_train_show_and_check_the_choices(command, tmp_path):
     shown = runner.invoke(app, [command, "--help"], terminal_width=200)
     assert shown.exit_code == 0, shown.output
     assert "auto|max" in shown.output and "sklearn|faiss" in shown.output
-    refused = runner.invoke(app, [command, str(tmp_path), "--index", str(tmp_path / "i.sqlite"), "--kmeans", "torch"])
+    refused = runner.invoke(
+        app, [command, str(tmp_path), "--index", str(tmp_path / "i.sqlite"), "--kmeans", "torch"]
+    )
     assert refused.exit_code == 2 and "torch" in refused.output
-    refused = runner.invoke(app, [command, str(tmp_path), "--index", str(tmp_path / "i.sqlite"),
-                                  "--vocabulary-size", "huge"])
+    refused = runner.invoke(
+        app,
+        [
+            command,
+            str(tmp_path),
+            "--index",
+            str(tmp_path / "i.sqlite"),
+            "--vocabulary-size",
+            "huge",
+        ],
+    )
     assert refused.exit_code == 2 and "huge" in refused.output

@@ -7,8 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from viewfinder.indexer.weighting import (WeightingOptions, bag_of_words, frozen_idf, idf, image_norms, scored_words,
-                                         term_weights, vector_norms)
+from viewfinder.indexer.weighting import (
+    WeightingOptions,
+    bag_of_words,
+    frozen_idf,
+    idf,
+    image_norms,
+    scored_words,
+    term_weights,
+    vector_norms,
+)
 
 
 def test_idf_is_log_of_images_over_df():
@@ -34,17 +42,25 @@ def test_idf_of_an_empty_index():
 def test_scored_words_are_present_and_not_too_frequent():
     df = np.array([0, 1, 5, 6, 10, 200])
     # The limit is the larger of stop_fraction · N and stop_min_df.
-    np.testing.assert_array_equal(scored_words(df, 100, WeightingOptions(stop_fraction=0.05, stop_min_df=5)),
-                                  [False, True, True, False, False, False])
-    np.testing.assert_array_equal(scored_words(df, 200, WeightingOptions(stop_fraction=0.05, stop_min_df=5)),
-                                  [False, True, True, True, True, False])
+    np.testing.assert_array_equal(
+        scored_words(df, 100, WeightingOptions(stop_fraction=0.05, stop_min_df=5)),
+        [False, True, True, False, False, False],
+    )
+    np.testing.assert_array_equal(
+        scored_words(df, 200, WeightingOptions(stop_fraction=0.05, stop_min_df=5)),
+        [False, True, True, True, True, False],
+    )
     # The defaults keep every present word of a small index (no stop list there).
-    np.testing.assert_array_equal(scored_words(np.array([0, 3, 8]), 8, WeightingOptions()), [False, True, True])
+    np.testing.assert_array_equal(
+        scored_words(np.array([0, 3, 8]), 8, WeightingOptions()), [False, True, True]
+    )
 
 
 def test_frozen_idf_is_idf_without_stop_words():
     df = np.array([0, 1, 2, 3, 4])
-    options = WeightingOptions(stop_fraction=0.5, stop_min_df=0)  # df above 2 of 4 images: stop words
+    options = WeightingOptions(
+        stop_fraction=0.5, stop_min_df=0
+    )  # df above 2 of 4 images: stop words
     got = frozen_idf(df, 4, options)
     assert got.dtype == np.float32
     np.testing.assert_allclose(got, [0.0, math.log(4), math.log(2), 0.0, 0.0], rtol=1e-6)
@@ -60,22 +76,27 @@ def test_image_norms_weight_the_bag_of_words(power):
     v = np.array([2.0, 3.0, 1.0]) ** power * np.array([1.5, 0.5, 0.0])
     l1, l2 = image_norms(words, word_idf, options)
     assert l1 == pytest.approx(np.abs(v).sum()) and l2 == pytest.approx(np.linalg.norm(v))
-    assert image_norms(words, word_idf, options) == vector_norms(np.array([2, 3, 1]), np.array([1.5, 0.5, 0.0]),
-                                                                 options)
+    assert image_norms(words, word_idf, options) == vector_norms(
+        np.array([2, 3, 1]), np.array([1.5, 0.5, 0.0]), options
+    )
     assert image_norms(np.zeros(0, np.int32), word_idf, options) == (0.0, 0.0)
 
 
 @pytest.mark.parametrize("power", [1.0, 0.5, 0.25, 0.0])
 def test_term_weights_are_tf_to_the_power(power):
     tf = np.array([1, 2, 3, 9, 100])
-    np.testing.assert_allclose(term_weights(tf, WeightingOptions(tf_power=power)), tf.astype(float) ** power)
+    np.testing.assert_allclose(
+        term_weights(tf, WeightingOptions(tf_power=power)), tf.astype(float) ** power
+    )
     assert term_weights(tf, WeightingOptions(tf_power=power)).dtype == np.float64
 
 
 def test_term_weights_accept_uint16_counts():
     tf = np.array([65535, 4], np.uint16)
     np.testing.assert_allclose(term_weights(tf, WeightingOptions(tf_power=1.0)), [65535.0, 4.0])
-    np.testing.assert_allclose(term_weights(tf, WeightingOptions(tf_power=0.5)), [math.sqrt(65535), 2.0])
+    np.testing.assert_allclose(
+        term_weights(tf, WeightingOptions(tf_power=0.5)), [math.sqrt(65535), 2.0]
+    )
 
 
 def test_bag_of_words():

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
-pytest.register_assert_rewrite("synthetic_matches")  # its shared assertions report like the tests' own
+pytest.register_assert_rewrite(
+    "synthetic_matches"
+)  # its shared assertions report like the tests' own
 
 from demo_index import BuiltIndex, build_demo_index, copy_index
 from postgres_server import PostgresServer, copy_index_rows
@@ -34,7 +36,9 @@ def postgres_demo_template(postgres_server: PostgresServer, built_index: BuiltIn
 
 
 @pytest.fixture(scope="session")
-def postgres_demo_index(postgres_server: PostgresServer, postgres_demo_template: str) -> Iterator[str]:
+def postgres_demo_index(
+    postgres_server: PostgresServer, postgres_demo_template: str
+) -> Iterator[str]:
     """URL of a copy of the demo index on PostgreSQL shared by the tests: read-only."""
     yield postgres_server.create_database("demo_shared", template=postgres_demo_template)
 
@@ -48,8 +52,9 @@ def shared_index(request: pytest.FixtureRequest, built_index: BuiltIndex) -> str
 
 
 @pytest.fixture
-def index_copy(backend: str, built_index: BuiltIndex, tmp_path: Path,
-               request: pytest.FixtureRequest) -> Iterator[str]:
+def index_copy(
+    backend: str, built_index: BuiltIndex, tmp_path: Path, request: pytest.FixtureRequest
+) -> Iterator[str]:
     """A private, writable copy of the shared index on each backend: a file path, or the
     URL of a new database."""
     if backend == "sqlite":

@@ -30,9 +30,13 @@ def sql_path(request, monkeypatch) -> str:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The DB-API fast path is SQLite's: a PostgreSQL case of it would repeat the portable one."""
-    dropped = [item for item in items if getattr(item, "callspec", None) is not None
-               and item.callspec.params.get("backend") == "postgresql"
-               and item.callspec.params.get("sql_path") == "raw"]
+    dropped = [
+        item
+        for item in items
+        if getattr(item, "callspec", None) is not None
+        and item.callspec.params.get("backend") == "postgresql"
+        and item.callspec.params.get("sql_path") == "raw"
+    ]
     if dropped:
         config.hook.pytest_deselected(items=dropped)
         items[:] = [item for item in items if item not in dropped]

@@ -8,24 +8,47 @@ from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexStore
 
 
-def make_entry(image_id: str, words, rng: np.random.Generator | None = None, width: int = 320,
-               height: int = 240, **fields) -> NewImage:
+def make_entry(
+    image_id: str,
+    words,
+    rng: np.random.Generator | None = None,
+    width: int = 320,
+    height: int = 240,
+    **fields,
+) -> NewImage:
     """A `NewImage` with the given visual words and random keypoint geometry."""
     rng = rng or np.random.default_rng(0)
     words = np.asarray(words, np.int32)
     n = words.size
-    keypoints = np.c_[rng.uniform(0, width, n), rng.uniform(0, height, n),
-                      rng.uniform(1.5, 40.0, n), rng.uniform(0, 360, n)].astype(np.float32)
-    return NewImage(image_id=image_id, width=width, height=height, keypoints=keypoints,
-                    words=words, **fields)
+    keypoints = np.c_[
+        rng.uniform(0, width, n),
+        rng.uniform(0, height, n),
+        rng.uniform(1.5, 40.0, n),
+        rng.uniform(0, 360, n),
+    ].astype(np.float32)
+    return NewImage(
+        image_id=image_id, width=width, height=height, keypoints=keypoints, words=words, **fields
+    )
 
 
-def random_entries(num_images: int, num_words: int, seed: int, prefix: str = "img",
-                   min_features: int = 5, max_features: int = 60) -> list[NewImage]:
+def random_entries(
+    num_images: int,
+    num_words: int,
+    seed: int,
+    prefix: str = "img",
+    min_features: int = 5,
+    max_features: int = 60,
+) -> list[NewImage]:
     """`num_images` entries with random words in `0 … num_words-1` (repeats allowed)."""
     rng = np.random.default_rng(seed)
-    return [make_entry(f"{prefix}{i}", rng.integers(0, num_words, rng.integers(min_features, max_features)), rng)
-            for i in range(num_images)]
+    return [
+        make_entry(
+            f"{prefix}{i}",
+            rng.integers(0, num_words, rng.integers(min_features, max_features)),
+            rng,
+        )
+        for i in range(num_images)
+    ]
 
 
 def naive_df(entries: list[NewImage], num_words: int) -> np.ndarray:

@@ -10,14 +10,33 @@ import pytest
 from sqlalchemy import Column, Engine, Integer, MetaData, Table, func, inspect, select
 
 from viewfinder.storage import database
-from viewfinder.storage.database import database_url, insert_many, masked_url, open_engine, sqlite_connection
+from viewfinder.storage.database import (
+    database_url,
+    insert_many,
+    masked_url,
+    open_engine,
+    sqlite_connection,
+)
 from viewfinder.storage.schema import metadata
 
-TABLES = {"meta", "descriptor_codes", "images", "keypoints", "thumbnails", "vocabulary", "weighting", "postings"}
+TABLES = {
+    "meta",
+    "descriptor_codes",
+    "images",
+    "keypoints",
+    "thumbnails",
+    "vocabulary",
+    "weighting",
+    "postings",
+}
 
 #: A two-column table of the tests' own, made beside the index's tables.
-scratch = Table("scratch", MetaData(), Column("key", Integer, primary_key=True, autoincrement=False),
-                Column("value", Integer, nullable=False))
+scratch = Table(
+    "scratch",
+    MetaData(),
+    Column("key", Integer, primary_key=True, autoincrement=False),
+    Column("value", Integer, nullable=False),
+)
 
 
 @contextmanager
@@ -49,8 +68,15 @@ def test_a_home_relative_path_is_expanded(monkeypatch, tmp_path):
     assert database_url("~/idx.sqlite") == f"sqlite:///{tmp_path.resolve() / 'idx.sqlite'}"
 
 
-@pytest.mark.parametrize("url", ["sqlite://", "sqlite:///relative.db", "sqlite:////abs/path.db",
-                                 "postgresql+psycopg://user:pw@host:5432/viewfinder"])
+@pytest.mark.parametrize(
+    "url",
+    [
+        "sqlite://",
+        "sqlite:///relative.db",
+        "sqlite:////abs/path.db",
+        "postgresql+psycopg://user:pw@host:5432/viewfinder",
+    ],
+)
 def test_a_url_is_kept_as_it_is(url):
     assert database_url(url) == url
 
@@ -108,18 +134,24 @@ def test_sqlite_connection_is_the_dbapi_connection(tmp_path):
 
 
 @pytest.mark.parametrize("fast_path", [True, False])
-def test_insert_many_inserts_every_row_across_chunks(index_location, backend, monkeypatch, fast_path):
+def test_insert_many_inserts_every_row_across_chunks(
+    index_location, backend, monkeypatch, fast_path
+):
     """On PostgreSQL both cases take the portable path (it has no other); the large one
     crosses a chunk there too."""
     if not fast_path:
         monkeypatch.setattr(database, "sqlite_connection", lambda conn: None)
-    rows = [(w, w % 7 + 1) for w in range(50_000 + 123)] if fast_path else [(w, 2) for w in range(300)]
+    rows = (
+        [(w, w % 7 + 1) for w in range(50_000 + 123)] if fast_path else [(w, 2) for w in range(300)]
+    )
     with _with_scratch(index_location) as engine:
         with engine.begin() as conn:
             insert_many(conn, scratch, rows)
         with engine.connect() as conn:
             assert conn.execute(select(func.count()).select_from(scratch)).scalar_one() == len(rows)
-            assert conn.execute(select(func.sum(scratch.c.value))).scalar_one() == sum(r[1] for r in rows)
+            assert conn.execute(select(func.sum(scratch.c.value))).scalar_one() == sum(
+                r[1] for r in rows
+            )
 
 
 def test_insert_many_shares_the_transaction(index_location):
@@ -132,17 +164,32 @@ def test_insert_many_shares_the_transaction(index_location):
             assert conn.execute(select(func.count()).select_from(scratch)).scalar_one() == 0
 
 
-@pytest.mark.parametrize("url", [
-    "postgresql+psycopg://user:hunter2@db:5432/vf", "postgresql+psycopg://user:p%40ss:w0rd@db/vf",
-    "postgresql://user:pa@ss@db/vf", "postgresql+psycopg://user:hunter2@db:notaport/vf",
-    "postgresql+psycopg://db/vf?sslmode=require&password=hunter2"])
+@pytest.mark.parametrize(
+    "url",
+    [
+        "postgresql+psycopg://user:hunter2@db:5432/vf",
+        "postgresql+psycopg://user:p%40ss:w0rd@db/vf",
+        "postgresql://user:pa@ss@db/vf",
+        "postgresql+psycopg://user:hunter2@db:notaport/vf",
+        "postgresql+psycopg://db/vf?sslmode=require&password=hunter2",
+    ],
+)
 def test_masked_url_hides_every_form_of_password(url: str) -> None:
     masked = masked_url(url)
-    assert "hunter2" not in masked and "ss@db" not in masked and "w0rd" not in masked and "***" in masked
+    assert (
+        "hunter2" not in masked
+        and "ss@db" not in masked
+        and "w0rd" not in masked
+        and "***" in masked
+    )
     assert masked.split("://")[0] == url.split("://")[0] and "db" in masked
 
 
 def test_masked_url_keeps_paths_and_urls_without_password() -> None:
-    for location in ("index.sqlite", "/data/index.sqlite", "sqlite:////data/index.sqlite",
-                     "postgresql+psycopg://user@db/vf"):
+    for location in (
+        "index.sqlite",
+        "/data/index.sqlite",
+        "sqlite:////data/index.sqlite",
+        "postgresql+psycopg://user@db/vf",
+    ):
         assert masked_url(location) == location

@@ -10,6 +10,7 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, inspect, make_url, select
+from synthetic_entries import make_entry, naive_df, naive_postings, random_entries, read_back
 
 from viewfinder.storage import inverted_file
 from viewfinder.storage.database import database_url
@@ -17,7 +18,6 @@ from viewfinder.storage.index_store import SCHEMA_VERSION, IndexStore, IndexStor
 from viewfinder.storage.keypoint_store import KEYPOINT_DTYPE
 from viewfinder.storage.schema import descriptor_codes, images, keypoints, postings, thumbnails
 from viewfinder.storage.vocabulary_store import VocabularyArtifact
-from synthetic_entries import make_entry, naive_df, naive_postings, random_entries, read_back
 
 NUM_WORDS = 80
 
@@ -32,8 +32,12 @@ def _add(store: IndexStore, entries) -> list[int]:
 
 def _live_rows(store: IndexStore) -> list[tuple[int, str]]:
     with store.engine.connect() as conn:
-        return [tuple(r) for r in conn.execute(select(images.c.pk, images.c.image_id)
-                                               .where(images.c.deleted.is_(False)))]
+        return [
+            tuple(r)
+            for r in conn.execute(
+                select(images.c.pk, images.c.image_id).where(images.c.deleted.is_(False))
+            )
+        ]
 
 
 def _all_df(store: IndexStore) -> np.ndarray:
@@ -47,8 +51,15 @@ def _postings_rows(store: IndexStore) -> list[tuple]:
 
 # -- catalogue -------------------------------------------------------------------------
 def test_add_images_records_the_catalogue(store):
-    entry = make_entry("a/b.jpg", [1, 2, 2, 5], width=640, height=480, source_path="/data/a/b.jpg",
-                       metadata={"title": "Bridge", "n": 3}, thumbnail_jpeg=b"\xff\xd8thumb")
+    entry = make_entry(
+        "a/b.jpg",
+        [1, 2, 2, 5],
+        width=640,
+        height=480,
+        source_path="/data/a/b.jpg",
+        metadata={"title": "Bridge", "n": 3},
+        thumbnail_jpeg=b"\xff\xd8thumb",
+    )
     (pk,) = store.add_images([entry], [(1.5, 2.5)])
     record = store.get_image("a/b.jpg")
     assert record.pk == pk and record.image_id == "a/b.jpg"
@@ -61,7 +72,9 @@ def test_add_images_records_the_catalogue(store):
     assert store.images_by_pk([pk])[pk].image_id == "a/b.jpg"
     rows = store.image_rows()
     pks, l1, l2, deleted = rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted
-    assert pks.tolist() == [pk] and l1.tolist() == [1.5] and l2.tolist() == [2.5] and not deleted.any()
+    assert (
+        pks.tolist() == [pk] and l1.tolist() == [1.5] and l2.tolist() == [2.5] and not deleted.any()
+    )
 
 
 def test_empty_batch_writes_nothing(store):
@@ -121,7 +134,6 @@ def test_a_batch_naming_one_image_twice_keeps_one_live_row(store):
     np.testing.assert_array_equal(store.document_frequencies(np.array([1, 2])), [0, 1])
 
 
-
 # -- document frequencies -----------------------------------------------------------------
 def test_df_counts_follow_add_replace_and_delete(store):
     entries = random_entries(10, NUM_WORDS, seed=3)
@@ -140,8 +152,10 @@ def test_df_counts_follow_add_replace_and_delete(store):
         del live[image_id]
     np.testing.assert_array_equal(_all_df(store), naive_df(list(live.values()), NUM_WORDS))
     words = np.array([79, 0, 13, 500])
-    np.testing.assert_array_equal(store.document_frequencies(words),
-                                  np.append(naive_df(list(live.values()), NUM_WORDS)[words[:3]], 0))
+    np.testing.assert_array_equal(
+        store.document_frequencies(words),
+        np.append(naive_df(list(live.values()), NUM_WORDS)[words[:3]], 0),
+    )
 
 
 def test_df_counts_an_image_once_per_word(store):
@@ -179,7 +193,7 @@ def test_compaction_merges_segments_and_drops_deleted_images(store):
     entries = random_entries(12, NUM_WORDS, seed=6)
     pks = []
     for start in range(0, 12, 3):
-        pks += _add(store, entries[start:start + 3])
+        pks += _add(store, entries[start : start + 3])
     replacement = make_entry("img5", [1, 2, 3, 3])
     (new_pk,) = _add(store, [replacement])
     store.delete_image("img9")
@@ -199,7 +213,9 @@ def test_compaction_merges_segments_and_drops_deleted_images(store):
     assert store.num_segments() == 2
     store.compact()
     assert store.num_segments() == 1
-    assert read_back(store, range(NUM_WORDS)) == naive_postings(live_entries + [extra], live_pks + [extra_pk])
+    assert read_back(store, range(NUM_WORDS)) == naive_postings(
+        live_entries + [extra], live_pks + [extra_pk]
+    )
 
 
 def test_compaction_of_an_index_whose_images_are_all_deleted(store):
@@ -242,7 +258,9 @@ def test_generation_changes_on_every_write(store):
     wrote()
     store.delete_image("b")
     wrote()
-    store.freeze_weighting(NUM_WORDS, lambda df, n: np.ones(NUM_WORDS), lambda words, idf: (1.0, 1.0))
+    store.freeze_weighting(
+        NUM_WORDS, lambda df, n: np.ones(NUM_WORDS), lambda words, idf: (1.0, 1.0)
+    )
     wrote()
     store.compact()
     wrote()
@@ -291,7 +309,9 @@ def test_a_norms_function_is_called_with_the_stored_weighting(store):
     seen = []
     _add(store, random_entries(2, NUM_WORDS, seed=3))
     store.add_images([make_entry("x", [1, 2])], lambda stored: seen.append(stored) or [(1.0, 2.0)])
-    stored = store.freeze_weighting(NUM_WORDS, lambda df, n: np.ones(NUM_WORDS), lambda w, i: (1.0, 1.0))
+    stored = store.freeze_weighting(
+        NUM_WORDS, lambda df, n: np.ones(NUM_WORDS), lambda w, i: (1.0, 1.0)
+    )
     store.add_images([make_entry("y", [1, 2])], lambda s: seen.append(s) or [(1.0, 2.0)])
     assert seen[0] is None and seen[1].generation == stored.generation
 
@@ -313,8 +333,11 @@ def test_keypoints_round_trip(store):
         geometry, words = got[pk]
         np.testing.assert_array_equal(words, entry.words)
         # Quantised as `keypoint_store` documents (its tests bound each field).
-        np.testing.assert_allclose(geometry[:, :2], entry.keypoints[:, :2],
-                                   atol=float(entry.keypoints[:, :2].max()) / 65535)
+        np.testing.assert_allclose(
+            geometry[:, :2],
+            entry.keypoints[:, :2],
+            atol=float(entry.keypoints[:, :2].max()) / 65535,
+        )
         np.testing.assert_allclose(geometry[:, 2], entry.keypoints[:, 2], rtol=0.02)
 
 
@@ -332,7 +355,9 @@ def test_iter_image_words_pages_over_live_images(store):
 def test_vocabulary_save_and_load(store):
     assert store.load_vocabulary() is None
     store.save_vocabulary(VocabularyArtifact(b"\x00first", 1, 64, {"branching": 4}))
-    store.save_vocabulary(VocabularyArtifact(b"\x00second\xff", 2, 100, {"branching": 10, "depth": 2}))
+    store.save_vocabulary(
+        VocabularyArtifact(b"\x00second\xff", 2, 100, {"branching": 10, "depth": 2})
+    )
     artifact = store.load_vocabulary()
     assert artifact.data == b"\x00second\xff" and artifact.format_version == 2
     assert artifact.num_words == 100 and artifact.params == {"branching": 10, "depth": 2}
@@ -341,7 +366,7 @@ def test_vocabulary_save_and_load(store):
 
 def test_a_vocabulary_past_the_keypoint_word_range_is_refused(store):
     with pytest.raises(IndexStoreError, match="smaller tree"):
-        store.save_vocabulary(VocabularyArtifact(b"huge", 1, 17 ** 6, {"branching": 17, "depth": 6}))
+        store.save_vocabulary(VocabularyArtifact(b"huge", 1, 17**6, {"branching": 17, "depth": 6}))
     assert store.load_vocabulary() is None
 
 
@@ -369,9 +394,12 @@ def test_schema_version_is_written_and_checked(index_location):
 def _two_byte_tfs(conn: sqlite3.Connection) -> None:
     """Posting term counts as schemas 2–4 wrote them: `uint16`."""
     for word, segment, pks, tfs in conn.execute(
-            "SELECT word_id, segment_id, image_pks, tfs FROM postings").fetchall():
+        "SELECT word_id, segment_id, image_pks, tfs FROM postings"
+    ).fetchall():
         old = inverted_file.decode_tfs([tfs], [len(pks) // 4]).astype("<u2").tobytes()
-        conn.execute("UPDATE postings SET tfs = ? WHERE word_id = ? AND segment_id = ?", (old, word, segment))
+        conn.execute(
+            "UPDATE postings SET tfs = ? WHERE word_id = ? AND segment_id = ?", (old, word, segment)
+        )
 
 
 def _downgrade_to_version_4(path) -> None:
@@ -384,8 +412,13 @@ def _downgrade_to_version_4(path) -> None:
             records = np.empty(current.size, old)
             for name in ("x", "y", "scale", "angle"):
                 records[name] = current[name]
-            records["word"] = current["word_low"].astype(np.int32) | current["word_high"].astype(np.int32) << 16
-            conn.execute("UPDATE keypoints SET data = ? WHERE image_pk = ?", (data[:4] + records.tobytes(), pk))
+            records["word"] = (
+                current["word_low"].astype(np.int32) | current["word_high"].astype(np.int32) << 16
+            )
+            conn.execute(
+                "UPDATE keypoints SET data = ? WHERE image_pk = ?",
+                (data[:4] + records.tobytes(), pk),
+            )
         _two_byte_tfs(conn)
         conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
 
@@ -397,7 +430,9 @@ def _downgrade_to_version_2(path) -> None:
 
     conn = sqlite3.connect(path)
     _two_byte_tfs(conn)
-    old = np.dtype([("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")])
+    old = np.dtype(
+        [("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")]
+    )
     for pk, data in conn.execute("SELECT image_pk, data FROM keypoints").fetchall():
         geometry, words = unpack_keypoints(data)
         records = np.empty(len(words), old)
@@ -425,7 +460,9 @@ def test_a_version_2_index_is_upgraded_when_opened_for_writing(tmp_path):
     assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
     after_geometry = store.keypoints(pks)
     for pk in pks:
-        np.testing.assert_allclose(after_geometry[pk][0], before_geometry[pk][0], rtol=0.02, atol=0.05)
+        np.testing.assert_allclose(
+            after_geometry[pk][0], before_geometry[pk][0], rtol=0.02, atol=0.05
+        )
         np.testing.assert_array_equal(after_geometry[pk][1], before_geometry[pk][1])
     assert read_back(store, range(NUM_WORDS)) == before_postings
     assert store.read_postings(np.arange(NUM_WORDS)).signatures is None  # old rows have none
@@ -437,17 +474,22 @@ def test_a_version_4_index_is_repacked_when_prepared(tmp_path):
     path = tmp_path / "index.sqlite"
     store = IndexStore(path)
     rng = np.random.default_rng(12)
-    entries = [replace(e, signatures=rng.integers(0, 2**63, e.words.size, dtype=np.uint64))
-               for e in random_entries(8, NUM_WORDS, seed=12)]
+    entries = [
+        replace(e, signatures=rng.integers(0, 2**63, e.words.size, dtype=np.uint64))
+        for e in random_entries(8, NUM_WORDS, seed=12)
+    ]
     pks = _add(store, entries[:4]) + _add(store, entries[4:])
     before_geometry = store.keypoints(pks)
     before_postings = read_back(store, range(NUM_WORDS))
     before_signatures = store.read_postings(np.arange(NUM_WORDS)).signatures
     store.close()
+
     def sizes() -> tuple[int, int]:
         with sqlite3.connect(path) as conn:
-            return conn.execute("SELECT (SELECT SUM(LENGTH(data)) FROM keypoints), "
-                                "(SELECT SUM(LENGTH(tfs)) FROM postings)").fetchone()
+            return conn.execute(
+                "SELECT (SELECT SUM(LENGTH(data)) FROM keypoints), "
+                "(SELECT SUM(LENGTH(tfs)) FROM postings)"
+            ).fetchone()
 
     current_sizes = sizes()
     _downgrade_to_version_4(path)
@@ -464,7 +506,9 @@ def test_a_version_4_index_is_repacked_when_prepared(tmp_path):
         np.testing.assert_array_equal(after_geometry[pk][1], before_geometry[pk][1])
     assert read_back(store, range(NUM_WORDS)) == before_postings
     assert before_signatures is not None
-    np.testing.assert_array_equal(store.read_postings(np.arange(NUM_WORDS)).signatures, before_signatures)
+    np.testing.assert_array_equal(
+        store.read_postings(np.arange(NUM_WORDS)).signatures, before_signatures
+    )
     store.close()
 
 
@@ -483,10 +527,15 @@ def test_a_version_3_index_loses_its_document_frequency_table(tmp_path):
         IndexStore(path, create=False)
     store = IndexStore(path, create=False, upgrade=True)
     assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
-    np.testing.assert_array_equal(store.all_document_frequencies(NUM_WORDS), naive_df(entries, NUM_WORDS))
+    np.testing.assert_array_equal(
+        store.all_document_frequencies(NUM_WORDS), naive_df(entries, NUM_WORDS)
+    )
     store.close()
     with sqlite3.connect(path) as conn:
-        assert conn.execute("SELECT name FROM sqlite_master WHERE name = 'word_stats'").fetchall() == []
+        assert (
+            conn.execute("SELECT name FROM sqlite_master WHERE name = 'word_stats'").fetchall()
+            == []
+        )
 
 
 def test_opening_a_missing_index_without_create_fails(tmp_path):
@@ -528,11 +577,18 @@ def test_an_in_memory_index_has_no_size():
 # -- atomicity ------------------------------------------------------------------------------
 def _snapshot(store: IndexStore) -> dict:
     with store.engine.connect() as conn:
-        counts = {t.name: conn.execute(select(func.count()).select_from(t)).scalar_one()
-                  for t in (images, keypoints, postings)}
-    return {"generation": store.generation(), "live": store.live_image_ids(), "counts": counts,
-            "df": _all_df(store).tolist(), "postings": _postings_rows(store),
-            "deleted": store.deleted_since(0).tolist()}
+        counts = {
+            t.name: conn.execute(select(func.count()).select_from(t)).scalar_one()
+            for t in (images, keypoints, postings)
+        }
+    return {
+        "generation": store.generation(),
+        "live": store.live_image_ids(),
+        "counts": counts,
+        "df": _all_df(store).tolist(),
+        "postings": _postings_rows(store),
+        "deleted": store.deleted_since(0).tolist(),
+    }
 
 
 def test_a_batch_that_fails_midway_leaves_nothing_behind(store):
@@ -565,8 +621,9 @@ def test_a_failed_batch_leaves_no_trace_for_another_connection(index_location):
             assert conn.execute(select(images.c.image_id)).all() == [("a",)]
             assert conn.execute(select(func.count()).select_from(keypoints)).scalar_one() == 1
             (pk,) = conn.execute(select(images.c.pk)).scalars()
-            assert [tuple(r) for r in conn.execute(select(postings.c.word_id, postings.c.image_pks))] == [
-                (1, np.array([pk], "<i4").tobytes())]
+            assert [
+                tuple(r) for r in conn.execute(select(postings.c.word_id, postings.c.image_pks))
+            ] == [(1, np.array([pk], "<i4").tobytes())]
     finally:
         other.dispose()
 
@@ -605,7 +662,9 @@ def test_two_writers_racing_get_distinct_generations(index_location):
     thread = threading.Thread(target=write_b)
     thread.start()
     try:
-        _add(store_a, [make_entry("a", [1, 2, 3])])  # same words: same (word, segment) keys if ids collide
+        _add(
+            store_a, [make_entry("a", [1, 2, 3])]
+        )  # same words: same (word, segment) keys if ids collide
     except BaseException as exc:  # noqa: BLE001
         errors.append(exc)
     thread.join(timeout=40.0)
@@ -617,12 +676,15 @@ def test_two_writers_racing_get_distinct_generations(index_location):
     store_b.close()
 
 
-
 # -- descriptor codes --------------------------------------------------------------------
 def test_descriptor_codes_are_stored_per_image(store):
     rng = np.random.default_rng(7)
-    coded = make_entry("coded", rng.integers(0, NUM_WORDS, 30), rng,
-                       codes=rng.integers(-127, 128, (30, 16)).astype(np.int8))
+    coded = make_entry(
+        "coded",
+        rng.integers(0, NUM_WORDS, 30),
+        rng,
+        codes=rng.integers(-127, 128, (30, 16)).astype(np.int8),
+    )
     plain = make_entry("plain", rng.integers(0, NUM_WORDS, 10), rng)
     pk_coded, pk_plain = _add(store, [coded, plain])
     got = store.descriptor_codes([pk_coded, pk_plain])
@@ -639,12 +701,13 @@ def test_codes_that_do_not_match_the_keypoints_are_refused_and_nothing_is_writte
     assert store.count_images() == 0
 
 
-
 # -- purging deleted images ----------------------------------------------------------------
 def _row_counts(store: IndexStore) -> dict[str, int]:
     with store.engine.connect() as conn:
-        return {t.name: conn.execute(select(func.count()).select_from(t)).scalar_one()
-                for t in (images, keypoints, descriptor_codes, thumbnails)}
+        return {
+            t.name: conn.execute(select(func.count()).select_from(t)).scalar_one()
+            for t in (images, keypoints, descriptor_codes, thumbnails)
+        }
 
 
 def test_compaction_purges_deleted_images_and_gives_the_space_back(index_location, backend):
@@ -655,20 +718,30 @@ def test_compaction_purges_deleted_images_and_gives_the_space_back(index_locatio
     for i in range(60):
         words = rng.integers(0, NUM_WORDS, 800).astype(np.int32)
         entry = make_entry(f"img{i:02d}", words, rng, thumbnail_jpeg=rng.bytes(12_000))
-        entries.append(replace(entry, codes=rng.integers(-127, 128, (words.size, 32), dtype=np.int8)))
+        entries.append(
+            replace(entry, codes=rng.integers(-127, 128, (words.size, 32), dtype=np.int8))
+        )
     for start in range(0, 60, 10):
-        _add(store, entries[start:start + 10])
+        _add(store, entries[start : start + 10])
     store.compact()
     full = store.size_bytes()
     for i in range(0, 60, 2):
         assert store.delete_image(f"img{i:02d}")
     assert _row_counts(store)["images"] == 60  # deletion only flags …
     store.compact()
-    assert _row_counts(store) == {"images": 30, "keypoints": 30, "descriptor_codes": 30, "thumbnails": 30}
+    assert _row_counts(store) == {
+        "images": 30,
+        "keypoints": 30,
+        "descriptor_codes": 30,
+        "thumbnails": 30,
+    }
     assert store.deleted_since(0).size == 0 and store.count_images() == 30
     after = store.size_bytes()
     if backend == "sqlite":  # (PostgreSQL's autovacuum reclaims dead rows later)
-        assert after < 0.6 * full, (full, after)  # … the purge gives the pages back to the file system
+        assert after < 0.6 * full, (
+            full,
+            after,
+        )  # … the purge gives the pages back to the file system
     assert store.live_image_ids() == {f"img{i:02d}" for i in range(1, 60, 2)}
     store.close()
 
@@ -695,7 +768,10 @@ def test_another_sqlite_database_is_refused_and_left_as_it_was(tmp_path):
 def test_a_url_password_is_never_shown(tmp_path):
     from viewfinder.storage.database import masked_url
 
-    assert masked_url("postgresql+psycopg://user:hunter2@db:5432/vf") == "postgresql+psycopg://user:***@db:5432/vf"
+    assert (
+        masked_url("postgresql+psycopg://user:hunter2@db:5432/vf")
+        == "postgresql+psycopg://user:***@db:5432/vf"
+    )
 
 
 # -- what every backend stores alike ----------------------------------------------------------
@@ -725,9 +801,16 @@ def test_an_image_no_backend_can_store_is_refused_and_nothing_is_written(store, 
     assert _snapshot(store) == before
 
 
-@pytest.mark.parametrize("fields", [{"source_path": "/data/a\x00.jpg"}, {"source_path": "/data/\udcff.jpg"},
-                                    {"metadata": {"score": float("nan")}}, {"metadata": {"x": [float("inf")]}},
-                                    {"metadata": {"when": datetime(2020, 1, 1)}}])
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"source_path": "/data/a\x00.jpg"},
+        {"source_path": "/data/\udcff.jpg"},
+        {"metadata": {"score": float("nan")}},
+        {"metadata": {"x": [float("inf")]}},
+        {"metadata": {"when": datetime(2020, 1, 1)}},
+    ],
+)
 def test_a_record_no_backend_can_store_is_refused(store, fields):
     with pytest.raises(ValueError, match="cannot be stored|not storable JSON"):
         _add(store, [make_entry("a", [1], **fields)])
@@ -736,16 +819,30 @@ def test_a_record_no_backend_can_store_is_refused(store, fields):
 
 def test_the_longest_id_and_any_unicode_in_metadata_round_trip(store):
     longest = "é" * 1024
-    metadata = {"nul": "a\x00b", "emoji": "📷", "big": 2**70, "tiny": 5e-324, "nested": {"list": [1, None, True]}}
+    metadata = {
+        "nul": "a\x00b",
+        "emoji": "📷",
+        "big": 2**70,
+        "tiny": 5e-324,
+        "nested": {"list": [1, None, True]},
+    }
     _add(store, [make_entry(longest, [1], metadata=metadata, source_path="/données/é.jpg")])
     record = store.get_image(longest)
-    assert record.image_id == longest and record.metadata == metadata and record.source_path == "/données/é.jpg"
+    assert (
+        record.image_id == longest
+        and record.metadata == metadata
+        and record.source_path == "/données/é.jpg"
+    )
 
 
-@pytest.mark.parametrize("offset, limit", [(2**63, 10), (10**30, 10), (0, 10**30), (2**63 - 1, 2**63 - 1)])
+@pytest.mark.parametrize(
+    "offset, limit", [(2**63, 10), (10**30, 10), (0, 10**30), (2**63 - 1, 2**63 - 1)]
+)
 def test_pages_past_any_sql_integer_are_empty_or_whole(store, offset, limit):
     _add(store, random_entries(3, NUM_WORDS, seed=1))
-    assert [r.image_id for r in store.list_images(offset, limit)] == (["img0", "img1", "img2"] if offset == 0 else [])
+    assert [r.image_id for r in store.list_images(offset, limit)] == (
+        ["img0", "img1", "img2"] if offset == 0 else []
+    )
     assert store.count_changes_since(10**30) == (0, 0) and store.deleted_since(10**30).size == 0
     assert store.image_rows(after_pk=10**30).pks.size == 0
 
@@ -784,7 +881,9 @@ def test_two_stores_creating_one_index_at_once_both_succeed(index_location):
     for thread in threads:
         thread.join(timeout=60)
     assert not errors, errors
-    assert stores[0].get_meta("schema_version") == str(SCHEMA_VERSION) and stores[0].generation() == 4
+    assert (
+        stores[0].get_meta("schema_version") == str(SCHEMA_VERSION) and stores[0].generation() == 4
+    )
     for store in stores:
         store.close()
 
@@ -832,7 +931,11 @@ def test_concurrent_adds_of_one_id_and_deletes_leave_one_consistent_index(index_
 
 def test_times_come_back_in_utc_whatever_the_session_time_zone(backend, index_location):
     """PostgreSQL answers `timestamptz` in the session's zone (here Tokyo's), SQLite without a zone."""
-    location = index_location if backend == "sqlite" else index_location + "?options=-c%20timezone%3DAsia/Tokyo"
+    location = (
+        index_location
+        if backend == "sqlite"
+        else index_location + "?options=-c%20timezone%3DAsia/Tokyo"
+    )
     store = IndexStore(location)
     before = datetime.now(timezone.utc)
     _add(store, [make_entry("a", [1])])

@@ -22,13 +22,26 @@ def _naive_group(pks: np.ndarray, words: np.ndarray) -> dict[int, list[tuple[int
 
 
 def _as_dict(unique_words, offsets, pks, tfs) -> dict[int, list[tuple[int, int]]]:
-    return {int(w): list(zip(pks[offsets[i]:offsets[i + 1]].tolist(), tfs[offsets[i]:offsets[i + 1]].tolist()))
-            for i, w in enumerate(unique_words)}
+    return {
+        int(w): list(
+            zip(
+                pks[offsets[i] : offsets[i + 1]].tolist(), tfs[offsets[i] : offsets[i + 1]].tolist()
+            )
+        )
+        for i, w in enumerate(unique_words)
+    }
 
 
-@pytest.mark.parametrize("seed, n, max_pk, max_word", [
-    (0, 1, 5, 5), (1, 50, 3, 10), (2, 5000, 40, 300), (3, 20000, 2**31 - 1, 10**6), (4, 3000, 2, 2),
-])
+@pytest.mark.parametrize(
+    "seed, n, max_pk, max_word",
+    [
+        (0, 1, 5, 5),
+        (1, 50, 3, 10),
+        (2, 5000, 40, 300),
+        (3, 20000, 2**31 - 1, 10**6),
+        (4, 3000, 2, 2),
+    ],
+)
 def test_group_postings_matches_a_naive_loop(seed, n, max_pk, max_word):
     rng = np.random.default_rng(seed)
     pks = rng.integers(1, max_pk + 1, n)
@@ -36,10 +49,14 @@ def test_group_postings_matches_a_naive_loop(seed, n, max_pk, max_word):
     g = inverted_file.group_postings(pks, words)
     unique_words, offsets, out_pks, tfs = g.words, g.offsets, g.pks, g.tfs
     assert out_pks.dtype == np.int32 and tfs.dtype == np.uint16
-    assert offsets.shape == (unique_words.size + 1,) and offsets[0] == 0 and offsets[-1] == out_pks.size
+    assert (
+        offsets.shape == (unique_words.size + 1,)
+        and offsets[0] == 0
+        and offsets[-1] == out_pks.size
+    )
     assert np.all(np.diff(unique_words) > 0)
     for i in range(unique_words.size):  # images ascending within a word
-        assert np.all(np.diff(out_pks[offsets[i]:offsets[i + 1]]) > 0)
+        assert np.all(np.diff(out_pks[offsets[i] : offsets[i + 1]]) > 0)
     assert _as_dict(unique_words, offsets, out_pks, tfs) == _naive_group(pks, words)
     assert int(tfs.sum()) == n
 
@@ -49,34 +66,46 @@ def _rows_of(tfs_per_row: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
     return tfs, np.cumsum([0] + [len(row) for row in tfs_per_row])
 
 
-@pytest.mark.parametrize("tfs_per_row", [
-    [[1]],
-    [[1, 2, 3], [5]],
-    [[255, 1]],  # 255 still fits a byte
-    [[256]],  # one count past a byte makes the row two bytes per count
-    [[1, 300, 2], [2, 5, 9], [65535, 1], [4]],
-    [[7, 7], [1000, 1000]],
-])
+@pytest.mark.parametrize(
+    "tfs_per_row",
+    [
+        [[1]],
+        [[1, 2, 3], [5]],
+        [[255, 1]],  # 255 still fits a byte
+        [[256]],  # one count past a byte makes the row two bytes per count
+        [[1, 300, 2], [2, 5, 9], [65535, 1], [4]],
+        [[7, 7], [1000, 1000]],
+    ],
+)
 def test_term_counts_take_one_byte_where_they_fit_and_decode_exactly(tfs_per_row):
     tfs, offsets = _rows_of(tfs_per_row)
     blobs = inverted_file.encode_tfs(tfs, offsets)
-    assert [len(b) for b in blobs] == [len(row) * (1 if max(row) <= 255 else 2) for row in tfs_per_row]
+    assert [len(b) for b in blobs] == [
+        len(row) * (1 if max(row) <= 255 else 2) for row in tfs_per_row
+    ]
     counts = [len(row) for row in tfs_per_row]
     back = inverted_file.decode_tfs(blobs, counts)
     assert back.dtype == np.uint16
     np.testing.assert_array_equal(back, tfs)
     # Any subset of rows, in any order, decodes on its own.
     order = list(range(len(blobs)))[::-1]
-    np.testing.assert_array_equal(inverted_file.decode_tfs([blobs[i] for i in order], [counts[i] for i in order]),
-                                  np.concatenate([tfs_per_row[i] for i in order]))
+    np.testing.assert_array_equal(
+        inverted_file.decode_tfs([blobs[i] for i in order], [counts[i] for i in order]),
+        np.concatenate([tfs_per_row[i] for i in order]),
+    )
 
 
 def test_random_term_count_rows_round_trip():
     rng = np.random.default_rng(11)
-    rows = [rng.integers(1, rng.choice([3, 256, 257, 65536]), rng.integers(1, 40)).tolist() for _ in range(300)]
+    rows = [
+        rng.integers(1, rng.choice([3, 256, 257, 65536]), rng.integers(1, 40)).tolist()
+        for _ in range(300)
+    ]
     tfs, offsets = _rows_of(rows)
-    np.testing.assert_array_equal(inverted_file.decode_tfs(inverted_file.encode_tfs(tfs, offsets),
-                                                           [len(r) for r in rows]), tfs)
+    np.testing.assert_array_equal(
+        inverted_file.decode_tfs(inverted_file.encode_tfs(tfs, offsets), [len(r) for r in rows]),
+        tfs,
+    )
     assert inverted_file.encode_tfs(np.zeros(0, np.uint16), np.array([0])) == []
     assert inverted_file.decode_tfs([], []).size == 0
 
@@ -171,10 +200,14 @@ def test_read_postings_of_unknown_or_no_words(engine, sql_path):
 def test_read_postings_spans_segments_and_chunks(engine, sql_path, monkeypatch):
     monkeypatch.setattr(inverted_file, "_IN_CHUNK", 7)
     rng = np.random.default_rng(7)
-    batches = [(rng.integers(10 * s + 1, 10 * s + 10, 300), rng.integers(0, 40, 300)) for s in range(3)]
+    batches = [
+        (rng.integers(10 * s + 1, 10 * s + 10, 300), rng.integers(0, 40, 300)) for s in range(3)
+    ]
     for s, (pks, words) in enumerate(batches, start=1):
         _write(engine, s, pks, words)
-    expected = _naive_group(np.concatenate([b[0] for b in batches]), np.concatenate([b[1] for b in batches]))
+    expected = _naive_group(
+        np.concatenate([b[0] for b in batches]), np.concatenate([b[1] for b in batches])
+    )
     assert _read(engine, np.arange(40)) == expected
     with engine.connect() as conn:
         assert inverted_file.num_segments(conn) == 3
@@ -182,7 +215,10 @@ def test_read_postings_spans_segments_and_chunks(engine, sql_path, monkeypatch):
 
 @pytest.mark.parametrize("words_per_pass", [50_000, 3])
 def test_document_frequencies_count_live_images_over_segments(engine, words_per_pass):
-    batches = [(np.array([1, 1, 2, 2, 2]), np.array([3, 5, 3, 3, 9])), (np.array([4, 6]), np.array([5, 3]))]
+    batches = [
+        (np.array([1, 1, 2, 2, 2]), np.array([3, 5, 3, 3, 9])),
+        (np.array([4, 6]), np.array([5, 3])),
+    ]
     for s, (pks, words) in enumerate(batches, start=1):
         _write(engine, s, pks, words)
     with engine.connect() as conn:
@@ -195,24 +231,35 @@ def test_document_frequencies_count_live_images_over_segments(engine, words_per_
 
 def test_document_frequencies_of_an_empty_index(engine):
     with engine.connect() as conn:
-        np.testing.assert_array_equal(inverted_file.document_frequencies(conn, 4, np.array([1, 2])), np.zeros(4))
+        np.testing.assert_array_equal(
+            inverted_file.document_frequencies(conn, 4, np.array([1, 2])), np.zeros(4)
+        )
         _write(engine, 1, np.array([1]), np.array([2]))
     with engine.connect() as conn:
-        np.testing.assert_array_equal(inverted_file.document_frequencies(conn, 4, np.array([], np.int64)),
-                                      np.zeros(4))
+        np.testing.assert_array_equal(
+            inverted_file.document_frequencies(conn, 4, np.array([], np.int64)), np.zeros(4)
+        )
 
 
-@pytest.mark.parametrize("words_per_pass, bytes_per_pass", [(200_000, 256 << 20), (7, 256 << 20), (200_000, 40)])
-def test_compact_merges_segments_and_drops_dead_images(engine, sql_path, words_per_pass, bytes_per_pass):
+@pytest.mark.parametrize(
+    "words_per_pass, bytes_per_pass", [(200_000, 256 << 20), (7, 256 << 20), (200_000, 40)]
+)
+def test_compact_merges_segments_and_drops_dead_images(
+    engine, sql_path, words_per_pass, bytes_per_pass
+):
     rng = np.random.default_rng(8)
-    batches = [(rng.integers(10 * s + 1, 10 * s + 10, 400), rng.integers(0, 60, 400)) for s in range(4)]
+    batches = [
+        (rng.integers(10 * s + 1, 10 * s + 10, 400), rng.integers(0, 60, 400)) for s in range(4)
+    ]
     for s, (pks, words) in enumerate(batches, start=1):
         _write(engine, s, pks, words)
     all_pks = np.concatenate([b[0] for b in batches])
     all_words = np.concatenate([b[1] for b in batches])
     live = np.array(sorted(set(all_pks.tolist()) - {3, 15, 22, 39}), np.int64)
     with engine.begin() as conn:
-        inverted_file.compact(conn, live, words_per_pass=words_per_pass, bytes_per_pass=bytes_per_pass)
+        inverted_file.compact(
+            conn, live, words_per_pass=words_per_pass, bytes_per_pass=bytes_per_pass
+        )
     keep = np.isin(all_pks, live)
     expected = _naive_group(all_pks[keep], all_words[keep])
     assert _read(engine, np.arange(60)) == expected

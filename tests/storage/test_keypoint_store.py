@@ -5,14 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewfinder.storage.keypoint_store import (KEYPOINT_DTYPE, MAX_WORDS, pack_keypoints, repack_version_2,
-                                               repack_version_4, unpack_keypoints)
+from viewfinder.storage.keypoint_store import (
+    KEYPOINT_DTYPE,
+    MAX_WORDS,
+    pack_keypoints,
+    repack_version_2,
+    repack_version_4,
+    unpack_keypoints,
+)
 
 
 def _random_geometry(n: int, seed: int = 0, width: float = 4000) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
-    geometry = np.c_[rng.uniform(0, width, n), rng.uniform(0, 0.75 * width, n), rng.uniform(1.5, 200, n),
-                     rng.uniform(0, 360, n)].astype(np.float32)
+    geometry = np.c_[
+        rng.uniform(0, width, n),
+        rng.uniform(0, 0.75 * width, n),
+        rng.uniform(1.5, 200, n),
+        rng.uniform(0, 360, n),
+    ].astype(np.float32)
     return geometry, rng.integers(0, 1_000_000, n).astype(np.int32)
 
 
@@ -47,7 +57,9 @@ def test_out_of_range_scales_and_angles_saturate_or_wrap():
     geometry = np.array([[1, 1, 0.01, -90.0], [2, 2, 1e6, 720.0 + 45]], np.float32)
     back, _ = unpack_keypoints(pack_keypoints(geometry, np.zeros(2, np.int32)))
     assert back[0, 2] == pytest.approx(0.25) and back[1, 2] > 4000
-    assert back[0, 3] == pytest.approx(270.0, abs=0.71) and back[1, 3] == pytest.approx(45.0, abs=0.71)
+    assert back[0, 3] == pytest.approx(270.0, abs=0.71) and back[1, 3] == pytest.approx(
+        45.0, abs=0.71
+    )
 
 
 def test_non_finite_geometry_is_refused_and_negative_positions_clip_to_zero():
@@ -93,12 +105,21 @@ def test_unpacked_arrays_are_writable_copies():
 
 def test_version_2_blobs_are_repacked_in_the_version_4_layout_then_the_current_one():
     geometry, words = _random_geometry(50)
-    old = np.empty(50, [("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")])
-    old["x"], old["y"], old["scale"], old["angle"], old["word"] = (geometry[:, 0], geometry[:, 1], geometry[:, 2],
-                                                                    geometry[:, 3], words)
+    old = np.empty(
+        50, [("x", "<f4"), ("y", "<f4"), ("scale", "<f2"), ("angle", "<f2"), ("word", "<i4")]
+    )
+    old["x"], old["y"], old["scale"], old["angle"], old["word"] = (
+        geometry[:, 0],
+        geometry[:, 1],
+        geometry[:, 2],
+        geometry[:, 3],
+        words,
+    )
     version_4 = repack_version_2(old.tobytes())
     assert len(version_4) == 4 + 50 * 10
-    old_geometry = np.stack([old["x"], old["y"], old["scale"], old["angle"]], axis=1).astype(np.float32)
+    old_geometry = np.stack([old["x"], old["y"], old["scale"], old["angle"]], axis=1).astype(
+        np.float32
+    )
     assert repack_version_4(version_4) == pack_keypoints(old_geometry, words)
     assert repack_version_2(b"") == repack_version_4(b"") == b""
 
@@ -107,7 +128,9 @@ def test_version_4_blobs_keep_their_codes_and_words():
     geometry, words = _random_geometry(40)
     current = pack_keypoints(geometry, words)
     step, records = current[:4], np.frombuffer(current, KEYPOINT_DTYPE, offset=4)
-    old = np.empty(40, [("x", "<u2"), ("y", "<u2"), ("scale", "u1"), ("angle", "u1"), ("word", "<i4")])
+    old = np.empty(
+        40, [("x", "<u2"), ("y", "<u2"), ("scale", "u1"), ("angle", "u1"), ("word", "<i4")]
+    )
     for name in ("x", "y", "scale", "angle"):
         old[name] = records[name]
     old["word"] = words

@@ -36,7 +36,9 @@ def test_a_full_sqlite_database_is_no_space(tmp_path: Path) -> None:
     # SQLite's own page limit gives the error of a full disk (SQLITE_FULL), as a full file system does.
     event.listen(store.engine, "connect", lambda conn, _: conn.execute("PRAGMA max_page_count=40"))
     assert _fault_of(lambda: store.set_meta("big", "x" * 400_000)) is FaultKind.NO_SPACE
-    assert store.get_meta("big") is None and store.count_images() == 0  # nothing written, reads work
+    assert (
+        store.get_meta("big") is None and store.count_images() == 0
+    )  # nothing written, reads work
     store.close()
 
 
@@ -62,7 +64,9 @@ def test_a_bug_is_no_storage_fault(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("place", ["read_only_mount", "immutable_file"])
-def test_an_sqlite_index_that_cannot_be_written_is_opened_read_only(tmp_path: Path, place: str) -> None:
+def test_an_sqlite_index_that_cannot_be_written_is_opened_read_only(
+    tmp_path: Path, place: str
+) -> None:
     source = _filled(tmp_path)
     if place == "read_only_mount":
         context, expected = read_only_view(source.parent, tmp_path / "view"), SqliteAccess.IMMUTABLE
@@ -86,7 +90,9 @@ def test_a_read_only_mount_with_a_write_ahead_log_is_read_through_it(tmp_path: P
     `immutable` would: the read-only mode sees the images it holds."""
     source = _filled(tmp_path, "odd name ?#%.sqlite")
     writer = IndexStore(source)
-    writer.add_images([make_entry("b", [4])], [(1.0, 1.0)])  # stays in the WAL while `writer` is open
+    writer.add_images(
+        [make_entry("b", [4])], [(1.0, 1.0)]
+    )  # stays in the WAL while `writer` is open
     try:
         assert Path(f"{source}-wal").stat().st_size > 0
         with read_only_view(source.parent, tmp_path / "view") as view:
@@ -104,12 +110,18 @@ def test_postgresql_faults_are_named(postgres_url: str) -> None:
     store.add_images([make_entry("a", [1])], [(1.0, 1.0)])
     with store.engine.connect() as conn:
         conn.execute(text("SET TRANSACTION READ ONLY"))
-        assert _fault_of(lambda: conn.execute(text("UPDATE meta SET value = value"))) is FaultKind.READ_ONLY
+        assert (
+            _fault_of(lambda: conn.execute(text("UPDATE meta SET value = value")))
+            is FaultKind.READ_ONLY
+        )
         conn.rollback()
     with store.engine.connect() as holder, store.engine.connect() as other:
         holder.execute(text("SELECT * FROM meta FOR UPDATE"))
         other.execute(text("SET lock_timeout = '50ms'"))
-        assert _fault_of(lambda: other.execute(text("SELECT * FROM meta FOR UPDATE"))) is FaultKind.BUSY
+        assert (
+            _fault_of(lambda: other.execute(text("SELECT * FROM meta FOR UPDATE")))
+            is FaultKind.BUSY
+        )
         other.rollback()
         holder.rollback()
     store.close()

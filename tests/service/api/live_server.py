@@ -40,14 +40,29 @@ class ServerProcess:
 
 
 @contextmanager
-def running_server(index: Path, workers: int = 1, env: dict[str, str] | None = None,
-                   timeout: float = 60.0) -> Iterator[ServerProcess]:
+def running_server(
+    index: Path, workers: int = 1, env: dict[str, str] | None = None, timeout: float = 60.0
+) -> Iterator[ServerProcess]:
     """`viewfinder serve` in a subprocess on 127.0.0.1 and a free port, ready when yielded."""
     port = free_port()
     environment = {k: v for k, v in os.environ.items() if not k.startswith("VIEWFINDER_")}
     environment.update(env or {})
-    command = [sys.executable, "-c", "from viewfinder.service.cli import app; app()", "serve", "--index", str(index),
-               "--host", "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning"]
+    command = [
+        sys.executable,
+        "-c",
+        "from viewfinder.service.cli import app; app()",
+        "serve",
+        "--index",
+        str(index),
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--workers",
+        str(workers),
+        "--log-level",
+        "warning",
+    ]
     log = tempfile.TemporaryFile()  # a file, not a pipe: nothing blocks if the server logs a lot
     process = subprocess.Popen(command, env=environment, stdout=log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
@@ -56,7 +71,9 @@ def running_server(index: Path, workers: int = 1, env: dict[str, str] | None = N
         while True:
             if process.poll() is not None:
                 log.seek(0)
-                raise RuntimeError(f"server exited with {process.returncode}:\n{log.read().decode(errors='replace')}")
+                raise RuntimeError(
+                    f"server exited with {process.returncode}:\n{log.read().decode(errors='replace')}"
+                )
             try:
                 if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
                     break

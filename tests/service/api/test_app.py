@@ -20,14 +20,16 @@ from upload_corpus import corpus
 
 from viewfinder.service.api import routes as api
 from viewfinder.service.api.app import create_app
-from viewfinder.service.evaluation.demo_collection import DemoQuery
 from viewfinder.service.api.settings import Settings
+from viewfinder.service.evaluation.demo_collection import DemoQuery
 
 KEY = "s3cret-key"
 
 
 @contextmanager
-def app_client(index: Path, raise_server_exceptions: bool = True, **settings: Any) -> Iterator[TestClient]:
+def app_client(
+    index: Path, raise_server_exceptions: bool = True, **settings: Any
+) -> Iterator[TestClient]:
     app = create_app(Settings(index=str(index), **settings))
     with TestClient(app, raise_server_exceptions=raise_server_exceptions) as client:
         yield client
@@ -65,13 +67,17 @@ def _error(response: httpx.Response, status: int, code: str | None = None) -> di
 
 
 def _outline(h: np.ndarray, width: int, height: int) -> np.ndarray:
-    corners = np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]], float) @ np.asarray(h).T
+    corners = (
+        np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]], float)
+        @ np.asarray(h).T
+    )
     return corners[:, :2] / corners[:, 2:]
 
 
 # -- search ------------------------------------------------------------------------------
-def test_search_finds_the_warped_image_with_its_transform_and_outline(client: TestClient,
-                                                                       built_index: BuiltIndex) -> None:
+def test_search_finds_the_warped_image_with_its_transform_and_outline(
+    client: TestClient, built_index: BuiltIndex
+) -> None:
     for query in built_index.collection.queries:
         response = client.post("/v1/search", files=_files(query.path.read_bytes()))
         assert response.status_code == 200, response.text
@@ -82,7 +88,10 @@ def test_search_finds_the_warped_image_with_its_transform_and_outline(client: Te
         assert first["num_inliers"] >= 12 and first["score"] >= first["num_inliers"]
         # transform maps database pixels into the query: compare the outline with the truth.
         truth = _outline(query.query_from_db, first["width"], first["height"])
-        assert np.abs(_outline(first["transform"], first["width"], first["height"]) - truth).max() < 6.0
+        assert (
+            np.abs(_outline(first["transform"], first["width"], first["height"]) - truth).max()
+            < 6.0
+        )
         assert np.abs(np.array(first["polygon"]) - truth).max() < 6.0
         warped = Image.open(query.path)
         assert body["query"]["width"] == warped.width and body["query"]["height"] == warped.height
@@ -94,16 +103,26 @@ def test_search_finds_the_warped_image_with_its_transform_and_outline(client: Te
 
 def test_search_options(client: TestClient, built_index: BuiltIndex) -> None:
     data = _query(built_index).path.read_bytes()
-    plain = client.post("/v1/search", params={"verify": "none", "top_k": 3}, files=_files(data)).json()
+    plain = client.post(
+        "/v1/search", params={"verify": "none", "top_k": 3}, files=_files(data)
+    ).json()
     assert len(plain["results"]) == 3
-    assert all(r["transform"] is None and r["polygon"] is None and r["num_inliers"] == 0 for r in plain["results"])
+    assert all(
+        r["transform"] is None and r["polygon"] is None and r["num_inliers"] == 0
+        for r in plain["results"]
+    )
     hough = client.post("/v1/search", params={"verify": "hough"}, files=_files(data)).json()
-    assert hough["results"][0]["image_id"] == "astronaut.jpg" and hough["results"][0]["num_inliers"] >= 12
+    assert (
+        hough["results"][0]["image_id"] == "astronaut.jpg"
+        and hough["results"][0]["num_inliers"] >= 12
+    )
     strict = client.post("/v1/search", params={"min_inliers": 100000}, files=_files(data)).json()
     assert all(r["polygon"] is None for r in strict["results"])
     full = client.post("/v1/search", files=_files(data)).json()
     w, h = full["query"]["width"], full["query"]["height"]
-    region = client.post("/v1/search", params={"roi": f"0,0,{w // 2},{h}"}, files=_files(data)).json()
+    region = client.post(
+        "/v1/search", params={"roi": f"0,0,{w // 2},{h}"}, files=_files(data)
+    ).json()
     assert 0 < region["query"]["num_features"] < full["query"]["num_features"]
     assert region["results"][0]["image_id"] == "astronaut.jpg"
     empty_region = client.post("/v1/search", params={"roi": "-10,-10,-5,-5"}, files=_files(data))
@@ -113,12 +132,26 @@ def test_search_options(client: TestClient, built_index: BuiltIndex) -> None:
     assert full["results"][0]["num_inliers"] > words["results"][0]["num_inliers"] >= 12
 
 
-@pytest.mark.parametrize("params", [{"top_k": 0}, {"top_k": "ten"}, {"top_k": 101}, {"verify": "magic"},
-                                    {"roi": "1,2,3"}, {"roi": "5,5,1,1"}, {"roi": "a,b,c,d"}, {"min_inliers": 2},
-                                    {"matching": "magic"}])
-def test_search_rejects_bad_parameters(client: TestClient, built_index: BuiltIndex,
-                                       params: dict[str, Any]) -> None:
-    response = client.post("/v1/search", params=params, files=_files(_query(built_index).path.read_bytes()))
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"top_k": 0},
+        {"top_k": "ten"},
+        {"top_k": 101},
+        {"verify": "magic"},
+        {"roi": "1,2,3"},
+        {"roi": "5,5,1,1"},
+        {"roi": "a,b,c,d"},
+        {"min_inliers": 2},
+        {"matching": "magic"},
+    ],
+)
+def test_search_rejects_bad_parameters(
+    client: TestClient, built_index: BuiltIndex, params: dict[str, Any]
+) -> None:
+    response = client.post(
+        "/v1/search", params=params, files=_files(_query(built_index).path.read_bytes())
+    )
     _error(response, 422, "invalid_request")
 
 
@@ -127,8 +160,9 @@ def test_search_without_file_is_422(client: TestClient) -> None:
     _error(client.post("/v1/search", data={"x": "1"}), 422, "invalid_request")
 
 
-def test_awkward_uploads_get_json_answers(client: TestClient, writable: TestClient,
-                                          built_index: BuiltIndex) -> None:
+def test_awkward_uploads_get_json_answers(
+    client: TestClient, writable: TestClient, built_index: BuiltIndex
+) -> None:
     photo = built_index.collection.images_dir / "coffee.jpg"
     uploads = corpus(photo)
     for name, data in uploads.items():
@@ -138,7 +172,13 @@ def test_awkward_uploads_get_json_answers(client: TestClient, writable: TestClie
             assert response.headers["content-type"].startswith("application/json"), name
             if response.status_code >= 400:
                 _error(response, response.status_code)
-    expected = {"empty": 422, "text": 422, "one_pixel": 422, "truncated_jpeg": 422, "bomb_20000px_png": 413}
+    expected = {
+        "empty": 422,
+        "text": 422,
+        "one_pixel": 422,
+        "truncated_jpeg": 422,
+        "bomb_20000px_png": 413,
+    }
     for name, status in expected.items():
         _error(client.post("/v1/search", files=_files(uploads[name])), status)
     assert client.post("/v1/search", files=_files(uploads["flat_grey"])).json()["results"] == []
@@ -148,8 +188,10 @@ def test_awkward_uploads_get_json_answers(client: TestClient, writable: TestClie
     assert (rotated["query"]["width"], rotated["query"]["height"]) == original.size  # shown upright
     assert rotated["results"][0]["image_id"] == "coffee.jpg"
     for name in ("png_16bit", "cmyk_jpeg", "gif", "webp"):
-        assert client.post("/v1/search", files=_files(uploads[name])).json()["results"][0]["image_id"] \
-            == "coffee.jpg", name
+        assert (
+            client.post("/v1/search", files=_files(uploads[name])).json()["results"][0]["image_id"]
+            == "coffee.jpg"
+        ), name
 
 
 def test_upload_byte_limit_is_413(index_copy: Path, built_index: BuiltIndex) -> None:
@@ -158,13 +200,19 @@ def test_upload_byte_limit_is_413(index_copy: Path, built_index: BuiltIndex) -> 
         _error(c.post("/v1/search", files=_files(data)), 413, "upload_too_large")
         _error(c.post("/v1/images", files=_files(data)), 413, "upload_too_large")
         # A body far over the limit is refused from its Content-Length, before it is read.
-        huge = c.post("/v1/search", content=b"x" * (len(data) + 200_000),
-                      headers={"content-type": "multipart/form-data; boundary=b"})
+        huge = c.post(
+            "/v1/search",
+            content=b"x" * (len(data) + 200_000),
+            headers={"content-type": "multipart/form-data; boundary=b"},
+        )
         _error(huge, 413, "upload_too_large")
         # Without Content-Length (chunked), the bytes are counted as they arrive.
-        boundary = b"--b\r\nContent-Disposition: form-data; name=\"file\"; filename=\"q.jpg\"\r\n\r\n"
-        chunked = c.post("/v1/search", content=iter([boundary] + [b"x" * 65536] * (len(data) // 65536 + 4)),
-                         headers={"content-type": "multipart/form-data; boundary=b"})
+        boundary = b'--b\r\nContent-Disposition: form-data; name="file"; filename="q.jpg"\r\n\r\n'
+        chunked = c.post(
+            "/v1/search",
+            content=iter([boundary] + [b"x" * 65536] * (len(data) // 65536 + 4)),
+            headers={"content-type": "multipart/form-data; boundary=b"},
+        )
         _error(chunked, 413, "upload_too_large")
     with app_client(index_copy, max_pixels=1000) as c:
         _error(c.post("/v1/search", files=_files(data)), 413, "image_too_large")
@@ -174,8 +222,11 @@ def test_upload_byte_limit_is_413(index_copy: Path, built_index: BuiltIndex) -> 
 def test_add_get_list_thumbnail_delete(writable: TestClient, built_index: BuiltIndex) -> None:
     query = _query(built_index, "rocket.jpg")
     data = query.path.read_bytes()
-    added = writable.post("/v1/images", files=_files(data),
-                          data={"image_id": "mine/rocket-photo", "metadata": json.dumps({"place": "launch pad"})})
+    added = writable.post(
+        "/v1/images",
+        files=_files(data),
+        data={"image_id": "mine/rocket-photo", "metadata": json.dumps({"place": "launch pad"})},
+    )
     assert added.status_code == 201, added.text
     assert added.json()["image_id"] == "mine/rocket-photo" and added.json()["num_features"] > 100
     assert added.json()["replaced"] is False
@@ -185,16 +236,23 @@ def test_add_get_list_thumbnail_delete(writable: TestClient, built_index: BuiltI
     assert record["added_at"].endswith(("Z", "+00:00"))
     # Searchable at once: the query itself now matches best.
     hits = writable.post("/v1/search", files=_files(data)).json()["results"]
-    assert hits[0]["image_id"] == "mine/rocket-photo" and hits[0]["metadata"] == {"place": "launch pad"}
+    assert hits[0]["image_id"] == "mine/rocket-photo" and hits[0]["metadata"] == {
+        "place": "launch pad"
+    }
     assert hits[1]["image_id"] == "rocket.jpg"
     thumb = writable.get("/v1/images/mine/rocket-photo/thumbnail")
     assert thumb.status_code == 200 and thumb.headers["content-type"] == "image/jpeg"
     assert max(Image.open(io.BytesIO(thumb.content)).size) <= 256
-    cached = writable.get("/v1/images/mine/rocket-photo/thumbnail", headers={"If-None-Match": thumb.headers["etag"]})
+    cached = writable.get(
+        "/v1/images/mine/rocket-photo/thumbnail", headers={"If-None-Match": thumb.headers["etag"]}
+    )
     assert cached.status_code == 304
     # Replace by id.
-    replaced = writable.post("/v1/images", files=_files(_query(built_index, "coins.jpg").path.read_bytes()),
-                             data={"image_id": "mine/rocket-photo"})
+    replaced = writable.post(
+        "/v1/images",
+        files=_files(_query(built_index, "coins.jpg").path.read_bytes()),
+        data={"image_id": "mine/rocket-photo"},
+    )
     assert replaced.status_code == 200 and replaced.json()["replaced"] is True
     assert writable.get("/v1/images/mine/rocket-photo").json()["metadata"] == {}
     hits = writable.post("/v1/search", files=_files(data)).json()["results"]
@@ -206,8 +264,12 @@ def test_add_get_list_thumbnail_delete(writable: TestClient, built_index: BuiltI
     _error(writable.get("/v1/images/mine/rocket-photo/thumbnail"), 404, "not_found")
     _error(writable.delete("/v1/images/mine/rocket-photo"), 404, "not_found")
     coins = _query(built_index, "coins.jpg").path.read_bytes()
-    assert all(h["image_id"] != "mine/rocket-photo"
-               for h in writable.post("/v1/search", params={"top_k": 100}, files=_files(coins)).json()["results"])
+    assert all(
+        h["image_id"] != "mine/rocket-photo"
+        for h in writable.post("/v1/search", params={"top_k": 100}, files=_files(coins)).json()[
+            "results"
+        ]
+    )
 
 
 def test_add_without_id_makes_one(writable: TestClient, built_index: BuiltIndex) -> None:
@@ -218,11 +280,24 @@ def test_add_without_id_makes_one(writable: TestClient, built_index: BuiltIndex)
     assert writable.get(f"/v1/images/{image_id}").status_code == 200
 
 
-@pytest.mark.parametrize("form", [{"metadata": "{not json"}, {"metadata": "[1, 2]"}, {"metadata": "3"},
-                                  {"image_id": "x" * 1100}, {"image_id": " padded "}, {"image_id": "a\nb"},
-                                  {"image_id": "/leading"}])
-def test_add_rejects_bad_fields(writable: TestClient, built_index: BuiltIndex, form: dict[str, str]) -> None:
-    response = writable.post("/v1/images", files=_files(_query(built_index).path.read_bytes()), data=form)
+@pytest.mark.parametrize(
+    "form",
+    [
+        {"metadata": "{not json"},
+        {"metadata": "[1, 2]"},
+        {"metadata": "3"},
+        {"image_id": "x" * 1100},
+        {"image_id": " padded "},
+        {"image_id": "a\nb"},
+        {"image_id": "/leading"},
+    ],
+)
+def test_add_rejects_bad_fields(
+    writable: TestClient, built_index: BuiltIndex, form: dict[str, str]
+) -> None:
+    response = writable.post(
+        "/v1/images", files=_files(_query(built_index).path.read_bytes()), data=form
+    )
     _error(response, 422, "invalid_request")
 
 
@@ -233,15 +308,19 @@ def test_add_without_file_is_422(writable: TestClient) -> None:
 def test_writes_survive_a_restart(index_copy: Path, built_index: BuiltIndex) -> None:
     data = _query(built_index, "moon.jpg").path.read_bytes()
     with app_client(index_copy) as c:
-        assert c.post("/v1/images", files=_files(data), data={"image_id": "kept"}).status_code == 201
+        assert (
+            c.post("/v1/images", files=_files(data), data={"image_id": "kept"}).status_code == 201
+        )
         assert c.delete("/v1/images/page.jpg").status_code == 204
     with app_client(index_copy) as c:
         assert c.get("/v1/images/kept").status_code == 200
         assert c.post("/v1/search", files=_files(data)).json()["results"][0]["image_id"] == "kept"
         _error(c.get("/v1/images/page.jpg"), 404)
         page = _query(built_index, "page.jpg").path.read_bytes()
-        assert all(h["image_id"] != "page.jpg"
-                   for h in c.post("/v1/search", files=_files(page)).json()["results"])
+        assert all(
+            h["image_id"] != "page.jpg"
+            for h in c.post("/v1/search", files=_files(page)).json()["results"]
+        )
 
 
 def test_list_pages(client: TestClient, built_index: BuiltIndex) -> None:
@@ -251,9 +330,15 @@ def test_list_pages(client: TestClient, built_index: BuiltIndex) -> None:
     rest = client.get("/v1/images", params={"offset": 5, "limit": 100}).json()
     ids = [i["image_id"] for i in first["images"] + rest["images"]]
     assert sorted(ids) == sorted(q.image_id for q in built_index.collection.queries)
-    assert rest["images"][0]["thumbnail_url"] == f"/v1/images/{rest['images'][0]['image_id']}/thumbnail"
+    assert (
+        rest["images"][0]["thumbnail_url"]
+        == f"/v1/images/{rest['images'][0]['image_id']}/thumbnail"
+    )
     assert client.get("/v1/images", params={"offset": 1000}).json()["images"] == []
-    assert client.get("/v1/images", params={"limit": 10_000}).json()["limit"] == Settings().max_page_size
+    assert (
+        client.get("/v1/images", params={"limit": 10_000}).json()["limit"]
+        == Settings().max_page_size
+    )
     _error(client.get("/v1/images", params={"limit": 0}), 422, "invalid_request")
     _error(client.get("/v1/images", params={"offset": -1}), 422, "invalid_request")
 
@@ -273,15 +358,18 @@ INVALID_IDS = ["%00", "a%00b", "dir/%00/x", "x" * 1100]
 
 
 @pytest.mark.parametrize("path", IMPOSSIBLE_IDS)
-def test_an_id_no_image_can_have_is_404_on_every_backend(client: TestClient, writable: TestClient, path: str) -> None:
+def test_an_id_no_image_can_have_is_404_on_every_backend(
+    client: TestClient, writable: TestClient, path: str
+) -> None:
     _error(client.get(f"/v1/images/{path}"), 404, "not_found")
     _error(client.get(f"/v1/images/{path}/thumbnail"), 404, "not_found")
     _error(writable.delete(f"/v1/images/{path}"), 404, "not_found")
 
 
 @pytest.mark.parametrize("path", INVALID_IDS)
-def test_an_id_outside_the_grammar_is_422_on_every_backend(client: TestClient, writable: TestClient,
-                                                            path: str) -> None:
+def test_an_id_outside_the_grammar_is_422_on_every_backend(
+    client: TestClient, writable: TestClient, path: str
+) -> None:
     _error(client.get(f"/v1/images/{path}"), 422, "invalid_request")
     _error(client.get(f"/v1/images/{path}/thumbnail"), 422, "invalid_request")
     _error(writable.delete(f"/v1/images/{path}"), 422, "invalid_request")
@@ -299,19 +387,36 @@ def test_an_offset_past_the_largest_sql_integer_is_422(client: TestClient, offse
     _error(client.get("/v1/images", params={"offset": offset, "limit": 5}), 422, "invalid_request")
 
 
-@pytest.mark.parametrize("metadata", ['{"score": NaN}', '{"x": [Infinity]}', '{"y": -Infinity}', '{"z": 1e400}'])
-def test_metadata_json_has_no_nan_or_infinity(writable: TestClient, built_index: BuiltIndex, metadata: str) -> None:
-    response = writable.post("/v1/images", files=_files(_query(built_index).path.read_bytes()),
-                             data={"image_id": "nan", "metadata": metadata})
+@pytest.mark.parametrize(
+    "metadata", ['{"score": NaN}', '{"x": [Infinity]}', '{"y": -Infinity}', '{"z": 1e400}']
+)
+def test_metadata_json_has_no_nan_or_infinity(
+    writable: TestClient, built_index: BuiltIndex, metadata: str
+) -> None:
+    response = writable.post(
+        "/v1/images",
+        files=_files(_query(built_index).path.read_bytes()),
+        data={"image_id": "nan", "metadata": metadata},
+    )
     assert _error(response, 422, "invalid_request")["message"].startswith("metadata")
     _error(writable.get("/v1/images/nan"), 404)
 
 
-def test_metadata_keeps_any_unicode_and_large_numbers_on_every_backend(writable: TestClient,
-                                                                        built_index: BuiltIndex) -> None:
-    metadata = {"nul": "a\u0000b", "emoji": "📷", "big": 2**70, "small": 5e-324, "nested": [{"k": None}]}
-    added = writable.post("/v1/images", files=_files(_query(built_index).path.read_bytes()),
-                          data={"image_id": "odd/é 📷", "metadata": json.dumps(metadata)})
+def test_metadata_keeps_any_unicode_and_large_numbers_on_every_backend(
+    writable: TestClient, built_index: BuiltIndex
+) -> None:
+    metadata = {
+        "nul": "a\u0000b",
+        "emoji": "📷",
+        "big": 2**70,
+        "small": 5e-324,
+        "nested": [{"k": None}],
+    }
+    added = writable.post(
+        "/v1/images",
+        files=_files(_query(built_index).path.read_bytes()),
+        data={"image_id": "odd/é 📷", "metadata": json.dumps(metadata)},
+    )
     assert added.status_code == 201, added.text
     record = writable.get("/v1/images/odd/é 📷")
     assert record.status_code == 200 and record.json()["metadata"] == metadata
@@ -348,19 +453,38 @@ def test_writes_need_a_key(index_copy: Path, built_index: BuiltIndex) -> None:
         assert c.get("/v1/images").status_code == 200
         auth = {"Authorization": f"Bearer {KEY}"}
         assert c.post("/v1/images", files=_files(data), headers=auth).status_code == 201
-        assert c.delete("/v1/images/astronaut.jpg", headers={"Authorization": "Bearer other"}).status_code == 204
+        assert (
+            c.delete(
+                "/v1/images/astronaut.jpg", headers={"Authorization": "Bearer other"}
+            ).status_code
+            == 204
+        )
     with app_client(index_copy, api_keys=KEY, public_search=False) as c:
-        for path in ("/v1/images", "/v1/stats", "/v1/images/coins.jpg", "/v1/images/coins.jpg/thumbnail"):
+        for path in (
+            "/v1/images",
+            "/v1/stats",
+            "/v1/images/coins.jpg",
+            "/v1/images/coins.jpg/thumbnail",
+        ):
             _error(c.get(path), 401, "unauthorized")
             assert c.get(path, headers={"Authorization": f"Bearer {KEY}"}).status_code == 200
         _error(c.post("/v1/search", files=_files(data)), 401)
-        assert c.post("/v1/search", files=_files(data), headers={"Authorization": f"Bearer {KEY}"}).status_code == 200
+        assert (
+            c.post(
+                "/v1/search", files=_files(data), headers={"Authorization": f"Bearer {KEY}"}
+            ).status_code
+            == 200
+        )
         assert c.get("/healthz").status_code == 200 and c.get("/").status_code == 200
 
 
 # -- failures and design ----------------------------------------------------------------
-def test_unexpected_errors_are_generic_500s(index_copy: Path, built_index: BuiltIndex, monkeypatch: pytest.MonkeyPatch,
-                                            caplog: pytest.LogCaptureFixture) -> None:
+def test_unexpected_errors_are_generic_500s(
+    index_copy: Path,
+    built_index: BuiltIndex,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     from viewfinder.service.search.visual_index import VisualIndex
 
     def broken(*args: Any, **kwargs: Any) -> None:
@@ -376,7 +500,13 @@ def test_unexpected_errors_are_generic_500s(index_copy: Path, built_index: Built
 
 
 def test_cpu_bound_endpoints_run_in_the_threadpool() -> None:
-    for endpoint in (api.add_image, api.search, api.delete_image, api.list_images, api.get_thumbnail):
+    for endpoint in (
+        api.add_image,
+        api.search,
+        api.delete_image,
+        api.list_images,
+        api.get_thumbnail,
+    ):
         assert not inspect.iscoroutinefunction(endpoint)
 
 

@@ -15,8 +15,16 @@ from demo_index import BuiltIndex
 from live_server import running_server
 
 CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 FIRST_HIT_COLOUR = (0xE8, 0x55, 0x3D)  # COLORS[0] of the page
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -39,7 +47,9 @@ def test_search_and_browse_in_the_page(index_copy: Path, built_index: BuiltIndex
             page = browser.new_page(viewport={"width": 1280, "height": 900}, bypass_csp=True)
             page.on("pageerror", lambda exc: errors.append(str(exc)))
             page.goto(server.url + "/")
-            page.wait_for_function("document.getElementById('stats').textContent.includes('images')")
+            page.wait_for_function(
+                "document.getElementById('stats').textContent.includes('images')"
+            )
             page.set_input_files("#query-file", str(query.path))
             page.wait_for_selector('#query-canvas[data-state="done"]', timeout=30_000)
 
@@ -57,11 +67,15 @@ def test_search_and_browse_in_the_page(index_copy: Path, built_index: BuiltIndex
                 x, y = (a + b) / 2
                 pixel = page.evaluate(
                     "([x, y]) => Array.from(document.getElementById('query-canvas').getContext('2d')"
-                    ".getImageData(Math.round(x) - 1, Math.round(y) - 1, 3, 3).data)", [float(x), float(y)])
+                    ".getImageData(Math.round(x) - 1, Math.round(y) - 1, 3, 3).data)",
+                    [float(x), float(y)],
+                )
                 rgb = np.array(pixel, float).reshape(-1, 4)[:, :3]
                 assert np.abs(rgb - FIRST_HIT_COLOUR).sum(axis=1).min() < 60, (x, y, rgb)
-            page.wait_for_function("Array.from(document.querySelectorAll('#results img'))"
-                                   ".every((img) => img.complete && img.naturalWidth > 0)")
+            page.wait_for_function(
+                "Array.from(document.querySelectorAll('#results img'))"
+                ".every((img) => img.complete && img.naturalWidth > 0)"
+            )
             page.screenshot(path="/tmp/viewfinder-search.png", full_page=True)
 
             page.click("#tab-browse")
@@ -69,8 +83,10 @@ def test_search_and_browse_in_the_page(index_copy: Path, built_index: BuiltIndex
             cards = page.locator("#grid .card")
             assert cards.count() == len(built_index.collection.queries)
             assert f"of {len(built_index.collection.queries)}" in page.text_content("#page-info")
-            page.wait_for_function("Array.from(document.querySelectorAll('#grid img'))"
-                                   ".every((img) => img.complete && img.naturalWidth > 0)")
+            page.wait_for_function(
+                "Array.from(document.querySelectorAll('#grid img'))"
+                ".every((img) => img.complete && img.naturalWidth > 0)"
+            )
             page.screenshot(path="/tmp/viewfinder-collection.png", full_page=True)
         finally:
             browser.close()

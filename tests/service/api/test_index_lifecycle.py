@@ -26,10 +26,15 @@ def _files(data: bytes) -> dict[str, tuple[str, bytes, str]]:
     return {"file": ("photo.jpg", data, "application/octet-stream")}
 
 
-def test_http_search_extracts_with_the_settings_the_index_records(built_index: BuiltIndex, tmp_path: Path) -> None:
+def test_http_search_extracts_with_the_settings_the_index_records(
+    built_index: BuiltIndex, tmp_path: Path
+) -> None:
     path = tmp_path / "small.sqlite"
-    options = BuildOptions(workers=1, vocabulary=TEST_VOCABULARY,
-                           indexing=IndexingOptions(features=SMALL_FEATURES, thumbnails=False))
+    options = BuildOptions(
+        workers=1,
+        vocabulary=TEST_VOCABULARY,
+        indexing=IndexingOptions(features=SMALL_FEATURES, thumbnails=False),
+    )
     with VisualIndex.create(path) as index:
         build_folder(index, built_index.collection.images_dir, options, progress=False)
     query = built_index.collection.queries[0]
@@ -69,22 +74,27 @@ def _dense_scores(index: VisualIndex, query_words: np.ndarray) -> dict[str, floa
     return out
 
 
-def test_scores_stay_exact_cosines_after_20_adds_and_10_deletes_over_http(built_index: BuiltIndex,
-                                                                         index_copy: Path) -> None:
+def test_scores_stay_exact_cosines_after_20_adds_and_10_deletes_over_http(
+    built_index: BuiltIndex, index_copy: Path
+) -> None:
     collection = built_index.collection
     uploads = [q.path for q in collection.queries] + sorted(collection.images_dir.iterdir())
     uploads = (uploads * 2)[:20]
     with TestClient(create_app(Settings(index=str(index_copy)))) as client:
         for i, path in enumerate(uploads):
-            response = client.post("/v1/images", files=_files(path.read_bytes()), data={"image_id": f"added/{i:02d}"})
+            response = client.post(
+                "/v1/images", files=_files(path.read_bytes()), data={"image_id": f"added/{i:02d}"}
+            )
             assert response.status_code == 201, response.text
         for i in range(0, 20, 2):
             assert client.delete(f"/v1/images/added/{i:02d}").status_code == 204
         stats = client.get("/v1/stats").json()
         assert (stats["added_since_prepare"], stats["deleted_since_prepare"]) == (20, 10)
         probes = [q.path.read_bytes() for q in collection.queries[:4]]
-        answers = [client.post("/v1/search?verify=none&top_k=100&ranking=tfidf", files=_files(data)).json()
-                   for data in probes]
+        answers = [
+            client.post("/v1/search?verify=none&top_k=100&ranking=tfidf", files=_files(data)).json()
+            for data in probes
+        ]
     with VisualIndex.open(index_copy) as index:
         for data, answer in zip(probes, answers):
             words = index.require_tree().quantize(index.extract(data).descriptors)
@@ -94,4 +104,6 @@ def test_scores_stay_exact_cosines_after_20_adds_and_10_deletes_over_http(built_
             assert set(got) == {k for k, v in expected.items() if v > 0} or len(got) == 100
             for image_id, score in got.items():
                 assert score == pytest.approx(expected[image_id], abs=1e-6), image_id
-            assert not any(image_id in got for image_id in (f"added/{i:02d}" for i in range(0, 20, 2)))
+            assert not any(
+                image_id in got for image_id in (f"added/{i:02d}" for i in range(0, 20, 2))
+            )

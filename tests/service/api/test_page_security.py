@@ -15,7 +15,9 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is not installed")
 
 
-def test_the_page_and_the_docs_work_under_their_policy(built_index: BuiltIndex, tmp_path: Path) -> None:
+def test_the_page_and_the_docs_work_under_their_policy(
+    built_index: BuiltIndex, tmp_path: Path
+) -> None:
     index = copy_index(built_index.path, tmp_path / "index")
     with running_server(index) as server, sync_api.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
@@ -25,12 +27,22 @@ def test_the_page_and_the_docs_work_under_their_policy(built_index: BuiltIndex, 
             foreign: list[str] = []
             page.on("console", lambda message: messages.append(message.text))
             page.on("pageerror", lambda exc: messages.append(str(exc)))
-            page.on("request", lambda request: None if request.url.startswith((server.url, "data:", "blob:"))
-                    else foreign.append(request.url))
+            page.on(
+                "request",
+                lambda request: (
+                    None
+                    if request.url.startswith((server.url, "data:", "blob:"))
+                    else foreign.append(request.url)
+                ),
+            )
             page.goto(server.url + "/")
-            page.wait_for_selector("#stats:has-text('images')", timeout=60_000)  # the script ran and fetched
+            page.wait_for_selector(
+                "#stats:has-text('images')", timeout=60_000
+            )  # the script ran and fetched
             page.goto(server.url + "/docs")
-            page.wait_for_selector(".swagger-ui .opblock-summary-path", timeout=60_000)  # Swagger UI drew the API
+            page.wait_for_selector(
+                ".swagger-ui .opblock-summary-path", timeout=60_000
+            )  # Swagger UI drew the API
             assert page.locator(".swagger-ui .opblock").count() >= 7
         finally:
             browser.close()

@@ -56,7 +56,9 @@ def _assert_not_ready_error(response: httpx.Response, location: str) -> None:
     assert "Traceback" not in response.text
 
 
-def test_a_missing_index_is_alive_not_ready_then_ready_without_restart(index_location: str, tmp_path: Path) -> None:
+def test_a_missing_index_is_alive_not_ready_then_ready_without_restart(
+    index_location: str, tmp_path: Path
+) -> None:
     scene = write_scenes(tmp_path / "probe", [0])[0].read_bytes()
     settings = Settings(index=index_location, index_recheck_seconds=RECHECK_SECONDS)
     with TestClient(create_app(settings), raise_server_exceptions=False) as client:
@@ -66,10 +68,14 @@ def test_a_missing_index_is_alive_not_ready_then_ready_without_restart(index_loc
         body = ready.json()
         assert body["ready"] is False and "build it first: viewfinder build" in body["reason"]
         assert masked_url(index_location) in body["reason"]
-        _assert_not_ready_error(client.post("/v1/search", files={"file": ("q.png", scene)}), index_location)
+        _assert_not_ready_error(
+            client.post("/v1/search", files={"file": ("q.png", scene)}), index_location
+        )
         for path in ("/v1/stats", "/v1/images", "/v1/images/scene00.png"):
             _assert_not_ready_error(client.get(path), index_location)
-        _assert_not_ready_error(client.post("/v1/images", files={"file": ("q.png", scene)}), index_location)
+        _assert_not_ready_error(
+            client.post("/v1/images", files={"file": ("q.png", scene)}), index_location
+        )
         time.sleep(2 * RECHECK_SECONDS)  # checks again: still nothing there
         assert client.get("/readyz").status_code == 503
         if not index_location.startswith("postgresql"):
@@ -78,7 +84,9 @@ def test_a_missing_index_is_alive_not_ready_then_ready_without_restart(index_loc
         # An index with its tables but no vocabulary yet (a build still training): not ready.
         VisualIndex.create(index_location).close()
         assert _wait_for(lambda: "no vocabulary" in (client.get("/readyz").json()["reason"] or ""))
-        _assert_not_ready_error(client.post("/v1/search", files={"file": ("q.png", scene)}), index_location)
+        _assert_not_ready_error(
+            client.post("/v1/search", files={"file": ("q.png", scene)}), index_location
+        )
 
         scenes = _build(index_location, tmp_path / "images")
         assert _wait_for(lambda: client.get("/readyz").status_code == 200)
@@ -121,12 +129,18 @@ def test_the_build_command_shown_can_be_configured(tmp_path: Path) -> None:
         assert message.endswith(f"build it first: {command}")
 
 
-def test_viewfinder_serve_on_a_missing_index_stays_up_until_a_build_makes_it_ready(tmp_path: Path) -> None:
+def test_viewfinder_serve_on_a_missing_index_stays_up_until_a_build_makes_it_ready(
+    tmp_path: Path,
+) -> None:
     """The real command in its own process: it must not exit (a container would restart it
     forever), and it picks up the index another process builds."""
     location = tmp_path / "data" / "index.sqlite"
-    with running_server(location, env={"VIEWFINDER_INDEX_RECHECK_SECONDS": "0.5"}, timeout=120) as server, \
-            server.client() as client:
+    with (
+        running_server(
+            location, env={"VIEWFINDER_INDEX_RECHECK_SECONDS": "0.5"}, timeout=120
+        ) as server,
+        server.client() as client,
+    ):
         ready = client.get("/readyz")
         assert ready.status_code == 503 and ready.json()["ready"] is False
         assert f"viewfinder build IMAGES_DIR --index {location}" in ready.json()["reason"]
@@ -137,10 +151,15 @@ def test_viewfinder_serve_on_a_missing_index_stays_up_until_a_build_makes_it_rea
         assert search.status_code == 503 and search.json()["error"]["code"] == "index_not_ready"
         assert not location.exists()
         output = server.output()
-        assert f"viewfinder build IMAGES_DIR --index {location}" in output and "Traceback" not in output
+        assert (
+            f"viewfinder build IMAGES_DIR --index {location}" in output
+            and "Traceback" not in output
+        )
 
         scenes = _build(str(location), tmp_path / "images")
-        assert _wait_for(lambda: client.get("/readyz").status_code == 200), client.get("/readyz").text
+        assert _wait_for(lambda: client.get("/readyz").status_code == 200), client.get(
+            "/readyz"
+        ).text
         found = client.post("/v1/search", files={"file": ("q.png", scenes[2].read_bytes())})
         assert found.status_code == 200 and found.json()["results"][0]["image_id"] == scenes[2].name
         assert server.process.poll() is None and "Traceback" not in server.output()

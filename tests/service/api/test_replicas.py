@@ -37,7 +37,9 @@ def test_replicas_see_each_others_writes(index_copy: str, built_index: BuiltInde
         assert _search_ids(ca, rocket)[0] == _search_ids(cb, rocket)[0] == "rocket.jpg"
         before = _listed_ids(cb)
 
-        added = ca.post("/v1/images", files={"file": ("r.jpg", rocket)}, data={"image_id": "replica/rocket"})
+        added = ca.post(
+            "/v1/images", files={"file": ("r.jpg", rocket)}, data={"image_id": "replica/rocket"}
+        )
         assert added.status_code == 201, added.text
         assert "replica/rocket" in _search_ids(cb, rocket)[:2]
         assert cb.get("/v1/images/replica/rocket").status_code == 200
@@ -52,21 +54,39 @@ def test_replicas_see_each_others_writes(index_copy: str, built_index: BuiltInde
         # Concurrent adds on both replicas: every one acknowledged, none lost.
         def add(job: tuple[httpx.Client, str, bytes]) -> int:
             client, image_id, data = job
-            return client.post("/v1/images", files={"file": ("p.jpg", data)}, data={"image_id": image_id}).status_code
+            return client.post(
+                "/v1/images", files={"file": ("p.jpg", data)}, data={"image_id": image_id}
+            ).status_code
 
-        jobs = [(client, f"{name}/{photo}/{i}", data)
-                for i in range(3) for name, client in (("a", ca), ("b", cb))
-                for photo, data in (("rocket", rocket), ("coins", coins))]
+        jobs = [
+            (client, f"{name}/{photo}/{i}", data)
+            for i in range(3)
+            for name, client in (("a", ca), ("b", cb))
+            for photo, data in (("rocket", rocket), ("coins", coins))
+        ]
         with ThreadPoolExecutor(4) as pool:
             assert list(pool.map(add, jobs)) == [201] * len(jobs)
         # One id added on both at once: one add creates it, the other replaces it.
         with ThreadPoolExecutor(2) as pool:
-            both = list(pool.map(lambda c: c.post("/v1/images", files={"file": ("c.jpg", coins)},
-                                                  data={"image_id": "both/coins"}), (ca, cb)))
-        assert sorted((r.status_code, r.json()["replaced"]) for r in both) == [(200, True), (201, False)]
+            both = list(
+                pool.map(
+                    lambda c: c.post(
+                        "/v1/images",
+                        files={"file": ("c.jpg", coins)},
+                        data={"image_id": "both/coins"},
+                    ),
+                    (ca, cb),
+                )
+            )
+        assert sorted((r.status_code, r.json()["replaced"]) for r in both) == [
+            (200, True),
+            (201, False),
+        ]
         added_ids = {image_id for _, image_id, _ in jobs} | {"both/coins"}
         for client in (ca, cb):
             assert _listed_ids(client) == before | added_ids
             assert client.get("/v1/stats").json()["images"] == len(before) + len(added_ids)
-            assert {f"{name}/coins/{i}" for name in "ab" for i in range(3)} <= set(_search_ids(client, coins, top_k=20))
+            assert {f"{name}/coins/{i}" for name in "ab" for i in range(3)} <= set(
+                _search_ids(client, coins, top_k=20)
+            )
         assert "Traceback" not in a.output() + b.output()

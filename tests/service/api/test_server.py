@@ -27,8 +27,11 @@ def test_add_search_restart_delete(index_copy: Path, built_index: BuiltIndex) ->
     other = queries["coins.jpg"].path.read_bytes()
     with running_server(index_copy) as server, server.client() as client:
         assert _ids(_search(client, other))[0] == "coins.jpg"
-        added = client.post("/v1/images", files={"file": ("r.jpg", photo)},
-                            data={"image_id": "added/rocket", "metadata": '{"by": "test"}'})
+        added = client.post(
+            "/v1/images",
+            files={"file": ("r.jpg", photo)},
+            data={"image_id": "added/rocket", "metadata": '{"by": "test"}'},
+        )
         assert added.status_code == 201, added.text
         assert _ids(_search(client, photo))[:2] == ["added/rocket", "rocket.jpg"]
     # No explicit save: a new process on the same file finds it.
@@ -60,7 +63,9 @@ def test_bad_uploads_never_get_a_5xx(index_copy: Path, built_index: BuiltIndex) 
         assert "Traceback" not in server.output()
 
 
-def test_workers_see_every_write_at_their_next_request(index_copy: Path, built_index: BuiltIndex) -> None:
+def test_workers_see_every_write_at_their_next_request(
+    index_copy: Path, built_index: BuiltIndex
+) -> None:
     """Two worker processes on one index: searches run while images are added, and
     every request after a write's response sees it, whichever worker answers."""
     queries = {q.image_id: q for q in built_index.collection.queries}
@@ -73,17 +78,25 @@ def test_workers_see_every_write_at_their_next_request(index_copy: Path, built_i
         with httpx.Client(base_url=url, timeout=30.0) as client:
             while not stop.is_set():
                 response = client.post("/v1/search", files={"file": ("q.jpg", background)})
-                if response.status_code != 200 or response.json()["results"][0]["image_id"] != "camera.jpg":
+                if (
+                    response.status_code != 200
+                    or response.json()["results"][0]["image_id"] != "camera.jpg"
+                ):
                     errors.append(response.text)
 
     # New connections for each request, so that the workers share them.
     no_keepalive = httpx.Limits(max_keepalive_connections=0)
-    with running_server(index_copy, workers=2) as server, server.client(limits=no_keepalive) as client:
+    with (
+        running_server(index_copy, workers=2) as server,
+        server.client(limits=no_keepalive) as client,
+    ):
         thread = threading.Thread(target=search_meanwhile, args=(server.url,))
         thread.start()
         try:
             for i in range(2):
-                added = client.post("/v1/images", files={"file": ("m.jpg", photo)}, data={"image_id": f"moon-{i}"})
+                added = client.post(
+                    "/v1/images", files={"file": ("m.jpg", photo)}, data={"image_id": f"moon-{i}"}
+                )
                 assert added.status_code == 201, added.text
                 for _ in range(2):
                     assert f"moon-{i}" in _ids(_search(client, photo, top_k=20))

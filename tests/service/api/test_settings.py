@@ -10,11 +10,11 @@ from pydantic import ValidationError
 from typer.testing import CliRunner
 
 from viewfinder.indexer.decode import DecodeOptions
-from viewfinder.service.cli import serve as serve_cli
 from viewfinder.service.api.app import input_limits
-from viewfinder.service.cli import app
-from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.api.settings import Settings
+from viewfinder.service.cli import app
+from viewfinder.service.cli import serve as serve_cli
+from viewfinder.service.search.query import SearchOptions
 
 
 @pytest.fixture(autouse=True)
@@ -46,35 +46,59 @@ def test_environment_variables(monkeypatch: pytest.MonkeyPatch) -> None:
     assert input_limits(settings).max_pixels == 5_000_000
 
 
-@pytest.mark.parametrize("name, value", [("VIEWFINDER_PORT", "eighty"), ("VIEWFINDER_PORT", "70000"),
-                                         ("VIEWFINDER_WORKERS", "0"), ("VIEWFINDER_MAX_UPLOAD_BYTES", "-1"),
-                                         ("VIEWFINDER_PUBLIC_SEARCH", "perhaps")])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("VIEWFINDER_PORT", "eighty"),
+        ("VIEWFINDER_PORT", "70000"),
+        ("VIEWFINDER_WORKERS", "0"),
+        ("VIEWFINDER_MAX_UPLOAD_BYTES", "-1"),
+        ("VIEWFINDER_PUBLIC_SEARCH", "perhaps"),
+    ],
+)
 def test_invalid_values_are_refused(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
     monkeypatch.setenv(name, value)
     with pytest.raises(ValidationError):
         Settings()
 
 
-def test_flags_override_the_environment_and_reach_worker_processes(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_flags_override_the_environment_and_reach_worker_processes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     monkeypatch.setenv("VIEWFINDER_PORT", "9001")
     monkeypatch.setenv("VIEWFINDER_HOST", "0.0.0.0")
     settings = serve_cli.settings_from_flags(index="x.sqlite", host=None, port=8123, workers=None)
-    assert (settings.index, settings.host, settings.port, settings.workers) == ("x.sqlite", "0.0.0.0", 8123, 1)
+    assert (settings.index, settings.host, settings.port, settings.workers) == (
+        "x.sqlite",
+        "0.0.0.0",
+        8123,
+        1,
+    )
     # Worker processes build their settings from the environment: they must agree.
     assert Settings() == settings
 
 
-def test_serve_command(monkeypatch: pytest.MonkeyPatch, built_index: BuiltIndex, tmp_path: Path) -> None:
+def test_serve_command(
+    monkeypatch: pytest.MonkeyPatch, built_index: BuiltIndex, tmp_path: Path
+) -> None:
     served: list[Settings] = []
     monkeypatch.setattr(serve_cli, "run_server", served.append)
     monkeypatch.setenv("VIEWFINDER_API_KEYS", "k")
-    result = CliRunner().invoke(app, ["serve", "--index", str(built_index.path), "--port", "8555", "--workers", "2"])
+    result = CliRunner().invoke(
+        app, ["serve", "--index", str(built_index.path), "--port", "8555", "--workers", "2"]
+    )
     assert result.exit_code == 0, result.output
-    assert served[0].index == str(built_index.path) and served[0].port == 8555 and served[0].workers == 2
+    assert (
+        served[0].index == str(built_index.path)
+        and served[0].port == 8555
+        and served[0].workers == 2
+    )
     assert served[0].key_list == ("k",)
     # No index yet: the server starts anyway (not ready until a build), saying how to build it.
     missing = CliRunner().invoke(app, ["serve", "--index", str(tmp_path / "absent.sqlite")])
-    assert missing.exit_code == 0 and served[1].index == str(tmp_path / "absent.sqlite"), missing.output
+    assert missing.exit_code == 0 and served[1].index == str(tmp_path / "absent.sqlite"), (
+        missing.output
+    )
     assert f"viewfinder build IMAGES_DIR --index {tmp_path / 'absent.sqlite'}" in missing.output
     monkeypatch.delenv("VIEWFINDER_INDEX")
     unset = CliRunner().invoke(app, ["serve"])

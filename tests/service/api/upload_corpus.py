@@ -15,8 +15,14 @@ from PIL import Image
 
 def png_bomb(side: int = 20_000) -> bytes:
     """A valid 1-bit PNG of `side`×`side` px, all black: ~50 MB of pixels in a few kB."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
 
     row = b"\x00" * (1 + (side + 7) // 8)  # filter byte + packed bits
     compressor = zlib.compressobj(9)
@@ -24,7 +30,12 @@ def png_bomb(side: int = 20_000) -> bytes:
     parts.append(compressor.compress(row * (side % 1000)))
     parts.append(compressor.flush())
     header = struct.pack(">IIBBBBB", side, side, 1, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", b"".join(parts)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", b"".join(parts))
+        + chunk(b"IEND", b"")
+    )
 
 
 def _save(image: Image.Image, fmt: str, **kwargs: Any) -> bytes:
@@ -36,7 +47,9 @@ def _save(image: Image.Image, fmt: str, **kwargs: Any) -> bytes:
 def exif_rotated_jpeg(photo: Path) -> bytes:
     """`photo` stored rotated by 90° with EXIF orientation 6, so that it *displays* upright."""
     image = Image.open(photo).convert("RGB")
-    stored = image.transpose(Image.Transpose.ROTATE_90)  # counter-clockwise; orientation 6 turns it back
+    stored = image.transpose(
+        Image.Transpose.ROTATE_90
+    )  # counter-clockwise; orientation 6 turns it back
     exif = Image.Exif()
     exif[0x0112] = 6
     return _save(stored, "JPEG", quality=92, exif=exif)
@@ -46,7 +59,7 @@ def corpus(photo: Path) -> dict[str, bytes]:
     """Name → bytes of each awkward upload; `photo` is a JPEG of the collection."""
     jpeg = photo.read_bytes()
     rgb = Image.open(photo).convert("RGB")
-    grey16 = (cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE).astype(np.uint16) * 257)
+    grey16 = cv2.imread(str(photo), cv2.IMREAD_GRAYSCALE).astype(np.uint16) * 257
     ok, png16 = cv2.imencode(".png", grey16)
     assert ok
     return {

@@ -9,9 +9,9 @@ import shutil
 from pathlib import Path
 
 import pytest
+from demo_index import BuiltIndex, copy_index
 from typer.testing import CliRunner, Result
 
-from demo_index import BuiltIndex, copy_index
 from viewfinder.service.cli import app, package_version
 
 TOP_K = 3
@@ -46,12 +46,15 @@ def test_a_folder_is_every_image_under_it_in_a_table(built_index: BuiltIndex) ->
     assert all(best[str(q.path)] == q.image_id for q in collection.queries)
 
 
-def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(built_index: BuiltIndex,
-                                                                     tmp_path: Path) -> None:
+def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(
+    built_index: BuiltIndex, tmp_path: Path
+) -> None:
     queries = _queries(built_index)
     listing = tmp_path / "queries.txt"
     listing.write_text("# queries\n\n" + "\n".join(str(q) for q in queries) + "\n   \n")
-    result = _run("query", "--list", listing, "--index", built_index.path, "--top-k", TOP_K, "--json")
+    result = _run(
+        "query", "--list", listing, "--index", built_index.path, "--top-k", TOP_K, "--json"
+    )
     assert result.exit_code == 0, result.output
     records = [json.loads(line) for line in result.stdout.splitlines()]
     assert [r["query"]["path"] for r in records] == [str(q) for q in queries]
@@ -61,8 +64,17 @@ def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(built_inde
         assert 0 < len(record["results"]) <= TOP_K
         hit = record["results"][0]
         assert hit["image_id"] == truth.image_id
-        assert {"image_id", "score", "bow_score", "num_inliers", "transform", "polygon", "metadata",
-                "width", "height"} <= set(hit)
+        assert {
+            "image_id",
+            "score",
+            "bow_score",
+            "num_inliers",
+            "transform",
+            "polygon",
+            "metadata",
+            "width",
+            "height",
+        } <= set(hit)
         assert isinstance(hit["metadata"], dict) and len(hit["transform"]) == 3
         assert record["timing_ms"] and all(v >= 0 for v in record["timing_ms"].values())
 
@@ -70,9 +82,13 @@ def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(built_inde
 def test_expand_finds_the_same_first_hit_and_times_the_expansion(built_index: BuiltIndex) -> None:
     queries = _queries(built_index, 2)
     plain = _run("query", *queries, "--index", built_index.path, "--top-k", TOP_K, "--json")
-    expanded = _run("query", *queries, "--index", built_index.path, "--top-k", TOP_K, "--json", "--expand")
+    expanded = _run(
+        "query", *queries, "--index", built_index.path, "--top-k", TOP_K, "--json", "--expand"
+    )
     assert plain.exit_code == 0 and expanded.exit_code == 0, expanded.output
-    for before, after in zip(map(json.loads, plain.stdout.splitlines()), map(json.loads, expanded.stdout.splitlines())):
+    for before, after in zip(
+        map(json.loads, plain.stdout.splitlines()), map(json.loads, expanded.stdout.splitlines())
+    ):
         assert after["results"][0]["image_id"] == before["results"][0]["image_id"]
         assert "expand" in after["timing_ms"] and "expand" not in before["timing_ms"]
 
@@ -89,8 +105,9 @@ def test_tsv_has_five_columns_and_no_header(built_index: BuiltIndex) -> None:
     assert rows[0][2] == built_index.collection.queries[0].image_id
 
 
-def test_a_bad_file_among_good_ones_is_one_line_on_stderr_and_exit_1(built_index: BuiltIndex,
-                                                                     tmp_path: Path) -> None:
+def test_a_bad_file_among_good_ones_is_one_line_on_stderr_and_exit_1(
+    built_index: BuiltIndex, tmp_path: Path
+) -> None:
     good = _queries(built_index, 2)
     bad = tmp_path / "broken.jpg"
     bad.write_bytes(b"this is not a JPEG")
@@ -99,9 +116,11 @@ def test_a_bad_file_among_good_ones_is_one_line_on_stderr_and_exit_1(built_index
     assert result.exit_code == 1, result.output
     assert {line.split("\t")[0] for line in result.stdout.splitlines()} == {str(g) for g in good}
     errors = result.stderr.strip().splitlines()
-    assert errors == [f"error: {bad}: cannot decode image: not a known image format",
-                      f"error: {missing}: no such file or directory",
-                      "2 of 4 queries failed"]
+    assert errors == [
+        f"error: {bad}: cannot decode image: not a known image format",
+        f"error: {missing}: no such file or directory",
+        "2 of 4 queries failed",
+    ]
     _no_reprs(result)
 
 
@@ -110,11 +129,15 @@ def test_no_photos_is_a_usage_error(built_index: BuiltIndex) -> None:
     assert result.exit_code == 2 and "no query photos" in result.stderr
 
 
-def test_add_stats_export_delete_round_trip(built_index: BuiltIndex, writable_index: Path, tmp_path: Path) -> None:
+def test_add_stats_export_delete_round_trip(
+    built_index: BuiltIndex, writable_index: Path, tmp_path: Path
+) -> None:
     photo = built_index.collection.queries[0].path
     before = json.loads(_run("stats", "--index", writable_index, "--json").stdout)
 
-    added = _run("add", photo, "--index", writable_index, "--id", "extra/one", "--metadata", '{"shelf": 7}')
+    added = _run(
+        "add", photo, "--index", writable_index, "--id", "extra/one", "--metadata", '{"shelf": 7}'
+    )
     assert added.exit_code == 0, added.output
     assert added.stdout.startswith("added extra/one (")
     fresh = tmp_path / "fresh.jpg"
@@ -139,7 +162,9 @@ def test_add_stats_export_delete_round_trip(built_index: BuiltIndex, writable_in
     assert exported.exit_code == 0, exported.output
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(lines) == after["images"]
-    assert all(set(line) == {"image_id", "width", "height", "metadata", "added_at"} for line in lines)
+    assert all(
+        set(line) == {"image_id", "width", "height", "metadata", "added_at"} for line in lines
+    )
     assert lines[-2]["image_id"] == "extra/one" and lines[-2]["metadata"] == {"shelf": 7}
     assert lines[-1]["image_id"] == "fresh.jpg" and lines[-1]["metadata"] == {}
     assert lines[-2]["added_at"].endswith("+00:00")
@@ -148,11 +173,15 @@ def test_add_stats_export_delete_round_trip(built_index: BuiltIndex, writable_in
     assert deleted.exit_code == 1
     assert deleted.stdout.strip() == "deleted extra/one"
     assert deleted.stderr.strip() == "error: nothing-here: no such image in the index"
-    assert json.loads(_run("stats", "--index", writable_index, "--json").stdout)["images"] == before["images"] + 1
+    assert (
+        json.loads(_run("stats", "--index", writable_index, "--json").stdout)["images"]
+        == before["images"] + 1
+    )
 
 
-def test_add_refuses_an_id_for_several_files_and_reports_a_bad_file(built_index: BuiltIndex,
-                                                                    writable_index: Path, tmp_path: Path) -> None:
+def test_add_refuses_an_id_for_several_files_and_reports_a_bad_file(
+    built_index: BuiltIndex, writable_index: Path, tmp_path: Path
+) -> None:
     photos = _queries(built_index, 2)
     refused = _run("add", *photos, "--index", writable_index, "--id", "x")
     assert refused.exit_code == 2 and "exactly one file" in refused.output
@@ -198,8 +227,9 @@ def test_a_build_of_undecodable_files_only_leaves_no_index_file(tmp_path: Path) 
     assert not any(tmp_path.glob("new.sqlite*"))
 
 
-def test_a_rerun_does_not_retry_earlier_failures_unless_asked(built_index: BuiltIndex, writable_index: Path,
-                                                             tmp_path: Path) -> None:
+def test_a_rerun_does_not_retry_earlier_failures_unless_asked(
+    built_index: BuiltIndex, writable_index: Path, tmp_path: Path
+) -> None:
     images = tmp_path / "photos"
     shutil.copytree(built_index.collection.images_dir, images)
     (images / "broken.jpg").write_bytes(b"not a photo")
@@ -219,7 +249,9 @@ def test_a_rerun_does_not_retry_earlier_failures_unless_asked(built_index: Built
 
     listed = _run("stats", "--failed", "--index", writable_index)
     assert listed.stdout.strip() == "broken.jpg: cannot decode image: not a known image format"
-    assert json.loads(_run("stats", "--json", "--index", writable_index).stdout)["build_failures"] == 1
+    assert (
+        json.loads(_run("stats", "--json", "--index", writable_index).stdout)["build_failures"] == 1
+    )
 
     (images / "broken.jpg").write_bytes(built_index.collection.queries[0].path.read_bytes())
     retried = _run(*args, "--retry-failed")

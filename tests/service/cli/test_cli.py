@@ -12,14 +12,27 @@ from typer.testing import CliRunner
 from viewfinder.service.cli import COMMANDS, app, load_command
 
 #: Modules that cost most of a second or more to import; `viewfinder --help` needs none.
-HEAVY = ("cv2", "sqlalchemy", "sklearn", "fastapi", "matplotlib", "skimage", "scipy", "pydantic_settings")
+HEAVY = (
+    "cv2",
+    "sqlalchemy",
+    "sklearn",
+    "fastapi",
+    "matplotlib",
+    "skimage",
+    "scipy",
+    "pydantic_settings",
+)
 
 
 def test_help_lists_every_command_without_importing_any() -> None:
-    probe = ("import sys\nfrom viewfinder.service.cli import app\n"
-             "try:\n    app(['--help'])\nexcept SystemExit:\n    pass\n"
-             f"print('LOADED', sorted(m for m in {HEAVY!r} if m in sys.modules))\n")
-    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    probe = (
+        "import sys\nfrom viewfinder.service.cli import app\n"
+        "try:\n    app(['--help'])\nexcept SystemExit:\n    pass\n"
+        f"print('LOADED', sorted(m for m in {HEAVY!r} if m in sys.modules))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 0, result.stderr
     for name in COMMANDS:
         assert name in result.stdout
@@ -54,14 +67,18 @@ def test_an_unknown_command_is_refused() -> None:
 def test_a_missing_index_is_one_line_of_error(tmp_path) -> None:
     image = tmp_path / "q.jpg"
     image.write_bytes(b"not an image")
-    result = CliRunner().invoke(app, ["query", str(image), "--index", str(tmp_path / "absent.sqlite")])
+    result = CliRunner().invoke(
+        app, ["query", str(image), "--index", str(tmp_path / "absent.sqlite")]
+    )
     assert result.exit_code == 2
     assert "error: no index at" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "absent.sqlite").exists()
 
 
 @pytest.mark.parametrize("command", ["prepare", "build"])
-def test_writing_to_a_read_only_index_is_one_line_of_error(tmp_path, command: str, built_index) -> None:
+def test_writing_to_a_read_only_index_is_one_line_of_error(
+    tmp_path, command: str, built_index
+) -> None:
     import shutil
 
     from mounts import read_only_view
@@ -70,8 +87,9 @@ def test_writing_to_a_read_only_index_is_one_line_of_error(tmp_path, command: st
     shutil.copy(built_index.path, tmp_path / "src" / "index.sqlite")
     (tmp_path / "photos").mkdir()
     with read_only_view(tmp_path / "src", tmp_path / "ro") as folder:
-        args = [command, "--index", str(folder / "index.sqlite")] + ([str(tmp_path / "photos")] if command == "build"
-                                                                     else [])
+        args = [command, "--index", str(folder / "index.sqlite")] + (
+            [str(tmp_path / "photos")] if command == "build" else []
+        )
         result = CliRunner().invoke(app, args)
     assert result.exit_code == 2, result.output
     assert "cannot be written" in result.output and "Traceback" not in result.output

@@ -9,7 +9,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from viewfinder.service.evaluation.benchmark import Benchmark, BenchmarkFormatError, BenchmarkQuery, load_benchmark
+from viewfinder.service.evaluation.benchmark import (
+    Benchmark,
+    BenchmarkFormatError,
+    BenchmarkQuery,
+    load_benchmark,
+)
 
 
 def _valid() -> dict[str, Any]:
@@ -18,7 +23,12 @@ def _valid() -> dict[str, Any]:
         "description": "two scenes",
         "database": ["scene/a1.png", "scene/a2.png", "scene/b1.png"],
         "queries": [
-            {"image": "scene/a1.png", "relevant": ["scene/a2.png"], "junk": ["scene/b1.png"], "roi": None},
+            {
+                "image": "scene/a1.png",
+                "relevant": ["scene/a2.png"],
+                "junk": ["scene/b1.png"],
+                "roi": None,
+            },
             {"image": "scene/b1.png", "relevant": ["scene/a1.png"], "roi": [1, 2, 30.5, 40]},
         ],
         "queries_in_database": True,
@@ -45,7 +55,9 @@ def test_load_from_file_and_folder(tmp_path: Path) -> None:
     assert benchmark.root == file.parent.resolve()
     assert benchmark.database == ("scene/a1.png", "scene/a2.png", "scene/b1.png")
     assert benchmark.queries_in_database is True
-    assert benchmark.queries[0] == BenchmarkQuery("scene/a1.png", ("scene/a2.png",), ("scene/b1.png",), None)
+    assert benchmark.queries[0] == BenchmarkQuery(
+        "scene/a1.png", ("scene/a2.png",), ("scene/b1.png",), None
+    )
     assert benchmark.queries[1].junk == ()
     assert benchmark.queries[1].roi == (1.0, 2.0, 30.5, 40.0)
     (pair,) = benchmark.homographies
@@ -87,26 +99,64 @@ def _broken(edit: Any) -> dict[str, Any]:
         (_broken(lambda r: r.pop("database")), "missing key 'database'"),
         (_broken(lambda r: r.pop("queries_in_database")), "missing key 'queries_in_database'"),
         (_broken(lambda r: r["queries"][0].pop("relevant")), "queries[0]: missing key 'relevant'"),
-        (_broken(lambda r: r["queries"][1]["relevant"].append("elsewhere.png")), "'elsewhere.png' is not in 'database'"),
-        (_broken(lambda r: r["queries"][0]["junk"].append("nowhere.png")), "'nowhere.png' is not in 'database'"),
-        (_broken(lambda r: r["queries"][0].update(junk=["scene/a2.png"])), "both relevant and junk"),
-        (_broken(lambda r: r["queries"][0].update(relevant=[])), "queries[0].relevant: List should have at least 1"),
+        (
+            _broken(lambda r: r["queries"][1]["relevant"].append("elsewhere.png")),
+            "'elsewhere.png' is not in 'database'",
+        ),
+        (
+            _broken(lambda r: r["queries"][0]["junk"].append("nowhere.png")),
+            "'nowhere.png' is not in 'database'",
+        ),
+        (
+            _broken(lambda r: r["queries"][0].update(junk=["scene/a2.png"])),
+            "both relevant and junk",
+        ),
+        (
+            _broken(lambda r: r["queries"][0].update(relevant=[])),
+            "queries[0].relevant: List should have at least 1",
+        ),
         (_broken(lambda r: r["queries"][1].update(roi=[0, 0, 10])), "queries[1].roi"),
         (_broken(lambda r: r["queries"][1].update(roi=[10, 0, 5, 5])), "queries[1].roi"),
         (_broken(lambda r: r["queries"][1].update(roi="whole")), "queries[1].roi"),
-        (_broken(lambda r: r["homographies"][0].update(H=[[1, 0], [0, 1]])), "homographies[0].H[0]: List should have"),
-        (_broken(lambda r: r["homographies"][0].update(H=[[1, 0, 0], [0, 1, 0]])), "homographies[0].H"),
-        (_broken(lambda r: r["homographies"][0].update(H=[[1, 0, 0], [0, 1], [0, 0, 1]])), "homographies[0].H"),
+        (
+            _broken(lambda r: r["homographies"][0].update(H=[[1, 0], [0, 1]])),
+            "homographies[0].H[0]: List should have",
+        ),
+        (
+            _broken(lambda r: r["homographies"][0].update(H=[[1, 0, 0], [0, 1, 0]])),
+            "homographies[0].H",
+        ),
+        (
+            _broken(lambda r: r["homographies"][0].update(H=[[1, 0, 0], [0, 1], [0, 0, 1]])),
+            "homographies[0].H",
+        ),
         (_broken(lambda r: r["homographies"][0].update(H=[[0, 0, 0]] * 3)), "singular"),
         (_broken(lambda r: r["homographies"][0].update(dst="gone.png")), "'gone.png' is neither"),
         (_broken(lambda r: r["homographies"][0].pop("H")), "homographies[0]: missing key 'H'"),
         (_broken(lambda r: r["database"].append("scene/a1.png")), "more than once"),
         (_broken(lambda r: r["database"].append("../outside.png")), "relative path"),
-        (_broken(lambda r: r.update(queries_in_database="yes")), "queries_in_database: Input should be a valid bool"),
-        (_broken(lambda r: r["queries"].append({"image": "q.png", "relevant": ["scene/a1.png"]})), "queries[2].image"),
-        (_broken(lambda r: r["queries"][1].update(roi=[True, 0, 5, 5])), "queries[1].roi[0]: Input should be a valid"),
-        (_broken(lambda r: r["queries"][1].update(roi=[-1, 0, 5, 5])), "queries[1].roi: must satisfy 0 <= x0"),
-        (_broken(lambda r: r["database"].append("c#roi1.png")), "database[3]: 'c#roi1.png' must not contain"),
+        (
+            _broken(lambda r: r.update(queries_in_database="yes")),
+            "queries_in_database: Input should be a valid bool",
+        ),
+        (
+            _broken(
+                lambda r: r["queries"].append({"image": "q.png", "relevant": ["scene/a1.png"]})
+            ),
+            "queries[2].image",
+        ),
+        (
+            _broken(lambda r: r["queries"][1].update(roi=[True, 0, 5, 5])),
+            "queries[1].roi[0]: Input should be a valid",
+        ),
+        (
+            _broken(lambda r: r["queries"][1].update(roi=[-1, 0, 5, 5])),
+            "queries[1].roi: must satisfy 0 <= x0",
+        ),
+        (
+            _broken(lambda r: r["database"].append("c#roi1.png")),
+            "database[3]: 'c#roi1.png' must not contain",
+        ),
         ([1, 2, 3], "JSON object"),
     ],
 )

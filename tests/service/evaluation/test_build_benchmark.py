@@ -17,11 +17,15 @@ def test_the_benchmark_times_extraction_and_both_builds(tmp_path: Path) -> None:
     folder = tmp_path / "images"
     write_scenes(folder, range(6))
     workdir = tmp_path / "new" / "work"  # made when missing
-    result = run_build_benchmark(folder, BuildBenchmarkOptions(build=BUILD_OPTIONS), workdir, progress=False)
+    result = run_build_benchmark(
+        folder, BuildBenchmarkOptions(build=BUILD_OPTIONS), workdir, progress=False
+    )
     assert result["images"] == 6 and result["failed"] == 0
     for key in ("sift_images_per_s", "build_images_per_s", "build_with_training_images_per_s"):
         assert result[key] > 0
-    assert result["ratio"] == pytest.approx(result["build_images_per_s"] / result["sift_images_per_s"], rel=0.01)
+    assert result["ratio"] == pytest.approx(
+        result["build_images_per_s"] / result["sift_images_per_s"], rel=0.01
+    )
     assert result["build_with_training_seconds"] > 0 and result["peak_rss_mb"] > 0
     assert workdir.is_dir() and list(workdir.rglob("*.sqlite")) == []  # its indexes were temporary
 

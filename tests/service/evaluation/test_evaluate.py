@@ -16,7 +16,9 @@ from viewfinder.service.cli import app
 from viewfinder.service.evaluation.evaluate import EvaluationOptions, evaluate
 from viewfinder.service.search.query import SearchOptions, VerifyMode
 
-OPTIONS = EvaluationOptions(search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC), build=BUILD_OPTIONS)
+OPTIONS = EvaluationOptions(
+    search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC), build=BUILD_OPTIONS
+)
 
 
 @pytest.fixture(scope="module")
@@ -29,17 +31,23 @@ def workdir_report(bench: Path, tmp_path_factory: pytest.TempPathFactory) -> dic
     return evaluate([bench], tmp_path_factory.mktemp("eval"), OPTIONS, progress=False)
 
 
-def test_an_index_given_by_location_gives_the_work_folders_figures(bench: Path, workdir_report: dict,
-                                                                   index_location: str, backend: str,
-                                                                   tmp_path: Path) -> None:
-    report = evaluate([bench], tmp_path / "work", OPTIONS, progress=False, index_location=index_location)
+def test_an_index_given_by_location_gives_the_work_folders_figures(
+    bench: Path, workdir_report: dict, index_location: str, backend: str, tmp_path: Path
+) -> None:
+    report = evaluate(
+        [bench], tmp_path / "work", OPTIONS, progress=False, index_location=index_location
+    )
     assert report["benchmarks"] == workdir_report["benchmarks"]
     assert report["index"]["backend"] == backend
     assert report["index"]["images"] == workdir_report["index"]["images"] == 5
     assert report["index"]["build_seconds"] > 0 and report["index"]["query_seconds"] > 0
-    assert not (tmp_path / "work" / "index.sqlite").exists()  # only the query features are kept there
+    assert not (
+        tmp_path / "work" / "index.sqlite"
+    ).exists()  # only the query features are kept there
     # A second run reuses that index: nothing is built again, the figures are the same.
-    again = evaluate([bench], tmp_path / "work", OPTIONS, progress=False, index_location=index_location)
+    again = evaluate(
+        [bench], tmp_path / "work", OPTIONS, progress=False, index_location=index_location
+    )
     assert again["index"]["built_now"] == 0 and again["benchmarks"] == report["benchmarks"]
 
 
@@ -49,8 +57,9 @@ def test_an_index_holding_other_images_is_refused(bench: Path, tmp_path: Path) -
     other.write_text(json.dumps({**data, "name": "other"}))
     index = tmp_path / "shared.sqlite"
     evaluate([other], tmp_path / "a", OPTIONS, progress=False, index_location=index)
-    result = CliRunner().invoke(app, ["eval", str(bench), "--workdir", str(tmp_path / "b"), "--index", str(index),
-                                      "-q"])
+    result = CliRunner().invoke(
+        app, ["eval", str(bench), "--workdir", str(tmp_path / "b"), "--index", str(index), "-q"]
+    )
     assert result.exit_code != 0
     assert "holds other images" in result.output and "Traceback" not in result.output
 
@@ -64,33 +73,63 @@ def _ranking_lengths(path: Path) -> dict[str, int]:
 
 
 def test_eval_ranks_the_whole_collection_unless_given_a_length(bench: Path, tmp_path: Path) -> None:
-    full = evaluate([bench], tmp_path / "work", OPTIONS, rankings_path=tmp_path / "full.tsv", progress=False)
-    cut = evaluate([bench], tmp_path / "work", replace(OPTIONS, ranking_length=1),
-                   rankings_path=tmp_path / "cut.tsv", progress=False)
+    full = evaluate(
+        [bench], tmp_path / "work", OPTIONS, rankings_path=tmp_path / "full.tsv", progress=False
+    )
+    cut = evaluate(
+        [bench],
+        tmp_path / "work",
+        replace(OPTIONS, ranking_length=1),
+        rankings_path=tmp_path / "cut.tsv",
+        progress=False,
+    )
     assert full["settings"]["ranking_length"] == "all" and cut["settings"]["ranking_length"] == 1
-    full_lengths, cut_lengths = _ranking_lengths(tmp_path / "full.tsv"), _ranking_lengths(tmp_path / "cut.tsv")
+    full_lengths, cut_lengths = (
+        _ranking_lengths(tmp_path / "full.tsv"),
+        _ranking_lengths(tmp_path / "cut.tsv"),
+    )
     assert set(cut_lengths.values()) == {1} and full_lengths.keys() == cut_lengths.keys()
     assert max(full_lengths.values()) > 1 and max(full_lengths.values()) <= full["index"]["images"]
     for mode in ("bow", "verified"):
         figures, short = full["benchmarks"]["scenes"][mode], cut["benchmarks"]["scenes"][mode]
         # Up to 100 images the whole ranking and its first 100 are the same here (5 images).
         assert figures["mAP_at_100"] == figures["mAP"]
-        assert short["mAP"] <= figures["mAP"] and short["precision_at_1"] == figures["precision_at_1"]
+        assert (
+            short["mAP"] <= figures["mAP"] and short["precision_at_1"] == figures["precision_at_1"]
+        )
 
 
 def test_eval_refuses_a_ranking_length_below_one(bench: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="ranking_length"):
         replace(OPTIONS, ranking_length=0)
-    result = CliRunner().invoke(app, ["eval", str(bench), "--workdir", str(tmp_path), "--ranking-length", "0"])
+    result = CliRunner().invoke(
+        app, ["eval", str(bench), "--workdir", str(tmp_path), "--ranking-length", "0"]
+    )
     assert result.exit_code == 2 and "Traceback" not in result.output
 
 
-def test_eval_with_expand_reports_it_and_times_it(bench: Path, workdir_report: dict, tmp_path: Path) -> None:
-    result = CliRunner().invoke(app, ["eval", str(bench), "--workdir", str(tmp_path), "--expand", "-q",
-                                      "--report", str(tmp_path / "report.json")])
+def test_eval_with_expand_reports_it_and_times_it(
+    bench: Path, workdir_report: dict, tmp_path: Path
+) -> None:
+    result = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            str(bench),
+            "--workdir",
+            str(tmp_path),
+            "--expand",
+            "-q",
+            "--report",
+            str(tmp_path / "report.json"),
+        ],
+    )
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["settings"]["expand"] is True and workdir_report["settings"]["expand"] is False
     assert report["timing_ms"]["expand"]["p50"] > 0 and "expand" not in workdir_report["timing_ms"]
     # Every image verified without expansion is verified with it.
-    assert report["benchmarks"]["scenes"]["verified"]["mAP"] >= workdir_report["benchmarks"]["scenes"]["verified"]["mAP"]
+    assert (
+        report["benchmarks"]["scenes"]["verified"]["mAP"]
+        >= workdir_report["benchmarks"]["scenes"]["verified"]["mAP"]
+    )

@@ -17,11 +17,19 @@ from typer.testing import CliRunner
 
 from viewfinder.service.cli import app
 from viewfinder.service.evaluation.evaluate import EvaluationOptions, evaluate
-from viewfinder.service.evaluation.html_report import COLOURS, NUM_HITS, ShownHit, WorstQuery, query_picture
+from viewfinder.service.evaluation.html_report import (
+    COLOURS,
+    NUM_HITS,
+    ShownHit,
+    WorstQuery,
+    query_picture,
+)
 from viewfinder.service.evaluation.pr_plot import PrCurve, plot_curves
 from viewfinder.service.search.query import SearchOptions, VerifyMode
 
-OPTIONS = EvaluationOptions(search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC), build=BUILD_OPTIONS)
+OPTIONS = EvaluationOptions(
+    search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC), build=BUILD_OPTIONS
+)
 
 
 @pytest.fixture(scope="module")
@@ -35,10 +43,18 @@ def benchmarks(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
 
 
 @pytest.fixture(scope="module")
-def page(benchmarks: list[Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict, Path]:
+def page(
+    benchmarks: list[Path], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[str, dict, Path]:
     out = tmp_path_factory.mktemp("out")
-    report = evaluate(benchmarks, out / "work", OPTIONS, progress=False, html_path=out / "report.html",
-                      plot_path=out / "pr.png")
+    report = evaluate(
+        benchmarks,
+        out / "work",
+        OPTIONS,
+        progress=False,
+        html_path=out / "report.html",
+        plot_path=out / "pr.png",
+    )
     return (out / "report.html").read_text(encoding="utf-8"), report, out
 
 
@@ -48,10 +64,14 @@ def test_the_page_is_self_contained(page: tuple[str, dict, Path]) -> None:
     assert not re.search(r"https?://|//[a-z0-9.-]+\.[a-z]{2,}/", text, re.IGNORECASE)
     assert "<link" not in text and "<script" not in text
     sources = re.findall(r'src="([^"]*)"', text)
-    assert sources and all(s.startswith(("data:image/jpeg;base64,", "data:image/png;base64,")) for s in sources)
+    assert sources and all(
+        s.startswith(("data:image/jpeg;base64,", "data:image/png;base64,")) for s in sources
+    )
 
 
-def test_the_page_shows_the_table_plot_and_at_most_five_worst_queries_each(page: tuple[str, dict, Path]) -> None:
+def test_the_page_shows_the_table_plot_and_at_most_five_worst_queries_each(
+    page: tuple[str, dict, Path],
+) -> None:
     text, report, _ = page
     assert text.count('class="figures"') == 2  # the benchmark table and the timings
     for name, entry in report["benchmarks"].items():
@@ -62,7 +82,10 @@ def test_the_page_shows_the_table_plot_and_at_most_five_worst_queries_each(page:
     for section in sections:
         queries = section.count('<div class="query">')
         assert 1 <= queries <= 5 and queries == min(5, NUM_SCENES)
-        hits = re.findall(r'<div class="hit (relevant|wrong|junk)"><img alt="" src="data:image/jpeg;base64,', section)
+        hits = re.findall(
+            r'<div class="hit (relevant|wrong|junk)"><img alt="" src="data:image/jpeg;base64,',
+            section,
+        )
         assert queries <= len(hits) <= queries * NUM_HITS  # the index's thumbnails, embedded
     # Each scene is indexed twice: the other folder's copy is a wrong hit, its own a right one.
     assert 'class="hit relevant"' in text and 'class="hit wrong"' in text
@@ -70,26 +93,47 @@ def test_the_page_shows_the_table_plot_and_at_most_five_worst_queries_each(page:
     assert aps == sorted(aps)
 
 
-def test_the_plot_file_is_written_and_the_cli_prints_the_table(page: tuple[str, dict, Path],
-                                                             benchmarks: list[Path]) -> None:
+def test_the_plot_file_is_written_and_the_cli_prints_the_table(
+    page: tuple[str, dict, Path], benchmarks: list[Path]
+) -> None:
     _, _, out = page
     assert (out / "pr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    result = CliRunner().invoke(app, ["eval", *map(str, benchmarks), "--workdir", str(out / "work"), "-q",
-                                      "--verify", "ransac", "--format", "table"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            *map(str, benchmarks),
+            "--workdir",
+            str(out / "work"),
+            "-q",
+            "--verify",
+            "ransac",
+            "--format",
+            "table",
+        ],
+    )
     assert result.exit_code == 0, result.output
     lines = result.output.splitlines()
     assert lines[1].split()[:4] == ["benchmark", "mode", "queries", "mAP"]
     assert "N-S" not in lines[1] and "H<5px" in lines[1]
     assert any(line.startswith("total") for line in lines)
-    as_json = CliRunner().invoke(app, ["eval", *map(str, benchmarks), "--workdir", str(out / "work"), "-q",
-                                       "--verify", "ransac"])
-    assert json.loads(as_json.output)["benchmarks"].keys() == {"scenes", "copies"}  # stdout stays JSON
+    as_json = CliRunner().invoke(
+        app,
+        ["eval", *map(str, benchmarks), "--workdir", str(out / "work"), "-q", "--verify", "ransac"],
+    )
+    assert json.loads(as_json.output)["benchmarks"].keys() == {
+        "scenes",
+        "copies",
+    }  # stdout stays JSON
 
 
 def test_one_curve_per_benchmark_and_mode_with_its_map(tmp_path: Path) -> None:
     recall = np.linspace(0.0, 1.0, 11)
-    curves = [PrCurve(name, mode, np.full(11, p), recall, p)
-              for name, p in (("ukbench", 0.8), ("smvs", 0.6)) for mode, p in (("bow", p), ("verified", p + 0.1))]
+    curves = [
+        PrCurve(name, mode, np.full(11, p), recall, p)
+        for name, p in (("ukbench", 0.8), ("smvs", 0.6))
+        for mode, p in (("bow", p), ("verified", p + 0.1))
+    ]
     svg = plot_curves(curves, tmp_path / "pr.svg").read_text()
     # matplotlib writes each text it draws as a comment: one legend entry per curve.
     labels = re.findall(r"<!-- ([^>]*\(mAP [0-9.]+\)) -->", svg)
@@ -101,10 +145,19 @@ def test_the_outline_of_a_verified_hit_is_drawn_on_the_query(tmp_path: Path) -> 
     path = tmp_path / "q.png"
     Image.fromarray(np.full((200, 400, 3), 255, np.uint8)).save(path)
     square = np.array([[100.0, 50.0], [300.0, 50.0], [300.0, 150.0], [100.0, 150.0]])
-    query = WorstQuery("q", path, 0.5, None, (800, 400),  # searched at twice the file's size
-                       [ShownHit(1, "db/a", 30.0, "wrong", square), ShownHit(2, "db/b", 0.2, "relevant", None)], 1)
+    query = WorstQuery(
+        "q",
+        path,
+        0.5,
+        None,
+        (800, 400),  # searched at twice the file's size
+        [ShownHit(1, "db/a", 30.0, "wrong", square), ShownHit(2, "db/b", 0.2, "relevant", None)],
+        1,
+    )
     with Image.open(io.BytesIO(query_picture(query, side=400))) as drawn:
         pixels = np.asarray(drawn.convert("RGB"), np.int16)
-    red = np.array([int(COLOURS["wrong"][i:i + 2], 16) for i in (1, 3, 5)])
-    assert np.abs(pixels[25, 100] - red).max() < 60  # the top edge, mapped to half size: (100, 50) → (50, 25)
+    red = np.array([int(COLOURS["wrong"][i : i + 2], 16) for i in (1, 3, 5)])
+    assert (
+        np.abs(pixels[25, 100] - red).max() < 60
+    )  # the top edge, mapped to half size: (100, 50) → (50, 25)
     assert np.abs(pixels[100, 140] - 255).max() < 10  # inside the outline: untouched

@@ -23,7 +23,6 @@ from viewfinder.service.evaluation.metrics import (
 )
 from viewfinder.service.evaluation.pr_plot import plot_precision_recall
 
-
 # --- average precision -------------------------------------------------------------------
 
 
@@ -46,7 +45,9 @@ def test_ap_missing_relevant_counts_zero() -> None:
 def test_ap_junk_is_dropped_before_scoring() -> None:
     # Without junk "j": [n, r1] -> 1/2; junk removed -> [r1] -> 1.
     assert average_precision(["j", "r1"], ["r1"], junk=["j"]) == pytest.approx(1.0)
-    assert average_precision(["n", "j", "r1", "r2"], ["r1", "r2"], junk=["j"]) == pytest.approx((1 / 2 + 2 / 3) / 2)
+    assert average_precision(["n", "j", "r1", "r2"], ["r1", "r2"], junk=["j"]) == pytest.approx(
+        (1 / 2 + 2 / 3) / 2
+    )
 
 
 def test_ap_exclude_drops_from_ranking_and_relevant() -> None:
@@ -85,7 +86,9 @@ def test_precision_and_recall_at_k() -> None:
 
 def test_precision_and_recall_with_exclude() -> None:
     assert precision_at_k(["q", "r1"], ["r1"], 1, exclude=["q"]) == 1.0
-    assert recall_at_k(["q", "r1", "n", "r2"], ["r1", "r2"], 1, exclude=["q"]) == pytest.approx(1 / 2)
+    assert recall_at_k(["q", "r1", "n", "r2"], ["r1", "r2"], 1, exclude=["q"]) == pytest.approx(
+        1 / 2
+    )
 
 
 def test_k_must_be_positive() -> None:
@@ -106,10 +109,16 @@ def test_interpolated_precision_takes_best_precision_at_or_beyond_each_recall() 
     precision = np.array([1.0, 0.5, 2 / 3])
     recall = np.array([0.5, 0.5, 1.0])
     levels = np.array([0.0, 0.5, 0.6, 1.0])
-    np.testing.assert_allclose(interpolated_precision(precision, recall, levels), [1.0, 1.0, 2 / 3, 2 / 3])
+    np.testing.assert_allclose(
+        interpolated_precision(precision, recall, levels), [1.0, 1.0, 2 / 3, 2 / 3]
+    )
     # Recall stops at 1/2: levels beyond are 0.
-    np.testing.assert_allclose(interpolated_precision(np.array([0.5]), np.array([0.5]), levels), [0.5, 0.5, 0, 0])
-    np.testing.assert_allclose(interpolated_precision(np.array([]), np.array([]), levels), [0, 0, 0, 0])
+    np.testing.assert_allclose(
+        interpolated_precision(np.array([0.5]), np.array([0.5]), levels), [0.5, 0.5, 0, 0]
+    )
+    np.testing.assert_allclose(
+        interpolated_precision(np.array([]), np.array([]), levels), [0, 0, 0, 0]
+    )
 
 
 def test_mean_interpolated_curve() -> None:
@@ -186,7 +195,15 @@ def test_summarise_with_qualified_names_and_distractors() -> None:
         ["toy/ref/b.jpg", "toy/ref/a.jpg"],  # AP 1
     ]
     summary = summarise(benchmark, rankings)
-    assert set(summary) == {"mAP", "precision_at_1", "recall_at_1", "recall_at_5", "recall_at_10", "ns_score", "num_queries"}
+    assert set(summary) == {
+        "mAP",
+        "precision_at_1",
+        "recall_at_1",
+        "recall_at_5",
+        "recall_at_10",
+        "ns_score",
+        "num_queries",
+    }
     assert summary["mAP"] == pytest.approx((1 / 2 + 1) / 2)
     assert summary["precision_at_1"] == pytest.approx(1 / 2)
     assert summary["recall_at_1"] == pytest.approx(1 / 2)
@@ -235,5 +252,7 @@ def test_summarise_homographies() -> None:
 
 def test_plot_precision_recall_writes_png(tmp_path: Path) -> None:
     curve = mean_interpolated_curve([precision_recall_curve(["n", "a"], ["a"])])
-    out = plot_precision_recall({"toy": curve, "empty": (np.array([]), np.array([]))}, tmp_path / "pr" / "curve.png")
+    out = plot_precision_recall(
+        {"toy": curve, "empty": (np.array([]), np.array([]))}, tmp_path / "pr" / "curve.png"
+    )
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

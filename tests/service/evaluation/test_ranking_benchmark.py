@@ -5,13 +5,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewfinder.service.evaluation.ranking_benchmark import (MEASURED_NUM_WORDS, RankingBenchmarkOptions, flip_noise,
-                                                             measured_law, run_ranking_benchmark, zipf_sampler)
+from viewfinder.service.evaluation.ranking_benchmark import (
+    MEASURED_NUM_WORDS,
+    RankingBenchmarkOptions,
+    flip_noise,
+    measured_law,
+    run_ranking_benchmark,
+    zipf_sampler,
+)
 
 
 def _run(tmp_path, **kwargs):
-    options = RankingBenchmarkOptions(num_images=300, words_per_image=40, num_words=2000, num_queries=5,
-                                      batch_images=100, **kwargs)
+    options = RankingBenchmarkOptions(
+        num_images=300,
+        words_per_image=40,
+        num_words=2000,
+        num_queries=5,
+        batch_images=100,
+        **kwargs,
+    )
     return run_ranking_benchmark(options, tmp_path, progress=False)
 
 
@@ -45,7 +57,10 @@ def test_hamming_ranking_reads_signatures_that_pass_at_the_set_rate(tmp_path):
     # Binomial(64, 113/256) bits: P(h ≤ 24) = 0.173.
     assert 0.12 < result["hamming_pass_share"] < 0.23
     assert result["pairs_per_query"] >= result["occurrences_per_query"] > 0
-    assert result["peak_rss_mb"] > 0 and result["postings_per_query"]["max"] >= result["postings_per_query"]["p50"]
+    assert (
+        result["peak_rss_mb"] > 0
+        and result["postings_per_query"]["max"] >= result["postings_per_query"]["p50"]
+    )
 
 
 def test_tf_idf_ranking_writes_no_signatures(tmp_path):
@@ -67,8 +82,9 @@ def test_the_measured_law_is_flat_at_the_head_and_cut_off_at_the_tail():
 
 
 def test_in_memory_mode_writes_nothing_and_reads_the_postings_the_law_implies(tmp_path):
-    options = RankingBenchmarkOptions(num_images=5000, words_per_image=100, num_words=2000, num_queries=3,
-                                      in_memory=True)
+    options = RankingBenchmarkOptions(
+        num_images=5000, words_per_image=100, num_words=2000, num_queries=3, in_memory=True
+    )
     result = run_ranking_benchmark(options, tmp_path, progress=False)
     assert result["materialised"].startswith("nothing written") and list(tmp_path.iterdir()) == []
     assert 0 < result["p50_ms"] <= result["p95_ms"]

@@ -10,9 +10,20 @@ from viewfinder.service.evaluation.evaluate import is_ukbench_style
 from viewfinder.service.evaluation.report_table import eval_header, format_table
 
 
-def metrics(mAP: float, ns: float | None = None, within: float | None = None, corner: float | None = None) -> dict:
-    return {"mAP": mAP, "precision_at_1": 0.5, "recall_at_1": 0.1, "recall_at_5": 0.4, "recall_at_10": 0.75,
-            "ns_score": ns, "num_queries": 4, "homography_within_5px": within, "mean_corner_error_px": corner}
+def metrics(
+    mAP: float, ns: float | None = None, within: float | None = None, corner: float | None = None
+) -> dict:
+    return {
+        "mAP": mAP,
+        "precision_at_1": 0.5,
+        "recall_at_1": 0.1,
+        "recall_at_5": 0.4,
+        "recall_at_10": 0.75,
+        "ns_score": ns,
+        "num_queries": 4,
+        "homography_within_5px": within,
+        "mean_corner_error_px": corner,
+    }
 
 
 TIMING = {"decode_extract": {"p50": 120.04, "p95": 180.5}, "total": {"p50": 150.0, "p95": 231.26}}
@@ -23,7 +34,7 @@ def rows(table: str) -> dict[tuple[str, str], list[str]]:
     out, name = {}, ""
     lines = table.splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("benchmark"))
-    for line in lines[start + 2:]:
+    for line in lines[start + 2 :]:
         if not line.strip():
             break
         cells = line.split()
@@ -34,9 +45,13 @@ def rows(table: str) -> dict[tuple[str, str], list[str]]:
 
 
 def test_the_table_holds_the_values_and_ns_only_where_defined() -> None:
-    report = {"benchmarks": {"ukb": {"bow": metrics(0.8123, ns=3.1), "verified": metrics(0.9, ns=3.456)},
-                             "covers": {"bow": metrics(0.5), "verified": metrics(0.625)}},
-              "timing_ms": TIMING}
+    report = {
+        "benchmarks": {
+            "ukb": {"bow": metrics(0.8123, ns=3.1), "verified": metrics(0.9, ns=3.456)},
+            "covers": {"bow": metrics(0.5), "verified": metrics(0.625)},
+        },
+        "timing_ms": TIMING,
+    }
     table = format_table(report)
     header = table.splitlines()[0].split()
     assert header == ["benchmark", "mode", "queries", "mAP", "P@1", "R@10", "N-S"]
@@ -51,12 +66,25 @@ def test_the_table_holds_the_values_and_ns_only_where_defined() -> None:
 
 
 def test_without_a_ukbench_style_benchmark_there_is_no_ns_column_and_homographies_show() -> None:
-    report = {"benchmarks": {"affine": {"bow": metrics(0.7), "verified": metrics(0.95, within=0.825, corner=2.27)}},
-              "timing_ms": TIMING, "settings": {"vocabulary_words": 1000, "verify": "ransac", "matching": "words",
-                                                "norm": "l2", "hamming": True},
-              "index": {"images": 48, "backend": "sqlite"}}
+    report = {
+        "benchmarks": {
+            "affine": {"bow": metrics(0.7), "verified": metrics(0.95, within=0.825, corner=2.27)}
+        },
+        "timing_ms": TIMING,
+        "settings": {
+            "vocabulary_words": 1000,
+            "verify": "ransac",
+            "matching": "words",
+            "norm": "l2",
+            "hamming": True,
+        },
+        "index": {"images": 48, "backend": "sqlite"},
+    }
     table = format_table(report, eval_header)
-    assert table.splitlines()[0] == "48 images (sqlite), 1000 words, verify ransac, matching words, norm l2, hamming on"
+    assert (
+        table.splitlines()[0]
+        == "48 images (sqlite), 1000 words, verify ransac, matching words, norm l2, hamming on"
+    )
     assert "N-S" not in table
     assert table.splitlines()[1].split()[-3:] == ["H<5px", "corner", "px"]
     got = rows(table)
@@ -67,15 +95,25 @@ def test_without_a_ukbench_style_benchmark_there_is_no_ns_column_and_homographie
 def _benchmark(relevant_per_query: int, in_database: bool) -> dict:
     groups = [[f"g{g}/{i}.jpg" for i in range(relevant_per_query + 1)] for g in range(2)]
     database = [image for group in groups for image in group]
-    queries = [{"image": image, "relevant": [other for other in group if other != image]}
-               for group in groups for image in group]
-    return {"name": "b", "database": database, "queries": queries, "queries_in_database": in_database}
+    queries = [
+        {"image": image, "relevant": [other for other in group if other != image]}
+        for group in groups
+        for image in group
+    ]
+    return {
+        "name": "b",
+        "database": database,
+        "queries": queries,
+        "queries_in_database": in_database,
+    }
 
 
 def test_ukbench_style_means_queries_indexed_in_groups_of_four() -> None:
     root = Path("/nonexistent")
     assert is_ukbench_style(parse_benchmark(_benchmark(3, True), root))
-    assert not is_ukbench_style(parse_benchmark(_benchmark(5, True), root))  # oxford-affine's shape: 6 per scene
+    assert not is_ukbench_style(
+        parse_benchmark(_benchmark(5, True), root)
+    )  # oxford-affine's shape: 6 per scene
     assert not is_ukbench_style(parse_benchmark(_benchmark(1, True), root))
     outside = _benchmark(3, True)
     outside["queries_in_database"] = False

@@ -17,10 +17,18 @@ from viewfinder.indexer.features import extract_features
 from viewfinder.indexer.indexing import IndexingOptions
 from viewfinder.service.cli import app
 from viewfinder.service.evaluation.evaluate import STAGES
-from viewfinder.service.evaluation.scale_benchmark import (DistractorOptions, DistractorPool, ScaleBenchmarkOptions,
-                                                           demo_pool, distractor_entry, distractor_features,
-                                                           distractor_id, format_summary, generate_distractors,
-                                                           run_scale_benchmark)
+from viewfinder.service.evaluation.scale_benchmark import (
+    DistractorOptions,
+    DistractorPool,
+    ScaleBenchmarkOptions,
+    demo_pool,
+    distractor_entry,
+    distractor_features,
+    distractor_id,
+    format_summary,
+    generate_distractors,
+    run_scale_benchmark,
+)
 from viewfinder.service.search.query import SearchOptions, VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 
@@ -28,9 +36,13 @@ NUM_SCENES = 5
 NUM_DISTRACTORS = 40
 #: Small pool views, so that the test pool extracts in a second or two.
 TEST_DISTRACTORS = DistractorOptions(pool_views=8, pool_max_side=(240, 420), images_per_task=7)
-OPTIONS = ScaleBenchmarkOptions(num_distractors=NUM_DISTRACTORS, seed=3, build=BUILD_OPTIONS,
-                                distractors=TEST_DISTRACTORS,
-                                search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC))
+OPTIONS = ScaleBenchmarkOptions(
+    num_distractors=NUM_DISTRACTORS,
+    seed=3,
+    build=BUILD_OPTIONS,
+    distractors=TEST_DISTRACTORS,
+    search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC),
+)
 
 
 def write_benchmark(root: Path) -> Path:
@@ -47,11 +59,24 @@ def write_benchmark(root: Path) -> Path:
         H = cv2.getPerspectiveTransform(corners, moved)
         warped = cv2.warpPerspective(textured_scene(seed), H, (w, h), borderValue=128)
         (root / "queries" / f"q{seed:02d}.png").write_bytes(encode_png(warped))
-        queries.append({"image": f"queries/q{seed:02d}.png", "relevant": [f"db/scene{seed:02d}.png"]})
-        pairs.append({"src": f"db/scene{seed:02d}.png", "dst": f"queries/q{seed:02d}.png", "H": H.tolist()})
+        queries.append(
+            {"image": f"queries/q{seed:02d}.png", "relevant": [f"db/scene{seed:02d}.png"]}
+        )
+        pairs.append(
+            {"src": f"db/scene{seed:02d}.png", "dst": f"queries/q{seed:02d}.png", "H": H.tolist()}
+        )
     file = root / "benchmark.json"
-    file.write_text(json.dumps({"name": "scenes", "database": [f"db/scene{s:02d}.png" for s in range(NUM_SCENES)],
-                                "queries": queries, "queries_in_database": False, "homographies": pairs}))
+    file.write_text(
+        json.dumps(
+            {
+                "name": "scenes",
+                "database": [f"db/scene{s:02d}.png" for s in range(NUM_SCENES)],
+                "queries": queries,
+                "queries_in_database": False,
+                "homographies": pairs,
+            }
+        )
+    )
     return file
 
 
@@ -62,7 +87,9 @@ def bench(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def pool(tmp_path_factory: pytest.TempPathFactory) -> DistractorPool:
-    return demo_pool(3, IndexingOptions(), tmp_path_factory.mktemp("pool"), TEST_DISTRACTORS, workers=1)
+    return demo_pool(
+        3, IndexingOptions(), tmp_path_factory.mktemp("pool"), TEST_DISTRACTORS, workers=1
+    )
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +98,9 @@ def first_run(bench: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Pa
     return workdir, run_scale_benchmark([bench], workdir, OPTIONS, progress=False)
 
 
-def test_the_index_holds_the_benchmark_images_and_the_distractors(first_run: tuple[Path, dict]) -> None:
+def test_the_index_holds_the_benchmark_images_and_the_distractors(
+    first_run: tuple[Path, dict],
+) -> None:
     workdir, report = first_run
     with VisualIndex.open(workdir / "index.sqlite") as index:
         ids = index.live_image_ids()
@@ -83,7 +112,8 @@ def test_the_index_holds_the_benchmark_images_and_the_distractors(first_run: tup
 
 
 def test_stored_distractors_have_pool_counts_random_geometry_codes_and_thumbnails(
-        first_run: tuple[Path, dict]) -> None:
+    first_run: tuple[Path, dict],
+) -> None:
     workdir, report = first_run
     counts = report["build_seconds"]["detail"]["distractors"]["pool_feature_counts"]
     with VisualIndex.open(workdir / "index.sqlite") as index:
@@ -98,15 +128,21 @@ def test_stored_distractors_have_pool_counts_random_geometry_codes_and_thumbnail
         assert (geometry[:, 0] >= 0).all() and (geometry[:, 0] <= distractors[0].width).all()
         assert (geometry[:, 2] >= 1.9).all() and (geometry[:, 2] <= 60.1).all()
         thumb = index.thumbnail(distractors[0].image_id)
-        assert thumb is not None and thumb[:2] == b"\xff\xd8" and len(thumb) > 2000  # a real-sized JPEG
+        assert (
+            thumb is not None and thumb[:2] == b"\xff\xd8" and len(thumb) > 2000
+        )  # a real-sized JPEG
         assert index.store.descriptor_codes([distractors[0].pk])[distractors[0].pk].shape == (
-            distractors[0].num_features, index.require_tree().code.width)
+            distractors[0].num_features,
+            index.require_tree().code.width,
+        )
 
 
 def test_distractor_descriptors_are_noisy_pool_rows_of_unit_norm(pool: DistractorPool) -> None:
     assert pool.counts.size == TEST_DISTRACTORS.pool_views
     np.testing.assert_allclose(np.linalg.norm(pool.descriptors, axis=1), 1.0, atol=1e-4)
-    drawn = [distractor_features(np.random.default_rng(i), pool, TEST_DISTRACTORS) for i in range(30)]
+    drawn = [
+        distractor_features(np.random.default_rng(i), pool, TEST_DISTRACTORS) for i in range(30)
+    ]
     for f in drawn:
         assert f.descriptors.dtype == np.float32 and f.descriptors.shape == (f.num_features, 128)
         np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-5)
@@ -118,17 +154,28 @@ def test_distractor_descriptors_are_noisy_pool_rows_of_unit_norm(pool: Distracto
     assert np.median(nearest) < 0.02 * np.sqrt(128) * 1.5
 
 
-def test_the_same_seed_gives_the_same_distractors_whatever_the_workers(first_run: tuple[Path, dict],
-                                                                        pool: DistractorPool) -> None:
+def test_the_same_seed_gives_the_same_distractors_whatever_the_workers(
+    first_run: tuple[Path, dict], pool: DistractorPool
+) -> None:
     workdir, _ = first_run
     with VisualIndex.open(workdir / "index.sqlite") as index:
         tree = index.require_tree()
         record = index.get(distractor_id(3, 11))
         stored_geometry, stored_words = index.store.keypoints([record.pk])[record.pk]
-    one = [e for group in generate_distractors(range(15), 3, pool, tree, IndexingOptions(), TEST_DISTRACTORS, 1)
-           for e in group]
-    two = [e for group in generate_distractors(range(15), 3, pool, tree, IndexingOptions(), TEST_DISTRACTORS, 2)
-           for e in group]
+    one = [
+        e
+        for group in generate_distractors(
+            range(15), 3, pool, tree, IndexingOptions(), TEST_DISTRACTORS, 1
+        )
+        for e in group
+    ]
+    two = [
+        e
+        for group in generate_distractors(
+            range(15), 3, pool, tree, IndexingOptions(), TEST_DISTRACTORS, 2
+        )
+        for e in group
+    ]
     assert [e.image_id for e in one] == [distractor_id(3, i) for i in range(15)]
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a.words, b.words)
@@ -137,8 +184,11 @@ def test_the_same_seed_gives_the_same_distractors_whatever_the_workers(first_run
         np.testing.assert_array_equal(a.signatures, b.signatures)
     np.testing.assert_array_equal(one[11].words, stored_words)  # as written by the run
     # Positions are stored to 1/65535 of the largest coordinate.
-    np.testing.assert_allclose(one[11].keypoints[:, :2], stored_geometry[:, :2],
-                               atol=float(one[11].keypoints[:, :2].max()) / 65535)
+    np.testing.assert_allclose(
+        one[11].keypoints[:, :2],
+        stored_geometry[:, :2],
+        atol=float(one[11].keypoints[:, :2].max()) / 65535,
+    )
     other = distractor_entry(4, 11, pool, tree, IndexingOptions(), TEST_DISTRACTORS)
     assert len(other.words) != len(one[11].words) or not np.array_equal(other.words, one[11].words)
 
@@ -147,15 +197,26 @@ def test_the_report_has_the_eval_layout_and_the_scale_figures(first_run: tuple[P
     _, report = first_run
     metrics = report["benchmarks"]["scenes"]
     for stage in ("bow", "verified"):
-        assert {"mAP", "precision_at_1", "recall_at_10", "ns_score", "num_queries",
-                "homography_within_5px"} <= set(metrics[stage])
+        assert {
+            "mAP",
+            "precision_at_1",
+            "recall_at_10",
+            "ns_score",
+            "num_queries",
+            "homography_within_5px",
+        } <= set(metrics[stage])
     assert metrics["verified"]["num_pairs"] == NUM_SCENES
     assert set(report["timing_ms"]) == set(STAGES)
     assert all({"p50", "p95"} == set(v) for v in report["timing_ms"].values())
-    assert report["settings"]["verify"] == "ransac" and report["settings"]["num_distractors"] == NUM_DISTRACTORS
+    assert (
+        report["settings"]["verify"] == "ransac"
+        and report["settings"]["num_distractors"] == NUM_DISTRACTORS
+    )
     sizes = report["index_bytes"]
     assert sizes["method"] == "dbstat"
-    assert {"images", "keypoints", "descriptor_codes", "thumbnails", "postings"} <= set(sizes["tables"])
+    assert {"images", "keypoints", "descriptor_codes", "thumbnails", "postings"} <= set(
+        sizes["tables"]
+    )
     assert 0 < sum(sizes["tables"].values()) <= sizes["total"]
     per = report["bytes_per_image"]
     assert per["total"] == pytest.approx(sizes["total"] / report["num_images"])
@@ -176,7 +237,9 @@ def test_queries_still_find_their_images_among_distractors(first_run: tuple[Path
     assert verified["homography_within_5px"] >= 0.8
 
 
-def test_a_rerun_reuses_the_index_and_gives_the_same_figures(bench: Path, first_run: tuple[Path, dict]) -> None:
+def test_a_rerun_reuses_the_index_and_gives_the_same_figures(
+    bench: Path, first_run: tuple[Path, dict]
+) -> None:
     workdir, report = first_run
     with VisualIndex.open(workdir / "index.sqlite") as index:
         generation = index.store.generation()
@@ -192,10 +255,17 @@ def test_a_rerun_reuses_the_index_and_gives_the_same_figures(bench: Path, first_
     assert again["build_seconds"]["total"] == report["build_seconds"]["total"]  # the recorded build
 
 
-@pytest.mark.parametrize("change", [{"seed": 4}, {"num_distractors": NUM_DISTRACTORS + 1},
-                                    {"num_distractors": NUM_DISTRACTORS - 1}])
-def test_another_seed_or_count_in_the_same_workdir_is_refused(bench: Path, first_run: tuple[Path, dict],
-                                                              change: dict) -> None:
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"seed": 4},
+        {"num_distractors": NUM_DISTRACTORS + 1},
+        {"num_distractors": NUM_DISTRACTORS - 1},
+    ],
+)
+def test_another_seed_or_count_in_the_same_workdir_is_refused(
+    bench: Path, first_run: tuple[Path, dict], change: dict
+) -> None:
     workdir, _ = first_run
     with VisualIndex.open(workdir / "index.sqlite") as index:
         generation = index.store.generation()
@@ -207,7 +277,11 @@ def test_another_seed_or_count_in_the_same_workdir_is_refused(bench: Path, first
 
 def test_an_index_holding_other_images_is_refused(bench: Path, tmp_path: Path) -> None:
     with VisualIndex.create(tmp_path / "index.sqlite") as index:
-        index.build([("elsewhere/a.png", write_scenes(tmp_path / "x", [7])[0])], BUILD_OPTIONS, progress=False)
+        index.build(
+            [("elsewhere/a.png", write_scenes(tmp_path / "x", [7])[0])],
+            BUILD_OPTIONS,
+            progress=False,
+        )
     with pytest.raises(ValueError, match="other images .*'elsewhere/a.png'.*use a new --workdir"):
         run_scale_benchmark([bench], tmp_path, OPTIONS, progress=False)
 
@@ -219,26 +293,71 @@ def test_distractors_from_a_folder_of_photos(bench: Path, tmp_path: Path) -> Non
     report = run_scale_benchmark([bench], tmp_path / "work", options, progress=False)
     assert report["num_images"] == NUM_SCENES + 6
     assert report["settings"]["distractor_source"] == str(photos.resolve())
-    counts = {extract_features((photos / f"other{s}.png").read_bytes()).num_features for s in range(20, 24)}
+    counts = {
+        extract_features((photos / f"other{s}.png").read_bytes()).num_features
+        for s in range(20, 24)
+    }
     with VisualIndex.open(tmp_path / "work" / "index.sqlite") as index:
         assert {index.get(distractor_id(3, i)).num_features for i in range(6)} <= counts
     with pytest.raises(ValueError, match="must not hold benchmark images"):
-        run_scale_benchmark([bench], tmp_path / "work2", replace(options, distractor_images=bench.parent / "db"),
-                            progress=False)
+        run_scale_benchmark(
+            [bench],
+            tmp_path / "work2",
+            replace(options, distractor_images=bench.parent / "db"),
+            progress=False,
+        )
 
 
 def test_the_command_prints_a_summary_and_writes_the_report(bench: Path, tmp_path: Path) -> None:
     report = tmp_path / "r.json"
     photos = tmp_path / "photos"
     write_scenes(photos, range(20, 23), prefix="other")
-    result = CliRunner().invoke(app, ["bench", "scale", str(bench), "--distractors", "5", "--workdir",
-                                      str(tmp_path / "w"), "--report", str(report), "--verify", "hough",
-                                      "--seed", "1", "--workers", "1", "--distractor-images", str(photos), "-q"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "bench",
+            "scale",
+            str(bench),
+            "--distractors",
+            "5",
+            "--workdir",
+            str(tmp_path / "w"),
+            "--report",
+            str(report),
+            "--verify",
+            "hough",
+            "--seed",
+            "1",
+            "--workers",
+            "1",
+            "--distractor-images",
+            str(photos),
+            "-q",
+        ],
+    )
     assert result.exit_code == 0, result.output
     written = json.loads(report.read_text())
     assert written["num_images"] == NUM_SCENES + 5 and written["settings"]["verify"] == "hough"
     assert "scenes" in result.output and "bytes" not in result.output.splitlines()[0]
-    again = CliRunner().invoke(app, ["bench", "scale", str(bench), "--distractors", "6", "--workdir",
-                                     str(tmp_path / "w"), "--report", str(report), "--seed", "1", "--workers", "1",
-                                     "--distractor-images", str(photos), "-q"])
+    again = CliRunner().invoke(
+        app,
+        [
+            "bench",
+            "scale",
+            str(bench),
+            "--distractors",
+            "6",
+            "--workdir",
+            str(tmp_path / "w"),
+            "--report",
+            str(report),
+            "--seed",
+            "1",
+            "--workers",
+            "1",
+            "--distractor-images",
+            str(photos),
+            "-q",
+        ],
+    )
     assert again.exit_code == 2 and "use a new --workdir" in again.output

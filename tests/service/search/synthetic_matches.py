@@ -43,9 +43,13 @@ def make_scene(
 
     mapped = np.c_[db_xy, np.ones(num)] @ query_from_db.T
     query_xy = mapped[:, :2] / mapped[:, 2:]
-    jac = (query_from_db[None, :2, :2] - query_xy[:, :, None] * query_from_db[None, 2:3, :2]) / mapped[:, 2, None, None]
+    jac = (
+        query_from_db[None, :2, :2] - query_xy[:, :, None] * query_from_db[None, 2:3, :2]
+    ) / mapped[:, 2, None, None]
     local_scale = np.sqrt(np.abs(np.linalg.det(jac)))
-    local_rotation = np.degrees(np.arctan2(jac[:, 1, 0] - jac[:, 0, 1], jac[:, 0, 0] + jac[:, 1, 1]))
+    local_rotation = np.degrees(
+        np.arctan2(jac[:, 1, 0] - jac[:, 0, 1], jac[:, 0, 0] + jac[:, 1, 1])
+    )
     query_xy = query_xy + rng.normal(0, 0.3, (num, 2))
     query_scale = db_scale * local_scale
     query_angle = np.mod(db_angle + local_rotation, 360)
@@ -63,12 +67,18 @@ def make_scene(
     matches = tentative_matches(words[order], words)
     is_inlier = np.ones(num, dtype=bool)
     is_inlier[outliers] = False
-    return Scene(query_keypoints, words[order], db_keypoints, words, matches, is_inlier[matches[:, 1]])
+    return Scene(
+        query_keypoints, words[order], db_keypoints, words, matches, is_inlier[matches[:, 1]]
+    )
 
 
 def corner_error(estimate: np.ndarray, truth: np.ndarray) -> float:
     """Largest distance between the db outlines mapped by the two transforms; px."""
-    return float(np.linalg.norm(project_outline(estimate, *DB_SIZE) - project_outline(truth, *DB_SIZE), axis=1).max())
+    return float(
+        np.linalg.norm(
+            project_outline(estimate, *DB_SIZE) - project_outline(truth, *DB_SIZE), axis=1
+        ).max()
+    )
 
 
 def assert_recovers(result, scene: Scene, truth: np.ndarray) -> None:

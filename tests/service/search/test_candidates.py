@@ -13,7 +13,9 @@ from viewfinder.indexer.features import Features
 from viewfinder.service.search.query import SearchOptions, verify_candidates
 
 SCENE = make_scene(PERSPECTIVE, seed=3, num=400, outlier_fraction=0.3)
-FEATURES = Features(SCENE.query_keypoints, np.zeros((len(SCENE.query_keypoints), 128), np.float32), 1000, 800)
+FEATURES = Features(
+    SCENE.query_keypoints, np.zeros((len(SCENE.query_keypoints), 128), np.float32), 1000, 800
+)
 
 
 def _candidates(count: int = 30) -> list:

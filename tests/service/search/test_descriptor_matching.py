@@ -6,7 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewfinder.service.search.descriptor_matching import DescriptorMatchingOptions, match_descriptors
+from viewfinder.service.search.descriptor_matching import (
+    DescriptorMatchingOptions,
+    match_descriptors,
+)
 
 
 def _codes(rng: np.random.Generator, n: int, dims: int = 16) -> np.ndarray:
@@ -55,7 +58,9 @@ def test_ratio_test_rejects_ambiguous_neighbours():
     (matches,) = match_descriptors(cells, query, [(np.zeros(40, int), db)])
     assert 0 not in matches[:, 1]
     # A looser ratio cannot pass an exact tie either (strict inequality).
-    (loose,) = match_descriptors(cells, query, [(np.zeros(40, int), db)], DescriptorMatchingOptions(ratio=1.0))
+    (loose,) = match_descriptors(
+        cells, query, [(np.zeros(40, int), db)], DescriptorMatchingOptions(ratio=1.0)
+    )
     assert 0 not in loose[:, 1]
 
 
@@ -64,8 +69,11 @@ def test_each_candidate_is_matched_on_its_own():
     a, b = _codes(rng, 100), _codes(rng, 100)
     query = np.vstack([_jitter(rng, a[:60]), _jitter(rng, b[40:])])
     cells_q = np.zeros(len(query), int)
-    out = match_descriptors(cells_q, query, [(np.zeros(100, int), a), (np.zeros(0, int), a[:0]),
-                                             (np.zeros(100, int), b)])
+    out = match_descriptors(
+        cells_q,
+        query,
+        [(np.zeros(100, int), a), (np.zeros(0, int), a[:0]), (np.zeros(100, int), b)],
+    )
     assert len(out) == 3
     assert {tuple(m) for m in out[0].tolist()} >= {(i, i) for i in range(0, 60, 5)}
     assert len(out[1]) == 0
@@ -79,7 +87,9 @@ def test_each_candidate_is_matched_on_its_own():
 def test_empty_inputs():
     rng = np.random.default_rng(4)
     db = _codes(rng, 10)
-    assert [len(m) for m in match_descriptors(np.zeros(0, int), db[:0], [(np.zeros(10, int), db)])] == [0]
+    assert [
+        len(m) for m in match_descriptors(np.zeros(0, int), db[:0], [(np.zeros(10, int), db)])
+    ] == [0]
     assert match_descriptors(np.zeros(10, int), db, []) == []
     single = match_descriptors(np.zeros(1, int), db[:1], [(np.zeros(10, int), db)])
     assert len(single[0]) == 0  # one query feature in the cell: no second neighbour
@@ -98,13 +108,21 @@ def test_stored_codes_decoded_once_give_the_pairs_of_decoded_codes(bits: int):
     rng = np.random.default_rng(6)
     descriptors = rng.random((2000, 128), np.float32)
     code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=16, bits=bits))
-    db = [descriptors[i:i + n] for i, n in ((0, 300), (300, 0), (300, 500), (800, 200))]
-    query = np.vstack([db[0][:120], db[2][100:250]]) + rng.normal(0, 0.01, (270, 128)).astype(np.float32)
+    db = [descriptors[i : i + n] for i, n in ((0, 300), (300, 0), (300, 500), (800, 200))]
+    query = np.vstack([db[0][:120], db[2][100:250]]) + rng.normal(0, 0.01, (270, 128)).astype(
+        np.float32
+    )
     cells_q = rng.integers(0, 3, (len(query), 2))
     cells_db = [rng.integers(0, 3, len(d)) for d in db]
     query_codes = code.decode(code.encode(query))
-    decoded = match_descriptors(cells_q, query_codes, [(c, code.decode(code.encode(d))) for c, d in zip(cells_db, db)])
-    stored = match_descriptors(cells_q, query_codes, [(c, code.encode(d)) for c, d in zip(cells_db, db)],
-                               decode=code.decode)
+    decoded = match_descriptors(
+        cells_q, query_codes, [(c, code.decode(code.encode(d))) for c, d in zip(cells_db, db)]
+    )
+    stored = match_descriptors(
+        cells_q,
+        query_codes,
+        [(c, code.encode(d)) for c, d in zip(cells_db, db)],
+        decode=code.decode,
+    )
     assert sum(len(m) for m in decoded) >= 50
     assert all(np.array_equal(a, b) for a, b in zip(decoded, stored, strict=True))

@@ -17,7 +17,9 @@ from viewfinder.service.search.visual_index import VisualIndex
 
 
 def test_features_in_view_keeps_what_the_transform_maps_inside_the_query() -> None:
-    keypoints = np.array([[10, 10, 1, 0], [90, 50, 1, 0], [150, 20, 1, 0], [50, 120, 1, 0]], np.float32)
+    keypoints = np.array(
+        [[10, 10, 1, 0], [90, 50, 1, 0], [150, 20, 1, 0], [50, 120, 1, 0]], np.float32
+    )
     whole = (0.0, 0.0, 100.0, 100.0)
     assert features_in_view(keypoints, np.eye(3), whole).tolist() == [0, 1]
     shift = np.array([[1, 0, -60], [0, 1, 0], [0, 0, 1]], np.float64)  # db x − 60 = query x
@@ -54,13 +56,35 @@ def test_indexed_features_rank_as_the_same_features_uploaded(built_index: BuiltI
         with index.store.read() as reader:
             snapshot = index._snapshot_for(reader)
             stored_words = reader.keypoints([record.pk])[record.pk][1]
-            uploaded = rank(reader, snapshot, words[keep], 20, index.weighting, query_signatures=signatures[keep])
-            indexed = rank(reader, snapshot, np.zeros(0, np.int32), 20, index.weighting,
-                           indexed=[IndexedFeatures(record.pk, stored_words, keep)])
-            both = rank(reader, snapshot, words[keep], 20, index.weighting, query_signatures=signatures[keep],
-                        indexed=[IndexedFeatures(record.pk, stored_words, keep)])
+            uploaded = rank(
+                reader,
+                snapshot,
+                words[keep],
+                20,
+                index.weighting,
+                query_signatures=signatures[keep],
+            )
+            indexed = rank(
+                reader,
+                snapshot,
+                np.zeros(0, np.int32),
+                20,
+                index.weighting,
+                indexed=[IndexedFeatures(record.pk, stored_words, keep)],
+            )
+            both = rank(
+                reader,
+                snapshot,
+                words[keep],
+                20,
+                index.weighting,
+                query_signatures=signatures[keep],
+                indexed=[IndexedFeatures(record.pk, stored_words, keep)],
+            )
     assert np.array_equal(stored_words, words)
-    assert uploaded.pks.tolist() == indexed.pks.tolist() and np.allclose(uploaded.scores, indexed.scores)
+    assert uploaded.pks.tolist() == indexed.pks.tolist() and np.allclose(
+        uploaded.scores, indexed.scores
+    )
     # Twice the same features: every vote doubles, as does the query's norm.
     assert both.pks.tolist() == uploaded.pks.tolist()
     assert both.num_postings == uploaded.num_postings
@@ -76,8 +100,9 @@ def index_with_copy(built_index: BuiltIndex, tmp_path: Path) -> Path:
     return path
 
 
-def test_expand_keeps_every_verified_hit_and_times_the_expansion(index_with_copy: Path,
-                                                                 built_index: BuiltIndex) -> None:
+def test_expand_keeps_every_verified_hit_and_times_the_expansion(
+    index_with_copy: Path, built_index: BuiltIndex
+) -> None:
     photo = (built_index.collection.images_dir / "coins.jpg").read_bytes()
     options = SearchOptions(top_k=10)
     with VisualIndex.open(index_with_copy) as index:
@@ -99,9 +124,16 @@ def test_multiple_assignment_ranks_with_the_extra_words(built_index: BuiltIndex)
     photo = (built_index.collection.images_dir / "coins.jpg").read_bytes()
     with VisualIndex.open(built_index.path) as index:
         plain = index.search(photo, SearchOptions(top_k=5, verify="none"))
-        assigned = index.search(photo, SearchOptions(
-            top_k=5, verify="none", scoring=replace(SearchOptions().scoring, multiple_assignment=3,
-                                                    assignment_ratio=2.0)))
+        assigned = index.search(
+            photo,
+            SearchOptions(
+                top_k=5,
+                verify="none",
+                scoring=replace(
+                    SearchOptions().scoring, multiple_assignment=3, assignment_ratio=2.0
+                ),
+            ),
+        )
     assert plain.hits[0].image_id == assigned.hits[0].image_id == "coins.jpg"
     # Its scores are not the plain ones: the extra words voted.
     assert [h.bow_score for h in assigned.hits] != [h.bow_score for h in plain.hits]

@@ -23,8 +23,9 @@ WEIGHTING = WeightingOptions(tf_power=0.5)
 
 
 def _signatures(rng: np.random.Generator, size: int) -> np.ndarray:
-    return rng.integers(0, 2**63, size, dtype=np.int64).astype(np.uint64) * np.uint64(2) + \
-        rng.integers(0, 2, size).astype(np.uint64)
+    return rng.integers(0, 2**63, size, dtype=np.int64).astype(np.uint64) * np.uint64(
+        2
+    ) + rng.integers(0, 2, size).astype(np.uint64)
 
 
 def _flip(rng: np.random.Generator, signatures: np.ndarray, bits: int) -> np.ndarray:
@@ -36,31 +37,54 @@ def _flip(rng: np.random.Generator, signatures: np.ndarray, bits: int) -> np.nda
     return out
 
 
-def _entry(image_id: str, rng: np.random.Generator, words: np.ndarray | None = None,
-           signatures: np.ndarray | None = None) -> NewImage:
+def _entry(
+    image_id: str,
+    rng: np.random.Generator,
+    words: np.ndarray | None = None,
+    signatures: np.ndarray | None = None,
+) -> NewImage:
     if words is None:
         words = np.minimum(rng.zipf(1.4, int(rng.integers(5, 40))) - 1, NUM_WORDS - 1)
     words = np.asarray(words, np.int32)
-    keypoints = np.c_[rng.uniform(0, 100, words.size), rng.uniform(0, 100, words.size),
-                      np.full(words.size, 3.0), np.zeros(words.size)].astype(np.float32)
-    return NewImage(image_id=image_id, width=100, height=100, keypoints=keypoints, words=words,
-                    signatures=_signatures(rng, words.size) if signatures is None else signatures)
+    keypoints = np.c_[
+        rng.uniform(0, 100, words.size),
+        rng.uniform(0, 100, words.size),
+        np.full(words.size, 3.0),
+        np.zeros(words.size),
+    ].astype(np.float32)
+    return NewImage(
+        image_id=image_id,
+        width=100,
+        height=100,
+        keypoints=keypoints,
+        words=words,
+        signatures=_signatures(rng, words.size) if signatures is None else signatures,
+    )
 
 
-def _direct(entries: Sequence[NewImage], idf: np.ndarray, query_words: np.ndarray, query_sigs: np.ndarray,
-            options: ScoringOptions) -> dict[str, float]:
+def _direct(
+    entries: Sequence[NewImage],
+    idf: np.ndarray,
+    query_words: np.ndarray,
+    query_sigs: np.ndarray,
+    options: ScoringOptions,
+) -> dict[str, float]:
     """Score of each image by the definition: a loop over every pair of a word."""
     weighted = idf[query_words] > 0
     q_tf = np.bincount(query_words[weighted], minlength=NUM_WORDS)
     q_norm = np.sqrt(((term_weights(q_tf, WEIGHTING) * idf) ** 2).sum())
 
     def passes(qw: int, qs: int, e: NewImage) -> bool:
-        return any(dw == qw and bin(int(qs) ^ int(ds)).count("1") <= options.hamming_threshold
-                   for dw, ds in zip(e.words, e.signatures))
+        return any(
+            dw == qw and bin(int(qs) ^ int(ds)).count("1") <= options.hamming_threshold
+            for dw, ds in zip(e.words, e.signatures)
+        )
 
     # Inter-image burstiness: each query feature's own idf, from the images it votes in.
-    feature_idf = [np.log(len(entries) / max(sum(passes(qw, qs, e) for e in entries), 1))
-                   for qw, qs in zip(query_words[weighted], query_sigs[weighted])]
+    feature_idf = [
+        np.log(len(entries) / max(sum(passes(qw, qs, e) for e in entries), 1))
+        for qw, qs in zip(query_words[weighted], query_sigs[weighted])
+    ]
     out = {}
     for e in entries:
         d_tf = np.bincount(e.words, minlength=NUM_WORDS)
@@ -72,7 +96,7 @@ def _direct(entries: Sequence[NewImage], idf: np.ndarray, query_words: np.ndarra
             for dw, ds in zip(e.words, e.signatures):
                 h = bin(int(qs) ^ int(ds)).count("1")
                 if dw == qw and h <= options.hamming_threshold:
-                    votes.append(weight * np.exp(-(h / options.hamming_sigma) ** 2))
+                    votes.append(weight * np.exp(-((h / options.hamming_sigma) ** 2)))
             if votes:
                 total += sum(votes) / (np.sqrt(len(votes)) if options.burstiness else 1.0)
         if total > 0:
@@ -91,28 +115,39 @@ def _add(store: IndexStore, entries: Sequence[NewImage]) -> None:
     store.add_images(entries, entry_norms(entries, NUM_WORDS, WEIGHTING))
 
 
-def _ranked(store: IndexStore, words: np.ndarray, sigs: np.ndarray | None,
-            options: ScoringOptions) -> dict[str, float]:
+def _ranked(
+    store: IndexStore, words: np.ndarray, sigs: np.ndarray | None, options: ScoringOptions
+) -> dict[str, float]:
     with store.read() as reader:
-        ranking = rank(reader, load_snapshot(reader, NUM_WORDS), words, 100, WEIGHTING, options, sigs)
+        ranking = rank(
+            reader, load_snapshot(reader, NUM_WORDS), words, 100, WEIGHTING, options, sigs
+        )
     ids = {r.pk: r.image_id for r in store.images_by_pk(ranking.pks.tolist()).values()}
     return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores)}
 
 
-@pytest.mark.parametrize("options", [ScoringOptions(tfidf_weight=0), ScoringOptions(burstiness=False, tfidf_weight=0),
-                                     ScoringOptions(hamming_threshold=40, hamming_sigma=9.0, tfidf_weight=0),
-                                     ScoringOptions(burstiness=False, hamming_threshold=40, tfidf_weight=0),
-                                     ScoringOptions(inter_burstiness=True, tfidf_weight=0),
-                                     ScoringOptions(inter_burstiness=True, burstiness=False, hamming_threshold=40,
-                                                    tfidf_weight=0)])
+@pytest.mark.parametrize(
+    "options",
+    [
+        ScoringOptions(tfidf_weight=0),
+        ScoringOptions(burstiness=False, tfidf_weight=0),
+        ScoringOptions(hamming_threshold=40, hamming_sigma=9.0, tfidf_weight=0),
+        ScoringOptions(burstiness=False, hamming_threshold=40, tfidf_weight=0),
+        ScoringOptions(inter_burstiness=True, tfidf_weight=0),
+        ScoringOptions(
+            inter_burstiness=True, burstiness=False, hamming_threshold=40, tfidf_weight=0
+        ),
+    ],
+)
 def test_scores_equal_the_direct_loop_after_deletes_and_compaction(store, options):
     rng = np.random.default_rng(0)
     entries = [_entry(f"img{i}", rng) for i in range(16)]
     # Near copies of img3's features, so that some pairs fall under every threshold.
     q = entries[3]
     query_words = np.concatenate([q.words, q.words[:5], [NUM_WORDS - 1]]).astype(np.int32)
-    query_sigs = np.concatenate([_flip(rng, q.signatures, 6), _flip(rng, q.signatures[:5], 20),
-                                 _signatures(rng, 1)])
+    query_sigs = np.concatenate(
+        [_flip(rng, q.signatures, 6), _flip(rng, q.signatures[:5], 20), _signatures(rng, 1)]
+    )
     _add(store, entries[:7])
     _add(store, entries[7:])
     assert store.delete_image("img5")
@@ -142,7 +177,9 @@ def test_the_tf_idf_share_is_added_to_the_hamming_scores(store):
     mixed = _ranked(store, words, sigs, ScoringOptions(tfidf_weight=0.25))
     assert set(mixed) == set(he) | set(tfidf)
     for image_id, score in mixed.items():
-        assert score == pytest.approx(he.get(image_id, 0.0) + 0.25 * tfidf.get(image_id, 0.0), rel=1e-9)
+        assert score == pytest.approx(
+            he.get(image_id, 0.0) + 0.25 * tfidf.get(image_id, 0.0), rel=1e-9
+        )
     with pytest.raises(ValueError):
         ScoringOptions(tfidf_weight=-1)
 
@@ -161,7 +198,7 @@ def test_signatures_survive_compaction_in_posting_order(store):
     for w, pk, tf in zip(read.word_index, read.image_pks, read.tfs):
         e = pk_of[int(pk)]
         expected = sorted(e.signatures[e.words == w].tolist())
-        assert sorted(read.signatures[start:start + tf].tolist()) == expected
+        assert sorted(read.signatures[start : start + tf].tolist()) == expected
         start += int(tf)
 
 
@@ -193,16 +230,25 @@ def test_signatures_must_match_the_keypoints(store):
     assert store.count_images() == 0
 
 
-@pytest.mark.parametrize("options", [ScoringOptions(tfidf_weight=0), ScoringOptions(burstiness=False, tfidf_weight=0)])
+@pytest.mark.parametrize(
+    "options", [ScoringOptions(tfidf_weight=0), ScoringOptions(burstiness=False, tfidf_weight=0)]
+)
 def test_scores_equal_the_direct_loop_when_every_tf_is_one(store, options):
     # Distinct words per image: each posting is one occurrence (the scoring's fast path).
     rng = np.random.default_rng(5)
-    entries = [_entry(f"img{i}", rng, words=rng.choice(NUM_WORDS, int(rng.integers(5, 30)), replace=False))
-               for i in range(12)]
+    entries = [
+        _entry(f"img{i}", rng, words=rng.choice(NUM_WORDS, int(rng.integers(5, 30)), replace=False))
+        for i in range(12)
+    ]
     q = entries[2]
     query_words = np.concatenate([q.words, q.words[:4], q.words[:2]]).astype(np.int32)
-    query_sigs = np.concatenate([_flip(rng, q.signatures, 5), _flip(rng, q.signatures[:4], 12),
-                                 _flip(rng, q.signatures[:2], 22)])
+    query_sigs = np.concatenate(
+        [
+            _flip(rng, q.signatures, 5),
+            _flip(rng, q.signatures[:4], 12),
+            _flip(rng, q.signatures[:2], 22),
+        ]
+    )
     _add(store, entries[:5])
     _add(store, entries[5:])
     idf = freeze_weighting(store, NUM_WORDS, WEIGHTING).idf.astype(np.float64)
@@ -224,11 +270,27 @@ def test_a_posting_budget_reads_the_rarest_words_only(store):
     signatures = np.concatenate([e.signatures[:6] for e in entries[:8]])
     with store.read() as reader:
         snapshot = load_snapshot(reader, NUM_WORDS)
-        full = rank(reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=0), signatures)
-        capped = rank(reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=full.num_postings // 3),
-                      signatures)
-        roomy = rank(reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=full.num_postings),
-                     signatures)
+        full = rank(
+            reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=0), signatures
+        )
+        capped = rank(
+            reader,
+            snapshot,
+            words,
+            100,
+            WEIGHTING,
+            ScoringOptions(max_postings=full.num_postings // 3),
+            signatures,
+        )
+        roomy = rank(
+            reader,
+            snapshot,
+            words,
+            100,
+            WEIGHTING,
+            ScoringOptions(max_postings=full.num_postings),
+            signatures,
+        )
     assert 0 < capped.num_postings <= full.num_postings // 3
     assert roomy.num_postings == full.num_postings and np.array_equal(roomy.scores, full.scores)
     # What the cap keeps: the rarest words, whose postings fit it.

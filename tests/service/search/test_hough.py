@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic_matches import DB_SIZE, PERSPECTIVE, SIMILARITY, assert_recovers, corner_error, make_scene
+from synthetic_matches import (
+    DB_SIZE,
+    PERSPECTIVE,
+    SIMILARITY,
+    assert_recovers,
+    corner_error,
+    make_scene,
+)
 
 from viewfinder.service.search.hough import HoughOptions, pose_peak, verify_hough
 from viewfinder.service.search.verification import VerificationOptions, verify, verify_matches
@@ -14,14 +21,18 @@ from viewfinder.service.search.verification import VerificationOptions, verify, 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_recovers_transform_under_half_outliers(truth: np.ndarray, seed: int) -> None:
     scene = make_scene(truth, seed)
-    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    result = verify_hough(
+        scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions()
+    )
     assert_recovers(result, scene, truth)
 
 
 def test_affine_fit_without_refinement_on_similarity() -> None:
     scene = make_scene(SIMILARITY, 2)
     options = HoughOptions(refine_homography=False)
-    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options)
+    result = verify_hough(
+        scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options
+    )
     assert result.query_from_db is not None
     np.testing.assert_allclose(result.query_from_db[2], [0.0, 0.0, 1.0])
     assert corner_error(result.query_from_db, SIMILARITY) < 1.0
@@ -30,16 +41,31 @@ def test_affine_fit_without_refinement_on_similarity() -> None:
 @pytest.mark.parametrize("angle_deg", [-8.0, 178.0, 345.0])
 def test_rotations_across_bin_and_wrap_boundaries(angle_deg: float) -> None:
     a = np.radians(angle_deg)
-    truth = np.array([[0.8 * np.cos(a), -0.8 * np.sin(a), 300.0], [0.8 * np.sin(a), 0.8 * np.cos(a), 250.0], [0, 0, 1]])
+    truth = np.array(
+        [
+            [0.8 * np.cos(a), -0.8 * np.sin(a), 300.0],
+            [0.8 * np.sin(a), 0.8 * np.cos(a), 250.0],
+            [0, 0, 1],
+        ]
+    )
     scene = make_scene(truth, 6)
-    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    result = verify_hough(
+        scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions()
+    )
     assert result.query_from_db is not None
     assert corner_error(result.query_from_db, truth) < 1.0
 
 
 def test_through_verify() -> None:
     scene = make_scene(PERSPECTIVE, 3)
-    result = verify("hough", scene.query_keypoints, scene.query_words, scene.db_keypoints, scene.db_words, DB_SIZE)
+    result = verify(
+        "hough",
+        scene.query_keypoints,
+        scene.query_words,
+        scene.db_keypoints,
+        scene.db_words,
+        DB_SIZE,
+    )
     assert result.query_from_db is not None
     assert corner_error(result.query_from_db, PERSPECTIVE) < 1.0
 
@@ -47,7 +73,9 @@ def test_through_verify() -> None:
 @pytest.mark.parametrize("num", [0, 2])
 def test_too_few_matches_is_no_model(num: int) -> None:
     scene = make_scene(SIMILARITY, 4, num=20, outlier_fraction=0.0)
-    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches[:num], DB_SIZE, HoughOptions())
+    result = verify_hough(
+        scene.query_keypoints, scene.db_keypoints, scene.matches[:num], DB_SIZE, HoughOptions()
+    )
     assert result.num_inliers == 0 and result.query_from_db is None
     assert result.inliers.shape == (num,)
 
@@ -55,13 +83,17 @@ def test_too_few_matches_is_no_model(num: int) -> None:
 def test_bins_below_min_votes_are_no_model() -> None:
     scene = make_scene(SIMILARITY, 4, num=20, outlier_fraction=0.0)
     options = HoughOptions(min_votes=21)
-    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options)
+    result = verify_hough(
+        scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options
+    )
     assert result.num_inliers == 0 and result.query_from_db is None
 
 
 def test_all_random_matches_stay_below_min_inliers() -> None:
     scene = make_scene(SIMILARITY, 5, num=500, outlier_fraction=1.0)
-    result = verify_hough(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    result = verify_hough(
+        scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions()
+    )
     assert result.num_inliers < VerificationOptions().min_inliers
 
 
@@ -69,7 +101,9 @@ def test_scale_changes_beyond_limit_do_not_vote() -> None:
     scene = make_scene(SIMILARITY, 7, outlier_fraction=0.0)
     query_keypoints = scene.query_keypoints.copy()
     query_keypoints[:, 2] *= 1000.0  # every match now predicts a ×1500 scale change
-    result = verify_hough(query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    result = verify_hough(
+        query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, HoughOptions()
+    )
     assert result.num_inliers == 0 and result.query_from_db is None
 
 
@@ -77,7 +111,9 @@ def test_invalid_keypoint_scales_are_ignored() -> None:
     scene = make_scene(SIMILARITY, 8)
     db_keypoints = scene.db_keypoints.copy()
     db_keypoints[::10, 2] = 0.0  # a zero size predicts no scale
-    result = verify_hough(scene.query_keypoints, db_keypoints, scene.matches, DB_SIZE, HoughOptions())
+    result = verify_hough(
+        scene.query_keypoints, db_keypoints, scene.matches, DB_SIZE, HoughOptions()
+    )
     assert result.query_from_db is not None
     assert corner_error(result.query_from_db, SIMILARITY) < 1.0
 
@@ -94,12 +130,20 @@ def test_pose_peak_holds_most_inliers_of_a_moderate_view(truth: np.ndarray) -> N
 
 def test_pose_peak_of_random_matches_is_small() -> None:
     scene = make_scene(SIMILARITY, 13, num=100, outlier_fraction=1.0)
-    assert pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE).size < VerificationOptions().min_inliers
+    assert (
+        pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE).size
+        < VerificationOptions().min_inliers
+    )
 
 
 def test_pose_peak_of_no_match_is_zero() -> None:
     scene = make_scene(SIMILARITY, 14, num=30, outlier_fraction=0.0)
-    assert pose_peak(scene.query_keypoints, scene.db_keypoints, np.empty((0, 2), np.int32), DB_SIZE).size == 0
+    assert (
+        pose_peak(
+            scene.query_keypoints, scene.db_keypoints, np.empty((0, 2), np.int32), DB_SIZE
+        ).size
+        == 0
+    )
 
 
 @pytest.mark.parametrize("method", ["ransac", "hough"])
@@ -112,11 +156,21 @@ def test_prefilter_skips_the_fit_of_hopeless_matches_only(monkeypatch, method: s
     real = getattr(module, name)
     monkeypatch.setattr(module, name, lambda *a, **k: fits.append(1) or real(*a, **k))
     junk = make_scene(SIMILARITY, 15, num=60, outlier_fraction=1.0)
-    assert len(junk.matches) >= 12 > pose_peak(junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE).size
+    assert (
+        len(junk.matches)
+        >= 12
+        > pose_peak(junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE).size
+    )
     for prefilter in (True, False):
         fits.clear()
-        result = verify_matches(method, junk.query_keypoints, junk.db_keypoints, junk.matches, DB_SIZE,
-                                VerificationOptions(prefilter=prefilter))
+        result = verify_matches(
+            method,
+            junk.query_keypoints,
+            junk.db_keypoints,
+            junk.matches,
+            DB_SIZE,
+            VerificationOptions(prefilter=prefilter),
+        )
         assert (len(fits) == 0) == prefilter  # random matches still fill a few bins of 3 votes
         assert result.inliers.shape == (len(junk.matches),) and result.num_inliers == 0
     good = make_scene(PERSPECTIVE, 16, num=200, outlier_fraction=0.3)

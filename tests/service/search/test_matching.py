@@ -8,7 +8,9 @@ import pytest
 from viewfinder.service.search.matching import MatchingOptions, tentative_matches
 
 
-def _reference(query_words: np.ndarray, db_words: np.ndarray, max_multiplicity: int) -> set[tuple[int, int]]:
+def _reference(
+    query_words: np.ndarray, db_words: np.ndarray, max_multiplicity: int
+) -> set[tuple[int, int]]:
     """Brute-force pairs under the documented rule."""
     pairs = set()
     for word in set(query_words.tolist()) & set(db_words.tolist()):
@@ -36,7 +38,13 @@ def test_multiplicity_rule_forms_all_pairs_or_none() -> None:
     db_words = np.array([2, 1, 3, 3, 3, 3, 1, 4], dtype=np.int32)
     matches = tentative_matches(query_words, db_words, MatchingOptions(max_multiplicity=3))
     assert {tuple(m) for m in matches.tolist()} == {
-        (0, 1), (0, 6), (2, 1), (2, 6), (5, 1), (5, 6), (8, 7)
+        (0, 1),
+        (0, 6),
+        (2, 1),
+        (2, 6),
+        (5, 1),
+        (5, 6),
+        (8, 7),
     }
     # Row-major within a word: query index, then db index.
     assert matches[:6].tolist() == [[0, 1], [0, 6], [2, 1], [2, 6], [5, 1], [5, 6]]

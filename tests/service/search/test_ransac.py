@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic_matches import DB_SIZE, PERSPECTIVE, SIMILARITY, assert_recovers, corner_error, make_scene
+from synthetic_matches import (
+    DB_SIZE,
+    PERSPECTIVE,
+    SIMILARITY,
+    assert_recovers,
+    corner_error,
+    make_scene,
+)
 
 from viewfinder.service.search.hough import pose_peak
 from viewfinder.service.search.ransac import RansacOptions, verify_ransac
@@ -15,7 +22,9 @@ from viewfinder.service.search.verification import VerificationOptions, verify
 @pytest.mark.parametrize("seed", [0, 1])
 def test_recovers_transform_under_half_outliers(truth: np.ndarray, seed: int) -> None:
     scene = make_scene(truth, seed)
-    result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, RansacOptions())
+    result = verify_ransac(
+        scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, RansacOptions()
+    )
     assert_recovers(result, scene, truth)
 
 
@@ -23,7 +32,9 @@ def test_affine_model_on_similarity() -> None:
     scene = make_scene(SIMILARITY, 2)
     for refine in (False, True):
         options = RansacOptions(model="affine", refine=refine)
-        result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options)
+        result = verify_ransac(
+            scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, options
+        )
         assert result.query_from_db is not None
         assert corner_error(result.query_from_db, SIMILARITY) < 1.0
         if not refine:
@@ -32,7 +43,14 @@ def test_affine_model_on_similarity() -> None:
 
 def test_through_verify() -> None:
     scene = make_scene(PERSPECTIVE, 3)
-    result = verify("ransac", scene.query_keypoints, scene.query_words, scene.db_keypoints, scene.db_words, DB_SIZE)
+    result = verify(
+        "ransac",
+        scene.query_keypoints,
+        scene.query_words,
+        scene.db_keypoints,
+        scene.db_words,
+        DB_SIZE,
+    )
     assert result.query_from_db is not None
     assert corner_error(result.query_from_db, PERSPECTIVE) < 1.0
     assert result.inliers.shape == (len(scene.matches),)
@@ -42,7 +60,9 @@ def test_through_verify() -> None:
 def test_too_few_matches_is_no_model(model: str, num: int) -> None:
     scene = make_scene(SIMILARITY, 4, num=20, outlier_fraction=0.0)
     matches = scene.matches[:num]
-    result = verify_ransac(scene.query_keypoints, scene.db_keypoints, matches, DB_SIZE, RansacOptions(model=model))
+    result = verify_ransac(
+        scene.query_keypoints, scene.db_keypoints, matches, DB_SIZE, RansacOptions(model=model)
+    )
     assert result.num_inliers == 0 and result.query_from_db is None
     assert result.inliers.shape == (num,) and not result.inliers.any()
 
@@ -58,7 +78,9 @@ def test_degenerate_points_are_no_model() -> None:
 
 def test_all_random_matches_stay_below_min_inliers() -> None:
     scene = make_scene(SIMILARITY, 5, num=500, outlier_fraction=1.0)
-    result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, RansacOptions())
+    result = verify_ransac(
+        scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, RansacOptions()
+    )
     assert result.num_inliers < VerificationOptions().min_inliers
 
 
@@ -67,19 +89,24 @@ def test_unknown_model_is_misuse() -> None:
         RansacOptions(model="similarity")
 
 
-
 def test_the_affine_fallback_verifies_what_a_folded_homography_loses() -> None:
     """7 % true matches: MAGSAC's 8-dof samples mostly fold into implausible homographies,
     the 6-dof affine fallback finds the object, and what it finds is the true transform."""
     without = with_fallback = seeded = 0
     for seed in range(30):
         scene = make_scene(SIMILARITY, seed, num=200, outlier_fraction=0.93)
-        plain = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE,
-                              RansacOptions(affine_fallback=False))
+        plain = verify_ransac(
+            scene.query_keypoints,
+            scene.db_keypoints,
+            scene.matches,
+            DB_SIZE,
+            RansacOptions(affine_fallback=False),
+        )
         # Seeded with the fullest pose bin's matches, as `verify_matches` does after its prefilter.
         peak = pose_peak(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
-        from_peak = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE,
-                                  fallback_seed=peak)
+        from_peak = verify_ransac(
+            scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE, fallback_seed=peak
+        )
         seeded += from_peak.num_inliers >= 8
         result = verify_ransac(scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
         without += plain.num_inliers >= 8

@@ -11,8 +11,15 @@ import pytest
 
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.query import rank
-from viewfinder.service.search.scoring import (Norm, QueryVector, Ranking, ScoringOptions, query_vector,
-                                               score_postings, top_candidates)
+from viewfinder.service.search.scoring import (
+    Norm,
+    QueryVector,
+    Ranking,
+    ScoringOptions,
+    query_vector,
+    score_postings,
+    top_candidates,
+)
 from viewfinder.service.search.snapshot import IndexSnapshot, load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
@@ -28,8 +35,12 @@ STOP_LIST = WeightingOptions(tf_power=0.5, stop_fraction=0.3, stop_min_df=1)
 
 def _entry(image_id: str, words: Sequence[int] | np.ndarray, rng: np.random.Generator) -> NewImage:
     words = np.asarray(words, np.int32)
-    keypoints = np.c_[rng.uniform(0, 320, words.size), rng.uniform(0, 240, words.size),
-                      np.full(words.size, 4.0), np.zeros(words.size)].astype(np.float32)
+    keypoints = np.c_[
+        rng.uniform(0, 320, words.size),
+        rng.uniform(0, 240, words.size),
+        np.full(words.size, 4.0),
+        np.zeros(words.size),
+    ].astype(np.float32)
     return NewImage(image_id=image_id, width=320, height=240, keypoints=keypoints, words=words)
 
 
@@ -40,7 +51,10 @@ def _random_words(rng: np.random.Generator, size: int, top: int = NUM_WORDS - 3)
 
 def _random_entries(num: int, seed: int, prefix: str = "img") -> list[NewImage]:
     rng = np.random.default_rng(seed)
-    return [_entry(f"{prefix}{i}", _random_words(rng, int(rng.integers(10, 80))), rng) for i in range(num)]
+    return [
+        _entry(f"{prefix}{i}", _random_words(rng, int(rng.integers(10, 80))), rng)
+        for i in range(num)
+    ]
 
 
 class Index:
@@ -48,13 +62,18 @@ class Index:
     `VisualIndex` gives them (`entry_norms`, `freeze_weighting`), and the same data as
     dense vectors for direct computation."""
 
-    def __init__(self, path: Path, entries: Sequence[NewImage], weighting: WeightingOptions,
-                 prepare: bool = True) -> None:
+    def __init__(
+        self,
+        path: Path,
+        entries: Sequence[NewImage],
+        weighting: WeightingOptions,
+        prepare: bool = True,
+    ) -> None:
         self.store = IndexStore(path)
         self.weighting = weighting
         self.entries: dict[str, NewImage] = {}
         self.add(entries[: len(entries) // 2])
-        self.add(entries[len(entries) // 2:])
+        self.add(entries[len(entries) // 2 :])
         if prepare:
             self.prepare()
 
@@ -84,9 +103,11 @@ class Index:
 
     def vector(self, words: Sequence[int] | np.ndarray) -> np.ndarray:
         counts = np.bincount(np.asarray(words, np.int64), minlength=NUM_WORDS).astype(np.float64)
-        return counts ** self.weighting.tf_power * self.idf()
+        return counts**self.weighting.tf_power * self.idf()
 
-    def direct_scores(self, query_words: Sequence[int] | np.ndarray, norm: Norm) -> dict[str, float]:
+    def direct_scores(
+        self, query_words: Sequence[int] | np.ndarray, norm: Norm
+    ) -> dict[str, float]:
         q = self.vector(query_words)
         out = {}
         for image_id, e in self.entries.items():
@@ -96,26 +117,44 @@ class Index:
                 out[image_id] = float(q @ d / denominator) if denominator > 0 else 0.0
             else:
                 q1, d1 = np.abs(q).sum(), np.abs(d).sum()
-                out[image_id] = float(np.minimum(q / q1, d / d1).sum()) if q1 > 0 and d1 > 0 else 0.0
+                out[image_id] = (
+                    float(np.minimum(q / q1, d / d1).sum()) if q1 > 0 and d1 > 0 else 0.0
+                )
         return out
 
 
-def _rank(index: Index, query_words: Sequence[int] | np.ndarray, norm: Norm = Norm.L2,
-          shortlist: int = 1000) -> Ranking:
+def _rank(
+    index: Index,
+    query_words: Sequence[int] | np.ndarray,
+    norm: Norm = Norm.L2,
+    shortlist: int = 1000,
+) -> Ranking:
     with index.store.read() as reader:
-        return rank(reader, load_snapshot(reader, NUM_WORDS), np.asarray(query_words, np.int32), shortlist,
-                    index.weighting, ScoringOptions(norm))
+        return rank(
+            reader,
+            load_snapshot(reader, NUM_WORDS),
+            np.asarray(query_words, np.int32),
+            shortlist,
+            index.weighting,
+            ScoringOptions(norm),
+        )
 
 
-def _ranked(index: Index, query_words: Sequence[int] | np.ndarray, norm: Norm = Norm.L2,
-            shortlist: int = 1000) -> dict[str, float]:
+def _ranked(
+    index: Index,
+    query_words: Sequence[int] | np.ndarray,
+    norm: Norm = Norm.L2,
+    shortlist: int = 1000,
+) -> dict[str, float]:
     """Image id → score of the ranking, best first (deleted records included, to catch them)."""
     ranking = _rank(index, query_words, norm, shortlist)
     ids = {r.pk: r.image_id for r in index.store.images_by_pk(ranking.pks.tolist()).values()}
     return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores)}
 
 
-def _assert_scores_are_dense(index: Index, query_words: Sequence[int] | np.ndarray, norm: Norm) -> dict[str, float]:
+def _assert_scores_are_dense(
+    index: Index, query_words: Sequence[int] | np.ndarray, norm: Norm
+) -> dict[str, float]:
     expected = index.direct_scores(query_words, norm)
     got = _ranked(index, query_words, norm)
     assert set(got) == {k for k, v in expected.items() if v > 0}
@@ -124,8 +163,11 @@ def _assert_scores_are_dense(index: Index, query_words: Sequence[int] | np.ndarr
     return got
 
 
-WEIGHTINGS = {"sqrt-tf": WeightingOptions(tf_power=0.5), "tf": WeightingOptions(tf_power=1.0),
-              "stop-list": STOP_LIST}
+WEIGHTINGS = {
+    "sqrt-tf": WeightingOptions(tf_power=0.5),
+    "tf": WeightingOptions(tf_power=1.0),
+    "stop-list": STOP_LIST,
+}
 
 
 @pytest.fixture(params=list(WEIGHTINGS), ids=list(WEIGHTINGS))
@@ -149,7 +191,9 @@ def _expected_frozen_idf(index: Index) -> np.ndarray:
 
 def test_prepare_freezes_ln_n_over_df_without_stop_words(index: Index) -> None:
     stored = index.store.stored_weighting()
-    assert stored is not None and stored.idf.dtype == np.float32 and stored.idf.shape == (NUM_WORDS,)
+    assert (
+        stored is not None and stored.idf.dtype == np.float32 and stored.idf.shape == (NUM_WORDS,)
+    )
     assert stored.num_images == len(index.entries)
     np.testing.assert_allclose(stored.idf, _expected_frozen_idf(index), rtol=1e-6, atol=1e-7)
     assert stored.idf[UNUSED_WORDS].tolist() == [0.0, 0.0]  # no image holds them
@@ -172,7 +216,9 @@ def _add(index: Index) -> None:
 
 def _replace(index: Index) -> None:
     rng = np.random.default_rng(5)
-    index.add([_entry("img6", _random_words(rng, 40), rng), _entry("img9", [3, 3, 20, 21, 22], rng)])
+    index.add(
+        [_entry("img6", _random_words(rng, 40), rng), _entry("img9", [3, 3, 20, 21, 22], rng)]
+    )
 
 
 def _delete(index: Index) -> None:
@@ -205,7 +251,9 @@ def test_scores_equal_a_direct_dense_computation(index: Index, scenario: str, no
     if prepare:
         index.prepare()
     rng = np.random.default_rng(7)
-    queries = [index.entries[i].words for i in ("img3", "img6", "img9", "img12") if i in index.entries]
+    queries = [
+        index.entries[i].words for i in ("img3", "img6", "img9", "img12") if i in index.entries
+    ]
     queries += [_random_words(rng, 50), [1, 2, 3, 3, 40, 41, 57]]
     queries += [e.words for i, e in index.entries.items() if i.startswith("new")]
     for words in queries:
@@ -242,7 +290,9 @@ def test_a_self_query_scores_one_with_the_stop_list_on(tmp_path: Path, norm: Nor
     with index.store.read() as reader:
         snapshot = load_snapshot(reader, NUM_WORDS)
     for image_id, entry in index.entries.items():
-        assert snapshot.norms(norm is Norm.L1)[index.pk(image_id)] > 0, image_id  # not all stop words
+        assert snapshot.norms(norm is Norm.L1)[index.pk(image_id)] > 0, (
+            image_id
+        )  # not all stop words
         got = _ranked(index, entry.words, norm)
         assert got[image_id] == pytest.approx(1.0, abs=1e-6), image_id
         assert max(got.values()) <= 1.0 + 1e-6
@@ -252,11 +302,17 @@ def test_a_self_query_scores_one_with_the_stop_list_on(tmp_path: Path, norm: Nor
 def test_frequent_words_are_skipped(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     # Word 1 is in 3 of 4 images, word 2 only in image "d".
-    entries = [_entry("a", [1, 10], rng), _entry("b", [1, 11], rng), _entry("c", [1, 12], rng),
-               _entry("d", [2, 13], rng)]
+    entries = [
+        _entry("a", [1, 10], rng),
+        _entry("b", [1, 11], rng),
+        _entry("c", [1, 12], rng),
+        _entry("d", [2, 13], rng),
+    ]
     plain = Index(tmp_path / "plain.sqlite", entries, WeightingOptions())
     assert set(_ranked(plain, [1])) == {"a", "b", "c"}  # without a stop list
-    stop = Index(tmp_path / "stop.sqlite", entries, WeightingOptions(stop_fraction=0.5, stop_min_df=0))
+    stop = Index(
+        tmp_path / "stop.sqlite", entries, WeightingOptions(stop_fraction=0.5, stop_min_df=0)
+    )
     assert stop.idf()[1] == 0.0 and stop.idf()[2] > 0  # limit: 2 images
     ranking = _rank(stop, [1])
     assert ranking.pks.size == 0 and ranking.num_postings == 0  # its postings are not even read
@@ -302,7 +358,9 @@ def test_an_image_added_after_prepare_is_normalised_with_the_frozen_idf(index: I
     assert stored is not None
     d = index.vector(new.words)
     rows = index.store.image_rows(after_pk=index.pk("new") - 1)
-    assert rows.norm_l1[0] == pytest.approx(np.abs(d).sum()) and rows.norm_l2[0] == pytest.approx(np.linalg.norm(d))
+    assert rows.norm_l1[0] == pytest.approx(np.abs(d).sum()) and rows.norm_l2[0] == pytest.approx(
+        np.linalg.norm(d)
+    )
     assert next(iter(_ranked(index, new.words))) == "new"
 
 
@@ -320,8 +378,12 @@ def test_the_ranking_is_sorted_with_ties_by_pk(index: Index) -> None:
 
 def test_equal_images_tie_and_are_ordered_by_pk(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
-    entries = [_entry("c", [6, 7], rng), _entry("a", [1, 2, 3], rng), _entry("b", [4, 5], rng),
-               _entry("d", [1, 2, 3], rng)]
+    entries = [
+        _entry("c", [6, 7], rng),
+        _entry("a", [1, 2, 3], rng),
+        _entry("b", [4, 5], rng),
+        _entry("d", [1, 2, 3], rng),
+    ]
     index = Index(tmp_path / "index.sqlite", entries, WeightingOptions())
     got = _ranked(index, [1, 2, 3])
     assert list(got) == ["a", "d"] and got["a"] == pytest.approx(got["d"])
@@ -335,7 +397,10 @@ def test_top_candidates_breaks_ties_by_pk_and_skips_zero_scores() -> None:
     assert ranking.pks.tolist() == [2, 1, 3, 5] and ranking.scores.tolist() == [0.9, 0.5, 0.5, 0.5]
     assert ranking.num_postings == 11
     assert top_candidates(scores, 100, 0).pks.tolist() == [2, 1, 3, 5, 6]
-    assert top_candidates(np.zeros(5), 3, 7).pks.size == 0 and top_candidates(np.zeros(5), 3, 7).num_postings == 7
+    assert (
+        top_candidates(np.zeros(5), 3, 7).pks.size == 0
+        and top_candidates(np.zeros(5), 3, 7).num_postings == 7
+    )
 
 
 def test_shortlist_limits_the_candidates(index: Index) -> None:
@@ -359,7 +424,9 @@ def test_num_postings_is_the_summed_posting_length(index: Index) -> None:
 
 # -- edge cases ---------------------------------------------------------------------------------
 def test_empty_and_unknown_queries_return_nothing(index: Index, tmp_path: Path) -> None:
-    unprepared = Index(tmp_path / "unprepared.sqlite", _random_entries(6, seed=3), index.weighting, prepare=False)
+    unprepared = Index(
+        tmp_path / "unprepared.sqlite", _random_entries(6, seed=3), index.weighting, prepare=False
+    )
     for store in (index, unprepared):  # unknown words weigh 0 once prepared, 1 before
         for words in ([], UNUSED_WORDS):
             ranking = _rank(store, words)
@@ -384,8 +451,16 @@ def test_unknown_norm_is_refused(index: Index) -> None:
         Norm("cosine")
     query = query_vector(np.array([1, 2], np.int32), np.ones(NUM_WORDS), index.weighting, Norm.L2)
     with pytest.raises(ValueError):
-        score_postings(query, np.zeros(1, np.int64), np.ones(1, np.int64), np.ones(1, np.int64),
-                       np.ones(2), np.ones(2, bool), index.weighting, "cosine")
+        score_postings(
+            query,
+            np.zeros(1, np.int64),
+            np.ones(1, np.int64),
+            np.ones(1, np.int64),
+            np.ones(2),
+            np.ones(2, bool),
+            index.weighting,
+            "cosine",
+        )
     with pytest.raises(ValueError):
         _rank(index, index.entries["img0"].words, "l3")
 
@@ -393,11 +468,15 @@ def test_unknown_norm_is_refused(index: Index) -> None:
 def test_query_vector_drops_words_of_weight_zero() -> None:
     idf = np.zeros(NUM_WORDS)
     idf[[3, 5]] = [2.0, 1.0]
-    query = query_vector(np.array([3, 3, 3, 3, 5, 7, 7], np.int32), idf, WeightingOptions(tf_power=0.5), Norm.L2)
+    query = query_vector(
+        np.array([3, 3, 3, 3, 5, 7, 7], np.int32), idf, WeightingOptions(tf_power=0.5), Norm.L2
+    )
     assert isinstance(query, QueryVector)
     assert query.words.tolist() == [3, 5] and query.idf.tolist() == [2.0, 1.0]
     np.testing.assert_allclose(query.weights, np.array([4.0, 1.0]) / np.sqrt(17.0))
-    l1 = query_vector(np.array([3, 3, 3, 3, 5, 7, 7], np.int32), idf, WeightingOptions(tf_power=0.5), Norm.L1)
+    l1 = query_vector(
+        np.array([3, 3, 3, 3, 5, 7, 7], np.int32), idf, WeightingOptions(tf_power=0.5), Norm.L1
+    )
     np.testing.assert_allclose(l1.weights, [0.8, 0.2])
     empty = query_vector(np.array([7, 7], np.int32), idf, WeightingOptions(), Norm.L2)
     assert empty.words.size == empty.weights.size == 0
@@ -431,7 +510,9 @@ def test_a_snapshot_holds_the_stored_state_read_only(index: Index) -> None:
             array[0] = 1
 
 
-def test_a_snapshot_follows_new_images_and_deletions(index: Index, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_snapshot_follows_new_images_and_deletions(
+    index: Index, monkeypatch: pytest.MonkeyPatch
+) -> None:
     before = _snapshot(index)
     old_pk = index.pk("img2")
     index.add([_entry("new", [50, 51, 52], np.random.default_rng(4))])
@@ -452,7 +533,9 @@ def test_a_snapshot_follows_new_images_and_deletions(index: Index, monkeypatch: 
     _assert_same_state(after, _snapshot(index))  # incremental = loaded afresh
 
 
-def test_a_snapshot_is_reused_when_nothing_changed(index: Index, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_snapshot_is_reused_when_nothing_changed(
+    index: Index, monkeypatch: pytest.MonkeyPatch
+) -> None:
     snapshot = _snapshot(index)
     monkeypatch.setattr(IndexReader, "image_rows", lambda *a, **k: pytest.fail("read again"))
     assert _snapshot(index, snapshot) is snapshot
@@ -471,7 +554,9 @@ def test_a_snapshot_reloads_everything_after_a_prepare(index: Index) -> None:
 
 
 def test_a_snapshot_of_an_unprepared_index_weighs_words_alike(tmp_path: Path) -> None:
-    index = Index(tmp_path / "index.sqlite", _random_entries(4, seed=1), WeightingOptions(), prepare=False)
+    index = Index(
+        tmp_path / "index.sqlite", _random_entries(4, seed=1), WeightingOptions(), prepare=False
+    )
     snapshot = _snapshot(index)
     assert snapshot.weighting is None and snapshot.idf.dtype == np.float32
     np.testing.assert_array_equal(snapshot.idf, np.ones(NUM_WORDS, np.float32))

@@ -27,8 +27,14 @@ from viewfinder.indexer.decode import DecodeOptions, ImageDecodeError
 from viewfinder.indexer.features import FeatureOptions, Features
 from viewfinder.indexer.indexing import IndexingOptions, IndexSettings
 from viewfinder.indexer.vocabulary import VocabularyOptions
-from viewfinder.service.search.query import (Hit, MatchingMode, SearchOptions, SearchResult, VerifyMode,
-                                             order_candidates)
+from viewfinder.service.search.query import (
+    Hit,
+    MatchingMode,
+    SearchOptions,
+    SearchResult,
+    VerifyMode,
+    order_candidates,
+)
 from viewfinder.service.search.verification import VerificationOptions, project_outline
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.index_store import IndexStoreError
@@ -42,8 +48,14 @@ BUILD = BuildOptions(workers=1, vocabulary=VocabularyOptions(branching=10, depth
 
 
 def _warp(image: np.ndarray, query_from_db: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    return cv2.warpPerspective(image, query_from_db, size, flags=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=128)
+    return cv2.warpPerspective(
+        image,
+        query_from_db,
+        size,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=128,
+    )
 
 
 def _upscale(factor: float) -> np.ndarray:
@@ -81,7 +93,9 @@ def index(tmp_path_factory: pytest.TempPathFactory, scene_folder: Path) -> Itera
     index.close()
 
 
-def _index_like(index: VisualIndex, path: Path, folder: Path, settings: IndexSettings) -> VisualIndex:
+def _index_like(
+    index: VisualIndex, path: Path, folder: Path, settings: IndexSettings
+) -> VisualIndex:
     """A new index at `path` with `index`'s vocabulary and `settings`, over `folder`,
     reopened from disk (so what it records is what is used)."""
     with VisualIndex.create(path) as new:
@@ -95,8 +109,14 @@ def warped_query() -> bytes:
     return encode_png(_warp(textured_scene(102), PERSPECTIVE, (W, H)))
 
 
-def _corner_error(query_from_db: np.ndarray, truth: np.ndarray, width: float = W, height: float = H) -> float:
-    return float(np.abs(project_outline(query_from_db, width, height) - project_outline(truth, width, height)).max())
+def _corner_error(
+    query_from_db: np.ndarray, truth: np.ndarray, width: float = W, height: float = H
+) -> float:
+    return float(
+        np.abs(
+            project_outline(query_from_db, width, height) - project_outline(truth, width, height)
+        ).max()
+    )
 
 
 def _assert_ordered(result: SearchResult, options: SearchOptions) -> None:
@@ -114,7 +134,10 @@ def _assert_ordered(result: SearchResult, options: SearchOptions) -> None:
 def test_search_options_coerce_strings_and_refuse_bad_values() -> None:
     options = SearchOptions(verify="hough", matching="words")
     assert options.verify is VerifyMode.HOUGH and options.matching is MatchingMode.WORDS
-    assert SearchOptions().verify is VerifyMode.RANSAC and SearchOptions().matching is MatchingMode.DESCRIPTORS
+    assert (
+        SearchOptions().verify is VerifyMode.RANSAC
+        and SearchOptions().matching is MatchingMode.DESCRIPTORS
+    )
     for bad in ({"verify": "magic"}, {"matching": "magic"}, {"top_k": 0}, {"shortlist": 0}):
         with pytest.raises(ValueError):
             SearchOptions(**bad)
@@ -122,7 +145,10 @@ def test_search_options_coerce_strings_and_refuse_bad_values() -> None:
 
 def test_min_inliers_belongs_to_the_verification_options() -> None:
     options = SearchOptions(verification=VerificationOptions(min_inliers=5))
-    assert options.min_inliers == 5 and SearchOptions().min_inliers == VerificationOptions().min_inliers
+    assert (
+        options.min_inliers == 5
+        and SearchOptions().min_inliers == VerificationOptions().min_inliers
+    )
     with pytest.raises(TypeError):
         SearchOptions(min_inliers=5)  # type: ignore[call-arg]
     with pytest.raises(AttributeError):
@@ -153,7 +179,9 @@ def test_order_candidates_of_nothing() -> None:
 
 # -- end to end ----------------------------------------------------------------------------
 @pytest.mark.parametrize("verify", VERIFY_MODES)
-def test_a_warped_copy_finds_its_original(index: VisualIndex, warped_query: bytes, verify: str) -> None:
+def test_a_warped_copy_finds_its_original(
+    index: VisualIndex, warped_query: bytes, verify: str
+) -> None:
     options = SearchOptions(verify=verify)
     result = index.search(warped_query, options)
     assert result.hits and isinstance(result.hits[0], Hit)
@@ -164,7 +192,10 @@ def test_a_warped_copy_finds_its_original(index: VisualIndex, warped_query: byte
     assert result.num_query_features > 50
     _assert_ordered(result, options)
     if verify == "none":
-        assert all(h.num_inliers == 0 and h.query_from_db is None and h.polygon is None for h in result.hits)
+        assert all(
+            h.num_inliers == 0 and h.query_from_db is None and h.polygon is None
+            for h in result.hits
+        )
         assert all(h.score == h.bow_score for h in result.hits)
     else:
         assert top.num_inliers >= SearchOptions().min_inliers
@@ -178,31 +209,46 @@ def test_a_warped_copy_finds_its_original(index: VisualIndex, warped_query: byte
 
 
 @pytest.fixture(scope="module")
-def shrinking_index(index: VisualIndex, tmp_path_factory: pytest.TempPathFactory,
-                    scene_folder: Path) -> Iterator[VisualIndex]:
+def shrinking_index(
+    index: VisualIndex, tmp_path_factory: pytest.TempPathFactory, scene_folder: Path
+) -> Iterator[VisualIndex]:
     """The scenes indexed with `max_side=400`: larger queries are shrunk before extraction."""
     features = FeatureOptions(decode=DecodeOptions(max_side=400))
     settings = IndexSettings(IndexingOptions(features=features), index.weighting)
-    small = _index_like(index, tmp_path_factory.mktemp("small") / "index.sqlite", scene_folder, settings)
+    small = _index_like(
+        index, tmp_path_factory.mktemp("small") / "index.sqlite", scene_folder, settings
+    )
     yield small
     small.close()
 
 
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
 def test_transform_is_in_original_query_pixels_when_the_query_is_shrunk(
-        shrinking_index: VisualIndex, verify: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    shrinking_index: VisualIndex, verify: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A bigger, rotated query (1120 × 840 px), shrunk to 400 px for extraction by what the
     index records: the transform still refers to the query's own pixels."""
     assert shrinking_index.feature_options.decode.max_side == 400
     angle, scale = np.radians(12.0), 1.5
-    similarity = np.array([[scale * np.cos(angle), -scale * np.sin(angle), 60.0],
-                           [scale * np.sin(angle), scale * np.cos(angle), 10.0], [0.0, 0.0, 1.0]])
-    query = cv2.resize(_warp(textured_scene(104), similarity, (560, 420)), (1120, 840),
-                       interpolation=cv2.INTER_CUBIC)
+    similarity = np.array(
+        [
+            [scale * np.cos(angle), -scale * np.sin(angle), 60.0],
+            [scale * np.sin(angle), scale * np.cos(angle), 10.0],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    query = cv2.resize(
+        _warp(textured_scene(104), similarity, (560, 420)),
+        (1120, 840),
+        interpolation=cv2.INTER_CUBIC,
+    )
     truth = _upscale(2.0) @ similarity
     data = encode_png(query)
     features = shrinking_index.extract(data)
-    assert features.scale == pytest.approx(400 / 1120) and (features.width, features.height) == (1120, 840)
+    assert features.scale == pytest.approx(400 / 1120) and (features.width, features.height) == (
+        1120,
+        840,
+    )
     scales: list[float] = []
     original = search_module.verify_matches
 
@@ -229,12 +275,16 @@ BIG_PERSPECTIVE = np.diag([3.15, 3.15, 1.0]) @ PERSPECTIVE @ np.diag([1 / 3.15, 
 
 
 @pytest.fixture(scope="module")
-def photo_index(index: VisualIndex, tmp_path_factory: pytest.TempPathFactory) -> Iterator[VisualIndex]:
+def photo_index(
+    index: VisualIndex, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[VisualIndex]:
     """`BIG_SEEDS` scenes of 1008 × 756 px indexed with the default settings (max_side=1024)."""
     folder = tmp_path_factory.mktemp("photos")
     for seed in BIG_SEEDS:
         (folder / _name(seed)).write_bytes(encode_png(textured_scene(seed, size=BIG_SIZE)))
-    big = _index_like(index, tmp_path_factory.mktemp("photo-index") / "index.sqlite", folder, IndexSettings())
+    big = _index_like(
+        index, tmp_path_factory.mktemp("photo-index") / "index.sqlite", folder, IndexSettings()
+    )
     assert big.feature_options.decode.max_side == 1024
     yield big
     big.close()
@@ -248,7 +298,9 @@ def _ripple(image: np.ndarray, amplitude: float = 2.5, wavelength: float = 400.0
     y, x = np.mgrid[0:h, 0:w].astype(np.float32)
     map_x = x + amplitude * np.sin(2 * np.pi * y / wavelength)
     map_y = y + amplitude * np.sin(2 * np.pi * x / wavelength)
-    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=128)
+    return cv2.remap(
+        image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=128
+    )
 
 
 @pytest.fixture(scope="module")
@@ -256,13 +308,15 @@ def photo_queries() -> tuple[bytes, bytes]:
     """Scene 301 warped and rippled at 1008 × 756 px, and the same photo upscaled 4× to
     4032 × 3024 px."""
     query = _ripple(_warp(textured_scene(301, size=BIG_SIZE), BIG_PERSPECTIVE, BIG_SIZE))
-    return encode_png(query), encode_png(cv2.resize(query, (4 * BIG_SIZE[0], 4 * BIG_SIZE[1]),
-                                                    interpolation=cv2.INTER_CUBIC))
+    return encode_png(query), encode_png(
+        cv2.resize(query, (4 * BIG_SIZE[0], 4 * BIG_SIZE[1]), interpolation=cv2.INTER_CUBIC)
+    )
 
 
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
 def test_the_same_photo_at_4032_and_1008_px_gets_the_same_top_hit(
-        photo_index: VisualIndex, photo_queries: tuple[bytes, bytes], verify: str) -> None:
+    photo_index: VisualIndex, photo_queries: tuple[bytes, bytes], verify: str
+) -> None:
     """Verification tolerances are in detection pixels: a 4× larger upload of the same photo
     (shrunk to 1024 px for extraction) verifies like the 1008 px one. (With tolerances in
     original query pixels, the 4032 px query keeps about a fifth of the inliers.)"""
@@ -295,7 +349,9 @@ def test_top_k_and_timing(index: VisualIndex, warped_query: bytes) -> None:
     assert result.timing_ms["total"] >= result.timing_ms["decode_extract"]
 
 
-def test_unreachable_min_inliers_means_no_transform(index: VisualIndex, warped_query: bytes) -> None:
+def test_unreachable_min_inliers_means_no_transform(
+    index: VisualIndex, warped_query: bytes
+) -> None:
     options = SearchOptions(verify="ransac", verification=VerificationOptions(min_inliers=10_000))
     result = index.search(warped_query, options)
     assert result.hits[0].image_id == _name(102)  # bag-of-words order still finds it
@@ -320,8 +376,9 @@ def two_scene_query() -> bytes:
     return encode_png(np.hstack([left, right]))
 
 
-def test_roi_search_uses_only_the_features_inside_it(index: VisualIndex, two_scene_query: bytes,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_roi_search_uses_only_the_features_inside_it(
+    index: VisualIndex, two_scene_query: bytes, monkeypatch: pytest.MonkeyPatch
+) -> None:
     seen = []
     original = search_module.verify_matches
 
@@ -345,8 +402,12 @@ def test_roi_search_uses_only_the_features_inside_it(index: VisualIndex, two_sce
 
 
 @pytest.mark.parametrize("roi, expected", [((0, 0, 320, 240), 102), ((320, 0, 640, 240), 105)])
-def test_roi_selects_which_object_is_searched(index: VisualIndex, two_scene_query: bytes,
-                                              roi: tuple[float, float, float, float], expected: int) -> None:
+def test_roi_selects_which_object_is_searched(
+    index: VisualIndex,
+    two_scene_query: bytes,
+    roi: tuple[float, float, float, float],
+    expected: int,
+) -> None:
     for verify in VERIFY_MODES:
         result = index.search(two_scene_query, SearchOptions(verify=verify), roi=roi)
         assert result.hits[0].image_id == _name(expected)
@@ -359,7 +420,9 @@ def test_an_empty_roi_finds_nothing(index: VisualIndex, two_scene_query: bytes) 
 
 # -- index changes and errors ------------------------------------------------------------------
 @pytest.fixture
-def copy_location(index: VisualIndex, backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> str:
+def copy_location(
+    index: VisualIndex, backend: str, tmp_path: Path, request: pytest.FixtureRequest
+) -> str:
     """A private copy of the shared index on each backend; → its location."""
     if backend == "sqlite":
         copy_index(index, tmp_path / "copy.sqlite").close()
@@ -369,8 +432,9 @@ def copy_location(index: VisualIndex, backend: str, tmp_path: Path, request: pyt
     return url
 
 
-def test_a_copy_on_postgresql_answers_as_the_sqlite_index(index: VisualIndex, warped_query: bytes,
-                                                          two_scene_query: bytes, postgres_url: str) -> None:
+def test_a_copy_on_postgresql_answers_as_the_sqlite_index(
+    index: VisualIndex, warped_query: bytes, two_scene_query: bytes, postgres_url: str
+) -> None:
     """The same index on PostgreSQL ranks and verifies every query alike: same hits, same
     inliers, the same scores up to the order floating-point sums are taken in."""
     copy_index_rows(index.store.url, postgres_url)
@@ -379,14 +443,18 @@ def test_a_copy_on_postgresql_answers_as_the_sqlite_index(index: VisualIndex, wa
             for query in (warped_query, two_scene_query):
                 options = SearchOptions(verify=verify, top_k=len(SEEDS))
                 expected, got = index.search(query, options), copy.search(query, options)
-                assert [(h.image_id, h.num_inliers) for h in got.hits] == \
-                    [(h.image_id, h.num_inliers) for h in expected.hits]
-                np.testing.assert_allclose([h.score for h in got.hits], [h.score for h in expected.hits],
-                                           rtol=1e-9)
+                assert [(h.image_id, h.num_inliers) for h in got.hits] == [
+                    (h.image_id, h.num_inliers) for h in expected.hits
+                ]
+                np.testing.assert_allclose(
+                    [h.score for h in got.hits], [h.score for h in expected.hits], rtol=1e-9
+                )
         assert copy.stats() | {"index_bytes": None} == index.stats() | {"index_bytes": None}
 
 
-def test_a_deleted_image_is_never_returned(index: VisualIndex, warped_query: bytes, copy_location: str) -> None:
+def test_a_deleted_image_is_never_returned(
+    index: VisualIndex, warped_query: bytes, copy_location: str
+) -> None:
     copy = VisualIndex.open(copy_location)
     assert copy.search(warped_query).hits[0].image_id == _name(102)
     assert copy.delete(_name(102)) and not copy.delete(_name(102))
@@ -422,15 +490,20 @@ def test_searches_stay_consistent_while_another_thread_writes(copy_location: str
     top_k = len(SEEDS) - 1  # the writer never deletes the scenes: always more live images
     queries: dict[str, Features] = {
         _name(seed): shared.extract(encode_png(_warp(textured_scene(seed), PERSPECTIVE, (W, H))))
-        for seed in (101, 102, 103, 104)}
-    extras = [shared.prepare_entry(f"extra{i}.png", encode_png(textured_scene(200 + i))) for i in range(6)]
+        for seed in (101, 102, 103, 104)
+    }
+    extras = [
+        shared.prepare_entry(f"extra{i}.png", encode_png(textured_scene(200 + i))) for i in range(6)
+    ]
     done = threading.Event()
     cycles = [0, 0]  # writes, prepares
 
     def write() -> None:
         i = 0
         while not done.is_set():
-            shared.add_entry(replace(extras[i % 6], image_id=f"extra{i % 4}.png"))  # new, or a replacement
+            shared.add_entry(
+                replace(extras[i % 6], image_id=f"extra{i % 4}.png")
+            )  # new, or a replacement
             shared.delete(f"extra{(i + 2) % 4}.png")
             cycles[0] += 1
             if i % 3 == 1:
@@ -466,21 +539,27 @@ def test_searches_stay_consistent_while_another_thread_writes(copy_location: str
     shared.close()
 
 
-def test_opening_an_index_for_search_writes_nothing(index: VisualIndex, warped_query: bytes,
-                                                    tmp_path: Path) -> None:
+def test_opening_an_index_for_search_writes_nothing(
+    index: VisualIndex, warped_query: bytes, tmp_path: Path
+) -> None:
     path = tmp_path / "read-only.sqlite"
     copy_index(index, path).close()
 
     def files() -> dict[str, str]:
-        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(tmp_path.iterdir()) if p.name.startswith(path.name) and p.stat().st_size}
+        return {
+            p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(tmp_path.iterdir())
+            if p.name.startswith(path.name) and p.stat().st_size
+        }
 
     before = files()
     assert path.name in before
     generation = index.store.generation()
     opened = VisualIndex.open(path)
     for verify in VERIFY_MODES:
-        assert opened.search(warped_query, SearchOptions(verify=verify)).hits[0].image_id == _name(102)
+        assert opened.search(warped_query, SearchOptions(verify=verify)).hits[0].image_id == _name(
+            102
+        )
     opened.search(warped_query, roi=(0, 0, 160, 240))
     stats = opened.stats()
     assert stats["generation"] == generation and stats["images"] == len(SEEDS)
@@ -489,7 +568,10 @@ def test_opening_an_index_for_search_writes_nothing(index: VisualIndex, warped_q
     opened.close()
     assert files() == before  # same bytes, and no non-empty WAL left behind
     with closing(sqlite3.connect(path)) as conn:
-        assert int(conn.execute("SELECT value FROM meta WHERE key = 'generation'").fetchone()[0]) == generation
+        assert (
+            int(conn.execute("SELECT value FROM meta WHERE key = 'generation'").fetchone()[0])
+            == generation
+        )
 
 
 def test_unknown_verification_is_refused(index: VisualIndex, warped_query: bytes) -> None:
@@ -512,9 +594,12 @@ def test_the_index_keeps_a_code_per_feature(index: VisualIndex) -> None:
 
 
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
-def test_descriptor_matching_finds_more_inliers_than_shared_words(index: VisualIndex, warped_query: bytes,
-                                                                  verify: str) -> None:
-    by_codes = index.search(warped_query, SearchOptions(verify=verify, matching="descriptors")).hits[0]
+def test_descriptor_matching_finds_more_inliers_than_shared_words(
+    index: VisualIndex, warped_query: bytes, verify: str
+) -> None:
+    by_codes = index.search(
+        warped_query, SearchOptions(verify=verify, matching="descriptors")
+    ).hits[0]
     by_words = index.search(warped_query, SearchOptions(verify=verify, matching="words")).hits[0]
     assert by_codes.image_id == by_words.image_id == _name(102)
     assert by_codes.num_inliers > by_words.num_inliers
@@ -531,7 +616,9 @@ def test_an_index_without_codes_falls_back_to_words(tmp_path: Path, warped_query
     default = plain.search(warped_query, SearchOptions())
     words = plain.search(warped_query, SearchOptions(matching="words"))
     assert default.hits[0].image_id == _name(102)
-    assert [(h.image_id, h.num_inliers) for h in default.hits] == [(h.image_id, h.num_inliers) for h in words.hits]
+    assert [(h.image_id, h.num_inliers) for h in default.hits] == [
+        (h.image_id, h.num_inliers) for h in words.hits
+    ]
     plain.close()
 
 
@@ -540,7 +627,9 @@ def test_bad_query_bytes_raise_image_decode_error(index: VisualIndex) -> None:
         index.search(b"definitely not an image")
 
 
-def test_an_index_without_vocabulary_cannot_be_searched(tmp_path: Path, warped_query: bytes) -> None:
+def test_an_index_without_vocabulary_cannot_be_searched(
+    tmp_path: Path, warped_query: bytes
+) -> None:
     with pytest.raises(IndexStoreError):
         VisualIndex.open(tmp_path / "missing.sqlite")
     assert not (tmp_path / "missing.sqlite").exists()  # opening creates nothing
@@ -554,7 +643,9 @@ def test_an_index_without_vocabulary_cannot_be_searched(tmp_path: Path, warped_q
 
 
 def test_a_featureless_query_finds_nothing(index: VisualIndex) -> None:
-    result = index.search(encode_png(np.full((H, W), 128, np.uint8)), SearchOptions(verify="ransac"))
+    result = index.search(
+        encode_png(np.full((H, W), 128, np.uint8)), SearchOptions(verify="ransac")
+    )
     assert result.hits == [] and result.num_query_features == 0
 
 

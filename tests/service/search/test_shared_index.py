@@ -18,12 +18,18 @@ def _ids(result: SearchResult) -> list[str]:
     return [hit.image_id for hit in result.hits]
 
 
-def test_each_instance_follows_the_others_writes_and_prepare(index_copy: str, built_index: BuiltIndex) -> None:
-    query = next(q for q in built_index.collection.queries if q.image_id == "moon.jpg").path.read_bytes()
+def test_each_instance_follows_the_others_writes_and_prepare(
+    index_copy: str, built_index: BuiltIndex
+) -> None:
+    query = next(
+        q for q in built_index.collection.queries if q.image_id == "moon.jpg"
+    ).path.read_bytes()
     photo = (built_index.collection.images_dir / "moon.jpg").read_bytes()
     wide = SearchOptions(top_k=20, verify="none")
     with VisualIndex.open(index_copy) as a, VisualIndex.open(index_copy) as b:
-        assert _ids(b.search(query))[0] == "moon.jpg"  # b now holds a snapshot a's writes make stale
+        assert (
+            _ids(b.search(query))[0] == "moon.jpg"
+        )  # b now holds a snapshot a's writes make stale
         assert not a.add("copy/moon", photo).replaced
         assert "copy/moon" in _ids(b.search(query))[:2] and b.get("copy/moon") is not None
         assert b.add("copy/moon", photo).replaced and a.add("copy/moon", photo).replaced
@@ -39,7 +45,9 @@ def test_each_instance_follows_the_others_writes_and_prepare(index_copy: str, bu
         assert b.stats() == a.stats()
 
 
-def test_adds_of_one_id_at_once_in_two_instances_replace_in_turn(index_copy: str, built_index: BuiltIndex) -> None:
+def test_adds_of_one_id_at_once_in_two_instances_replace_in_turn(
+    index_copy: str, built_index: BuiltIndex
+) -> None:
     photo = (built_index.collection.images_dir / "coins.jpg").read_bytes()
     with VisualIndex.open(index_copy) as a, VisualIndex.open(index_copy) as b:
         for round_ in range(3):

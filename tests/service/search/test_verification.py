@@ -29,11 +29,15 @@ PERSPECTIVE = np.array([[0.92, 0.06, 25.0], [-0.04, 1.03, 15.0], [1.5e-4, -1.0e-
 OXFORD = Path(__file__).resolve().parents[3] / "shared" / "benchmarks" / "oxford-affine"
 
 
-def _similar_pair(num: int, num_inliers: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _similar_pair(
+    num: int, num_inliers: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Query and db keypoints with unique shared words; the first `num_inliers` follow a
     rotation by 20° and a scale of 1.2, the rest are random."""
     rng = np.random.default_rng(seed)
-    db = np.c_[rng.uniform((0, 0), DB_SIZE, (num, 2)), rng.uniform(2, 20, num), rng.uniform(0, 360, num)]
+    db = np.c_[
+        rng.uniform((0, 0), DB_SIZE, (num, 2)), rng.uniform(2, 20, num), rng.uniform(0, 360, num)
+    ]
     a = np.radians(20.0)
     linear = 1.2 * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     query = np.c_[db[:, :2] @ linear.T + (80.0, 40.0), db[:, 2] * 1.2, np.mod(db[:, 3] + 20.0, 360)]
@@ -58,7 +62,9 @@ def test_project_outline_identity() -> None:
 def test_project_outline_divides_by_w() -> None:
     h = np.array([[2.0, 0.0, 10.0], [0.0, 2.0, 20.0], [0.001, 0.0, 1.0]])
     outline = project_outline(h, 100, 50)
-    np.testing.assert_allclose(outline, [[10, 20], [210 / 1.1, 20 / 1.1], [210 / 1.1, 120 / 1.1], [10, 120]])
+    np.testing.assert_allclose(
+        outline, [[10, 20], [210 / 1.1, 20 / 1.1], [210 / 1.1, 120 / 1.1], [10, 120]]
+    )
     corners = np.array([[0, 0], [100, 0], [100, 50], [0, 50]], float)
     np.testing.assert_allclose(project_points(h, corners), outline)
 
@@ -74,7 +80,9 @@ def test_reprojection_errors() -> None:
 def test_none_result() -> None:
     result = Verification.none(7)
     assert result.num_inliers == 0 and result.query_from_db is None and not result.found
-    assert result.inliers.shape == (7,) and result.inliers.dtype == bool and not result.inliers.any()
+    assert (
+        result.inliers.shape == (7,) and result.inliers.dtype == bool and not result.inliers.any()
+    )
 
 
 # --- plausibility ------------------------------------------------------------------------
@@ -127,12 +135,17 @@ def test_plausibility_bounds_are_options() -> None:
     assert not is_plausible(half, *DB_SIZE, PlausibilityOptions(min_area_ratio=0.5))
 
 
-needs_oxford = pytest.mark.skipif(not (OXFORD / "benchmark.json").exists(), reason="Oxford affine benchmark not present")
+needs_oxford = pytest.mark.skipif(
+    not (OXFORD / "benchmark.json").exists(), reason="Oxford affine benchmark not present"
+)
 
 
 def _oxford_homographies() -> dict[tuple[str, str], np.ndarray]:
     benchmark = json.loads((OXFORD / "benchmark.json").read_text())
-    return {(pair["src"], pair["dst"]): np.array(pair["H"], dtype=np.float64) for pair in benchmark["homographies"]}
+    return {
+        (pair["src"], pair["dst"]): np.array(pair["H"], dtype=np.float64)
+        for pair in benchmark["homographies"]
+    }
 
 
 @needs_oxford
@@ -159,7 +172,9 @@ def test_refine_homography_polishes_a_rough_model() -> None:
     refined, inliers = refine_homography(query_xy, db_xy, rough, 3.0, DB_SIZE, 5)
     assert inliers.sum() >= before.sum()
     assert inliers[:200].all() and inliers[200:].sum() <= 2
-    error = np.linalg.norm(project_outline(refined, *DB_SIZE) - project_outline(PERSPECTIVE, *DB_SIZE), axis=1)
+    error = np.linalg.norm(
+        project_outline(refined, *DB_SIZE) - project_outline(PERSPECTIVE, *DB_SIZE), axis=1
+    )
     assert error.max() < 0.5
     assert refined[2, 2] == pytest.approx(1.0)
 
@@ -179,7 +194,14 @@ def test_refine_homography_keeps_a_model_with_too_few_inliers() -> None:
 @pytest.mark.parametrize("method", ["ransac", "hough"])
 def test_verify_without_shared_words_is_no_model(method: str) -> None:
     query, _, db, _ = _similar_pair(50, 50, 0)
-    result = verify(method, query, np.arange(50, dtype=np.int32), db, np.arange(50, 100, dtype=np.int32), DB_SIZE)
+    result = verify(
+        method,
+        query,
+        np.arange(50, dtype=np.int32),
+        db,
+        np.arange(50, 100, dtype=np.int32),
+        DB_SIZE,
+    )
     assert result.num_inliers == 0 and result.query_from_db is None and result.inliers.shape == (0,)
 
 
@@ -204,9 +226,13 @@ def test_verify_applies_min_inliers(method: str) -> None:
     # 10 inliers among 40: RANSAC's 4-point samples need an inlier ratio of about 1/6 or
     # more to succeed within max_iters; Hough voting has no such limit.
     query, query_words, db, db_words = _similar_pair(40, 10, 2)
-    strict = verify(method, query, query_words, db, db_words, DB_SIZE, VerificationOptions(min_inliers=12))
+    strict = verify(
+        method, query, query_words, db, db_words, DB_SIZE, VerificationOptions(min_inliers=12)
+    )
     assert strict.num_inliers == 0 and strict.query_from_db is None
-    lenient = verify(method, query, query_words, db, db_words, DB_SIZE, VerificationOptions(min_inliers=8))
+    lenient = verify(
+        method, query, query_words, db, db_words, DB_SIZE, VerificationOptions(min_inliers=8)
+    )
     assert lenient.num_inliers == 10 and lenient.inliers[:10].all()
 
 
@@ -234,12 +260,17 @@ def test_verifiers_localise_oxford_pairs(scene: str, query_image: str) -> None:
     db_kp, db_desc, db_size = _sift(OXFORD / scene / "img1.png")
     query_kp, query_desc, _ = _sift(OXFORD / scene / query_image)
     pairs = cv2.BFMatcher().knnMatch(query_desc, db_desc, k=2)
-    matches = np.array([(a.queryIdx, a.trainIdx) for a, b in pairs if a.distance < 0.8 * b.distance], np.int32)
+    matches = np.array(
+        [(a.queryIdx, a.trainIdx) for a, b in pairs if a.distance < 0.8 * b.distance], np.int32
+    )
     truth = _oxford_homographies()[(f"{scene}/img1.png", f"{scene}/{query_image}")]
     for result in (
         verify_ransac(query_kp, db_kp, matches, db_size),
         verify_hough(query_kp, db_kp, matches, db_size),
     ):
         assert result.query_from_db is not None and result.num_inliers > 0.5 * len(matches)
-        error = np.linalg.norm(project_outline(result.query_from_db, *db_size) - project_outline(truth, *db_size), axis=1)
+        error = np.linalg.norm(
+            project_outline(result.query_from_db, *db_size) - project_outline(truth, *db_size),
+            axis=1,
+        )
         assert error.max() < 5.0
