@@ -7,7 +7,8 @@ served must hold the benchmark's database images under ids `<id-prefix><path>`: 
 made by `viewfinder eval` names them `<benchmark name>/<path>` (the default prefix); for an
 index built with `viewfinder build` on the benchmark folder itself, pass `--id-prefix ''`.
 
-    python benchmarks/http_search.py --url http://127.0.0.1:8000 shared/benchmarks/smvs-dvd/benchmark.json
+    python benchmarks/http_search.py --url http://127.0.0.1:8000 \\
+        shared/benchmarks/smvs-dvd/benchmark.json
 
 Prints a progress line per 50 queries and, last, one JSON line with the results.
 """

@@ -61,7 +61,7 @@ class Photos:
 def load_photos(images: Path | None, workdir: Path) -> Photos:
     """The photos of `images` (all of them both added and searched with), or the demo
     collection written under `workdir`."""
-    from viewfinder.indexer.build import find_images
+    from viewfinder.indexer.image_files import find_images
 
     if images is not None:
         photos = [(image_id, path.read_bytes()) for image_id, path in find_images(images)]

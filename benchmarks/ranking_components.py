@@ -31,8 +31,9 @@ from viewfinder.service.evaluation.evaluate import (
     query_features,
     run_queries,
 )
-from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
+from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 
 #: Hamming embedding with nothing else: the base every variant adds to.

@@ -97,7 +97,7 @@ def main(argv):
     for bench_path in argv[2:]:
         folder, data = read_benchmark(bench_path)
         in_db = bool(data.get("queries_in_database", False))
-        q = lambda p: f"{folder}/{p}"  # noqa: E731
+        q = lambda p, folder=folder: f"{folder}/{p}"  # noqa: E731
         aps, missing = [], []
         for index, query in enumerate(data["queries"]):
             name = q(query["image"])
@@ -121,18 +121,21 @@ def main(argv):
             aps.append(ap)
         m = sum(aps) / len(aps) if aps else float("nan")
         print(
-            f"{data.get('name', folder)}\tfolder={folder}\tqueries={len(aps)}\tmissing={len(missing)}\tmAP={m:.6f}"
+            f"{data.get('name', folder)}\tfolder={folder}\tqueries={len(aps)}"
+            f"\tmissing={len(missing)}\tmAP={m:.6f}"
         )
         if missing:
             shown = ", ".join(missing[:3]) + (" ..." if len(missing) > 3 else "")
             print(
-                f"warning: {len(missing)} queries of {folder} absent from the rankings (scored 0): {shown}",
+                f"warning: {len(missing)} queries of {folder} absent from the rankings"
+                f" (scored 0): {shown}",
                 file=sys.stderr,
             )
     unused = sorted(set(rankings) - used)
     if unused:
         print(
-            f"note: {len(unused)} queries in the rankings belong to no given benchmark, e.g. {unused[0]}",
+            f"note: {len(unused)} queries in the rankings belong to no given benchmark,"
+            f" e.g. {unused[0]}",
             file=sys.stderr,
         )
     return 0

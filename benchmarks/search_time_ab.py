@@ -10,8 +10,8 @@ Usage:
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
 (and the index, unless `--index`). "earlier" is the search before inter-image burstiness,
 the posting cap and the affine fallback of `ransac` (`EARLIER`); "default" is
-`SearchOptions()` (with query expansion, `--expand`). Prints one JSON line: p50 and p95 (ms) of quantise + rank + verify
-(+ expand) per setting, their ratio, and the peak RSS.
+`SearchOptions()` (with query expansion, `--expand`). Prints one JSON line: p50 and p95
+(ms) of quantise + rank + verify (+ expand) per setting, their ratio, and the peak RSS.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ import numpy as np
 
 from viewfinder.service.evaluation.benchmark import load_benchmark
 from viewfinder.service.evaluation.evaluate import query_features
-from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.query import AFTER_EXTRACTION, SearchOptions
+from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 
 _S = SearchOptions()
@@ -40,7 +41,6 @@ EARLIER = replace(
         _S.verification, ransac=replace(_S.verification.ransac, affine_fallback=False)
     ),
 )
-STAGES = ("quantize", "rank", "verify", "expand")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,14 +74,16 @@ def main(argv: list[str] | None = None) -> int:
             queries = random.Random(0).sample(queries, min(args.queries, len(queries)))
         times: dict[str, list[float]] = {name: [] for name in settings}
         stages: dict[str, dict[str, list[float]]] = {
-            name: {stage: [] for stage in STAGES} for name in settings
+            name: {stage: [] for stage in AFTER_EXTRACTION} for name in settings
         }
         for i, (name, roi) in enumerate(queries):
             order = list(settings) if i % 2 == 0 else list(reversed(settings))
             for setting in order:
                 result = index.search_features(features[name][0], settings[setting], roi)
-                times[setting].append(sum(result.timing_ms.get(stage, 0.0) for stage in STAGES))
-                for stage in STAGES:
+                times[setting].append(
+                    sum(result.timing_ms.get(stage, 0.0) for stage in AFTER_EXTRACTION)
+                )
+                for stage in AFTER_EXTRACTION:
                     stages[setting][stage].append(result.timing_ms.get(stage, 0.0))
     figures = {
         name: {

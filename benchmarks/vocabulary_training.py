@@ -29,7 +29,8 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp"}
 
 def main() -> None:
     from viewfinder.indexer.build import _Workers, extract_many
-    from viewfinder.indexer.vocabulary import VocabularyOptions, train_vocabulary
+    from viewfinder.indexer.vocabulary import VocabularyOptions
+    from viewfinder.indexer.vocabulary_training import train_vocabulary
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(

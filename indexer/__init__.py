@@ -1,1 +1,4 @@
-"""Images → index entries: decoding, SIFT, the vocabulary tree, descriptor codes, tf-idf weighting, the bulk build."""
+"""Images → index entries.
+
+Decoding, SIFT, the vocabulary tree, descriptor codes, tf-idf weighting, the bulk build.
+"""

@@ -33,6 +33,7 @@ from viewfinder.indexer.decode import ImageDecodeError
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions, train_descriptor_code
 from viewfinder.indexer.features import Features, extract_features
 from viewfinder.indexer.hamming import HammingOptions
+from viewfinder.indexer.image_files import find_images, load_features, read_file, save_features
 from viewfinder.indexer.indexing import (
     IndexingOptions,
     IndexSettings,
@@ -42,34 +43,11 @@ from viewfinder.indexer.indexing import (
 from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.thread_limits import one_thread
 from viewfinder.indexer.thumbnail import make_thumbnail
-from viewfinder.indexer.vocabulary import (
-    TaskMap,
-    VocabularyOptions,
-    VocabularyTree,
-    import_kmeans,
-    sample_descriptors,
-    train_vocabulary,
-)
+from viewfinder.indexer.vocabulary import VocabularyOptions, VocabularyTree
+from viewfinder.indexer.vocabulary_kmeans import TaskMap, import_kmeans
+from viewfinder.indexer.vocabulary_training import sample_descriptors, train_vocabulary
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.storage.catalogue import NewImage, image_id_problem, is_storable_image_id
-
-#: File name endings treated as images (case-insensitive).
-IMAGE_SUFFIXES = frozenset(
-    {
-        ".jpg",
-        ".jpeg",
-        ".png",
-        ".webp",
-        ".tif",
-        ".tiff",
-        ".bmp",
-        ".ppm",
-        ".pgm",
-        ".pbm",
-        ".pnm",
-        ".gif",
-    }
-)
 
 
 @dataclass(frozen=True)
@@ -128,21 +106,6 @@ class BuildSummary:
     seconds: float = 0.0
 
 
-def find_images(root: Path) -> list[tuple[str, Path]]:
-    """`(image_id, path)` for every image file under `root`, sorted by id."""
-    root = Path(root)
-    if not root.is_dir():
-        raise NotADirectoryError(f"{root} is not a folder")
-    found = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-        for name in filenames:
-            path = Path(dirpath) / name
-            if path.suffix.lower() in IMAGE_SUFFIXES and not name.startswith("."):
-                found.append((path.relative_to(root).as_posix(), path))
-    return sorted(found)
-
-
 # -- worker processes -------------------------------------------------------------------
 # A build starts its worker processes once, for the training pass and the indexing pass.
 # Each task names the options of its pass and, for indexing, the folder the tree was saved
@@ -185,38 +148,6 @@ def _tree_of(job: _Pass) -> VocabularyTree:
     return tree
 
 
-def _read(path: Path) -> bytes:
-    with open(path, "rb") as f:
-        return f.read()
-
-
-def save_features(path: Path, features: Features, **extra: float) -> None:
-    """Write `features` (and scalar `extra` values) to an `.npz` file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        path,
-        keypoints=features.keypoints,
-        descriptors=features.descriptors,
-        size=np.array([features.width, features.height]),
-        scale=np.array([features.scale]),
-        **{k: np.array([v]) for k, v in extra.items()},
-    )
-
-
-def load_features(path: Path) -> tuple[Features, dict[str, float]]:
-    """What `save_features` wrote: the features and the `extra` values."""
-    with np.load(path) as z:
-        extra = {
-            k: float(z[k][0])
-            for k in z.files
-            if k not in ("keypoints", "descriptors", "size", "scale")
-        }
-        scale = float(z["scale"][0]) if "scale" in z.files else 1.0
-        return Features(
-            z["keypoints"], z["descriptors"], int(z["size"][0]), int(z["size"][1]), scale
-        ), extra
-
-
 def _failure(image_id: str, exc: Exception) -> tuple[str, str]:
     if isinstance(exc, (ImageDecodeError, OSError)):
         return image_id, str(exc)
@@ -228,7 +159,7 @@ def _index_one(item: tuple[str, str, str, _Pass]) -> NewImage | tuple[str, str]:
     image_id, path, cached, job = item
     try:
         tree, options = _tree_of(job), job.options
-        data = _read(Path(path))
+        data = read_file(Path(path))
         if not cached:
             return prepare_entry(image_id, data, tree, options, source_path=path)
         features, _ = load_features(Path(cached))
@@ -245,7 +176,7 @@ def _training_sample_one(
     indexing pass, and return a seeded sample of at most `quota` of its descriptors."""
     image_id, path, cache, seed, quota, job = item
     try:
-        features = extract_features(_read(Path(path)), job.options.features)
+        features = extract_features(read_file(Path(path)), job.options.features)
     except Exception as exc:  # noqa: BLE001
         return _failure(image_id, exc)
     if cache:
@@ -261,7 +192,7 @@ def _features_one(item: tuple[str, _Pass]) -> tuple[Features | str, float]:
     path, job = item
     start = time.perf_counter()
     try:
-        features: Features | str = extract_features(_read(Path(path)), job.options.features)
+        features: Features | str = extract_features(read_file(Path(path)), job.options.features)
     except Exception as exc:  # noqa: BLE001
         features = f"{type(exc).__name__}: {exc}"
     return features, time.perf_counter() - start
@@ -442,8 +373,7 @@ def _train_index(
         descriptors, options.vocabulary, progress=progress, map_tasks=pool.processes()
     )
     # One BLAS thread, as in the workers: the same bits, and BLAS threads waiting for work
-    # cost several times these products on a busy machine (6.8 s instead of 0.3 s for the
-    # descriptor code of 38 520 descriptors on 2 cores at load 7).
+    # cost several times these products on a busy machine.
     with one_thread("blas"):
         if options.descriptor_code is not None:
             tree = replace(tree, code=train_descriptor_code(descriptors, options.descriptor_code))

@@ -115,8 +115,6 @@ def decode_image(data: bytes, options: DecodeOptions = DecodeOptions()) -> Decod
         OSError,
         SyntaxError,
         ValueError,
-        Image.DecompressionBombError,
-        Image.DecompressionBombWarning,
         EOFError,
         TypeError,
         IndexError,

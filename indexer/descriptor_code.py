@@ -4,14 +4,14 @@ A visual word says only which cell of the vocabulary a descriptor fell into; two
 one point often land in neighbouring leaves of a fine vocabulary and then never match.
 Keeping a short code per feature lets verification match descriptors by nearest
 neighbour, as Lowe (IJCV 2004, §7.1) does, inside a coarse cell of the tree instead of
-inside one leaf. The code is the descriptor's first ``dims`` principal components (PCA on
+inside one leaf. The code is the descriptor's first `dims` principal components (PCA on
 SIFT: Ke & Sukthankar, CVPR 2004; on RootSIFT: Arandjelović & Zisserman, CVPR 2012),
-scaled and rounded to signed integers of ``bits`` bits:
+scaled and rounded to signed integers of `bits` bits:
 
-- ``bits = 8``: one scale for every component, values in ±127, ``dims`` bytes per feature;
-- ``bits = 4``: one scale per component (each component's own coverage quantile maps to
+- `bits = 8`: one scale for every component, values in ±127, `dims` bytes per feature;
+- `bits = 4`: one scale per component (each component's own coverage quantile maps to
   ±7, since the later components have far less variance than the first), two components
-  per byte, ``dims / 2`` bytes per feature.
+  per byte, `dims / 2` bytes per feature.
 
 `DescriptorCode.decode` gives back the projections (in descriptor units, up to one common
 factor for 8-bit codes) that matching compares.
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Version of :meth:`DescriptorCode.to_bytes`'s format (2: `bits` and per-component scales).
+#: Version of `DescriptorCode.to_bytes`'s format (2: `bits` and per-component scales).
 DESCRIPTOR_CODE_FORMAT_VERSION = 2
 #: Widths a code component may have.
 CODE_BITS = (4, 8)
@@ -34,7 +34,7 @@ CODE_BITS = (4, 8)
 
 @dataclass(frozen=True)
 class DescriptorCodeOptions:
-    """Options of :func:`train_descriptor_code`."""
+    """Options of `train_descriptor_code`."""
 
     dims: int = 32  # principal components kept
     bits: int = 4  # per component: 4 (dims / 2 bytes per feature) or 8 (dims bytes)
@@ -56,12 +56,12 @@ class DescriptorCodeOptions:
 
 @dataclass(frozen=True)
 class DescriptorCode:
-    """``q(x) = clip(round((x - mean) @ components.T * scale), -m, m)`` with ``m = 2^(bits-1) - 1``.
+    """`q(x) = clip(round((x - mean) @ components.T * scale), -m, m)` with `m = 2^(bits-1) - 1`.
 
-    ``mean`` is ``(D,) float32``, ``components`` ``(dims, D) float32`` (orthonormal rows),
-    ``scale`` code units per descriptor unit: a number for 8-bit codes, ``(dims,) float32``
-    (one per component) for 4-bit ones. Stored codes are ``(N, width) int8`` bytes:
-    ``q`` itself at 8 bits, two ``q + 8`` nibbles per byte (first component high) at 4.
+    `mean` is `(D,) float32`, `components` `(dims, D) float32` (orthonormal rows),
+    `scale` code units per descriptor unit: a number for 8-bit codes, `(dims,) float32`
+    (one per component) for 4-bit ones. Stored codes are `(N, width) int8` bytes:
+    `q` itself at 8 bits, two `q + 8` nibbles per byte (first component high) at 4.
     """
 
     mean: np.ndarray
@@ -79,7 +79,7 @@ class DescriptorCode:
         return self.dims if self.bits == 8 else self.dims // 2
 
     def encode(self, descriptors: np.ndarray, chunk: int = 65536) -> np.ndarray:
-        """``(N, D)`` descriptors → ``(N, width) int8`` codes."""
+        """`(N, D)` descriptors → `(N, width) int8` codes."""
         descriptors = np.asarray(descriptors, np.float32)
         if descriptors.ndim != 2 or descriptors.shape[1] != self.mean.shape[0]:
             raise ValueError(
@@ -101,7 +101,7 @@ class DescriptorCode:
         return out
 
     def decode(self, codes: np.ndarray) -> np.ndarray:
-        """``(N, width)`` codes → ``(N, dims) float32`` projections for matching: at 8 bits
+        """`(N, width)` codes → `(N, dims) float32` projections for matching: at 8 bits
         the code values themselves (the common scale changes no nearest neighbour or
         distance ratio, and integer values keep the matching arithmetic exact), at 4 bits
         the values divided by each component's scale."""
@@ -146,7 +146,7 @@ class DescriptorCode:
 def train_descriptor_code(
     descriptors: np.ndarray, options: DescriptorCodeOptions = DescriptorCodeOptions()
 ) -> DescriptorCode:
-    """Fit the projection on ``(N, D)`` training descriptors (``N >= dims``)."""
+    """Fit the projection on `(N, D)` training descriptors (`N >= dims`)."""
     from sklearn.decomposition import PCA  # imported here: scikit-learn costs seconds to import
 
     descriptors = np.asarray(descriptors, np.float32)

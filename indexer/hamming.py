@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Version of :meth:`HammingEmbedding.to_bytes`'s format.
+#: Version of `HammingEmbedding.to_bytes`'s format.
 HAMMING_FORMAT_VERSION = 1
 #: Bits per signature: one `uint64` per feature.
 SIGNATURE_BITS = 64
@@ -36,7 +36,7 @@ SIGNATURE_BITS = 64
 
 @dataclass(frozen=True)
 class HammingOptions:
-    """Options of :func:`train_hamming_embedding`."""
+    """Options of `train_hamming_embedding`."""
 
     min_samples: int = 16  # training descriptors a word needs for medians of its own
     seed: int = 0  # seeds the random projection

@@ -2,11 +2,10 @@
 OpenMP), through threadpoolctl.
 
 The products of this engine are small (a cell's codes against tens of query rows, a node's
-k-means, a (3000, 128) projection), and it runs several processes or threads per core
-already: library threads waiting for work cost several times such a product on a busy
-machine (a `(60, 32) @ (32, 1900)` float32 product measured 35 ms with OpenBLAS's two
-threads against 1.5 ms on one). So the bulk build's workers, the vocabulary's small nodes,
-the distractor generators and every query hold these libraries to one thread.
+k-means, a `(3000, 128)` projection), and it runs several processes or threads per core
+already: on a busy machine, waking library threads for such a product costs more than the
+product itself. So the bulk build's workers, the vocabulary's small nodes, the distractor
+generators and every query hold these libraries to one thread.
 """
 
 from __future__ import annotations
@@ -38,9 +37,9 @@ class SharedOneThread:
     """`one_thread(user_api)` while any user is inside, reference-counted: the limit is
     process-wide, and users may overlap in threads (queries served concurrently).
 
-    OpenBLAS was seen to ignore a limit set from a thread other than the main one after an
-    earlier one had been restored, so a server holds it from its main thread for its whole
-    life (its lifespan), and the queries' own uses, in worker threads, nest inside that."""
+    OpenBLAS can ignore a limit set from a thread other than the main one once an earlier
+    limit has been restored, so a server holds it from its main thread for its whole life
+    (its lifespan), and the queries' own uses, in worker threads, nest inside that."""
 
     def __init__(self, user_api: str | None = "blas") -> None:
         self.user_api = user_api

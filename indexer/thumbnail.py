@@ -9,8 +9,8 @@ from PIL import Image, ImageOps
 #: Longer side (px) of a thumbnail: the web page shows hits at 96 × 72 CSS px, sharp on a
 #: 1.67× screen at this size.
 THUMBNAIL_SIDE = 160
-#: JPEG quality of a thumbnail. On 120 of the shared benchmarks' photos a Huffman-optimised
-#: quality-75 JPEG averages 4.6 kB at 160 px, 6.1 kB at 192 px (11.3 kB at 256 px, quality 80).
+#: JPEG quality of a thumbnail: a Huffman-optimised quality-75 JPEG of this side keeps a
+#: preview at a few kilobytes, small enough to store with every image and send with every hit.
 THUMBNAIL_QUALITY = 75
 
 

@@ -1,1 +1,4 @@
-"""The query engine, the HTTP API, the evaluation and the command line, over `indexer` and `storage`."""
+"""The query engine, the HTTP API, the evaluation and the command line.
+
+All of them over `indexer` and `storage`.
+"""

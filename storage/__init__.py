@@ -1,1 +1,4 @@
-"""Persistence only: schema, engine, inverted file, image catalogue, keypoints, vocabulary artifact."""
+"""Persistence only.
+
+Schema, engine, inverted file, image catalogue, keypoints, vocabulary artifact.
+"""

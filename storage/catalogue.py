@@ -96,7 +96,10 @@ def image_id_problem(image_id: object) -> str | None:
         return None
     control = _CONTROL.search(image_id)
     if control:
-        return f"an image id holds no control character (U+{ord(control.group()):04X} at {control.start()})"
+        return (
+            "an image id holds no control character "
+            f"(U+{ord(control.group()):04X} at {control.start()})"
+        )
     if "\\" in image_id:
         return "an image id holds no '\\' (browsers read it as '/')"
     if _SPACE.match(image_id[0]) or _SPACE.match(image_id[-1]):
@@ -309,8 +312,9 @@ class NewImage:
     """An image ready to be written: its record fields plus features quantised to words.
 
     `keypoints` is `(N, 4) float32` (x, y, scale, angle); `words` is `(N,) int32`;
-    `codes`, when the index keeps descriptor codes, is `(N, width) int8` (bytes per feature); `signatures`,
-    when its vocabulary has a Hamming embedding, `(N,) uint64`, both in keypoint order.
+    `codes`, when the index keeps descriptor codes, is `(N, width) int8` (bytes per feature);
+    `signatures`, when its vocabulary has a Hamming embedding, `(N,) uint64`, both in keypoint
+    order.
     """
 
     image_id: str

@@ -273,7 +273,7 @@ def insert_many(conn: Connection, table: Table, rows: list[tuple]) -> None:
                 chunk,
             )
         else:
-            conn.execute(insert(table), [dict(zip(names, r)) for r in chunk])
+            conn.execute(insert(table), [dict(zip(names, r, strict=False)) for r in chunk])
 
 
 class FaultKind(enum.Enum):
@@ -306,10 +306,12 @@ _SQLITE_FAULTS = {
     26: FaultKind.UNAVAILABLE,  # SQLITE_NOTADB
 }
 
-#: PostgreSQL's SQLSTATE codes (and, by their first two characters, classes) and what they mean here.
+#: PostgreSQL's SQLSTATE codes (and, by their first two characters, classes) and what they mean
+#: here.
 _POSTGRES_FAULTS = {
     "53100": FaultKind.NO_SPACE,  # disk_full
-    "25006": FaultKind.READ_ONLY,  # read_only_sql_transaction (a hot standby, default_transaction_read_only)
+    # read_only_sql_transaction (a hot standby, default_transaction_read_only)
+    "25006": FaultKind.READ_ONLY,
     "42501": FaultKind.READ_ONLY,  # insufficient_privilege (a role that may only read)
     "40001": FaultKind.BUSY,  # serialization_failure
     "40P01": FaultKind.BUSY,  # deadlock_detected

@@ -1,20 +1,22 @@
 """`IndexStore`: persistence of one index (catalogue, keypoints, codes, vocabulary, frozen
-weighting, inverted file).
+weighting, inverted file): opening it, and every write.
 
 It wraps an SQLAlchemy engine (any URL; a plain path means SQLite in WAL mode). Every
 write runs in one transaction that starts by bumping the index's write *generation*, so an
 interrupted job leaves the index as it was after its last committed batch and readers can
 tell that something changed. `IndexStore.read()` opens one read transaction, an
-`IndexReader`: everything read through it comes from one snapshot of the index. Every
-read method exists on both; on the store each call is its own short transaction.
+`IndexReader` (`viewfinder.storage.index_reader`): everything read through it comes from
+one snapshot of the index. Every read method exists on both; on the store each call is its
+own short transaction. An index of an older schema is upgraded by
+`viewfinder.storage.migrations` when opened for writing; the whole-index rewrites of
+`prepare` are `viewfinder.storage.maintenance`'s.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import AbstractContextManager, contextmanager, nullcontext
-from dataclasses import dataclass
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -23,9 +25,7 @@ import numpy as np
 from sqlalchemy import (
     Connection,
     Integer,
-    LargeBinary,
     Text,
-    bindparam,
     cast,
     delete,
     func,
@@ -36,7 +36,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
 
-from viewfinder.storage import inverted_file
+from viewfinder.storage import inverted_file, maintenance
 from viewfinder.storage.catalogue import (
     ImageRecord,
     MetadataError,
@@ -57,13 +57,17 @@ from viewfinder.storage.database import (
     upsert,
     write_transaction,
 )
-from viewfinder.storage.keypoint_store import (
-    MAX_WORDS,
-    pack_keypoints,
-    repack_version_2,
-    repack_version_4,
-    unpack_keypoints,
+from viewfinder.storage.index_reader import (
+    EPOCH_KEY,
+    ImageRows,
+    IndexReader,
+    IndexReads,
+    StoredWeighting,
+    live_count,
+    read_meta,
 )
+from viewfinder.storage.keypoint_store import MAX_WORDS, pack_keypoints
+from viewfinder.storage.migrations import SCHEMA_VERSION, is_upgradable, upgrade_schema
 from viewfinder.storage.schema import (
     descriptor_codes,
     images,
@@ -73,75 +77,24 @@ from viewfinder.storage.schema import (
     thumbnails,
     weighting,
 )
-from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabulary, save_vocabulary
+from viewfinder.storage.vocabulary_store import VocabularyArtifact, save_vocabulary
 
-#: Version of the table layout; an older index is upgraded when opened for writing, any
-#: other version is refused. 3: `postings.signatures` (Hamming embedding), quantised keypoints.
-#: 4: no `word_stats` table (document frequencies are counted from the postings at `prepare`).
-#: 5: one-byte term counts in the postings (`inverted_file.encode_tfs`), 9-byte keypoint records.
-SCHEMA_VERSION = 5
-#: Meta key of the generation at which readers must reload everything (weighting frozen
-#: again, or deleted rows purged) instead of catching up incrementally.
-EPOCH_KEY = "epoch"
-
-#: Largest value of a signed 64-bit SQL integer (PostgreSQL's `bigint`, SQLite's INTEGER):
-#: page offsets and sizes a caller gives are clamped to it, since a larger one is an error on both.
-MAX_SQL_INTEGER = 2**63 - 1
-#: Largest value of an `Integer` column on PostgreSQL (`integer`, 32 bits): generations
-#: and pks compared with those columns are clamped to it (none stored is larger).
-MAX_INTEGER_COLUMN = 2**31 - 1
+# The names callers import from here, those defined in `index_reader` and `migrations`
+# included.
+__all__ = [
+    "EPOCH_KEY",
+    "SCHEMA_VERSION",
+    "ImageRows",
+    "IndexReader",
+    "IndexStore",
+    "IndexStoreError",
+    "NormsFunction",
+    "StoredWeighting",
+]
 
 #: `(l1, l2)` norms of each image of a batch, given the weighting frozen in the index
 #: (None before the first `prepare`); called inside the batch's write transaction.
 NormsFunction = Callable[["StoredWeighting | None"], Sequence[tuple[float, float]]]
-
-
-def _upgrade_2_to_3(conn: Connection, batch: int = 2000) -> None:
-    """Schema 2 → 3: postings gain a nullable `signatures` column (old rows have none) and
-    keypoint blobs are repacked in the quantised 10-byte layout."""
-    blob = LargeBinary().compile(dialect=conn.dialect)
-    conn.exec_driver_sql(f"ALTER TABLE postings ADD COLUMN signatures {blob}")
-    _rewrite_keypoints(conn, repack_version_2, batch)
-
-
-def _upgrade_3_to_4(conn: Connection) -> None:
-    """Schema 3 → 4: the `word_stats` table of document frequencies kept up to date by every
-    write is dropped; `prepare` counts them from the postings."""
-    conn.exec_driver_sql("DROP TABLE IF EXISTS word_stats")
-
-
-def _upgrade_4_to_5(conn: Connection, batch: int = 2000, words_per_pass: int = 20_000) -> None:
-    """Schema 4 → 5: keypoint records lose a byte (24-bit words) and the term counts of the
-    postings, `uint16` until now, take one byte where they fit (`inverted_file.encode_tfs`)."""
-    _rewrite_keypoints(conn, repack_version_4, batch)
-    inverted_file.recode_two_byte_tfs(conn, words_per_pass)
-
-
-def _rewrite_keypoints(conn: Connection, repack: Callable[[bytes], bytes], batch: int) -> None:
-    """Replace every keypoint blob by `repack(blob)`, `batch` images at a time."""
-    last = -1
-    while True:
-        rows = conn.execute(
-            select(keypoints.c.image_pk, keypoints.c.data)
-            .where(keypoints.c.image_pk > last)
-            .order_by(keypoints.c.image_pk)
-            .limit(batch)
-        ).all()
-        if not rows:
-            return
-        conn.execute(
-            update(keypoints).where(keypoints.c.image_pk == bindparam("pk")),
-            [{"pk": pk, "data": repack(data)} for pk, data in rows],
-        )
-        last = rows[-1][0]
-
-
-#: Upgrade from schema version `v` to `v + 1`, run inside one write transaction.
-_UPGRADES: dict[int, Callable[[Connection], None]] = {
-    2: _upgrade_2_to_3,
-    3: _upgrade_3_to_4,
-    4: _upgrade_4_to_5,
-}
 
 
 def _batch_signatures(batch: Sequence[NewImage]) -> np.ndarray | None:
@@ -165,32 +118,8 @@ class IndexStoreError(RuntimeError):
     """The index cannot be used (wrong schema version, missing vocabulary…)."""
 
 
-@dataclass(frozen=True)
-class StoredWeighting:
-    """The weighting frozen by the last `prepare`: `idf` `(num_words,) float32`."""
-
-    idf: np.ndarray
-    num_images: int  # live images when it was frozen
-    generation: int  # write generation that froze it
-
-
-@dataclass(frozen=True)
-class ImageRows:
-    """Per-image scoring state, `(n,)` arrays in pk order."""
-
-    pks: np.ndarray  # int64
-    norm_l1: np.ndarray  # float64
-    norm_l2: np.ndarray  # float64
-    deleted: np.ndarray  # bool
-
-
-def _get_meta(conn: Connection, key: str) -> str | None:
-    if not is_storable_text(key):
-        return None  # no such key can have been stored
-    return conn.execute(select(meta.c.value).where(meta.c.key == key)).scalar()
-
-
 def _set_meta(conn: Connection, key: str, value: str) -> None:
+    """Store the meta value of `key`; ValueError when either cannot be stored."""
     if not (is_storable_text(key) and is_storable_text(value)):
         raise ValueError(
             f"meta value {key!r} = {value!r} cannot be stored: it must be valid Unicode without NUL"
@@ -198,283 +127,7 @@ def _set_meta(conn: Connection, key: str, value: str) -> None:
     upsert(conn, meta, {"key": key, "value": value}, {"value": value})
 
 
-def _sql_integer(value: int, largest: int = MAX_SQL_INTEGER) -> int:
-    """`value` (an offset, size, generation or pk, ≥ 0) clamped to `largest`: a larger
-    bound parameter is an error on both backends (SQLite past 64 bits, PostgreSQL past its
-    column type), where it could only mean "past everything stored"."""
-    if value < 0:
-        raise ValueError(f"{value} is negative")
-    return min(int(value), largest)
-
-
-def _live_count(conn: Connection) -> int:
-    return int(
-        conn.execute(
-            select(func.count()).select_from(images).where(images.c.deleted.is_(False))
-        ).scalar_one()
-    )
-
-
-def _in_chunks(values: Sequence[int], size: int = 5000) -> Iterator[list[int]]:
-    for start in range(0, len(values), size):
-        yield [int(v) for v in values[start : start + size]]
-
-
-class _Reads:
-    """The read methods, over the connection that `_connection` provides."""
-
-    def _connection(self) -> AbstractContextManager[Connection]:
-        raise NotImplementedError
-
-    def get_meta(self, key: str) -> str | None:
-        with self._connection() as conn:
-            return _get_meta(conn, key)
-
-    def generation(self) -> int:
-        """A counter that changes with every committed write; readers poll it to refresh."""
-        return int(self.get_meta("generation") or 0)
-
-    def epoch(self) -> int:
-        """The generation of the last write after which readers must reload everything."""
-        return int(self.get_meta(EPOCH_KEY) or 0)
-
-    def load_vocabulary(self) -> VocabularyArtifact | None:
-        with self._connection() as conn:
-            return load_vocabulary(conn)
-
-    def stored_weighting(self) -> StoredWeighting | None:
-        """The weighting frozen by the last `prepare`, or None before the first."""
-        with self._connection() as conn:
-            row = conn.execute(
-                select(weighting.c.idf, weighting.c.num_images, weighting.c.generation).where(
-                    weighting.c.id == 1
-                )
-            ).first()
-        if row is None:
-            return None
-        return StoredWeighting(np.frombuffer(row[0], "<f4").copy(), int(row[1]), int(row[2]))
-
-    def count_images(self) -> int:
-        with self._connection() as conn:
-            return _live_count(conn)
-
-    def count_features(self) -> int:
-        with self._connection() as conn:
-            return int(
-                conn.execute(
-                    select(func.coalesce(func.sum(images.c.num_features), 0)).where(
-                        images.c.deleted.is_(False)
-                    )
-                ).scalar_one()
-            )
-
-    def count_changes_since(self, generation: int) -> tuple[int, int]:
-        """`(added, deleted)`: images added and deleted (replacements count in both) by
-        writes after `generation`; both count rows that are still stored."""
-        generation = _sql_integer(generation, MAX_INTEGER_COLUMN)
-        with self._connection() as conn:
-            deleted = conn.execute(
-                select(func.count())
-                .select_from(images)
-                .where(images.c.deleted_generation > generation)
-            ).scalar_one()
-            added = conn.execute(
-                select(func.count())
-                .select_from(images)
-                .where(images.c.added_generation > generation)
-            ).scalar_one()
-        return int(added), int(deleted)
-
-    def live_image_ids(self) -> set[str]:
-        with self._connection() as conn:
-            return set(
-                conn.execute(select(images.c.image_id).where(images.c.deleted.is_(False))).scalars()
-            )
-
-    def get_image(self, image_id: str) -> ImageRecord | None:
-        """The live image `image_id`, or None (also for an id no image can have)."""
-        if not is_storable_image_id(image_id):
-            return None
-        with self._connection() as conn:
-            row = conn.execute(
-                select(images).where(images.c.image_id == image_id, images.c.deleted.is_(False))
-            ).first()
-            return ImageRecord.from_row(row) if row else None
-
-    def images_by_pk(self, pks: Sequence[int], live_only: bool = False) -> dict[int, ImageRecord]:
-        """Records of `pks` (those still live only, when `live_only`)."""
-        out: dict[int, ImageRecord] = {}
-        with self._connection() as conn:
-            for chunk in _in_chunks(pks):
-                query = select(images).where(images.c.pk.in_(chunk))
-                if live_only:
-                    query = query.where(images.c.deleted.is_(False))
-                out.update({r.pk: ImageRecord.from_row(r) for r in conn.execute(query)})
-        return out
-
-    def list_images(self, offset: int = 0, limit: int = 100) -> list[ImageRecord]:
-        """Live images `offset … offset + limit` (any sizes ≥ 0) in pk order."""
-        with self._connection() as conn:
-            rows = conn.execute(
-                select(images)
-                .where(images.c.deleted.is_(False))
-                .order_by(images.c.pk)
-                .offset(_sql_integer(offset))
-                .limit(_sql_integer(limit))
-            ).all()
-            return [ImageRecord.from_row(r) for r in rows]
-
-    def thumbnail(self, image_id: str) -> bytes | None:
-        if not is_storable_image_id(image_id):
-            return None
-        with self._connection() as conn:
-            return conn.execute(
-                select(thumbnails.c.jpeg)
-                .join(images, images.c.pk == thumbnails.c.image_pk)
-                .where(images.c.image_id == image_id, images.c.deleted.is_(False))
-            ).scalar()
-
-    def keypoints(self, pks: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Geometry `(N, 4) float32` and words `(N,) int32` of each image in `pks`."""
-        out = {}
-        with self._connection() as conn:
-            for chunk in _in_chunks(pks):
-                out.update(
-                    {
-                        pk: unpack_keypoints(data)
-                        for pk, data in conn.execute(
-                            select(keypoints.c.image_pk, keypoints.c.data).where(
-                                keypoints.c.image_pk.in_(chunk)
-                            )
-                        )
-                    }
-                )
-        return out
-
-    def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
-        """Descriptor codes `(N, width) int8` (bytes per feature) of each image in `pks` that has them."""
-        out = {}
-        with self._connection() as conn:
-            for chunk in _in_chunks(pks):
-                out.update(
-                    {
-                        pk: np.frombuffer(data, np.int8).reshape(-1, dims)
-                        for pk, dims, data in conn.execute(
-                            select(
-                                descriptor_codes.c.image_pk,
-                                descriptor_codes.c.dims,
-                                descriptor_codes.c.data,
-                            ).where(descriptor_codes.c.image_pk.in_(chunk))
-                        )
-                    }
-                )
-        return out
-
-    def iter_image_words(self, batch_size: int = 2000) -> Iterator[tuple[int, np.ndarray]]:
-        """`(pk, words (N,) int32)` of every live image, in pk order."""
-        last = 0
-        while True:
-            with self._connection() as conn:
-                rows = conn.execute(
-                    select(keypoints.c.image_pk, keypoints.c.data)
-                    .join(images, images.c.pk == keypoints.c.image_pk)
-                    .where(keypoints.c.image_pk > last, images.c.deleted.is_(False))
-                    .order_by(keypoints.c.image_pk)
-                    .limit(batch_size)
-                ).all()
-            if not rows:
-                return
-            for pk, data in rows:
-                yield pk, unpack_keypoints(data)[1]
-            last = rows[-1][0]
-
-    def image_rows(self, after_pk: int = 0) -> ImageRows:
-        """Scoring state of the images with pk > `after_pk` (deleted ones included)."""
-        after_pk = _sql_integer(after_pk, MAX_INTEGER_COLUMN)
-        with self._connection() as conn:
-            rows = conn.execute(
-                select(images.c.pk, images.c.norm_l1, images.c.norm_l2, images.c.deleted)
-                .where(images.c.pk > after_pk)
-                .order_by(images.c.pk)
-            ).all()
-        arr = np.array([(r[0], r[1], r[2], float(r[3])) for r in rows], np.float64).reshape(-1, 4)
-        return ImageRows(arr[:, 0].astype(np.int64), arr[:, 1], arr[:, 2], arr[:, 3].astype(bool))
-
-    def deleted_since(self, generation: int) -> np.ndarray:
-        """`(n,) int64` pks of the images deleted (or replaced) by writes after `generation`."""
-        generation = _sql_integer(generation, MAX_INTEGER_COLUMN)
-        with self._connection() as conn:
-            return np.array(
-                conn.execute(select(images.c.pk).where(images.c.deleted_generation > generation))
-                .scalars()
-                .all(),
-                np.int64,
-            )
-
-    def replacing(self, pks: Sequence[int]) -> set[int]:
-        """Those of `pks` whose write replaced a live image of the same id (the write that
-        added them deleted it), as decided inside that write, whoever else wrote meanwhile
-        (unless a purge, `compact`, removed the replaced row since)."""
-        replaced = images.alias("replaced")
-        out: set[int] = set()
-        with self._connection() as conn:
-            for chunk in _in_chunks(pks):
-                out.update(
-                    conn.execute(
-                        select(images.c.pk)
-                        .join(
-                            replaced,
-                            (replaced.c.image_id == images.c.image_id)
-                            & (replaced.c.deleted_generation == images.c.added_generation),
-                        )
-                        .where(images.c.pk.in_(chunk))
-                        .distinct()
-                    ).scalars()
-                )
-        return out
-
-    def all_document_frequencies(self, num_words: int) -> np.ndarray:
-        """`(num_words,) int64`: the number of live images each word occurs in, counted from
-        the postings (`inverted_file.document_frequencies`)."""
-        with self._connection() as conn:
-            live = np.array(
-                conn.execute(
-                    select(images.c.pk).where(images.c.deleted.is_(False)).order_by(images.c.pk)
-                )
-                .scalars()
-                .all(),
-                np.int64,
-            )
-            return inverted_file.document_frequencies(conn, num_words, live)
-
-    def document_frequencies(self, words: np.ndarray) -> np.ndarray:
-        """`(W,) int64`: `all_document_frequencies` of `words`, in their order."""
-        words = np.asarray(words, np.int64)
-        if not words.size:
-            return np.zeros(0, np.int64)
-        return self.all_document_frequencies(int(words.max()) + 1)[words]
-
-    def read_postings(self, words: np.ndarray) -> inverted_file.Postings:
-        """See `inverted_file.read_postings`."""
-        with self._connection() as conn:
-            return inverted_file.read_postings(conn, words)
-
-    def num_segments(self) -> int:
-        with self._connection() as conn:
-            return inverted_file.num_segments(conn)
-
-
-class IndexReader(_Reads):
-    """Reads inside one read transaction: one consistent snapshot of the index."""
-
-    def __init__(self, conn: Connection) -> None:
-        self._conn = conn
-
-    def _connection(self) -> AbstractContextManager[Connection]:
-        return nullcontext(self._conn)
-
-
-class IndexStore(_Reads):
+class IndexStore(IndexReads):
     """Persistence of one index: catalogue, keypoints, vocabulary, weighting, inverted file."""
 
     def __init__(self, location: str | Path, create: bool = True, upgrade: bool = False) -> None:
@@ -509,23 +162,21 @@ class IndexStore(_Reads):
                     upsert(
                         conn, meta, {"key": "schema_version", "value": str(SCHEMA_VERSION)}, None
                     )
-                version = _get_meta(conn, "schema_version")
+                version = read_meta(conn, "schema_version")
         except DatabaseError as exc:
             self.engine.dispose()
             raise self._open_error(exc, path) from exc
         if version is None and not create:
             self.engine.dispose()
             raise IndexStoreError(f"{self.display_url} is not a Viewfinder index")
-        if version is not None and int(version) in _UPGRADES and (create or upgrade):
+        if version is not None and is_upgradable(int(version)) and (create or upgrade):
             with write_transaction(self.engine) as conn:
                 # Serialised with every writer, another process's upgrade included: the
                 # version is read again under the lock, so each step runs once.
                 self._bump_generation(conn)
-                version = _get_meta(conn, "schema_version")
-                for step in range(int(version), SCHEMA_VERSION):
-                    _UPGRADES[step](conn)
+                upgrade_schema(conn, int(read_meta(conn, "schema_version")))
                 _set_meta(conn, "schema_version", str(SCHEMA_VERSION))
-        elif version is not None and int(version) in _UPGRADES:
+        elif version is not None and is_upgradable(int(version)):
             self.engine.dispose()
             raise IndexStoreError(
                 f"index schema version {version} is older than this program's "
@@ -585,7 +236,7 @@ class IndexStore(_Reads):
                 yield IndexReader(conn)
 
     # -- writing ---------------------------------------------------------------------
-    _get_meta = staticmethod(_get_meta)  # a seam for tests that interleave two writers
+    _get_meta = staticmethod(read_meta)  # a seam for tests that interleave two writers
 
     def _bump_generation(self, conn: Connection) -> int:
         # The first statement of every write transaction, and a write: it takes SQLite's
@@ -618,7 +269,7 @@ class IndexStore(_Reads):
             )
         with self.engine.begin() as conn:
             self._bump_generation(conn)
-            if _live_count(conn) > 0:
+            if live_count(conn) > 0:
                 raise IndexStoreError(
                     "the index already holds images quantised with another "
                     "vocabulary; build a new index to change it"
@@ -667,7 +318,7 @@ class IndexStore(_Reads):
                     norm_l1=float(l1),
                     norm_l2=float(l2),
                 )
-                for im, (l1, l2) in zip(batch, norms)
+                for im, (l1, l2) in zip(batch, norms, strict=False)
             ]
             pks = [
                 int(pk)
@@ -685,11 +336,11 @@ class IndexStore(_Reads):
                             np.asarray(im.keypoints, np.float32), np.asarray(im.words, np.int32)
                         ),
                     )
-                    for pk, im in zip(pks, batch)
+                    for pk, im in zip(pks, batch, strict=True)
                 ],
             )
             coded = []
-            for pk, im in zip(pks, batch):
+            for pk, im in zip(pks, batch, strict=True):
                 if im.codes is None:
                     continue
                 codes = np.ascontiguousarray(im.codes, np.int8)
@@ -705,14 +356,14 @@ class IndexStore(_Reads):
                 )
             thumbs = [
                 {"image_pk": pk, "jpeg": im.thumbnail_jpeg}
-                for pk, im in zip(pks, batch)
+                for pk, im in zip(pks, batch, strict=True)
                 if im.thumbnail_jpeg
             ]
             if thumbs:
                 conn.execute(insert(thumbnails), thumbs)
             all_words = np.concatenate([np.asarray(im.words, np.int64) for im in batch])
             all_pks = np.concatenate(
-                [np.full(len(im.words), pk, np.int64) for pk, im in zip(pks, batch)]
+                [np.full(len(im.words), pk, np.int64) for pk, im in zip(pks, batch, strict=True)]
             )
             if all_words.size:
                 grouped = inverted_file.group_postings(all_pks, all_words, _batch_signatures(batch))
@@ -792,72 +443,20 @@ class IndexStore(_Reads):
         """
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)
-            reader = IndexReader(conn)
-            num_images = _live_count(conn)
-            word_idf = np.asarray(
-                make_idf(reader.all_document_frequencies(num_words), num_images), "<f4"
-            )
-            rows = [
-                {"b_pk": int(pk), "b_l1": l1, "b_l2": l2}
-                for pk, words in reader.iter_image_words()
-                for l1, l2 in [image_norms(words, word_idf)]
-            ]
-            stmt = (
-                update(images)
-                .where(images.c.pk == bindparam("b_pk"))
-                .values(norm_l1=bindparam("b_l1"), norm_l2=bindparam("b_l2"))
-            )
-            for start in range(0, len(rows), 50_000):
-                conn.execute(stmt, rows[start : start + 50_000])
-            conn.execute(delete(weighting))
-            conn.execute(
-                insert(weighting).values(
-                    id=1,
-                    generation=generation,
-                    num_images=num_images,
-                    idf=word_idf.tobytes(),
-                    created_at=datetime.now(timezone.utc),
-                )
+            stored = maintenance.freeze_weighting(
+                conn, generation, num_words, make_idf, image_norms
             )
             _set_meta(conn, EPOCH_KEY, str(generation))
-        return StoredWeighting(word_idf.astype(np.float32), num_images, generation)
+        return stored
 
     def compact(self) -> None:
         """Merge posting segments into one row per word, purge deleted images (their
         postings, keypoints, codes, thumbnails and records) and give the space back."""
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)
-            live = np.array(
-                conn.execute(
-                    select(images.c.pk).where(images.c.deleted.is_(False)).order_by(images.c.pk)
-                )
-                .scalars()
-                .all(),
-                np.int64,
-            )
-            inverted_file.compact(conn, live)
-            dead = (
-                conn.execute(select(images.c.pk).where(images.c.deleted.is_(True))).scalars().all()
-            )
-            for chunk in _in_chunks(dead):
-                for table in (keypoints, descriptor_codes, thumbnails):
-                    conn.execute(delete(table).where(table.c.image_pk.in_(chunk)))
-                conn.execute(delete(images).where(images.c.pk.in_(chunk)))
+            maintenance.compact(conn)
             _set_meta(conn, EPOCH_KEY, str(generation))
-        self._return_free_space()
-
-    def _return_free_space(self) -> None:
-        if self.engine.dialect.name != "sqlite":
-            return  # PostgreSQL's autovacuum reclaims dead tuples itself
-        raw = self.engine.raw_connection()
-        try:
-            # `executescript` steps a statement to its end: the driver's `execute` would stop
-            # `incremental_vacuum` after its first freed page.
-            raw.driver_connection.executescript(
-                "PRAGMA incremental_vacuum; PRAGMA wal_checkpoint(TRUNCATE);"
-            )
-        finally:
-            raw.close()
+        maintenance.return_free_space(self.engine)
 
     def size_bytes(self) -> int | None:
         """Bytes on disk: the SQLite file plus its WAL, or on PostgreSQL the index's tables

@@ -10,7 +10,7 @@ merges segments and drops deleted images.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +23,10 @@ from viewfinder.storage.schema import postings
 _IN_CHUNK = 5000
 
 
-def _chunks(values: Sequence[int], size: int = _IN_CHUNK) -> Iterable[list[int]]:
+def in_chunks(values: Sequence[int], size: int | None = None) -> Iterator[list[int]]:
+    """`values` (ints, numpy's included) as consecutive lists of at most `size` Python ints
+    (default `_IN_CHUNK`), each the bound parameters of one `IN (...)` list."""
+    size = size or _IN_CHUNK
     for start in range(0, len(values), size):
         yield [int(v) for v in values[start : start + size]]
 
@@ -96,10 +99,10 @@ def encode_tfs(tfs: np.ndarray, offsets: np.ndarray) -> list[bytes]:
     wide = np.maximum.reduceat(tfs, starts) > 0xFF if tfs.size else np.zeros(0, bool)
     narrow_bytes = np.minimum(tfs, 0xFF).astype("u1").tobytes()
     wide_bytes = tfs.astype("<u2").tobytes()
-    # Python ints for the slicing: numpy scalars cost several times more per row.
+    # Python ints for the slicing: numpy scalars cost more per row.
     return [
         wide_bytes[2 * a : 2 * b] if w else narrow_bytes[a:b]
-        for a, b, w in zip(starts.tolist(), ends.tolist(), wide.tolist())
+        for a, b, w in zip(starts.tolist(), ends.tolist(), wide.tolist(), strict=True)
     ]
 
 
@@ -114,8 +117,12 @@ def decode_tfs(blobs: Sequence[bytes], counts: np.ndarray) -> np.ndarray:
     flags = wide.tolist()
     tfs = np.empty(int(counts.sum()), np.uint16)
     posting_wide = np.repeat(wide, counts)
-    tfs[posting_wide] = np.frombuffer(b"".join(b for b, w in zip(blobs, flags) if w), "<u2")
-    tfs[~posting_wide] = np.frombuffer(b"".join(b for b, w in zip(blobs, flags) if not w), "u1")
+    tfs[posting_wide] = np.frombuffer(
+        b"".join(b for b, w in zip(blobs, flags, strict=True) if w), "<u2"
+    )
+    tfs[~posting_wide] = np.frombuffer(
+        b"".join(b for b, w in zip(blobs, flags, strict=True) if not w), "u1"
+    )
     return tfs
 
 
@@ -135,16 +142,16 @@ def recode_two_byte_tfs(conn: Connection, words_per_pass: int = 20_000) -> None:
             update(postings).where(
                 postings.c.word_id == bindparam("w"), postings.c.segment_id == bindparam("s")
             ),
-            [{"w": r[0], "s": r[1], "tfs": blob} for r, blob in zip(rows, blobs)],
+            [{"w": r[0], "s": r[1], "tfs": blob} for r, blob in zip(rows, blobs, strict=True)],
         )
 
 
 def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> None:
     """Insert one segment (the output of `group_postings`)."""
     pk_bytes, tf_blobs = lists.pks.astype("<i4").tobytes(), encode_tfs(lists.tfs, lists.offsets)
-    # Python ints for the slicing: numpy scalars cost several times more per row.
+    # Python ints for the slicing: numpy scalars cost more per row.
     words, bounds = lists.words.tolist(), lists.offsets.tolist()
-    spans = list(zip(words, bounds[:-1], bounds[1:], tf_blobs))
+    spans = list(zip(words, bounds[:-1], bounds[1:], tf_blobs, strict=True))
     if lists.signatures is None:
         rows = [(w, segment_id, pk_bytes[4 * a : 4 * b], t, None) for w, a, b, t in spans]
     else:
@@ -152,7 +159,7 @@ def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> Non
         sig_bytes = lists.signatures.astype("<u8").tobytes()
         rows = [
             (w, segment_id, pk_bytes[4 * a : 4 * b], t, sig_bytes[8 * c : 8 * e])
-            for (w, a, b, t), c, e in zip(spans, occ[:-1], occ[1:])
+            for (w, a, b, t), c, e in zip(spans, occ[:-1], occ[1:], strict=True)
         ]
     insert_many(conn, postings, rows)
 
@@ -165,12 +172,13 @@ def read_postings(conn: Connection, words: np.ndarray) -> Postings:
     position = {int(w): i for i, w in enumerate(words)}
     rows: list = []
     raw = sqlite_connection(conn)
-    for chunk in _chunks(words):
+    for chunk in in_chunks(words):
         if raw is not None:
             # The DB-API cursor avoids SQLAlchemy's per-row overhead on the hot path.
             marks = ",".join("?" * len(chunk))
             rows += raw.execute(
-                f"SELECT word_id, image_pks, tfs, signatures FROM postings WHERE word_id IN ({marks})",
+                "SELECT word_id, image_pks, tfs, signatures FROM postings "
+                f"WHERE word_id IN ({marks})",
                 chunk,
             ).fetchall()
         else:
@@ -317,10 +325,8 @@ def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple
     ranges, start = [], 0  # `start`: index into `words` of the range's first word
     while start < words.size:
         base = cumulative[start - 1] if start else 0
-        end = int(
-            np.searchsorted(cumulative, base + max_bytes, "right")
-        )  # words fitting the budget
-        end = max(end, start + 1)
+        # The words fitting the budget, at least one.
+        end = max(int(np.searchsorted(cumulative, base + max_bytes, "right")), start + 1)
         end = min(end, int(np.searchsorted(words, words[start] + max_words)))
         ranges.append((int(words[start]), int(words[end - 1]) + 1))
         start = end

@@ -27,7 +27,8 @@ _VARIABLE = re.compile(r"\$\{(\w+):-([^}]*)\}")
 
 
 def _defaults(value: Any) -> Any:
-    """`value` as compose interpolates it with no variable set: each `${NAME:-default}` → default."""
+    """`value` as compose interpolates it with no variable set: each `${NAME:-default}` →
+    default."""
     if isinstance(value, str):
         return _VARIABLE.sub(lambda m: m.group(2), value)
     if isinstance(value, list):

@@ -51,7 +51,10 @@ def test_the_wheel_holds_only_the_viewfinder_namespace(tmp_path: Path) -> None:
 
 
 def test_the_generic_names_are_not_importable_from_outside_the_repository(tmp_path: Path) -> None:
-    probe = "import importlib.util as u; print([n for n in ('service', 'indexer', 'storage') if u.find_spec(n)])"
+    probe = (
+        "import importlib.util as u; "
+        "print([n for n in ('service', 'indexer', 'storage') if u.find_spec(n)])"
+    )
     result = subprocess.run(
         [sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=60
     )

@@ -2,10 +2,10 @@
 
 The index is opened once per process, at start-up (the lifespan), and closed at shutdown;
 one that does not exist yet, or has no vocabulary, is opened as soon as it can be searched
-(`viewfinder.service.api.readiness`): until then `/readyz` and the index's endpoints answer 503.
-Run one process with `viewfinder serve`, or several with
-`uvicorn --factory viewfinder.service.api.app:app_from_environment --workers N`, the settings then coming
-from `VIEWFINDER_*` variables (see `viewfinder.service.api.settings`).
+(`viewfinder.service.api.readiness`): until then `/readyz` and the index's endpoints answer
+503. Run one process with `viewfinder serve`, or several with
+`uvicorn --factory viewfinder.service.api.app:app_from_environment --workers N`, the settings
+then coming from `VIEWFINDER_*` variables (see `viewfinder.service.api.settings`).
 """
 
 from __future__ import annotations

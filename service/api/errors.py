@@ -59,8 +59,8 @@ ErrorBodyResponses: dict[int | str, dict[str, Any]] = _documented(
     (500, "A fault of the server (the message is generic)"),
     (
         503,
-        "The index is read-only (a write), locked by another writer, cannot be reached or is not ready yet "
-        "(no index or no vocabulary: `index_not_ready`); see `Retry-After`",
+        "The index is read-only (a write), locked by another writer, cannot be reached or is not "
+        "ready yet (no index or no vocabulary: `index_not_ready`); see `Retry-After`",
     ),
     (507, "No space left for the index: nothing was written"),
 )

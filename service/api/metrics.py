@@ -44,14 +44,13 @@ from prometheus_client.registry import Collector
 from starlette.types import Message, Receive, Scope, Send
 
 from viewfinder.service.api.asgi import HttpMiddleware
+from viewfinder.service.search.query import STAGES
 
 PREFIX = "viewfinder_"
 METRICS_PATH = "/metrics"
 SEARCH_ROUTE = "/v1/search"
 #: Environment variable of prometheus-client's multiprocess mode (a folder shared by workers).
 MULTIPROCESS_ENV = "PROMETHEUS_MULTIPROC_DIR"
-#: Search stages reported in `timing_ms`, in order.
-SEARCH_STAGES = ("decode_extract", "quantize", "rank", "verify", "expand", "total")
 #: Bucket bounds of the request and stage histograms, seconds (1 ms to 30 s).
 LATENCY_BUCKETS = (
     0.001,
@@ -140,7 +139,7 @@ def record(route: str, method: str, status: int, seconds: float, body: bytes | N
     elif route == SEARCH_ROUTE and isinstance(payload, dict):
         timing = payload.get("timing_ms")
         if isinstance(timing, dict):
-            for stage in SEARCH_STAGES:
+            for stage in STAGES:
                 value = timing.get(stage)
                 if isinstance(value, (int, float)):
                     SEARCH_STAGE_SECONDS.labels(stage).observe(float(value) / 1e3)

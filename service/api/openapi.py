@@ -56,8 +56,9 @@ _ASSETS = {
     "swagger-ui.css": "text/css; charset=utf-8",
 }
 _FAVICON = (
-    "data:image/svg+xml,%3Csvg xmlns='http://www.w3.org/2000/svg' viewBox='0 0 16 16'%3E%3Crect x='1.5' "
-    "y='1.5' width='13' height='13' rx='2' fill='none' stroke='%23e8553d' stroke-width='2'/%3E%3C/svg%3E"
+    "data:image/svg+xml,%3Csvg xmlns='http://www.w3.org/2000/svg' viewBox='0 0 16 16'%3E"
+    "%3Crect x='1.5' y='1.5' width='13' height='13' rx='2' fill='none' stroke='%23e8553d' "
+    "stroke-width='2'/%3E%3C/svg%3E"
 )
 
 
@@ -89,7 +90,7 @@ def true_document(
     """`schema`, FastAPI's document of `app`, with what the routes cannot state (see the
     module's docstring)."""
     schema = document_access(copy.deepcopy(schema), app, policy)
-    for path, operations in schema.get("paths", {}).items():
+    for operations in schema.get("paths", {}).values():
         for operation in operations.values():
             for parameter in _parameters(operation, "image_id"):
                 said = parameter.get("description") if parameter.get("in") == "query" else None
@@ -101,9 +102,8 @@ def true_document(
                 parameter["description"] = (
                     f"{parameter.get('description', '')} {METADATA_RULES}".strip()
                 )
-                parameter["schema"].update(
-                    contentMediaType="application/json"
-                )  # its length: the route's
+                # Its maximum length: the route's.
+                parameter["schema"].update(contentMediaType="application/json")
             for parameter in _parameters(operation, "top_k"):
                 parameter["schema"]["maximum"] = settings.max_top_k
             form = _form_properties(schema, operation)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import threading
 import uuid
-from dataclasses import replace
 from datetime import timezone
 from typing import Annotated, Any
 from urllib.parse import quote
@@ -33,9 +32,7 @@ from viewfinder.service.api.errors import (
 )
 from viewfinder.service.api.schemas import (
     MAX_LIMIT,
-    MAX_MIN_INLIERS,
     MAX_OFFSET,
-    MAX_TOP_K,
     AddedImage,
     ErrorBody,
     ImageInfo,
@@ -46,6 +43,7 @@ from viewfinder.service.api.schemas import (
     metadata_serialisation_problem,
     search_response,
 )
+from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.api.uploads import ReceivedImage, media_type, receive_image
 from viewfinder.service.search.metadata_filter import (
@@ -54,9 +52,8 @@ from viewfinder.service.search.metadata_filter import (
     MetadataFilter,
     parse_filter,
 )
-from viewfinder.service.search.query import MatchingMode, SearchOptions, VerifyMode
+from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
-from viewfinder.service.search.scoring import RankingMode
 from viewfinder.service.search.visual_index import NoFeaturesError, VisualIndex
 from viewfinder.storage.catalogue import (
     ImageRecord,
@@ -171,8 +168,9 @@ def image_request_body(fields: dict[str, dict[str, Any]], required: bool = True)
                 "image/*": raw,
                 "application/octet-stream": raw,
             },
-            "description": "The image as the `file` field of a form, or as the whole body (`Content-Type: image/…` "
-            "or `application/octet-stream`); any other Content-Type is refused with 415.",
+            "description": "The image as the `file` field of a form, or as the whole body "
+            "(`Content-Type: image/…` or `application/octet-stream`); any other Content-Type "
+            "is refused with 415.",
         }
     }
 
@@ -410,13 +408,7 @@ async def search_image(request: Request) -> ReceivedImage | None:
 def search(
     request: Request,
     upload: Annotated[ReceivedImage | None, Depends(search_image)],
-    top_k: Annotated[
-        int,
-        Query(ge=1, le=MAX_TOP_K, description="Hits returned (at most the server's `max_top_k`)."),
-    ] = _S.top_k,
-    verify: Annotated[
-        VerifyMode, Query(description="Spatial verification of the shortlist.")
-    ] = _S.verify,
+    params: Annotated[SearchParams, Query()],
     roi: Annotated[
         str | None,
         Query(
@@ -425,24 +417,6 @@ def search(
             examples=["0,0,640,480"],
         ),
     ] = None,
-    min_inliers: Annotated[
-        int, Query(ge=4, le=MAX_MIN_INLIERS, description="Inliers a verified hit needs.")
-    ] = _S.min_inliers,
-    matching: Annotated[
-        MatchingMode,
-        Query(
-            description="How tentative matches are formed: nearest-neighbour "
-            "descriptor codes (when the index keeps them) or shared "
-            "visual words."
-        ),
-    ] = _S.matching,
-    ranking: Annotated[
-        RankingMode,
-        Query(
-            description="Bag-of-words ranking: Hamming embedding (when the index's postings "
-            "carry signatures) or plain tf-idf."
-        ),
-    ] = _S.scoring.ranking,
     image_id: Annotated[
         str | None,
         Query(
@@ -454,18 +428,6 @@ def search(
     exclude_self: Annotated[
         bool, Query(description="With `image_id`: leave the image itself out of the results.")
     ] = True,
-    verified_only: Annotated[
-        bool,
-        Query(description="Only hits confirmed by spatial verification (none with `verify=none`)."),
-    ] = False,
-    expand: Annotated[
-        bool,
-        Query(
-            description="Query expansion: rank again with the features of the best "
-            "verified hits added, and verify the new candidates (no effect "
-            "with `verify=none`)."
-        ),
-    ] = _S.expand,
     filters: Annotated[
         list[str] | None,
         Query(
@@ -486,19 +448,11 @@ def search(
     `application/octet-stream`); or, with `image_id` and no body, the query is an image of
     the collection."""
     settings = _settings(request)
-    if top_k > settings.max_top_k:
+    if params.top_k > settings.max_top_k:
         raise ApiError(422, "invalid_request", f"top_k must be at most {settings.max_top_k}")
     region = query_region(roi)
-    options = SearchOptions(
-        top_k=top_k,
-        verify=verify,
-        matching=matching,
-        shortlist=max(settings.shortlist, top_k),
-        scoring=_S.scoring.with_ranking(ranking),
-        verification=replace(_S.verification, min_inliers=min_inliers),
-        metadata_filter=parse_filters(filters),
-        verified_only=verified_only,
-        expand=expand,
+    options = params.options(
+        shortlist=max(settings.shortlist, params.top_k), metadata_filter=parse_filters(filters)
     )
     if image_id is not None:
         if upload is not None:

@@ -96,7 +96,8 @@ class SearchHit(BaseModel):
         "null when the hit was not verified."
     )
     polygon: list[list[float]] | None = Field(
-        description="The database image's outline (4 corners, (x, y)) in query pixels; null when unverified."
+        description="The database image's outline (4 corners, (x, y)) in query pixels; "
+        "null when unverified."
     )
     metadata: dict[str, Any]
     width: int = Field(description="Width of the database image, px.")
@@ -161,7 +162,8 @@ class Stats(BaseModel):
     )
     generation: int = Field(description="Counter that changes with every committed write.")
     prepared_generation: int | None = Field(
-        description="Write generation of the last `prepare` (which froze the weighting); null before the first."
+        description="Write generation of the last `prepare` (which froze the weighting); "
+        "null before the first."
     )
     added_since_prepare: int = Field(
         description="Images added (replacements included) since the last prepare."

@@ -20,7 +20,8 @@ def describe_index(description: dict[str, Any]) -> str:
     """One line from `IndexStore.describe()`: where the index is, what it holds, its size."""
     return (
         f"{description['url']}: {plural(description['images'], 'image')}, "
-        f"{plural(description['features'], 'feature')}, {plural(description['segments'], 'posting segment')}, "
+        f"{plural(description['features'], 'feature')}, "
+        f"{plural(description['segments'], 'posting segment')}, "
         f"{megabytes(description['bytes'])}"
     )
 

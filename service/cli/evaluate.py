@@ -9,6 +9,7 @@ from pathlib import Path
 
 import typer
 
+from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.cli.options import QuietOption, reported_errors
 from viewfinder.service.cli.query import (
     MatchingOption,
@@ -17,14 +18,14 @@ from viewfinder.service.cli.query import (
     RankingOption,
     ShortlistOption,
     VerifyOption,
-    search_options,
 )
 from viewfinder.service.evaluation.ranking_benchmark import (
     RankingBenchmarkOptions,
     run_ranking_benchmark,
 )
-from viewfinder.service.search.query import MatchingMode, SearchOptions, VerifyMode
+from viewfinder.service.search.query import MatchingMode, SearchOptions
 from viewfinder.service.search.scoring import Norm, RankingMode
+from viewfinder.service.search.verification import VerifyMode
 
 _S = SearchOptions()
 
@@ -61,8 +62,9 @@ def eval_command(
         None,
         "--index",
         "-i",
-        help="Build and query this index instead of WORKDIR/index.sqlite: a SQLite file or a SQLAlchemy URL "
-        "(postgresql+psycopg://user:password@host/db). It must be empty or hold these benchmarks only.",
+        help="Build and query this index instead of WORKDIR/index.sqlite: a SQLite file or a "
+        "SQLAlchemy URL (postgresql+psycopg://user:password@host/db). It must be empty or hold "
+        "these benchmarks only.",
     ),
     verify: VerifyMode = VerifyOption,
     shortlist: int = ShortlistOption,
@@ -79,8 +81,9 @@ def eval_command(
         None,
         "--ranking-length",
         min=1,
-        help="Images ranked per query (default: the whole collection, verified hits first by inliers, then every "
-        "other image by bag-of-words score). mAP_at_100 in the report is the mAP of the rankings cut at 100.",
+        help="Images ranked per query (default: the whole collection, verified hits first by "
+        "inliers, then every other image by bag-of-words score). mAP_at_100 in the report is the "
+        "mAP of the rankings cut at 100.",
     ),
     report: Path | None = typer.Option(None, help="Write the JSON report here."),
     rankings: Path | None = typer.Option(None, help="Write the verified rankings (TSV) here."),
@@ -94,7 +97,8 @@ def eval_command(
     output_format: ReportFormat = typer.Option(
         ReportFormat.JSON,
         "--format",
-        help="stdout: json (the report; the summary table goes to stderr unless -q) or table (the summary only).",
+        help="stdout: json (the report; the summary table goes to stderr unless -q) or table "
+        "(the summary only).",
     ),
     quiet: bool = QuietOption,
 ) -> None:
@@ -108,9 +112,14 @@ def eval_command(
     from viewfinder.service.evaluation.report_table import eval_header, format_table
 
     options = EvaluationOptions(
-        search=search_options(
-            RANKING_LENGTH, verify, shortlist, min_inliers, matching, norm, ranking, expand
-        ),
+        search=SearchParams(
+            top_k=RANKING_LENGTH,
+            verify=verify,
+            min_inliers=min_inliers,
+            matching=matching,
+            ranking=ranking,
+            expand=expand,
+        ).options(shortlist, norm),
         ranking_length=ranking_length,
     )
     with reported_errors():
@@ -253,23 +262,15 @@ def bench_scale(
     from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, write_report
     from viewfinder.service.evaluation.scale_benchmark import (
         ScaleBenchmarkOptions,
-        format_summary,
         run_scale_benchmark,
     )
+    from viewfinder.service.evaluation.scale_report import format_summary
 
     options = ScaleBenchmarkOptions(
         num_distractors=distractors,
         seed=seed,
         search=with_max_postings(
-            search_options(
-                RANKING_LENGTH,
-                verify,
-                _S.shortlist,
-                _S.min_inliers,
-                _S.matching,
-                _S.scoring.norm,
-                ranking,
-            ),
+            SearchParams(top_k=RANKING_LENGTH, verify=verify, ranking=ranking).options(),
             max_postings,
         ),
         build=BuildOptions(workers=workers),

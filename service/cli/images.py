@@ -64,7 +64,7 @@ def add(
     failures = 0
     with reported_errors():
         with VisualIndex.open(index) as visual_index:
-            for path, new_id in zip(files, ids):
+            for path, new_id in zip(files, ids, strict=True):
                 try:
                     outcome = visual_index.add(
                         new_id, path.read_bytes(), meta, source_path=str(path)

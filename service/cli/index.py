@@ -10,12 +10,13 @@ from pathlib import Path
 
 import typer
 
-from viewfinder.indexer.build import BuildOptions, find_images, train_index
+from viewfinder.indexer.build import BuildOptions, train_index
 from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
 from viewfinder.indexer.features import FeatureOptions
+from viewfinder.indexer.image_files import find_images
 from viewfinder.indexer.indexing import IndexingOptions
-from viewfinder.indexer.vocabulary import VocabularyOptions
+from viewfinder.indexer.vocabulary import KMeansEngine, VocabularyOptions
 from viewfinder.service.cli.build_failures import load_failed, update_failed
 from viewfinder.service.cli.display import describe_index, describe_stats, megabytes, plural
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
@@ -33,11 +34,9 @@ class VocabularySize(str, Enum):
     MAX = "max"  # always --depth levels (at most branching^depth leaves)
 
 
-class KMeansEngine(str, Enum):
-    """`VocabularyOptions.kmeans`."""
-
-    SKLEARN = "sklearn"
-    FAISS = "faiss"
+_D = BuildOptions()
+#: The default of --vocabulary-size, from `VocabularyOptions`.
+_DEFAULT_SIZE = VocabularySize(_D.vocabulary.sizing)
 
 
 def build_options(
@@ -49,11 +48,12 @@ def build_options(
     batch_size: int,
     seed: int,
     code_dims: int,
-    vocabulary_size: VocabularySize = VocabularySize(VocabularyOptions().sizing),
-    kmeans: KMeansEngine = KMeansEngine(VocabularyOptions().kmeans),
-    cluster: str = BuildOptions().cluster,
+    vocabulary_size: VocabularySize = _DEFAULT_SIZE,
+    kmeans: KMeansEngine = _D.vocabulary.kmeans,
+    cluster: str = _D.cluster,
 ) -> BuildOptions:
-    """Map command-line flags onto the options dataclasses (defaults live there)."""
+    """Map command-line flags onto the options dataclasses (defaults live there; `kmeans`
+    is the engine enum of `VocabularyOptions`, which also checks a plain string)."""
     return BuildOptions(
         batch_size=batch_size,
         workers=workers,
@@ -64,7 +64,7 @@ def build_options(
             depth=depth,
             seed=seed,
             sizing=VocabularySize(vocabulary_size).value,
-            kmeans=KMeansEngine(kmeans).value,
+            kmeans=kmeans,
         ),
         indexing=IndexingOptions(
             features=FeatureOptions(
@@ -74,7 +74,6 @@ def build_options(
     )
 
 
-_D = BuildOptions()
 # Flags shared by `build` and `train` (typer option declarations can be reused).
 BranchingOption = typer.Option(_D.vocabulary.branching, help="Vocabulary tree branching k.")
 DepthOption = typer.Option(
@@ -84,9 +83,9 @@ DepthOption = typer.Option(
 VocabularySizeOption = typer.Option(
     _D.vocabulary.sizing,
     "--vocabulary-size",
-    help="auto: the smallest depth (at most --depth) whose branching^depth leaves are at least a quarter "
-    "of the training descriptors (with branching 10: 4 levels for 38 520 descriptors, 6 from 400 000); "
-    "max: always --depth levels.",
+    help="auto: the smallest depth (at most --depth) whose branching^depth leaves are at least "
+    "a quarter of the training descriptors (with branching 10: 4 levels for 38 520 "
+    "descriptors, 6 from 400 000); max: always --depth levels.",
 )
 KMeansOption = typer.Option(
     _D.vocabulary.kmeans,
@@ -250,7 +249,8 @@ def build(
     if held:
         typer.echo(
             f"not retried: {plural(len(held), 'image')} that failed in an earlier build "
-            f"(listed by `viewfinder stats --failed --index {index}`; retry them with --retry-failed)"
+            f"(listed by `viewfinder stats --failed --index {index}`; "
+            "retry them with --retry-failed)"
         )
     typer.echo(f"index: {describe_index(description)}")
 

@@ -32,15 +32,14 @@ def reported_errors(*kinds: type[Exception]) -> Iterator[None]:
         yield
     except (typer.Exit, click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
         raise  # `fail`, usage errors: already said (the Exit and Abort classes are RuntimeErrors)
-    except kinds or EXPECTED_ERRORS as exc:
+    except tuple(kinds or EXPECTED_ERRORS) as exc:
         fail(exc)
     except Exception as exc:
         fault = storage_fault(exc)
         if fault is None:
             raise
-        fail(
-            f"the index {_FAULT_WORDS[fault.kind]} ({fault.detail.splitlines()[0] if fault.detail else fault.kind.value})"
-        )
+        detail = fault.detail.splitlines()[0] if fault.detail else fault.kind.value
+        fail(f"the index {_FAULT_WORDS[fault.kind]} ({detail})")
 
 
 #: How a command's failure names each storage fault.

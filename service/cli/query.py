@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -19,60 +19,27 @@ from typing import Any
 import typer
 from tqdm import tqdm
 
-from viewfinder.indexer.build import find_images
+from viewfinder.indexer.image_files import find_images
+from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
-from viewfinder.service.search.query import MatchingMode, SearchOptions, SearchResult, VerifyMode
+from viewfinder.service.search.query import MatchingMode, SearchOptions, SearchResult
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
 from viewfinder.service.search.scoring import Norm, RankingMode
+from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 
 app = typer.Typer()
 
 _S = SearchOptions()
-# Flags shared by `query` and `eval`.
-VerifyOption = typer.Option(_S.verify, help="Spatial verification of the shortlist.")
+_P = SearchParams()
+# Flags shared by `query` and `eval`; their defaults and help are the HTTP API's.
+VerifyOption = typer.Option(_P.verify, help=SearchParams.help("verify"))
 ShortlistOption = typer.Option(_S.shortlist, min=1, help="Bag-of-words candidates verified.")
-MinInliersOption = typer.Option(_S.min_inliers, min=4, help="Inliers a verified hit needs.")
-MatchingOption = typer.Option(
-    _S.matching,
-    help="Tentative matches: descriptor codes (when the index keeps them) or shared visual words.",
-)
+MinInliersOption = typer.Option(_P.min_inliers, min=4, help=SearchParams.help("min_inliers"))
+MatchingOption = typer.Option(_P.matching, help=SearchParams.help("matching"))
 NormOption = typer.Option(_S.scoring.norm, help="Bag-of-words norm.")
-RankingOption = typer.Option(
-    _S.scoring.ranking,
-    "--ranking",
-    help="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
-    "signatures; l2 norm only) or plain tf-idf.",
-)
-
-ExpandOption = typer.Option(
-    _S.expand,
-    "--expand",
-    help="Query expansion: rank again with the features of the best verified hits "
-    "added, and verify the new candidates (needs --verify ransac or hough).",
-)
-
-
-def search_options(
-    top_k: int,
-    verify: VerifyMode,
-    shortlist: int,
-    min_inliers: int,
-    matching: MatchingMode,
-    norm: Norm,
-    ranking: RankingMode | None = None,
-    expand: bool = _S.expand,
-) -> SearchOptions:
-    """Map the search flags onto `SearchOptions` (defaults live there)."""
-    return SearchOptions(
-        top_k=top_k,
-        verify=verify,
-        shortlist=shortlist,
-        matching=matching,
-        scoring=replace(_S.scoring.with_ranking(ranking or _S.scoring.ranking), norm=norm),
-        verification=replace(_S.verification, min_inliers=min_inliers),
-        expand=expand,
-    )
+RankingOption = typer.Option(_P.ranking, "--ranking", help=SearchParams.help("ranking"))
+ExpandOption = typer.Option(_P.expand, "--expand", help=SearchParams.help("expand"))
 
 
 def _roi(value: str | None) -> Roi | None:
@@ -216,9 +183,7 @@ def query(
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
     expand: bool = ExpandOption,
-    roi: str | None = typer.Option(
-        None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."
-    ),
+    roi: str | None = typer.Option(None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."),
     as_json: bool = typer.Option(
         False,
         "--json",
@@ -239,7 +204,15 @@ def query(
     if as_json and as_tsv:
         raise typer.BadParameter("choose one of --json and --tsv")
     output = OutputFormat.JSON if as_json else OutputFormat.TSV if as_tsv else OutputFormat.TABLE
-    options = search_options(top_k, verify, shortlist, min_inliers, matching, norm, ranking, expand)
+    params = SearchParams(
+        top_k=top_k,
+        verify=verify,
+        min_inliers=min_inliers,
+        matching=matching,
+        ranking=ranking,
+        expand=expand,
+    )
+    options = params.options(shortlist, norm)
     with reported_errors():
         paths = list(images or []) + (read_list(list_file) if list_file is not None else [])
         if not paths:

@@ -9,7 +9,8 @@ from typing import Any
 
 import typer
 
-from viewfinder.indexer.build import BuildOptions, find_images
+from viewfinder.indexer.build import BuildOptions
+from viewfinder.indexer.image_files import find_images
 from viewfinder.indexer.vocabulary import VocabularyOptions
 from viewfinder.service.api.readiness import default_build_command, try_open
 from viewfinder.service.api.settings import ENV_PREFIX, Settings

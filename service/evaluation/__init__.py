@@ -1,1 +1,4 @@
-"""Offline measurement: benchmarks, metrics, the eval job, plots, the speed benchmark, the demo collection."""
+"""Offline measurement.
+
+Benchmarks, metrics, the eval job, plots, the speed benchmark, the demo collection.
+"""

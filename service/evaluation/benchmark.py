@@ -1,10 +1,10 @@
-"""Retrieval benchmarks: loading and validating a ``benchmark.json``.
+"""Retrieval benchmarks: loading and validating a `benchmark.json`.
 
-A benchmark is a folder of images plus a ``benchmark.json`` that names the database images,
+A benchmark is a folder of images plus a `benchmark.json` that names the database images,
 the queries with their ground truth (relevant and junk images, optional query region) and,
 optionally, ground-truth homographies between image pairs. Every image path inside the file
-is relative to that folder and stays relative here; :meth:`Benchmark.image_path` turns one
-into a file path and :meth:`Benchmark.qualify` into the ``<folder>/<path>`` name that keeps
+is relative to that folder and stays relative here; `Benchmark.image_path` turns one
+into a file path and `Benchmark.qualify` into the `<folder>/<path>` name that keeps
 images of several benchmarks indexed together apart.
 
 File format::
@@ -18,11 +18,11 @@ File format::
       "homographies": [{"src": "graf/img1.png", "dst": "graf/img3.png", "H": [[...], [...], [...]]}]
     }
 
-``junk`` and ``roi`` may be omitted (no junk, whole image); ``homographies`` may be omitted.
+`junk` and `roi` may be omitted (no junk, whole image); `homographies` may be omitted.
 Junk follows the Oxford Buildings protocol (Philbin et al., "Object retrieval with large
 vocabularies and fast spatial matching", CVPR 2007): such images are dropped from a ranking
-before it is scored. ``H`` maps pixel ``(x, y, 1)`` of ``src`` to ``dst``
-(``x_dst ~ H @ x_src``), coordinates ``(x, y)`` as in OpenCV.
+before it is scored. `H` maps pixel `(x, y, 1)` of `src` to `dst`
+(`x_dst ~ H @ x_src`), coordinates `(x, y)` as in OpenCV.
 """
 
 from __future__ import annotations
@@ -54,7 +54,9 @@ ROI_SEPARATOR = "#roi"
 
 
 class BenchmarkFormatError(ValueError):
-    """A ``benchmark.json`` that cannot be read or breaks the format; names the file and the problem."""
+    """A `benchmark.json` that cannot be read or breaks the format.
+
+    The message names the file and the problem."""
 
     def __init__(self, path: Path, problem: str) -> None:
         super().__init__(f"{path}: {problem}")
@@ -76,7 +78,9 @@ class BenchmarkQuery:
 
 @dataclass(frozen=True, eq=False)
 class HomographyPair:
-    """A ground-truth homography ``H`` (3, 3) float64 with ``x_dst ~ H @ x_src``; read-only array."""
+    """A ground-truth homography `H` (3, 3) float64 with `x_dst ~ H @ x_src`.
+
+    `H` is a read-only array."""
 
     src: str  # image path whose pixels H maps
     dst: str  # image path H maps into
@@ -97,7 +101,7 @@ class HomographyPair:
 
 @dataclass(frozen=True)
 class Benchmark:
-    """A loaded benchmark; all image paths are relative to ``root``."""
+    """A loaded benchmark; all image paths are relative to `root`."""
 
     name: str  # the benchmark's own name from the file
     root: Path  # absolute folder holding benchmark.json and the images
@@ -108,7 +112,7 @@ class Benchmark:
 
     @property
     def folder_name(self) -> str:
-        """The folder's name, the prefix of qualified image names ``<folder>/<path>``."""
+        """The folder's name, the prefix of qualified image names `<folder>/<path>`."""
         return self.root.name
 
     def image_path(self, path: str) -> Path:
@@ -116,31 +120,30 @@ class Benchmark:
         return self.root / path
 
     def qualify(self, path: str) -> str:
-        """The name ``<folder>/<path>`` that is unique across benchmarks indexed together."""
+        """The name `<folder>/<path>` that is unique across benchmarks indexed together."""
         return f"{self.folder_name}/{path}"
 
     def query_name(self, index: int) -> str:
-        """The qualified name of ``queries[index]``.
+        """The qualified name of `queries[index]`.
 
-        ``<folder>/<path>`` for a whole-image query and ``<folder>/<path>#roi<index>`` for a
-        query with a region, ``index`` being the query's 0-based position in ``queries``.
+        `<folder>/<path>` for a whole-image query and `<folder>/<path>#roi<index>` for a
+        query with a region, `index` being the query's 0-based position in `queries`.
         """
         query = self.queries[index]
         name = self.qualify(query.image)
         return name if query.roi is None else f"{name}{ROI_SEPARATOR}{index}"
 
     def query_names(self) -> tuple[str, ...]:
-        """:meth:`query_name` of every query, in order."""
+        """`query_name` of every query, in order."""
         return tuple(self.query_name(i) for i in range(len(self.queries)))
 
 
 def load_benchmark(path: Path) -> Benchmark:
-    """Read and validate a benchmark from its ``benchmark.json`` or from the folder holding it.
+    """Read and validate a benchmark from its `benchmark.json` or from the folder holding it.
 
-    Raises:
-        BenchmarkFormatError: the file is missing, is not JSON, lacks a required key, has a
-            value of the wrong type, names a relevant or junk image outside the database, a
-            bad ``roi`` or an ``H`` that is not a finite (3, 3) matrix.
+    Raises `BenchmarkFormatError` when the file is missing, is not JSON, lacks a required
+    key, has a value of the wrong type, names a relevant or junk image outside the database,
+    a bad `roi` or an `H` that is not a finite (3, 3) matrix.
     """
     path = Path(path)
     file = path / BENCHMARK_FILENAME if path.is_dir() else path
@@ -156,12 +159,10 @@ def load_benchmark(path: Path) -> Benchmark:
 
 
 def parse_benchmark(raw: Any, root: Path, source: Path | None = None) -> Benchmark:
-    """Validate the decoded JSON of a benchmark whose images live under ``root``.
+    """Validate the decoded JSON of a benchmark whose images live under `root`.
 
-    ``source`` names the file in error messages (``root / benchmark.json`` if omitted).
-
-    Raises:
-        BenchmarkFormatError: as :func:`load_benchmark`.
+    `source` names the file in error messages (`root / benchmark.json` if omitted). Raises
+    `BenchmarkFormatError` as `load_benchmark` does.
     """
     try:
         data = _BenchmarkFile.model_validate(raw)
@@ -183,12 +184,14 @@ def parse_benchmark(raw: Any, root: Path, source: Path | None = None) -> Benchma
 
 
 def _where(loc: Sequence[str | int]) -> str:
-    """A location as written in messages: ``("queries", 3, "relevant")`` → ``queries[3].relevant``."""
+    """A location as written in messages.
+
+    `("queries", 3, "relevant")` → `queries[3].relevant`."""
     return "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in loc).lstrip(".")
 
 
 def _problem(error: ValidationError) -> str:
-    """The first error of ``error`` as ``<location>: <what is wrong>``."""
+    """The first error of `error` as `<location>: <what is wrong>`."""
     first = error.errors(include_url=False)[0]
     loc, kind = first["loc"], first["type"]
     if kind == "missing":
@@ -221,12 +224,13 @@ _Row = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 
 
 class _Model(BaseModel):
-    # JSON types only: no "1" for 1, no 1 for true, no booleans for numbers. Unknown keys are ignored.
+    # JSON types only: no "1" for 1, no 1 for true, no booleans for numbers. Unknown keys are
+    # ignored.
     model_config = ConfigDict(strict=True, frozen=True)
 
 
 class _Query(_Model):
-    """One entry of ``queries``."""
+    """One entry of `queries`."""
 
     image: _ImagePath
     relevant: list[_ImagePath] = Field(min_length=1)
@@ -255,7 +259,7 @@ class _Query(_Model):
 
 
 class _Homography(_Model):
-    """One entry of ``homographies``."""
+    """One entry of `homographies`."""
 
     src: _ImagePath
     dst: _ImagePath
@@ -293,7 +297,8 @@ class _BenchmarkFile(_Model):
         for i, query in enumerate(self.queries):
             if self.queries_in_database and query.image not in database:
                 raise ValueError(
-                    f"queries[{i}].image: {query.image!r} is not in 'database' although 'queries_in_database' is true"
+                    f"queries[{i}].image: {query.image!r} is not in 'database' although "
+                    "'queries_in_database' is true"
                 )
             for field, images in (("relevant", query.relevant), ("junk", query.junk)):
                 outside = [image for image in images if image not in database]

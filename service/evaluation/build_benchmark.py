@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from viewfinder.indexer.build import BuildOptions, extract_many, find_images
+from viewfinder.indexer.build import BuildOptions, extract_many
+from viewfinder.indexer.image_files import find_images
 from viewfinder.service.search.visual_index import VisualIndex
 
 

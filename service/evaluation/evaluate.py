@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from viewfinder.indexer.build import BuildOptions, extract_many, load_features, save_features
+from viewfinder.indexer.build import BuildOptions, extract_many
 from viewfinder.indexer.features import Features
+from viewfinder.indexer.image_files import load_features, save_features
 from viewfinder.indexer.indexing import IndexingOptions
 from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.vocabulary import VocabularyTree
@@ -33,17 +34,15 @@ from viewfinder.service.evaluation.metrics import (
     summarise_homographies,
 )
 from viewfinder.service.evaluation.pr_plot import PrCurve, plot_curves
-from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.query import OPTIONAL_STAGES, STAGES, SearchOptions
 from viewfinder.service.search.scoring import Norm
+from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 
 #: Length of the rankings of `viewfinder bench scale` and of `eval --ranking-length`'s
 #: earlier default; `eval` now ranks the whole collection and also reports its metrics
 #: on the rankings cut at this length (`mAP_at_100`).
 RANKING_LENGTH = 100
-STAGES = ("decode_extract", "quantize", "rank", "verify", "total")
-#: Stages a query runs only with some options (`expand`).
-OPTIONAL_STAGES = ("expand",)
 
 
 @dataclass(frozen=True)
@@ -102,7 +101,7 @@ def query_features(
             wanted[b.qualify(q.image)] = b.image_path(q.image)
     out: dict[str, tuple[Features, float]] = {}
     missing = []
-    for name, path in wanted.items():
+    for name in wanted:
         cache = _cache_path(workdir, name)
         if cache.exists():
             features, extra = load_features(cache)
@@ -169,7 +168,9 @@ def homography_errors(benchmark: Benchmark, outcomes: list[QueryOutcome]) -> lis
     """Corner error of each ground-truth pair, from the verified hit of `src` in the
     results of the query `dst` (inf when `src` was not verified)."""
     by_image = {
-        benchmark.qualify(q.image): o for q, o in zip(benchmark.queries, outcomes) if q.roi is None
+        benchmark.qualify(q.image): o
+        for q, o in zip(benchmark.queries, outcomes, strict=True)
+        if q.roi is None
     }
     errors = []
     for pair in benchmark.homographies:
@@ -187,7 +188,7 @@ def query_average_precisions(
     """Average precision of each query's ranking in `mode` ("bow" or "verified"), in query order,
     scored as the report's mAP is."""
     out = []
-    for q, outcome in zip(benchmark.queries, outcomes):
+    for q, outcome in zip(benchmark.queries, outcomes, strict=True):
         exclude = (benchmark.qualify(q.image),) if benchmark.queries_in_database else ()
         out.append(
             average_precision(
@@ -210,7 +211,7 @@ def is_ukbench_style(benchmark: Benchmark) -> bool:
 
 def stage_percentiles(rows: list[QueryOutcome]) -> dict[str, dict[str, float]]:
     """p50 and p95 of each stage of the verified searches `rows`, optional stages when run."""
-    stages = STAGES + tuple(s for s in OPTIONAL_STAGES if any(s in o.timing_ms for o in rows))
+    stages = [s for s in STAGES if s not in OPTIONAL_STAGES or any(s in o.timing_ms for o in rows)]
     return {stage: percentiles([o.timing_ms.get(stage, 0.0) for o in rows]) for stage in stages}
 
 
@@ -384,7 +385,7 @@ def benchmark_figures(
 
 def _mean_curve(b: Benchmark, rankings: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
     per_query = []
-    for q, ranking in zip(b.queries, rankings):
+    for q, ranking in zip(b.queries, rankings, strict=True):
         exclude = (b.qualify(q.image),) if b.queries_in_database else ()
         per_query.append(
             precision_recall_curve(
@@ -399,7 +400,7 @@ def write_rankings(path: Path, outcomes: list[QueryOutcome]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", encoding="utf-8") as f:
         for o in outcomes:
-            for rank, (image, score) in enumerate(zip(o.verified, o.scores), start=1):
+            for rank, (image, score) in enumerate(zip(o.verified, o.scores, strict=True), start=1):
                 f.write(f"{o.name}\t{rank}\t{image}\t{score:.6f}\n")
 
 

@@ -37,9 +37,11 @@ ROI_COLOUR = "#f0b400"
 
 _CSS = """
 body { font: 14px/1.4 system-ui, sans-serif; margin: 24px; color: #222; max-width: 1150px; }
-h1 { font-size: 22px; } h2 { font-size: 18px; margin-top: 32px; } h3 { font-size: 15px; margin: 4px 0; }
+h1 { font-size: 22px; } h2 { font-size: 18px; margin-top: 32px; }
+h3 { font-size: 15px; margin: 4px 0; }
 table.figures { border-collapse: collapse; margin: 8px 0 16px; }
-table.figures th, table.figures td { padding: 3px 10px; border-bottom: 1px solid #ddd; text-align: right; }
+table.figures th, table.figures td { padding: 3px 10px; border-bottom: 1px solid #ddd;
+                                     text-align: right; }
 table.figures th:first-child, table.figures td:first-child,
 table.figures th:nth-child(2), table.figures td:nth-child(2) { text-align: left; }
 .settings { color: #555; }
@@ -51,12 +53,15 @@ table.figures th:nth-child(2), table.figures td:nth-child(2) { text-align: left;
 .hits { display: flex; flex-wrap: wrap; gap: 8px; }
 .hit { width: 132px; font-size: 12px; text-align: center; }
 .hit .id, .query .id { word-break: break-all; color: #555; }
-.hit img { max-width: 124px; max-height: 124px; border: 4px solid; display: block; margin: 0 auto 2px; }
-.relevant img { border-color: #1a9850; } .wrong img { border-color: #d73027; } .junk img { border-color: #888; }
+.hit img { max-width: 124px; max-height: 124px; border: 4px solid; display: block;
+           margin: 0 auto 2px; }
+.relevant img { border-color: #1a9850; } .wrong img { border-color: #d73027; }
+.junk img { border-color: #888; }
 .nothumb { width: 124px; height: 80px; border: 4px solid; display: flex; align-items: center;
            justify-content: center; color: #888; margin: 0 auto 2px; }
 .relevant .nothumb { border-color: #1a9850; } .wrong .nothumb { border-color: #d73027; }
-.legend span { display: inline-block; padding: 0 6px; margin-right: 8px; color: #fff; border-radius: 3px; }
+.legend span { display: inline-block; padding: 0 6px; margin-right: 8px; color: #fff;
+                border-radius: 3px; }
 """
 
 
@@ -104,7 +109,7 @@ def worst_queries(
         junk = {benchmark.qualify(j) for j in query.junk}
         own = benchmark.qualify(query.image) if benchmark.queries_in_database else None
         hits = []
-        for image_id, score in zip(outcome.verified, outcome.scores):
+        for image_id, score in zip(outcome.verified, outcome.scores, strict=True):
             if image_id == own:
                 continue
             verdict = (
@@ -202,7 +207,10 @@ def _timings_table(timing_ms: Mapping[str, Mapping[str, float]]) -> str:
         f"<td>{format_number(v.get('p95'), 1)}</td></tr>"
         for stage, v in timing_ms.items()
     )
-    return f'<table class="figures"><tr><th>stage</th><th></th><th>p50 ms</th><th>p95 ms</th></tr>{rows}</table>'
+    return (
+        '<table class="figures"><tr><th>stage</th><th></th><th>p50 ms</th><th>p95 ms</th></tr>'
+        f"{rows}</table>"
+    )
 
 
 def _settings_line(report: Mapping[str, Any]) -> str:
@@ -224,7 +232,8 @@ def _hit_html(hit: ShownHit, thumbnail: Callable[[str], bytes | None], folder: s
         if jpeg
         else '<div class="nothumb">no thumbnail</div>'
     )
-    # A verified hit's score is its inliers plus its bag-of-words score; an unverified one's is below 1.
+    # A verified hit's score is its inliers plus its bag-of-words score; an unverified one's is
+    # below 1.
     how = (
         f"verified · {hit.score:.1f}"
         if hit.polygon is not None
@@ -240,9 +249,11 @@ def _query_html(query: WorstQuery, thumbnail: Callable[[str], bytes | None], fol
     hits = "".join(_hit_html(h, thumbnail, folder) for h in query.hits) or "<p>no hit</p>"
     found = sum(h.verdict == "relevant" for h in query.hits)
     return (
-        f'<div class="query"><figure><img alt="" src="{_data_uri(query_picture(query), "image/jpeg")}">'
-        f"<figcaption><b>AP {query.average_precision:.3f}</b> · {found} of {query.num_relevant} relevant in the "
-        f'top {len(query.hits)}<br><span class="id">{html.escape(_shown_name(query.name, folder))}</span>'
+        '<div class="query"><figure>'
+        f'<img alt="" src="{_data_uri(query_picture(query), "image/jpeg")}">'
+        f"<figcaption><b>AP {query.average_precision:.3f}</b> · {found} of "
+        f"{query.num_relevant} relevant in the top {len(query.hits)}<br>"
+        f'<span class="id">{html.escape(_shown_name(query.name, folder))}</span>'
         "</figcaption></figure>"
         f'<div class="hits">{hits}</div></div>'
     )
@@ -271,14 +282,16 @@ def render_html(
         "<h2>Time per query</h2>",
         _timings_table(report.get("timing_ms", {})),
         "<h2>Precision-recall</h2>",
-        f'<img class="plot" alt="precision-recall curves" src="{_data_uri(plot_png(curves), "image/png")}">',
+        '<img class="plot" alt="precision-recall curves" '
+        f'src="{_data_uri(plot_png(curves), "image/png")}">',
     ]
     for b in benchmarks:
         worst = worst_queries(b, list(outcomes[b.name]), num_worst)
         parts.append(f"<h2>{html.escape(b.name)}: the {len(worst)} worst queries</h2>")
         parts.append(
-            f'<p class="legend">Lowest verified average precision first; top {NUM_HITS} hits, the query '
-            f'itself left out. Frames and outlines: {legend} <span style="background:{ROI_COLOUR}">'
+            f'<p class="legend">Lowest verified average precision first; top {NUM_HITS} hits, '
+            f"the query itself left out. Frames and outlines: {legend} "
+            f'<span style="background:{ROI_COLOUR}">'
             "query region</span></p>"
         )
         parts.extend(_query_html(q, thumbnail, b.folder_name) for q in worst)
@@ -295,7 +308,7 @@ def write_html_report(
     thumbnail: Callable[[str], bytes | None],
     num_worst: int = NUM_WORST,
 ) -> Path:
-    """Write :func:`render_html` to `path` (UTF-8); returns `path`."""
+    """Write `render_html` to `path` (UTF-8); returns `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(

@@ -4,14 +4,14 @@ A *ranking* is a sequence of image names, best first, already truncated to what 
 returned. Ground truth is given as collections of the same names. Two lists adjust a ranking
 before it is scored:
 
-- ``junk``: images that are neither rewarded nor punished; they are removed from the ranking,
+- `junk`: images that are neither rewarded nor punished; they are removed from the ranking,
   as in the Oxford Buildings protocol (Philbin et al., "Object retrieval with large
   vocabularies and fast spatial matching", CVPR 2007).
-- ``exclude``: images removed from the ranking *and* from the relevant set, typically the
+- `exclude`: images removed from the ranking *and* from the relevant set, typically the
   query itself when it is indexed too.
 
-What remains is the *cleaned ranking*; ``R`` is the number of relevant images that are not
-excluded. A ranking listing the same image twice is a caller's error (``ValueError``).
+What remains is the *cleaned ranking*; `R` is the number of relevant images that are not
+excluded. A ranking listing the same image twice is a caller's error (`ValueError`).
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ def _cleaned(
     junk: Iterable[str],
     exclude: Iterable[str],
 ) -> tuple[list[str], frozenset[str]]:
-    """The ranking without junk and excluded images, and the relevant set without excluded ones."""
+    """The ranking without junk and excluded images, and the relevant set without excluded
+    ones."""
     if len(set(ranking)) != len(ranking):
         seen: set[str] = set()
         for name in ranking:
@@ -72,11 +73,10 @@ def average_precision(
     This is the mean of the precision at the rank of each relevant image (Manning, Raghavan
     & Schütze, Introduction to Information Retrieval, 2008, §8.4). It differs slightly from
     the trapezoidal integration of the precision-recall curve done by the Oxford
-    ``compute_ap`` program.
+    `compute_ap` program.
 
-    Raises:
-        ValueError: no relevant image is left after excluding, a ranking lists an image twice,
-            or an image is both relevant and junk.
+    Raises `ValueError` when no relevant image is left after excluding, when a ranking lists
+    an image twice, or when an image is both relevant and junk.
     """
     cleaned, relevant_set = _cleaned(ranking, relevant, junk, exclude)
     if not relevant_set:
@@ -96,9 +96,9 @@ def precision_at_k(
     junk: Iterable[str] = (),
     exclude: Iterable[str] = (),
 ) -> float:
-    """Share of the first ``k`` places of the cleaned ranking holding a relevant image.
+    """Share of the first `k` places of the cleaned ranking holding a relevant image.
 
-    The denominator is ``k`` even when the cleaned ranking is shorter.
+    The denominator is `k` even when the cleaned ranking is shorter.
     """
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
@@ -113,10 +113,9 @@ def recall_at_k(
     junk: Iterable[str] = (),
     exclude: Iterable[str] = (),
 ) -> float:
-    """Share of the ``R`` relevant images found in the first ``k`` places of the cleaned ranking.
+    """Share of the `R` relevant images found in the first `k` places of the cleaned ranking.
 
-    Raises:
-        ValueError: no relevant image is left after excluding, or ``k < 1``.
+    Raises `ValueError` when no relevant image is left after excluding, or when `k < 1`.
     """
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
@@ -134,12 +133,9 @@ def precision_recall_curve(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Precision and recall after each place of the cleaned ranking.
 
-    Returns:
-        ``(precision, recall)``, each (K,) float64 with K the length of the cleaned ranking:
-        ``precision[k-1] = P(k)`` and ``recall[k-1]`` = (relevant among the first k) / R.
-
-    Raises:
-        ValueError: no relevant image is left after excluding.
+    Returns `(precision, recall)`, each `(K,) float64` with `K` the length of the cleaned
+    ranking: `precision[k-1] = P(k)` and `recall[k-1]` = (relevant among the first k) / R.
+    Raises `ValueError` when no relevant image is left after excluding.
     """
     cleaned, relevant_set = _cleaned(ranking, relevant, junk, exclude)
     if not relevant_set:
@@ -155,17 +151,12 @@ def interpolated_precision(
     recall: np.ndarray,
     recall_levels: np.ndarray,
 ) -> np.ndarray:
-    """Interpolated precision p_interp(r) = max { P(k) : recall(k) >= r }, 0 where recall never reaches r.
+    """Interpolated precision p_interp(r) = max { P(k) : recall(k) >= r }, 0 where recall
+    never reaches r.
 
     Manning, Raghavan & Schütze, Introduction to Information Retrieval, 2008, §8.4.
-
-    Args:
-        precision: (K,) float, precision after each place.
-        recall: (K,) float, non-decreasing recall after each place.
-        recall_levels: (L,) float in [0, 1].
-
-    Returns:
-        (L,) float64.
+    `precision` `(K,) float` after each place, `recall` `(K,) float` non-decreasing after
+    each place, `recall_levels` `(L,) float` in [0, 1] → `(L,) float64`.
     """
     precision = np.asarray(precision, dtype=np.float64)
     recall = np.asarray(recall, dtype=np.float64)
@@ -189,12 +180,9 @@ def mean_interpolated_curve(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mean over queries of the interpolated precision at evenly spaced recall levels.
 
-    Args:
-        curves: per-query ``(precision (K,), recall (K,))`` from :func:`precision_recall_curve`.
-        num_levels: number of recall levels from 0 to 1 inclusive.
-
-    Returns:
-        ``(precision (num_levels,), recall (num_levels,))`` float64; zeros if no curve.
+    `curves` holds per-query `(precision (K,), recall (K,))` from `precision_recall_curve`;
+    `num_levels` is the number of recall levels from 0 to 1 inclusive. Returns
+    `(precision (num_levels,), recall (num_levels,))` float64; zeros if no curve.
     """
     levels = np.linspace(0.0, 1.0, num_levels)
     rows = [interpolated_precision(p, r, levels) for p, r in curves]
@@ -206,7 +194,7 @@ def ns_score(ranking: Sequence[str], group: Collection[str]) -> int:
     """Number of the group's images among the first 4 places of the ranking (0 to 4).
 
     The ranking is the one returned for a query that is itself indexed, the query left in,
-    and ``group`` holds the query and the other views of its object: the UKBench score of
+    and `group` holds the query and the other views of its object: the UKBench score of
     Nistér & Stewénius, "Scalable recognition with a vocabulary tree", CVPR 2006.
     """
     group_set = frozenset(group)
@@ -222,17 +210,14 @@ def corner_error(
     """Mean distance in pixels between the src image corners mapped by two homographies.
 
     The corners are the centres of the corner pixels, (0, 0), (w-1, 0), (w-1, h-1) and
-    (0, h-1), each mapped as ``x_dst ~ H @ (x, y, 1)``; the error is the mean of the four
+    (0, h-1), each mapped as `x_dst ~ H @ (x, y, 1)`; the error is the mean of the four
     Euclidean distances (HPatches homography estimation, Balntas et al., CVPR 2017; DeTone
     et al., SuperPoint, CVPRW 2018).
 
-    Args:
-        H_est: (3, 3) estimated dst_from_src, or None when estimation failed.
-        H_true: (3, 3) ground-truth dst_from_src.
-        width, height: src image size in pixels.
-
-    Returns:
-        The error in pixels; ``inf`` when ``H_est`` is None or sends a corner to infinity.
+    `H_est` `(3, 3)` is the estimated dst_from_src, or None when estimation failed; `H_true`
+    `(3, 3)` is the ground-truth dst_from_src; `width` and `height` are the src image's size
+    in pixels. Returns the error in pixels; `inf` when `H_est` is None or sends a corner to
+    infinity.
     """
     if H_est is None:
         return float("inf")
@@ -259,21 +244,17 @@ def summarise(
 ) -> dict[str, Any]:
     """Retrieval metrics of one benchmark, averaged over its queries.
 
-    Args:
-        benchmark: the ground truth.
-        rankings: one ranking per query, aligned with ``benchmark.queries``; an empty ranking
-            for a query the system returned nothing for. May hold images of other benchmarks
-            indexed alongside (distractors).
-        qualified: whether ranking names are ``<folder>/<path>`` (:meth:`Benchmark.qualify`)
-            rather than paths relative to the benchmark folder.
+    `benchmark` is the ground truth. `rankings` holds one ranking per query, aligned with
+    `benchmark.queries` (an empty ranking for a query the system returned nothing for); they
+    may hold images of other benchmarks indexed alongside (distractors). `qualified` says
+    whether ranking names are `<folder>/<path>` (`Benchmark.qualify`) rather than paths
+    relative to the benchmark folder.
 
-    Returns:
-        ``mAP`` (mean :func:`average_precision`), ``precision_at_1``, ``recall_at_1``,
-        ``recall_at_5``, ``recall_at_10`` (means of :func:`precision_at_k` and
-        :func:`recall_at_k`), ``ns_score`` (mean :func:`ns_score` when
-        ``benchmark.queries_in_database``, else None) and ``num_queries``. When queries are
-        in the database each query image is excluded from its own ranking for every metric
-        but the N-S score, which counts it.
+    Returns `mAP` (mean `average_precision`), `precision_at_1`, `recall_at_1`,
+    `recall_at_5`, `recall_at_10` (means of `precision_at_k` and `recall_at_k`), `ns_score`
+    (mean `ns_score` when `benchmark.queries_in_database`, else None) and `num_queries`.
+    When queries are in the database each query image is excluded from its own ranking for
+    every metric but the N-S score, which counts it.
     """
     if len(rankings) != len(benchmark.queries):
         raise ValueError(
@@ -281,7 +262,7 @@ def summarise(
         )
     name = benchmark.qualify if qualified else (lambda path: path)
     ap, p1, r1, r5, r10, ns = [], [], [], [], [], []
-    for query, ranking in zip(benchmark.queries, rankings):
+    for query, ranking in zip(benchmark.queries, rankings, strict=True):
         relevant = [name(p) for p in query.relevant]
         junk = [name(p) for p in query.junk]
         exclude = [name(query.image)] if benchmark.queries_in_database else []
@@ -308,14 +289,12 @@ def summarise(
 
 
 def summarise_homographies(errors: Sequence[float]) -> dict[str, Any]:
-    """Localisation metrics over homography pairs from their :func:`corner_error` values.
+    """Localisation metrics over homography pairs from their `corner_error` values.
 
-    A failed estimate has error ``inf`` (or NaN); it counts in ``num_pairs`` and as not within.
-
-    Returns:
-        ``homography_within_5px`` (share of pairs with error < 5 px, None without pairs),
-        ``mean_corner_error_px`` (mean over pairs with an estimate, None if none),
-        ``num_pairs`` and ``num_failed``.
+    A failed estimate has error `inf` (or NaN); it counts in `num_pairs` and as not within.
+    Returns `homography_within_5px` (share of pairs with error < 5 px, None without pairs),
+    `mean_corner_error_px` (mean over pairs with an estimate, None if none), `num_pairs` and
+    `num_failed`.
     """
     values = np.asarray(list(errors), dtype=np.float64)
     estimated = values[np.isfinite(values)]

@@ -45,11 +45,9 @@ class PrCurve:
 def plot_curves(curves: Sequence[PrCurve], path: Path, title: str = "Precision-recall") -> Path:
     """Draw each curve as its interpolated precision at evenly spaced recall levels (which
     leaves a mean interpolated curve unchanged), one colour per benchmark and one line style
-    per mode, a marker every 0.1 of recall (the modes' in turn), with the mAP in the legend; when every curve
-    stays above `INSET_BELOW`, an inset magnifies their band. Save to ``path``.
-
-    Returns:
-        ``path``; its format follows its suffix (``.png``, ``.svg``, ``.pdf``).
+    per mode, a marker every 0.1 of recall (the modes' in turn), with the mAP in the legend;
+    when every curve stays above `INSET_BELOW`, an inset magnifies their band. Save to `path`
+    and return it; its format follows its suffix (`.png`, `.svg`, `.pdf`).
     """
     path = Path(path)
     levels = np.linspace(0.0, 1.0, NUM_RECALL_LEVELS)
@@ -70,7 +68,7 @@ def plot_curves(curves: Sequence[PrCurve], path: Path, title: str = "Precision-r
         inset.grid(True, alpha=0.3)
         inset.tick_params(labelsize="x-small")
         inset.set_title(f"precision {lowest:.3f}–1, magnified", fontsize="x-small")
-    for curve, values in zip(curves, drawn):
+    for curve, values in zip(curves, drawn, strict=True):
         colour = colours.setdefault(curve.benchmark, palette[len(colours) % len(palette)])
         style, marker, first = MODE_STYLES.get(curve.mode, ("-", "o", 0))
         for target, label in ((axes, curve.label), (inset, None)):
@@ -115,9 +113,10 @@ def plot_precision_recall(
     path: Path,
     title: str = "Precision-recall",
 ) -> Path:
-    """Draw one curve per label, each value ``(precision (K,), recall (K,))``, normally the
+    """Draw one curve per label, each value `(precision (K,), recall (K,))`, normally the
     mean interpolated curve of a benchmark's queries
-    (:func:`viewfinder.service.evaluation.metrics.mean_interpolated_curve`); see :func:`plot_curves`."""
+    (`viewfinder.service.evaluation.metrics.mean_interpolated_curve`); see `plot_curves`.
+    """
     return plot_curves(
         [PrCurve(label, "", precision, recall) for label, (precision, recall) in curves.items()],
         path,

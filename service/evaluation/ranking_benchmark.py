@@ -13,8 +13,8 @@ scoring and shortlist are timed (for sizes whose index does not fit the machine:
 images × 1,500 words would take ≈ 87 GB).
 
 What makes the figure realistic is what a query reads, so both laws below are measured
-on a real index (`bench scale` with 100,000 distractors: 100,288 images, 156,014 words with postings, 988 features
-and 930 postings per image, the default tree and weighting):
+on a real index (`bench scale` with 100,000 distractors: 100,288 images, 156,014 words with
+postings, 988 features and 930 postings per image, the default tree and weighting):
 
 - Word frequencies (`law="measured"`, the default): the rank-frequency curve of that
   index, kept as `MEASURED_WORD_LAW` (knots of `log p` against `log rank`, interpolated,
@@ -53,12 +53,14 @@ from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
 from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
-from viewfinder.service.search.query import SearchOptions, rank
+from viewfinder.service.search.hamming_scoring import QueryFeatures, score_hamming
+from viewfinder.service.search.query import SearchOptions
+from viewfinder.service.search.ranking import RankingQuery, rank
 from viewfinder.service.search.scoring import (
+    ImageWeights,
     ScoringOptions,
     feature_word_positions,
     query_vector,
-    score_hamming,
     score_postings,
     top_candidates,
     within_budget,
@@ -67,6 +69,7 @@ from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexStore
+from viewfinder.storage.inverted_file import Postings
 
 #: Rank-frequency law of a real index's words: `(rank, share of the occurrences)` knots of
 #: the 156,014 words of a 100,288-image index (default tree and weighting; see the module
@@ -268,11 +271,10 @@ def run_ranking_benchmark(
                 result = rank(
                     reader,
                     load_snapshot(reader, num_words, snapshot),
-                    query,
+                    RankingQuery(query, query_signatures),
                     options.shortlist,
                     weighting,
                     scoring,
-                    query_signatures,
                 )
             elapsed, elapsed_cpu = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
             if i >= 10:
@@ -422,20 +424,16 @@ def _run_in_memory(
             t, c = time.perf_counter(), time.process_time()
             scores = score_hamming(
                 vector,
-                feature_word_positions(vector, query),
-                centres[query],
-                word_index,
-                pks,
-                tfs,
-                signatures,
-                norms,
-                alive,
+                QueryFeatures(feature_word_positions(vector, query), centres[query]),
+                Postings(word_index, pks, tfs, signatures),
+                ImageWeights(norms, alive),
                 weighting,
                 scoring,
             )
         else:
+            postings_read = Postings(word_index, pks, tfs)
             scores = score_postings(
-                vector, word_index, pks, tfs, norms, alive, weighting, scoring.norm
+                vector, postings_read, ImageWeights(norms, alive), weighting, scoring.norm
             )
         top_candidates(scores, options.shortlist, pks.size)
         elapsed, elapsed_cpu = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
@@ -454,8 +452,8 @@ def _run_in_memory(
         "zipf": options.zipf if options.law == "zipf" else None,
         "ranking": scoring.ranking.value,
         "num_queries": options.num_queries,
-        "materialised": "nothing written: each query's postings generated in memory; timed: scoring and "
-        "the top-K shortlist, not the posting read",
+        "materialised": "nothing written: each query's postings generated in memory; timed: "
+        "scoring and the top-K shortlist, not the posting read",
         "p50_ms": round(float(np.percentile(lat, 50)), 3),
         "p95_ms": round(float(np.percentile(lat, 95)), 3),
         **_cpu_percentiles(cpu),

@@ -49,7 +49,8 @@ def format_number(value: Any, digits: int = 3) -> str:
 
 
 def table_columns(benchmarks: Mapping[str, Any]) -> list[Column]:
-    """The columns shown for the report's `benchmarks`: the always-shown ones and those with a value."""
+    """The columns shown for the report's `benchmarks`: the always-shown ones and those with a
+    value."""
 
     def any_value(key: str) -> bool:
         return any(
@@ -117,7 +118,8 @@ def eval_header(report: Mapping[str, Any]) -> list[str]:
         parts.append(f"{index.get('images')} images ({index.get('backend')})")
     if s:
         parts.append(
-            f"{s.get('vocabulary_words')} words, verify {s.get('verify')}, matching {s.get('matching')}, "
-            f"norm {s.get('norm')}, hamming {'on' if s.get('hamming') else 'off'}"
+            f"{s.get('vocabulary_words')} words, verify {s.get('verify')}, "
+            f"matching {s.get('matching')}, norm {s.get('norm')}, "
+            f"hamming {'on' if s.get('hamming') else 'off'}"
         )
     return [", ".join(parts)] if parts else []

@@ -1,1 +1,4 @@
-"""The query engine: the index object (`VisualIndex`), scoring, tentative matches, RANSAC, Hough, geometry."""
+"""The query engine.
+
+The index object (`VisualIndex`), scoring, tentative matches, RANSAC, Hough, geometry.
+"""

@@ -1,9 +1,9 @@
 """Tentative correspondences by nearest-neighbour matching of descriptor codes.
 
-Shared-word matching (:mod:`viewfinder.service.search.matching`) misses every true pair whose two
-descriptors fell into different leaves of a fine vocabulary, which is most of them when
+Shared-word matching (`viewfinder.service.search.matching`) misses every true pair whose
+two descriptors fell into different leaves of a fine vocabulary, which is most of them when
 the query is blurred or small. Here a pair is formed the way Lowe (IJCV 2004, §7.1)
-forms it, on the compact codes of :mod:`viewfinder.indexer.descriptor_code`:
+forms it, on the compact codes of `viewfinder.indexer.descriptor_code`:
 
 - both keypoints lie in the same *cell*, the subtree of the vocabulary at a coarse level
   (level 2 of a k = 10 tree: 100 cells), which is what makes matching against a whole
@@ -14,7 +14,7 @@ forms it, on the compact codes of :mod:`viewfinder.indexer.descriptor_code`:
   nearest among that database image's features in the cell, and the query feature is the
   database feature's nearest among the query's features in the cell;
 - it passes the ratio test from the database feature's side: its nearest query
-  feature is closer than ``ratio`` times the second nearest.
+  feature is closer than `ratio` times the second nearest.
 
 Every shortlisted image is matched in one pass: for each cell, one matrix product
 between the query's codes and the codes of all candidates in that cell.
@@ -30,7 +30,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class DescriptorMatchingOptions:
-    """Options of :func:`match_descriptors`."""
+    """Options of `match_descriptors`."""
 
     # Level of the vocabulary tree whose subtrees are the cells; 0 matches across all.
     cell_level: int = 2
@@ -61,24 +61,20 @@ def match_descriptors(
 ) -> list[np.ndarray]:
     """Match the query's features against each candidate image's features.
 
-    Args:
-        query_cells: ``(N,)`` integer cell of each query feature, or ``(N, a)``: the ``a``
-            cells each query feature is searched in (multiple assignment, Jégou, Douze &
-            Schmid, ECCV 2008 §3.3).
-        query_codes: ``(N, d)`` code of each query feature, as `DescriptorCode.decode` gives it.
-        candidates: per database image, ``(cells (M_j,), codes (M_j, d))``, decoded likewise,
-            or ``(M_j, w)`` stored codes when ``decode`` is given.
-        options: only ``ratio`` is read here; ``cell_level`` and ``query_cells`` are
-            applied by the caller, which chooses the cells (see
-            :meth:`viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`).
-        decode: turns ``(M, w)`` stored codes into ``(M, d)`` decoded ones
-            (`DescriptorCode.decode`): all candidates' codes are then gathered in cell
-            order as stored (a few bytes per feature) and decoded once, in one call.
+    `query_cells` `(N,)` integer is the cell of each query feature, or `(N, a)` the `a` cells
+    each query feature is searched in (multiple assignment, Jégou, Douze & Schmid, ECCV 2008
+    §3.3); `query_codes` `(N, d)` is the code of each query feature, as
+    `DescriptorCode.decode` gives it. `candidates` holds, per database image,
+    `(cells (M_j,), codes (M_j, d))` decoded likewise, or with `(M_j, w)` stored codes when
+    `decode` is given. Of `options` only `ratio` is read here: `cell_level` and `query_cells`
+    are applied by the caller, which chooses the cells (see
+    `viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`). `decode` turns `(M, w)`
+    stored codes into `(M, d)` decoded ones (`DescriptorCode.decode`): all candidates' codes
+    are then gathered in cell order as stored (a few bytes per feature) and decoded once, in
+    one call.
 
-    Returns:
-        Per candidate, ``(K_j, 2) int32`` rows ``(query_index, db_index)``, one-to-one
-        (a query feature found in several cells keeps its closest pair), ordered by
-        database index.
+    Returns, per candidate, `(K_j, 2) int32` rows `(query_index, db_index)`, one-to-one (a
+    query feature found in several cells keeps its closest pair), ordered by database index.
     """
     query_cells = np.asarray(query_cells)
     if query_cells.ndim == 1:
@@ -116,7 +112,7 @@ def match_descriptors(
     d_lo, d_hi = np.searchsorted(d_sorted, cells), np.searchsorted(d_sorted, cells, "right")
     ratio_sq = options.ratio**2
     found_q, found_d, found_dist = [], [], []
-    for a, b, c, e in zip(q_lo.tolist(), q_hi.tolist(), d_lo.tolist(), d_hi.tolist()):
+    for a, b, c, e in zip(q_lo.tolist(), q_hi.tolist(), d_lo.tolist(), d_hi.tolist(), strict=True):
         if b - a < 2:  # no second neighbour: the ratio test cannot pass
             continue
         dist = q_rows[a:b] @ d_cols[c:e].T  # (n, t): −2 q·d, then + ‖q‖², + ‖d‖² below

@@ -3,17 +3,17 @@ a transform and the final least-squares homography refinement.
 
 Conventions, stated once for the verifiers:
 
-- Coordinates are ``(x, y)`` pixels as in OpenCV: x to the right, y down, origin at the
+- Coordinates are `(x, y)` pixels as in OpenCV: x to the right, y down, origin at the
   top-left corner of the image.
-- Keypoints are ``(N, 4) float32`` rows ``[x, y, size, angle]`` in their own image's pixel
-  coordinates: ``size`` is OpenCV's ``KeyPoint.size`` (SIFT region diameter, px) and
-  ``angle`` is OpenCV's ``KeyPoint.angle`` (degrees in ``[0, 360)``, measured in the same
-  y-down frame, so that rotating an image by the matrix ``[[c, -s], [s, c]]`` of angle ``φ``
-  adds ``φ`` to every keypoint angle).
-- ``query_from_db`` is a ``(3, 3) float64`` homography mapping homogeneous database pixels
-  ``(x, y, 1)`` to query pixels, normalised so that ``query_from_db[2, 2] == 1``.
-- An inlier is a tentative match whose database keypoint, mapped by ``query_from_db``, lands
-  within the verifier's ``threshold_px`` (Euclidean distance, query pixels) of its query
+- Keypoints are `(N, 4) float32` rows `[x, y, size, angle]` in their own image's pixel
+  coordinates: `size` is OpenCV's `KeyPoint.size` (SIFT region diameter, px) and
+  `angle` is OpenCV's `KeyPoint.angle` (degrees in `[0, 360)`, measured in the same
+  y-down frame, so that rotating an image by the matrix `[[c, -s], [s, c]]` of angle `φ`
+  adds `φ` to every keypoint angle).
+- `query_from_db` is a `(3, 3) float64` homography mapping homogeneous database pixels
+  `(x, y, 1)` to query pixels, normalised so that `query_from_db[2, 2] == 1`.
+- An inlier is a tentative match whose database keypoint, mapped by `query_from_db`, lands
+  within the verifier's `threshold_px` (Euclidean distance, query pixels) of its query
   keypoint. Both verifiers count inliers this way, so their counts are comparable.
 
 Re-ranking by the number of inliers follows Philbin et al., "Object retrieval with large
@@ -32,7 +32,7 @@ import numpy as np
 class Verification:
     """Outcome of verifying one database image against the query.
 
-    ``num_inliers == 0`` and ``query_from_db is None`` when no acceptable model was found;
+    `num_inliers == 0` and `query_from_db is None` when no acceptable model was found;
     that is a normal outcome, not an error.
     """
 
@@ -45,7 +45,7 @@ class Verification:
 
     @classmethod
     def none(cls, num_matches: int) -> Verification:
-        """The "no model" result for ``num_matches`` tentative matches."""
+        """The "no model" result for `num_matches` tentative matches."""
         return cls(num_inliers=0, query_from_db=None, inliers=np.zeros(num_matches, dtype=bool))
 
     @property
@@ -56,7 +56,7 @@ class Verification:
 
 @dataclass(frozen=True)
 class PlausibilityOptions:
-    """Options of :func:`is_plausible`; the bounds are loose on purpose: they reject only
+    """Options of `is_plausible`; the bounds are loose on purpose: they reject only
     transforms no photograph of a planar or distant scene produces."""
 
     # Smallest area of the projected db outline relative to the db image area; ratio.
@@ -64,13 +64,13 @@ class PlausibilityOptions:
     # Largest area of the projected db outline relative to the db image area; ratio.
     max_area_ratio: float = 1e4
     # Largest ratio of the local Jacobian's singular values at the db corners and centre
-    # (1 for a similarity; 4.4 for Oxford 'graf' img1→img6 and 19 at one corner of its
-    # inverse, img6→img1); ratio.
+    # (1 for a similarity; the strong viewpoint changes of Oxford 'graf', img1→img6 and its
+    # inverse, stay below the bound); ratio.
     max_anisotropy: float = 30.0
 
 
 def _normalised(query_from_db: np.ndarray) -> np.ndarray:
-    """Scale a homography so that its ``[2, 2]`` entry is 1 (when that entry is usable)."""
+    """Scale a homography so that its `[2, 2]` entry is 1 (when that entry is usable)."""
     h = np.asarray(query_from_db, dtype=np.float64)
     scale = h[2, 2]
     if np.isfinite(scale) and abs(scale) > 1e-12:
@@ -81,12 +81,8 @@ def _normalised(query_from_db: np.ndarray) -> np.ndarray:
 def project_points(query_from_db: np.ndarray, db_xy: np.ndarray) -> np.ndarray:
     """Map database points into the query with a homography (perspective divide included).
 
-    Args:
-        query_from_db: ``(3, 3)`` homography.
-        db_xy: ``(K, 2)`` database points, ``(x, y)`` pixels.
-
-    Returns:
-        ``(K, 2) float64`` query points; ``inf``/``nan`` where a point maps to infinity.
+    `query_from_db` `(3, 3)` homography, `db_xy` `(K, 2)` database points in `(x, y)` pixels
+    → `(K, 2) float64` query points; `inf`/`nan` where a point maps to infinity.
     """
     h = np.asarray(query_from_db, dtype=np.float64)
     xy = np.asarray(db_xy, dtype=np.float64).reshape(-1, 2)
@@ -100,13 +96,9 @@ def reprojection_errors(
 ) -> np.ndarray:
     """Distance between each query point and its database point mapped into the query.
 
-    Args:
-        query_from_db: ``(3, 3)`` homography.
-        query_xy: ``(K, 2)`` query points, pixels.
-        db_xy: ``(K, 2)`` database points, pixels.
-
-    Returns:
-        ``(K,) float64`` Euclidean errors in query pixels; ``inf`` where undefined.
+    `query_from_db` `(3, 3)` homography, `query_xy` `(K, 2)` query points and `db_xy`
+    `(K, 2)` database points, both in pixels → `(K,) float64` Euclidean errors in query
+    pixels; `inf` where undefined.
     """
     diff = project_points(query_from_db, db_xy) - np.asarray(query_xy, dtype=np.float64)
     errors = np.hypot(diff[:, 0], diff[:, 1])
@@ -117,13 +109,9 @@ def reprojection_errors(
 def project_outline(query_from_db: np.ndarray, width: float, height: float) -> np.ndarray:
     """The database image's outline in the query.
 
-    Args:
-        query_from_db: ``(3, 3)`` homography.
-        width, height: database image size, pixels.
-
-    Returns:
-        ``(4, 2) float64`` the corners ``(0, 0), (w, 0), (w, h), (0, h)`` mapped into the
-        query, in that order.
+    `query_from_db` `(3, 3)` homography, `width` and `height` the database image's size in
+    pixels → `(4, 2) float64`: the corners `(0, 0), (w, 0), (w, h), (0, h)` mapped into the
+    query, in that order.
     """
     corners = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
     return project_points(query_from_db, corners)
@@ -140,17 +128,13 @@ def is_plausible(
     Rejected: non-finite entries; the db image crossing the line at infinity (the
     homogeneous scale changes sign over its corners); a projected outline that is not a
     convex quadrilateral with the original orientation (self-intersecting, folded or
-    mirrored); an outline area outside ``[min_area_ratio, max_area_ratio] × w × h``; and
-    near-singular maps whose local Jacobian ``J(p) = (H₂ₓ₂ − p' h₃ᵀ) / w(p)`` at the corners
-    or centre has singular values further apart than ``max_anisotropy``.
+    mirrored); an outline area outside `[min_area_ratio, max_area_ratio] × w × h`; and
+    near-singular maps whose local Jacobian `J(p) = (H₂ₓ₂ − p' h₃ᵀ) / w(p)` at the corners
+    or centre has singular values further apart than `max_anisotropy`.
 
-    Args:
-        query_from_db: ``(3, 3)`` homography, or None (never plausible).
-        db_width, db_height: database image size, pixels.
-        options: the bounds.
-
-    Returns:
-        True when the transform passes every check.
+    `query_from_db` is a `(3, 3)` homography, or None (never plausible); `db_width` and
+    `db_height` are the database image's size in pixels; `options` holds the bounds. True
+    when the transform passes every check.
     """
     if query_from_db is None:
         return False
@@ -209,24 +193,19 @@ def refine_homography(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Polish a model with a least-squares homography on its inliers.
 
-    Each round fits a homography to the current inliers (``cv2.findHomography`` with
+    Each round fits a homography to the current inliers (`cv2.findHomography` with
     method 0: normalised DLT then Levenberg–Marquardt on the reprojection error, Hartley &
     Zisserman, *Multiple View Geometry*, 2nd ed., Alg. 4.2 and §4.2.2) and recounts the
     inliers over all matches; rounds stop when the inlier set no longer changes. The
     result of a round replaces the current model only when it keeps at least as many
-    inliers and passes :func:`is_plausible`, so refinement never makes a model worse.
+    inliers and passes `is_plausible`, so refinement never makes a model worse.
 
-    Args:
-        query_xy: ``(K, 2)`` query point of each tentative match, pixels.
-        db_xy: ``(K, 2)`` database point of each tentative match, pixels.
-        query_from_db: ``(3, 3)`` model to refine (a homography or an affine map).
-        threshold_px: inlier reprojection error, query pixels.
-        db_size: database image ``(width, height)``, pixels.
-        num_iterations: most refitting rounds.
-
-    Returns:
-        ``(query_from_db, inliers)``: the ``(3, 3) float64`` refined (or unchanged) model
-        and its ``(K,) bool`` inlier mask.
+    `query_xy` and `db_xy` `(K, 2)` are the query and database points of the tentative
+    matches, in pixels; `query_from_db` `(3, 3)` is the model to refine (a homography or an
+    affine map); `threshold_px` is the inlier reprojection error in query pixels; `db_size`
+    is the database image's `(width, height)` in pixels; `num_iterations` bounds the
+    refitting rounds. Returns `(query_from_db, inliers)`: the `(3, 3) float64` refined (or
+    unchanged) model and its `(K,) bool` inlier mask.
     """
     q = np.asarray(query_xy, dtype=np.float64).reshape(-1, 2)
     d = np.asarray(db_xy, dtype=np.float64).reshape(-1, 2)

@@ -2,8 +2,8 @@
 
 Follows Lowe, "Distinctive image features from scale-invariant keypoints", IJCV 2004, §7.
 A single SIFT correspondence fixes a similarity pose of the database image in the query:
-rotation ``θ = angle_q − angle_d``, scale ``s = size_q / size_d`` and the position ``c_q``
-where the database image centre ``c_d`` lands,
+rotation `θ = angle_q − angle_d`, scale `s = size_q / size_d` and the position `c_q`
+where the database image centre `c_d` lands,
 
     c_q = x_q + s R(θ) (c_d − x_d)                                          (§7.1)
 
@@ -12,12 +12,12 @@ Every match votes for its pose in a 4-D histogram over (x, y, log₂ s, θ) with
 dimension, scaled by the bin's scale, in location), into the 2 closest bins of each
 dimension: 16 votes per match. Each of the fullest bins is then verified by an iterative
 least-squares affine fit (§7.4, eq. 5): members further than half a location bin from the
-fit are discarded, the tolerance shrinks to ``threshold_px``, and a final top-down pass
+fit are discarded, the tolerance shrinks to `threshold_px`, and a final top-down pass
 gathers every tentative match that agrees with the model. The peak whose model has the
-most inliers wins; :func:`viewfinder.service.search.geometry.refine_homography` can then make it
-projective, which viewpoint changes such as Oxford 'graf' and 'wall' need.
+most inliers wins; `viewfinder.service.search.geometry.refine_homography` can then make
+it projective, which viewpoint changes such as Oxford 'graf' and 'wall' need.
 
-Keypoint and transform conventions are those of :mod:`viewfinder.service.search.geometry`.
+Keypoint and transform conventions are those of `viewfinder.service.search.geometry`.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ VOTES_PER_MATCH = 16
 
 @dataclass(frozen=True)
 class HoughOptions:
-    """Options of :func:`verify_hough`; bin sizes after Lowe (IJCV 2004, §7.3)."""
+    """Options of `verify_hough`; bin sizes after Lowe (IJCV 2004, §7.3)."""
 
     # Orientation bin width (360 / n for an integer n is used); degrees.
     angle_bin_deg: float = 30.0
@@ -62,8 +62,8 @@ class HoughOptions:
 
 @dataclass(frozen=True)
 class _Votes:
-    """Hough votes of the valid matches: vote ``v`` was cast by match
-    ``match_index[v // 16]`` for its scale choice ``(v // 8) % 2``."""
+    """Hough votes of the valid matches: vote `v` was cast by match
+    `match_index[v // 16]` for its scale choice `(v // 8) % 2`."""
 
     # (V,) int64 bin of each vote, compacted to 0 .. B-1.
     bins: np.ndarray
@@ -77,13 +77,14 @@ class _Votes:
 
 # Packed key ranges up to this many bins are counted densely with np.bincount, which
 # avoids sorting the votes; wider ranges (poses spread over many scales) are compacted
-# with np.unique first. Both cost about 0.3 ms for 16 000 votes at this size.
+# with np.unique first. The limit is about where the two cost the same: beyond it, the
+# array of counts costs more to allocate and scan than the votes cost to sort.
 _MAX_DENSE_BINS = 1 << 18
 
 
 def _closest_two(u: np.ndarray) -> np.ndarray:
-    """Indices of the 2 unit bins whose centres (``k + 0.5``) are closest to ``u``:
-    ``(...,)`` float → ``(..., 2) int64``."""
+    """Indices of the 2 unit bins whose centres (`k + 0.5`) are closest to `u`:
+    `(...,)` float → `(..., 2) int64`."""
     low = np.floor(u - 0.5).astype(np.int64)
     return np.stack([low, low + 1], axis=-1)
 
@@ -93,10 +94,9 @@ def _vote(
 ) -> _Votes:
     """Cast 16 pose votes per match and count them per bin (no loop over matches).
 
-    Args:
-        query_kp, db_kp: ``(K, 4) float64`` keypoints of the matches, row for row.
-        db_size: database image ``(width, height)``, pixels.
-        options: bin sizes.
+    `query_kp` and `db_kp` `(K, 4) float64` are the keypoints of the matches, row for row;
+    `db_size` is the database image's `(width, height)` in pixels; `options` holds the bin
+    sizes.
     """
     valid = (
         np.all(np.isfinite(query_kp), axis=1)
@@ -161,20 +161,16 @@ def pose_peak(
     options: HoughOptions = HoughOptions(),
 ) -> np.ndarray:
     """The tentative matches in the fullest bin of the 4-D pose histogram of
-    :func:`verify_hough` (16 votes per match, at most one per bin): the most matches that
+    `verify_hough` (16 votes per match, at most one per bin): the most matches that
     agree on one similarity pose within a bin's widths. Their number is a cheap bound to
     reject hopeless candidates before robust fitting (random matches spread their votes
     over thousands of bins), and they are a consistent group to seed a fit with.
 
-    Args:
-        query_keypoints, db_keypoints: ``(N, 4)`` / ``(M, 4)`` ``[x, y, size, angle_deg]``
-            rows.
-        matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
-        db_size: database image ``(width, height)``, pixels.
-        options: bin widths and the scale-ratio limit.
-
-    Returns:
-        ``(P,) int64`` sorted indices into ``matches``; empty when none votes.
+    `query_keypoints` `(N, 4)` and `db_keypoints` `(M, 4)` are `[x, y, size, angle_deg]`
+    rows; `matches` `(K, 2)` integer holds the tentative `(query_index, db_index)` pairs;
+    `db_size` is the database image's `(width, height)` in pixels; `options` holds the bin
+    widths and the scale-ratio limit. Returns `(P,) int64` sorted indices into `matches`;
+    empty when none votes.
     """
     matches = np.asarray(matches).reshape(-1, 2)
     if not len(matches):
@@ -192,7 +188,7 @@ def pose_peak(
 
 
 def _peaks(bin_counts: np.ndarray, options: HoughOptions) -> np.ndarray:
-    """The ``max_peaks`` fullest bins with at least ``min_votes`` votes, fullest first."""
+    """The `max_peaks` fullest bins with at least `min_votes` votes, fullest first."""
     candidates = np.flatnonzero(bin_counts >= options.min_votes)
     if candidates.size > options.max_peaks:
         top = np.argpartition(-bin_counts[candidates], options.max_peaks - 1)
@@ -206,11 +202,8 @@ def _fit_affine(db_xy: np.ndarray, query_xy: np.ndarray) -> np.ndarray | None:
     Solved on centred coordinates through the 2×2 normal equations, which is exact for the
     6-parameter affine model and well conditioned.
 
-    Args:
-        db_xy, query_xy: ``(K, 2) float64`` corresponding points, ``K >= 3``.
-
-    Returns:
-        ``(3, 3) float64`` affine ``query_from_db``, or None when the points are collinear.
+    `db_xy`, `query_xy` `(K, 2) float64` corresponding points, `K >= 3` → `(3, 3) float64`
+    affine `query_from_db`, or None when the points are collinear.
     """
     db_mean = db_xy.sum(axis=0) / len(db_xy)
     query_mean = query_xy.sum(axis=0) / len(query_xy)
@@ -228,7 +221,7 @@ def _fit_affine(db_xy: np.ndarray, query_xy: np.ndarray) -> np.ndarray | None:
 
 
 def _affine_errors(model: np.ndarray, query_xy: np.ndarray, db_xy: np.ndarray) -> np.ndarray:
-    """``(K,)`` Euclidean residuals of an affine ``model`` in query pixels."""
+    """`(K,)` Euclidean residuals of an affine `model` in query pixels."""
     diff = db_xy @ model[:2, :2].T + model[:2, 2] - query_xy
     return np.hypot(diff[:, 0], diff[:, 1])
 
@@ -244,17 +237,14 @@ def _fit_peak(
 
     The bin's members are fitted and those further than the tolerance from the fit are
     discarded; the tolerance starts at half the bin's location width and halves each round
-    down to ``threshold_px``. Then top-down rounds let every tentative match within
-    ``threshold_px`` of the model join, until the inlier set is stable.
+    down to `threshold_px`. Then top-down rounds let every tentative match within
+    `threshold_px` of the model join, until the inlier set is stable.
 
-    Args:
-        members: ``(P,) int`` indices of the matches that voted for the bin.
-        start_tolerance_px: first outlier tolerance (half the bin's location width), px.
-        query_xy, db_xy: ``(K, 2) float64`` points of all tentative matches.
-        options: threshold and iteration budget.
-
-    Returns:
-        The ``(3, 3)`` affine model, or None when fewer than 3 consistent matches remain.
+    `members` `(P,) int` indexes the matches that voted for the bin; `start_tolerance_px` is
+    the first outlier tolerance (half the bin's location width) in pixels; `query_xy` and
+    `db_xy` `(K, 2) float64` are the points of all tentative matches; `options` holds the
+    threshold and the iteration budget. Returns the `(3, 3)` affine model, or None when
+    fewer than 3 consistent matches remain.
     """
     tolerance = max(start_tolerance_px, options.threshold_px)
     model = None
@@ -289,19 +279,17 @@ def verify_hough(
 ) -> Verification:
     """Verify tentative matches by Hough pose clustering and a least-squares fit.
 
-    Args:
-        query_keypoints: ``(N, 4) float32`` ``[x, y, size, angle_deg]`` rows, query pixels.
-        db_keypoints: ``(M, 4) float32`` rows in the same layout, database pixels.
-        matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
-        db_size: database image ``(width, height)``, pixels.
-        options: bin sizes, thresholds and iteration budgets.
-        min_peak_votes: no bin is fitted when the fullest holds fewer votes than this (the
-            prefilter of :func:`pose_peak`, from the votes cast here); 0: no prefilter.
+    `query_keypoints` `(N, 4) float32` are `[x, y, size, angle_deg]` rows in query pixels,
+    `db_keypoints` `(M, 4) float32` rows in the same layout in database pixels; `matches`
+    `(K, 2)` integer holds the tentative `(query_index, db_index)` pairs; `db_size` is the
+    database image's `(width, height)` in pixels; `options` holds the bin sizes, thresholds
+    and iteration budgets. No bin is fitted when the fullest holds fewer votes than
+    `min_peak_votes` (the prefilter of `pose_peak`, from the votes cast here); 0: no
+    prefilter.
 
-    Returns:
-        A :class:`~service.geometry.Verification` over the ``K`` matches; no model
-        (zero inliers) when no bin has ``min_votes`` votes, the fullest has fewer than
-        ``min_peak_votes``, or no bin yields a plausible model.
+    Returns a `Verification` over the `K` matches; no model (zero inliers) when no bin has
+    `min_votes` votes, the fullest has fewer than `min_peak_votes`, or no bin yields a
+    plausible model.
     """
     matches = np.asarray(matches).reshape(-1, 2)
     num_matches = len(matches)

@@ -2,11 +2,11 @@
 
 Two keypoints correspond tentatively when they were quantised to the same visual word
 (Sivic & Zisserman, "Video Google", ICCV 2003; Philbin et al., "Object retrieval with
-large vocabularies and fast spatial matching", CVPR 2007, §4). A word that occurs ``n_q``
-times in the query and ``n_d`` times in the database image yields all ``n_q × n_d`` pairs.
+large vocabularies and fast spatial matching", CVPR 2007, §4). A word that occurs `n_q`
+times in the query and `n_d` times in the database image yields all `n_q × n_d` pairs.
 Bursty words (repeated texture, Jégou et al., CVPR 2009) would flood the verifier with
 pairs that are mostly wrong, so a word occurring more than
-``MatchingOptions.max_multiplicity`` times in *either* image yields no pairs at all.
+`MatchingOptions.max_multiplicity` times in *either* image yields no pairs at all.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class MatchingOptions:
-    """Options of :func:`tentative_matches`."""
+    """Options of `tentative_matches`."""
 
     # A shared word forms pairs only if it occurs at most this often in the query and at
     # most this often in the database image; occurrences per image.
@@ -32,8 +32,8 @@ class MatchingOptions:
 def _group(words: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Group keypoint indices by word.
 
-    Returns ``(order, unique_words, starts, counts)``: ``order`` sorts ``words`` stably, and
-    ``order[starts[i] : starts[i] + counts[i]]`` are the keypoints of ``unique_words[i]``.
+    Returns `(order, unique_words, starts, counts)`: `order` sorts `words` stably, and
+    `order[starts[i] : starts[i] + counts[i]]` are the keypoints of `unique_words[i]`.
     """
     order = np.argsort(words, kind="stable")
     unique_words, starts, counts = np.unique(words[order], return_index=True, return_counts=True)
@@ -47,20 +47,16 @@ def tentative_matches(
 ) -> np.ndarray:
     """Pair the keypoints of two images that share a visual word.
 
-    For every word ``w`` present in both images with ``n_q(w) <= max_multiplicity`` and
-    ``n_d(w) <= max_multiplicity``, all ``n_q(w) × n_d(w)`` pairs are formed; other words
+    For every word `w` present in both images with `n_q(w) <= max_multiplicity` and
+    `n_d(w) <= max_multiplicity`, all `n_q(w) × n_d(w)` pairs are formed; other words
     form none. Vectorised: both word lists are sorted once and the pairs are generated
     with index arithmetic, without a Python loop over words.
 
-    Args:
-        query_words: ``(N,)`` integer visual word of each query keypoint.
-        db_words: ``(M,)`` integer visual word of each database keypoint.
-        options: the multiplicity rule.
-
-    Returns:
-        ``(K, 2) int32`` rows ``(query_index, db_index)``, ordered by word id, then query
-        index, then database index. ``K = 0`` when the images share no usable word
-        (including when either input is empty).
+    `query_words` `(N,)` and `db_words` `(M,)` integer are the visual words of the query's
+    and the database image's keypoints; `options` holds the multiplicity rule. Returns
+    `(K, 2) int32` rows `(query_index, db_index)`, ordered by word id, then query index, then
+    database index; `K = 0` when the images share no usable word (including when either
+    input is empty).
     """
     query_words = np.asarray(query_words).ravel()
     db_words = np.asarray(db_words).ravel()

@@ -116,7 +116,8 @@ def features_terms(
     extra_signatures: np.ndarray | None = None,
     region: Roi | None = None,
 ) -> QueryTerms:
-    """The terms of an upload's `features` (those inside `region`, when given), quantised to `words`."""
+    """The terms of an upload's `features` (those inside `region`, when given), quantised
+    to `words`."""
     return QueryTerms(
         features.keypoints,
         words,

@@ -6,13 +6,13 @@ universal framework for random sample consensus", TPAMI 2013); the default estim
 MAGSAC++ (Barath, Noskova, Ivashechkin & Matas, CVPR 2020), which scores models by
 marginalising over the noise scale instead of counting points under one threshold.
 A 4-point sample needs an inlier ratio of about 1/6 or more to be drawn clean within
-``max_iters = 10000`` at ``confidence = 0.999``; below that, Hough voting
-(:mod:`viewfinder.service.search.hough`) still finds the model. The fitted model is checked with
-:func:`viewfinder.service.search.geometry.is_plausible` and, optionally, polished with
-:func:`viewfinder.service.search.geometry.refine_homography`. Philbin et al. (CVPR 2007) use the same
-verify-then-count scheme to re-rank retrieval results.
+`max_iters = 10000` at `confidence = 0.999`; below that, Hough voting
+(`viewfinder.service.search.hough`) still finds the model. The fitted model is checked with
+`viewfinder.service.search.geometry.is_plausible` and, optionally, polished with
+`viewfinder.service.search.geometry.refine_homography`. Philbin et al. (CVPR 2007) use the
+same verify-then-count scheme to re-rank retrieval results.
 
-Keypoint and transform conventions are those of :mod:`viewfinder.service.search.geometry`.
+Keypoint and transform conventions are those of `viewfinder.service.search.geometry`.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ RANSAC_MODELS = ("homography", "affine")
 
 @dataclass(frozen=True)
 class RansacOptions:
-    """Options of :func:`verify_ransac`."""
+    """Options of `verify_ransac`."""
 
     # Model fitted by the robust estimator: "homography" (8 dof) or "affine" (6 dof).
     model: str = "homography"
@@ -57,9 +57,7 @@ class RansacOptions:
     # instead (then polished as above on every match), on the matches of the fullest Hough
     # pose bin when the caller has them (`verify_matches` with its prefilter): few true
     # matches among many false ones let the 8-dof sample fold into an implausible model,
-    # and the pose bin holds them nearly without the false ones, so the fit is quick. Two
-    # smvs-dvd covers among 100,000 distractors had 20 matches in that bin and an
-    # implausible MAGSAC homography, and verified this way.
+    # and the pose bin holds them nearly without the false ones, so the fit is quick.
     affine_fallback: bool = True
 
     def __post_init__(self) -> None:
@@ -77,23 +75,17 @@ def verify_ransac(
 ) -> Verification:
     """Fit a transform from the database image to the query by robust sampling.
 
-    Args:
-        query_keypoints: ``(N, 4) float32`` ``[x, y, size, angle_deg]`` rows; only x and y
-            are used.
-        db_keypoints: ``(M, 4) float32`` rows in the same layout.
-        matches: ``(K, 2)`` integer ``(query_index, db_index)`` tentative matches.
-        db_size: database image ``(width, height)``, pixels.
-        options: estimator settings.
-        fallback_seed: ``(P,)`` indices into ``matches`` that the affine fallback fits
-            (``RansacOptions.affine_fallback``), e.g. the fullest Hough pose bin's; every
-            match when None.
+    `query_keypoints` `(N, 4) float32` and `db_keypoints` `(M, 4) float32` are
+    `[x, y, size, angle_deg]` rows (only x and y are used); `matches` `(K, 2)` integer holds
+    the tentative `(query_index, db_index)` pairs; `db_size` is the database image's
+    `(width, height)` in pixels; `options` are the estimator settings. `fallback_seed` `(P,)`
+    indexes the `matches` that the affine fallback (`RansacOptions.affine_fallback`) fits,
+    e.g. the fullest Hough pose bin's; every match when None.
 
-    Returns:
-        A :class:`~service.geometry.Verification` over the ``K`` matches. No model
-        (zero inliers) when there are too few matches for a minimal sample (4 for a
-        homography, 3 for an affine map), when the estimator fails, or when the model is
-        not plausible (a homography's failure is first retried with an affine map, see
-        ``RansacOptions.affine_fallback``).
+    Returns a `Verification` over the `K` matches: no model (zero inliers) when there are
+    too few matches for a minimal sample (4 for a homography, 3 for an affine map), when the
+    estimator fails, or when the model is not plausible (a homography's failure is first
+    retried with an affine map, see `RansacOptions.affine_fallback`).
     """
     matches = np.asarray(matches).reshape(-1, 2)
     num_matches = len(matches)

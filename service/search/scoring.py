@@ -8,16 +8,20 @@ eq. 5 up to an affine map). Both sides use the idf vector the index froze at its
 summed length of the postings of the query's weighted words.
 
 With Hamming embedding (Jégou, Douze & Schmid, ECCV 2008, §3) the postings carry a 64-bit
-signature per occurrence and `score_hamming` replaces `score_postings`: a query feature
-and a database feature vote only when they share the word and their signatures differ in
-at most `hamming_threshold` bits, with weight `idf² · exp(−h²/σ²)` (Jégou et al., IJCV
-2010, §4); with `burstiness`, the votes of one query feature in one image are divided by
-the square root of their number (intra-image burstiness, Jégou, Douze & Schmid, CVPR 2009,
-§4.1), and with `inter_burstiness` one of a vote's two idf factors becomes the query
-feature's own, `ln(N / n)` for a feature that votes in `n` of the `N` images (inter-image
-burstiness, same paper, §4.2: a feature matching everywhere is as weak as a frequent word).
-Scores are normalised by the images' and the query's L2 norms, as in tf-idf, and
-`tfidf_weight` times the tf-idf cosine is added in the same pass (see `ScoringOptions`).
+signature per occurrence and `hamming_scoring.score_hamming` replaces `score_postings`: a
+query feature and a database feature vote only when they share the word and their
+signatures differ in at most `hamming_threshold` bits, with weight `idf² · exp(−h²/σ²)`
+(Jégou et al., IJCV 2010, §4); with `burstiness`, the votes of one query feature in one
+image are divided by the square root of their number (intra-image burstiness, Jégou, Douze
+& Schmid, CVPR 2009, §4.1), and with `inter_burstiness` one of a vote's two idf factors
+becomes the query feature's own, `ln(N / n)` for a feature that votes in `n` of the `N`
+images (inter-image burstiness, same paper, §4.2: a feature matching everywhere is as weak
+as a frequent word). With `database_burstiness` a database feature that several query
+features pass with is damped in the same way, and with `weak_geometry` an image scores only
+its votes that agree on one angle and scale difference (weak geometric consistency, Jégou,
+Douze & Schmid, ECCV 2008, §5). Scores are normalised by the images' and the query's L2
+norms, as in tf-idf, and `tfidf_weight` times the tf-idf cosine is added in the same pass
+(see `ScoringOptions`).
 `within_budget` caps a query's cost: past `max_postings`, its most frequent words are left
 out.
 
@@ -28,10 +32,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from enum import Enum
+from typing import Protocol
 
 import numpy as np
 
 from viewfinder.indexer.weighting import WeightingOptions, bag_of_words, term_weights
+from viewfinder.service.search.weak_geometry import WeakGeometryOptions
 
 
 class Norm(str, Enum):
@@ -39,6 +45,15 @@ class Norm(str, Enum):
 
     L1 = "l1"
     L2 = "l2"
+
+
+class DatabaseBurstiness(str, Enum):
+    """How the votes of one database feature for several query features count
+    (`ScoringOptions.database_burstiness`)."""
+
+    NONE = "none"  # every passing pair votes
+    SQRT = "sqrt"  # a database feature's k votes are each divided by √k
+    BEST = "best"  # a database feature votes once, for its nearest query feature
 
 
 class RankingMode(str, Enum):
@@ -61,6 +76,13 @@ class ScoringOptions:
     # Inter-image burstiness: a query feature that votes in n of the N images weighs
     # log(N / n) instead of its word's idf in one of its votes' two idf factors.
     inter_burstiness: bool = True
+    # Database-side burstiness: a database feature that several query features of its word
+    # pass the Hamming test with (text, repeated patterns) has its votes damped.
+    database_burstiness: DatabaseBurstiness = DatabaseBurstiness.NONE
+    # Weak geometric consistency of the Hamming votes (`weak_geometry`), when the postings
+    # and the query carry each feature's angle and scale.
+    weak_geometry: bool = False
+    geometry: WeakGeometryOptions = WeakGeometryOptions()
     # With Hamming embedding, this much of the tf-idf cosine is added to each score: it keeps
     # the weak evidence of a strongly distorted view whose descriptors all fail the Hamming
     # test (oxford-affine's 50–60° viewpoint pairs, which no verifier can confirm either).
@@ -85,6 +107,9 @@ class ScoringOptions:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "norm", Norm(self.norm))
+        object.__setattr__(
+            self, "database_burstiness", DatabaseBurstiness(self.database_burstiness)
+        )
         if not 0 <= self.hamming_threshold <= 64:
             raise ValueError(f"hamming_threshold must be in 0..64, got {self.hamming_threshold}")
         if not self.hamming_sigma > 0:
@@ -155,24 +180,48 @@ def within_budget(query: QueryVector, num_images: int, max_postings: int) -> Que
     return QueryVector(query.words[keep], query.idf[keep], query.weights[keep])
 
 
+class PostingArrays(Protocol):
+    """The postings of a query's words as flat arrays (as
+    `viewfinder.storage.inverted_file.Postings` holds them): `word_index` `(P,) int`
+    (into `QueryVector.words`), `image_pks` `(P,) int`, `tfs` `(P,) uint16`, and
+    `signatures` `(Σ tfs,) uint64` and `geometry` `(Σ tfs,) uint16` (angle and scale
+    codes, `viewfinder.indexer.keypoint_geometry`) occurrence by occurrence (or None)."""
+
+    @property
+    def word_index(self) -> np.ndarray: ...
+    @property
+    def image_pks(self) -> np.ndarray: ...
+    @property
+    def tfs(self) -> np.ndarray: ...
+    @property
+    def signatures(self) -> np.ndarray | None: ...
+    @property
+    def geometry(self) -> np.ndarray | None: ...
+
+
+@dataclass(frozen=True)
+class ImageWeights:
+    """What scoring needs of every indexed image, by pk: its norms `(num_pks,) float64`
+    (L1 or L2, matching the ranking's norm) and whether it is `alive` `(num_pks,) bool`.
+    Postings of pks past `num_pks` are ignored."""
+
+    norms: np.ndarray
+    alive: np.ndarray
+
+
 def score_postings(
     query: QueryVector,
-    word_index: np.ndarray,
-    image_pks: np.ndarray,
-    tfs: np.ndarray,
-    norms: np.ndarray,
-    alive: np.ndarray,
+    postings: PostingArrays,
+    images: ImageWeights,
     weighting: WeightingOptions,
     norm: Norm,
 ) -> np.ndarray:
-    """Scores of every image from the postings of the query's words.
-
-    `word_index`, `image_pks`, `tfs` `(P,)` are the postings (see `read_postings`;
-    `word_index` points into `query.words`); `norms` `(num_pks,)` are the images' L1 or L2
-    norms (matching `norm`) and `alive` `(num_pks,) bool`. Pks past `num_pks` are ignored.
-    Returns `(num_pks,) float64`, zero for dead images.
-    """
+    """tf-idf scores of every image from the postings of the query's words, under `norm`
+    (`images.norms` must be of the same norm). Returns `(num_pks,) float64`, zero for dead
+    images."""
+    alive, norms = images.alive, images.norms
     size = alive.size
+    word_index, image_pks, tfs = postings.word_index, postings.image_pks, postings.tfs
     inside = image_pks < size
     if not inside.all():
         word_index, image_pks, tfs = word_index[inside], image_pks[inside], tfs[inside]
@@ -190,169 +239,6 @@ def score_postings(
             image_pks, np.minimum(query.weights[word_index], db_weight), minlength=size
         )
     return np.where(alive, scores[:size], 0.0)
-
-
-def score_hamming(
-    query: QueryVector,
-    feature_words: np.ndarray,
-    feature_signatures: np.ndarray,
-    word_index: np.ndarray,
-    image_pks: np.ndarray,
-    tfs: np.ndarray,
-    signatures: np.ndarray,
-    norms: np.ndarray,
-    alive: np.ndarray,
-    weighting: WeightingOptions,
-    options: ScoringOptions = ScoringOptions(),
-) -> np.ndarray:
-    """Hamming-embedding scores of every image plus `options.tfidf_weight` times their
-    tf-idf cosine (see the module docstring), in one pass over the postings.
-
-    `feature_words` `(N,) int` is each query feature's position in `query.words` (−1 for a
-    feature whose word is not weighted) and `feature_signatures` `(N,) uint64` its
-    signature; `word_index`, `image_pks`, `tfs` `(P,)` and `signatures` `(O,) uint64`
-    (`O = Σ tfs`) are the postings (see `read_postings`); `norms` `(num_pks,)` are the
-    images' L2 norms and `alive` `(num_pks,) bool`. Pks past `num_pks` are ignored.
-    Returns `(num_pks,) float64`, zero for dead images.
-
-    Cost: one XOR and popcount per (query feature, database occurrence) pair of a word,
-    and otherwise work in `P`, in the pairs that pass the Hamming test and in the runs of
-    equal `word_index` (a word's postings come as one run per stored row). Pairs are
-    formed in levels: level `k` pairs every occurrence of a word with the word's `k`-th
-    query feature, so level 0 is a broadcast over the runs, not a fan-out, and only words
-    with several query features reach level 1. Within a level the passing pairs come in
-    occurrence order, so the votes of one query feature in one image (one posting) are
-    contiguous, and burstiness is a run-length sum, not a sort. The votes and the tf-idf
-    share accumulate per posting; one `bincount` turns them into the images' scores.
-    """
-    size = alive.size
-    num_postings = int(np.size(tfs))
-    feature_words = np.asarray(feature_words, np.int64)
-    valid = np.flatnonzero(feature_words >= 0)
-    if not valid.size or not num_postings:
-        return np.zeros(size)
-    word_index, tfs = np.asarray(word_index), np.asarray(tfs)
-    signatures = np.asarray(signatures, np.uint64)
-    feature_signatures = np.asarray(feature_signatures, np.uint64)
-    # Query features grouped by word: the k-th feature of word w is by_word[word_start[w] + k].
-    by_word = valid[np.argsort(feature_words[valid], kind="stable")]
-    per_word = np.bincount(feature_words[valid], minlength=query.words.size)
-    word_start = np.cumsum(per_word) - per_word
-    # The query's L2 norm (each weighted word has a feature: `per_word` is the query's tf).
-    query_norm = float(np.sqrt(((term_weights(per_word, weighting) * query.idf) ** 2).sum()))
-    # Runs of postings of one word: their first posting, word, postings and occurrences.
-    run_start = np.r_[0, np.flatnonzero(word_index[1:] != word_index[:-1]) + 1]
-    run_word = word_index[run_start].astype(np.int64)
-    run_postings = np.diff(np.r_[run_start, num_postings])
-    # Postings of tf > 1 (few), for f(tf) and to map occurrences to postings.
-    single = signatures.size == num_postings  # every tf is 1: occurrence i is posting i
-    multiple = None if single else np.flatnonzero(tfs > 1)
-    if multiple is None:
-        run_occurrences = run_postings
-        posting_of = None
-    else:
-        # The posting of each occurrence: one int32 per occurrence, written once, so that
-        # mapping the passing pairs back to their postings is a gather.
-        posting_of = np.repeat(np.arange(num_postings, dtype=np.int32), tfs)
-        run_occurrences = np.diff(
-            np.r_[np.searchsorted(posting_of, run_start), posting_of.size]
-        ).astype(np.int64)
-    run_first_occurrence = np.cumsum(run_occurrences) - run_occurrences
-    # Per posting: the tf-idf share first; the posting's votes are added to it below.
-    if options.tfidf_weight:
-        tf_weight = term_weights(
-            np.arange(max(int(tfs.max()), 1) + 1), weighting
-        )  # f(tf) by lookup
-        word_share = options.tfidf_weight * query.weights * query.idf
-        posting_weight = np.repeat(word_share[run_word] * tf_weight[1], run_postings)
-        if multiple is not None:
-            posting_weight[multiple] = word_share[word_index[multiple]] * tf_weight[tfs[multiple]]
-    else:
-        posting_weight = np.zeros(num_postings)
-    vote_of_distance = np.exp(
-        -((np.arange(options.hamming_threshold + 1) / options.hamming_sigma) ** 2)
-    )
-    word_vote = query.idf**2 / query_norm
-    # With inter-image burstiness the votes of each (query feature, posting) pair are kept
-    # until every level is done, to count the images each query feature votes in.
-    pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (posting, vote, feature)
-
-    def add_votes(occurrence: np.ndarray, distance: np.ndarray, level: int) -> None:
-        """Add the votes of the passing pairs of one level (ascending `occurrence`) to
-        their postings. Sorted `occurrence` is merged with the (few) run boundaries by
-        `searchsorted` of the boundaries, not of the occurrences."""
-        if not occurrence.size:
-            return
-        per_run = np.diff(np.r_[np.searchsorted(occurrence, run_first_occurrence), occurrence.size])
-        vote = np.repeat(word_vote[run_word], per_run) * vote_of_distance[distance]
-        if posting_of is None:  # occurrence i is posting i: one pair per (feature, posting)
-            posting = occurrence
-        else:
-            posting = posting_of[occurrence]
-            first = np.flatnonzero(np.r_[True, posting[1:] != posting[:-1]])
-            vote = np.add.reduceat(vote, first)
-            if options.burstiness:
-                vote /= np.sqrt(np.diff(np.r_[first, posting.size]))
-            if options.inter_burstiness:  # the entries of each run, now one per posting
-                per_run = np.diff(
-                    np.r_[np.searchsorted(first, np.cumsum(per_run) - per_run), first.size]
-                )
-            posting = posting[first]
-        if not options.inter_burstiness:
-            posting_weight[posting] += vote  # one entry per posting at a level
-            return
-        feature = np.repeat(
-            by_word[np.minimum(word_start[run_word] + level, by_word.size - 1)], per_run
-        )
-        pending.append((posting, vote, feature))
-
-    threshold = options.hamming_threshold
-    # Level 0: every occurrence against the first query feature of its word (the Hamming
-    # distance of `indexer.hamming.hamming_distances`, XOR-ed in place).
-    first_feature = by_word[np.minimum(word_start, by_word.size - 1)]
-    query_signature = np.repeat(feature_signatures[first_feature[run_word]], run_occurrences)
-    distance = np.bitwise_count(np.bitwise_xor(signatures, query_signature, out=query_signature))
-    featureless = per_word[run_word] == 0  # (none when the postings are of the query's words)
-    if featureless.any():
-        distance[np.repeat(featureless, run_occurrences)] = threshold + 1
-    occurrence = np.flatnonzero(distance <= threshold)
-    add_votes(occurrence, distance[occurrence], 0)
-    # Levels 1…: the runs of words with more query features.
-    runs = np.flatnonzero(per_word[run_word] > 1)
-    for k in range(1, int(per_word.max())):
-        runs = runs[per_word[run_word[runs]] > k]
-        length = run_occurrences[runs]
-        occurrence = np.arange(int(length.sum())) + np.repeat(
-            run_first_occurrence[runs] - (np.cumsum(length) - length), length
-        )
-        query_signature = np.repeat(
-            feature_signatures[by_word[word_start[run_word[runs]] + k]], length
-        )
-        distance = np.bitwise_count(
-            np.bitwise_xor(signatures[occurrence], query_signature, out=query_signature)
-        )
-        close = np.flatnonzero(distance <= threshold)
-        add_votes(occurrence[close], distance[close], k)
-    if pending:
-        # Inter-image burstiness: one of a vote's two idf factors becomes the query
-        # feature's own, log(N / n), n the images the feature votes in.
-        posting, vote, feature = (np.concatenate(parts) for parts in zip(*pending))
-        pks = np.asarray(image_pks)[posting]
-        live = pks < size
-        live[live] = alive[pks[live]]  # deleted images' postings stay until compaction: not counted
-        images = max(int(np.count_nonzero(alive)), 1)
-        voted_in = np.bincount(feature[live], minlength=feature_words.size)
-        feature_idf = np.log(images / np.maximum(voted_in, 1))
-        word_idf = query.idf[feature_words[feature]]
-        scale = np.divide(
-            np.maximum(feature_idf[feature], 0.0),
-            word_idf,
-            out=np.zeros(vote.size),
-            where=word_idf > 0,
-        )
-        posting_weight += np.bincount(posting, vote * scale, minlength=num_postings)
-    scores = np.bincount(image_pks, posting_weight, minlength=size)[:size]
-    return np.divide(scores, norms, out=np.zeros(size), where=(norms > 0) & alive)
 
 
 def feature_word_positions(query: QueryVector, feature_words: np.ndarray) -> np.ndarray:

@@ -1,7 +1,8 @@
-"""Spatial verification of a query against one database image: the entry point that
-forms tentative matches and dispatches to RANSAC (:mod:`viewfinder.service.search.ransac`) or to Lowe's
-generalized Hough transform (:mod:`viewfinder.service.search.hough`). Conventions (coordinates, keypoint
-columns, `query_from_db`, inliers) are stated in :mod:`viewfinder.service.search.geometry`.
+"""Spatial verification of a query against one database image from its tentative
+matches: the entry point that dispatches to RANSAC (`viewfinder.service.search.ransac`) or
+to Lowe's generalized Hough transform (`viewfinder.service.search.hough`). Conventions
+(coordinates, keypoint columns, `query_from_db`, inliers) are stated in
+`viewfinder.service.search.geometry`.
 
 Re-ranking by the number of inliers follows Philbin et al., "Object retrieval with large
 vocabularies and fast spatial matching", CVPR 2007.
@@ -10,6 +11,8 @@ vocabularies and fast spatial matching", CVPR 2007.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from enum import Enum
+from typing import Protocol
 
 import numpy as np
 
@@ -24,20 +27,20 @@ from viewfinder.service.search.geometry import (
     reprojection_errors,
 )
 from viewfinder.service.search.hough import HoughOptions, pose_peak, verify_hough
-from viewfinder.service.search.matching import MatchingOptions, tentative_matches
+from viewfinder.service.search.matching import MatchingOptions
 from viewfinder.service.search.ransac import RansacOptions, verify_ransac
 
 __all__ = [
     "PlausibilityOptions",
-    "VERIFICATION_METHODS",
+    "QueryKeypoints",
     "Verification",
     "VerificationOptions",
+    "VerifyMode",
     "is_plausible",
     "project_outline",
     "project_points",
     "refine_homography",
     "reprojection_errors",
-    "verify",
     "verify_matches",
 ]
 
@@ -59,57 +62,37 @@ class VerificationOptions:
     # A model with fewer inliers than this is reported as no model; matches.
     min_inliers: int = 12
     # Before fitting (RANSAC, or the peaks of `hough`), skip a candidate whose fullest 4-D
-    # Hough pose bin (`hough.pose_peak`) holds fewer than `min_inliers` matches. Among 100,000
-    # distractors, junk candidates brought a median of 166 tentative matches and of 6 votes
-    # in their fullest bin, while every verified candidate sampled had at least 0.92 times
-    # its inliers there (see the README's figures).
+    # Hough pose bin (`hough.pose_peak`) holds fewer than `min_inliers` matches: a true
+    # match's inliers agree on one pose and gather there, a junk candidate's matches scatter
+    # (docs/benchmarks.md gives the measurement).
     prefilter: bool = True
 
 
-VERIFICATION_METHODS = ("ransac", "hough")
+class VerifyMode(str, Enum):
+    """Spatial verification of the shortlist."""
+
+    NONE = "none"  # bag-of-words ranking only
+    RANSAC = "ransac"  # OpenCV USAC MAGSAC homography
+    HOUGH = "hough"  # Lowe's 4-D pose voting, then a least-squares affine and homography
 
 
-def verify(
-    method: str,
-    query_keypoints: np.ndarray,
-    query_words: np.ndarray,
-    db_keypoints: np.ndarray,
-    db_words: np.ndarray,
-    db_size: tuple[float, float],
-    options: VerificationOptions = VerificationOptions(),
-) -> Verification:
-    """Verify one database image against the query.
+class QueryKeypoints(Protocol):
+    """The query side of a verification: `keypoints` `(N, 4) float32` rows `[x, y, size,
+    angle_deg]` in query pixels, and `scale`, its detection pixels per query pixel
+    (`viewfinder.indexer.features.Features` and the query pipeline's terms are such)."""
 
-    Forms tentative matches from shared visual words (:func:`tentative_matches`), fits a
-    model with the chosen verifier and reports it only when it has at least
-    ``options.min_inliers`` inliers.
+    @property
+    def keypoints(self) -> np.ndarray: ...
+    @property
+    def scale(self) -> float: ...
 
-    Args:
-        method: ``'ransac'`` (:func:`viewfinder.service.search.ransac.verify_ransac`) or ``'hough'``
-            (:func:`viewfinder.service.search.hough.verify_hough`).
-        query_keypoints: ``(N, 4) float32`` ``[x, y, size, angle_deg]`` rows, query pixels.
-        query_words: ``(N,)`` integer visual word of each query keypoint.
-        db_keypoints: ``(M, 4) float32`` ``[x, y, size, angle_deg]`` rows, db pixels.
-        db_words: ``(M,)`` integer visual word of each database keypoint.
-        db_size: database image ``(width, height)``, pixels.
-        options: matching, verifier and acceptance options.
 
-    Returns:
-        A :class:`Verification` whose ``inliers`` mask runs over the rows of
-        ``tentative_matches(query_words, db_words, options.matching)`` (deterministic, so a
-        caller can recompute them to draw the inlier pairs).
+@dataclass(frozen=True)
+class QueryPoints:
+    """Plain `QueryKeypoints`: `keypoints` `(N, 4) float32`, detected at `scale`."""
 
-    Raises:
-        ValueError: for an unknown ``method``.
-    """
-    return verify_matches(
-        method,
-        query_keypoints,
-        db_keypoints,
-        tentative_matches(query_words, db_words, options.matching),
-        db_size,
-        options,
-    )
+    keypoints: np.ndarray
+    scale: float = 1.0
 
 
 def _detection_frame(query_scale: float) -> np.ndarray:
@@ -120,32 +103,36 @@ def _detection_frame(query_scale: float) -> np.ndarray:
 
 
 def verify_matches(
-    method: str,
-    query_keypoints: np.ndarray,
+    mode: VerifyMode | str,
+    query: QueryKeypoints,
     db_keypoints: np.ndarray,
     matches: np.ndarray,
     db_size: tuple[float, float],
     options: VerificationOptions = VerificationOptions(),
-    query_scale: float = 1.0,
 ) -> Verification:
-    """Verify given tentative matches ``(K, 2)`` ``(query_index, db_index)`` (formed by
-    shared words or by :func:`viewfinder.service.search.descriptor_matching.match_descriptors`);
-    otherwise as :func:`verify`, whose inlier mask then runs over ``matches``.
+    """Verify one database image against the query from tentative matches `(K, 2)` rows
+    `(query_index, db_index)` (formed by `viewfinder.service.search.matching.tentative_matches`
+    from shared words or by `viewfinder.service.search.descriptor_matching.match_descriptors`).
 
-    ``query_scale`` is the query's detection pixels per query pixel
-    (:attr:`viewfinder.indexer.features.Features.scale`): the model is fitted with the query
-    keypoints in detection pixels, so that the verifiers' pixel tolerances mean the same
-    whatever the upload's resolution, and the result is mapped back into query pixels.
+    `mode` is `ransac` (`viewfinder.service.search.ransac.verify_ransac`) or `hough`
+    (`viewfinder.service.search.hough.verify_hough`); a plain string is checked, and
+    `none` or an unknown value is a `ValueError`. `db_keypoints` `(M, 4) float32` are
+    `[x, y, size, angle_deg]` rows in database pixels, `db_size` its `(width, height)` px.
+    The model is fitted with the query keypoints in detection pixels (`query.scale`), so
+    that the verifiers' pixel tolerances mean the same whatever the upload's resolution,
+    and the result is mapped back into query pixels. Returns a `Verification` whose
+    `inliers` mask runs over `matches`, reported only with at least `options.min_inliers`
+    inliers (otherwise `Verification.none`).
     """
-    if method not in VERIFICATION_METHODS:
-        raise ValueError(
-            f"unknown verification method {method!r}; expected one of {VERIFICATION_METHODS}"
-        )
+    method = VerifyMode(mode)
+    if method is VerifyMode.NONE:
+        raise ValueError("verification mode 'none' verifies nothing")
+    query_keypoints, query_scale = query.keypoints, float(query.scale)
     matches = np.asarray(matches).reshape(-1, 2)
     if len(matches) < options.min_inliers:  # cannot reach the acceptance bar
         return Verification.none(len(matches))
     seed = None
-    if method == "ransac" and options.prefilter:
+    if method is VerifyMode.RANSAC and options.prefilter:
         seed = pose_peak(query_keypoints, db_keypoints, matches, db_size, options.hough)
         if seed.size < options.min_inliers:
             return Verification.none(len(matches))
@@ -153,7 +140,7 @@ def verify_matches(
     detected = np.array(query_keypoints, np.float32, copy=True)
     detected[:, :2] = detected[:, :2] * query_scale + to_detection[0, 2]
     detected[:, 2] *= query_scale
-    if method == "ransac":
+    if method is VerifyMode.RANSAC:
         result = verify_ransac(
             detected, db_keypoints, matches, db_size, options.ransac, fallback_seed=seed
         )

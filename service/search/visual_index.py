@@ -45,12 +45,7 @@ from viewfinder.indexer.features import FeatureOptions, Features, extract_featur
 from viewfinder.indexer.indexing import IndexSettings, prepare_entry
 from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
-from viewfinder.service.search.query import (
-    SearchOptions,
-    SearchResult,
-    run_indexed_query,
-    run_query,
-)
+from viewfinder.service.search.query import IndexView, Query, SearchOptions, SearchResult
 from viewfinder.service.search.region import Roi
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
 from viewfinder.storage.catalogue import ImageRecord, NewImage
@@ -349,17 +344,9 @@ class VisualIndex:
         """Search with features extracted by `extract` (or with the same settings)."""
         tree = self.require_tree()
         with self.store.read() as reader:
-            return run_query(
-                reader,
-                self._snapshot_for(reader),
-                tree,
-                self.weighting,
-                features,
-                options,
-                roi,
-                extract_ms,
-                self._verifier,
-            )
+            view = IndexView(reader, self._snapshot_for(reader), tree, self.weighting)
+            query = Query.for_features(view, features, options, roi, extract_ms, self._verifier)
+            return query.run()
 
     def search_indexed(
         self, image_id: str, options: SearchOptions = SearchOptions(), exclude_self: bool = True
@@ -368,18 +355,13 @@ class VisualIndex:
         keypoints and codes (no image bytes: see `viewfinder.service.search.query_terms`);
         the image itself is left out when `exclude_self`. None when it is not indexed."""
         tree = self.require_tree()
+        max_side = self.feature_options.decode.max_side
         with self.store.read() as reader:
-            return run_indexed_query(
-                reader,
-                self._snapshot_for(reader),
-                tree,
-                self.weighting,
-                image_id,
-                self.feature_options.decode.max_side,
-                options,
-                exclude_self,
-                self._verifier,
+            view = IndexView(reader, self._snapshot_for(reader), tree, self.weighting)
+            query = Query.for_indexed_image(
+                view, image_id, max_side, options, exclude_self, self._verifier
             )
+            return query.run() if query is not None else None
 
     def live_image_ids(self) -> set[str]:
         return self.store.live_image_ids()

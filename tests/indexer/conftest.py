@@ -21,7 +21,8 @@ from threadpoolctl import threadpool_limits
 
 from viewfinder.indexer.build import BuildSummary, build_folder
 from viewfinder.indexer.features import extract_features
-from viewfinder.indexer.vocabulary import VocabularyTree, train_vocabulary
+from viewfinder.indexer.vocabulary import VocabularyTree
+from viewfinder.indexer.vocabulary_training import train_vocabulary
 from viewfinder.service.search.visual_index import VisualIndex
 
 

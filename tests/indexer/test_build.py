@@ -22,10 +22,10 @@ from viewfinder.indexer.build import (
     build_folder,
     build_index,
     extract_many,
-    find_images,
     train_index,
 )
 from viewfinder.indexer.features import FeatureOptions, Features
+from viewfinder.indexer.image_files import find_images
 from viewfinder.indexer.indexing import IndexingOptions, IndexSettings
 from viewfinder.indexer.weighting import frozen_idf, image_norms
 from viewfinder.service.search.visual_index import VisualIndex
@@ -183,7 +183,7 @@ def test_build_folder_leaves_a_prepared_index(built_index):
     rows = store.image_rows()
     assert rows.pks.size == NUM_SCENES and not rows.deleted.any() and np.all(rows.norm_l2 > 0)
     words_of = dict(store.iter_image_words())
-    for pk, l1, l2 in zip(rows.pks, rows.norm_l1, rows.norm_l2):
+    for pk, l1, l2 in zip(rows.pks, rows.norm_l1, rows.norm_l2, strict=True):
         assert (l1, l2) == pytest.approx(
             image_norms(words_of[int(pk)], stored.idf, index.weighting)
         )
@@ -255,9 +255,9 @@ def test_two_worker_processes_train_the_same_vocabulary(scene_folder, tmp_path, 
     """The workers fit the vocabulary's small k-means nodes: the tree of an in-process build
     (with the same OpenMP threads here: scikit-learn's larger nodes depend on them)."""
     import viewfinder.indexer.build as build_module
-    from viewfinder.indexer import vocabulary
+    from viewfinder.indexer import vocabulary_kmeans
 
-    monkeypatch.setattr(vocabulary, "_POOL_MIN_NODES", 1)
+    monkeypatch.setattr(vocabulary_kmeans, "_POOL_MIN_NODES", 1)
     tasks = []
     processes = build_module._Workers.processes
 
@@ -270,7 +270,8 @@ def test_two_worker_processes_train_the_same_vocabulary(scene_folder, tmp_path, 
         )
 
     monkeypatch.setattr(build_module._Workers, "processes", counting)
-    vocabulary.import_kmeans("sklearn")  # loaded before the limit, so that it applies to its OpenMP
+    # Loaded before the limit, so that it applies to its OpenMP.
+    vocabulary_kmeans.import_kmeans("sklearn")
     trees = {}
     with threadpool_limits(limits=1):
         for workers in (1, 2):

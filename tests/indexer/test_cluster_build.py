@@ -25,7 +25,7 @@ from synthetic_scenes import BUILD_OPTIONS, write_scenes
 from threadpoolctl import threadpool_limits
 from typer.testing import CliRunner
 
-from viewfinder.indexer import vocabulary
+from viewfinder.indexer import vocabulary_kmeans
 from viewfinder.indexer.build import BuildOptions, build_folder
 from viewfinder.service.cli import app
 from viewfinder.service.search.visual_index import VisualIndex
@@ -72,7 +72,7 @@ def _contents(path: Path) -> dict[str, object]:
             "postings": sorted(
                 (int(w), ids[int(pk)], int(tf), s.tobytes())
                 for w, pk, tf, s in zip(
-                    postings.word_index, postings.image_pks, postings.tfs, signatures
+                    postings.word_index, postings.image_pks, postings.tfs, signatures, strict=False
                 )
             ),
             "idf": store.stored_weighting().idf.tobytes(),
@@ -117,7 +117,8 @@ def folder(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def reference(folder, tmp_path_factory) -> dict[str, object]:
     """The index of the local build with two worker processes (`--workers 2`)."""
-    vocabulary.import_kmeans("sklearn")  # loaded before the thread limits, so that they apply to it
+    # Loaded before the thread limits, so that they apply to it.
+    vocabulary_kmeans.import_kmeans("sklearn")
     path = tmp_path_factory.mktemp("reference") / "local.sqlite"
     _build(path, folder, replace(OPTIONS, workers=2))
     return _contents(path)
@@ -258,7 +259,8 @@ def test_only_a_build_on_a_cluster_imports_dask():
         "import viewfinder.service.api.app, viewfinder.service.cli.index\n"
         "from viewfinder.indexer.build import BuildOptions, worker_pool\n"
         "with worker_pool(BuildOptions(workers=1)):\n    pass\n"
-        "print('LOADED', sorted({m.split('.')[0] for m in sys.modules} & {'dask', 'distributed'}))\n"
+        "print('LOADED', sorted({m.split('.')[0] for m in sys.modules}"
+        " & {'dask', 'distributed'}))\n"
     )
     result = subprocess.run(
         [sys.executable, "-c", probe], capture_output=True, text=True, timeout=120

@@ -3,6 +3,8 @@ serialisation."""
 
 from __future__ import annotations
 
+import zipfile
+
 import numpy as np
 import pytest
 
@@ -59,7 +61,7 @@ def test_round_trip_and_version(descriptors):
     assert np.array_equal(again.encode(descriptors), code.encode(descriptors))
     bad = DescriptorCode(code.mean, code.components, code.scale)
     data = bytearray(bad.to_bytes())
-    with pytest.raises(Exception):
+    with pytest.raises(zipfile.BadZipFile):
         DescriptorCode.from_bytes(bytes(data[:20]))
 
 

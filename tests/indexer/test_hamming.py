@@ -15,7 +15,8 @@ from viewfinder.indexer.hamming import (
     random_projection,
     train_hamming_embedding,
 )
-from viewfinder.indexer.vocabulary import VocabularyOptions, VocabularyTree, train_vocabulary
+from viewfinder.indexer.vocabulary import VocabularyOptions, VocabularyTree
+from viewfinder.indexer.vocabulary_training import train_vocabulary
 
 
 def _unit_rows(rng: np.random.Generator, n: int, d: int = 128) -> np.ndarray:

@@ -85,7 +85,7 @@ def _stored_norms(store: IndexStore) -> dict[int, tuple[float, float]]:
     rows = store.image_rows()
     return {
         int(p): (float(a), float(b))
-        for p, a, b, d in zip(rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted)
+        for p, a, b, d in zip(rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted, strict=True)
         if not d
     }
 
@@ -294,7 +294,8 @@ def test_add_indexes_one_image(index_location, scene_pngs, small_tree):
         assert record.source_path == "/p" and index.thumbnail("one")[:2] == b"\xff\xd8"
         ((geometry, words),) = index.store.keypoints([record.pk]).values()
         np.testing.assert_array_equal(words, entry.words)
-        # Stored quantised (`keypoint_store`): positions to 1/65535 of the largest, scale ±2 %, angle ±0.7°.
+        # Stored quantised (`keypoint_store`): positions to 1/65535 of the largest, scale ±2 %,
+        # angle ±0.7°.
         np.testing.assert_allclose(
             geometry[:, :2],
             entry.keypoints[:, :2],

@@ -1,4 +1,5 @@
-"""Hierarchical k-means vocabulary tree: structure, quantisation, determinism, serialisation."""
+"""Hierarchical k-means vocabulary tree: structure, quantisation, training and its engines,
+determinism, serialisation."""
 
 from __future__ import annotations
 
@@ -10,13 +11,13 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
+from viewfinder.indexer import vocabulary_kmeans
 from viewfinder.indexer.vocabulary import (
     VOCABULARY_FORMAT_VERSION,
     VocabularyOptions,
     VocabularyTree,
-    sample_descriptors,
-    train_vocabulary,
 )
+from viewfinder.indexer.vocabulary_training import sample_descriptors, train_vocabulary
 
 
 def _clusters(
@@ -365,10 +366,8 @@ def test_faiss_training_is_deterministic_for_a_seed(random_descriptors):
 
 def test_faiss_training_does_not_depend_on_the_thread_count(random_descriptors, monkeypatch):
     faiss = pytest.importorskip("faiss")
-    from viewfinder.indexer import vocabulary
-
     # A small threshold so that the upper nodes of this small tree run on OpenMP threads.
-    monkeypatch.setattr(vocabulary, "_OPENMP_MIN_DISTANCES", 1000)
+    monkeypatch.setattr(vocabulary_kmeans, "_OPENMP_MIN_DISTANCES", 1000)
     options = VocabularyOptions(branching=3, depth=4, seed=4, kmeans="faiss")
     one = train_vocabulary(random_descriptors, options)  # under the autouse one-thread limit
     before = faiss.omp_get_max_threads()
@@ -438,8 +437,8 @@ def test_faiss_quantises_about_as_well_as_sklearn(random_descriptors):
 
 
 def test_sklearn_engine_seeds_each_node_in_breadth_first_order(random_descriptors):
-    """`kmeans="sklearn"` is the engine of before faiss: the root's k-means is scikit-learn's,
-    seeded by the first draw of the options' seed."""
+    """`kmeans="sklearn"`: the root's k-means is scikit-learn's own `KMeans`, seeded by the
+    first draw of the options' seed."""
     from sklearn.cluster import KMeans
 
     options = VocabularyOptions(branching=4, depth=1, seed=5, kmeans="sklearn")
@@ -495,7 +494,7 @@ def test_progress_counts_descriptors_and_ends_at_their_number(
 ):
     if engine == "faiss":
         pytest.importorskip("faiss")
-    from viewfinder.indexer import progress, vocabulary
+    from viewfinder.indexer import progress, vocabulary_training
 
     bars = []
 
@@ -504,7 +503,7 @@ def test_progress_counts_descriptors_and_ends_at_their_number(
         bars.append(bar)
         return bar
 
-    monkeypatch.setattr(vocabulary, "progress_bar", recorded)
+    monkeypatch.setattr(vocabulary_training, "progress_bar", recorded)
     x = random_descriptors[:600]
     train_vocabulary(
         x,
@@ -534,44 +533,42 @@ def test_faiss_trees_do_not_depend_on_faiss_having_its_own_kmeans_plusplus(
 
 
 def test_greedy_kmeans_plusplus_seeds_are_distinct_points_of_every_cluster():
-    from viewfinder.indexer.vocabulary import _kmeans_plusplus
-
     rng = np.random.default_rng(0)
     for n in (30, 300):  # the small nodes' table of distances, and the larger nodes' products
         x, labels, _ = _clusters(6, n // 6, seed=5)
-        seeds = _kmeans_plusplus(x, rng.random((6, 3)))
+        seeds = vocabulary_kmeans._kmeans_plusplus(x, rng.random((6, 3)))
         rows = [int(np.flatnonzero((x == s).all(axis=1))[0]) for s in seeds]  # each seed is a point
         assert sorted(labels[rows].tolist()) == list(range(6))  # one in each well-separated cluster
     same = np.ones((12, 4), np.float32)
-    assert np.array_equal(_kmeans_plusplus(same, rng.random((3, 3))), np.ones((3, 4)))
+    assert np.array_equal(
+        vocabulary_kmeans._kmeans_plusplus(same, rng.random((3, 3))), np.ones((3, 4))
+    )
 
 
 # -- scikit-learn on a process pool ----------------------------------------------------------------
 def test_sklearn_trees_are_the_same_fitted_on_a_process_pool(scene_pngs, monkeypatch):
     """With a pool, a level's nodes of at most 256 members (every node when k-means runs on
     one OpenMP thread) are fitted in its processes: the tree is the serial one, bit for bit."""
-    from viewfinder.indexer import vocabulary
     from viewfinder.indexer.build import _Workers
     from viewfinder.indexer.features import extract_features
 
-    vocabulary.import_kmeans(
-        "sklearn"
-    )  # loads its OpenMP runtime, so that the limits below apply to it
+    # Loads its OpenMP runtime, so that the limits below apply to it.
+    vocabulary_kmeans.import_kmeans("sklearn")
     x = np.concatenate([extract_features(data).descriptors for data in scene_pngs])
     options = VocabularyOptions(branching=4, depth=4, sizing="max", seed=3)
-    monkeypatch.setattr(vocabulary, "_POOL_MIN_NODES", 1)
+    monkeypatch.setattr(vocabulary_kmeans, "_POOL_MIN_NODES", 1)
     with _Workers(2) as pool:
         for threads in (1, 2):  # all nodes in the pool; the nodes of more than 256 members here
             tasks = []
 
-            def counting(fn, items):
+            def counting(fn, items, tasks=tasks):
                 tasks.extend(items)
                 return pool.map(fn, items)
 
             with threadpool_limits(limits=threads, user_api="openmp"):
                 serial = train_vocabulary(x, options)
                 pooled = train_vocabulary(x, options, map_tasks=counting)
-                threaded = vocabulary._sklearn_threads() > 1  # 1 on a machine of one core
+                threaded = vocabulary_kmeans._sklearn_threads() > 1  # 1 on a machine of one core
             assert tasks, threads
             assert _same_tree(serial, pooled), threads
             fitted = sum(len(task.seeds) for task in tasks)
@@ -580,26 +577,24 @@ def test_sklearn_trees_are_the_same_fitted_on_a_process_pool(scene_pngs, monkeyp
 
 
 def test_node_batches_are_consecutive_and_bounded():
-    from viewfinder.indexer.vocabulary import _TASK_MEMBERS, _TASK_NODES, _batches
-
+    batches_of = vocabulary_kmeans._batches
     sizes = [30] * 200 + [5000, 10, 4000, 100]
-    batches = list(_batches(sizes, list(range(len(sizes)))))
+    batches = list(batches_of(sizes, list(range(len(sizes)))))
     assert [i for batch in batches for i in batch] == list(range(len(sizes)))
     assert all(
-        batch and (len(batch) == 1 or sum(sizes[i] for i in batch) <= _TASK_MEMBERS)
+        batch
+        and (len(batch) == 1 or sum(sizes[i] for i in batch) <= vocabulary_kmeans._TASK_MEMBERS)
         for batch in batches
     )
-    assert max(len(batch) for batch in batches) == _TASK_NODES
-    assert list(_batches([], [])) == []
+    assert max(len(batch) for batch in batches) == vocabulary_kmeans._TASK_NODES
+    assert list(batches_of([], [])) == []
 
 
 def test_importing_scikit_learn_leaves_the_environment_alone():
     import os
 
-    from viewfinder.indexer.vocabulary import import_kmeans
-
     before = os.environ.get("OMP_WAIT_POLICY")
-    assert import_kmeans("sklearn").__name__ == "KMeans"
+    assert vocabulary_kmeans.import_kmeans("sklearn").__name__ == "KMeans"
     assert os.environ.get("OMP_WAIT_POLICY") == before
 
 
@@ -619,7 +614,7 @@ def test_nearby_words_are_the_nearest_sibling_leaves_within_the_ratio(tree, rand
     feature, extra = tree.nearby_words(x, words, count=3, ratio=1.3)
     assert feature.size and np.all(np.diff(feature) >= 0)  # grouped by descriptor
     assert np.bincount(feature).max() <= 2
-    for f, w in zip(feature.tolist(), extra.tolist()):
+    for f, w in zip(feature.tolist(), extra.tolist(), strict=True):
         own = int(words[f])
         assert w != own and parent[leaf_of_word[w]] == parent[leaf_of_word[own]]  # siblings
         assert np.linalg.norm(x[f] - centre[w]) <= 1.3 * np.linalg.norm(x[f] - centre[own]) * (

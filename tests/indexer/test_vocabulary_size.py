@@ -8,12 +8,13 @@ from typer.testing import CliRunner
 
 from viewfinder.indexer.vocabulary import (
     AUTO_DESCRIPTORS_PER_LEAF,
+    KMeansEngine,
     VocabularyOptions,
     VocabularyTree,
-    train_vocabulary,
 )
+from viewfinder.indexer.vocabulary_training import train_vocabulary
 from viewfinder.service.cli import app
-from viewfinder.service.cli.index import KMeansEngine, VocabularySize, build_options
+from viewfinder.service.cli.index import VocabularySize, build_options
 
 
 @pytest.mark.parametrize(
@@ -50,6 +51,14 @@ def test_auto_never_grows_past_the_depth_and_max_keeps_it():
 def test_unknown_sizing_or_engine_is_refused(fields):
     with pytest.raises(ValueError, match=next(iter(fields))):
         VocabularyOptions(**fields)
+
+
+def test_the_engine_is_an_enum_that_also_takes_its_value():
+    assert VocabularyOptions(kmeans="faiss").kmeans is KMeansEngine.FAISS
+    assert VocabularyOptions(kmeans="faiss") == VocabularyOptions(kmeans=KMeansEngine.FAISS)
+    assert f"{VocabularyOptions().kmeans}" == "sklearn"
+    with pytest.raises(ValueError, match="'torch'"):
+        VocabularyOptions(kmeans="torch")
 
 
 def test_training_records_the_depth_it_used():

@@ -9,13 +9,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
-pytest.register_assert_rewrite(
-    "synthetic_matches"
-)  # its shared assertions report like the tests' own
-
 from demo_index import BuiltIndex, build_demo_index, copy_index
 from postgres_server import PostgresServer, copy_index_rows
+
+# Before any test module imports it: its shared assertions report like the tests' own.
+pytest.register_assert_rewrite("synthetic_matches")
 
 #: Database of the session's PostgreSQL server holding the demo index, never connected to
 #: once filled: PostgreSQL copies it (`CREATE DATABASE … TEMPLATE`) for each test that

@@ -63,7 +63,7 @@ def naive_df(entries: list[NewImage], num_words: int) -> np.ndarray:
 def naive_postings(entries: list[NewImage], pks: list[int]) -> dict[int, dict[int, int]]:
     """word → {pk: tf} by a plain loop."""
     out: dict[int, dict[int, int]] = {}
-    for entry, pk in zip(entries, pks):
+    for entry, pk in zip(entries, pks, strict=True):
         for w in entry.words:
             per_word = out.setdefault(int(w), {})
             per_word[pk] = per_word.get(pk, 0) + 1
@@ -76,7 +76,7 @@ def read_back(store: IndexStore, words) -> dict[int, dict[int, int]]:
     read = store.read_postings(words)
     word_index, pks, tfs = read.word_index, read.image_pks, read.tfs
     out: dict[int, dict[int, int]] = {}
-    for i, pk, tf in zip(word_index, pks, tfs):
+    for i, pk, tf in zip(word_index, pks, tfs, strict=True):
         per_word = out.setdefault(int(words[i]), {})
         assert int(pk) not in per_word, "an image appears twice in one word's postings"
         per_word[int(pk)] = int(tf)

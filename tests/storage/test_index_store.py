@@ -184,7 +184,7 @@ def test_postings_read_back_as_arrays_per_word(store):
     per_batch = [{int(w) for e in part for w in e.words} for part in (entries[:5], entries[5:])]
     assert len(rows) == sum(len(words) for words in per_batch)
     assert store.num_segments() == 2
-    for word_id, _, pk_blob, tf_blob, _ in rows:
+    for _word_id, _, pk_blob, tf_blob, _ in rows:
         assert len(pk_blob) == 4 * len(tf_blob)  # no count past 255 here: one byte each
         assert np.all(np.diff(np.frombuffer(pk_blob, np.int32)) > 0)
 
@@ -202,7 +202,9 @@ def test_compaction_merges_segments_and_drops_deleted_images(store):
     store.compact()
     assert store.num_segments() == 1
     live_entries = [e for e in entries if e.image_id not in ("img5", "img9")] + [replacement]
-    live_pks = [pk for pk, e in zip(pks, entries) if e.image_id not in ("img5", "img9")] + [new_pk]
+    live_pks = [
+        pk for pk, e in zip(pks, entries, strict=True) if e.image_id not in ("img5", "img9")
+    ] + [new_pk]
     assert read_back(store, range(NUM_WORDS)) == naive_postings(live_entries, live_pks)
     rows = _postings_rows(store)
     assert len(rows) == len({int(w) for e in live_entries for w in e.words})  # one row per word
@@ -299,7 +301,7 @@ def test_freeze_weighting_stores_the_idf_and_every_live_norm_in_one_write(store)
     assert again.generation == stored.generation and store.epoch() == stored.generation
     rows = store.image_rows()
     live = {pk: words for pk, words in store.iter_image_words()}
-    for pk, l1, l2, deleted in zip(rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted):
+    for pk, l1, l2, deleted in zip(rows.pks, rows.norm_l1, rows.norm_l2, rows.deleted, strict=True):
         if not deleted:
             assert (l1, l2) == (len(live[pk]), live[pk].sum())
     assert store.image_rows(after_pk=pks[1]).pks.tolist() == [pks[2]]
@@ -329,7 +331,7 @@ def test_keypoints_round_trip(store):
     pks = _add(store, entries)
     got = store.keypoints(pks[1:3] + [9999])
     assert set(got) == set(pks[1:3])
-    for pk, entry in zip(pks[1:3], entries[1:3]):
+    for pk, entry in zip(pks[1:3], entries[1:3], strict=True):
         geometry, words = got[pk]
         np.testing.assert_array_equal(words, entry.words)
         # Quantised as `keypoint_store` documents (its tests bound each field).
@@ -346,8 +348,10 @@ def test_iter_image_words_pages_over_live_images(store):
     pks = _add(store, entries)
     store.delete_image("img3")
     got = list(store.iter_image_words(batch_size=2))
-    assert [pk for pk, _ in got] == [pk for pk, e in zip(pks, entries) if e.image_id != "img3"]
-    for (_, words), entry in zip(got, [e for e in entries if e.image_id != "img3"]):
+    assert [pk for pk, _ in got] == [
+        pk for pk, e in zip(pks, entries, strict=True) if e.image_id != "img3"
+    ]
+    for (_, words), entry in zip(got, [e for e in entries if e.image_id != "img3"], strict=True):
         np.testing.assert_array_equal(words, entry.words)
 
 
@@ -711,7 +715,8 @@ def _row_counts(store: IndexStore) -> dict[str, int]:
 
 
 def test_compaction_purges_deleted_images_and_gives_the_space_back(index_location, backend):
-    """Half the images deleted, then compacted: their rows are gone and (SQLite) the file shrinks."""
+    """Half the images deleted, then compacted: their rows are gone and (SQLite) the file
+    shrinks."""
     rng = np.random.default_rng(5)
     store = IndexStore(index_location)
     entries = []
@@ -930,7 +935,8 @@ def test_concurrent_adds_of_one_id_and_deletes_leave_one_consistent_index(index_
 
 
 def test_times_come_back_in_utc_whatever_the_session_time_zone(backend, index_location):
-    """PostgreSQL answers `timestamptz` in the session's zone (here Tokyo's), SQLite without a zone."""
+    """PostgreSQL answers `timestamptz` in the session's zone (here Tokyo's), SQLite without
+    a zone."""
     location = (
         index_location
         if backend == "sqlite"
@@ -944,3 +950,15 @@ def test_times_come_back_in_utc_whatever_the_session_time_zone(backend, index_lo
     assert abs((added - before).total_seconds()) < 60
     assert store.list_images()[0].added_at == added
     store.close()
+
+
+def test_the_names_defined_beside_the_store_are_still_importable_from_it():
+    from viewfinder.storage import index_reader, index_store, migrations
+
+    assert index_store.IndexReader is index_reader.IndexReader
+    assert index_store.StoredWeighting is index_reader.StoredWeighting
+    assert index_store.ImageRows is index_reader.ImageRows
+    assert index_store.EPOCH_KEY == index_reader.EPOCH_KEY
+    assert SCHEMA_VERSION == migrations.SCHEMA_VERSION
+    assert not migrations.is_upgradable(SCHEMA_VERSION)
+    assert all(migrations.is_upgradable(v) for v in range(2, SCHEMA_VERSION))

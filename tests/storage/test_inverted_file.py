@@ -16,7 +16,7 @@ from viewfinder.storage.schema import postings
 def _naive_group(pks: np.ndarray, words: np.ndarray) -> dict[int, list[tuple[int, int]]]:
     """word → [(pk, count)] sorted by pk, by a plain loop."""
     counts: dict[int, dict[int, int]] = defaultdict(dict)
-    for pk, w in zip(pks.tolist(), words.tolist()):
+    for pk, w in zip(pks.tolist(), words.tolist(), strict=True):
         counts[w][pk] = counts[w].get(pk, 0) + 1
     return {w: sorted(c.items()) for w, c in counts.items()}
 
@@ -25,7 +25,9 @@ def _as_dict(unique_words, offsets, pks, tfs) -> dict[int, list[tuple[int, int]]
     return {
         int(w): list(
             zip(
-                pks[offsets[i] : offsets[i + 1]].tolist(), tfs[offsets[i] : offsets[i + 1]].tolist()
+                pks[offsets[i] : offsets[i + 1]].tolist(),
+                tfs[offsets[i] : offsets[i + 1]].tolist(),
+                strict=True,
             )
         )
         for i, w in enumerate(unique_words)
@@ -133,7 +135,7 @@ def test_group_postings_saturates_term_counts():
     pks = np.full(70_000, 3)
     words = np.full(70_000, 9)
     g = inverted_file.group_postings(pks, words)
-    unique_words, offsets, out_pks, tfs = g.words, g.offsets, g.pks, g.tfs
+    unique_words, out_pks, tfs = g.words, g.pks, g.tfs
     assert unique_words.tolist() == [9] and out_pks.tolist() == [3] and tfs.tolist() == [65535]
 
 
@@ -157,7 +159,7 @@ def _read(engine, words) -> dict[int, list[tuple[int, int]]]:
     word_index, pks, tfs = read.word_index, read.image_pks, read.tfs
     assert word_index.dtype == np.int32 and pks.dtype == np.int32 and tfs.dtype == np.uint16
     out: dict[int, list[tuple[int, int]]] = defaultdict(list)
-    for i, pk, tf in zip(word_index.tolist(), pks.tolist(), tfs.tolist()):
+    for i, pk, tf in zip(word_index.tolist(), pks.tolist(), tfs.tolist(), strict=True):
         out[int(words[i])].append((pk, tf))
     return {w: sorted(v) for w, v in out.items()}
 
@@ -186,7 +188,7 @@ def test_read_postings_word_index_refers_to_query_positions(engine, sql_path):
     with engine.connect() as conn:
         read = inverted_file.read_postings(conn, np.array([20, 99, 10]))
     word_index, pks, tfs = read.word_index, read.image_pks, read.tfs
-    got = sorted(zip(word_index.tolist(), pks.tolist(), tfs.tolist()))
+    got = sorted(zip(word_index.tolist(), pks.tolist(), tfs.tolist(), strict=True))
     assert got == [(0, 2, 1), (2, 1, 1), (2, 2, 1)]
 
 
@@ -302,3 +304,13 @@ def test_compact_of_an_empty_inverted_file(engine, sql_path):
     with engine.begin() as conn:
         inverted_file.compact(conn, np.array([1, 2], np.int64))
         assert inverted_file.num_segments(conn) == 0
+
+
+def test_in_chunks_gives_bounded_lists_of_python_ints(monkeypatch):
+    values = np.arange(12, dtype=np.int64)
+    chunks = list(inverted_file.in_chunks(values, 5))
+    assert chunks == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9], [10, 11]]
+    assert all(type(v) is int for chunk in chunks for v in chunk)
+    monkeypatch.setattr(inverted_file, "_IN_CHUNK", 4)  # the default size, read at each call
+    assert [len(chunk) for chunk in inverted_file.in_chunks(values)] == [4, 4, 4]
+    assert list(inverted_file.in_chunks([])) == []

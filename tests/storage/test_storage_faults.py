@@ -33,7 +33,8 @@ def _filled(tmp_path: Path, name: str = "index.sqlite") -> Path:
 def test_a_full_sqlite_database_is_no_space(tmp_path: Path) -> None:
     store = IndexStore(tmp_path / "index.sqlite")
     store.engine.dispose()
-    # SQLite's own page limit gives the error of a full disk (SQLITE_FULL), as a full file system does.
+    # SQLite's own page limit gives the error of a full disk (SQLITE_FULL), as a full file
+    # system does.
     event.listen(store.engine, "connect", lambda conn, _: conn.execute("PRAGMA max_page_count=40"))
     assert _fault_of(lambda: store.set_meta("big", "x" * 400_000)) is FaultKind.NO_SPACE
     assert (

@@ -72,7 +72,8 @@ def running_server(
             if process.poll() is not None:
                 log.seek(0)
                 raise RuntimeError(
-                    f"server exited with {process.returncode}:\n{log.read().decode(errors='replace')}"
+                    f"server exited with {process.returncode}:\n"
+                    f"{log.read().decode(errors='replace')}"
                 )
             try:
                 if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:

@@ -43,7 +43,8 @@ def test_search_and_browse_in_the_page(index_copy: Path, built_index: BuiltIndex
     with running_server(index_copy) as server, sync_api.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
-            # Its waits evaluate strings, which the page's policy forbids (test_page_security checks it).
+            # Its waits evaluate strings, which the page's policy forbids (test_page_security
+            # checks it).
             page = browser.new_page(viewport={"width": 1280, "height": 900}, bypass_csp=True)
             page.on("pageerror", lambda exc: errors.append(str(exc)))
             page.goto(server.url + "/")
@@ -66,7 +67,8 @@ def test_search_and_browse_in_the_page(index_copy: Path, built_index: BuiltIndex
             for a, b in zip(pts, np.roll(pts, -1, axis=0), strict=True):
                 x, y = (a + b) / 2
                 pixel = page.evaluate(
-                    "([x, y]) => Array.from(document.getElementById('query-canvas').getContext('2d')"
+                    "([x, y]) => Array.from(document.getElementById('query-canvas')"
+                    ".getContext('2d')"
                     ".getImageData(Math.round(x) - 1, Math.round(y) - 1, 3, 3).data)",
                     [float(x), float(y)],
                 )

@@ -344,7 +344,7 @@ def test_pages_and_responses_carry_security_headers(shared_index: str) -> None:
 
 
 def test_the_openapi_document_says_who_needs_a_key(shared_index: str) -> None:
-    for settings, secured in (
+    for overrides, secured in (
         ({}, set()),
         (
             {"api_keys": KEY},
@@ -356,7 +356,7 @@ def test_the_openapi_document_says_who_needs_a_key(shared_index: str) -> None:
         ),
         ({"api_keys": KEY, "public_search": False}, "all"),
     ):
-        with _client(shared_index, **settings) as client:
+        with _client(shared_index, **overrides) as client:
             document = client.get("/openapi.json").json()
             operations = {
                 (path, method): op

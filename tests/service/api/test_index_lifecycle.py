@@ -96,7 +96,7 @@ def test_scores_stay_exact_cosines_after_20_adds_and_10_deletes_over_http(
             for data in probes
         ]
     with VisualIndex.open(index_copy) as index:
-        for data, answer in zip(probes, answers):
+        for data, answer in zip(probes, answers, strict=True):
             words = index.require_tree().quantize(index.extract(data).descriptors)
             expected = _dense_scores(index, words)
             got = {r["image_id"]: r["bow_score"] for r in answer["results"]}

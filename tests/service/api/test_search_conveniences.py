@@ -47,7 +47,8 @@ def _server_index(index_copy: str) -> Path | str:
 
 def test_the_conveniences_on_a_live_server(index_copy: str, built_index: BuiltIndex) -> None:
     with running_server(_server_index(index_copy)) as server, server.client() as client:
-        # A raw JPEG body adds an image (id and metadata as query parameters): 201, then 200 on replace.
+        # A raw JPEG body adds an image (id and metadata as query parameters): 201, then 200 on
+        # replace.
         copy = _warped(built_index, "coins.jpg")
         added = client.post(
             "/v1/images",

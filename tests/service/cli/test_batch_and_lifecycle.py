@@ -58,7 +58,7 @@ def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(
     assert result.exit_code == 0, result.output
     records = [json.loads(line) for line in result.stdout.splitlines()]
     assert [r["query"]["path"] for r in records] == [str(q) for q in queries]
-    for record, truth in zip(records, built_index.collection.queries):
+    for record, truth in zip(records, built_index.collection.queries, strict=False):
         assert set(record) == {"results", "timing_ms", "query"}
         assert record["query"]["num_features"] > 0 and record["query"]["width"] > 0
         assert 0 < len(record["results"]) <= TOP_K
@@ -87,7 +87,9 @@ def test_expand_finds_the_same_first_hit_and_times_the_expansion(built_index: Bu
     )
     assert plain.exit_code == 0 and expanded.exit_code == 0, expanded.output
     for before, after in zip(
-        map(json.loads, plain.stdout.splitlines()), map(json.loads, expanded.stdout.splitlines())
+        map(json.loads, plain.stdout.splitlines()),
+        map(json.loads, expanded.stdout.splitlines()),
+        strict=False,
     ):
         assert after["results"][0]["image_id"] == before["results"][0]["image_id"]
         assert "expand" in after["timing_ms"] and "expand" not in before["timing_ms"]

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 
 from viewfinder.service.cli import app
 from viewfinder.service.evaluation.evaluate import EvaluationOptions, evaluate
-from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.query import SearchOptions
+from viewfinder.service.search.verification import VerifyMode
 
 OPTIONS = EvaluationOptions(
     search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC), build=BUILD_OPTIONS

@@ -25,7 +25,8 @@ from viewfinder.service.evaluation.html_report import (
     query_picture,
 )
 from viewfinder.service.evaluation.pr_plot import PrCurve, plot_curves
-from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.query import SearchOptions
+from viewfinder.service.search.verification import VerifyMode
 
 OPTIONS = EvaluationOptions(
     search=SearchOptions(top_k=100, verify=VerifyMode.RANSAC), build=BUILD_OPTIONS
@@ -74,7 +75,7 @@ def test_the_page_shows_the_table_plot_and_at_most_five_worst_queries_each(
 ) -> None:
     text, report, _ = page
     assert text.count('class="figures"') == 2  # the benchmark table and the timings
-    for name, entry in report["benchmarks"].items():
+    for entry in report["benchmarks"].values():
         assert f"<td>{entry['verified']['mAP']:.3f}</td>" in text
     assert text.count('alt="precision-recall curves" src="data:image/png;base64,') == 1
     sections = re.split(r"<h2>[^<]*: the \d+ worst queries</h2>", text)[1:]

@@ -16,20 +16,19 @@ from typer.testing import CliRunner
 from viewfinder.indexer.features import extract_features
 from viewfinder.indexer.indexing import IndexingOptions
 from viewfinder.service.cli import app
-from viewfinder.service.evaluation.evaluate import STAGES
-from viewfinder.service.evaluation.scale_benchmark import (
+from viewfinder.service.evaluation.distractor_pool import demo_pool
+from viewfinder.service.evaluation.distractors import (
     DistractorOptions,
     DistractorPool,
-    ScaleBenchmarkOptions,
-    demo_pool,
     distractor_entry,
     distractor_features,
     distractor_id,
-    format_summary,
     generate_distractors,
-    run_scale_benchmark,
 )
-from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.evaluation.scale_benchmark import ScaleBenchmarkOptions, run_scale_benchmark
+from viewfinder.service.evaluation.scale_report import format_summary
+from viewfinder.service.search.query import OPTIONAL_STAGES, STAGES, SearchOptions
+from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 
 NUM_SCENES = 5
@@ -177,7 +176,7 @@ def test_the_same_seed_gives_the_same_distractors_whatever_the_workers(
         for e in group
     ]
     assert [e.image_id for e in one] == [distractor_id(3, i) for i in range(15)]
-    for a, b in zip(one, two):
+    for a, b in zip(one, two, strict=True):
         np.testing.assert_array_equal(a.words, b.words)
         np.testing.assert_array_equal(a.keypoints, b.keypoints)
         assert a.thumbnail_jpeg == b.thumbnail_jpeg
@@ -206,7 +205,7 @@ def test_the_report_has_the_eval_layout_and_the_scale_figures(first_run: tuple[P
             "homography_within_5px",
         } <= set(metrics[stage])
     assert metrics["verified"]["num_pairs"] == NUM_SCENES
-    assert set(report["timing_ms"]) == set(STAGES)
+    assert set(report["timing_ms"]) == set(STAGES) - set(OPTIONAL_STAGES)
     assert all({"p50", "p95"} == set(v) for v in report["timing_ms"].values())
     assert (
         report["settings"]["verify"] == "ransac"

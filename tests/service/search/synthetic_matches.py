@@ -8,7 +8,14 @@ from typing import NamedTuple
 import numpy as np
 
 from viewfinder.service.search.matching import tentative_matches
-from viewfinder.service.search.verification import project_outline
+from viewfinder.service.search.verification import (
+    QueryPoints,
+    Verification,
+    VerificationOptions,
+    VerifyMode,
+    project_outline,
+    verify_matches,
+)
 
 DB_SIZE = (640, 480)
 SIMILARITY = np.array(  # rotation 30°, scale 1.5, translation (150, -60)
@@ -89,3 +96,20 @@ def assert_recovers(result, scene: Scene, truth: np.ndarray) -> None:
     num_true = int(scene.is_inlier.sum())
     assert abs(result.num_inliers - num_true) <= 0.02 * num_true
     assert np.mean(result.inliers == scene.is_inlier) > 0.98
+
+
+def verify_words(
+    mode: VerifyMode | str,
+    query_keypoints: np.ndarray,
+    query_words: np.ndarray,
+    db_keypoints: np.ndarray,
+    db_words: np.ndarray,
+    db_size: tuple[float, float],
+    options: VerificationOptions = VerificationOptions(),
+) -> Verification:
+    """`verify_matches` on the tentative matches of shared visual words (the inlier mask
+    runs over `tentative_matches(query_words, db_words, options.matching)`)."""
+    matches = tentative_matches(query_words, db_words, options.matching)
+    return verify_matches(
+        mode, QueryPoints(query_keypoints), db_keypoints, matches, db_size, options
+    )

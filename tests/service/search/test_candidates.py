@@ -10,7 +10,8 @@ import pytest
 from synthetic_matches import DB_SIZE, PERSPECTIVE, make_scene
 
 from viewfinder.indexer.features import Features
-from viewfinder.service.search.query import SearchOptions, verify_candidates
+from viewfinder.service.search.candidates import Candidate, VerifyPlan, verify_candidates
+from viewfinder.service.search.query import SearchOptions
 
 SCENE = make_scene(PERSPECTIVE, seed=3, num=400, outlier_fraction=0.3)
 FEATURES = Features(
@@ -18,22 +19,26 @@ FEATURES = Features(
 )
 
 
-def _candidates(count: int = 30) -> list:
+def _plan(options: SearchOptions) -> VerifyPlan:
+    return VerifyPlan(options.verify, options.verification, options.top_k)
+
+
+def _candidates(count: int = 30) -> list[Candidate]:
     """`count` candidates sharing the scene's geometry, with ever fewer tentative matches
     (so ever fewer inliers): candidate i keeps the first 400 − 13·i matches."""
     out = []
     for i in range(count):
         keep = SCENE.matches[: max(len(SCENE.matches) - 13 * i, 0)]
-        out.append((i + 1, SCENE.db_keypoints, keep, DB_SIZE))
+        out.append(Candidate(i + 1, SCENE.db_keypoints, keep, DB_SIZE))
     return out
 
 
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
 def test_threads_give_the_results_of_one_thread(verify: str) -> None:
     options = SearchOptions(top_k=100, verify=verify)
-    alone = verify_candidates(_candidates(), options, FEATURES)
+    alone = verify_candidates(_candidates(), _plan(options), FEATURES)
     with ThreadPoolExecutor(4) as pool:
-        threaded = verify_candidates(_candidates(), options, FEATURES, pool)
+        threaded = verify_candidates(_candidates(), _plan(options), FEATURES, pool)
     assert alone.keys() == threaded.keys()
     for pk, result in alone.items():
         assert threaded[pk].num_inliers == result.num_inliers
@@ -42,18 +47,20 @@ def test_threads_give_the_results_of_one_thread(verify: str) -> None:
 
 
 def test_candidates_that_cannot_reach_the_top_k_are_not_verified() -> None:
-    everything = verify_candidates(_candidates(), SearchOptions(top_k=100), FEATURES)
+    everything = verify_candidates(_candidates(), _plan(SearchOptions(top_k=100)), FEATURES)
     assert len(everything) == 30
-    few = verify_candidates(_candidates(), SearchOptions(top_k=2), FEATURES)
+    few = verify_candidates(_candidates(), _plan(SearchOptions(top_k=2)), FEATURES)
     assert len(few) < len(everything)  # the later waves' small candidates were skipped …
     best = sorted(everything.items(), key=lambda kv: -kv[1].num_inliers)[:2]
     for pk, result in best:  # … and the top two are those of verifying everything
         assert few[pk].num_inliers == result.num_inliers
     bar = sorted((r.num_inliers for r in few.values()), reverse=True)[1]
-    for pk, db_keypoints, matches, size in _candidates():
-        if pk not in few:
-            assert len(matches) + 1 < bar  # skipped only when its score could not reach the top two
+    for candidate in _candidates():
+        if candidate.pk not in few:
+            assert (
+                len(candidate.matches) + 1 < bar
+            )  # skipped only when its score could not reach the top two
 
 
 def test_no_candidates() -> None:
-    assert verify_candidates([], SearchOptions(), FEATURES) == {}
+    assert verify_candidates([], _plan(SearchOptions()), FEATURES) == {}

@@ -116,12 +116,14 @@ def test_stored_codes_decoded_once_give_the_pairs_of_decoded_codes(bits: int):
     cells_db = [rng.integers(0, 3, len(d)) for d in db]
     query_codes = code.decode(code.encode(query))
     decoded = match_descriptors(
-        cells_q, query_codes, [(c, code.decode(code.encode(d))) for c, d in zip(cells_db, db)]
+        cells_q,
+        query_codes,
+        [(c, code.decode(code.encode(d))) for c, d in zip(cells_db, db, strict=True)],
     )
     stored = match_descriptors(
         cells_q,
         query_codes,
-        [(c, code.encode(d)) for c, d in zip(cells_db, db)],
+        [(c, code.encode(d)) for c, d in zip(cells_db, db, strict=True)],
         decode=code.decode,
     )
     assert sum(len(m) for m in decoded) >= 50

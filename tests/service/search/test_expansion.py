@@ -11,8 +11,9 @@ import pytest
 from demo_index import BuiltIndex, copy_index, described_afresh
 
 from viewfinder.service.search.expansion import ExpansionOptions, expansion_hits, features_in_view
-from viewfinder.service.search.query import SearchOptions, rank
+from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.query_terms import IndexedFeatures
+from viewfinder.service.search.ranking import RankingQuery, rank
 from viewfinder.service.search.visual_index import VisualIndex
 
 
@@ -59,27 +60,27 @@ def test_indexed_features_rank_as_the_same_features_uploaded(built_index: BuiltI
             uploaded = rank(
                 reader,
                 snapshot,
-                words[keep],
+                RankingQuery(words[keep], signatures[keep]),
                 20,
                 index.weighting,
-                query_signatures=signatures[keep],
             )
             indexed = rank(
                 reader,
                 snapshot,
-                np.zeros(0, np.int32),
+                RankingQuery(
+                    np.zeros(0, np.int32), None, [IndexedFeatures(record.pk, stored_words, keep)]
+                ),
                 20,
                 index.weighting,
-                indexed=[IndexedFeatures(record.pk, stored_words, keep)],
             )
             both = rank(
                 reader,
                 snapshot,
-                words[keep],
+                RankingQuery(
+                    words[keep], signatures[keep], [IndexedFeatures(record.pk, stored_words, keep)]
+                ),
                 20,
                 index.weighting,
-                query_signatures=signatures[keep],
-                indexed=[IndexedFeatures(record.pk, stored_words, keep)],
             )
     assert np.array_equal(stored_words, words)
     assert uploaded.pks.tolist() == indexed.pks.tolist() and np.allclose(

@@ -11,8 +11,14 @@ import numpy as np
 import pytest
 
 from viewfinder.indexer.weighting import WeightingOptions, term_weights
-from viewfinder.service.search.query import rank
-from viewfinder.service.search.scoring import Norm, ScoringOptions, query_vector, within_budget
+from viewfinder.service.search.ranking import RankingQuery, rank
+from viewfinder.service.search.scoring import (
+    DatabaseBurstiness,
+    Norm,
+    ScoringOptions,
+    query_vector,
+    within_budget,
+)
 from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
@@ -62,6 +68,28 @@ def _entry(
     )
 
 
+def _kept_pairs(
+    e: NewImage, query_words: np.ndarray, query_sigs: np.ndarray, options: ScoringOptions
+) -> list[tuple[int, int, float]]:
+    """The (query feature, database feature, vote factor) pairs of image `e` that vote,
+    by the definition: same word, within the Hamming threshold, then database-side
+    burstiness (a database feature's nearest query feature, ties to the first; or √k)."""
+    pairs = [
+        (i, j, bin(int(qs) ^ int(ds)).count("1"))
+        for i, (qw, qs) in enumerate(zip(query_words, query_sigs, strict=True))
+        for j, (dw, ds) in enumerate(zip(e.words, e.signatures, strict=True))
+        if dw == qw and bin(int(qs) ^ int(ds)).count("1") <= options.hamming_threshold
+    ]
+    per_db = {j: [p for p in pairs if p[1] == j] for _, j, _ in pairs}
+    mode = options.database_burstiness
+    if mode is DatabaseBurstiness.SQRT:
+        return [(i, j, 1 / np.sqrt(len(per_db[j]))) for i, j, _ in pairs]
+    if mode is DatabaseBurstiness.BEST:
+        best = {j: min(group, key=lambda p: (p[2], p[0])) for j, group in per_db.items()}
+        return [(i, j, 1.0) for i, j, h in pairs if best[j][0] == i]
+    return [(i, j, 1.0) for i, j, _ in pairs]
+
+
 def _direct(
     entries: Sequence[NewImage],
     idf: np.ndarray,
@@ -73,30 +101,26 @@ def _direct(
     weighted = idf[query_words] > 0
     q_tf = np.bincount(query_words[weighted], minlength=NUM_WORDS)
     q_norm = np.sqrt(((term_weights(q_tf, WEIGHTING) * idf) ** 2).sum())
-
-    def passes(qw: int, qs: int, e: NewImage) -> bool:
-        return any(
-            dw == qw and bin(int(qs) ^ int(ds)).count("1") <= options.hamming_threshold
-            for dw, ds in zip(e.words, e.signatures)
-        )
-
+    words, sigs = query_words[weighted], query_sigs[weighted]
+    kept = {e.image_id: _kept_pairs(e, words, sigs, options) for e in entries}
     # Inter-image burstiness: each query feature's own idf, from the images it votes in.
     feature_idf = [
-        np.log(len(entries) / max(sum(passes(qw, qs, e) for e in entries), 1))
-        for qw, qs in zip(query_words[weighted], query_sigs[weighted])
+        np.log(
+            len(entries) / max(sum(any(p[0] == i for p in kept[e.image_id]) for e in entries), 1)
+        )
+        for i in range(words.size)
     ]
     out = {}
     for e in entries:
         d_tf = np.bincount(e.words, minlength=NUM_WORDS)
         d_norm = np.sqrt(((term_weights(d_tf, WEIGHTING) * idf) ** 2).sum())
         total = 0.0
-        for i, (qw, qs) in enumerate(zip(query_words[weighted], query_sigs[weighted])):
+        for i, qw in enumerate(words):
             votes = []
             weight = idf[qw] * feature_idf[i] if options.inter_burstiness else idf[qw] ** 2
-            for dw, ds in zip(e.words, e.signatures):
-                h = bin(int(qs) ^ int(ds)).count("1")
-                if dw == qw and h <= options.hamming_threshold:
-                    votes.append(weight * np.exp(-((h / options.hamming_sigma) ** 2)))
+            for _, j, factor in (p for p in kept[e.image_id] if p[0] == i):
+                h = bin(int(sigs[i]) ^ int(e.signatures[j])).count("1")
+                votes.append(weight * np.exp(-((h / options.hamming_sigma) ** 2)) * factor)
             if votes:
                 total += sum(votes) / (np.sqrt(len(votes)) if options.burstiness else 1.0)
         if total > 0:
@@ -120,10 +144,15 @@ def _ranked(
 ) -> dict[str, float]:
     with store.read() as reader:
         ranking = rank(
-            reader, load_snapshot(reader, NUM_WORDS), words, 100, WEIGHTING, options, sigs
+            reader,
+            load_snapshot(reader, NUM_WORDS),
+            RankingQuery(words, sigs),
+            100,
+            WEIGHTING,
+            options,
         )
     ids = {r.pk: r.image_id for r in store.images_by_pk(ranking.pks.tolist()).values()}
-    return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores)}
+    return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores, strict=True)}
 
 
 @pytest.mark.parametrize(
@@ -136,6 +165,12 @@ def _ranked(
         ScoringOptions(inter_burstiness=True, tfidf_weight=0),
         ScoringOptions(
             inter_burstiness=True, burstiness=False, hamming_threshold=40, tfidf_weight=0
+        ),
+        ScoringOptions(database_burstiness="best", tfidf_weight=0),
+        ScoringOptions(database_burstiness="sqrt", tfidf_weight=0),
+        ScoringOptions(database_burstiness="best", hamming_threshold=40, tfidf_weight=0),
+        ScoringOptions(
+            database_burstiness="sqrt", inter_burstiness=False, hamming_threshold=40, tfidf_weight=0
         ),
     ],
 )
@@ -195,7 +230,7 @@ def test_signatures_survive_compaction_in_posting_order(store):
     assert read.signatures is not None and read.signatures.size == int(read.tfs.sum())
     pk_of = {store.get_image(e.image_id).pk: e for e in entries if e.image_id != "img4"}
     start = 0
-    for w, pk, tf in zip(read.word_index, read.image_pks, read.tfs):
+    for w, pk, tf in zip(read.word_index, read.image_pks, read.tfs, strict=True):
         e = pk_of[int(pk)]
         expected = sorted(e.signatures[e.words == w].tolist())
         assert sorted(read.signatures[start : start + tf].tolist()) == expected
@@ -271,25 +306,28 @@ def test_a_posting_budget_reads_the_rarest_words_only(store):
     with store.read() as reader:
         snapshot = load_snapshot(reader, NUM_WORDS)
         full = rank(
-            reader, snapshot, words, 100, WEIGHTING, ScoringOptions(max_postings=0), signatures
+            reader,
+            snapshot,
+            RankingQuery(words, signatures),
+            100,
+            WEIGHTING,
+            ScoringOptions(max_postings=0),
         )
         capped = rank(
             reader,
             snapshot,
-            words,
+            RankingQuery(words, signatures),
             100,
             WEIGHTING,
             ScoringOptions(max_postings=full.num_postings // 3),
-            signatures,
         )
         roomy = rank(
             reader,
             snapshot,
-            words,
+            RankingQuery(words, signatures),
             100,
             WEIGHTING,
             ScoringOptions(max_postings=full.num_postings),
-            signatures,
         )
     assert 0 < capped.num_postings <= full.num_postings // 3
     assert roomy.num_postings == full.num_postings and np.array_equal(roomy.scores, full.scores)
@@ -300,3 +338,21 @@ def test_a_posting_budget_reads_the_rarest_words_only(store):
     assert kept.idf.min() >= np.setdiff1d(vector.idf, kept.idf).max()
     assert (30 * np.exp(-kept.idf)).sum() <= full.num_postings // 3 + 1e-6
     assert within_budget(vector, 30, 0) is vector
+
+
+def test_database_side_burstiness_damps_a_feature_that_many_query_features_match(store):
+    """A database feature matched by several query features of its word votes less."""
+    rng = np.random.default_rng(5)
+    entries = [_entry(f"img{i}", rng) for i in range(8)]
+    q = entries[2]
+    # Every query feature three times over: each database feature of img2 passes with 3.
+    query_words = np.tile(q.words, 3)
+    query_sigs = np.concatenate([_flip(rng, q.signatures, 2) for _ in range(3)])
+    _add(store, entries)
+    freeze_weighting(store, NUM_WORDS, WEIGHTING)
+    scores = {
+        mode: _ranked(store, query_words, query_sigs, ScoringOptions(database_burstiness=mode))
+        for mode in DatabaseBurstiness
+    }
+    none, sqrt, best = (scores[m]["img2"] for m in DatabaseBurstiness)
+    assert best < sqrt < none

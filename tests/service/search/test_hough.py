@@ -11,10 +11,11 @@ from synthetic_matches import (
     assert_recovers,
     corner_error,
     make_scene,
+    verify_words,
 )
 
 from viewfinder.service.search.hough import HoughOptions, pose_peak, verify_hough
-from viewfinder.service.search.verification import VerificationOptions, verify, verify_matches
+from viewfinder.service.search.verification import QueryPoints, VerificationOptions, verify_matches
 
 
 @pytest.mark.parametrize("truth", [SIMILARITY, PERSPECTIVE], ids=["similarity", "perspective"])
@@ -58,7 +59,7 @@ def test_rotations_across_bin_and_wrap_boundaries(angle_deg: float) -> None:
 
 def test_through_verify() -> None:
     scene = make_scene(PERSPECTIVE, 3)
-    result = verify(
+    result = verify_words(
         "hough",
         scene.query_keypoints,
         scene.query_words,
@@ -165,7 +166,7 @@ def test_prefilter_skips_the_fit_of_hopeless_matches_only(monkeypatch, method: s
         fits.clear()
         result = verify_matches(
             method,
-            junk.query_keypoints,
+            QueryPoints(junk.query_keypoints),
             junk.db_keypoints,
             junk.matches,
             DB_SIZE,
@@ -175,5 +176,7 @@ def test_prefilter_skips_the_fit_of_hopeless_matches_only(monkeypatch, method: s
         assert result.inliers.shape == (len(junk.matches),) and result.num_inliers == 0
     good = make_scene(PERSPECTIVE, 16, num=200, outlier_fraction=0.3)
     fits.clear()
-    result = verify_matches(method, good.query_keypoints, good.db_keypoints, good.matches, DB_SIZE)
+    result = verify_matches(
+        method, QueryPoints(good.query_keypoints), good.db_keypoints, good.matches, DB_SIZE
+    )
     assert len(fits) >= 1 and corner_error(result.query_from_db, PERSPECTIVE) < 1.0

@@ -10,10 +10,11 @@ import pytest
 from demo_index import BuiltIndex, copy_index, described_afresh
 
 from viewfinder.service.search.metadata_filter import FilterError, MetadataFilter, parse_filter
-from viewfinder.service.search.query import SearchOptions, VerifyMode
+from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.query_terms import signatures_in_postings
 from viewfinder.service.search.scoring import ScoringOptions, feature_word_positions, query_vector
 from viewfinder.service.search.snapshot import idf_or_uniform
+from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.catalogue import MetadataError
 

@@ -11,11 +11,12 @@ from synthetic_matches import (
     assert_recovers,
     corner_error,
     make_scene,
+    verify_words,
 )
 
 from viewfinder.service.search.hough import pose_peak
 from viewfinder.service.search.ransac import RansacOptions, verify_ransac
-from viewfinder.service.search.verification import VerificationOptions, verify
+from viewfinder.service.search.verification import VerificationOptions
 
 
 @pytest.mark.parametrize("truth", [SIMILARITY, PERSPECTIVE], ids=["similarity", "perspective"])
@@ -43,7 +44,7 @@ def test_affine_model_on_similarity() -> None:
 
 def test_through_verify() -> None:
     scene = make_scene(PERSPECTIVE, 3)
-    result = verify(
+    result = verify_words(
         "ransac",
         scene.query_keypoints,
         scene.query_words,

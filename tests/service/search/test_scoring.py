@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from viewfinder.indexer.weighting import WeightingOptions
-from viewfinder.service.search.query import rank
+from viewfinder.service.search.ranking import RankingQuery, rank
 from viewfinder.service.search.scoring import (
+    ImageWeights,
     Norm,
     QueryVector,
     Ranking,
@@ -24,6 +25,7 @@ from viewfinder.service.search.snapshot import IndexSnapshot, load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
 from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexReader, IndexStore
+from viewfinder.storage.inverted_file import Postings
 
 NUM_WORDS = 60
 NORMS = (Norm.L2, Norm.L1)
@@ -133,7 +135,7 @@ def _rank(
         return rank(
             reader,
             load_snapshot(reader, NUM_WORDS),
-            np.asarray(query_words, np.int32),
+            RankingQuery(np.asarray(query_words, np.int32)),
             shortlist,
             index.weighting,
             ScoringOptions(norm),
@@ -149,7 +151,7 @@ def _ranked(
     """Image id → score of the ranking, best first (deleted records included, to catch them)."""
     ranking = _rank(index, query_words, norm, shortlist)
     ids = {r.pk: r.image_id for r in index.store.images_by_pk(ranking.pks.tolist()).values()}
-    return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores)}
+    return {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores, strict=True)}
 
 
 def _assert_scores_are_dense(
@@ -436,11 +438,17 @@ def test_empty_and_unknown_queries_return_nothing(index: Index, tmp_path: Path) 
 
 def test_an_empty_index_returns_nothing(tmp_path: Path) -> None:
     store = IndexStore(tmp_path / "index.sqlite")
-    for prepared in (False, True):
+    for _prepared in (False, True):
         with store.read() as reader:
             snapshot = load_snapshot(reader, NUM_WORDS)
             assert snapshot.num_alive == 0
-            ranking = rank(reader, snapshot, np.array([1, 2, 3], np.int32), 10, WeightingOptions())
+            ranking = rank(
+                reader,
+                snapshot,
+                RankingQuery(np.array([1, 2, 3], np.int32)),
+                10,
+                WeightingOptions(),
+            )
         assert ranking.pks.size == 0
         freeze_weighting(store, NUM_WORDS, WeightingOptions())
     store.close()
@@ -453,11 +461,8 @@ def test_unknown_norm_is_refused(index: Index) -> None:
     with pytest.raises(ValueError):
         score_postings(
             query,
-            np.zeros(1, np.int64),
-            np.ones(1, np.int64),
-            np.ones(1, np.int64),
-            np.ones(2),
-            np.ones(2, bool),
+            Postings(np.zeros(1, np.int64), np.ones(1, np.int64), np.ones(1, np.int64)),
+            ImageWeights(np.ones(2), np.ones(2, bool)),
             index.weighting,
             "cosine",
         )

@@ -21,7 +21,7 @@ from postgres_server import copy_index_rows
 from synthetic_scenes import SCENE_SIZE, copy_index, encode_png, textured_scene, write_scenes
 from threadpoolctl import threadpool_limits
 
-import viewfinder.service.search.query as search_module
+import viewfinder.service.search.candidates as candidates_module
 from viewfinder.indexer.build import BuildOptions, build_folder
 from viewfinder.indexer.decode import DecodeOptions, ImageDecodeError
 from viewfinder.indexer.features import FeatureOptions, Features
@@ -250,13 +250,13 @@ def test_transform_is_in_original_query_pixels_when_the_query_is_shrunk(
         840,
     )
     scales: list[float] = []
-    original = search_module.verify_matches
+    original = candidates_module.verify_matches
 
-    def spy(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
-        scales.append(args[6] if len(args) > 6 else kwargs["query_scale"])
-        return original(*args, **kwargs)
+    def spy(mode, query, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        scales.append(query.scale)
+        return original(mode, query, *args, **kwargs)
 
-    monkeypatch.setattr(search_module, "verify_matches", spy)
+    monkeypatch.setattr(candidates_module, "verify_matches", spy)
     result = shrinking_index.search(data, SearchOptions(verify=verify))
     assert scales and all(s == pytest.approx(400 / 1120) for s in scales)  # fitted in detection px
     assert (result.query_width, result.query_height) == (1120, 840)
@@ -380,13 +380,13 @@ def test_roi_search_uses_only_the_features_inside_it(
     index: VisualIndex, two_scene_query: bytes, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     seen = []
-    original = search_module.verify_matches
+    original = candidates_module.verify_matches
 
-    def spy(method, query_keypoints, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
-        seen.append(np.array(query_keypoints))
-        return original(method, query_keypoints, *args, **kwargs)
+    def spy(method, query, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        seen.append(np.array(query.keypoints))
+        return original(method, query, *args, **kwargs)
 
-    monkeypatch.setattr(search_module, "verify_matches", spy)
+    monkeypatch.setattr(candidates_module, "verify_matches", spy)
     roi = (330.0, 5.0, 640.0, 235.0)
     features = index.extract(two_scene_query)
     result = index.search(two_scene_query, SearchOptions(verify="ransac"), roi=roi)

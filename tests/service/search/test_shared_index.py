@@ -55,7 +55,9 @@ def test_adds_of_one_id_at_once_in_two_instances_replace_in_turn(
             entries = [(index, index.prepare_entry(image_id, photo)) for index in (a, b)]
             start = threading.Barrier(2)
 
-            def add(job: tuple[VisualIndex, NewImage]) -> AddOutcome:
+            def add(
+                job: tuple[VisualIndex, NewImage], start: threading.Barrier = start
+            ) -> AddOutcome:
                 start.wait()
                 return job[0].add_entry(job[1])
 

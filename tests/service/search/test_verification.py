@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from PIL import Image
+from synthetic_matches import verify_words
 
 from viewfinder.service.search.hough import verify_hough
 from viewfinder.service.search.ransac import verify_ransac
@@ -21,7 +22,6 @@ from viewfinder.service.search.verification import (
     project_points,
     refine_homography,
     reprojection_errors,
-    verify,
 )
 
 DB_SIZE = (640, 480)
@@ -194,7 +194,7 @@ def test_refine_homography_keeps_a_model_with_too_few_inliers() -> None:
 @pytest.mark.parametrize("method", ["ransac", "hough"])
 def test_verify_without_shared_words_is_no_model(method: str) -> None:
     query, _, db, _ = _similar_pair(50, 50, 0)
-    result = verify(
+    result = verify_words(
         method,
         query,
         np.arange(50, dtype=np.int32),
@@ -209,14 +209,14 @@ def test_verify_without_shared_words_is_no_model(method: str) -> None:
 def test_verify_with_empty_images_is_no_model(method: str) -> None:
     empty_kp = np.zeros((0, 4), np.float32)
     empty_words = np.zeros(0, np.int32)
-    result = verify(method, empty_kp, empty_words, empty_kp, empty_words, DB_SIZE)
+    result = verify_words(method, empty_kp, empty_words, empty_kp, empty_words, DB_SIZE)
     assert result.num_inliers == 0 and result.query_from_db is None
 
 
 @pytest.mark.parametrize("method", ["ransac", "hough"])
 def test_verify_all_random_matches_is_no_model(method: str) -> None:
     query, query_words, db, db_words = _similar_pair(600, 0, 1)
-    result = verify(method, query, query_words, db, db_words, DB_SIZE)
+    result = verify_words(method, query, query_words, db, db_words, DB_SIZE)
     assert result.num_inliers == 0 and result.query_from_db is None
     assert result.inliers.shape == (600,) and not result.inliers.any()
 
@@ -226,11 +226,11 @@ def test_verify_applies_min_inliers(method: str) -> None:
     # 10 inliers among 40: RANSAC's 4-point samples need an inlier ratio of about 1/6 or
     # more to succeed within max_iters; Hough voting has no such limit.
     query, query_words, db, db_words = _similar_pair(40, 10, 2)
-    strict = verify(
+    strict = verify_words(
         method, query, query_words, db, db_words, DB_SIZE, VerificationOptions(min_inliers=12)
     )
     assert strict.num_inliers == 0 and strict.query_from_db is None
-    lenient = verify(
+    lenient = verify_words(
         method, query, query_words, db, db_words, DB_SIZE, VerificationOptions(min_inliers=8)
     )
     assert lenient.num_inliers == 10 and lenient.inliers[:10].all()
@@ -239,7 +239,7 @@ def test_verify_applies_min_inliers(method: str) -> None:
 def test_verify_unknown_method_is_misuse() -> None:
     query, query_words, db, db_words = _similar_pair(10, 10, 3)
     with pytest.raises(ValueError):
-        verify("lmeds", query, query_words, db, db_words, DB_SIZE)
+        verify_words("lmeds", query, query_words, db, db_words, DB_SIZE)
 
 
 # --- real images -------------------------------------------------------------------------

@@ -1,0 +1,80 @@
+"""The search parameters that the HTTP API (`POST /v1/search`) and the command line
+(`viewfinder query`, `eval`, `bench scale`) share: one model, its defaults taken from
+`SearchOptions`, its descriptions used as the API's documentation and the flags' help.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from viewfinder.service.api.schemas import MAX_MIN_INLIERS, MAX_TOP_K
+from viewfinder.service.search.metadata_filter import MetadataFilter
+from viewfinder.service.search.query import MatchingMode, SearchOptions
+from viewfinder.service.search.scoring import Norm, RankingMode
+from viewfinder.service.search.verification import VerifyMode
+
+_S = SearchOptions()
+
+
+class SearchParams(BaseModel):
+    """How one search ranks, verifies and returns its hits."""
+
+    model_config = ConfigDict(frozen=True)
+
+    top_k: int = Field(
+        _S.top_k,
+        ge=1,
+        le=MAX_TOP_K,
+        description="Hits returned (at most the server's `max_top_k`).",
+    )
+    verify: VerifyMode = Field(_S.verify, description="Spatial verification of the shortlist.")
+    min_inliers: int = Field(
+        _S.min_inliers, ge=4, le=MAX_MIN_INLIERS, description="Inliers a verified hit needs."
+    )
+    matching: MatchingMode = Field(
+        _S.matching,
+        description="How tentative matches are formed: nearest-neighbour descriptor codes (when "
+        "the index keeps them) or shared visual words.",
+    )
+    ranking: RankingMode = Field(
+        _S.scoring.ranking,
+        description="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
+        "signatures) or plain tf-idf.",
+    )
+    expand: bool = Field(
+        _S.expand,
+        description="Query expansion: rank again with the features of the best verified hits "
+        "added, and verify the new candidates (no effect with `verify=none`).",
+    )
+    verified_only: bool = Field(
+        _S.verified_only,
+        description="Only hits confirmed by spatial verification (none with `verify=none`).",
+    )
+
+    @classmethod
+    def help(cls, name: str) -> str:
+        """The description of the field `name`, as the command line's help."""
+        return cls.model_fields[name].description or ""
+
+    def options(
+        self,
+        shortlist: int = _S.shortlist,
+        norm: Norm = _S.scoring.norm,
+        metadata_filter: MetadataFilter = MetadataFilter(),
+    ) -> SearchOptions:
+        """These parameters as `SearchOptions` (defaults live there), with the settings that
+        only one of the two interfaces sets: the `shortlist` length, the bag-of-words
+        `norm` and a `metadata_filter`."""
+        return SearchOptions(
+            top_k=self.top_k,
+            verify=self.verify,
+            shortlist=shortlist,
+            matching=self.matching,
+            scoring=replace(_S.scoring.with_ranking(self.ranking), norm=norm),
+            verification=replace(_S.verification, min_inliers=self.min_inliers),
+            metadata_filter=metadata_filter,
+            verified_only=self.verified_only,
+            expand=self.expand,
+        )

@@ -1,0 +1,152 @@
+"""The shortlist's candidates for spatial verification: their tentative matches with the
+query, read from the index, and their verification in waves that stop once the rest cannot
+enter the top hits.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass
+
+import numpy as np
+
+from viewfinder.indexer.vocabulary import VocabularyTree
+from viewfinder.service.search.descriptor_matching import (
+    DescriptorMatchingOptions,
+    match_descriptors,
+)
+from viewfinder.service.search.matching import tentative_matches
+from viewfinder.service.search.query_terms import QueryTerms
+from viewfinder.service.search.verification import (
+    QueryKeypoints,
+    Verification,
+    VerificationOptions,
+    VerifyMode,
+    verify_matches,
+)
+from viewfinder.storage.index_store import IndexReader
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A candidate to verify: its internal `pk`, its `keypoints` `(M, 4) float32`, the
+    tentative matches `(K, 2) int` with the query and its `(width, height)` px."""
+
+    pk: int
+    keypoints: np.ndarray
+    matches: np.ndarray
+    size: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class VerifyPlan:
+    """How a shortlist is verified: the verifier, its options and the hits wanted."""
+
+    mode: VerifyMode
+    options: VerificationOptions
+    top_k: int
+
+
+def verify_candidates(
+    candidates: Sequence[Candidate],
+    plan: VerifyPlan,
+    query: QueryKeypoints,
+    executor: Executor | None = None,
+) -> dict[int, Verification]:
+    """Verify candidates, by pk, skipping those that cannot reach the top `plan.top_k`.
+
+    A candidate's inliers are at most its tentative matches, and a verified hit's score is
+    its inliers plus a bag-of-words score below 1. So candidates are verified in waves, most
+    matches first, and once `top_k` hits are verified with at least `t` inliers, a candidate
+    with `m + 1 < t` matches can only rank below all of them and is left unverified: the
+    top `top_k` are exactly those of verifying everything. Results are as verifying each
+    candidate on its own, in any order (the verifiers are deterministic); `executor`, when
+    given, verifies a wave in parallel (OpenCV and NumPy release the GIL).
+    """
+    ordered = sorted(candidates, key=lambda c: -len(c.matches))
+    min_inliers = plan.options.min_inliers
+    verified: list[int] = []
+    out: dict[int, Verification] = {}
+
+    def one(candidate: Candidate) -> tuple[int, Verification]:
+        result = verify_matches(
+            plan.mode, query, candidate.keypoints, candidate.matches, candidate.size, plan.options
+        )
+        return candidate.pk, result
+
+    wave = max(8, 4 * (os.cpu_count() or 1))  # candidates per wave: keeps every thread busy
+    for start in range(0, len(ordered), wave):
+        batch = ordered[start : start + wave]
+        if len(verified) >= plan.top_k:
+            bar = sorted(verified, reverse=True)[plan.top_k - 1]
+            batch = [c for c in batch if len(c.matches) + 1 >= bar]
+            if not batch:
+                break
+        for pk, result in executor.map(one, batch) if executor is not None else map(one, batch):
+            out[pk] = result
+            if result.num_inliers >= min_inliers:
+                verified.append(result.num_inliers)
+    return out
+
+
+def candidate_matches(
+    reader: IndexReader,
+    tree: VocabularyTree,
+    terms: QueryTerms,
+    pks: list[int],
+    by_codes: bool,
+    options: VerificationOptions,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per candidate pk: its keypoints `(M, 4)` and the tentative matches `(K, 2)` between
+    the query and it, by descriptor codes when `by_codes`, the index keeps them and the
+    query has descriptors or codes; by shared words otherwise."""
+    geometry = reader.keypoints(pks)
+    code = tree.code
+    words = terms.words
+    by_codes = (
+        by_codes and code is not None and (terms.descriptors is not None or terms.codes is not None)
+    )
+    codes = reader.descriptor_codes(pks) if by_codes else {}
+    out = {
+        pk: (geometry[pk][0], tentative_matches(words, geometry[pk][1], options.matching))
+        for pk in pks
+        if pk in geometry and pk not in codes
+    }
+    coded = [pk for pk in pks if pk in geometry and pk in codes]
+    if coded and code is not None:
+        found = _code_matches(
+            tree, terms, [(geometry[pk][1], codes[pk]) for pk in coded], options.descriptor_matching
+        )
+        out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found, strict=True)})
+    return out
+
+
+def _code_matches(
+    tree: VocabularyTree,
+    terms: QueryTerms,
+    databases: list[tuple[np.ndarray, np.ndarray]],
+    matching: DescriptorMatchingOptions,
+) -> list[np.ndarray]:
+    """The descriptor-code matches `(K, 2)` of the query with each database image, given
+    as its words `(M,)` and codes."""
+    code = tree.code
+    assert code is not None
+    cells = tree.word_cells(matching.cell_level)
+    words = terms.words
+    if terms.descriptors is not None:
+        query_cells = tree.assign_cells(
+            terms.descriptors, words, matching.cell_level, matching.query_cells
+        )
+        query_codes = code.decode(code.encode(terms.descriptors))
+    else:  # an indexed image: its own cells only (multiple assignment needs descriptors)
+        query_cells = cells[np.asarray(words)][:, None].astype(np.int32)
+        query_codes = code.decode(terms.codes)
+    return match_descriptors(
+        query_cells,
+        query_codes,
+        [(cells[db_words], db_codes) for db_words, db_codes in databases],
+        matching,
+        code.decode,
+    )

@@ -1,0 +1,104 @@
+"""The first stage of a query: the shortlist of images by their bag-of-words score, read
+from the inverted file of one consistent state of the index.
+
+`rank` chooses the scoring (`viewfinder.service.search.scoring`): Hamming embedding when
+the options ask for it, the norm is L2 and every posting read carries signatures; tf-idf
+otherwise. The postings read are capped by `ScoringOptions.max_postings` (`within_budget`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from viewfinder.indexer.weighting import WeightingOptions
+from viewfinder.service.search.hamming_scoring import QueryFeatures, score_hamming
+from viewfinder.service.search.query_terms import IndexedFeatures, signatures_in_postings
+from viewfinder.service.search.scoring import (
+    ImageWeights,
+    Norm,
+    QueryVector,
+    Ranking,
+    ScoringOptions,
+    feature_word_positions,
+    query_vector,
+    score_postings,
+    top_candidates,
+    within_budget,
+)
+from viewfinder.service.search.snapshot import IndexSnapshot
+from viewfinder.storage.index_store import IndexReader
+from viewfinder.storage.inverted_file import Postings
+
+
+@dataclass(frozen=True)
+class RankingQuery:
+    """What a ranking searches with: the query's own `words` `(N,) int32` with their
+    Hamming `signatures` `(N,) uint64` (None when not known; not needed when `N = 0`), and
+    the `indexed` features of images already in the index (an indexed image searched for,
+    or the verified hits of query expansion), whose words join the query's and whose
+    signatures come from their images' postings."""
+
+    words: np.ndarray
+    signatures: np.ndarray | None = None
+    indexed: Sequence[IndexedFeatures] = ()
+
+    def all_words(self) -> np.ndarray:
+        """`(N + Σ kept,) int`: the query's words, then the kept words of each `indexed`."""
+        words = np.asarray(self.words)
+        if not self.indexed:
+            return words
+        return np.concatenate([words, *(f.kept_words for f in self.indexed)])
+
+
+def rank(
+    reader: IndexReader,
+    snapshot: IndexSnapshot,
+    query: RankingQuery,
+    shortlist: int,
+    weighting: WeightingOptions,
+    options: ScoringOptions = ScoringOptions(),
+) -> Ranking:
+    """The `shortlist` best images for `query`, through `reader`, whose scoring state is
+    `snapshot`; see the module docstring for the scoring chosen."""
+    norm = Norm(options.norm)
+    words = query.all_words()
+    vector = within_budget(
+        query_vector(words, snapshot.idf, weighting, norm),
+        snapshot.num_images,
+        options.max_postings,
+    )
+    if not vector.words.size:
+        return Ranking.empty()
+    postings = reader.read_postings(vector.words)
+    images = ImageWeights(snapshot.norms(norm is Norm.L1), snapshot.alive)
+    signatures = None
+    if options.hamming and norm is Norm.L2 and postings.signatures is not None:
+        signatures = _ranking_signatures(postings, vector, query)
+    if signatures is not None:
+        # One pass: the Hamming votes plus `options.tfidf_weight` times the tf-idf cosine.
+        features = QueryFeatures(feature_word_positions(vector, words), signatures)
+        scores = score_hamming(vector, features, postings, images, weighting, options)
+    else:
+        scores = score_postings(vector, postings, images, weighting, norm)
+    return top_candidates(scores, shortlist, int(postings.image_pks.size))
+
+
+def _ranking_signatures(
+    postings: Postings, vector: QueryVector, query: RankingQuery
+) -> np.ndarray | None:
+    """The signatures of the query's features then of every indexed feature, in the order
+    of `RankingQuery.all_words`; None when one of them is not known."""
+    own_words = np.asarray(query.words)
+    if own_words.size and query.signatures is None:
+        return None
+    parts = [np.asarray(query.signatures, np.uint64)] if own_words.size else []
+    for features in query.indexed:
+        positions = feature_word_positions(vector, features.words)
+        own = signatures_in_postings(postings, features.pk, positions)
+        if own is None:
+            return None
+        parts.append(own[features.keep])
+    return np.concatenate(parts) if parts else np.zeros(0, np.uint64)
