@@ -23,6 +23,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 from viewfinder.service.evaluation.benchmark import load_benchmark
 from viewfinder.service.evaluation.evaluate import (
@@ -30,7 +31,9 @@ from viewfinder.service.evaluation.evaluate import (
     benchmark_figures,
     query_features,
     run_queries,
+    stage_percentiles,
 )
+from viewfinder.service.search.preverify import PreverifyOptions
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.verification import VerifyMode
@@ -41,38 +44,78 @@ _HE = ScoringOptions(burstiness=False, inter_burstiness=False, tfidf_weight=0.0)
 _BEFORE = replace(
     _HE, burstiness=True, tfidf_weight=0.1
 )  # the ranking before inter-image burstiness
-#: name → (description, scoring options, expand)
+
+
+class Variant(NamedTuple):
+    """A ranking to measure: its description, scoring options, query expansion and the
+    shortlist length verified."""
+
+    description: str
+    scoring: ScoringOptions
+    expand: bool = False
+    shortlist: int = SearchOptions().shortlist
+    preverify: PreverifyOptions = PreverifyOptions()
+
+
+_D = ScoringOptions()
+_WGC = replace(_D, weak_geometry=True)
+#: name → Variant
 VARIANTS = {
-    "tfidf": ("tf-idf alone (`--ranking tfidf`)", replace(_HE, hamming=False), False),
-    "he": ("Hamming embedding (HE) alone", _HE, False),
-    "he+intra": ("HE + intra-image burstiness", replace(_HE, burstiness=True), False),
-    "he+inter": ("HE + inter-image burstiness", replace(_HE, inter_burstiness=True), False),
-    "he+intra+inter": (
-        "HE + both burstiness terms",
-        replace(_HE, burstiness=True, inter_burstiness=True),
-        False,
+    "tfidf": Variant("tf-idf alone (`--ranking tfidf`)", replace(_HE, hamming=False)),
+    "he": Variant("Hamming embedding (HE) alone", _HE),
+    "he+intra": Variant("HE + intra-image burstiness", replace(_HE, burstiness=True)),
+    "he+inter": Variant("HE + inter-image burstiness", replace(_HE, inter_burstiness=True)),
+    "he+intra+inter": Variant(
+        "HE + both burstiness terms", replace(_HE, burstiness=True, inter_burstiness=True)
     ),
-    "he+intra+tfidf": (
+    "he+intra+tfidf": Variant(
         "HE + intra-image burstiness + 0.1 × tf-idf (the ranking before inter-image burstiness)",
         _BEFORE,
-        False,
     ),
-    "default": (
-        "HE + both burstiness terms + 0.1 × tf-idf (the default ranking)",
-        ScoringOptions(),
-        False,
+    "default": Variant("HE + both burstiness terms + 0.1 × tf-idf (the default ranking)", _D),
+    "default+ma2": Variant(
+        "the default + multiple assignment to 2 leaves", replace(_D, multiple_assignment=2)
     ),
-    "default+ma2": (
-        "the default + multiple assignment to 2 leaves",
-        replace(ScoringOptions(), multiple_assignment=2),
-        False,
+    "default+db-sqrt": Variant(
+        "the default + database-side burstiness (√k)", replace(_D, database_burstiness="sqrt")
     ),
-    "he+intra+tfidf+expand": (
-        "the ranking before inter-image burstiness + query expansion",
-        _BEFORE,
-        True,
+    "default+db-best": Variant(
+        "the default + one vote per database feature", replace(_D, database_burstiness="best")
     ),
-    "default+expand": ("the default + query expansion", ScoringOptions(), True),
+    "default+wgc": Variant("the default + weak geometric consistency (WGC)", _WGC),
+    "default+wgc+db-best": Variant(
+        "the default + WGC + one vote per database feature",
+        replace(_WGC, database_burstiness="best"),
+    ),
+    "default+wgc+db-sqrt": Variant(
+        "the default + WGC + database-side burstiness (√k)",
+        replace(_WGC, database_burstiness="sqrt"),
+    ),
+    "default+wgc+ma2": Variant(
+        "the default + WGC + multiple assignment to 2 leaves",
+        replace(_WGC, multiple_assignment=2),
+    ),
+    "default+shortlist300": Variant("the default, 300 candidates verified", _D, shortlist=300),
+    "default+wgc+shortlist300": Variant("the default + WGC, 300 verified", _WGC, shortlist=300),
+    "default+wgc+vote300": Variant(
+        "the default + WGC, 300 candidates voted on, those with 5 consistent votes verified",
+        _WGC,
+        preverify=PreverifyOptions(candidates=300, min_votes=5),
+    ),
+    "default+wgc+vote1000": Variant(
+        "the default + WGC, 1000 candidates voted on, those with 5 consistent votes verified",
+        _WGC,
+        preverify=PreverifyOptions(candidates=1000, min_votes=5),
+    ),
+    "default+wgc+db-best+vote300": Variant(
+        "the default + WGC + one vote per database feature, 300 voted on, 5 votes verified",
+        replace(_WGC, database_burstiness="best"),
+        preverify=PreverifyOptions(candidates=300, min_votes=5),
+    ),
+    "he+intra+tfidf+expand": Variant(
+        "the ranking before inter-image burstiness + query expansion", _BEFORE, True
+    ),
+    "default+expand": Variant("the default + query expansion", _D, True),
 }
 
 
@@ -89,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         "--bow-only", default="", help="variants whose verified figures are skipped"
     )
     parser.add_argument("--json", type=Path, help="write the figures here")
+    parser.add_argument(
+        "--ranking-length",
+        type=int,
+        default=0,
+        help="images ranked per query (default 0: the whole collection)",
+    )
     args = parser.parse_args(argv)
     names = [n for n in args.variants.split(",") if n]
     unknown = [n for n in names if n not in VARIANTS]
@@ -106,12 +155,17 @@ def main(argv: list[str] | None = None) -> int:
         features = query_features(
             benchmarks, args.workdir, index.settings.indexing, 2, progress=False
         )
-        length = max(index.store.count_images(), 1)
+        length = args.ranking_length or max(index.store.count_images(), 1)
         for name in names:
-            _, scoring, expand = VARIANTS[name]
+            variant = VARIANTS[name]
             verify = VerifyMode.NONE if name in bow_only else VerifyMode(args.verify)
             options = SearchOptions(
-                top_k=RANKING_LENGTH, verify=verify, scoring=scoring, expand=expand
+                top_k=RANKING_LENGTH,
+                verify=verify,
+                scoring=variant.scoring,
+                expand=variant.expand,
+                shortlist=variant.shortlist,
+                preverify=variant.preverify,
             )
             start = time.perf_counter()
             outcomes = run_queries(
@@ -121,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
             if name in bow_only:
                 for entry in figures.values():
                     entry["verified"] = None
+            rows = [o for per_benchmark in outcomes.values() for o in per_benchmark]
+            figures["timing_ms"] = stage_percentiles(rows)
             results[name] = figures
             print(f"{name}: {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
     print(format_markdown(results, benchmarks))
@@ -138,12 +194,15 @@ def _cell(entry: dict | None, key: str) -> str:
 def format_markdown(results: dict[str, dict], benchmarks: list) -> str:
     """One row per variant: per benchmark, its headline metric (N-S for UKBench-style sets,
     else mAP) by bag of words and verified, and mAP on rankings cut at 100."""
-    header = ["variant"]
+    header = ["variant", "rank p50 ms", "preverify p50 ms", "verify p50 ms"]
     for b in benchmarks:
         header += [f"{b.name} bow", f"{b.name} verified"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, figures in results.items():
-        row = [VARIANTS[name][0]]
+        row = [VARIANTS[name].description]
+        timing = figures.get("timing_ms", {})
+        stages = ("rank", "preverify", "verify")
+        row += [f"{timing.get(s, {}).get('p50', 0.0):.1f}" for s in stages]
         for b in benchmarks:
             entry = figures[b.name]
             for mode in ("bow", "verified"):

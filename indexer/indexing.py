@@ -15,6 +15,7 @@ from typing import Any
 
 from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.features import FeatureOptions, Features, extract_features
+from viewfinder.indexer.keypoint_geometry import geometry_codes
 from viewfinder.indexer.thumbnail import THUMBNAIL_SIDE, make_thumbnail
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions
@@ -107,4 +108,5 @@ def entry_from_features(
         thumbnail_jpeg=thumbnail_jpeg,
         codes=tree.code.encode(features.descriptors) if tree.code is not None else None,
         signatures=tree.signatures(features.descriptors, words),
+        geometry=geometry_codes(features.keypoints),
     )

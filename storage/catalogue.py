@@ -313,8 +313,9 @@ class NewImage:
 
     `keypoints` is `(N, 4) float32` (x, y, scale, angle); `words` is `(N,) int32`;
     `codes`, when the index keeps descriptor codes, is `(N, width) int8` (bytes per feature);
-    `signatures`, when its vocabulary has a Hamming embedding, `(N,) uint64`, both in keypoint
-    order.
+    `signatures`, when its vocabulary has a Hamming embedding, `(N,) uint64`; `geometry` the
+    features' angle and scale codes `(N,) uint16` (`viewfinder.indexer.keypoint_geometry`),
+    for weak geometric consistency; all in keypoint order.
     """
 
     image_id: str
@@ -327,3 +328,4 @@ class NewImage:
     thumbnail_jpeg: bytes | None = None
     codes: Any = None
     signatures: Any = None
+    geometry: Any = None

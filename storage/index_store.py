@@ -97,20 +97,21 @@ __all__ = [
 NormsFunction = Callable[["StoredWeighting | None"], Sequence[tuple[float, float]]]
 
 
-def _batch_signatures(batch: Sequence[NewImage]) -> np.ndarray | None:
-    """The batch's `(N,) uint64` signatures in keypoint order, or None unless every image
-    has them (a segment's postings either all carry signatures or none do)."""
-    if not batch or any(im.signatures is None for im in batch):
+def _batch_column(batch: Sequence[NewImage], name: str, dtype: type) -> np.ndarray | None:
+    """The batch's per-keypoint `name` values (`signatures` `(N,) uint64`, `geometry`
+    `(N,) uint16`) in keypoint order, or None unless every image has them (a segment's
+    postings either all carry them or none do)."""
+    if not batch or any(getattr(im, name) is None for im in batch):
         return None
     parts = []
     for im in batch:
-        signatures = np.asarray(im.signatures)
-        if signatures.dtype != np.uint64 or signatures.shape != (len(im.words),):
+        values = np.asarray(getattr(im, name))
+        if values.dtype != dtype or values.shape != (len(im.words),):
             raise ValueError(
-                f"signatures {signatures.dtype}{signatures.shape} of {im.image_id!r} do not "
+                f"{name} {values.dtype}{values.shape} of {im.image_id!r} do not "
                 f"match its {len(im.words)} keypoints"
             )
-        parts.append(signatures)
+        parts.append(values)
     return np.concatenate(parts)
 
 
@@ -298,9 +299,9 @@ class IndexStore(IndexReads):
         now = datetime.now(timezone.utc)
         with self.engine.begin() as conn:
             segment = self._bump_generation(conn)
-            if callable(norms):
+            if callable(norms):  # norms of the batch as given, repeated ids included
                 norms = norms(self._stored_weighting(conn))
-            elif len(keep) < len(norms):
+            if len(keep) < len(norms):
                 norms = [norms[i] for i in keep]
             self._delete_live(conn, [im.image_id for im in batch], segment)
             # One multi-row INSERT … RETURNING, the pks in the batch's order.
@@ -318,7 +319,7 @@ class IndexStore(IndexReads):
                     norm_l1=float(l1),
                     norm_l2=float(l2),
                 )
-                for im, (l1, l2) in zip(batch, norms, strict=False)
+                for im, (l1, l2) in zip(batch, norms, strict=True)
             ]
             pks = [
                 int(pk)
@@ -366,7 +367,12 @@ class IndexStore(IndexReads):
                 [np.full(len(im.words), pk, np.int64) for pk, im in zip(pks, batch, strict=True)]
             )
             if all_words.size:
-                grouped = inverted_file.group_postings(all_pks, all_words, _batch_signatures(batch))
+                grouped = inverted_file.group_postings(
+                    all_pks,
+                    all_words,
+                    _batch_column(batch, "signatures", np.uint64),
+                    _batch_column(batch, "geometry", np.uint16),
+                )
                 inverted_file.write_segment(conn, segment, grouped)
             return pks
 

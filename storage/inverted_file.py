@@ -4,8 +4,9 @@ counted from them.
 Each write batch becomes a *segment*: one row per word it contains, holding the images
 (`int32`, ascending), term counts (`uint8`, or `uint16` for a row with a count past 255:
 see `encode_tfs`) and, when the vocabulary has a Hamming embedding, each occurrence's
-64-bit signature. A query reads all segments of its words with one statement; `compact`
-merges segments and drops deleted images.
+64-bit signature and, since schema 6, its 16-bit angle and scale code (`geometry`). A
+query reads all segments of its words with one statement; `compact` merges segments and
+drops deleted images.
 """
 
 from __future__ import annotations
@@ -36,13 +37,14 @@ class PostingLists:
     """Postings grouped by word, sorted by word then image: the postings of `words[i]`
     are `pks[offsets[i]:offsets[i+1]]` (`int32`) with term counts `tfs` (`uint16`).
     `signatures`, when present, is `(Σ tfs,) uint64`: each occurrence's Hamming signature,
-    posting by posting."""
+    posting by posting; `geometry`, when present, `(Σ tfs,) uint16` in the same order."""
 
     words: np.ndarray
     offsets: np.ndarray
     pks: np.ndarray
     tfs: np.ndarray
     signatures: np.ndarray | None = None
+    geometry: np.ndarray | None = None
 
     def occurrence_offsets(self) -> np.ndarray:
         """`(P+1,) int64`: the signatures of posting `j` are `signatures[o[j]:o[j+1]]`."""
@@ -53,12 +55,14 @@ class PostingLists:
 class Postings:
     """The postings of a query's words as flat `(P,)` arrays: `word_index` (into the
     query's words, `int32`), `image_pks` (`int32`), `tfs` (`uint16`); `signatures`
-    `(Σ tfs,) uint64` posting by posting, or None when any posting read has none."""
+    `(Σ tfs,) uint64` posting by posting, or None when any posting read has none, and
+    `geometry` `(Σ tfs,) uint16` likewise."""
 
     word_index: np.ndarray
     image_pks: np.ndarray
     tfs: np.ndarray
     signatures: np.ndarray | None = None
+    geometry: np.ndarray | None = None
 
     @classmethod
     def empty(cls) -> Postings:
@@ -71,10 +75,14 @@ class Postings:
 
 
 def group_postings(
-    image_pks: np.ndarray, words: np.ndarray, signatures: np.ndarray | None = None
+    image_pks: np.ndarray,
+    words: np.ndarray,
+    signatures: np.ndarray | None = None,
+    geometry: np.ndarray | None = None,
 ) -> PostingLists:
     """Group per-keypoint `(image_pk, word)` pairs (`(N,)` int arrays, with their `(N,)
-    uint64` signatures when given) into postings sorted by word then image."""
+    uint64` signatures and `(N,) uint16` geometry codes when given) into postings sorted by
+    word then image; within a posting the occurrences keep their keypoint order."""
     key = words.astype(np.int64) << 32 | image_pks.astype(np.int64)
     order = np.argsort(key, kind="stable")
     pairs, counts = np.unique(key[order], return_counts=True)
@@ -83,9 +91,12 @@ def group_postings(
     unique_words, starts = np.unique(pair_words, return_index=True)
     offsets = np.append(starts, pair_words.size).astype(np.int64)
     if counts.size and counts.max() > 65535:  # a term count beyond uint16 is clipped
-        counts, signatures = np.minimum(counts, 65535), None
+        counts, signatures, geometry = np.minimum(counts, 65535), None, None
     sorted_signatures = None if signatures is None else np.asarray(signatures, np.uint64)[order]
-    return PostingLists(unique_words, offsets, pks, counts.astype(np.uint16), sorted_signatures)
+    sorted_geometry = None if geometry is None else np.asarray(geometry, np.uint16)[order]
+    return PostingLists(
+        unique_words, offsets, pks, counts.astype(np.uint16), sorted_signatures, sorted_geometry
+    )
 
 
 def encode_tfs(tfs: np.ndarray, offsets: np.ndarray) -> list[bytes]:
@@ -152,23 +163,31 @@ def write_segment(conn: Connection, segment_id: int, lists: PostingLists) -> Non
     # Python ints for the slicing: numpy scalars cost more per row.
     words, bounds = lists.words.tolist(), lists.offsets.tolist()
     spans = list(zip(words, bounds[:-1], bounds[1:], tf_blobs, strict=True))
-    if lists.signatures is None:
-        rows = [(w, segment_id, pk_bytes[4 * a : 4 * b], t, None) for w, a, b, t in spans]
-    else:
-        occ = lists.occurrence_offsets()[lists.offsets].tolist()
-        sig_bytes = lists.signatures.astype("<u8").tobytes()
-        rows = [
-            (w, segment_id, pk_bytes[4 * a : 4 * b], t, sig_bytes[8 * c : 8 * e])
-            for (w, a, b, t), c, e in zip(spans, occ[:-1], occ[1:], strict=True)
-        ]
+    occ = lists.occurrence_offsets()[lists.offsets].tolist()
+    signatures = _occurrence_blobs(lists.signatures, "<u8", occ)
+    geometry = _occurrence_blobs(lists.geometry, "<u2", occ)
+    rows = [
+        (w, segment_id, pk_bytes[4 * a : 4 * b], t, s, g)
+        for (w, a, b, t), s, g in zip(spans, signatures, geometry, strict=True)
+    ]
     insert_many(conn, postings, rows)
+
+
+def _occurrence_blobs(values: np.ndarray | None, dtype: str, occ: list[int]) -> list:
+    """Each row's slice `values[occ[i]:occ[i+1]]` as bytes of `dtype` (Nones when `values`
+    is None)."""
+    if values is None:
+        return [None] * (len(occ) - 1)
+    data, width = values.astype(dtype).tobytes(), np.dtype(dtype).itemsize
+    return [data[width * c : width * e] for c, e in zip(occ[:-1], occ[1:], strict=True)]
 
 
 def read_postings(conn: Connection, words: np.ndarray) -> Postings:
     """Postings of `words` (distinct ids); `word_index` refers to positions in `words`.
 
     The blobs of all rows are joined once per column and viewed with `frombuffer` (the
-    arrays are read-only); the signatures are None when any row read has none."""
+    arrays are read-only); the signatures are None when any row read has none, and the
+    geometry codes when any has none or no signatures."""
     position = {int(w): i for i, w in enumerate(words)}
     rows: list = []
     raw = sqlite_connection(conn)
@@ -177,14 +196,18 @@ def read_postings(conn: Connection, words: np.ndarray) -> Postings:
             # The DB-API cursor avoids SQLAlchemy's per-row overhead on the hot path.
             marks = ",".join("?" * len(chunk))
             rows += raw.execute(
-                "SELECT word_id, image_pks, tfs, signatures FROM postings "
+                "SELECT word_id, image_pks, tfs, signatures, geometry FROM postings "
                 f"WHERE word_id IN ({marks})",
                 chunk,
             ).fetchall()
         else:
             rows += conn.execute(
                 select(
-                    postings.c.word_id, postings.c.image_pks, postings.c.tfs, postings.c.signatures
+                    postings.c.word_id,
+                    postings.c.image_pks,
+                    postings.c.tfs,
+                    postings.c.signatures,
+                    postings.c.geometry,
                 ).where(postings.c.word_id.in_(chunk))
             ).all()
     if not rows:
@@ -195,10 +218,12 @@ def read_postings(conn: Connection, words: np.ndarray) -> Postings:
     word_index = np.repeat(
         np.fromiter((position[r[0]] for r in rows), np.int32, count=len(rows)), lengths
     )
-    signatures = None
+    signatures = geometry = None
     if all(r[3] is not None for r in rows):
         signatures = np.frombuffer(b"".join(r[3] for r in rows), "<u8")
-    return Postings(word_index, pks, tfs, signatures)
+        if all(r[4] is not None for r in rows):
+            geometry = np.frombuffer(b"".join(r[4] for r in rows), "<u2")
+    return Postings(word_index, pks, tfs, signatures, geometry)
 
 
 def document_frequencies(
@@ -279,30 +304,28 @@ def compact(
     `live_pks` (`(n,) int` ascending). Processes the vocabulary in word-id ranges of at
     most `words_per_pass` words and about `bytes_per_pass` bytes of posting blobs (a word
     larger than that is a range of its own), which bounds memory whatever the size of the
-    index. Signatures are kept for a word only when every segment of it has them."""
+    index. Signatures are kept for a word only when every segment of it has them, and so
+    are geometry codes."""
     ranges = _word_ranges(conn, words_per_pass, bytes_per_pass)
     if not ranges:
         return
     is_live = _live_table(live_pks)
     for lo, hi in ranges:
-        rows = _rows_in_range(conn, lo, hi, ("word_id", "image_pks", "tfs", "signatures"))
+        columns = ("word_id", "image_pks", "tfs", "signatures", "geometry")
+        rows = _rows_in_range(conn, lo, hi, columns)
         if not rows:
             continue
         conn.execute(delete(postings).where(postings.c.word_id >= lo, postings.c.word_id < hi))
-        signed = [r for r in rows if r[3] is not None]
-        unsigned_words = {r[0] for r in rows if r[3] is None}
-        # A word with any unsigned segment loses its signatures (they would not cover it).
-        _rewrite(
-            conn, segment_id, is_live, [r[:3] for r in rows if r[0] in unsigned_words], signed=False
-        )
-        _rewrite(
-            conn,
-            segment_id,
-            is_live,
-            [r for r in signed if r[0] not in unsigned_words],
-            signed=True,
-        )
-        del rows, signed
+        # A word with any segment lacking signatures (or geometry) loses them: they would
+        # not cover it. Columns kept: 3 (none), 4 (signatures), 5 (both).
+        kept: dict[int, int] = {}
+        for r in rows:
+            width = 3 if r[3] is None else 4 if r[4] is None else 5
+            kept[r[0]] = min(kept.get(r[0], 5), width)
+        for width in (3, 4, 5):
+            group = [r[:width] for r in rows if kept[r[0]] == width]
+            _rewrite(conn, segment_id, is_live, group)
+        del rows
 
 
 def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple[int, int]]:
@@ -312,6 +335,7 @@ def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple
         func.length(postings.c.image_pks)
         + func.length(postings.c.tfs)
         + func.coalesce(func.length(postings.c.signatures), 0)
+        + func.coalesce(func.length(postings.c.geometry), 0)
     )
     rows = conn.execute(
         select(postings.c.word_id, func.sum(size))
@@ -334,25 +358,32 @@ def _word_ranges(conn: Connection, max_words: int, max_bytes: int) -> list[tuple
 
 
 def _rewrite(
-    conn: Connection, segment_id: int, is_live: np.ndarray, rows: Sequence[Sequence], signed: bool
+    conn: Connection, segment_id: int, is_live: np.ndarray, rows: Sequence[Sequence]
 ) -> None:
-    """Write `rows` (`word_id, image_pks, tfs[, signatures]` blobs) back as one merged
-    row per word, without the postings of images that are not live."""
+    """Write `rows` (`word_id, image_pks, tfs[, signatures[, geometry]]` blobs, all rows of
+    one width) back as one merged row per word, without the postings of images that are
+    not live."""
     if not rows:
         return
     word_all, pk_all, lengths = _flat_postings(rows)
     tf_all = decode_tfs([r[2] for r in rows], lengths)
     order = np.flatnonzero(_alive(pk_all, is_live))
     order = order[np.lexsort((pk_all[order], word_all[order]))]
-    signatures = None
-    if signed:
-        sig_all = np.frombuffer(b"".join(r[3] for r in rows), "<u8")
+    per_occurrence: list[np.ndarray | None] = [None, None]
+    if len(rows[0]) > 3:
         starts = np.concatenate([[0], np.cumsum(tf_all, dtype=np.int64)])[order]
         counts = tf_all[order].astype(np.int64)
         # Occurrences of the kept postings, posting by posting in the new order.
         within = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-        signatures = sig_all[np.repeat(starts, counts) + within].astype(np.uint64)
+        taken = np.repeat(starts, counts) + within
+        for column, dtype in ((3, "<u8"), (4, "<u2")):
+            if len(rows[0]) > column:
+                values = np.frombuffer(b"".join(r[column] for r in rows), dtype)
+                per_occurrence[column - 3] = values[taken]
+    signatures = None if per_occurrence[0] is None else per_occurrence[0].astype(np.uint64)
+    geometry = None if per_occurrence[1] is None else per_occurrence[1].astype(np.uint16)
     word_all, pk_all, tf_all = word_all[order], pk_all[order], tf_all[order]
     unique_words, starts = np.unique(word_all, return_index=True)
     offsets = np.append(starts, word_all.size)
-    write_segment(conn, segment_id, PostingLists(unique_words, offsets, pk_all, tf_all, signatures))
+    lists = PostingLists(unique_words, offsets, pk_all, tf_all, signatures, geometry)
+    write_segment(conn, segment_id, lists)

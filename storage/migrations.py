@@ -7,7 +7,10 @@ The versions, each upgraded from the one before:
 - 3: `postings.signatures` (the Hamming embedding), quantised 10-byte keypoint records;
 - 4: no `word_stats` table (document frequencies are counted from the postings at `prepare`);
 - 5: one-byte term counts in the postings (`inverted_file.encode_tfs`), 9-byte keypoint
-  records.
+  records;
+- 6: `postings.geometry`, each occurrence's angle and scale code for weak geometric
+  consistency (rows written before have none: a query reading them ranks without it until
+  the images are indexed again).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from viewfinder.storage.schema import keypoints
 
 #: Version of the table layout this program writes; an older index is upgraded (see
 #: `is_upgradable`), any other version is refused.
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 
 def is_upgradable(version: int) -> bool:
@@ -59,6 +62,12 @@ def _upgrade_4_to_5(conn: Connection, batch: int = 2000, words_per_pass: int = 2
     inverted_file.recode_two_byte_tfs(conn, words_per_pass)
 
 
+def _upgrade_5_to_6(conn: Connection) -> None:
+    """Schema 5 → 6: postings gain a nullable `geometry` column (old rows have none)."""
+    blob = LargeBinary().compile(dialect=conn.dialect)
+    conn.exec_driver_sql(f"ALTER TABLE postings ADD COLUMN geometry {blob}")
+
+
 def _rewrite_keypoints(conn: Connection, repack: Callable[[bytes], bytes], batch: int) -> None:
     """Replace every keypoint blob by `repack(blob)`, `batch` images at a time."""
     last = -1
@@ -83,4 +92,5 @@ _UPGRADES: dict[int, Callable[[Connection], None]] = {
     2: _upgrade_2_to_3,
     3: _upgrade_3_to_4,
     4: _upgrade_4_to_5,
+    5: _upgrade_5_to_6,
 }

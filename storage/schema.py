@@ -116,4 +116,7 @@ postings = Table(
     Column("image_pks", LargeBinary, nullable=False),
     Column("tfs", LargeBinary, nullable=False),
     Column("signatures", LargeBinary, nullable=True),
+    # Each occurrence's angle and scale code, `uint16`, in the order of the signatures
+    # (schema 6; null in rows written before).
+    Column("geometry", LargeBinary, nullable=True),
 )

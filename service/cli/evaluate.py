@@ -23,6 +23,7 @@ from viewfinder.service.evaluation.ranking_benchmark import (
     RankingBenchmarkOptions,
     run_ranking_benchmark,
 )
+from viewfinder.service.evaluation.scale_benchmark import VocabularyFrom
 from viewfinder.service.search.query import MatchingMode, SearchOptions
 from viewfinder.service.search.scoring import Norm, RankingMode
 from viewfinder.service.search.verification import VerifyMode
@@ -172,6 +173,12 @@ def bench_ranking(
         min=0,
         help="The ranking's cap on postings read per query, rarest words first (0 = none).",
     ),
+    weak_geometry: bool = typer.Option(
+        False,
+        "--wgc",
+        help="With --in-memory: give each occurrence an angle and a scale, and time every "
+        "query without and then with weak geometric consistency on the same postings.",
+    ),
 ) -> None:
     """Ranking latency and index size on a synthetic index; prints a JSON line last."""
     options = RankingBenchmarkOptions(
@@ -186,6 +193,7 @@ def bench_ranking(
         seed=seed,
         in_memory=in_memory,
         max_postings=max_postings,
+        weak_geometry=weak_geometry,
     )
     result = run_ranking_benchmark(options, workdir, progress=True)
     typer.echo(json.dumps(result))
@@ -224,8 +232,12 @@ def bench_build(
 @bench.command("scale")
 def bench_scale(
     benchmarks: list[Path] = typer.Argument(..., help="benchmark.json files (or their folders)."),
-    distractors: int = typer.Option(
-        ..., "--distractors", min=0, help="Distractor images added to the index."
+    distractors: int | None = typer.Option(
+        None,
+        "--distractors",
+        min=0,
+        help="Distractor images added to the index (with --as-photos: default every photo; "
+        "past their number, perturbed views of them).",
     ),
     workdir: Path = typer.Option(
         ...,
@@ -242,7 +254,21 @@ def bench_scale(
         None,
         "--distractor-images",
         help="A folder of photos unrelated to the benchmarks to draw the distractors' "
-        "descriptors from (default: views of scikit-image's photos).",
+        "descriptors from (default: views of scikit-image's photos), or with --as-photos the "
+        "distractors themselves.",
+    ),
+    as_photos: bool = typer.Option(
+        False,
+        "--as-photos",
+        help="Index the photos of --distractor-images themselves (ids distractor/<path>) "
+        "through the normal build, and seeded perturbed views of them past their number, "
+        "instead of synthetic distractors.",
+    ),
+    vocabulary_from: VocabularyFrom = typer.Option(
+        VocabularyFrom.COLLECTION,
+        "--vocabulary-from",
+        help="With --as-photos: train the vocabulary on the whole collection (as a user's "
+        "build does) or on the benchmarks' images only.",
     ),
     workers: int = typer.Option(
         0, min=0, help="Extraction and distractor processes (0 = one per core)."
@@ -255,9 +281,9 @@ def bench_scale(
     ),
     quiet: bool = QuietOption,
 ) -> None:
-    """Quality, speed and size of one index of the benchmarks plus N synthetic distractors
-    made of real RootSIFT descriptors; prints a summary and writes eval's report plus sizes
-    per table, build times and peak memory."""
+    """Quality, speed and size of one index of the benchmarks plus N distractors: real photos
+    (--as-photos) or synthetic bags of real RootSIFT descriptors; prints a summary and writes
+    eval's report plus sizes per table, build times and peak memory."""
     from viewfinder.indexer.build import BuildOptions
     from viewfinder.service.evaluation.evaluate import RANKING_LENGTH, write_report
     from viewfinder.service.evaluation.scale_benchmark import (
@@ -266,8 +292,10 @@ def bench_scale(
     )
     from viewfinder.service.evaluation.scale_report import format_summary
 
+    if distractors is None and not as_photos:
+        raise typer.BadParameter("--distractors is needed without --as-photos")
     options = ScaleBenchmarkOptions(
-        num_distractors=distractors,
+        num_distractors=distractors or 0,
         seed=seed,
         search=with_max_postings(
             SearchParams(top_k=RANKING_LENGTH, verify=verify, ranking=ranking).options(),
@@ -275,6 +303,8 @@ def bench_scale(
         ),
         build=BuildOptions(workers=workers),
         distractor_images=distractor_images,
+        as_photos=as_photos,
+        vocabulary_from=vocabulary_from,
     )
     with reported_errors():
         result = run_scale_benchmark(benchmarks, workdir, options, progress=not quiet)

@@ -43,7 +43,7 @@ from __future__ import annotations
 import resource
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -128,6 +128,10 @@ class RankingBenchmarkOptions:
     max_postings: int = (
         ScoringOptions().max_postings
     )  # the ranking's cap on postings read per query (0: none)
+    # With `in_memory` and Hamming embedding: every occurrence and query feature also gets
+    # a random angle and scale code, and each query is scored without and with weak
+    # geometric consistency, one after the other, both timed.
+    weak_geometry: bool = False
 
     def __post_init__(self) -> None:
         if self.law not in ("measured", "zipf"):
@@ -397,6 +401,7 @@ def _run_in_memory(
     )
     scoring = ScoringOptions(hamming=options.hamming, max_postings=options.max_postings)
     latencies, cpu, postings, occurrences, words_read = [], [], [], [], []
+    wgc_latencies: list[float] = []
     for i in range(options.num_queries + 2):
         query = draw(n)
         weighted = query_vector(query, idf, weighting, scoring.norm)
@@ -420,16 +425,28 @@ def _run_in_memory(
             signatures = centres[occurrence_words] ^ flip_noise(
                 occurrence_words.size, options.flip_probability, rng
             )
+            geometry = query_geometry = None
+            if options.weak_geometry:
+                geometry = rng.integers(0, 1 << 16, occurrence_words.size).astype(np.uint16)
+                query_geometry = rng.integers(0, 1 << 16, query.size).astype(np.uint16)
             del occurrence_words
-            t, c = time.perf_counter(), time.process_time()
-            scores = score_hamming(
-                vector,
-                QueryFeatures(feature_word_positions(vector, query), centres[query]),
-                Postings(word_index, pks, tfs, signatures),
-                ImageWeights(norms, alive),
-                weighting,
-                scoring,
+            features = QueryFeatures(
+                feature_word_positions(vector, query), centres[query], query_geometry
             )
+            read = Postings(word_index, pks, tfs, signatures, geometry)
+            images = ImageWeights(norms, alive)
+            if options.weak_geometry:
+                t = time.perf_counter()
+                wgc = replace(scoring, weak_geometry=True)
+                top_candidates(
+                    score_hamming(vector, features, read, images, weighting, wgc),
+                    options.shortlist,
+                    pks.size,
+                )
+                if i >= 2:
+                    wgc_latencies.append((time.perf_counter() - t) * 1e3)
+            t, c = time.perf_counter(), time.process_time()
+            scores = score_hamming(vector, features, read, images, weighting, scoring)
         else:
             postings_read = Postings(word_index, pks, tfs)
             scores = score_postings(
@@ -444,7 +461,20 @@ def _run_in_memory(
             occurrences.append(int(tfs.sum()))
             words_read.append(vector.words.size / max(weighted.words.size, 1))
     lat = np.asarray(latencies)
+    wgc: dict[str, Any] = {}
+    if wgc_latencies:
+        wgc_p50 = float(np.percentile(wgc_latencies, 50))
+        wgc = {
+            "weak_geometry": {
+                "p50_ms": round(wgc_p50, 3),
+                "p95_ms": round(float(np.percentile(wgc_latencies, 95)), 3),
+                "ratio_p50": round(wgc_p50 / float(np.percentile(lat, 50)), 3),
+                "note": "each query scored with weak geometric consistency right before the "
+                "same postings without it (p50_ms above); random angle and scale codes",
+            }
+        }
     return {
+        **wgc,
         "num_images": size,
         "words_per_image": n,
         "num_words": num_words,

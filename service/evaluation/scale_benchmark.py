@@ -6,10 +6,20 @@ Builds ONE index from the benchmarks' database images (named `<folder>/<path>`, 
 does, and reports `eval`'s figures together with the index's size per table and per image,
 the build time and the peak memory (`viewfinder.service.evaluation.scale_report`).
 
-The vocabulary is trained on the benchmarks' database images only (as `eval` does),
-before any distractor is added; the distractors' descriptors come from a pool of photos
-that are not in the benchmarks (`viewfinder.service.evaluation.distractor_pool`), then
-`prepare` runs once.
+Two kinds of distractors:
+
+- real photographs (`as_photos`, `viewfinder.service.evaluation.real_distractors`): the
+  photos of `distractor_images` indexed as themselves by the normal build (ids
+  `distractor/<relative path>`), plus seeded perturbed views of them past the folder's
+  size. The vocabulary is trained on the whole collection, as a user's build trains it
+  (`vocabulary_from="collection"`), or on the benchmarks' images only (`"benchmarks"`);
+- synthetic ones (`viewfinder.service.evaluation.distractors`): bags of real RootSIFT
+  descriptors drawn from a pool of photos that are not in the benchmarks
+  (`viewfinder.service.evaluation.distractor_pool`), with random keypoint geometry. The
+  vocabulary is trained on the benchmarks' database images only, before any distractor is
+  added.
+
+`prepare` runs once at the end.
 
 The job is resumable and re-runnable: its configuration is recorded in
 `<workdir>/scale.json`; a re-run with the same benchmarks, seed, number of distractors and
@@ -23,6 +33,7 @@ import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +56,11 @@ from viewfinder.service.evaluation.evaluate import (
     search_settings,
     stage_percentiles,
 )
+from viewfinder.service.evaluation.real_distractors import (
+    DISTRACTOR_PREFIX,
+    PhotoDistractors,
+    photo_distractors,
+)
 from viewfinder.service.evaluation.scale_report import peak_rss_mb, table_sizes
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
@@ -55,17 +71,37 @@ MANIFEST_FILE = "scale.json"
 INDEX_FILE = "index.sqlite"
 
 
+class VocabularyFrom(str, Enum):
+    """Which images a real-photo run trains its vocabulary on."""
+
+    COLLECTION = "collection"  # the benchmarks' images and the distractors, as a user's build
+    BENCHMARKS = "benchmarks"  # the benchmarks' images only, before any distractor
+
+
 @dataclass(frozen=True)
 class ScaleBenchmarkOptions:
     """Settings of a scale benchmark run."""
 
-    num_distractors: int = 10_000  # distractor images added to the benchmarks' databases
+    # Distractor images added to the benchmarks' databases; with `as_photos`, 0 stands for
+    # every photo of `distractor_images`.
+    num_distractors: int = 10_000
     seed: int = 0  # seeds the pool views and every distractor
     search: SearchOptions = SearchOptions(top_k=RANKING_LENGTH)  # verification mode, shortlist…
     build: BuildOptions = BuildOptions()  # how the index is built (workers, batch size, vocabulary)
     distractors: DistractorOptions = DistractorOptions()
     # A folder of unrelated photos to draw descriptors from; None = the scikit-image photos.
     distractor_images: Path | None = None
+    # Index the photos of `distractor_images` themselves (and views of them past their number)
+    # instead of synthetic distractors.
+    as_photos: bool = False
+    vocabulary_from: VocabularyFrom = VocabularyFrom.COLLECTION  # with `as_photos`
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vocabulary_from", VocabularyFrom(self.vocabulary_from))
+        if self.num_distractors < 0:
+            raise ValueError("the number of distractors must be >= 0")
+        if self.as_photos and self.distractor_images is None:
+            raise ValueError("distractor photos need a folder of them (distractor_images)")
 
 
 # -- the job --------------------------------------------------------------------------------
@@ -73,12 +109,15 @@ def _config(benchmarks: Sequence[Benchmark], options: ScaleBenchmarkOptions) -> 
     source = (
         str(Path(options.distractor_images).resolve()) if options.distractor_images else DEMO_SOURCE
     )
-    return {
+    config = {
         "benchmarks": [b.name for b in benchmarks],
         "num_distractors": options.num_distractors,
         "seed": options.seed,
         "distractor_source": source,
     }
+    if options.as_photos:
+        config.update(distractors="photos", vocabulary_from=options.vocabulary_from.value)
+    return config
 
 
 def _check_manifest(workdir: Path, config: dict[str, Any]) -> dict[str, Any]:
@@ -114,17 +153,28 @@ def run_scale_benchmark(
     """Build (or reuse) the index of the benchmarks plus the distractors in `workdir`,
     run every query and return the report (`evaluate`'s layout plus sizes, build times and
     memory; see the module docstring)."""
-    if options.num_distractors < 0:
-        raise ValueError("the number of distractors must be >= 0")
     benchmarks = [load_benchmark(Path(p)) for p in benchmark_paths]
     names = [b.name for b in benchmarks]
     if len(set(names)) != len(names) or len({b.folder_name for b in benchmarks}) != len(names):
         raise ValueError("benchmarks must have distinct names and folders")
     files = sorted({(b.qualify(p), b.image_path(p)) for b in benchmarks for p in b.database})
-    distractor_ids = [distractor_id(options.seed, i) for i in range(options.num_distractors)]
-    expected = {f[0] for f in files} | set(distractor_ids)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    photos = None
+    if options.as_photos:
+        assert options.distractor_images is not None
+        photos = photo_distractors(
+            Path(options.distractor_images),
+            options.num_distractors,
+            options.seed,
+            workdir / "distractor-views" / str(options.seed),
+            frozenset(p.resolve() for _, p in files),
+            progress,
+        )
+        distractor_ids = [image_id for image_id, _ in photos.files]
+    else:
+        distractor_ids = [distractor_id(options.seed, i) for i in range(options.num_distractors)]
+    expected = {f[0] for f in files} | set(distractor_ids)
     config = _config(benchmarks, options)
     manifest = _check_manifest(workdir, config)
     with VisualIndex.create(workdir / INDEX_FILE) as index:
@@ -137,32 +187,55 @@ def run_scale_benchmark(
             )
         manifest.setdefault("config", config)
         _write_manifest(workdir, manifest)
-        return _run(
-            benchmarks, files, distractor_ids, expected, index, workdir, options, manifest, progress
-        )
+        run = _Run(benchmarks, files, distractor_ids, expected, photos)
+        return _run(run, index, workdir, options, manifest, progress)
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What a run indexes: the benchmarks, their database `files` `(id, path)`, the
+    distractors' ids, every id `expected` in the index, and the distractor photos and views
+    (None for synthetic distractors)."""
+
+    benchmarks: list[Benchmark]
+    files: list[tuple[str, Path]]
+    distractor_ids: list[str]
+    expected: set[str]
+    photos: PhotoDistractors | None
 
 
 def _run(
-    benchmarks: list[Benchmark],
-    files: list[tuple[str, Path]],
-    distractor_ids: list[str],
-    expected: set[str],
+    run: _Run,
     index: VisualIndex,
     workdir: Path,
     options: ScaleBenchmarkOptions,
     manifest: dict[str, Any],
     progress: bool,
 ) -> dict[str, Any]:
+    benchmarks, files, distractor_ids, expected = (
+        run.benchmarks,
+        run.files,
+        run.distractor_ids,
+        run.expected,
+    )
     store = index.store
     generation_before = store.generation()
     start = time.perf_counter()
-    build_summary = index.build(files, options.build, progress)
+    together = run.photos is not None and options.vocabulary_from is VocabularyFrom.COLLECTION
+    first = files + run.photos.files if together and run.photos is not None else files
+    build_summary = index.build(first, options.build, progress)
     benchmark_seconds = time.perf_counter() - start
 
     live = index.live_image_ids()
     missing = [i for i, image_id in enumerate(distractor_ids) if image_id not in live]
     distractors = DistractorSummary()
-    if missing:
+    if run.photos is not None and missing:  # the distractors after a benchmark-trained tree
+        t = time.perf_counter()
+        later = index.build(run.photos.files, options.build, progress)
+        distractors.generate_write_seconds = distractors.write_seconds = time.perf_counter() - t
+        distractors.added = later.indexed
+        build_summary.failed.extend(later.failed)
+    elif missing:
         t = time.perf_counter()
         indexing = index.settings.indexing
         if options.distractor_images:
@@ -205,6 +278,8 @@ def _run(
         t = time.perf_counter()
         index.prepare()
         distractors.prepare_seconds = time.perf_counter() - t
+    if run.photos is not None:  # a photo that cannot be decoded is reported, not indexed
+        expected = expected - {image_id for image_id, _ in build_summary.failed}
     live = index.live_image_ids()
     if live != expected:
         raise ValueError(
@@ -231,7 +306,7 @@ def _run(
             "num_distractors": len(distractor_ids),
             "seed": options.seed,
             "distractor_source": manifest["config"]["distractor_source"],
-            "noise_sigma": options.distractors.noise_sigma,
+            **_distractor_settings(run, store, options),
         },
     }
     all_rows = [o for rows in outcomes.values() for o in rows]
@@ -264,6 +339,30 @@ def _run(
     report["build_seconds"] = _build_seconds(manifest.get("build"), built_now)
     report["peak_rss_mb"] = peak_rss_mb()
     return report
+
+
+def _distractor_settings(run: _Run, store: Any, options: ScaleBenchmarkOptions) -> dict[str, Any]:
+    """How the distractors were made, for the report: photos and views and their features
+    per image, or the synthetic distractors' noise."""
+    if run.photos is None:
+        return {"distractors": "synthetic", "noise_sigma": options.distractors.noise_sigma}
+    with store.read() as reader:
+        records = reader.list_images(0, reader.count_images())
+    counts = np.array(
+        [r.num_features for r in records if r.image_id.startswith(DISTRACTOR_PREFIX)], np.int64
+    )
+    return {
+        "distractors": "photos",
+        "vocabulary_from": options.vocabulary_from.value,
+        "num_photos": len(run.photos.photos),
+        "num_views": len(run.photos.views),
+        "distractor_features_per_image": {
+            "mean": float(counts.mean()) if counts.size else None,
+            "median": float(np.median(counts)) if counts.size else None,
+            "min": int(counts.min()) if counts.size else None,
+            "max": int(counts.max()) if counts.size else None,
+        },
+    }
 
 
 def _build_record(

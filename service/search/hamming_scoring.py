@@ -23,7 +23,7 @@ from viewfinder.service.search.scoring import (
     QueryVector,
     ScoringOptions,
 )
-from viewfinder.service.search.weak_geometry import consistent_scores, vote_bins
+from viewfinder.service.search.weak_geometry import BinnedVotes, consistent_scores, vote_bins
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,15 @@ class QueryFeatures:
     geometry: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class HammingScores:
+    """`scores` `(num_pks,) float64` of every image, and with weak geometric consistency
+    the live votes binned by geometry (`weak_geometry.BinnedVotes`; None without)."""
+
+    scores: np.ndarray
+    votes: BinnedVotes | None = None
+
+
 def score_hamming(
     query: QueryVector,
     features: QueryFeatures,
@@ -46,10 +55,22 @@ def score_hamming(
     weighting: WeightingOptions,
     options: ScoringOptions = ScoringOptions(),
 ) -> np.ndarray:
+    """The scores of `hamming_scores`."""
+    return hamming_scores(query, features, postings, images, weighting, options).scores
+
+
+def hamming_scores(
+    query: QueryVector,
+    features: QueryFeatures,
+    postings: PostingArrays,
+    images: ImageWeights,
+    weighting: WeightingOptions,
+    options: ScoringOptions = ScoringOptions(),
+) -> HammingScores:
     """Hamming-embedding scores of every image plus `options.tfidf_weight` times their
     tf-idf cosine (see the module docstring), in one pass over the postings, which must
     carry signatures; `images.norms` are L2 norms. Returns `(num_pks,) float64`, zero for
-    dead images.
+    dead images, with the votes binned by geometry (see `HammingScores`).
 
     Cost: one XOR and popcount per (query feature, database occurrence) pair of a word,
     and otherwise work in `P`, in the pairs that pass the Hamming test and in the runs of
@@ -63,7 +84,7 @@ def score_hamming(
     """
     size = images.alive.size
     if not np.any(np.asarray(features.positions) >= 0) or not np.size(postings.tfs):
-        return np.zeros(size)
+        return HammingScores(np.zeros(size))
     voter = _HammingVoter(query, features, postings, weighting, options)
     pairs = voter.passing_pairs()
     if options.database_burstiness is not DatabaseBurstiness.NONE:
@@ -77,9 +98,10 @@ def score_hamming(
     if voter.pending and voter.weak_geometry:
         pks, consistent = voter.consistent_votes(images.alive)
         scores[pks] += consistent
-    return np.divide(
+    normalised = np.divide(
         scores, images.norms, out=np.zeros(size), where=(images.norms > 0) & images.alive
     )
+    return HammingScores(normalised, voter.binned)
 
 
 class _HammingVoter:
@@ -96,6 +118,7 @@ class _HammingVoter:
     ) -> None:
         self.options = options
         self.postings = postings
+        self.binned: BinnedVotes | None = None
         self.query_geometry = features.geometry
         self.weak_geometry = (
             options.weak_geometry
@@ -308,6 +331,7 @@ class _HammingVoter:
         db_geometry = np.asarray(self.postings.geometry)[occurrence[live]]
         query_geometry = np.asarray(self.query_geometry)[feature[live]]
         angle, scale = vote_bins(query_geometry, db_geometry, self.options.geometry)
+        self.binned = BinnedVotes(pks[live], angle, scale)
         return consistent_scores(pks[live], vote[live], angle, scale, self.options.geometry)
 
     def inter_image_votes(self, alive: np.ndarray) -> np.ndarray:

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Executor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any
 
 import numpy as np
 
 from viewfinder.indexer.features import Features
+from viewfinder.indexer.keypoint_geometry import geometry_codes
 from viewfinder.indexer.thread_limits import SharedOneThread
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions
@@ -33,6 +34,7 @@ from viewfinder.service.search.candidates import (
 )
 from viewfinder.service.search.expansion import ExpansionOptions, expansion_hits, features_in_view
 from viewfinder.service.search.metadata_filter import MetadataFilter
+from viewfinder.service.search.preverify import PreverifyOptions, passes_vote
 from viewfinder.service.search.query_terms import (
     IndexedFeatures,
     QueryTerms,
@@ -53,11 +55,12 @@ from viewfinder.storage.catalogue import ImageRecord
 from viewfinder.storage.index_store import IndexReader
 
 #: The stages of a query's `SearchResult.timing_ms`, in order (ms): extraction (`load` for
-#: an indexed image), quantisation, ranking, verification, query expansion (only when it
-#: runs) and their total. Eval reports and the HTTP metrics use these names.
-STAGES = ("decode_extract", "quantize", "rank", "verify", "expand", "total")
+#: an indexed image), quantisation, ranking, the vote before verification and query
+#: expansion (only when they run), verification and their total. Eval reports and the HTTP
+#: metrics use these names.
+STAGES = ("decode_extract", "quantize", "rank", "preverify", "verify", "expand", "total")
 #: The stages that run only with some options.
-OPTIONAL_STAGES = ("expand",)
+OPTIONAL_STAGES = ("preverify", "expand")
 #: The stages after extraction: what a query costs once its features are known.
 AFTER_EXTRACTION = tuple(s for s in STAGES if s not in ("decode_extract", "total"))
 
@@ -91,6 +94,9 @@ class SearchOptions:
     # rank again with their features added, verify the new shortlist's unverified candidates.
     expand: bool = False
     expansion: ExpansionOptions = ExpansionOptions()
+    # The vote of a long candidate list before full verification (`preverify`; needs the
+    # ranking's weak geometric consistency).
+    preverify: PreverifyOptions = PreverifyOptions()
 
     def __post_init__(self) -> None:
         # Plain strings are accepted and checked: ValueError names the bad value.
@@ -202,12 +208,17 @@ class Query:
         self.timing: dict[str, float] = {}
         self.records: dict[int, ImageRecord] = {}  # by pk, of every candidate read
         self.found: dict[int, Verification] = {}  # by pk, every candidate verified
+        self.skipped: set[int] = set()  # candidates the vote kept from full verification
         verifying = options.verify is not VerifyMode.NONE
         self.length = max(options.top_k, options.shortlist if verifying else options.top_k)
+        if verifying and options.preverify.candidates:
+            self.length = max(self.length, options.preverify.candidates)
         pool = max(self.length, options.filter_pool) if options.metadata_filter else self.length
         self.pool = pool + len(exclude)  # candidates ranked, before the filter
         if terms.own_pk is None:
-            self.ranking_query = RankingQuery(terms.ranking_words, terms.ranking_signatures)
+            self.ranking_query = RankingQuery(
+                terms.ranking_words, terms.ranking_signatures, (), terms.ranking_geometry
+            )
         else:  # an indexed image: its words and signatures are its postings'
             own = IndexedFeatures.every(terms.own_pk, terms.words)
             self.ranking_query = RankingQuery(np.zeros(0, np.int32), None, (own,))
@@ -230,15 +241,18 @@ class Query:
         tree, scoring = view.tree, options.scoring
         words = tree.quantize(features.descriptors)
         signatures = tree.signatures(features.descriptors, words) if scoring.hamming else None
-        extra_words = extra_signatures = None
+        extra_words = extra_signatures = extra_geometry = None
+        geometry = geometry_codes(features.keypoints)
         if scoring.multiple_assignment > 1:
             feature, extra_words = tree.nearby_words(
                 features.descriptors, words, scoring.multiple_assignment, scoring.assignment_ratio
             )
+            extra_geometry = geometry[feature]
             if signatures is not None:
                 extra_signatures = tree.signatures(features.descriptors[feature], extra_words)
         quantize_ms = (time.perf_counter() - t) * 1e3
         terms = features_terms(features, words, signatures, extra_words, extra_signatures, roi)
+        terms = replace(terms, geometry=geometry, extra_geometry=extra_geometry)
         query = cls(view, terms, options, executor)
         query.timing.update(decode_extract=extract_ms, quantize=quantize_ms)
         return query
@@ -275,7 +289,9 @@ class Query:
         images (query expansion) joining it."""
         query = self.ranking_query
         if extra:
-            query = RankingQuery(query.words, query.signatures, (*query.indexed, *extra))
+            query = RankingQuery(
+                query.words, query.signatures, (*query.indexed, *extra), query.geometry
+            )
         view = self.view
         return rank(
             view.reader, view.snapshot, query, self.pool, view.weighting, self.options.scoring
@@ -302,11 +318,26 @@ class Query:
             and self.options.metadata_filter.matches(record.metadata)
         )
 
-    def verify(self, pks: np.ndarray) -> None:
-        """Verify the first `options.shortlist` of the candidates `pks` (those with a record
-        read), adding their verifications to `found`."""
+    def preverify(self, ranking: Ranking, candidates: Shortlist) -> np.ndarray:
+        """The candidates to verify in full: of the first `options.preverify.candidates`,
+        those with enough weakly consistent votes (`preverify.passes_vote`), the others
+        added to `skipped`; the first `options.shortlist`, as without the vote, when the
+        ranking has no votes binned by geometry."""
         options = self.options
-        candidates = [int(pk) for pk in pks[: options.shortlist] if int(pk) in self.records]
+        if ranking.votes is None:
+            return candidates.pks[: options.shortlist]
+        listed = candidates.pks[: options.preverify.candidates]
+        counts = ranking.votes.consistent_counts(listed, options.scoring.geometry)
+        passing = passes_vote(counts, options.preverify)
+        self.skipped.update(int(pk) for pk in listed[~passing])
+        return listed[passing]
+
+    def verify(self, pks: np.ndarray, limit: int | None = None) -> None:
+        """Verify the first `limit` (default `options.shortlist`) of the candidates `pks`
+        (those with a record read), adding their verifications to `found`."""
+        options = self.options
+        limit = options.shortlist if limit is None else limit
+        candidates = [int(pk) for pk in pks[:limit] if int(pk) in self.records]
         if not candidates:
             return
         by_codes = options.matching is MatchingMode.DESCRIPTORS
@@ -369,7 +400,7 @@ class Query:
                 geometry, transform, self.terms.view, self.options.expansion.margin
             )
             if keep.size:
-                out.append(IndexedFeatures(pk, words, keep))
+                out.append(IndexedFeatures(pk, words, keep, geometry[:, :2], transform))
         return tuple(out)
 
     def hits(self, candidates: Shortlist) -> list[Hit]:
@@ -410,8 +441,14 @@ class Query:
         timing["rank"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         candidates = self.shortlist(ranking)
+        to_verify, limit = candidates.pks, None
+        if verifying and options.preverify.candidates:
+            vote = time.perf_counter()
+            to_verify, limit = self.preverify(ranking, candidates), options.preverify.candidates
+            timing["preverify"] = (time.perf_counter() - vote) * 1e3
+            t += time.perf_counter() - vote  # the vote's time is not verification's
         if verifying:
-            self.verify(candidates.pks)
+            self.verify(to_verify, limit)
         timing["verify"] = (time.perf_counter() - t) * 1e3
         if verifying and options.expand:
             t = time.perf_counter()

@@ -42,6 +42,10 @@ class QueryTerms:
     # Multiple assignment: further (word, signature) entries of the query's features for ranking.
     extra_words: np.ndarray | None = None
     extra_signatures: np.ndarray | None = None
+    # Angle and scale codes `(N,) uint16` of the features, then of the extra entries
+    # (`viewfinder.indexer.keypoint_geometry`), for weak geometric consistency.
+    geometry: np.ndarray | None = None
+    extra_geometry: np.ndarray | None = None
     region: Roi | None = None  # the part of the photo searched (query px); None: all of it
 
     @property
@@ -70,6 +74,15 @@ class QueryTerms:
         if self.signatures is None or self.extra_signatures is None:
             return None
         return np.concatenate([self.signatures, self.extra_signatures])
+
+    @property
+    def ranking_geometry(self) -> np.ndarray | None:
+        """The geometry codes of `ranking_words`, None when some are not known."""
+        if self.extra_words is None:
+            return self.geometry
+        if self.geometry is None or self.extra_geometry is None:
+            return None
+        return np.concatenate([self.geometry, self.extra_geometry])
 
     @property
     def num_features(self) -> int:
@@ -136,12 +149,17 @@ def features_terms(
 class IndexedFeatures:
     """Features of an indexed image that join a query's ranking: the image `pk`, all its
     words `(M,) int32` in keypoint order and `keep` `(K,) int64`, the features that join.
-    Their signatures are read from the image's own postings (`signatures_in_postings`),
-    which need every feature of a kept word: hence all the words, not only the kept ones."""
+    Their signatures and geometry codes are read from the image's own postings
+    (`signatures_in_postings`), which need every feature of a kept word: hence all the
+    words, not only the kept ones. `points` `(M, 2)` (the image's keypoint positions, px)
+    and `query_from_db` `(3, 3)`, when given, carry the codes into the query's frame (the
+    verified hits of query expansion)."""
 
     pk: int
     words: np.ndarray
     keep: np.ndarray
+    points: np.ndarray | None = None
+    query_from_db: np.ndarray | None = None
 
     @classmethod
     def every(cls, pk: int, words: np.ndarray) -> IndexedFeatures:
@@ -152,14 +170,18 @@ class IndexedFeatures:
         return self.words[self.keep]
 
 
-def signatures_in_postings(postings: Postings, pk: int, positions: np.ndarray) -> np.ndarray | None:
-    """The `(N,) uint64` signatures of image `pk`'s own features, read from `postings`
-    (those of its weighted words, as `read_postings` returns them); `positions` `(N,)` is
-    each feature's index into the query's words, −1 for an unweighted word (signature 0,
-    never read). A posting holds one image's signatures of one word in keypoint order
-    (`group_postings` sorts stably), so the j-th feature of a word gets the j-th signature.
-    None when the postings carry no signatures or do not cover the features."""
-    if postings.signatures is None:
+def signatures_in_postings(
+    postings: Postings, pk: int, positions: np.ndarray, field: str = "signatures"
+) -> np.ndarray | None:
+    """The `(N,) uint64` signatures (or, with `field="geometry"`, `(N,) uint16` geometry
+    codes) of image `pk`'s own features, read from `postings` (those of its weighted words,
+    as `read_postings` returns them); `positions` `(N,)` is each feature's index into the
+    query's words, −1 for an unweighted word (0, never read). A posting holds one image's
+    occurrences of one word in keypoint order (`group_postings` sorts stably), so the j-th
+    feature of a word gets the j-th value. None when the postings carry no such values or
+    do not cover the features."""
+    values = getattr(postings, field)
+    if values is None:
         return None
     tfs = postings.tfs.astype(np.int64)
     offsets = np.concatenate([[0], np.cumsum(tfs)[:-1]]) if tfs.size else np.zeros(0, np.int64)
@@ -171,7 +193,7 @@ def signatures_in_postings(postings: Postings, pk: int, positions: np.ndarray) -
     start[postings.word_index[own][inside]] = offsets[own][inside]
     count[postings.word_index[own][inside]] = tfs[own][inside]
     weighted = np.flatnonzero(positions >= 0)
-    out = np.zeros(positions.size, np.uint64)
+    out = np.zeros(positions.size, values.dtype)
     if not weighted.size:
         return out
     order = weighted[np.argsort(positions[weighted], kind="stable")]
@@ -180,5 +202,5 @@ def signatures_in_postings(postings: Postings, pk: int, positions: np.ndarray) -
     rank = np.arange(order.size) - first
     if np.any(start[sorted_positions] < 0) or np.any(rank >= count[sorted_positions]):
         return None
-    out[order] = postings.signatures[start[sorted_positions] + rank]
+    out[order] = values[start[sorted_positions] + rank]
     return out

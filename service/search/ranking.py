@@ -9,12 +9,12 @@ otherwise. The postings read are capped by `ScoringOptions.max_postings` (`withi
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from viewfinder.indexer.weighting import WeightingOptions
-from viewfinder.service.search.hamming_scoring import QueryFeatures, score_hamming
+from viewfinder.service.search.hamming_scoring import QueryFeatures, hamming_scores
 from viewfinder.service.search.query_terms import IndexedFeatures, signatures_in_postings
 from viewfinder.service.search.scoring import (
     ImageWeights,
@@ -29,6 +29,7 @@ from viewfinder.service.search.scoring import (
     within_budget,
 )
 from viewfinder.service.search.snapshot import IndexSnapshot
+from viewfinder.service.search.weak_geometry import codes_in_query
 from viewfinder.storage.index_store import IndexReader
 from viewfinder.storage.inverted_file import Postings
 
@@ -39,11 +40,13 @@ class RankingQuery:
     Hamming `signatures` `(N,) uint64` (None when not known; not needed when `N = 0`), and
     the `indexed` features of images already in the index (an indexed image searched for,
     or the verified hits of query expansion), whose words join the query's and whose
-    signatures come from their images' postings."""
+    signatures come from their images' postings. `geometry` `(N,) uint16` are the query
+    features' angle and scale codes, for weak geometric consistency (None: not known)."""
 
     words: np.ndarray
     signatures: np.ndarray | None = None
     indexed: Sequence[IndexedFeatures] = ()
+    geometry: np.ndarray | None = None
 
     def all_words(self) -> np.ndarray:
         """`(N + Σ kept,) int`: the query's words, then the kept words of each `indexed`."""
@@ -79,10 +82,15 @@ def rank(
         signatures = _ranking_signatures(postings, vector, query)
     if signatures is not None:
         # One pass: the Hamming votes plus `options.tfidf_weight` times the tf-idf cosine.
-        features = QueryFeatures(feature_word_positions(vector, words), signatures)
-        scores = score_hamming(vector, features, postings, images, weighting, options)
-    else:
-        scores = score_postings(vector, postings, images, weighting, norm)
+        geometry = None
+        if options.weak_geometry and postings.geometry is not None:
+            geometry = _ranking_geometry(postings, vector, query)
+        positions = feature_word_positions(vector, words)
+        features = QueryFeatures(positions, signatures, geometry)
+        scored = hamming_scores(vector, features, postings, images, weighting, options)
+        top = top_candidates(scored.scores, shortlist, int(postings.image_pks.size))
+        return replace(top, votes=scored.votes)
+    scores = score_postings(vector, postings, images, weighting, norm)
     return top_candidates(scores, shortlist, int(postings.image_pks.size))
 
 
@@ -102,3 +110,26 @@ def _ranking_signatures(
             return None
         parts.append(own[features.keep])
     return np.concatenate(parts) if parts else np.zeros(0, np.uint64)
+
+
+def _ranking_geometry(
+    postings: Postings, vector: QueryVector, query: RankingQuery
+) -> np.ndarray | None:
+    """The geometry codes of the query's features then of every indexed feature (in the
+    query's frame when it has a transform), in the order of `RankingQuery.all_words`;
+    None when one of them is not known."""
+    own_words = np.asarray(query.words)
+    if own_words.size and query.geometry is None:
+        return None
+    parts = [np.asarray(query.geometry, np.uint16)] if own_words.size else []
+    for features in query.indexed:
+        positions = feature_word_positions(vector, features.words)
+        own = signatures_in_postings(postings, features.pk, positions, "geometry")
+        if own is None:
+            return None
+        kept = own[features.keep]
+        if features.query_from_db is not None and features.points is not None:
+            points = np.asarray(features.points)[features.keep]
+            kept = codes_in_query(kept, points, features.query_from_db)
+        parts.append(kept)
+    return np.concatenate(parts) if parts else np.zeros(0, np.uint16)

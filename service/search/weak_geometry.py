@@ -29,6 +29,9 @@ class WeakGeometryOptions:
 
     angle_bins: int = 8  # bins of the angle difference over a full turn
     scale_bin_octaves: float = 0.5  # width of a bin of the log-scale ratio, octaves
+    # Scale ratios past ±this many octaves share the outermost bins (views further apart
+    # than that seldom match at all).
+    max_scale_octaves: float = 4.0
     # An image's peak is the fullest run of this many adjacent bins (circular for angles),
     # so that a transform near a bin edge is not split in two.
     peak_width: int = 2
@@ -36,8 +39,8 @@ class WeakGeometryOptions:
     def __post_init__(self) -> None:
         if not 1 <= self.angle_bins <= ANGLE_STEPS:
             raise ValueError(f"angle_bins must be in 1..{ANGLE_STEPS}, got {self.angle_bins}")
-        if not self.scale_bin_octaves > 0:
-            raise ValueError("scale_bin_octaves must be positive")
+        if not self.scale_bin_octaves > 0 or not self.max_scale_octaves > 0:
+            raise ValueError("scale_bin_octaves and max_scale_octaves must be positive")
         if self.peak_width < 1:
             raise ValueError(f"peak_width must be at least 1, got {self.peak_width}")
 
@@ -47,9 +50,15 @@ class WeakGeometryOptions:
         return max(1, int(round(self.scale_bin_octaves * SCALE_STEPS_PER_OCTAVE)))
 
     @property
+    def half_scale_bins(self) -> int:
+        """Bins of the log-scale ratio on each side of 1 (at least 1)."""
+        steps = self.max_scale_octaves * SCALE_STEPS_PER_OCTAVE
+        return max(1, int(np.ceil(steps / self.scale_step)))
+
+    @property
     def scale_bins(self) -> int:
-        """Bins of the log-scale ratio: every difference of two 8-bit scale codes."""
-        return 2 * (255 // self.scale_step) + 2
+        """Bins of the log-scale ratio: `half_scale_bins` on each side."""
+        return 2 * self.half_scale_bins
 
 
 def vote_bins(
@@ -60,8 +69,43 @@ def vote_bins(
     turn = (angle_steps(query_codes) - angle_steps(db_codes)) % ANGLE_STEPS
     angle = turn * options.angle_bins // ANGLE_STEPS
     ratio = scale_steps(query_codes) - scale_steps(db_codes)  # −255 … 255
-    scale = np.floor_divide(ratio, options.scale_step) + options.scale_bins // 2
+    half = options.half_scale_bins
+    scale = np.clip(np.floor_divide(ratio, options.scale_step) + half, 0, 2 * half - 1)
     return angle, scale
+
+
+@dataclass(frozen=True)
+class BinnedVotes:
+    """The votes of a ranking binned by geometry: each vote's image pk `(V,) int64` and
+    its angle and scale bins `(V,) int64` (`vote_bins`), kept so that a later stage can
+    count each candidate's weakly consistent matches (`consistent_counts`)."""
+
+    pks: np.ndarray
+    angle: np.ndarray
+    scale: np.ndarray
+
+    def consistent_counts(self, candidates: np.ndarray, options: WeakGeometryOptions) -> np.ndarray:
+        """`(K,) int64`: for each candidate pk, the number of its votes that agree on one
+        angle and one scale difference, `min(fullest angle bins, fullest scale bins)` as
+        in `consistent_scores` with every vote counted once; 0 for a pk without votes."""
+        candidates = np.asarray(candidates, np.int64)
+        if not candidates.size or not self.pks.size:
+            return np.zeros(candidates.size, np.int64)
+        top = int(max(self.pks.max(), candidates.max())) + 1
+        slot = np.full(top, -1, np.int64)
+        slot[candidates] = np.arange(candidates.size)
+        index = slot[self.pks]
+        mine = index >= 0
+        images, counts = consistent_scores(
+            index[mine],
+            np.ones(int(np.count_nonzero(mine))),
+            self.angle[mine],
+            self.scale[mine],
+            options,
+        )
+        out = np.zeros(candidates.size, np.int64)
+        out[images] = np.rint(counts).astype(np.int64)
+        return out
 
 
 def consistent_scores(
@@ -71,20 +115,27 @@ def consistent_scores(
     scale: np.ndarray,
     options: WeakGeometryOptions,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Each voted image's weakly consistent score: `(images (U,) int64, scores (U,)
-    float64)` from the `(V,)` image of each vote (any non-negative ints), its weight and
-    its bins (`vote_bins`). An image's score is `min(peak of its angle histogram, peak of
-    its scale histogram)`, a peak being the fullest `options.peak_width` adjacent bins."""
+    """Each voted image's weakly consistent score: `(images (U,) int64` ascending, `scores
+    (U,) float64)` from the `(V,)` image of each vote (non-negative ints, as image pks
+    are), its weight and its bins (`vote_bins`). An image's score is `min(peak of its angle
+    histogram, peak of its scale histogram)`, a peak being the fullest `options.peak_width`
+    adjacent bins. The images are numbered through a dense table of the largest pk, not a
+    sort: the cost is linear in the votes and the pks."""
     if not votes.size:
         return np.zeros(0, np.int64), np.zeros(0)
-    images, compact = np.unique(image, return_inverse=True)
+    image = np.asarray(image, np.int64)
+    touched = np.zeros(int(image.max()) + 1, bool)
+    touched[image] = True
+    images = np.flatnonzero(touched)
+    compact = (np.cumsum(touched) - 1)[image]
     count = images.size
+    # Bins by rows, images by columns: the peaks are element-wise maxima of whole rows.
     by_angle = np.bincount(
-        compact * options.angle_bins + angle, votes, minlength=count * options.angle_bins
-    ).reshape(count, options.angle_bins)
+        angle * count + compact, votes, minlength=options.angle_bins * count
+    ).reshape(options.angle_bins, count)
     by_scale = np.bincount(
-        compact * options.scale_bins + scale, votes, minlength=count * options.scale_bins
-    ).reshape(count, options.scale_bins)
+        scale * count + compact, votes, minlength=options.scale_bins * count
+    ).reshape(options.scale_bins, count)
     return images, np.minimum(
         _peaks(by_angle, options.peak_width, circular=True),
         _peaks(by_scale, options.peak_width, circular=False),
@@ -92,14 +143,39 @@ def consistent_scores(
 
 
 def _peaks(histograms: np.ndarray, width: int, circular: bool) -> np.ndarray:
-    """`(U,)`: the largest sum of `width` adjacent bins of each row of `(U, B)` (of all of
-    them when `width ≥ B`)."""
-    width = min(width, histograms.shape[1])
-    if width == 1:
-        return histograms.max(axis=1)
+    """`(U,)`: the largest sum of `width` adjacent bins (rows) of each column of `(B, U)`
+    (of all of them when `width ≥ B`)."""
+    bins = histograms.shape[0]
+    width = min(width, bins)
+    if width == bins:
+        return histograms.sum(axis=0)
     if circular:
-        windows = sum(np.roll(histograms, -k, axis=1) for k in range(width))
+        windows = histograms.copy()
+        for k in range(1, width):
+            windows += np.roll(histograms, -k, axis=0)
     else:
-        cumulative = np.cumsum(np.pad(histograms, ((0, 0), (1, 0))), axis=1)
-        windows = cumulative[:, width:] - cumulative[:, :-width]
-    return windows.max(axis=1)
+        windows = histograms[: bins - width + 1].copy()
+        for k in range(1, width):
+            windows += histograms[k : bins - width + 1 + k]
+    return windows.max(axis=0)
+
+
+def codes_in_query(codes: np.ndarray, points: np.ndarray, query_from_db: np.ndarray) -> np.ndarray:
+    """Geometry codes `(N,) uint16` of database features at `points` `(N, 2)` (database
+    px) carried into the query's frame by `query_from_db` `(3, 3)`: each angle turned and
+    each scale multiplied by the transform's local rotation and scale at its point (the
+    Jacobian of the homography there; angles as in `hough`: `θ = angle_q − angle_d`)."""
+    h = np.asarray(query_from_db, np.float64)
+    x, y = np.asarray(points, np.float64).reshape(-1, 2).T
+    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    u = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w
+    v = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
+    j00, j01 = (h[0, 0] - u * h[2, 0]) / w, (h[0, 1] - u * h[2, 1]) / w
+    j10, j11 = (h[1, 0] - v * h[2, 0]) / w, (h[1, 1] - v * h[2, 1]) / w
+    rotation = np.arctan2(j10 - j01, j00 + j11)  # the rotation closest to the Jacobian
+    scale = np.sqrt(np.abs(j00 * j11 - j01 * j10))
+    turn = np.round(rotation * (ANGLE_STEPS / (2 * np.pi))).astype(np.int64)
+    octaves = np.round(np.log2(np.maximum(scale, 1e-6)) * SCALE_STEPS_PER_OCTAVE)
+    angle = (angle_steps(codes) + turn) % ANGLE_STEPS
+    size = np.clip(scale_steps(codes) + octaves.astype(np.int64), 0, 255)
+    return (angle << 8 | size).astype(np.uint16)

@@ -134,6 +134,22 @@ def test_a_batch_naming_one_image_twice_keeps_one_live_row(store):
     np.testing.assert_array_equal(store.document_frequencies(np.array([1, 2])), [0, 1])
 
 
+@pytest.mark.parametrize("as_function", [False, True])
+def test_a_repeated_id_keeps_the_norms_of_its_last_entry(store, as_function):
+    """Norms given for the batch as passed (a list, or a function of the stored weighting)
+    stay with their own images when a repeated id is dropped."""
+    batch = [make_entry("x", [1]), make_entry("y", [2]), make_entry("x", [3])]
+    norms = [(1.0, 10.0), (2.0, 20.0), (3.0, 30.0)]
+    store.add_images(batch, (lambda _weighting: norms) if as_function else norms)
+    with store.engine.connect() as conn:
+        stored = dict(
+            conn.execute(
+                select(images.c.image_id, images.c.norm_l2).where(images.c.deleted.is_(False))
+            ).all()
+        )
+    assert stored == {"x": 30.0, "y": 20.0}
+
+
 # -- document frequencies -----------------------------------------------------------------
 def test_df_counts_follow_add_replace_and_delete(store):
     entries = random_entries(10, NUM_WORDS, seed=3)
@@ -184,7 +200,7 @@ def test_postings_read_back_as_arrays_per_word(store):
     per_batch = [{int(w) for e in part for w in e.words} for part in (entries[:5], entries[5:])]
     assert len(rows) == sum(len(words) for words in per_batch)
     assert store.num_segments() == 2
-    for _word_id, _, pk_blob, tf_blob, _ in rows:
+    for _word_id, _, pk_blob, tf_blob, *_ in rows:
         assert len(pk_blob) == 4 * len(tf_blob)  # no count past 255 here: one byte each
         assert np.all(np.diff(np.frombuffer(pk_blob, np.int32)) > 0)
 
@@ -424,6 +440,7 @@ def _downgrade_to_version_4(path) -> None:
                 (data[:4] + records.tobytes(), pk),
             )
         _two_byte_tfs(conn)
+        conn.execute("ALTER TABLE postings DROP COLUMN geometry")
         conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
 
 
@@ -444,6 +461,7 @@ def _downgrade_to_version_2(path) -> None:
         records["word"] = words
         conn.execute("UPDATE keypoints SET data = ? WHERE image_pk = ?", (records.tobytes(), pk))
     conn.execute("ALTER TABLE postings DROP COLUMN signatures")
+    conn.execute("ALTER TABLE postings DROP COLUMN geometry")
     conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
@@ -962,3 +980,55 @@ def test_the_names_defined_beside_the_store_are_still_importable_from_it():
     assert SCHEMA_VERSION == migrations.SCHEMA_VERSION
     assert not migrations.is_upgradable(SCHEMA_VERSION)
     assert all(migrations.is_upgradable(v) for v in range(2, SCHEMA_VERSION))
+
+
+def _occurrence_values(store: IndexStore, words: np.ndarray, field: str) -> dict:
+    """(word, pk) → that posting's `field` values (`signatures` or `geometry`) in order."""
+    read = store.read_postings(words)
+    values = getattr(read, field)
+    assert values is not None
+    offsets = np.r_[0, np.cumsum(read.tfs, dtype=np.int64)]
+    return {
+        (int(words[w]), int(pk)): values[offsets[j] : offsets[j + 1]].tolist()
+        for j, (w, pk) in enumerate(zip(read.word_index, read.image_pks, strict=True))
+    }
+
+
+def test_geometry_codes_travel_with_the_signatures_through_compaction(store):
+    """Each occurrence's angle and scale code is stored beside its signature, in the same
+    order, across segments, deletes and compaction; a word with a segment that has no codes
+    loses them."""
+    rng = np.random.default_rng(21)
+    entries = [
+        replace(
+            e,
+            signatures=rng.integers(0, 2**63, e.words.size, dtype=np.uint64),
+            geometry=rng.integers(0, 2**16, e.words.size, dtype=np.uint16),
+        )
+        for e in random_entries(10, NUM_WORDS, seed=21)
+    ]
+    pks = _add(store, entries[:6]) + _add(store, entries[6:])
+    words = np.arange(NUM_WORDS)
+    expected = {}
+    for entry, pk in zip(entries, pks, strict=True):
+        for w in np.unique(entry.words):
+            keep = entry.words == w
+            expected[(int(w), pk)] = (
+                entry.signatures[keep].tolist(),
+                entry.geometry[keep].tolist(),
+            )
+
+    def stored() -> dict:
+        signatures = _occurrence_values(store, words, "signatures")
+        geometry = _occurrence_values(store, words, "geometry")
+        return {key: (signatures[key], geometry[key]) for key in signatures}
+
+    assert stored() == expected
+    assert store.delete_image(entries[2].image_id)
+    store.compact()
+    assert stored() == {k: v for k, v in expected.items() if k[1] != pks[2]}
+    _add(store, [replace(random_entries(1, NUM_WORDS, seed=22)[0], image_id="plain")])
+    assert store.read_postings(words).geometry is None  # one row without codes
+    store.compact()
+    assert store.read_postings(words).geometry is None
+    assert store.read_postings(words).signatures is None

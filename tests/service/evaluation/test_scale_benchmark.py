@@ -360,3 +360,48 @@ def test_the_command_prints_a_summary_and_writes_the_report(bench: Path, tmp_pat
         ],
     )
     assert again.exit_code == 2 and "use a new --workdir" in again.output
+
+
+def test_real_photos_are_indexed_as_themselves_and_views_fill_the_count(tmp_path: Path) -> None:
+    """`--as-photos`: the folder's photos join the index under `distractor/<path>`, seeded
+    perturbed views of them make up the rest of the count, and the report says which."""
+    file = write_benchmark(tmp_path / "bench")
+    photos = tmp_path / "photos"
+    write_scenes(photos / "a", range(40, 43))
+    for vocabulary_from in ("collection", "benchmarks"):
+        options = replace(
+            OPTIONS,
+            num_distractors=5,
+            distractor_images=photos,
+            as_photos=True,
+            vocabulary_from=vocabulary_from,
+        )
+        workdir = tmp_path / f"work-{vocabulary_from}"
+        report = run_scale_benchmark([file], workdir, options, progress=False)
+        settings = report["settings"]
+        assert settings["distractors"] == "photos"
+        assert settings["vocabulary_from"] == vocabulary_from
+        assert (settings["num_photos"], settings["num_views"]) == (3, 2)
+        assert settings["distractor_features_per_image"]["min"] > 0
+        with VisualIndex.open(workdir / "index.sqlite") as index:
+            ids = index.live_image_ids()
+        assert {f"distractor/a/scene{s:02d}.png" for s in range(40, 43)} <= ids
+        assert sum(i.startswith("distractor/view-") for i in ids) == 2
+        assert report["num_images"] == NUM_SCENES + 5
+        assert report["benchmarks"]["scenes"]["verified"]["precision_at_1"] == 1.0
+    # A re-run reuses the index and the views; the same views come out of the same seed.
+    again = run_scale_benchmark([file], workdir, options, progress=False)
+    assert again["index"]["built_now"] == 0
+
+
+def test_perturbed_views_are_seeded_and_within_their_ranges() -> None:
+    from viewfinder.service.evaluation.real_distractors import ViewOptions, perturbed_view
+
+    image = cv2.cvtColor(textured_scene(7), cv2.COLOR_GRAY2BGR)
+    one = perturbed_view(image, np.random.default_rng(5), ViewOptions())
+    assert one == perturbed_view(image, np.random.default_rng(5), ViewOptions())
+    assert one != perturbed_view(image, np.random.default_rng(6), ViewOptions())
+    view = cv2.imdecode(np.frombuffer(one, np.uint8), cv2.IMREAD_COLOR)
+    h, w = image.shape[:2]
+    # At most 1.3 times the side (corner shifts), at least 0.6 · √0.7 · 0.7 of it.
+    assert 0.29 * w <= view.shape[1] <= 1.3 * w and 0.29 * h <= view.shape[0] <= 1.3 * h

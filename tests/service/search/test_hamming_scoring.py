@@ -5,6 +5,7 @@ from and compacted through `IndexStore`."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from viewfinder.service.search.scoring import (
 )
 from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
+from viewfinder.service.search.weak_geometry import WeakGeometryOptions
 from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexStore
 
@@ -356,3 +358,145 @@ def test_database_side_burstiness_damps_a_feature_that_many_query_features_match
     }
     none, sqrt, best = (scores[m]["img2"] for m in DatabaseBurstiness)
     assert best < sqrt < none
+
+
+def _with_geometry(rng: np.random.Generator, entries: list[NewImage]) -> list[NewImage]:
+    return [
+        NewImage(
+            **{**e.__dict__, "geometry": rng.integers(0, 2**16, e.words.size).astype(np.uint16)}
+        )
+        for e in entries
+    ]
+
+
+def _wgc_direct(
+    entries: Sequence[NewImage],
+    idf: np.ndarray,
+    query: tuple[np.ndarray, np.ndarray, np.ndarray],
+    options: ScoringOptions,
+) -> dict[str, float]:
+    """Weakly consistent scores by the definition: every voting pair's weight (Hamming,
+    burstiness on both sides, inter-image idf) into its image's angle and scale histograms,
+    `min` of their fullest `peak_width` adjacent bins, plus the tf-idf share."""
+    query_words, query_sigs, query_geometry = query
+    weighted = idf[query_words] > 0
+    words, sigs, geometry = query_words[weighted], query_sigs[weighted], query_geometry[weighted]
+    q_tf = np.bincount(words, minlength=NUM_WORDS)
+    q_norm = np.sqrt(((term_weights(q_tf, WEIGHTING) * idf) ** 2).sum())
+    kept = {e.image_id: _kept_pairs(e, words, sigs, options) for e in entries}
+    voted_in = [
+        sum(any(p[0] == i for p in kept[e.image_id]) for e in entries) for i in range(words.size)
+    ]
+    feature_idf = [np.log(len(entries) / max(n, 1)) for n in voted_in]
+    g = options.geometry
+    out = {}
+    for e in entries:
+        d_tf = np.bincount(e.words, minlength=NUM_WORDS)
+        d_norm = np.sqrt(((term_weights(d_tf, WEIGHTING) * idf) ** 2).sum())
+        by_angle, by_scale = np.zeros(g.angle_bins), np.zeros(g.scale_bins)
+        for i, j, factor in kept[e.image_id]:
+            n = sum(1 for p in kept[e.image_id] if p[0] == i and e.words[p[1]] == e.words[j])
+            h = bin(int(sigs[i]) ^ int(e.signatures[j])).count("1")
+            weight = (
+                idf[words[i]] * feature_idf[i] if options.inter_burstiness else idf[words[i]] ** 2
+            )
+            damping = np.sqrt(n) if options.burstiness else 1.0
+            vote = weight * np.exp(-((h / options.hamming_sigma) ** 2)) * factor / damping
+            turn = ((int(geometry[i]) >> 8) - (int(e.geometry[j]) >> 8)) % 256
+            ratio = (int(geometry[i]) & 255) - (int(e.geometry[j]) & 255)
+            by_angle[turn * g.angle_bins // 256] += vote
+            by_scale[min(max(ratio // g.scale_step + g.half_scale_bins, 0), g.scale_bins - 1)] += vote
+
+        def peak(hist: np.ndarray, circular: bool) -> float:
+            w = min(g.peak_width, hist.size)
+            if circular:
+                return max(
+                    sum(hist[(b + k) % hist.size] for k in range(w)) for b in range(hist.size)
+                )
+            return max(hist[b : b + w].sum() for b in range(hist.size - w + 1))
+
+        consistent = min(peak(by_angle, True), peak(by_scale, False)) / (q_norm * d_norm)
+        share = options.tfidf_weight * _cosine(e, idf, words, q_norm, d_norm)
+        if consistent + share > 0:
+            out[e.image_id] = consistent + share
+    return out
+
+
+def _cosine(e: NewImage, idf: np.ndarray, words: np.ndarray, q_norm: float, d_norm: float) -> float:
+    q = term_weights(np.bincount(words, minlength=NUM_WORDS), WEIGHTING) * idf
+    d = term_weights(np.bincount(e.words, minlength=NUM_WORDS), WEIGHTING) * idf
+    return float(q @ d) / (q_norm * d_norm)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        ScoringOptions(weak_geometry=True),
+        ScoringOptions(weak_geometry=True, tfidf_weight=0, inter_burstiness=False),
+        ScoringOptions(weak_geometry=True, burstiness=False, hamming_threshold=40),
+        ScoringOptions(weak_geometry=True, database_burstiness="best", hamming_threshold=40),
+        ScoringOptions(
+            weak_geometry=True,
+            database_burstiness="sqrt",
+            geometry=WeakGeometryOptions(angle_bins=16, scale_bin_octaves=1.0, peak_width=1),
+        ),
+    ],
+)
+def test_weakly_consistent_scores_equal_the_direct_loop(store, options):
+    rng = np.random.default_rng(8)
+    entries = _with_geometry(rng, [_entry(f"img{i}", rng) for i in range(12)])
+    q = entries[4]
+    # The copies of img4's features turned by one angle and scale: their votes agree.
+    shifted = ((q.geometry.astype(np.int64) + (40 << 8) + 9) % 2**16).astype(np.uint16)
+    query_words = np.concatenate([q.words, q.words[:6]]).astype(np.int32)
+    query_sigs = np.concatenate([_flip(rng, q.signatures, 4), _flip(rng, q.signatures[:6], 18)])
+    query_geometry = np.concatenate([shifted, shifted[:6]])
+    _add(store, entries[:5])
+    _add(store, entries[5:])
+    assert store.delete_image("img9")
+    live = [e for e in entries if e.image_id != "img9"]
+    idf = freeze_weighting(store, NUM_WORDS, WEIGHTING).idf.astype(np.float64)
+    with store.read() as reader:
+        ranking = rank(
+            reader,
+            load_snapshot(reader, NUM_WORDS),
+            RankingQuery(query_words, query_sigs, (), query_geometry),
+            100,
+            WEIGHTING,
+            options,
+        )
+    ids = {r.pk: r.image_id for r in store.images_by_pk(ranking.pks.tolist()).values()}
+    got = {ids[int(pk)]: float(s) for pk, s in zip(ranking.pks, ranking.scores, strict=True)}
+    expected = _wgc_direct(live, idf, (query_words, query_sigs, query_geometry), options)
+    assert got.keys() == expected.keys() and next(iter(got)) == "img4"
+    for image_id, score in expected.items():
+        assert got[image_id] == pytest.approx(score, rel=1e-9)
+
+
+def test_one_bin_of_everything_scores_as_without_geometry(store):
+    """With one angle bin and a peak as wide as the scale histogram, weak geometric
+    consistency keeps every vote: the scores are those of plain Hamming embedding."""
+    rng = np.random.default_rng(9)
+    entries = _with_geometry(rng, [_entry(f"img{i}", rng) for i in range(10)])
+    q = entries[1]
+    words = np.concatenate([q.words, q.words[:4]]).astype(np.int32)
+    sigs = np.concatenate([_flip(rng, q.signatures, 5), _flip(rng, q.signatures[:4], 15)])
+    geometry = rng.integers(0, 2**16, words.size).astype(np.uint16)
+    _add(store, entries)
+    freeze_weighting(store, NUM_WORDS, WEIGHTING)
+    everything = WeakGeometryOptions(angle_bins=1, peak_width=10**3)
+    for base in (ScoringOptions(), ScoringOptions(database_burstiness="best")):
+        with store.read() as reader:
+            snapshot = load_snapshot(reader, NUM_WORDS)
+            query = RankingQuery(words, sigs, (), geometry)
+            plain = rank(reader, snapshot, query, 100, WEIGHTING, base)
+            wgc = rank(
+                reader,
+                snapshot,
+                query,
+                100,
+                WEIGHTING,
+                replace(base, weak_geometry=True, geometry=everything),
+            )
+        np.testing.assert_array_equal(plain.pks, wgc.pks)
+        np.testing.assert_allclose(plain.scores, wgc.scores, rtol=1e-12)

@@ -1,0 +1,67 @@
+"""The vote before full verification: a long candidate list, each candidate's weakly
+consistent matches counted from the ranking's votes, only those with enough verified."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from demo_index import BuiltIndex
+
+from viewfinder.service.search.preverify import PreverifyOptions, passes_vote
+from viewfinder.service.search.query import IndexView, Query, SearchOptions
+from viewfinder.service.search.scoring import ScoringOptions
+from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.service.search.weak_geometry import BinnedVotes, WeakGeometryOptions
+
+WGC = ScoringOptions(weak_geometry=True)
+#: The demo photos share many features: the bar is set above what their unrelated images get.
+VOTES = 120
+
+
+def test_the_rule_is_a_threshold_on_consistent_votes() -> None:
+    counts = np.array([0, 4, 5, 30])
+    np.testing.assert_array_equal(
+        passes_vote(counts, PreverifyOptions(candidates=10, min_votes=5)), [0, 0, 1, 1]
+    )
+    with pytest.raises(ValueError):
+        PreverifyOptions(min_votes=-1)
+
+
+def test_consistent_counts_count_each_candidates_agreeing_votes() -> None:
+    options = WeakGeometryOptions(angle_bins=8, peak_width=1)
+    pks = np.array([7, 7, 7, 7, 3, 3, 9])
+    angle = np.array([1, 1, 1, 5, 2, 6, 0])
+    scale = np.array([4, 4, 4, 4, 1, 1, 2])
+    votes = BinnedVotes(pks, angle, scale)
+    # pk 7: 3 agree on angle 1 (4 on scale 4) → 3; pk 3: angles split → 1; 12 has none.
+    np.testing.assert_array_equal(votes.consistent_counts(np.array([3, 7, 12]), options), [1, 3, 0])
+
+
+def test_the_vote_verifies_only_candidates_with_enough_consistent_matches(
+    built_index: BuiltIndex,
+) -> None:
+    collection = built_index.collection
+    with VisualIndex.open(built_index.path) as index:
+        count = index.store.count_images()
+        options = SearchOptions(
+            scoring=WGC, preverify=PreverifyOptions(candidates=count, min_votes=VOTES)
+        )
+        for demo_query in collection.queries[:4]:
+            photo = demo_query.path.read_bytes()
+            plain = index.search(photo, SearchOptions(scoring=WGC))
+            with index.store.read() as reader:
+                snapshot = index._snapshot_for(reader)
+                view = IndexView(reader, snapshot, index.require_tree(), index.weighting)
+                query = Query.for_features(view, index.extract(photo), options)
+                voted = query.run()
+                ranking = query.rank()
+            assert "preverify" in voted.timing_ms and "preverify" not in plain.timing_ms
+            assert voted.hits[0].image_id == plain.hits[0].image_id == demo_query.image_id
+            assert voted.hits[0].verified and plain.hits[0].verified
+            # Every candidate was either verified in full or skipped by the rule.
+            assert query.skipped and not query.skipped & set(query.found)
+            listed = np.array(sorted(query.skipped | set(query.found)), np.int64)
+            counts = ranking.votes.consistent_counts(listed, WGC.geometry)
+            by_pk = dict(zip(listed.tolist(), counts.tolist(), strict=True))
+            assert all(by_pk[pk] < VOTES for pk in query.skipped)
+            assert all(by_pk[pk] >= VOTES for pk in query.found)
