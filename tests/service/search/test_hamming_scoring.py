@@ -405,7 +405,8 @@ def _wgc_direct(
             turn = ((int(geometry[i]) >> 8) - (int(e.geometry[j]) >> 8)) % 256
             ratio = (int(geometry[i]) & 255) - (int(e.geometry[j]) & 255)
             by_angle[turn * g.angle_bins // 256] += vote
-            by_scale[min(max(ratio // g.scale_step + g.half_scale_bins, 0), g.scale_bins - 1)] += vote
+            scale_bin = ratio // g.scale_step + g.half_scale_bins
+            by_scale[min(max(scale_bin, 0), g.scale_bins - 1)] += vote
 
         def peak(hist: np.ndarray, circular: bool) -> float:
             w = min(g.peak_width, hist.size)
