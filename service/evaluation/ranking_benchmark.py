@@ -53,7 +53,7 @@ from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
 from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
-from viewfinder.service.search.hamming_scoring import QueryFeatures, score_hamming
+from viewfinder.service.search.hamming_scoring import QueryFeatures, hamming_scores
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.ranking import RankingQuery, rank
 from viewfinder.service.search.scoring import (
@@ -438,15 +438,13 @@ def _run_in_memory(
             if options.weak_geometry:
                 t = time.perf_counter()
                 wgc = replace(scoring, weak_geometry=True)
-                top_candidates(
-                    score_hamming(vector, features, read, images, weighting, wgc),
-                    options.shortlist,
-                    pks.size,
-                )
+                scored = hamming_scores(vector, features, read, images, weighting, wgc)
+                top_candidates(scored.top(options.shortlist), options.shortlist, pks.size)
                 if i >= 2:
                     wgc_latencies.append((time.perf_counter() - t) * 1e3)
             t, c = time.perf_counter(), time.process_time()
-            scores = score_hamming(vector, features, read, images, weighting, scoring)
+            scored = hamming_scores(vector, features, read, images, weighting, scoring)
+            scores = scored.top(options.shortlist)
         else:
             postings_read = Postings(word_index, pks, tfs)
             scores = score_postings(

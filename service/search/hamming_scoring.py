@@ -23,7 +23,7 @@ from viewfinder.service.search.scoring import (
     QueryVector,
     ScoringOptions,
 )
-from viewfinder.service.search.weak_geometry import BinnedVotes, consistent_scores, vote_bins
+from viewfinder.service.search.weak_geometry import GeometricVotes
 
 
 @dataclass(frozen=True)
@@ -40,11 +40,62 @@ class QueryFeatures:
 
 @dataclass(frozen=True)
 class HammingScores:
-    """`scores` `(num_pks,) float64` of every image, and with weak geometric consistency
-    the live votes binned by geometry (`weak_geometry.BinnedVotes`; None without)."""
+    """The scores of one query. Without weak geometric consistency `base` `(num_pks,)
+    float64` is every image's score and `votes` is None. With it, `base` is the tf-idf
+    share alone and each image adds the weakly consistent score of its `votes`
+    (`weak_geometry.GeometricVotes`), divided by its `norms` `(num_pks,)`; `top` scores
+    only the images that can reach the best `k` exactly."""
 
-    scores: np.ndarray
-    votes: BinnedVotes | None = None
+    base: np.ndarray
+    votes: GeometricVotes | None = None
+    norms: np.ndarray | None = None
+
+    def all(self) -> np.ndarray:
+        """`(num_pks,) float64`: every image's score."""
+        if self.votes is None:
+            return self.base
+        return self._exact(np.flatnonzero(self._bounds() > 0), np.zeros_like(self.base))
+
+    def top(self, k: int) -> np.ndarray:
+        """`(num_pks,) float64` scores whose best `k` (with their order and values) are
+        those of `all`, the others at most the `k`-th best.
+
+        An image's weakly consistent score is at most the weight of its votes (its peak
+        holds some of them), so its bound is `base + Σ votes / norm`. Images are scored
+        exactly in decreasing order of their bounds, four times `k` (at least 256) first,
+        more while the best bound left out exceeds the `k`-th exact score."""
+        if self.votes is None:
+            return self.base
+        bounds = self._bounds()
+        positive = int(np.count_nonzero(bounds > 0))
+        count = min(max(4 * k, 256), positive)
+        while True:
+            if count >= positive:
+                return self.all()
+            chosen = np.argpartition(-bounds, count)[:count]
+            out = self._exact(chosen, np.zeros_like(self.base))
+            best = np.sort(out[chosen])[::-1]
+            kth = best[min(k, best.size) - 1] if best.size else 0.0
+            left = -np.partition(-bounds, count)[count]  # the best bound not scored
+            if left <= kth:
+                return out
+            count *= 4
+
+    def _bounds(self) -> np.ndarray:
+        assert self.votes is not None and self.norms is not None
+        totals = self.votes.totals(self.base.size)
+        return self.base + np.divide(
+            totals, self.norms, out=np.zeros_like(totals), where=self.norms > 0
+        )
+
+    def _exact(self, pks: np.ndarray, out: np.ndarray) -> np.ndarray:
+        assert self.votes is not None and self.norms is not None
+        consistent = self.votes.scores_of(pks)
+        norms = self.norms[pks]
+        out[pks] = self.base[pks] + np.divide(
+            consistent, norms, out=np.zeros_like(consistent), where=norms > 0
+        )
+        return out
 
 
 def score_hamming(
@@ -55,8 +106,8 @@ def score_hamming(
     weighting: WeightingOptions,
     options: ScoringOptions = ScoringOptions(),
 ) -> np.ndarray:
-    """The scores of `hamming_scores`."""
-    return hamming_scores(query, features, postings, images, weighting, options).scores
+    """Every image's score (`hamming_scores`)."""
+    return hamming_scores(query, features, postings, images, weighting, options).all()
 
 
 def hamming_scores(
@@ -95,13 +146,13 @@ def hamming_scores(
     if voter.pending and not voter.weak_geometry:
         posting_weight = posting_weight + voter.inter_image_votes(images.alive)
     scores = np.bincount(postings.image_pks, posting_weight, minlength=size)[:size]
-    if voter.pending and voter.weak_geometry:
-        pks, consistent = voter.consistent_votes(images.alive)
-        scores[pks] += consistent
     normalised = np.divide(
         scores, images.norms, out=np.zeros(size), where=(images.norms > 0) & images.alive
     )
-    return HammingScores(normalised, voter.binned)
+    if not (voter.pending and voter.weak_geometry):
+        return HammingScores(normalised)
+    norms = np.where(images.alive, images.norms, 0.0)
+    return HammingScores(normalised, voter.consistent_votes(images.alive), norms)
 
 
 class _HammingVoter:
@@ -118,7 +169,6 @@ class _HammingVoter:
     ) -> None:
         self.options = options
         self.postings = postings
-        self.binned: BinnedVotes | None = None
         self.query_geometry = features.geometry
         self.weak_geometry = (
             options.weak_geometry
@@ -307,10 +357,10 @@ class _HammingVoter:
             vote = vote / np.repeat(np.sqrt(counts), counts)
         self.pending.append((posting, vote, feature, occurrence, first))
 
-    def consistent_votes(self, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The kept pairs' weakly consistent score of each image they vote in: `(pks (U,),
-        scores (U,))` (`weak_geometry.consistent_scores`), votes of dead images and of pks
-        past `alive` left out, inter-image burstiness applied as in `inter_image_votes`."""
+    def consistent_votes(self, alive: np.ndarray) -> GeometricVotes:
+        """The kept pairs as votes with their geometry codes, votes of dead images and of
+        pks past `alive` left out, inter-image burstiness applied as in
+        `inter_image_votes`."""
         posting, vote, feature, occurrence, first = (
             np.concatenate(parts) for parts in zip(*self.pending, strict=True)
         )
@@ -328,11 +378,13 @@ class _HammingVoter:
                 out=np.zeros(vote.size),
                 where=word_idf > 0,
             )
-        db_geometry = np.asarray(self.postings.geometry)[occurrence[live]]
-        query_geometry = np.asarray(self.query_geometry)[feature[live]]
-        angle, scale = vote_bins(query_geometry, db_geometry, self.options.geometry)
-        self.binned = BinnedVotes(pks[live], angle, scale)
-        return consistent_scores(pks[live], vote[live], angle, scale, self.options.geometry)
+        return GeometricVotes(
+            pks[live],
+            vote[live],
+            np.asarray(self.query_geometry)[feature[live]],
+            np.asarray(self.postings.geometry)[occurrence[live]],
+            self.options.geometry,
+        )
 
     def inter_image_votes(self, alive: np.ndarray) -> np.ndarray:
         """The pending votes per posting `(P,) float64` with inter-image burstiness: one of

@@ -1,6 +1,6 @@
 """The vote before full verification (after COLMAP's vote-and-verify, Schönberger, Price,
 Sattler, Frahm & Pollefeys, ACCV 2016): the ranking's Hamming-passing votes already carry
-their angle and scale differences (`weak_geometry.BinnedVotes`), so each of a long list of
+their angle and scale differences (`weak_geometry.GeometricVotes`), so each of a long list of
 candidates can be given, at the cost of a histogram, the number of its matches that agree
 on one similarity transform. Only candidates with enough such matches go on to descriptor
 matching and the robust fit; the others keep their bag-of-words place, unverified.

@@ -327,7 +327,7 @@ class Query:
         if ranking.votes is None:
             return candidates.pks[: options.shortlist]
         listed = candidates.pks[: options.preverify.candidates]
-        counts = ranking.votes.consistent_counts(listed, options.scoring.geometry)
+        counts = ranking.votes.counts_of(listed)
         passing = passes_vote(counts, options.preverify)
         self.skipped.update(int(pk) for pk in listed[~passing])
         return listed[passing]

@@ -88,7 +88,7 @@ def rank(
         positions = feature_word_positions(vector, words)
         features = QueryFeatures(positions, signatures, geometry)
         scored = hamming_scores(vector, features, postings, images, weighting, options)
-        top = top_candidates(scored.scores, shortlist, int(postings.image_pks.size))
+        top = top_candidates(scored.top(shortlist), shortlist, int(postings.image_pks.size))
         return replace(top, votes=scored.votes)
     scores = score_postings(vector, postings, images, weighting, norm)
     return top_candidates(scores, shortlist, int(postings.image_pks.size))

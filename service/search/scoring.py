@@ -37,7 +37,7 @@ from typing import Protocol
 import numpy as np
 
 from viewfinder.indexer.weighting import WeightingOptions, bag_of_words, term_weights
-from viewfinder.service.search.weak_geometry import BinnedVotes, WeakGeometryOptions
+from viewfinder.service.search.weak_geometry import GeometricVotes, WeakGeometryOptions
 
 
 class Norm(str, Enum):
@@ -142,9 +142,9 @@ class Ranking:
     pks: np.ndarray
     scores: np.ndarray
     num_postings: int  # postings read (the cost of the query)
-    # With weak geometric consistency: the ranking's votes binned by geometry
-    # (`weak_geometry.BinnedVotes`), for the pre-verification vote.
-    votes: BinnedVotes | None = None
+    # With weak geometric consistency: the ranking's votes and their geometry
+    # (`weak_geometry.GeometricVotes`), for the pre-verification vote.
+    votes: GeometricVotes | None = None
 
     @classmethod
     def empty(cls, num_postings: int = 0) -> Ranking:

@@ -75,36 +75,48 @@ def vote_bins(
 
 
 @dataclass(frozen=True)
-class BinnedVotes:
-    """The votes of a ranking binned by geometry: each vote's image pk `(V,) int64` and
-    its angle and scale bins `(V,) int64` (`vote_bins`), kept so that a later stage can
-    count each candidate's weakly consistent matches (`consistent_counts`)."""
+class GeometricVotes:
+    """Votes with their geometry: each vote's image pk `(V,) int64`, weight `(V,) float64`
+    (≥ 0) and the angle and scale codes `(V,) uint16` of its query and database features.
+    Binning waits until a caller asks for some images: a ranking scores its best few
+    exactly (`scores_of`), the pre-verification vote counts a candidate list
+    (`counts_of`)."""
 
     pks: np.ndarray
-    angle: np.ndarray
-    scale: np.ndarray
+    weights: np.ndarray
+    query_codes: np.ndarray
+    db_codes: np.ndarray
+    options: WeakGeometryOptions
 
-    def consistent_counts(self, candidates: np.ndarray, options: WeakGeometryOptions) -> np.ndarray:
-        """`(K,) int64`: for each candidate pk, the number of its votes that agree on one
-        angle and one scale difference, `min(fullest angle bins, fullest scale bins)` as
-        in `consistent_scores` with every vote counted once; 0 for a pk without votes."""
+    def totals(self, size: int) -> np.ndarray:
+        """`(size,) float64`: the weight of every pk's votes, an upper bound of its weakly
+        consistent score."""
+        return np.bincount(self.pks, self.weights, minlength=size)[:size]
+
+    def scores_of(self, candidates: np.ndarray) -> np.ndarray:
+        """`(K,) float64`: each candidate pk's weakly consistent score (`consistent_scores`;
+        0 without votes)."""
+        return self._consistent(candidates, self.weights)
+
+    def counts_of(self, candidates: np.ndarray) -> np.ndarray:
+        """`(K,) int64`: for each candidate pk, how many of its votes agree on one angle
+        and one scale difference, every vote counted once; 0 without votes."""
+        return np.rint(self._consistent(candidates, None)).astype(np.int64)
+
+    def _consistent(self, candidates: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
         candidates = np.asarray(candidates, np.int64)
+        out = np.zeros(candidates.size)
         if not candidates.size or not self.pks.size:
-            return np.zeros(candidates.size, np.int64)
+            return out
         top = int(max(self.pks.max(), candidates.max())) + 1
         slot = np.full(top, -1, np.int64)
         slot[candidates] = np.arange(candidates.size)
         index = slot[self.pks]
-        mine = index >= 0
-        images, counts = consistent_scores(
-            index[mine],
-            np.ones(int(np.count_nonzero(mine))),
-            self.angle[mine],
-            self.scale[mine],
-            options,
-        )
-        out = np.zeros(candidates.size, np.int64)
-        out[images] = np.rint(counts).astype(np.int64)
+        mine = np.flatnonzero(index >= 0)
+        angle, scale = vote_bins(self.query_codes[mine], self.db_codes[mine], self.options)
+        votes = np.ones(mine.size) if weights is None else weights[mine]
+        images, scores = consistent_scores(index[mine], votes, angle, scale, self.options)
+        out[images] = scores
         return out
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from viewfinder.indexer.weighting import WeightingOptions, term_weights
+from viewfinder.service.search.hamming_scoring import HammingScores
 from viewfinder.service.search.ranking import RankingQuery, rank
 from viewfinder.service.search.scoring import (
     DatabaseBurstiness,
@@ -22,7 +23,7 @@ from viewfinder.service.search.scoring import (
 )
 from viewfinder.service.search.snapshot import load_snapshot
 from viewfinder.service.search.visual_index import entry_norms, freeze_weighting
-from viewfinder.service.search.weak_geometry import WeakGeometryOptions
+from viewfinder.service.search.weak_geometry import GeometricVotes, WeakGeometryOptions
 from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexStore
 
@@ -501,3 +502,25 @@ def test_one_bin_of_everything_scores_as_without_geometry(store):
             )
         np.testing.assert_array_equal(plain.pks, wgc.pks)
         np.testing.assert_allclose(plain.scores, wgc.scores, rtol=1e-12)
+
+
+@pytest.mark.parametrize("k", [1, 10, 300])
+def test_the_best_k_scored_exactly_are_those_of_scoring_everything(k):
+    """`HammingScores.top` scores only the images whose bound can reach the best `k`;
+    those `k`, and their scores, are the ones of scoring every image."""
+    rng = np.random.default_rng(k)
+    size, votes = 5000, 60_000
+    options = WeakGeometryOptions()
+    geometric = GeometricVotes(
+        rng.integers(1, size, votes),
+        rng.exponential(1.0, votes),
+        rng.integers(0, 2**16, votes).astype(np.uint16),
+        rng.integers(0, 2**16, votes).astype(np.uint16),
+        options,
+    )
+    scores = HammingScores(rng.uniform(0, 0.5, size), geometric, rng.uniform(1, 3, size))
+    everything, best = scores.all(), scores.top(k)
+    expected = np.argsort(-everything, kind="stable")[:k]
+    got = np.argsort(-best, kind="stable")[:k]
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_allclose(best[got], everything[expected], rtol=1e-12)

@@ -11,7 +11,7 @@ from viewfinder.service.search.preverify import PreverifyOptions, passes_vote
 from viewfinder.service.search.query import IndexView, Query, SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.visual_index import VisualIndex
-from viewfinder.service.search.weak_geometry import BinnedVotes, WeakGeometryOptions
+from viewfinder.service.search.weak_geometry import GeometricVotes, WeakGeometryOptions
 
 WGC = ScoringOptions(weak_geometry=True)
 #: The demo photos share many features: the bar is set above what their unrelated images get.
@@ -27,14 +27,22 @@ def test_the_rule_is_a_threshold_on_consistent_votes() -> None:
         PreverifyOptions(min_votes=-1)
 
 
+def _codes(angle_bin: np.ndarray, scale_bin: np.ndarray, options: WeakGeometryOptions):
+    """Query codes whose votes against database codes `(0 << 8) | 128` fall in the given
+    bins."""
+    turn = np.asarray(angle_bin) * (256 // options.angle_bins)
+    ratio = (np.asarray(scale_bin) - options.half_scale_bins) * options.scale_step
+    return (turn << 8 | (128 + ratio)).astype(np.uint16), np.full(turn.size, 128, np.uint16)
+
+
 def test_consistent_counts_count_each_candidates_agreeing_votes() -> None:
     options = WeakGeometryOptions(angle_bins=8, peak_width=1)
     pks = np.array([7, 7, 7, 7, 3, 3, 9])
-    angle = np.array([1, 1, 1, 5, 2, 6, 0])
-    scale = np.array([4, 4, 4, 4, 1, 1, 2])
-    votes = BinnedVotes(pks, angle, scale)
+    query, db = _codes([1, 1, 1, 5, 2, 6, 0], [4, 4, 4, 4, 1, 1, 2], options)
+    votes = GeometricVotes(pks, np.full(7, 0.5), query, db, options)
     # pk 7: 3 agree on angle 1 (4 on scale 4) → 3; pk 3: angles split → 1; 12 has none.
-    np.testing.assert_array_equal(votes.consistent_counts(np.array([3, 7, 12]), options), [1, 3, 0])
+    np.testing.assert_array_equal(votes.counts_of(np.array([3, 7, 12])), [1, 3, 0])
+    np.testing.assert_allclose(votes.scores_of(np.array([3, 7, 12])), [0.5, 1.5, 0.0])
 
 
 def test_the_vote_verifies_only_candidates_with_enough_consistent_matches(
@@ -61,7 +69,7 @@ def test_the_vote_verifies_only_candidates_with_enough_consistent_matches(
             # Every candidate was either verified in full or skipped by the rule.
             assert query.skipped and not query.skipped & set(query.found)
             listed = np.array(sorted(query.skipped | set(query.found)), np.int64)
-            counts = ranking.votes.consistent_counts(listed, WGC.geometry)
+            counts = ranking.votes.counts_of(listed)
             by_pk = dict(zip(listed.tolist(), counts.tolist(), strict=True))
             assert all(by_pk[pk] < VOTES for pk in query.skipped)
             assert all(by_pk[pk] >= VOTES for pk in query.found)
