@@ -38,6 +38,7 @@ from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.service.search.weak_geometry import WeakGeometryOptions
 
 #: Hamming embedding with nothing else: the base every variant adds to.
 _HE = ScoringOptions(burstiness=False, inter_burstiness=False, tfidf_weight=0.0)
@@ -47,18 +48,26 @@ _BEFORE = replace(
 
 
 class Variant(NamedTuple):
-    """A ranking to measure: its description, scoring options, query expansion and the
-    shortlist length verified."""
+    """A ranking to measure: its description, scoring options, query expansion, the
+    shortlist length verified and the vote before verification (none unless given)."""
 
     description: str
     scoring: ScoringOptions
     expand: bool = False
     shortlist: int = SearchOptions().shortlist
-    preverify: PreverifyOptions = PreverifyOptions()
+    preverify: PreverifyOptions = PreverifyOptions(candidates=0)
 
 
-_D = ScoringOptions()
-_WGC = replace(_D, weak_geometry=True)
+#: The ranking before weak geometric consistency and database-side burstiness.
+_E = ScoringOptions(weak_geometry=False, database_burstiness="none", tfidf_weight=0.1)
+_E_WGC = replace(_E, weak_geometry=True)
+_SQRT = replace(_E_WGC, database_burstiness="sqrt")
+
+
+def _vote(candidates: int, head: int, min_votes: int) -> PreverifyOptions:
+    return PreverifyOptions(candidates=candidates, head=head, min_votes=min_votes)
+
+
 #: name → Variant
 VARIANTS = {
     "tfidf": Variant("tf-idf alone (`--ranking tfidf`)", replace(_HE, hamming=False)),
@@ -72,50 +81,85 @@ VARIANTS = {
         "HE + intra-image burstiness + 0.1 × tf-idf (the ranking before inter-image burstiness)",
         _BEFORE,
     ),
-    "default": Variant("HE + both burstiness terms + 0.1 × tf-idf (the default ranking)", _D),
-    "default+ma2": Variant(
-        "the default + multiple assignment to 2 leaves", replace(_D, multiple_assignment=2)
+    "earlier": Variant(
+        "HE + both burstiness terms + 0.1 × tf-idf, the first 100 verified (the earlier default)",
+        _E,
     ),
-    "default+db-sqrt": Variant(
-        "the default + database-side burstiness (√k)", replace(_D, database_burstiness="sqrt")
+    "earlier+ma2": Variant(
+        "the earlier default + multiple assignment to 2 leaves", replace(_E, multiple_assignment=2)
     ),
-    "default+db-best": Variant(
-        "the default + one vote per database feature", replace(_D, database_burstiness="best")
+    "earlier+db-sqrt": Variant(
+        "the earlier default + database-side burstiness (√k)",
+        replace(_E, database_burstiness="sqrt"),
     ),
-    "default+wgc": Variant("the default + weak geometric consistency (WGC)", _WGC),
-    "default+wgc+db-best": Variant(
-        "the default + WGC + one vote per database feature",
-        replace(_WGC, database_burstiness="best"),
+    "earlier+db-best": Variant(
+        "the earlier default + one vote per database feature",
+        replace(_E, database_burstiness="best"),
     ),
-    "default+wgc+db-sqrt": Variant(
-        "the default + WGC + database-side burstiness (√k)",
-        replace(_WGC, database_burstiness="sqrt"),
+    "earlier+wgc": Variant("the earlier default + weak geometric consistency (WGC)", _E_WGC),
+    "earlier+wgc+db-best": Variant(
+        "the earlier default + WGC + one vote per database feature",
+        replace(_E_WGC, database_burstiness="best"),
     ),
-    "default+wgc+ma2": Variant(
-        "the default + WGC + multiple assignment to 2 leaves",
-        replace(_WGC, multiple_assignment=2),
+    "earlier+wgc+db-sqrt": Variant("the earlier default + WGC + database-side burstiness", _SQRT),
+    "earlier+wgc+ma2": Variant(
+        "the earlier default + WGC + multiple assignment to 2 leaves",
+        replace(_E_WGC, multiple_assignment=2),
     ),
-    "default+shortlist300": Variant("the default, 300 candidates verified", _D, shortlist=300),
-    "default+wgc+shortlist300": Variant("the default + WGC, 300 verified", _WGC, shortlist=300),
-    "default+wgc+vote300": Variant(
-        "the default + WGC, 300 candidates voted on, those with 5 consistent votes verified",
-        _WGC,
-        preverify=PreverifyOptions(candidates=300, min_votes=5),
+    "wgc+db-sqrt+joint": Variant(
+        "WGC on the joint (angle, scale) histogram + database-side burstiness",
+        replace(_SQRT, geometry=WeakGeometryOptions(joint=True)),
     ),
-    "default+wgc+vote1000": Variant(
-        "the default + WGC, 1000 candidates voted on, those with 5 consistent votes verified",
-        _WGC,
-        preverify=PreverifyOptions(candidates=1000, min_votes=5),
+    "wgc16+db-sqrt": Variant(
+        "WGC with 16 angle bins + database-side burstiness",
+        replace(_SQRT, geometry=WeakGeometryOptions(angle_bins=16)),
     ),
-    "default+wgc+db-best+vote300": Variant(
-        "the default + WGC + one vote per database feature, 300 voted on, 5 votes verified",
-        replace(_WGC, database_burstiness="best"),
-        preverify=PreverifyOptions(candidates=300, min_votes=5),
+    "wgc+db-sqrt+h20": Variant(
+        "WGC + database-side burstiness, Hamming threshold 20", replace(_SQRT, hamming_threshold=20)
+    ),
+    "wgc+db-sqrt+h28": Variant(
+        "WGC + database-side burstiness, Hamming threshold 28", replace(_SQRT, hamming_threshold=28)
+    ),
+    "wgc+db-sqrt+tfidf0": Variant(
+        "WGC + database-side burstiness, no tf-idf share", replace(_SQRT, tfidf_weight=0.0)
+    ),
+    "wgc+db-sqrt+tfidf03": Variant(
+        "WGC + database-side burstiness, 0.03 × tf-idf (the default ranking)",
+        replace(_SQRT, tfidf_weight=0.03),
+    ),
+    "wgc+db-sqrt+tfidf01+h20": Variant(
+        "WGC + database-side burstiness, 0.01 × tf-idf, Hamming threshold 20",
+        replace(_SQRT, tfidf_weight=0.01, hamming_threshold=20),
+    ),
+    "wgc+db-sqrt+joint+tfidf0": Variant(
+        "joint WGC + database-side burstiness, no tf-idf share",
+        replace(_SQRT, tfidf_weight=0.0, geometry=WeakGeometryOptions(joint=True)),
+    ),
+    "wgc+db-sqrt+vote500h20m8": Variant(
+        "WGC + database-side burstiness; of 500 candidates the first 20 and those with 8 "
+        "consistent votes verified",
+        _SQRT,
+        preverify=_vote(500, 20, 8),
+    ),
+    "wgc+db-sqrt+tfidf0+vote500h100m5": Variant(
+        "WGC + database-side burstiness, no tf-idf share; of 500 candidates the first 100 "
+        "and those with 5 consistent votes verified",
+        replace(_SQRT, tfidf_weight=0.0),
+        preverify=_vote(500, 100, 5),
+    ),
+    "default": Variant(
+        "WGC + database-side burstiness, 0.03 × tf-idf; of 500 candidates the first 50 and "
+        "those with 6 consistent votes verified (the default)",
+        ScoringOptions(),
+        preverify=SearchOptions().preverify,
     ),
     "he+intra+tfidf+expand": Variant(
         "the ranking before inter-image burstiness + query expansion", _BEFORE, True
     ),
-    "default+expand": Variant("the default + query expansion", _D, True),
+    "earlier+expand": Variant("the earlier default + query expansion", _E, True),
+    "default+expand": Variant(
+        "the default + query expansion", ScoringOptions(), True, preverify=SearchOptions().preverify
+    ),
 }
 
 

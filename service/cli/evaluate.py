@@ -9,6 +9,7 @@ from pathlib import Path
 
 import typer
 
+from viewfinder.indexer.vocabulary import VocabularyOptions
 from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.cli.options import QuietOption, reported_errors
 from viewfinder.service.cli.query import (
@@ -264,6 +265,13 @@ def bench_scale(
         "through the normal build, and seeded perturbed views of them past their number, "
         "instead of synthetic distractors.",
     ),
+    depth: int = typer.Option(
+        VocabularyOptions().depth,
+        "--depth",
+        min=1,
+        max=8,
+        help="Most levels of the vocabulary tree (10^depth leaves), as for `viewfinder build`.",
+    ),
     vocabulary_from: VocabularyFrom = typer.Option(
         VocabularyFrom.COLLECTION,
         "--vocabulary-from",
@@ -301,7 +309,7 @@ def bench_scale(
             SearchParams(top_k=RANKING_LENGTH, verify=verify, ranking=ranking).options(),
             max_postings,
         ),
-        build=BuildOptions(workers=workers),
+        build=BuildOptions(workers=workers, vocabulary=VocabularyOptions(depth=depth)),
         distractor_images=distractor_images,
         as_photos=as_photos,
         vocabulary_from=vocabulary_from,

@@ -116,7 +116,11 @@ def _config(benchmarks: Sequence[Benchmark], options: ScaleBenchmarkOptions) -> 
         "distractor_source": source,
     }
     if options.as_photos:
-        config.update(distractors="photos", vocabulary_from=options.vocabulary_from.value)
+        config.update(
+            distractors="photos",
+            vocabulary_from=options.vocabulary_from.value,
+            vocabulary_depth=options.build.vocabulary.depth,
+        )
     return config
 
 

@@ -2,8 +2,9 @@
 Sattler, Frahm & Pollefeys, ACCV 2016): the ranking's Hamming-passing votes already carry
 their angle and scale differences (`weak_geometry.GeometricVotes`), so each of a long list of
 candidates can be given, at the cost of a histogram, the number of its matches that agree
-on one similarity transform. Only candidates with enough such matches go on to descriptor
-matching and the robust fit; the others keep their bag-of-words place, unverified.
+on one similarity transform. The first few candidates go on to descriptor matching and the
+robust fit as they are; past them, only those with enough such matches do, and the others
+keep their bag-of-words place, unverified.
 
 The rule is `passes_vote`: explicit, so that a later check (edges, say) can take back the
 candidates it skipped (`Query.skipped`). Pure: arrays in, arrays out.
@@ -21,16 +22,20 @@ class PreverifyOptions:
     """The pre-verification vote of a long candidate list."""
 
     # Bag-of-words candidates voted on (0: no vote, the first `shortlist` are verified).
-    candidates: int = 0
-    # Weakly consistent matches a candidate needs to be verified in full.
-    min_votes: int = 5
+    candidates: int = 500
+    # The first this many candidates are verified in full whatever their votes.
+    head: int = 50
+    # Weakly consistent matches a candidate past the head needs to be verified in full.
+    min_votes: int = 6
 
     def __post_init__(self) -> None:
-        if self.candidates < 0 or self.min_votes < 0:
-            raise ValueError("candidates and min_votes must be non-negative")
+        if self.candidates < 0 or self.head < 0 or self.min_votes < 0:
+            raise ValueError("candidates, head and min_votes must be non-negative")
 
 
 def passes_vote(consistent: np.ndarray, options: PreverifyOptions) -> np.ndarray:
-    """`(K,) bool`: which candidates, of `(K,)` weakly consistent match counts, are verified
-    in full."""
-    return np.asarray(consistent) >= options.min_votes
+    """`(K,) bool`: which candidates, in bag-of-words order with `(K,)` weakly consistent
+    match counts, are verified in full: the first `options.head`, and the others with at
+    least `options.min_votes`."""
+    consistent = np.asarray(consistent)
+    return (np.arange(consistent.size) < options.head) | (consistent >= options.min_votes)

@@ -78,15 +78,15 @@ class ScoringOptions:
     inter_burstiness: bool = True
     # Database-side burstiness: a database feature that several query features of its word
     # pass the Hamming test with (text, repeated patterns) has its votes damped.
-    database_burstiness: DatabaseBurstiness = DatabaseBurstiness.NONE
+    database_burstiness: DatabaseBurstiness = DatabaseBurstiness.SQRT
     # Weak geometric consistency of the Hamming votes (`weak_geometry`), when the postings
     # and the query carry each feature's angle and scale.
-    weak_geometry: bool = False
+    weak_geometry: bool = True
     geometry: WeakGeometryOptions = WeakGeometryOptions()
     # With Hamming embedding, this much of the tf-idf cosine is added to each score: it keeps
     # the weak evidence of a strongly distorted view whose descriptors all fail the Hamming
-    # test (oxford-affine's 50–60° viewpoint pairs, which no verifier can confirm either).
-    tfidf_weight: float = 0.1
+    # test. Weak geometric consistency does not filter it, so it stays small.
+    tfidf_weight: float = 0.03
     # Multiple assignment of the query's descriptors: each also votes in up to this many − 1
     # sibling leaves no farther than `assignment_ratio` times its own word's centre.
     multiple_assignment: int = 1

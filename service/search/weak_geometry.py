@@ -35,6 +35,9 @@ class WeakGeometryOptions:
     # An image's peak is the fullest run of this many adjacent bins (circular for angles),
     # so that a transform near a bin edge is not split in two.
     peak_width: int = 2
+    # One joint (angle, scale) histogram, its fullest `peak_width` × `peak_width` window
+    # the score, instead of the smaller of the two marginal peaks (Jégou et al.'s WGC).
+    joint: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.angle_bins <= ANGLE_STEPS:
@@ -141,6 +144,8 @@ def consistent_scores(
     images = np.flatnonzero(touched)
     compact = (np.cumsum(touched) - 1)[image]
     count = images.size
+    if options.joint:
+        return images, _joint_peaks(compact, count, votes, angle, scale, options)
     # Bins by rows, images by columns: the peaks are element-wise maxima of whole rows.
     by_angle = np.bincount(
         angle * count + compact, votes, minlength=options.angle_bins * count
@@ -152,6 +157,31 @@ def consistent_scores(
         _peaks(by_angle, options.peak_width, circular=True),
         _peaks(by_scale, options.peak_width, circular=False),
     )
+
+
+def _joint_peaks(
+    compact: np.ndarray,
+    count: int,
+    votes: np.ndarray,
+    angle: np.ndarray,
+    scale: np.ndarray,
+    options: WeakGeometryOptions,
+) -> np.ndarray:
+    """`(count,)`: the fullest `peak_width` × `peak_width` window (circular in angle) of
+    each image's joint (angle, scale) histogram."""
+    bins = options.angle_bins * options.scale_bins
+    joint = np.bincount(
+        (angle * options.scale_bins + scale) * count + compact, votes, minlength=bins * count
+    ).reshape(options.angle_bins, options.scale_bins, count)
+    width = min(options.peak_width, options.angle_bins)
+    windows = joint.copy()
+    for k in range(1, width):
+        windows += np.roll(joint, -k, axis=0)
+    scale_width = min(options.peak_width, options.scale_bins)
+    summed = windows[:, : options.scale_bins - scale_width + 1].copy()
+    for k in range(1, scale_width):
+        summed += windows[:, k : options.scale_bins - scale_width + 1 + k]
+    return summed.reshape(-1, count).max(axis=0)
 
 
 def _peaks(histograms: np.ndarray, width: int, circular: bool) -> np.ndarray:

@@ -205,7 +205,7 @@ def test_the_report_has_the_eval_layout_and_the_scale_figures(first_run: tuple[P
             "homography_within_5px",
         } <= set(metrics[stage])
     assert metrics["verified"]["num_pairs"] == NUM_SCENES
-    assert set(report["timing_ms"]) == set(STAGES) - set(OPTIONAL_STAGES)
+    assert set(STAGES) - set(OPTIONAL_STAGES) <= set(report["timing_ms"]) <= set(STAGES)
     assert all({"p50", "p95"} == set(v) for v in report["timing_ms"].values())
     assert (
         report["settings"]["verify"] == "ransac"

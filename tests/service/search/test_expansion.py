@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from demo_index import BuiltIndex, copy_index, described_afresh
 
+from viewfinder.indexer.keypoint_geometry import geometry_codes
 from viewfinder.service.search.expansion import ExpansionOptions, expansion_hits, features_in_view
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.query_terms import IndexedFeatures
@@ -49,10 +50,13 @@ def test_expansion_options_are_checked() -> None:
 
 
 def test_indexed_features_rank_as_the_same_features_uploaded(built_index: BuiltIndex) -> None:
-    """A subset of an indexed image's features, signatures read from its postings, scores
-    every image exactly as the same features computed from the photo."""
+    """A subset of an indexed image's features, signatures and angle and scale codes read
+    from its postings, scores every image exactly as the same features computed from the
+    photo (weak geometric consistency included, the default)."""
     with VisualIndex.open(built_index.path) as index:
         record, words, signatures = described_afresh(index, built_index, "coins.jpg")
+        photo = (built_index.collection.images_dir / "coins.jpg").read_bytes()
+        geometry = geometry_codes(index.extract(photo).keypoints)
         keep = np.arange(0, words.size, 3)  # every third feature: a word's features are split
         with index.store.read() as reader:
             snapshot = index._snapshot_for(reader)
@@ -60,7 +64,7 @@ def test_indexed_features_rank_as_the_same_features_uploaded(built_index: BuiltI
             uploaded = rank(
                 reader,
                 snapshot,
-                RankingQuery(words[keep], signatures[keep]),
+                RankingQuery(words[keep], signatures[keep], (), geometry[keep]),
                 20,
                 index.weighting,
             )
@@ -77,7 +81,10 @@ def test_indexed_features_rank_as_the_same_features_uploaded(built_index: BuiltI
                 reader,
                 snapshot,
                 RankingQuery(
-                    words[keep], signatures[keep], [IndexedFeatures(record.pk, stored_words, keep)]
+                    words[keep],
+                    signatures[keep],
+                    [IndexedFeatures(record.pk, stored_words, keep)],
+                    geometry[keep],
                 ),
                 20,
                 index.weighting,

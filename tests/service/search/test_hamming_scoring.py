@@ -487,7 +487,8 @@ def test_one_bin_of_everything_scores_as_without_geometry(store):
     _add(store, entries)
     freeze_weighting(store, NUM_WORDS, WEIGHTING)
     everything = WeakGeometryOptions(angle_bins=1, peak_width=10**3)
-    for base in (ScoringOptions(), ScoringOptions(database_burstiness="best")):
+    plain_options = ScoringOptions(weak_geometry=False)
+    for base in (plain_options, replace(plain_options, database_burstiness="best")):
         with store.read() as reader:
             snapshot = load_snapshot(reader, NUM_WORDS)
             query = RankingQuery(words, sigs, (), geometry)

@@ -19,9 +19,14 @@ VOTES = 120
 
 
 def test_the_rule_is_a_threshold_on_consistent_votes() -> None:
-    counts = np.array([0, 4, 5, 30])
+    counts = np.array([0, 4, 5, 30, 2, 9])
     np.testing.assert_array_equal(
-        passes_vote(counts, PreverifyOptions(candidates=10, min_votes=5)), [0, 0, 1, 1]
+        passes_vote(counts, PreverifyOptions(candidates=10, head=0, min_votes=5)),
+        [0, 0, 1, 1, 0, 1],
+    )
+    np.testing.assert_array_equal(
+        passes_vote(counts, PreverifyOptions(candidates=10, head=2, min_votes=5)),
+        [1, 1, 1, 1, 0, 1],
     )
     with pytest.raises(ValueError):
         PreverifyOptions(min_votes=-1)
@@ -52,11 +57,13 @@ def test_the_vote_verifies_only_candidates_with_enough_consistent_matches(
     with VisualIndex.open(built_index.path) as index:
         count = index.store.count_images()
         options = SearchOptions(
-            scoring=WGC, preverify=PreverifyOptions(candidates=count, min_votes=VOTES)
+            scoring=WGC, preverify=PreverifyOptions(candidates=count, head=0, min_votes=VOTES)
         )
         for demo_query in collection.queries[:4]:
             photo = demo_query.path.read_bytes()
-            plain = index.search(photo, SearchOptions(scoring=WGC))
+            plain = index.search(
+                photo, SearchOptions(scoring=WGC, preverify=PreverifyOptions(candidates=0))
+            )
             with index.store.read() as reader:
                 snapshot = index._snapshot_for(reader)
                 view = IndexView(reader, snapshot, index.require_tree(), index.weighting)

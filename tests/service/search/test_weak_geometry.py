@@ -55,3 +55,17 @@ def test_codes_are_carried_into_the_query_by_the_transforms_rotation_and_scale()
     expected = geometry_codes(keypoints * [1, 1, s, 1] + [0, 0, 0, 30.0])
     np.testing.assert_array_equal(angle_steps(moved), angle_steps(expected))
     np.testing.assert_array_equal(scale_steps(moved), scale_steps(expected))
+
+
+def test_the_joint_peak_needs_votes_that_agree_on_both_at_once() -> None:
+    options = WeakGeometryOptions(angle_bins=4, scale_bin_octaves=1.0, peak_width=1, joint=True)
+    image = np.zeros(4, np.int64)
+    votes = np.ones(4)
+    # Marginals: angle 0 twice, scale 2 twice; jointly every vote in its own bin.
+    scattered = consistent_scores(
+        image, votes, np.array([0, 0, 1, 2]), np.array([2, 3, 2, 5]), options
+    )
+    agreeing = consistent_scores(
+        image, votes, np.array([0, 0, 0, 2]), np.array([2, 2, 2, 5]), options
+    )
+    assert scattered[1][0] == 1.0 and agreeing[1][0] == 3.0
