@@ -386,7 +386,7 @@ def _run_in_memory(
     those df (stop list included), and a query's posting of `w` lists random images at
     that rate, with tf 2 at the Poisson rate of more than one occurrence (tf 1 otherwise).
     Signatures follow the module's model. Every image is given the expected L2 norm (the
-    cost does not depend on the norms). Timed: `score_hamming` (or `score_postings`) and
+    cost does not depend on the norms). Timed: `hamming_scores` (or `score_postings`) and
     the top-K shortlist, per query.
     """
     n, size = options.words_per_image, options.num_images

@@ -1,4 +1,4 @@
-"""Hamming-embedding scoring over posting arrays (`score_hamming`; the model is stated in
+"""Hamming-embedding scoring over posting arrays (`hamming_scores`; the model is stated in
 `viewfinder.service.search.scoring`'s docstring): the votes of every (query feature,
 database occurrence) pair of a word within the Hamming threshold, damped for burstiness on
 both sides, optionally kept only where they agree on one angle and scale difference (weak
@@ -98,18 +98,6 @@ class HammingScores:
         return out
 
 
-def score_hamming(
-    query: QueryVector,
-    features: QueryFeatures,
-    postings: PostingArrays,
-    images: ImageWeights,
-    weighting: WeightingOptions,
-    options: ScoringOptions = ScoringOptions(),
-) -> np.ndarray:
-    """Every image's score (`hamming_scores`)."""
-    return hamming_scores(query, features, postings, images, weighting, options).all()
-
-
 def hamming_scores(
     query: QueryVector,
     features: QueryFeatures,
@@ -156,7 +144,7 @@ def hamming_scores(
 
 
 class _HammingVoter:
-    """The state of one `score_hamming` pass: the query's features grouped by word, the
+    """The state of one `hamming_scores` pass: the query's features grouped by word, the
     runs of postings of one word, and the weight accumulated per posting."""
 
     def __init__(

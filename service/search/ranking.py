@@ -79,12 +79,12 @@ def rank(
     images = ImageWeights(snapshot.norms(norm is Norm.L1), snapshot.alive)
     signatures = None
     if options.hamming and norm is Norm.L2 and postings.signatures is not None:
-        signatures = _ranking_signatures(postings, vector, query)
+        signatures = _ranking_values(postings, vector, query, "signatures")
     if signatures is not None:
         # One pass: the Hamming votes plus `options.tfidf_weight` times the tf-idf cosine.
         geometry = None
         if options.weak_geometry and postings.geometry is not None:
-            geometry = _ranking_geometry(postings, vector, query)
+            geometry = _ranking_values(postings, vector, query, "geometry")
         positions = feature_word_positions(vector, words)
         features = QueryFeatures(positions, signatures, geometry)
         scored = hamming_scores(vector, features, postings, images, weighting, options)
@@ -94,42 +94,27 @@ def rank(
     return top_candidates(scores, shortlist, int(postings.image_pks.size))
 
 
-def _ranking_signatures(
-    postings: Postings, vector: QueryVector, query: RankingQuery
+def _ranking_values(
+    postings: Postings, vector: QueryVector, query: RankingQuery, field: str
 ) -> np.ndarray | None:
-    """The signatures of the query's features then of every indexed feature, in the order
-    of `RankingQuery.all_words`; None when one of them is not known."""
-    own_words = np.asarray(query.words)
-    if own_words.size and query.signatures is None:
-        return None
-    parts = [np.asarray(query.signatures, np.uint64)] if own_words.size else []
-    for features in query.indexed:
-        positions = feature_word_positions(vector, features.words)
-        own = signatures_in_postings(postings, features.pk, positions)
-        if own is None:
-            return None
-        parts.append(own[features.keep])
-    return np.concatenate(parts) if parts else np.zeros(0, np.uint64)
-
-
-def _ranking_geometry(
-    postings: Postings, vector: QueryVector, query: RankingQuery
-) -> np.ndarray | None:
-    """The geometry codes of the query's features then of every indexed feature (in the
-    query's frame when it has a transform), in the order of `RankingQuery.all_words`;
+    """The `field` values (`signatures` `uint64` or `geometry` `uint16`) of the query's
+    features then of every indexed feature, in the order of `RankingQuery.all_words`; an
+    indexed feature's geometry is carried into the query's frame when it has a transform.
     None when one of them is not known."""
-    own_words = np.asarray(query.words)
-    if own_words.size and query.geometry is None:
+    dtype = np.uint64 if field == "signatures" else np.uint16
+    own_words, own_values = np.asarray(query.words), getattr(query, field)
+    if own_words.size and own_values is None:
         return None
-    parts = [np.asarray(query.geometry, np.uint16)] if own_words.size else []
+    parts = [np.asarray(own_values, dtype)] if own_words.size else []
     for features in query.indexed:
         positions = feature_word_positions(vector, features.words)
-        own = signatures_in_postings(postings, features.pk, positions, "geometry")
+        own = signatures_in_postings(postings, features.pk, positions, field)
         if own is None:
             return None
         kept = own[features.keep]
-        if features.query_from_db is not None and features.points is not None:
-            points = np.asarray(features.points)[features.keep]
-            kept = codes_in_query(kept, points, features.query_from_db)
+        if field == "geometry" and features.query_from_db is not None:
+            if features.points is not None:
+                points = np.asarray(features.points)[features.keep]
+                kept = codes_in_query(kept, points, features.query_from_db)
         parts.append(kept)
-    return np.concatenate(parts) if parts else np.zeros(0, np.uint16)
+    return np.concatenate(parts) if parts else np.zeros(0, dtype)

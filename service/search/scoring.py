@@ -8,7 +8,7 @@ eq. 5 up to an affine map). Both sides use the idf vector the index froze at its
 summed length of the postings of the query's weighted words.
 
 With Hamming embedding (Jégou, Douze & Schmid, ECCV 2008, §3) the postings carry a 64-bit
-signature per occurrence and `hamming_scoring.score_hamming` replaces `score_postings`: a
+signature per occurrence and `hamming_scoring.hamming_scores` replaces `score_postings`: a
 query feature and a database feature vote only when they share the word and their
 signatures differ in at most `hamming_threshold` bits, with weight `idf² · exp(−h²/σ²)`
 (Jégou et al., IJCV 2010, §4); with `burstiness`, the votes of one query feature in one
