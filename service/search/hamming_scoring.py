@@ -63,7 +63,7 @@ class HammingScores:
         An image's weakly consistent score is at most the weight of its votes (its peak
         holds some of them), so its bound is `base + Σ votes / norm`. Images are scored
         exactly in decreasing order of their bounds, four times `k` (at least 256) first,
-        more while the best bound left out exceeds the `k`-th exact score."""
+        more while the best bound left out reaches the `k`-th exact score."""
         if self.votes is None:
             return self.base
         bounds = self._bounds()
@@ -77,7 +77,7 @@ class HammingScores:
             best = np.sort(out[chosen])[::-1]
             kth = best[min(k, best.size) - 1] if best.size else 0.0
             left = -np.partition(-bounds, count)[count]  # the best bound not scored
-            if left <= kth:
+            if left < kth:  # strictly: an image left out cannot even tie the k-th
                 return out
             count *= 4
 
