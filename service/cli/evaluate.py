@@ -302,6 +302,8 @@ def bench_scale(
 
     if distractors is None and not as_photos:
         raise typer.BadParameter("--distractors is needed without --as-photos")
+    if as_photos and distractor_images is None:
+        raise typer.BadParameter("--as-photos needs --distractor-images DIR")
     options = ScaleBenchmarkOptions(
         num_distractors=distractors or 0,
         seed=seed,
