@@ -147,8 +147,13 @@ VARIANTS = {
         replace(_SQRT, tfidf_weight=0.0),
         preverify=_vote(500, 100, 5),
     ),
+    "default+head50": Variant(
+        "the default with only the first 50 verified whatever their votes",
+        ScoringOptions(),
+        preverify=_vote(500, 50, 6),
+    ),
     "default": Variant(
-        "WGC + database-side burstiness, 0.03 × tf-idf; of 500 candidates the first 50 and "
+        "WGC + database-side burstiness, 0.03 × tf-idf; of 500 candidates the first 100 and "
         "those with 6 consistent votes verified (the default)",
         ScoringOptions(),
         preverify=SearchOptions().preverify,

@@ -24,7 +24,7 @@ class PreverifyOptions:
     # Bag-of-words candidates voted on (0: no vote, the first `shortlist` are verified).
     candidates: int = 500
     # The first this many candidates are verified in full whatever their votes.
-    head: int = 50
+    head: int = 100
     # Weakly consistent matches a candidate past the head needs to be verified in full.
     min_votes: int = 6
 
