@@ -305,15 +305,7 @@ def run_ranking_benchmark(
         "code_dims": options.code_dims,
         "materialised": "every image, word, keypoint, code"
         + (" and signature" if options.hamming else ""),
-        "p50_ms": round(float(np.percentile(lat, 50)), 3),
-        "p95_ms": round(float(np.percentile(lat, 95)), 3),
-        **_cpu_percentiles(cpu),
-        "postings_per_query": {
-            "mean": int(np.mean(postings)),
-            "p50": int(np.percentile(postings, 50)),
-            "max": int(np.max(postings)),
-        },
-        "mean_postings_per_query": int(np.mean(postings)),
+        **_latency_figures(lat, cpu, postings),
         "occurrences_per_query": int(np.mean(occurrences)) if occurrences else None,
         "pairs_per_query": int(np.mean(pairs)) if pairs else None,
         "hamming_pass_share": round(float(np.sum(passed) / max(np.sum(pairs), 1)), 4)
@@ -323,6 +315,21 @@ def run_ranking_benchmark(
         "bytes_per_image": round(size / options.num_images, 1),
         "build_seconds": round(build_seconds, 1),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    }
+
+
+def _latency_figures(lat: np.ndarray, cpu: list[float], postings: list[int]) -> dict[str, Any]:
+    """The report's wall-clock and CPU percentiles (ms) and postings read per query."""
+    return {
+        "p50_ms": round(float(np.percentile(lat, 50)), 3),
+        "p95_ms": round(float(np.percentile(lat, 95)), 3),
+        **_cpu_percentiles(cpu),
+        "postings_per_query": {
+            "mean": int(np.mean(postings)),
+            "p50": int(np.percentile(postings, 50)),
+            "max": int(np.max(postings)),
+        },
+        "mean_postings_per_query": int(np.mean(postings)),
     }
 
 
@@ -482,15 +489,7 @@ def _run_in_memory(
         "num_queries": options.num_queries,
         "materialised": "nothing written: each query's postings generated in memory; timed: "
         "scoring and the top-K shortlist, not the posting read",
-        "p50_ms": round(float(np.percentile(lat, 50)), 3),
-        "p95_ms": round(float(np.percentile(lat, 95)), 3),
-        **_cpu_percentiles(cpu),
-        "postings_per_query": {
-            "mean": int(np.mean(postings)),
-            "p50": int(np.percentile(postings, 50)),
-            "max": int(np.max(postings)),
-        },
-        "mean_postings_per_query": int(np.mean(postings)),
+        **_latency_figures(lat, cpu, postings),
         "occurrences_per_query": int(np.mean(occurrences)),
         "max_postings": options.max_postings,
         "share_of_words_read": round(float(np.mean(words_read)), 4),

@@ -322,21 +322,47 @@ class _HammingVoter:
         if not options.inter_burstiness:
             self.posting_weight[posting] += vote  # one entry per posting at a level
             return
+        self.pending.append((posting, vote, self._level_features(level, per_run)))
+
+    def _level_features(self, level: int, per_run: np.ndarray) -> np.ndarray:
+        """The query feature of each of `per_run[r]` entries of every run `r` at `level`:
+        the `level`-th feature of the run's word."""
         by_word = self.by_word
-        feature = np.repeat(
-            by_word[np.minimum(self.word_start[run_word] + level, by_word.size - 1)], per_run
+        return np.repeat(
+            by_word[np.minimum(self.word_start[self.run_word] + level, by_word.size - 1)], per_run
         )
-        self.pending.append((posting, vote, feature))
+
+    def _live(self, posting: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The image pk `(V,) int64` of each entry's posting, and which are of live images
+        (deleted images' postings stay until compaction; pks past `alive` are not live)."""
+        pks = np.asarray(self.postings.image_pks)[posting].astype(np.int64)
+        live = pks < alive.size
+        live[live] = alive[pks[live]]
+        return pks, live
+
+    def _inter_image_scale(
+        self, feature: np.ndarray, counted: np.ndarray, alive: np.ndarray
+    ) -> np.ndarray:
+        """Inter-image burstiness: the factor `(V,)` that turns one of an entry's two idf
+        factors into its query feature's own, `log(N / n)`, `n` the live images the feature
+        votes in, counted from the entries marked in `counted` (one per image)."""
+        images = max(int(np.count_nonzero(alive)), 1)
+        voted_in = np.bincount(feature[counted], minlength=self.feature_words.size)
+        feature_idf = np.log(images / np.maximum(voted_in, 1))
+        word_idf = self.query.idf[self.feature_words[feature]]
+        return np.divide(
+            np.maximum(feature_idf[feature], 0.0),
+            word_idf,
+            out=np.zeros(feature.size),
+            where=word_idf > 0,
+        )
 
     def _keep_pairs(
         self, occurrence: np.ndarray, vote: np.ndarray, level: int, per_run: np.ndarray
     ) -> None:
         """Keep one level's passing pairs for weak geometric consistency, each vote
         divided by √n with burstiness, `n` the pairs of its (query feature, posting)."""
-        by_word = self.by_word
-        feature = np.repeat(
-            by_word[np.minimum(self.word_start[self.run_word] + level, by_word.size - 1)], per_run
-        )
+        feature = self._level_features(level, per_run)
         posting = occurrence if self.posting_of is None else self.posting_of[occurrence]
         first = np.r_[True, posting[1:] != posting[:-1]]
         if self.options.burstiness and self.posting_of is not None:
@@ -352,20 +378,9 @@ class _HammingVoter:
         posting, vote, feature, occurrence, first = (
             np.concatenate(parts) for parts in zip(*self.pending, strict=True)
         )
-        pks = np.asarray(self.postings.image_pks)[posting].astype(np.int64)
-        live = pks < alive.size
-        live[live] = alive[pks[live]]
+        pks, live = self._live(posting, alive)
         if self.options.inter_burstiness:
-            images = max(int(np.count_nonzero(alive)), 1)
-            voted_in = np.bincount(feature[live & first], minlength=self.feature_words.size)
-            feature_idf = np.log(images / np.maximum(voted_in, 1))
-            word_idf = self.query.idf[self.feature_words[feature]]
-            vote = vote * np.divide(
-                np.maximum(feature_idf[feature], 0.0),
-                word_idf,
-                out=np.zeros(vote.size),
-                where=word_idf > 0,
-            )
+            vote = vote * self._inter_image_scale(feature, live & first, alive)
         return GeometricVotes(
             pks[live],
             vote[live],
@@ -378,21 +393,9 @@ class _HammingVoter:
         """The pending votes per posting `(P,) float64` with inter-image burstiness: one of
         a vote's two idf factors becomes the query feature's own, `log(N / n)`, `n` the
         live images the feature votes in."""
-        size = alive.size
         posting, vote, feature = (
             np.concatenate(parts) for parts in zip(*self.pending, strict=True)
         )
-        pks = np.asarray(self.postings.image_pks)[posting]
-        live = pks < size
-        live[live] = alive[pks[live]]  # deleted images' postings stay until compaction
-        images = max(int(np.count_nonzero(alive)), 1)
-        voted_in = np.bincount(feature[live], minlength=self.feature_words.size)
-        feature_idf = np.log(images / np.maximum(voted_in, 1))
-        word_idf = self.query.idf[self.feature_words[feature]]
-        scale = np.divide(
-            np.maximum(feature_idf[feature], 0.0),
-            word_idf,
-            out=np.zeros(vote.size),
-            where=word_idf > 0,
-        )
+        _, live = self._live(posting, alive)
+        scale = self._inter_image_scale(feature, live, alive)
         return np.bincount(posting, vote * scale, minlength=self.posting_weight.size)

@@ -242,12 +242,12 @@ class Query:
         words = tree.quantize(features.descriptors)
         signatures = tree.signatures(features.descriptors, words) if scoring.hamming else None
         extra_words = extra_signatures = extra_geometry = None
-        geometry = geometry_codes(features.keypoints)
+        geometry = geometry_codes(features.keypoints) if scoring.weak_geometry else None
         if scoring.multiple_assignment > 1:
             feature, extra_words = tree.nearby_words(
                 features.descriptors, words, scoring.multiple_assignment, scoring.assignment_ratio
             )
-            extra_geometry = geometry[feature]
+            extra_geometry = geometry[feature] if geometry is not None else None
             if signatures is not None:
                 extra_signatures = tree.signatures(features.descriptors[feature], extra_words)
         quantize_ms = (time.perf_counter() - t) * 1e3
@@ -289,9 +289,7 @@ class Query:
         images (query expansion) joining it."""
         query = self.ranking_query
         if extra:
-            query = RankingQuery(
-                query.words, query.signatures, (*query.indexed, *extra), query.geometry
-            )
+            query = replace(query, indexed=(*query.indexed, *extra))
         view = self.view
         return rank(
             view.reader, view.snapshot, query, self.pool, view.weighting, self.options.scoring
@@ -320,9 +318,9 @@ class Query:
 
     def preverify(self, ranking: Ranking, candidates: Shortlist) -> np.ndarray:
         """The candidates to verify in full: of the first `options.preverify.candidates`,
-        those with enough weakly consistent votes (`preverify.passes_vote`), the others
-        added to `skipped`; the first `options.shortlist`, as without the vote, when the
-        ranking has no votes binned by geometry."""
+        those that pass the vote (`preverify.passes_vote`), the others added to `skipped`;
+        the first `options.shortlist`, as without the vote, when the ranking has no votes
+        with their geometry."""
         options = self.options
         if ranking.votes is None:
             return candidates.pks[: options.shortlist]
@@ -332,12 +330,11 @@ class Query:
         self.skipped.update(int(pk) for pk in listed[~passing])
         return listed[passing]
 
-    def verify(self, pks: np.ndarray, limit: int | None = None) -> None:
-        """Verify the first `limit` (default `options.shortlist`) of the candidates `pks`
-        (those with a record read), adding their verifications to `found`."""
+    def verify(self, pks: np.ndarray) -> None:
+        """Verify the candidates `pks` (those with a record read), adding their
+        verifications to `found`."""
         options = self.options
-        limit = options.shortlist if limit is None else limit
-        candidates = [int(pk) for pk in pks[:limit] if int(pk) in self.records]
+        candidates = [int(pk) for pk in pks if int(pk) in self.records]
         if not candidates:
             return
         by_codes = options.matching is MatchingMode.DESCRIPTORS
@@ -441,14 +438,14 @@ class Query:
         timing["rank"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         candidates = self.shortlist(ranking)
-        to_verify, limit = candidates.pks, None
+        to_verify = candidates.pks[: options.shortlist]
         if verifying and options.preverify.candidates:
             vote = time.perf_counter()
-            to_verify, limit = self.preverify(ranking, candidates), options.preverify.candidates
+            to_verify = self.preverify(ranking, candidates)
             timing["preverify"] = (time.perf_counter() - vote) * 1e3
             t += time.perf_counter() - vote  # the vote's time is not verification's
         if verifying:
-            self.verify(to_verify, limit)
+            self.verify(to_verify)
         timing["verify"] = (time.perf_counter() - t) * 1e3
         if verifying and options.expand:
             t = time.perf_counter()
