@@ -33,10 +33,11 @@ from viewfinder.service.evaluation.evaluate import (
     run_queries,
     stage_percentiles,
 )
+from viewfinder.service.search.descriptor_matching import DescriptorMatchingOptions
 from viewfinder.service.search.preverify import PreverifyOptions
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
-from viewfinder.service.search.verification import VerifyMode
+from viewfinder.service.search.verification import VerificationOptions, VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.service.search.weak_geometry import WeakGeometryOptions
 
@@ -49,13 +50,15 @@ _BEFORE = replace(
 
 class Variant(NamedTuple):
     """A ranking to measure: its description, scoring options, query expansion, the
-    shortlist length verified and the vote before verification (none unless given)."""
+    shortlist length verified, the vote before verification and the fallback of an unsure
+    ranking (neither unless given) and the verification options."""
 
     description: str
     scoring: ScoringOptions
     expand: bool = False
     shortlist: int = SearchOptions().shortlist
-    preverify: PreverifyOptions = PreverifyOptions(candidates=0)
+    preverify: PreverifyOptions = PreverifyOptions(candidates=0, fallback=0)
+    verification: VerificationOptions = VerificationOptions()
 
 
 #: The ranking before weak geometric consistency and database-side burstiness.
@@ -64,8 +67,12 @@ _E_WGC = replace(_E, weak_geometry=True)
 _SQRT = replace(_E_WGC, database_burstiness="sqrt")
 
 
-def _vote(candidates: int, head: int, min_votes: int) -> PreverifyOptions:
-    return PreverifyOptions(candidates=candidates, head=head, min_votes=min_votes)
+#: Descriptor matches with Lowe's ratio at 0.85, the default before 0.9.
+_RATIO_085 = VerificationOptions(descriptor_matching=DescriptorMatchingOptions(ratio=0.85))
+
+
+def _vote(candidates: int, head: int, min_votes: int, fallback: int = 0) -> PreverifyOptions:
+    return PreverifyOptions(candidates, head, min_votes, fallback)
 
 
 #: name → Variant
@@ -150,11 +157,23 @@ VARIANTS = {
     "default+head50": Variant(
         "the default with only the first 50 verified whatever their votes",
         ScoringOptions(),
-        preverify=_vote(500, 50, 6),
+        preverify=_vote(500, 50, 6, 1000),
+    ),
+    "vote": Variant(
+        "WGC + database-side burstiness, 0.03 × tf-idf; of 500 candidates the first 100 and "
+        "those with 6 consistent votes verified; Lowe's ratio 0.85",
+        ScoringOptions(),
+        preverify=_vote(500, 100, 6),
+        verification=_RATIO_085,
+    ),
+    "vote+fallback": Variant(
+        "the same, and when none verifies, the others of the first 1 000 verified",
+        ScoringOptions(),
+        preverify=SearchOptions().preverify,
+        verification=_RATIO_085,
     ),
     "default": Variant(
-        "WGC + database-side burstiness, 0.03 × tf-idf; of 500 candidates the first 100 and "
-        "those with 6 consistent votes verified (the default)",
+        "the same with Lowe's ratio 0.9 for the descriptor matches (the default)",
         ScoringOptions(),
         preverify=SearchOptions().preverify,
     ),
@@ -215,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
                 expand=variant.expand,
                 shortlist=variant.shortlist,
                 preverify=variant.preverify,
+                verification=variant.verification,
             )
             start = time.perf_counter()
             outcomes = run_queries(

@@ -452,7 +452,9 @@ def search(
         raise ApiError(422, "invalid_request", f"top_k must be at most {settings.max_top_k}")
     region = query_region(roi)
     options = params.options(
-        shortlist=max(settings.shortlist, params.top_k), metadata_filter=parse_filters(filters)
+        shortlist=max(settings.shortlist, params.top_k),
+        metadata_filter=parse_filters(filters),
+        fallback=settings.fallback,
     )
     if image_id is not None:
         if upload is not None:

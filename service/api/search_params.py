@@ -63,10 +63,11 @@ class SearchParams(BaseModel):
         shortlist: int = _S.shortlist,
         norm: Norm = _S.scoring.norm,
         metadata_filter: MetadataFilter = MetadataFilter(),
+        fallback: int = _S.preverify.fallback,
     ) -> SearchOptions:
         """These parameters as `SearchOptions` (defaults live there), with the settings that
         only one of the two interfaces sets: the `shortlist` length, the bag-of-words
-        `norm` and a `metadata_filter`."""
+        `norm`, a `metadata_filter` and the `fallback` of an unsure ranking."""
         return SearchOptions(
             top_k=self.top_k,
             verify=self.verify,
@@ -77,4 +78,5 @@ class SearchParams(BaseModel):
             metadata_filter=metadata_filter,
             verified_only=self.verified_only,
             expand=self.expand,
+            preverify=replace(_S.preverify, fallback=fallback),
         )

@@ -58,6 +58,10 @@ class Settings(BaseSettings):
     max_top_k: int = Field(100, ge=1, le=MAX_TOP_K)
     # Candidates verified per search (see `SearchOptions.shortlist`).
     shortlist: int = Field(SearchOptions().shortlist, ge=1)
+    # When no candidate verifies, the others of the first this many are verified too
+    # (`PreverifyOptions.fallback`; 0: never). A search for an object the collection lacks
+    # always pays for it.
+    fallback: int = Field(SearchOptions().preverify.fallback, ge=0)
     # Images decoded and searched at once per process; 0 = one per CPU core.
     max_parallel_jobs: int = Field(0, ge=0)
     # Largest page of `GET /v1/images`, records.

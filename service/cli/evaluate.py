@@ -25,6 +25,7 @@ from viewfinder.service.evaluation.ranking_benchmark import (
     run_ranking_benchmark,
 )
 from viewfinder.service.evaluation.scale_benchmark import VocabularyFrom
+from viewfinder.service.evaluation.word_laws import WordLaw
 from viewfinder.service.search.query import MatchingMode, SearchOptions
 from viewfinder.service.search.scoring import Norm, RankingMode
 from viewfinder.service.search.verification import VerifyMode
@@ -151,10 +152,15 @@ def bench_ranking(
     num_images: int = typer.Option(_R.num_images, help="Synthetic images in the index."),
     words_per_image: int = typer.Option(_R.words_per_image, help="Visual words per image."),
     num_words: int = typer.Option(
-        _R.num_words, help="Vocabulary size (0 = the measured index's 156,014)."
+        _R.num_words,
+        help="Vocabulary size (0: the law's index's, 156,014 words; 424,746 for real).",
     ),
     num_queries: int = typer.Option(_R.num_queries, help="Queries timed."),
-    law: str = typer.Option(_R.law, help="Word frequencies: measured (a real index's) or zipf."),
+    law: WordLaw = typer.Option(
+        _R.law,
+        help="Word frequencies: measured (the benchmarks and 10^5 synthetic distractors), "
+        "real (the benchmarks and 16,376 real photos) or zipf.",
+    ),
     zipf: float = typer.Option(_R.zipf, help="Zipf exponent of word frequencies, with --law zipf."),
     ranking: RankingMode = RankingOption,
     code_dims: int = typer.Option(
@@ -187,7 +193,7 @@ def bench_ranking(
         words_per_image=words_per_image,
         num_words=num_words,
         num_queries=num_queries,
-        law=law,
+        law=WordLaw(law).value,
         zipf=zipf,
         hamming=RankingMode(ranking) is RankingMode.HAMMING,
         code_dims=code_dims,

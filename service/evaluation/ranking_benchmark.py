@@ -24,8 +24,9 @@ postings, 988 features and 930 postings per image, the default tree and weightin
   ≈ 1.4 · 10⁶ postings, Zipf `s = 1` over 10⁶ words ≈ 3.5 · 10⁵. `law="zipf"` draws
   `P(rank r) ∝ r^-zipf` instead. The default vocabulary is the measured index's 156,014
   words (the leaves a trained default tree has), not the tree's nominal `k^L`. That
-  index's distractors are perturbed views of 120 demo photos, which may concentrate
-  its words more than a varied collection would.
+  index's distractors are perturbed views of 120 demo photos, which concentrate its
+  words: `law="real"` is the curve of the benchmarks plus 16,376 real photos, with a
+  vocabulary trained on that collection (424,746 words; `word_laws.REAL_PHOTO_WORD_LAW`).
 - Signatures: each word has a random centre; a database occurrence is its word's centre
   with each bit flipped with probability `flip_probability`, a query feature is the
   centre, so a (query feature, occurrence) pair of a word differs in Binomial(64, p) bits.
@@ -53,6 +54,12 @@ from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
 from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.progress import progress_bar
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
+from viewfinder.service.evaluation.word_laws import (
+    WordLaw,
+    law_by_rank,
+    word_probabilities,
+    word_sampler,
+)
 from viewfinder.service.search.hamming_scoring import QueryFeatures, hamming_scores
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.ranking import RankingQuery, rank
@@ -71,38 +78,6 @@ from viewfinder.storage.catalogue import NewImage
 from viewfinder.storage.index_store import IndexStore
 from viewfinder.storage.inverted_file import Postings
 
-#: Rank-frequency law of a real index's words: `(rank, share of the occurrences)` knots of
-#: the 156,014 words of a 100,288-image index (default tree and weighting; see the module
-#: docstring), interpolated linearly in log-log.
-MEASURED_WORD_LAW = (
-    (1, 4.084e-03),
-    (2, 2.234e-03),
-    (3, 1.935e-03),
-    (5, 1.540e-03),
-    (8, 1.333e-03),
-    (13, 1.122e-03),
-    (23, 7.211e-04),
-    (38, 5.466e-04),
-    (64, 3.703e-04),
-    (108, 2.760e-04),
-    (181, 1.983e-04),
-    (305, 1.464e-04),
-    (512, 1.082e-04),
-    (862, 8.443e-05),
-    (1449, 6.680e-05),
-    (2437, 5.301e-05),
-    (4099, 4.137e-05),
-    (6893, 3.122e-05),
-    (11594, 2.212e-05),
-    (19499, 1.416e-05),
-    (32794, 7.620e-06),
-    (55155, 2.745e-06),
-    (92763, 3.330e-07),
-    (156014, 1.009e-08),
-)
-#: Vocabulary of that index (words with postings).
-MEASURED_NUM_WORDS = 156_014
-
 
 @dataclass(frozen=True)
 class RankingBenchmarkOptions:
@@ -110,9 +85,9 @@ class RankingBenchmarkOptions:
 
     num_images: int = 100_000  # images in the index
     words_per_image: int = 1000  # visual words (features) per image
-    num_words: int = 0  # vocabulary size; 0 = MEASURED_NUM_WORDS
+    num_words: int = 0  # vocabulary size; 0 = the law's own (`WordLaw.num_words`)
     num_queries: int = 200  # timed queries (after 10 warm-up queries)
-    law: str = "measured"  # word frequencies: "measured" (MEASURED_WORD_LAW) or "zipf"
+    law: str = "measured"  # word frequencies (`word_laws.WordLaw`): measured, real or zipf
     zipf: float = 1.0  # exponent s of P(rank r) ∝ r^-s, with law="zipf"
     hamming: bool = True  # signatures and Hamming-embedding ranking; False: tf-idf, no signatures
     flip_probability: float = (
@@ -134,48 +109,9 @@ class RankingBenchmarkOptions:
     weak_geometry: bool = False
 
     def __post_init__(self) -> None:
-        if self.law not in ("measured", "zipf"):
-            raise ValueError(f"law must be 'measured' or 'zipf', got {self.law!r}")
+        object.__setattr__(self, "law", WordLaw(self.law).value)  # ValueError names it
         if not 0 <= self.flip_probability <= 1:
             raise ValueError(f"flip_probability must be in [0, 1], got {self.flip_probability}")
-
-
-def measured_law(num_words: int) -> np.ndarray:
-    """`(num_words,) float64` word probabilities by frequency rank: `MEASURED_WORD_LAW`
-    stretched in rank to `num_words` words."""
-    knots = np.asarray(MEASURED_WORD_LAW, np.float64)
-    ranks = np.arange(1, num_words + 1) * (MEASURED_NUM_WORDS / num_words)
-    p = np.exp(
-        np.interp(
-            np.log(np.clip(ranks, 1, MEASURED_NUM_WORDS)), np.log(knots[:, 0]), np.log(knots[:, 1])
-        )
-    )
-    return p / p.sum()
-
-
-def word_sampler(probability: np.ndarray, rng: np.random.Generator):
-    """A function drawing `(n,) int32` word ids with the `(num_words,)` `probability` of
-    each word id."""
-    cdf = np.cumsum(probability / probability.sum())
-
-    def draw(n: int) -> np.ndarray:
-        return np.minimum(np.searchsorted(cdf, rng.random(n)), cdf.size - 1).astype(np.int32)
-
-    return draw
-
-
-def word_probabilities(p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """`(num_words,)` probability of each word id, given `p` by frequency rank: the rank
-    of each word id is a random permutation."""
-    out = np.empty(p.size)
-    out[rng.permutation(p.size)] = p / p.sum()
-    return out
-
-
-def law_sampler(p: np.ndarray, rng: np.random.Generator):
-    """A function drawing `(n,) int32` word ids with probabilities `p` by frequency rank
-    (`word_probabilities`)."""
-    return word_sampler(word_probabilities(p, rng), rng)
 
 
 def flip_noise(size: int, probability: float, rng: np.random.Generator) -> np.ndarray:
@@ -190,24 +126,14 @@ def flip_noise(size: int, probability: float, rng: np.random.Generator) -> np.nd
     return x if k < 256 else ~np.zeros(size, np.uint64)
 
 
-def zipf_sampler(num_words: int, exponent: float, rng: np.random.Generator):
-    """A function drawing `(n,) int32` word ids with Zipf-distributed frequencies; the
-    frequency rank of each word id is a random permutation."""
-    return law_sampler(1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** exponent, rng)
-
-
 def run_ranking_benchmark(
     options: RankingBenchmarkOptions = RankingBenchmarkOptions(),
     workdir: Path | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    num_words = options.num_words or MEASURED_NUM_WORDS
+    num_words = options.num_words or WordLaw(options.law).num_words
     rng = np.random.default_rng(options.seed)
-    p = (
-        measured_law(num_words)
-        if options.law == "measured"
-        else 1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** options.zipf
-    )
+    p = law_by_rank(options.law, num_words, options.zipf)
     probability = word_probabilities(p, rng)
     draw = word_sampler(probability, rng)
     centres = rng.integers(0, 2**64, num_words, dtype=np.uint64)  # each word's signature centre

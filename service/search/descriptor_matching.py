@@ -35,7 +35,7 @@ class DescriptorMatchingOptions:
     # Level of the vocabulary tree whose subtrees are the cells; 0 matches across all.
     cell_level: int = 2
     # Lowe's ratio: nearest / second-nearest distance must be below this; 1.
-    ratio: float = 0.85
+    ratio: float = 0.9
     # Cells each query feature is searched in: its own plus the nearest others (1 = own only).
     query_cells: int = 2
 
@@ -115,26 +115,28 @@ def match_descriptors(
     for a, b, c, e in zip(q_lo.tolist(), q_hi.tolist(), d_lo.tolist(), d_hi.tolist(), strict=True):
         if b - a < 2:  # no second neighbour: the ratio test cannot pass
             continue
-        dist = q_rows[a:b] @ d_cols[c:e].T  # (n, t): −2 q·d, then + ‖q‖², + ‖d‖² below
-        dist += q_sq[a:b, None]
-        nearest = np.argmin(dist, axis=0)  # query row nearest to each db column
-        columns = np.arange(dist.shape[1])
-        best = dist[nearest, columns]
-        dist[nearest, columns] = np.inf
-        second = dist.min(axis=0)
-        dist[nearest, columns] = best
+        # (t, n): −2 d·q, then + ‖q‖², + ‖d‖² below; one row per db column, so that the
+        # reductions over the query rows run along contiguous memory.
+        dist = d_cols[c:e] @ q_rows[a:b].T
+        dist += q_sq[None, a:b]
+        nearest = np.argmin(dist, axis=1)  # query row nearest to each db column
+        columns = np.arange(dist.shape[0])
+        best = dist[columns, nearest]
+        dist[columns, nearest] = np.inf
+        second = dist.min(axis=1)
+        dist[columns, nearest] = best
         column_sq = d_sq[c:e]
         best = best + column_sq  # squared distances
         passes = best < ratio_sq * (second + column_sq)
         # Nearest db column of each query row within each candidate (columns are grouped
         # by candidate inside the cell).
-        dist += column_sq[None, :]
+        dist += column_sq[:, None]
         owner = d_owner[c:e]
         change = owner[1:] != owner[:-1]
         starts = np.flatnonzero(np.r_[True, change])
-        row_min = np.minimum.reduceat(dist, starts, axis=1)  # (n, segments)
+        row_min = np.minimum.reduceat(dist, starts, axis=0)  # (segments, n)
         segment = np.cumsum(np.r_[False, change])
-        mutual = best <= row_min[nearest, segment]
+        mutual = best <= row_min[segment, nearest]
         keep = np.flatnonzero(passes & mutual)
         found_q.append(q_feature[a + nearest[keep]])
         found_d.append(d_order[c + keep])

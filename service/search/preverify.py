@@ -7,7 +7,12 @@ robust fit as they are; past them, only those with enough such matches do, and t
 keep their bag-of-words place, unverified.
 
 The rule is `passes_vote`: explicit, so that a later check (edges, say) can take back the
-candidates it skipped (`Query.skipped`). Pure: arrays in, arrays out.
+candidates it skipped (`Query.skipped`). When the candidates verified confirm none, the
+ranking is unsure (`unsure`): a true match outranked by hundreds of photos of text and
+repeated patterns, with too few Hamming-passing votes left to pass the vote, is then still
+found by verifying the unverified candidates of a longer list (`fallback`) in bag-of-words
+order. A query whose object the index holds seldom pays for it; one whose object it lacks
+always does. Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -27,10 +32,13 @@ class PreverifyOptions:
     head: int = 100
     # Weakly consistent matches a candidate past the head needs to be verified in full.
     min_votes: int = 6
+    # When no candidate verified has `min_inliers` inliers (`unsure`), the unverified ones
+    # among the first this many are verified too, in bag-of-words order (0: never).
+    fallback: int = 1000
 
     def __post_init__(self) -> None:
-        if self.candidates < 0 or self.head < 0 or self.min_votes < 0:
-            raise ValueError("candidates, head and min_votes must be non-negative")
+        if min(self.candidates, self.head, self.min_votes, self.fallback) < 0:
+            raise ValueError("candidates, head, min_votes and fallback must be non-negative")
 
 
 def passes_vote(consistent: np.ndarray, options: PreverifyOptions) -> np.ndarray:
@@ -39,3 +47,9 @@ def passes_vote(consistent: np.ndarray, options: PreverifyOptions) -> np.ndarray
     least `options.min_votes`."""
     consistent = np.asarray(consistent)
     return (np.arange(consistent.size) < options.head) | (consistent >= options.min_votes)
+
+
+def unsure(num_inliers: np.ndarray, min_inliers: int) -> bool:
+    """Whether verification left the ranking unsure: none of the `(K,)` inlier counts of
+    the candidates verified reaches `min_inliers` (also when none was verified)."""
+    return not bool(np.any(np.asarray(num_inliers) >= min_inliers))

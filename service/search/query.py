@@ -34,7 +34,7 @@ from viewfinder.service.search.candidates import (
 )
 from viewfinder.service.search.expansion import ExpansionOptions, expansion_hits, features_in_view
 from viewfinder.service.search.metadata_filter import MetadataFilter
-from viewfinder.service.search.preverify import PreverifyOptions, passes_vote
+from viewfinder.service.search.preverify import PreverifyOptions, passes_vote, unsure
 from viewfinder.service.search.query_terms import (
     IndexedFeatures,
     QueryTerms,
@@ -87,7 +87,7 @@ class SearchOptions:
     # Only images whose metadata passes are shortlisted (empty: every image).
     metadata_filter: MetadataFilter = MetadataFilter()
     # With a filter, the best this many bag-of-words candidates are filtered, and the
-    # shortlist taken from those that pass (their records are read anyway, in one query).
+    # shortlist taken from those that pass (the filter reads their records, in one query).
     filter_pool: int = 2000
     verified_only: bool = False  # leave out hits that verification did not confirm
     # Average query expansion from the verified hits (`viewfinder.service.search.expansion`):
@@ -211,8 +211,9 @@ class Query:
         self.skipped: set[int] = set()  # candidates the vote kept from full verification
         verifying = options.verify is not VerifyMode.NONE
         self.length = max(options.top_k, options.shortlist if verifying else options.top_k)
-        if verifying and options.preverify.candidates:
-            self.length = max(self.length, options.preverify.candidates)
+        if verifying:
+            vote = options.preverify
+            self.length = max(self.length, vote.candidates, vote.fallback)
         pool = max(self.length, options.filter_pool) if options.metadata_filter else self.length
         self.pool = pool + len(exclude)  # candidates ranked, before the filter
         if terms.own_pk is None:
@@ -297,24 +298,31 @@ class Query:
 
     def shortlist(self, ranking: Ranking) -> Shortlist:
         """The best shortlist-length candidates of `ranking` that pass the metadata filter
-        and are not excluded. One read of their records serves the filter, verification
-        (image sizes) and the hits; records already read are not read again."""
-        reader, options = self.view.reader, self.options
-        unread = [pk for pk in ranking.pks.tolist() if pk not in self.records]
-        self.records.update(reader.images_by_pk(unread, live_only=True))
+        and are not excluded. With a filter, all their records are read at once here (the
+        filter needs them); otherwise only those of the candidates verified and of the hits
+        are, when they are needed (`read_records`)."""
+        options = self.options
         pks, bow = ranking.pks, ranking.scores
+        if options.metadata_filter:
+            self.read_records(pks)
         if self.exclude or options.metadata_filter:
             keep = np.array([self._eligible(int(pk)) for pk in pks], bool)
             pks, bow = pks[keep][: self.length], bow[keep][: self.length]
         return Shortlist(pks, bow)
 
+    def read_records(self, pks: np.ndarray | list[int]) -> None:
+        """Read the records of the live images among `pks` not read yet, in one query."""
+        unread = [int(pk) for pk in pks if int(pk) not in self.records]
+        if unread:
+            self.records.update(self.view.reader.images_by_pk(unread, live_only=True))
+
     def _eligible(self, pk: int) -> bool:
+        if pk in self.exclude:
+            return False
+        if not self.options.metadata_filter:
+            return True
         record = self.records.get(pk)
-        return (
-            pk not in self.exclude
-            and record is not None
-            and self.options.metadata_filter.matches(record.metadata)
-        )
+        return record is not None and self.options.metadata_filter.matches(record.metadata)
 
     def preverify(self, ranking: Ranking, candidates: Shortlist) -> np.ndarray:
         """The candidates to verify in full: of the first `options.preverify.candidates`,
@@ -331,9 +339,10 @@ class Query:
         return listed[passing]
 
     def verify(self, pks: np.ndarray) -> None:
-        """Verify the candidates `pks` (those with a record read), adding their
-        verifications to `found`."""
+        """Verify the candidates `pks` (those of live images), adding their verifications
+        to `found`."""
         options = self.options
+        self.read_records(pks)
         candidates = [int(pk) for pk in pks if int(pk) in self.records]
         if not candidates:
             return
@@ -349,6 +358,15 @@ class Query:
         ]
         plan = VerifyPlan(options.verify, options.verification, options.top_k)
         self.found.update(verify_candidates(to_verify, plan, self.terms, self.executor))
+
+    def fallback(self, candidates: Shortlist) -> np.ndarray:
+        """The candidates to verify when verification left the ranking unsure
+        (`preverify.unsure`): the unverified among the first `options.preverify.fallback`,
+        in bag-of-words order; they leave `skipped`."""
+        listed = candidates.pks[: self.options.preverify.fallback].tolist()
+        rest = np.array([pk for pk in listed if pk not in self.found], np.int64)
+        self.skipped.difference_update(rest.tolist())
+        return rest
 
     def expand(self, first: Shortlist) -> Shortlist:
         """Average query expansion (`viewfinder.service.search.expansion`): rank again with
@@ -406,6 +424,8 @@ class Query:
         options = self.options
         num_inliers = candidates.inliers(self.found)
         order, score = order_candidates(candidates.bow, num_inliers, options.min_inliers)
+        if not options.verified_only:  # the verified ones' records are read already
+            self.read_records(candidates.pks[order[: options.top_k]])
         hits = []
         for i in order if options.verified_only else order[: options.top_k]:
             pk = int(candidates.pks[i])
@@ -446,6 +466,10 @@ class Query:
             t += time.perf_counter() - vote  # the vote's time is not verification's
         if verifying:
             self.verify(to_verify)
+            if options.preverify.fallback and unsure(
+                candidates.inliers(self.found), options.min_inliers
+            ):
+                self.verify(self.fallback(candidates))
         timing["verify"] = (time.perf_counter() - t) * 1e3
         if verifying and options.expand:
             t = time.perf_counter()

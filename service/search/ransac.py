@@ -56,8 +56,11 @@ class RansacOptions:
     # When the homography fit gives no model or an implausible one, fit an affine map
     # instead (then polished as above on every match), on the matches of the fullest Hough
     # pose bin when the caller has them (`verify_matches` with its prefilter): few true
-    # matches among many false ones let the 8-dof sample fold into an implausible model,
-    # and the pose bin holds them nearly without the false ones, so the fit is quick.
+    # matches among many false ones let the 8-dof sample fold into an implausible model, or
+    # settle on a plausible one that keeps only a few of them, and the pose bin holds them
+    # nearly without the false ones, so the fit is quick. With a pose bin, the affine map is
+    # also fitted when the homography keeps fewer inliers than the bin holds matches, and
+    # the one with more inliers is kept.
     affine_fallback: bool = True
 
     def __post_init__(self) -> None:
@@ -84,8 +87,9 @@ def verify_ransac(
 
     Returns a `Verification` over the `K` matches: no model (zero inliers) when there are
     too few matches for a minimal sample (4 for a homography, 3 for an affine map), when the
-    estimator fails, or when the model is not plausible (a homography's failure is first
-    retried with an affine map, see `RansacOptions.affine_fallback`).
+    estimator fails, or when the model is not plausible (a homography's failure, or one
+    that keeps fewer inliers than the pose bin holds matches, is also tried with an affine
+    map, see `RansacOptions.affine_fallback`).
     """
     matches = np.asarray(matches).reshape(-1, 2)
     num_matches = len(matches)
@@ -95,16 +99,34 @@ def verify_ransac(
 
     query_xy = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0], :2]
     db_xy = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1], :2]
-    query_from_db = _robust_fit(options.model, db_xy, query_xy, db_size, options)
-    if query_from_db is None and options.model == "homography" and options.affine_fallback:
+    result = _fitted(options.model, db_xy, query_xy, np.arange(num_matches), db_size, options)
+    if options.model == "homography" and options.affine_fallback:
         seed = (
             np.arange(num_matches) if fallback_seed is None else np.asarray(fallback_seed, np.int64)
         )
-        if seed.size >= 3:
-            query_from_db = _robust_fit("affine", db_xy[seed], query_xy[seed], db_size, options)
-    if query_from_db is None:
-        return Verification.none(num_matches)
+        # The homography failed, or kept fewer inliers than the pose bin holds matches.
+        weak = result is None or (fallback_seed is not None and result.num_inliers < seed.size)
+        if weak and seed.size >= 3:
+            affine = _fitted("affine", db_xy, query_xy, seed, db_size, options)
+            if affine is not None and (result is None or affine.num_inliers > result.num_inliers):
+                result = affine
+    return Verification.none(num_matches) if result is None else result
 
+
+def _fitted(
+    model: str,
+    db_xy: np.ndarray,
+    query_xy: np.ndarray,
+    sample: np.ndarray,
+    db_size: tuple[float, float],
+    options: RansacOptions,
+) -> Verification | None:
+    """The `Verification` over all `(K, 2)` point pairs of the model robustly fitted to the
+    pairs `sample` `(S,)` and then polished on all of them (`RansacOptions.refine`), or None
+    when no plausible model is found."""
+    query_from_db = _robust_fit(model, db_xy[sample], query_xy[sample], db_size, options)
+    if query_from_db is None:
+        return None
     if options.refine:
         query_from_db, inliers = refine_homography(
             query_xy, db_xy, query_from_db, options.threshold_px, db_size, options.refine_iterations

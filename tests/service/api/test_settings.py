@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.service.api.app import input_limits
+from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.cli import app
 from viewfinder.service.cli import serve as serve_cli
@@ -27,6 +28,7 @@ def test_defaults_come_from_the_engine_options() -> None:
     assert (settings.host, settings.port, settings.workers) == ("127.0.0.1", 8000, 1)
     assert settings.max_pixels == DecodeOptions().max_pixels
     assert settings.shortlist == SearchOptions().shortlist
+    assert settings.fallback == SearchOptions().preverify.fallback
     assert settings.key_list == () and not settings.auth_enabled and settings.public_search
     assert input_limits(settings).max_pixels == settings.max_pixels
 
@@ -54,6 +56,7 @@ def test_environment_variables(monkeypatch: pytest.MonkeyPatch) -> None:
         ("VIEWFINDER_WORKERS", "0"),
         ("VIEWFINDER_MAX_UPLOAD_BYTES", "-1"),
         ("VIEWFINDER_PUBLIC_SEARCH", "perhaps"),
+        ("VIEWFINDER_FALLBACK", "-1"),
     ],
 )
 def test_invalid_values_are_refused(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
@@ -110,3 +113,13 @@ def test_the_settings_never_show_the_index_password_or_the_keys() -> None:
     for text in (repr(settings), str(settings)):
         assert "hunter2" not in text and "k3y" not in text
     assert settings.index.endswith("@db/vf") and settings.key_list == ("k3y-one", "k3y-two")
+
+
+def test_the_fallback_setting_reaches_the_search_options(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("VIEWFINDER_FALLBACK", "0")
+    settings = Settings()
+    assert settings.fallback == 0
+    options = SearchParams().options(shortlist=settings.shortlist, fallback=settings.fallback)
+    assert options.preverify.fallback == 0
+    assert options.preverify.candidates == SearchOptions().preverify.candidates
+    assert SearchParams().options().preverify == SearchOptions().preverify

@@ -6,13 +6,11 @@ import numpy as np
 import pytest
 
 from viewfinder.service.evaluation.ranking_benchmark import (
-    MEASURED_NUM_WORDS,
     RankingBenchmarkOptions,
     flip_noise,
-    measured_law,
     run_ranking_benchmark,
-    zipf_sampler,
 )
+from viewfinder.service.evaluation.word_laws import law_by_rank
 
 
 def _run(tmp_path, **kwargs):
@@ -43,14 +41,6 @@ def test_descriptor_codes_are_counted_in_the_size(tmp_path):
     assert with_codes["bytes_per_image"] - without["bytes_per_image"] > 40 * 32 * 0.9
 
 
-def test_zipf_sampler_is_heavy_tailed():
-    draw = zipf_sampler(1000, 1.0, np.random.default_rng(0))
-    words = draw(20000)
-    assert words.min() >= 0 and words.max() < 1000
-    counts = np.sort(np.bincount(words, minlength=1000))[::-1]
-    assert counts[0] > 20 * counts[100]
-
-
 def test_hamming_ranking_reads_signatures_that_pass_at_the_set_rate(tmp_path):
     result = _run(tmp_path)
     assert result["ranking"] == "hamming" and result["law"] == "measured"
@@ -74,23 +64,28 @@ def test_flip_noise_sets_bits_at_the_asked_rate():
     assert abs(bits - round(0.3 * 256) / 256) < 0.005
 
 
-def test_the_measured_law_is_flat_at_the_head_and_cut_off_at_the_tail():
-    p = measured_law(MEASURED_NUM_WORDS)
-    assert p.sum() == pytest.approx(1.0) and np.all(np.diff(p) <= 0)
-    assert 0.45 < np.log(p[9] / p[9999]) / np.log(1000) < 0.6  # local exponent ≈ 0.5 to rank 10^4
-    assert p[:50_000].sum() > 0.9
-
-
-def test_in_memory_mode_writes_nothing_and_reads_the_postings_the_law_implies(tmp_path):
+@pytest.mark.parametrize("law", ["measured", "real"])
+def test_in_memory_mode_writes_nothing_and_reads_the_postings_the_law_implies(tmp_path, law):
     options = RankingBenchmarkOptions(
-        num_images=5000, words_per_image=100, num_words=2000, num_queries=3, in_memory=True
+        num_images=5000,
+        words_per_image=100,
+        num_words=2000,
+        num_queries=3,
+        in_memory=True,
+        law=law,
     )
     result = run_ranking_benchmark(options, tmp_path, progress=False)
     assert result["materialised"].startswith("nothing written") and list(tmp_path.iterdir()) == []
+    assert result["law"] == law
     assert 0 < result["p50_ms"] <= result["p95_ms"]
     assert 0 < result["p50_cpu_ms"] <= result["p95_cpu_ms"]
-    p = measured_law(2000)
+    p = law_by_rank(law, 2000)
     presence = -np.expm1(-100 * p)
     kept = presence <= 0.05  # the default stop list drops the words of df above 5 %
     expected = (100 * p[kept] * presence[kept]).sum() * 5000
     assert 0.7 * expected < result["postings_per_query"]["mean"] < 1.3 * expected
+
+
+def test_an_unknown_law_is_refused():
+    with pytest.raises(ValueError, match="gaussian"):
+        RankingBenchmarkOptions(law="gaussian")

@@ -3,11 +3,13 @@ consistent matches counted from the ranking's votes, only those with enough veri
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from demo_index import BuiltIndex
 
-from viewfinder.service.search.preverify import PreverifyOptions, passes_vote
+from viewfinder.service.search.preverify import PreverifyOptions, passes_vote, unsure
 from viewfinder.service.search.query import IndexView, Query, SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.visual_index import VisualIndex
@@ -30,6 +32,14 @@ def test_the_rule_is_a_threshold_on_consistent_votes() -> None:
     )
     with pytest.raises(ValueError):
         PreverifyOptions(min_votes=-1)
+    with pytest.raises(ValueError):
+        PreverifyOptions(fallback=-1)
+
+
+def test_the_ranking_is_unsure_when_no_candidate_reaches_the_inlier_bar() -> None:
+    assert unsure(np.array([0, 11, 3]), 12)
+    assert unsure(np.zeros(0, np.int64), 12)
+    assert not unsure(np.array([0, 12, 3]), 12)
 
 
 def _codes(angle_bin: np.ndarray, scale_bin: np.ndarray, options: WeakGeometryOptions):
@@ -80,3 +90,33 @@ def test_the_vote_verifies_only_candidates_with_enough_consistent_matches(
             by_pk = dict(zip(listed.tolist(), counts.tolist(), strict=True))
             assert all(by_pk[pk] < VOTES for pk in query.skipped)
             assert all(by_pk[pk] >= VOTES for pk in query.found)
+
+
+def test_an_unsure_ranking_verifies_the_candidates_the_vote_skipped(
+    built_index: BuiltIndex,
+) -> None:
+    """A vote no candidate passes verifies nothing; with the fallback, the skipped
+    candidates are verified after all, and the right image is found verified."""
+    collection = built_index.collection
+    with VisualIndex.open(built_index.path) as index:
+        count = index.store.count_images()
+        strict = PreverifyOptions(candidates=count, head=0, min_votes=10**6, fallback=0)
+        for demo_query in collection.queries[:2]:
+            photo = demo_query.path.read_bytes()
+            features = index.extract(photo)
+            with index.store.read() as reader:
+                snapshot = index._snapshot_for(reader)
+                view = IndexView(reader, snapshot, index.require_tree(), index.weighting)
+                without = Query.for_features(
+                    view, features, SearchOptions(scoring=WGC, preverify=strict)
+                )
+                lost = without.run()
+                fallback = replace(strict, fallback=count)
+                query = Query.for_features(
+                    view, features, SearchOptions(scoring=WGC, preverify=fallback)
+                )
+                found = query.run()
+            assert not without.found and not any(h.verified for h in lost.hits)
+            assert len(without.skipped) == count
+            assert found.hits[0].image_id == demo_query.image_id and found.hits[0].verified
+            assert not query.skipped and len(query.found) == count

@@ -119,3 +119,22 @@ def test_the_affine_fallback_verifies_what_a_folded_homography_loses() -> None:
             found, truth = result.query_from_db @ centre, SIMILARITY @ centre
             assert np.linalg.norm(found[:2] / found[2] - truth[:2]) < 10.0
     assert with_fallback >= without + 10 and seeded >= without + 10
+
+
+def test_a_weak_homography_gives_way_to_the_pose_bins_affine_map() -> None:
+    """10 % true matches: MAGSAC often settles on a plausible homography that keeps only a
+    few of them. Seeded with the fullest pose bin, the affine map fitted there keeps most
+    of them, and the verification keeps whichever model has more inliers: never fewer than
+    the homography alone."""
+    weak = recovered = 0
+    for seed in range(40):
+        scene = make_scene(SIMILARITY, seed, num=200, outlier_fraction=0.9)
+        true = int(scene.is_inlier.sum())
+        args = (scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
+        plain = verify_ransac(*args, RansacOptions(affine_fallback=False))
+        seeded = verify_ransac(*args, fallback_seed=pose_peak(*args))
+        assert seeded.num_inliers >= plain.num_inliers
+        if plain.query_from_db is not None and plain.num_inliers < 0.5 * true:
+            weak += 1
+            recovered += seeded.num_inliers >= 0.8 * true
+    assert weak >= 5 and recovered == weak
