@@ -37,7 +37,6 @@ SAMPLE_PHOTOS = (
     "coins",
     "immunohistochemistry",
     "hubble_deep_field",
-    "motorcycle_left",
     "page",
     "brick",
     "grass",

@@ -67,10 +67,6 @@ _E_WGC = replace(_E, weak_geometry=True)
 _SQRT = replace(_E_WGC, database_burstiness="sqrt")
 
 
-#: Descriptor matches with Lowe's ratio at 0.85, the default before 0.9.
-_RATIO_085 = VerificationOptions(descriptor_matching=DescriptorMatchingOptions(ratio=0.85))
-
-
 def _vote(candidates: int, head: int, min_votes: int, fallback: int = 0) -> PreverifyOptions:
     return PreverifyOptions(candidates, head, min_votes, fallback)
 
@@ -161,21 +157,20 @@ VARIANTS = {
     ),
     "vote": Variant(
         "WGC + database-side burstiness, 0.03 × tf-idf; of 500 candidates the first 100 and "
-        "those with 6 consistent votes verified; Lowe's ratio 0.85",
+        "those with 6 consistent votes verified",
         ScoringOptions(),
         preverify=_vote(500, 100, 6),
-        verification=_RATIO_085,
-    ),
-    "vote+fallback": Variant(
-        "the same, and when none verifies, the others of the first 1 000 verified",
-        ScoringOptions(),
-        preverify=SearchOptions().preverify,
-        verification=_RATIO_085,
     ),
     "default": Variant(
-        "the same with Lowe's ratio 0.9 for the descriptor matches (the default)",
+        "the same, and when none verifies, the others of the first 1 000 verified (the default)",
         ScoringOptions(),
         preverify=SearchOptions().preverify,
+    ),
+    "default+ratio90": Variant(
+        "the default with Lowe's ratio 0.9 for the descriptor matches (instead of 0.85)",
+        ScoringOptions(),
+        preverify=SearchOptions().preverify,
+        verification=VerificationOptions(descriptor_matching=DescriptorMatchingOptions(ratio=0.9)),
     ),
     "he+intra+tfidf+expand": Variant(
         "the ranking before inter-image burstiness + query expansion", _BEFORE, True

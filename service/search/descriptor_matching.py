@@ -35,7 +35,7 @@ class DescriptorMatchingOptions:
     # Level of the vocabulary tree whose subtrees are the cells; 0 matches across all.
     cell_level: int = 2
     # Lowe's ratio: nearest / second-nearest distance must be below this; 1.
-    ratio: float = 0.9
+    ratio: float = 0.85
     # Cells each query feature is searched in: its own plus the nearest others (1 = own only).
     query_cells: int = 2
 

@@ -1,9 +1,10 @@
 """The query pipeline, one object per query: features → words → bag-of-words ranking →
-metadata filter → shortlist → tentative matches → spatial verification → (query expansion)
-→ re-ranked hits.
+metadata filter → shortlist → (the vote before verification) → tentative matches → spatial
+verification → (the fallback of an unsure ranking) → (query expansion) → re-ranked hits.
 
 A `Query` holds everything one query reads and has computed, and its methods are the
-stages: `rank`, `shortlist`, `verify`, `expand` and `hits`; `run` runs them in order.
+stages: `rank`, `shortlist`, `preverify`, `verify`, `fallback`, `expand` and `hits`; `run`
+runs them in order.
 It reads one consistent state of the index, an `IndexView`: one read transaction
 (`IndexReader`) and the matching in-memory `IndexSnapshot`, with the vocabulary tree and
 the weighting; `VisualIndex.search` supplies it. `Query.for_features` starts from an
