@@ -166,6 +166,11 @@ VARIANTS = {
         ScoringOptions(),
         preverify=SearchOptions().preverify,
     ),
+    "default+fallback500": Variant(
+        "the default with the fallback over the first 500 (instead of 1 000)",
+        ScoringOptions(),
+        preverify=_vote(500, 100, 6, 500),
+    ),
     "default+ratio90": Variant(
         "the default with Lowe's ratio 0.9 for the descriptor matches (instead of 0.85)",
         ScoringOptions(),
