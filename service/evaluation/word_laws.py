@@ -1,7 +1,8 @@
 """Word-frequency laws of synthetic indexes (`viewfinder bench ranking`): rank-frequency
 curves measured on real indexes, kept as knots of `log p` against `log rank` and stretched
-in rank to any vocabulary size, or Zipf's law; and samplers drawing word ids from them.
-The frequency rank of each word id is a random permutation. Pure: arrays in, arrays out.
+in rank to any vocabulary size, or Zipf's law (`law_by_rank`); and the sampler drawing word
+ids from them (`word_sampler`), each word id's frequency rank a random permutation
+(`word_probabilities`). Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -110,11 +111,6 @@ def law_by_rank(law: WordLaw | str, num_words: int, zipf: float = 1.0) -> np.nda
     return p / p.sum()
 
 
-def measured_law(num_words: int) -> np.ndarray:
-    """`law_by_rank` of `MEASURED_WORD_LAW`."""
-    return law_by_rank(WordLaw.MEASURED, num_words)
-
-
 def word_sampler(probability: np.ndarray, rng: np.random.Generator):
     """A function drawing `(n,) int32` word ids with the `(num_words,)` `probability` of
     each word id."""
@@ -132,15 +128,3 @@ def word_probabilities(p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     out = np.empty(p.size)
     out[rng.permutation(p.size)] = p / p.sum()
     return out
-
-
-def law_sampler(p: np.ndarray, rng: np.random.Generator):
-    """A function drawing `(n,) int32` word ids with probabilities `p` by frequency rank
-    (`word_probabilities`)."""
-    return word_sampler(word_probabilities(p, rng), rng)
-
-
-def zipf_sampler(num_words: int, exponent: float, rng: np.random.Generator):
-    """A function drawing `(n,) int32` word ids with Zipf-distributed frequencies; the
-    frequency rank of each word id is a random permutation."""
-    return law_sampler(1.0 / np.arange(1, num_words + 1, dtype=np.float64) ** exponent, rng)

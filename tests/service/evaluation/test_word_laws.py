@@ -11,13 +11,14 @@ from viewfinder.service.evaluation.word_laws import (
     REAL_PHOTO_NUM_WORDS,
     WordLaw,
     law_by_rank,
-    measured_law,
-    zipf_sampler,
+    word_probabilities,
+    word_sampler,
 )
 
 
-def test_zipf_sampler_is_heavy_tailed():
-    draw = zipf_sampler(1000, 1.0, np.random.default_rng(0))
+def test_zipf_words_are_heavy_tailed():
+    rng = np.random.default_rng(0)
+    draw = word_sampler(word_probabilities(law_by_rank("zipf", 1000, 1.0), rng), rng)
     words = draw(20000)
     assert words.min() >= 0 and words.max() < 1000
     counts = np.sort(np.bincount(words, minlength=1000))[::-1]
@@ -25,7 +26,7 @@ def test_zipf_sampler_is_heavy_tailed():
 
 
 def test_the_measured_law_is_flat_at_the_head_and_cut_off_at_the_tail():
-    p = measured_law(MEASURED_NUM_WORDS)
+    p = law_by_rank("measured", MEASURED_NUM_WORDS)
     assert p.sum() == pytest.approx(1.0) and np.all(np.diff(p) <= 0)
     assert 0.45 < np.log(p[9] / p[9999]) / np.log(1000) < 0.6  # local exponent ≈ 0.5 to rank 10^4
     assert p[:50_000].sum() > 0.9
@@ -38,7 +39,7 @@ def test_the_real_photo_law_is_flatter_than_the_synthetic_one():
     assert WordLaw("zipf").num_words == MEASURED_NUM_WORDS
     # Stretched to the same vocabulary, the real photos' words are far less concentrated,
     # so a query of the same length reads far fewer postings (∝ Σ p²).
-    synthetic = measured_law(REAL_PHOTO_NUM_WORDS)
+    synthetic = law_by_rank("measured", REAL_PHOTO_NUM_WORDS)
     assert real[0] < synthetic[0] / 10
     assert 0.45 < real[:50_000].sum() < 0.6
     assert (real**2).sum() < (synthetic**2).sum() / 4
