@@ -21,7 +21,7 @@ import numpy as np
 
 from viewfinder.service.evaluation.benchmark import load_benchmark
 from viewfinder.service.evaluation.evaluate import query_features
-from viewfinder.service.search.query import IndexView, Query, SearchOptions
+from viewfinder.service.search.query import Query, SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
 
@@ -39,10 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         images = index.store.count_images()
         counts = []
         for name in sorted(features)[:: args.every]:
-            with index.store.read() as reader:
-                view = IndexView(
-                    reader, index._snapshot_for(reader), index.require_tree(), index.weighting
-                )
+            with index.view() as view:
                 query = Query.for_features(view, features[name][0], SearchOptions())
                 counts.append(query.rank().num_postings)
     p50 = float(np.median(counts))

@@ -31,8 +31,9 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -334,6 +335,14 @@ class VisualIndex:
         features = self.extract(data)
         return self.search_features(features, options, roi, (time.perf_counter() - start) * 1e3)
 
+    @contextmanager
+    def view(self) -> Iterator[IndexView]:
+        """One consistent state of the index for a `Query` to read: a read transaction and
+        the in-memory snapshot of the state it sees, with the tree and the weighting."""
+        tree = self.require_tree()
+        with self.store.read() as reader:
+            yield IndexView(reader, self._snapshot_for(reader), tree, self.weighting)
+
     def search_features(
         self,
         features: Features,
@@ -342,9 +351,7 @@ class VisualIndex:
         extract_ms: float = 0.0,
     ) -> SearchResult:
         """Search with features extracted by `extract` (or with the same settings)."""
-        tree = self.require_tree()
-        with self.store.read() as reader:
-            view = IndexView(reader, self._snapshot_for(reader), tree, self.weighting)
+        with self.view() as view:
             query = Query.for_features(view, features, options, roi, extract_ms, self._verifier)
             return query.run()
 
@@ -354,10 +361,8 @@ class VisualIndex:
         """Search with the indexed image `image_id`, from its stored words, signatures,
         keypoints and codes (no image bytes: see `viewfinder.service.search.query_terms`);
         the image itself is left out when `exclude_self`. None when it is not indexed."""
-        tree = self.require_tree()
         max_side = self.feature_options.decode.max_side
-        with self.store.read() as reader:
-            view = IndexView(reader, self._snapshot_for(reader), tree, self.weighting)
+        with self.view() as view:
             query = Query.for_indexed_image(
                 view, image_id, max_side, options, exclude_self, self._verifier
             )

@@ -10,7 +10,7 @@ import pytest
 from demo_index import BuiltIndex
 
 from viewfinder.service.search.preverify import PreverifyOptions, passes_vote, unsure
-from viewfinder.service.search.query import IndexView, Query, SearchOptions
+from viewfinder.service.search.query import Query, SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.service.search.weak_geometry import GeometricVotes, WeakGeometryOptions
@@ -74,9 +74,7 @@ def test_the_vote_verifies_only_candidates_with_enough_consistent_matches(
             plain = index.search(
                 photo, SearchOptions(scoring=WGC, preverify=PreverifyOptions(candidates=0))
             )
-            with index.store.read() as reader:
-                snapshot = index._snapshot_for(reader)
-                view = IndexView(reader, snapshot, index.require_tree(), index.weighting)
+            with index.view() as view:
                 query = Query.for_features(view, index.extract(photo), options)
                 voted = query.run()
                 ranking = query.rank()
@@ -104,9 +102,7 @@ def test_an_unsure_ranking_verifies_the_candidates_the_vote_skipped(
         for demo_query in collection.queries[:2]:
             photo = demo_query.path.read_bytes()
             features = index.extract(photo)
-            with index.store.read() as reader:
-                snapshot = index._snapshot_for(reader)
-                view = IndexView(reader, snapshot, index.require_tree(), index.weighting)
+            with index.view() as view:
                 without = Query.for_features(
                     view, features, SearchOptions(scoring=WGC, preverify=strict)
                 )
