@@ -324,6 +324,22 @@ class IndexReads:
         with self._connection() as conn:
             return inverted_file.read_postings(conn, words)
 
+    def iter_posting_rows(
+        self,
+        words_per_pass: int = 50_000,
+        after_segment: int | None = None,
+        bytes_per_pass: int | None = None,
+    ) -> Iterator[list]:
+        """Every posting row (of the segments after `after_segment` alone, when given), in
+        primary-key order, by ranges of word ids, over one connection
+        (`inverted_file.iter_posting_rows`)."""
+        if after_segment is not None:
+            after_segment = _sql_integer(after_segment, MAX_INTEGER_COLUMN)
+        with self._connection() as conn:
+            yield from inverted_file.iter_posting_rows(
+                conn, words_per_pass, after_segment, bytes_per_pass
+            )
+
     def num_segments(self) -> int:
         with self._connection() as conn:
             return inverted_file.num_segments(conn)

@@ -185,30 +185,33 @@ def _occurrence_blobs(values: np.ndarray | None, dtype: str, occ: list[int]) -> 
 def read_postings(conn: Connection, words: np.ndarray) -> Postings:
     """Postings of `words` (distinct ids); `word_index` refers to positions in `words`.
 
+    Rows come in primary-key order, by ascending word id then ascending segment (whatever
+    the order of `words`), and a row's postings by ascending image pk, so that the arrays,
+    and the floating-point sums taken over them, are the same on every backend and plan.
     The blobs of all rows are joined once per column and viewed with `frombuffer` (the
     arrays are read-only); the signatures are None when any row read has none, and the
     geometry codes when any has none or no signatures."""
     position = {int(w): i for i, w in enumerate(words)}
     rows: list = []
     raw = sqlite_connection(conn)
-    for chunk in in_chunks(words):
+    # Sorted, so that the chunks come one after the other in word order; an id past the
+    # column's 32 bits (an error on PostgreSQL) has no row.
+    ids = np.sort(np.asarray(words, np.int64))
+    for chunk in in_chunks(ids[(ids >= -(2**31)) & (ids < 2**31)]):
         if raw is not None:
-            # The DB-API cursor avoids SQLAlchemy's per-row overhead on the hot path.
+            # The DB-API cursor avoids SQLAlchemy's per-row overhead on the hot path. The
+            # ORDER BY is the primary key's index order, which SQLite searches: no sort.
             marks = ",".join("?" * len(chunk))
             rows += raw.execute(
                 "SELECT word_id, image_pks, tfs, signatures, geometry FROM postings "
-                f"WHERE word_id IN ({marks})",
+                f"WHERE word_id IN ({marks}) ORDER BY word_id, segment_id",
                 chunk,
             ).fetchall()
         else:
             rows += conn.execute(
-                select(
-                    postings.c.word_id,
-                    postings.c.image_pks,
-                    postings.c.tfs,
-                    postings.c.signatures,
-                    postings.c.geometry,
-                ).where(postings.c.word_id.in_(chunk))
+                select(*_ROW_COLUMNS)
+                .where(postings.c.word_id.in_(chunk))
+                .order_by(postings.c.word_id, postings.c.segment_id)
             ).all()
     if not rows:
         return Postings.empty()
@@ -224,6 +227,62 @@ def read_postings(conn: Connection, words: np.ndarray) -> Postings:
         if all(r[4] is not None for r in rows):
             geometry = np.frombuffer(b"".join(r[4] for r in rows), "<u2")
     return Postings(word_index, pks, tfs, signatures, geometry)
+
+
+#: The columns of a posting row as `read_postings` and `posting_rows` return them.
+_ROW_COLUMNS = (
+    postings.c.word_id,
+    postings.c.image_pks,
+    postings.c.tfs,
+    postings.c.signatures,
+    postings.c.geometry,
+)
+
+
+def posting_rows(
+    conn: Connection, lo: int, hi: int, after_segment: int | None = None
+) -> list[tuple[int, bytes, bytes, bytes | None, bytes | None]]:
+    """The rows `(word_id, image_pks, tfs, signatures, geometry)` of the words
+    `lo ≤ word_id < hi`, of the segments after `after_segment` alone when it is given, in
+    primary-key order (ascending word id, then segment id): the order of `read_postings`."""
+    raw = sqlite_connection(conn)
+    if raw is not None:
+        # SQLite walks the primary key's index for the range and the order, and tests
+        # the segment on its entries before reading a row.
+        segment = "" if after_segment is None else " AND segment_id > ?"
+        return raw.execute(
+            "SELECT word_id, image_pks, tfs, signatures, geometry FROM postings "
+            f"WHERE word_id >= ? AND word_id < ?{segment} ORDER BY word_id, segment_id",
+            (lo, hi) if after_segment is None else (lo, hi, after_segment),
+        ).fetchall()
+    query = select(*_ROW_COLUMNS).where(postings.c.word_id >= lo, postings.c.word_id < hi)
+    if after_segment is not None:
+        query = query.where(postings.c.segment_id > after_segment)
+    return [
+        tuple(r)
+        for r in conn.execute(query.order_by(postings.c.word_id, postings.c.segment_id)).all()
+    ]
+
+
+def iter_posting_rows(
+    conn: Connection,
+    words_per_pass: int,
+    after_segment: int | None = None,
+    bytes_per_pass: int | None = None,
+) -> Iterator[list]:
+    """`posting_rows` of every word, as the non-empty lists of consecutive ranges of at
+    most `words_per_pass` word ids, ascending; with `bytes_per_pass`, each range is sized
+    from the bytes of blobs the previous one held to hold about that many."""
+    top = conn.execute(select(func.max(postings.c.word_id))).scalar_one()
+    lo, span = 0, words_per_pass
+    while top is not None and lo <= top:
+        rows = posting_rows(conn, lo, lo + span, after_segment)
+        lo += span
+        if rows:
+            yield rows
+        if bytes_per_pass:
+            size = sum(len(r[1]) + len(r[2]) + len(r[3] or b"") + len(r[4] or b"") for r in rows)
+            span = max(1, min(words_per_pass, span * bytes_per_pass // max(size, 1)))
 
 
 def document_frequencies(
