@@ -100,6 +100,33 @@ class _SharedObject(WorkerPlugin):
         self._install(self._key, None)
 
 
+def connect(address: str, num_local_workers: int, stack: ExitStack) -> Client:
+    """A client of the scheduler at `address`, or of a new `LocalCluster` of
+    `num_local_workers` one-thread worker processes (when `address` is empty), both closed
+    with `stack`. See `parse_cluster`."""
+    if not num_local_workers:
+        return stack.enter_context(Client(address))
+    # The nannies of a local cluster live in this process and put their `pre-spawn-environ`
+    # into its environment: thread counts set there would reach the OpenMP runtime this
+    # process loads afterwards for the vocabulary's k-means, whose larger nodes depend on it.
+    # The tasks hold their own threads to one (`prepare_worker`, `one_thread`), as in the
+    # process pool.
+    with dask.config.set(
+        {f"distributed.nanny.pre-spawn-environ.{name}": None for name in THREAD_VARIABLES}
+    ):
+        cluster = stack.enter_context(
+            LocalCluster(
+                n_workers=num_local_workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+            )
+        )
+    client = stack.enter_context(Client(cluster))
+    client.wait_for_workers(num_local_workers)
+    return client
+
+
 class ClusterWorkers:
     """The build's worker pool on a Dask cluster (see the module docstring), connected on
     first use and kept for all the build's passes.
@@ -134,27 +161,7 @@ class ClusterWorkers:
     def _start(self) -> Client:
         if self._client is not None:
             return self._client
-        if self.num_local_workers:
-            # The nannies of a local cluster live in this process and put their
-            # `pre-spawn-environ` into its environment: thread counts set there would reach the
-            # OpenMP runtime this process loads afterwards for the vocabulary's k-means, whose
-            # larger nodes depend on it. The tasks hold their own threads to one
-            # (`prepare_worker`, `one_thread`), as in the process pool.
-            with dask.config.set(
-                {f"distributed.nanny.pre-spawn-environ.{name}": None for name in THREAD_VARIABLES}
-            ):
-                cluster = self._stack.enter_context(
-                    LocalCluster(
-                        n_workers=self.num_local_workers,
-                        threads_per_worker=1,
-                        processes=True,
-                        dashboard_address=None,
-                    )
-                )
-            client = self._stack.enter_context(Client(cluster))
-            client.wait_for_workers(self.num_local_workers)
-        else:
-            client = self._stack.enter_context(Client(self.address))
+        client = connect(self.address, self.num_local_workers, self._stack)
         self._client = client
         self._register(_RunOnEachWorker(self._prepare_worker))
         self._in_flight = max(

@@ -208,6 +208,28 @@ def open_engine(location: str | Path, create: bool = True) -> Engine:
     return engine
 
 
+def ensure_database(location: str) -> bool:
+    """Create the PostgreSQL database that `location` (a `postgresql://` URL) names when
+    the server has none of that name, connecting to the server's `postgres` database;
+    whether one was created. Nothing for other locations."""
+    url = make_url(database_url(location))
+    if url.get_backend_name() != "postgresql" or not url.database:
+        return False
+    admin = create_engine(url.set(database="postgres"), isolation_level="AUTOCOMMIT")
+    try:
+        with admin.connect() as conn:
+            exists = conn.execute(
+                text("SELECT 1 FROM pg_database WHERE datname = :name"), {"name": url.database}
+            ).first()
+            if exists is not None:
+                return False
+            quoted = conn.dialect.identifier_preparer.quote(url.database)
+            conn.execute(text(f"CREATE DATABASE {quoted}"))
+            return True
+    finally:
+        admin.dispose()
+
+
 def _create_tables(engine: Engine) -> None:
     """Create the tables that are missing, in one transaction that excludes any other
     process creating them (SQLite's write lock; on PostgreSQL, whose DDL is transactional,

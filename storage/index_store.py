@@ -216,6 +216,11 @@ class IndexStore(IndexReads):
         self.engine.dispose()
 
     @property
+    def backend(self) -> str:
+        """The database's dialect name: `sqlite` or `postgresql`."""
+        return str(self.engine.dialect.name)
+
+    @property
     def display_url(self) -> str:
         """The URL with any password masked, for messages and logs."""
         return masked_url(self.url)
@@ -438,7 +443,7 @@ class IndexStore(IndexReads):
     def freeze_weighting(
         self,
         num_words: int,
-        make_idf: Callable[[np.ndarray, int], np.ndarray],
+        make_idf: Callable[[np.ndarray, int], np.ndarray] | tuple[np.ndarray, int],
         image_norms: Callable[[np.ndarray, np.ndarray], tuple[float, float]],
     ) -> StoredWeighting:
         """Freeze a new weighting and renormalise every live image with it, in one transaction.
@@ -446,6 +451,8 @@ class IndexStore(IndexReads):
         `make_idf(df (num_words,) int64, num_images) → (num_words,) idf` and
         `image_norms(words (N,) int32, idf) → (l1, l2)` are the weighting's mathematics;
         the store gives them the document frequencies and words as of this transaction.
+        `make_idf` may instead be a whole sharded collection's `(idf, num_images)`
+        (`maintenance.freeze_weighting`).
         """
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)

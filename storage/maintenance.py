@@ -25,16 +25,22 @@ def freeze_weighting(
     conn: Connection,
     generation: int,
     num_words: int,
-    make_idf: Callable[[np.ndarray, int], np.ndarray],
+    make_idf: Callable[[np.ndarray, int], np.ndarray] | tuple[np.ndarray, int],
     image_norms: Callable[[np.ndarray, np.ndarray], tuple[float, float]],
 ) -> StoredWeighting:
     """Store a new weighting, frozen at write `generation`, and renormalise every live image
     with it: the idf is `make_idf(df (num_words,) int64, num_images)`, each image's norms
     `image_norms(words (N,) int32, idf (num_words,) float32) → (l1, l2)`, given the document
-    frequencies and words as of this transaction."""
+    frequencies and words as of this transaction. `make_idf` may instead be a larger
+    collection's `(idf (num_words,), num_images)`, counted over every shard of a sharded
+    index this one is part of: it is then stored as it is."""
     reader = IndexReader(conn)
-    num_images = live_count(conn)
-    word_idf = np.asarray(make_idf(reader.all_document_frequencies(num_words), num_images), "<f4")
+    if isinstance(make_idf, tuple):
+        word_idf, num_images = np.asarray(make_idf[0], "<f4"), int(make_idf[1])
+    else:
+        num_images = live_count(conn)
+        df = reader.all_document_frequencies(num_words)
+        word_idf = np.asarray(make_idf(df, num_images), "<f4")
     rows = [
         {"b_pk": int(pk), "b_l1": l1, "b_l2": l2}
         for pk, words in reader.iter_image_words()

@@ -31,8 +31,8 @@ from viewfinder.service.api.schemas import Health
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.api.uploads import MULTIPART_OVERHEAD, UploadLimitMiddleware
 from viewfinder.service.api.web_security import SecurityHeadersMiddleware, page_headers
+from viewfinder.service.search.index_location import AnyIndex, ShardServing
 from viewfinder.service.search.query import single_threaded_blas
-from viewfinder.service.search.visual_index import VisualIndex
 
 
 def input_limits(settings: Settings) -> DecodeOptions:
@@ -56,7 +56,7 @@ def web_page() -> str:
     )
 
 
-def create_app(settings: Settings, index: VisualIndex | None = None) -> FastAPI:
+def create_app(settings: Settings, index: AnyIndex | None = None) -> FastAPI:
     """Build the application for `settings`; `index` (an already open index) is for embedding."""
 
     @asynccontextmanager
@@ -67,6 +67,9 @@ def create_app(settings: Settings, index: VisualIndex | None = None) -> FastAPI:
             settings.index_recheck_seconds,
             settings.build_command,
             index,
+            ShardServing(
+                settings.cluster, settings.shard_deadline_seconds, settings.partial_results
+            ),
         )
         gate.check()
         app.state.gate = gate
@@ -135,7 +138,8 @@ def create_app(settings: Settings, index: VisualIndex | None = None) -> FastAPI:
         """200 once the index is open, holds a vocabulary and answers a read; 503 with the
         reason until then (an index built meanwhile is picked up within seconds)."""
         readiness: Readiness = request.app.state.gate.readiness()
-        return JSONResponse(readiness.model_dump(), status_code=200 if readiness.ready else 503)
+        body = readiness.model_dump(exclude={"shards"} if readiness.shards is None else None)
+        return JSONResponse(body, status_code=200 if readiness.ready else 503)
 
     return app
 

@@ -38,6 +38,7 @@ from viewfinder.indexer.decode import ImageDecodeError, ImageTooLargeError
 from viewfinder.service.api.asgi import HttpMiddleware
 from viewfinder.service.api.route_table import request_path, route_table
 from viewfinder.service.api.schemas import ErrorBody
+from viewfinder.service.search.sharded_view import ShardUnavailable
 from viewfinder.storage.catalogue import is_storable_image_id
 from viewfinder.storage.database import FaultKind, StorageFault, storage_fault
 
@@ -205,6 +206,10 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ImageDecodeError)
     async def _undecodable(_: Request, exc: ImageDecodeError) -> JSONResponse:
         return error_response(422, "invalid_image", image_error_message(exc))
+
+    @app.exception_handler(ShardUnavailable)
+    async def _shard(_: Request, exc: ShardUnavailable) -> JSONResponse:
+        return error_response(503, "shard_unavailable", str(exc), {"Retry-After": "5"})
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:

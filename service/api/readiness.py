@@ -26,9 +26,11 @@ from sqlalchemy.exc import ProgrammingError
 
 from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.service.api.errors import ApiError
-from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.service.search.index_location import AnyIndex, ShardServing, open_index
+from viewfinder.service.search.sharded_index import ShardedIndex
 from viewfinder.storage.database import database_url, masked_url, sqlite_file
 from viewfinder.storage.index_store import IndexStoreError
+from viewfinder.storage.shard_layout import ShardLayoutError
 
 logger = logging.getLogger("viewfinder.service")
 
@@ -40,6 +42,11 @@ class Readiness(BaseModel):
         description="Whether the index is open, holds a vocabulary and can be read."
     )
     reason: str | None = Field(None, description="Why not, and what to do (null when ready).")
+    shards: dict[str, bool] | None = Field(
+        None,
+        description="A sharded index: whether each shard answers, by name. It is ready "
+        "while every shard answers, or, with partial results allowed, while one does.",
+    )
 
 
 @dataclass(frozen=True)
@@ -83,8 +90,8 @@ def _absent_database(exc: IndexStoreError) -> bool:
 
 
 def try_open(
-    location: str, limits: DecodeOptions = DecodeOptions()
-) -> tuple[VisualIndex | None, IndexStatus]:
+    location: str, limits: DecodeOptions = DecodeOptions(), serving: ShardServing = ShardServing()
+) -> tuple[AnyIndex | None, IndexStatus]:
     """Open the index at `location` for searching, if it can be searched: an open index
     holding a vocabulary and a ready status, or None and why not."""
     path = _sqlite_path(location)
@@ -93,7 +100,9 @@ def try_open(
     if path is not None and path.stat().st_size == 0:
         return None, IndexStatus(False, f"the index file {location} is empty", absent=True)
     try:
-        index = VisualIndex.open(location, limits, require_vocabulary=False)
+        index = open_index(location, limits, require_vocabulary=False, serving=serving)
+    except ShardLayoutError as exc:
+        return None, IndexStatus(False, str(exc), absent=False)
     except IndexStoreError as exc:
         if path is None and _absent_database(exc):
             return None, IndexStatus(
@@ -113,6 +122,16 @@ def try_open(
     return index, IndexStatus(True, None, absent=False)
 
 
+def _sharded_readiness(index: ShardedIndex) -> Readiness:
+    health = index.shard_health()
+    down = [name for name, up in health.items() if not up]
+    ready = not down or (index.partial_results and len(down) < len(health))
+    reason = f"shards not answering: {', '.join(down)}" if down else None
+    if down:
+        logger.warning("the index at %s: %s", masked_url(index.layout.path), reason)
+    return Readiness(ready=ready, reason=reason, shards=health)
+
+
 class IndexGate:
     """Holds the server's index: open when it can be searched, re-tried until then.
 
@@ -125,12 +144,14 @@ class IndexGate:
         limits: DecodeOptions = DecodeOptions(),
         recheck_seconds: float = 2.0,
         build_command: str = "",
-        index: VisualIndex | None = None,
+        index: AnyIndex | None = None,
+        serving: ShardServing = ShardServing(),
     ) -> None:
         """`index`, an already open index (for embedding), is used as it is and not closed;
         otherwise the index at `location` is opened by `check` and later attempts."""
         self.location = location
         self.limits = limits
+        self.serving = serving
         self.recheck_seconds = recheck_seconds
         self.build_command = build_command or default_build_command(location)
         self._owned = index is None
@@ -172,7 +193,7 @@ class IndexGate:
                 False, "no index is configured (--index or VIEWFINDER_INDEX)", absent=False
             )
             return self._status
-        index, status = try_open(self.location, self.limits)
+        index, status = try_open(self.location, self.limits, self.serving)
         self._next_attempt = time.monotonic() + self.recheck_seconds
         changed = status != self._status
         if index is not None:
@@ -195,7 +216,7 @@ class IndexGate:
             finally:
                 self._attempt_lock.release()
 
-    def index(self) -> VisualIndex:
+    def index(self) -> AnyIndex:
         """The open index; raises `IndexNotReadyError` while it cannot be searched."""
         self._maybe_attempt()
         index = self._index
@@ -209,6 +230,8 @@ class IndexGate:
         index = self._index
         if index is None:
             return Readiness(ready=False, reason=self.reason())
+        if isinstance(index, ShardedIndex):
+            return _sharded_readiness(index)
         try:
             index.ping()
         except Exception as exc:  # noqa: BLE001 — any failure to read the index means not ready

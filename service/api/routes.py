@@ -46,6 +46,7 @@ from viewfinder.service.api.schemas import (
 from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.api.uploads import ReceivedImage, media_type, receive_image
+from viewfinder.service.search.index_location import AnyIndex
 from viewfinder.service.search.metadata_filter import (
     MAX_FILTER_TERMS,
     FilterError,
@@ -54,7 +55,7 @@ from viewfinder.service.search.metadata_filter import (
 )
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
-from viewfinder.service.search.visual_index import NoFeaturesError, VisualIndex
+from viewfinder.service.search.visual_index import NoFeaturesError
 from viewfinder.storage.catalogue import (
     ImageRecord,
     MetadataError,
@@ -68,7 +69,7 @@ router = APIRouter(prefix="/v1", responses=ErrorBodyResponses)
 _S = SearchOptions()
 
 
-def _index(request: Request) -> VisualIndex:
+def _index(request: Request) -> AnyIndex:
     """The open index; `IndexNotReadyError` (a 503) while it cannot be searched yet."""
     return request.app.state.gate.index()
 

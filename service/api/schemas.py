@@ -121,6 +121,14 @@ class SearchResponse(BaseModel):
     results: list[SearchHit]
     timing_ms: dict[str, float] = Field(description="Time spent per stage, ms.")
     query: QueryInfo
+    partial: bool = Field(
+        False,
+        description="True when some shard of a sharded index did not answer in time: the "
+        "results are the other shards' (named in missing_shards).",
+    )
+    missing_shards: list[str] = Field(
+        default_factory=list, description="The shards that did not answer (when partial)."
+    )
 
 
 def search_response(result: SearchResult, thumbnail_url: Callable[[str], str]) -> SearchResponse:
@@ -143,6 +151,8 @@ def search_response(result: SearchResult, thumbnail_url: Callable[[str], str]) -
         for h in result.hits
     ]
     return SearchResponse(
+        partial=bool(result.missing_shards),
+        missing_shards=list(result.missing_shards),
         results=hits,
         timing_ms={k: round(v, 3) for k, v in result.timing_ms.items()},
         query=QueryInfo(

@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from viewfinder.indexer.decode import DecodeOptions
@@ -31,6 +31,15 @@ class Settings(BaseSettings):
     # carry a password), as are the API keys. Until it exists and holds a vocabulary the
     # server is up but not ready (see `viewfinder.service.api.readiness`).
     index: str = Field("", repr=False)
+    # The Dask cluster whose actors serve a sharded index's shards (`index` a layout
+    # file): `local:N` starts N worker processes here, `tcp://host:8786` uses a running
+    # scheduler; empty: the shards are opened in the server's own process.
+    cluster: str = ""
+    # Seconds a shard has to answer one call of a search or a write.
+    shard_deadline_seconds: float = Field(30.0, gt=0)
+    # Whether a search that some shard did not answer returns the others' hits, marked
+    # `"partial": true` (otherwise it answers 503 `shard_unavailable`).
+    partial_results: bool = True
     # Least time between two attempts to open an index that is not ready yet, seconds.
     index_recheck_seconds: float = Field(2.0, gt=0)
     # The command quoted to build the index while it is not ready (default
@@ -70,6 +79,15 @@ class Settings(BaseSettings):
     log_level: str = "info"
     # Access log format: "json" writes one JSON line per request to stderr; "" none.
     access_log: Literal["", "json"] = ""
+
+    @model_validator(mode="after")
+    def _one_coordinator(self) -> Settings:
+        if self.cluster.startswith("local:") and self.workers > 1:
+            raise ValueError(
+                f"{ENV_PREFIX}CLUSTER={self.cluster} starts its own shard workers: "
+                "serve it with one worker process (--workers 1)"
+            )
+        return self
 
     @field_validator("api_keys")
     @classmethod

@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "Measure retrieval quality and speed on benchmarks (see the README for the metrics).",
     ),
     "bench": ("evaluate", "Speed benchmarks."),
+    "shards": ("shards", "Create and inspect sharded indexes."),
     "serve": (
         "serve",
         "Serve the HTTP API and the web page on an index built with `viewfinder build`.",

@@ -11,7 +11,7 @@ import typer
 
 from viewfinder.service.cli.options import IndexOption, reported_errors
 from viewfinder.service.cli.query import failure_reason
-from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.service.search.index_location import open_index
 from viewfinder.storage.catalogue import (
     ImageRecord,
     MetadataError,
@@ -63,7 +63,7 @@ def add(
             )
     failures = 0
     with reported_errors():
-        with VisualIndex.open(index) as visual_index:
+        with open_index(index) as visual_index:
             for path, new_id in zip(files, ids, strict=True):
                 try:
                     outcome = visual_index.add(
@@ -95,7 +95,7 @@ def delete(
     reported; the exit status is then 1."""
     missing = 0
     with reported_errors():
-        with VisualIndex.open(index) as visual_index:
+        with open_index(index) as visual_index:
             for image_id in image_ids:
                 if visual_index.delete(image_id):
                     typer.echo(f"deleted {image_id}")
@@ -131,7 +131,7 @@ def export(
 
     Images come in the order they were added."""
     with reported_errors():
-        with VisualIndex.open(index, require_vocabulary=False) as visual_index:
+        with open_index(index, require_vocabulary=False) as visual_index:
             to_stdout = str(out) == "-"
             stream = (
                 typer.get_text_stream("stdout") if to_stdout else out.open("w", encoding="utf-8")

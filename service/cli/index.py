@@ -20,9 +20,11 @@ from viewfinder.indexer.vocabulary import KMeansEngine, VocabularyOptions
 from viewfinder.service.cli.build_failures import load_failed, update_failed
 from viewfinder.service.cli.display import describe_index, describe_stats, megabytes, plural
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
-from viewfinder.service.search.visual_index import PrepareSummary, VisualIndex
+from viewfinder.service.search.index_location import create_index, open_index
+from viewfinder.service.search.visual_index import PrepareSummary
 from viewfinder.storage.database import database_url, sqlite_file
 from viewfinder.storage.index_store import IndexStore, IndexStoreError
+from viewfinder.storage.shard_layout import is_layout
 
 app = typer.Typer()
 
@@ -140,7 +142,9 @@ def describe_prepare(summary: PrepareSummary) -> str:
 
 def new_sqlite_file(index: str) -> Path | None:
     """The file of the SQLite index `index` when there is none yet (None when it exists or
-    `index` is a database server's URL)."""
+    `index` is a database server's URL or a shard layout)."""
+    if is_layout(index):
+        return None
     try:
         path = sqlite_file(database_url(index))
     except Exception:  # noqa: BLE001 — an unusable location: the command reports it
@@ -224,7 +228,7 @@ def build(
         files = find_images(images_dir)
         if not files and new_sqlite_file(index) is not None:
             fail(f"no images under {images_dir}: nothing to index")
-        with removed_if_left_empty(index), VisualIndex.create(index) as visual_index:
+        with removed_if_left_empty(index), create_index(index) as visual_index:
             before = load_failed(visual_index.store)
             held = (
                 set() if retry_failed else {image_id for image_id, _ in files if image_id in before}
@@ -290,7 +294,7 @@ def train(
         files = find_images(images_dir)
         if not files:
             fail(f"no images under {images_dir}")
-        with removed_if_left_empty(index), VisualIndex.create(index) as visual_index:
+        with removed_if_left_empty(index), create_index(index) as visual_index:
             if visual_index.tree is not None:
                 fail("the index already has a vocabulary")
             tree = train_index(visual_index, files, options, progress=not quiet)
@@ -307,7 +311,7 @@ def prepare(index: str = IndexOption) -> None:
     Run it after many online adds or deletes: until then, scores use the weighting of the
     last prepare."""
     with reported_errors():
-        with VisualIndex.open(index, upgrade=True) as visual_index:
+        with open_index(index, upgrade=True) as visual_index:
             summary = visual_index.prepare()
             description = visual_index.store.describe()
     typer.echo(describe_prepare(summary))
@@ -330,7 +334,7 @@ def stats(
     The figures are those of the HTTP API's `GET /v1/stats`, and `build_failures`: the
     images builds could not index (listed by --failed)."""
     with reported_errors():
-        with VisualIndex.open(index, require_vocabulary=False) as visual_index:
+        with open_index(index, require_vocabulary=False) as visual_index:
             figures = visual_index.stats()
             failures = load_failed(visual_index.store)
     if failed:

@@ -11,7 +11,12 @@ import typer
 
 from viewfinder.storage.database import FaultKind, storage_fault
 
-IndexOption = typer.Option(..., "--index", "-i", help="Index file (SQLite) or SQLAlchemy URL.")
+IndexOption = typer.Option(
+    ...,
+    "--index",
+    "-i",
+    help="Index file (SQLite), SQLAlchemy URL, or a sharded index's layout file (.toml).",
+)
 QuietOption = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 #: Expected failures of a command: printed as one line, exit status 2, no traceback.

@@ -22,11 +22,11 @@ from tqdm import tqdm
 from viewfinder.indexer.image_files import find_images
 from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
+from viewfinder.service.search.index_location import AnyIndex, open_index
 from viewfinder.service.search.query import MatchingMode, SearchOptions, SearchResult
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
 from viewfinder.service.search.scoring import Norm, RankingMode
 from viewfinder.service.search.verification import VerifyMode
-from viewfinder.service.search.visual_index import VisualIndex
 
 app = typer.Typer()
 
@@ -129,7 +129,7 @@ def _lines(result: SearchResult, name: str, output: OutputFormat, width: int) ->
 
 
 def run_batch(
-    visual_index: VisualIndex,
+    visual_index: AnyIndex,
     inputs: list[QueryInput],
     options: SearchOptions,
     roi: Roi | None,
@@ -218,7 +218,7 @@ def query(
         if not paths:
             fail("no query photos: name some, or a folder, or --list FILE")
         inputs = expand_inputs(paths)
-        with VisualIndex.open(index) as visual_index:
+        with open_index(index) as visual_index:
             failures = run_batch(
                 visual_index,
                 inputs,

@@ -18,6 +18,7 @@ from viewfinder.service.cli.options import fail, reported_errors
 from viewfinder.service.evaluation.demo_collection import make_demo_collection
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.database import masked_url
+from viewfinder.storage.shard_layout import is_layout, read_layout
 
 app = typer.Typer()
 
@@ -50,6 +51,12 @@ def check_index(settings: Settings) -> None:
     database, no vocabulary), since the server then waits for a build (`/readyz`)."""
     if not settings.index:
         fail("no index given (--index or VIEWFINDER_INDEX)")
+    if settings.cluster:  # the shards open on the cluster's workers, once the server starts
+        if not is_layout(settings.index):
+            fail(f"--cluster serves a sharded index: {settings.index} is not a layout (.toml)")
+        with reported_errors():
+            read_layout(settings.index)
+        return
     index, status = try_open(settings.index)
     if index is not None:
         index.close()
@@ -108,7 +115,17 @@ def run_server(settings: Settings) -> None:
 @app.command()
 def serve(
     index: str | None = typer.Option(
-        None, "--index", "-i", help="Index file (SQLite) or SQLAlchemy URL (env VIEWFINDER_INDEX)."
+        None,
+        "--index",
+        "-i",
+        help="Index file (SQLite), SQLAlchemy URL or sharded index layout (.toml) "
+        "(env VIEWFINDER_INDEX).",
+    ),
+    cluster: str | None = typer.Option(
+        None,
+        "--cluster",
+        help="Serve a sharded index's shards on Dask actors: local:N starts N shard "
+        "workers here, tcp://host:8786 uses a running scheduler (env VIEWFINDER_CLUSTER).",
     ),
     host: str | None = typer.Option(
         None, help=f"Interface to listen on (default {_D['host'].default})."
@@ -123,7 +140,7 @@ def serve(
     /readyz and on searches until a build gives it one. Other settings (API keys, upload
     limits…) come from VIEWFINDER_* variables."""
     settings = settings_from_flags(
-        index=index, host=host, port=port, workers=workers, log_level=log_level
+        index=index, cluster=cluster, host=host, port=port, workers=workers, log_level=log_level
     )
     check_index(settings)
     run_server(settings)

@@ -34,10 +34,10 @@ from viewfinder.service.evaluation.metrics import (
     summarise_homographies,
 )
 from viewfinder.service.evaluation.pr_plot import PrCurve, plot_curves
+from viewfinder.service.search.index_location import AnyIndex, create_index
 from viewfinder.service.search.query import OPTIONAL_STAGES, STAGES, SearchOptions
 from viewfinder.service.search.scoring import Norm
 from viewfinder.service.search.verification import VerifyMode
-from viewfinder.service.search.visual_index import VisualIndex
 
 #: Length of the rankings of `viewfinder bench scale` and of `eval --ranking-length`'s
 #: earlier default; `eval` now ranks the whole collection and also reports its metrics
@@ -123,7 +123,7 @@ def query_features(
 
 def run_queries(
     benchmarks: list[Benchmark],
-    index: VisualIndex,
+    index: AnyIndex,
     features: dict[str, tuple[Features, float]],
     options: SearchOptions,
     progress: bool,
@@ -245,7 +245,7 @@ def evaluate(
     if len(set(names)) != len(names) or len({b.folder_name for b in benchmarks}) != len(names):
         raise ValueError("benchmarks must have distinct names and folders")
     workdir.mkdir(parents=True, exist_ok=True)
-    with VisualIndex.create(
+    with create_index(
         index_location if index_location is not None else workdir / "index.sqlite"
     ) as index:
         return _evaluate(
@@ -255,7 +255,7 @@ def evaluate(
 
 def _evaluate(
     benchmarks: list[Benchmark],
-    index: VisualIndex,
+    index: AnyIndex,
     workdir: Path,
     options: EvaluationOptions,
     rankings_path: Path | None,
@@ -290,7 +290,7 @@ def _evaluate(
         "bytes_per_image": (size / max(store.count_images(), 1)) if size else None,
         "built_now": build_summary.indexed,
         "failed": build_summary.failed,
-        "backend": store.engine.dialect.name,
+        "backend": store.backend,
         "build_seconds": round(build_summary.seconds, 1),
         "query_seconds": round(query_seconds, 1),
     }

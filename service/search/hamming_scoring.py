@@ -98,6 +98,78 @@ class HammingScores:
         return out
 
 
+@dataclass(frozen=True)
+class Population:
+    """What inter-image burstiness counts over the images searched: the live `images` and,
+    for each of the query's `(F,)` features, the live images it votes in `voted_in` `(F,)
+    int64`. Counts of disjoint parts of a collection (shards) add up to the collection's."""
+
+    images: int
+    voted_in: np.ndarray
+
+    def __add__(self, other: Population) -> Population:
+        return Population(self.images + other.images, self.voted_in + other.voted_in)
+
+
+class HammingPass:
+    """The Hamming votes of one query over its postings, before they become scores: its
+    `population` (what inter-image burstiness counts) is known once every vote is, and
+    `scores` may take the population of a larger collection that these postings are part
+    of, so that a shard scores exactly as one index holding every shard's images would."""
+
+    def __init__(
+        self,
+        query: QueryVector,
+        features: QueryFeatures,
+        postings: PostingArrays,
+        weighting: WeightingOptions,
+        options: ScoringOptions = ScoringOptions(),
+    ) -> None:
+        self.postings = postings
+        self.num_features = int(np.size(features.positions))
+        self.voter: _HammingVoter | None = None
+        if not np.any(np.asarray(features.positions) >= 0) or not np.size(postings.tfs):
+            return
+        voter = _HammingVoter(query, features, postings, weighting, options)
+        pairs = voter.passing_pairs()
+        if options.database_burstiness is not DatabaseBurstiness.NONE:
+            pairs = voter.damped_on_database_side(list(pairs))
+        for occurrence, distance, level, factor in pairs:
+            voter.add_votes(occurrence, distance, level, factor)
+        self.voter = voter
+
+    def population(self, alive: np.ndarray) -> Population:
+        """The live images of `alive` `(num_pks,) bool` and the live images each query
+        feature votes in."""
+        images = int(np.count_nonzero(alive))
+        voter = self.voter
+        if voter is None or not voter.pending:
+            return Population(images, np.zeros(self.num_features, np.int64))
+        return Population(images, voter.voted_in(alive))
+
+    def scores(self, images: ImageWeights, population: Population | None = None) -> HammingScores:
+        """`(num_pks,) float64` scores, zero for dead images, with the votes binned by
+        geometry (see `HammingScores`); inter-image burstiness counts `population`
+        (default: these postings' own, `population(images.alive)`)."""
+        size = images.alive.size
+        voter = self.voter
+        if voter is None:
+            return HammingScores(np.zeros(size))
+        if population is None:
+            population = self.population(images.alive)
+        posting_weight = voter.posting_weight
+        if voter.pending and not voter.weak_geometry:
+            posting_weight = posting_weight + voter.inter_image_votes(population)
+        scores = np.bincount(self.postings.image_pks, posting_weight, minlength=size)[:size]
+        normalised = np.divide(
+            scores, images.norms, out=np.zeros(size), where=(images.norms > 0) & images.alive
+        )
+        if not (voter.pending and voter.weak_geometry):
+            return HammingScores(normalised)
+        norms = np.where(images.alive, images.norms, 0.0)
+        return HammingScores(normalised, voter.consistent_votes(images.alive, population), norms)
+
+
 def hamming_scores(
     query: QueryVector,
     features: QueryFeatures,
@@ -109,7 +181,8 @@ def hamming_scores(
     """Hamming-embedding scores of every image plus `options.tfidf_weight` times their
     tf-idf cosine (see the module docstring), in one pass over the postings, which must
     carry signatures; `images.norms` are L2 norms. Returns `(num_pks,) float64`, zero for
-    dead images, with the votes binned by geometry (see `HammingScores`).
+    dead images, with the votes binned by geometry (see `HammingScores`). The same as
+    `HammingPass(…).scores(images)`.
 
     Cost: one XOR and popcount per (query feature, database occurrence) pair of a word,
     and otherwise work in `P`, in the pairs that pass the Hamming test and in the runs of
@@ -121,26 +194,7 @@ def hamming_scores(
     contiguous, and burstiness is a run-length sum, not a sort. The votes and the tf-idf
     share accumulate per posting; one `bincount` turns them into the images' scores.
     """
-    size = images.alive.size
-    if not np.any(np.asarray(features.positions) >= 0) or not np.size(postings.tfs):
-        return HammingScores(np.zeros(size))
-    voter = _HammingVoter(query, features, postings, weighting, options)
-    pairs = voter.passing_pairs()
-    if options.database_burstiness is not DatabaseBurstiness.NONE:
-        pairs = voter.damped_on_database_side(list(pairs))
-    for occurrence, distance, level, factor in pairs:
-        voter.add_votes(occurrence, distance, level, factor)
-    posting_weight = voter.posting_weight
-    if voter.pending and not voter.weak_geometry:
-        posting_weight = posting_weight + voter.inter_image_votes(images.alive)
-    scores = np.bincount(postings.image_pks, posting_weight, minlength=size)[:size]
-    normalised = np.divide(
-        scores, images.norms, out=np.zeros(size), where=(images.norms > 0) & images.alive
-    )
-    if not (voter.pending and voter.weak_geometry):
-        return HammingScores(normalised)
-    norms = np.where(images.alive, images.norms, 0.0)
-    return HammingScores(normalised, voter.consistent_votes(images.alive), norms)
+    return HammingPass(query, features, postings, weighting, options).scores(images)
 
 
 class _HammingVoter:
@@ -340,15 +394,12 @@ class _HammingVoter:
         live[live] = alive[pks[live]]
         return pks, live
 
-    def _inter_image_scale(
-        self, feature: np.ndarray, counted: np.ndarray, alive: np.ndarray
-    ) -> np.ndarray:
+    def _inter_image_scale(self, feature: np.ndarray, population: Population) -> np.ndarray:
         """Inter-image burstiness: the factor `(V,)` that turns one of an entry's two idf
-        factors into its query feature's own, `log(N / n)`, `n` the live images the feature
-        votes in, counted from the entries marked in `counted` (one per image)."""
-        images = max(int(np.count_nonzero(alive)), 1)
-        voted_in = np.bincount(feature[counted], minlength=self.feature_words.size)
-        feature_idf = np.log(images / np.maximum(voted_in, 1))
+        factors into its query feature's own, `log(N / n)`, `N` the live images of
+        `population` and `n` those the feature votes in."""
+        images = max(population.images, 1)
+        feature_idf = np.log(images / np.maximum(population.voted_in, 1))
         word_idf = self.query.idf[self.feature_words[feature]]
         return np.divide(
             np.maximum(feature_idf[feature], 0.0),
@@ -356,6 +407,16 @@ class _HammingVoter:
             out=np.zeros(feature.size),
             where=word_idf > 0,
         )
+
+    def voted_in(self, alive: np.ndarray) -> np.ndarray:
+        """`(F,) int64`: the live images each query feature votes in, from the pending
+        votes (one entry per (feature, posting) counted, and a posting is one image)."""
+        pending = list(zip(*self.pending, strict=True))
+        posting, feature = np.concatenate(pending[0]), np.concatenate(pending[2])
+        _, counted = self._live(posting, alive)
+        if self.weak_geometry:
+            counted &= np.concatenate(pending[4])
+        return np.bincount(feature[counted], minlength=self.feature_words.size).astype(np.int64)
 
     def _keep_pairs(
         self, occurrence: np.ndarray, vote: np.ndarray, level: int, per_run: np.ndarray
@@ -371,16 +432,16 @@ class _HammingVoter:
             vote = vote / np.repeat(np.sqrt(counts), counts)
         self.pending.append((posting, vote, feature, occurrence, first))
 
-    def consistent_votes(self, alive: np.ndarray) -> GeometricVotes:
+    def consistent_votes(self, alive: np.ndarray, population: Population) -> GeometricVotes:
         """The kept pairs as votes with their geometry codes, votes of dead images and of
-        pks past `alive` left out, inter-image burstiness applied as in
+        pks past `alive` left out, inter-image burstiness over `population` applied as in
         `inter_image_votes`."""
         posting, vote, feature, occurrence, first = (
             np.concatenate(parts) for parts in zip(*self.pending, strict=True)
         )
         pks, live = self._live(posting, alive)
         if self.options.inter_burstiness:
-            vote = vote * self._inter_image_scale(feature, live & first, alive)
+            vote = vote * self._inter_image_scale(feature, population)
         return GeometricVotes(
             pks[live],
             vote[live],
@@ -389,13 +450,12 @@ class _HammingVoter:
             self.options.geometry,
         )
 
-    def inter_image_votes(self, alive: np.ndarray) -> np.ndarray:
+    def inter_image_votes(self, population: Population) -> np.ndarray:
         """The pending votes per posting `(P,) float64` with inter-image burstiness: one of
-        a vote's two idf factors becomes the query feature's own, `log(N / n)`, `n` the
-        live images the feature votes in."""
+        a vote's two idf factors becomes the query feature's own, `log(N / n)`, counted
+        over `population`."""
         posting, vote, feature = (
             np.concatenate(parts) for parts in zip(*self.pending, strict=True)
         )
-        _, live = self._live(posting, alive)
-        scale = self._inter_image_scale(feature, live, alive)
+        scale = self._inter_image_scale(feature, population)
         return np.bincount(posting, vote * scale, minlength=self.posting_weight.size)

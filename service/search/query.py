@@ -5,9 +5,11 @@ verification → (the fallback of an unsure ranking) → (query expansion) → r
 A `Query` holds everything one query reads and has computed, and its methods are the
 stages: `rank`, `shortlist`, `preverify`, `verify`, `fallback`, `expand` and `hits`; `run`
 runs them in order.
-It reads one consistent state of the index, an `IndexView`: one read transaction
-(`IndexReader`) and the matching in-memory `IndexSnapshot`, with the vocabulary tree and
-the weighting; `VisualIndex.search` supplies it. `Query.for_features` starts from an
+It reads one consistent state of the images it searches through a `SearchView`
+(`viewfinder.service.search.index_view`): an `IndexView` of one index (one read
+transaction and the matching in-memory snapshot, with the vocabulary tree and the
+weighting), which `VisualIndex.search` supplies, or a sharded index's view, whose stages
+fan out to the shards. `Query.for_features` starts from an
 upload's features, `Query.for_indexed_image` from what the index stores of an image
 already in it (see `viewfinder.service.search.query_terms`).
 """
@@ -25,27 +27,15 @@ import numpy as np
 from viewfinder.indexer.features import Features
 from viewfinder.indexer.keypoint_geometry import geometry_codes
 from viewfinder.indexer.thread_limits import SharedOneThread
-from viewfinder.indexer.vocabulary import VocabularyTree
-from viewfinder.indexer.weighting import WeightingOptions
-from viewfinder.service.search.candidates import (
-    Candidate,
-    VerifyPlan,
-    candidate_matches,
-    verify_candidates,
-)
+from viewfinder.service.search.candidates import VerifyPlan
 from viewfinder.service.search.expansion import ExpansionOptions, expansion_hits, features_in_view
+from viewfinder.service.search.index_view import SearchView
 from viewfinder.service.search.metadata_filter import MetadataFilter
 from viewfinder.service.search.preverify import PreverifyOptions, passes_vote, unsure
-from viewfinder.service.search.query_terms import (
-    IndexedFeatures,
-    QueryTerms,
-    features_terms,
-    indexed_image_terms,
-)
-from viewfinder.service.search.ranking import RankingQuery, rank
+from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms, features_terms
+from viewfinder.service.search.ranking import RankingQuery
 from viewfinder.service.search.region import Roi
 from viewfinder.service.search.scoring import Ranking, ScoringOptions
-from viewfinder.service.search.snapshot import IndexSnapshot
 from viewfinder.service.search.verification import (
     Verification,
     VerificationOptions,
@@ -53,7 +43,6 @@ from viewfinder.service.search.verification import (
     project_outline,
 )
 from viewfinder.storage.catalogue import ImageRecord
-from viewfinder.storage.index_store import IndexReader
 
 #: The stages of a query's `SearchResult.timing_ms`, in order (ms): extraction (`load` for
 #: an indexed image), quantisation, ranking, the vote before verification and query
@@ -135,6 +124,8 @@ class SearchResult:
     num_query_features: int
     query_width: int  # px, EXIF orientation applied
     query_height: int
+    # The shards of a sharded index that did not answer: the hits are the others' (partial).
+    missing_shards: tuple[str, ...] = ()
 
 
 def order_candidates(
@@ -160,17 +151,6 @@ single_threaded_blas = SharedOneThread("blas")
 
 
 @dataclass(frozen=True)
-class IndexView:
-    """One consistent state of an index as a query reads it: a read transaction, the
-    scoring `snapshot` of the state it sees, the vocabulary `tree` and the `weighting`."""
-
-    reader: IndexReader
-    snapshot: IndexSnapshot
-    tree: VocabularyTree
-    weighting: WeightingOptions
-
-
-@dataclass(frozen=True)
 class Shortlist:
     """Candidates in bag-of-words order: internal pks `(K,) int64` and their bag-of-words
     scores `(K,) float64`."""
@@ -186,7 +166,7 @@ class Shortlist:
 
 
 class Query:
-    """One query against one `IndexView`: its quantised `terms`, its `options`, and what
+    """One query against one `SearchView`: its quantised `terms`, its `options`, and what
     its stages have read and found so far (image records, verifications, timings).
 
     `executor`, when given, verifies candidates in parallel; images of pk in `exclude` are
@@ -195,7 +175,7 @@ class Query:
 
     def __init__(
         self,
-        view: IndexView,
+        view: SearchView,
         terms: QueryTerms,
         options: SearchOptions,
         executor: Executor | None = None,
@@ -228,7 +208,7 @@ class Query:
     @classmethod
     def for_features(
         cls,
-        view: IndexView,
+        view: SearchView,
         features: Features,
         options: SearchOptions,
         roi: Roi | None = None,
@@ -262,7 +242,7 @@ class Query:
     @classmethod
     def for_indexed_image(
         cls,
-        view: IndexView,
+        view: SearchView,
         image_id: str,
         max_side: int,
         options: SearchOptions,
@@ -274,10 +254,10 @@ class Query:
         image itself is left out of the hits when `exclude_self`. None when it is not
         indexed."""
         t = time.perf_counter()
-        record = view.reader.get_image(image_id)
+        record = view.image(image_id)
         if record is None:
             return None
-        terms = indexed_image_terms(view.reader, record.pk, record, max_side)
+        terms = view.image_terms(record, max_side)
         if terms is None:
             return None
         exclude = frozenset({record.pk}) if exclude_self else frozenset()
@@ -292,10 +272,7 @@ class Query:
         query = self.ranking_query
         if extra:
             query = replace(query, indexed=(*query.indexed, *extra))
-        view = self.view
-        return rank(
-            view.reader, view.snapshot, query, self.pool, view.weighting, self.options.scoring
-        )
+        return self.view.rank(query, self.pool, self.options.scoring)
 
     def shortlist(self, ranking: Ranking) -> Shortlist:
         """The best shortlist-length candidates of `ranking` that pass the metadata filter
@@ -315,7 +292,7 @@ class Query:
         """Read the records of the live images among `pks` not read yet, in one query."""
         unread = [int(pk) for pk in pks if int(pk) not in self.records]
         if unread:
-            self.records.update(self.view.reader.images_by_pk(unread, live_only=True))
+            self.records.update(self.view.records(unread))
 
     def _eligible(self, pk: int) -> bool:
         if pk in self.exclude:
@@ -348,17 +325,9 @@ class Query:
         if not candidates:
             return
         by_codes = options.matching is MatchingMode.DESCRIPTORS
-        view = self.view
-        matches = candidate_matches(
-            view.reader, view.tree, self.terms, candidates, by_codes, options.verification
-        )
-        to_verify = [
-            Candidate(pk, *matches[pk], (self.records[pk].width, self.records[pk].height))
-            for pk in candidates
-            if pk in matches
-        ]
+        sized = [(pk, (self.records[pk].width, self.records[pk].height)) for pk in candidates]
         plan = VerifyPlan(options.verify, options.verification, options.top_k)
-        self.found.update(verify_candidates(to_verify, plan, self.terms, self.executor))
+        self.found.update(self.view.verify(self.terms, sized, by_codes, plan, self.executor))
 
     def fallback(self, candidates: Shortlist) -> np.ndarray:
         """The candidates to verify when verification left the ranking unsure
@@ -405,7 +374,7 @@ class Query:
     def _expansion_features(self, pks: list[int]) -> tuple[IndexedFeatures, ...]:
         """The features of the verified hits `pks` that their transforms (query_from_db) map
         inside the part of the query searched."""
-        stored = self.view.reader.keypoints(pks)
+        stored = self.view.keypoints(pks)
         out = []
         for pk in pks:
             transform = self.found[pk].query_from_db

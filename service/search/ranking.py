@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from viewfinder.indexer.weighting import WeightingOptions
-from viewfinder.service.search.hamming_scoring import QueryFeatures, hamming_scores
+from viewfinder.service.search.hamming_scoring import HammingPass, Population, QueryFeatures
 from viewfinder.service.search.query_terms import IndexedFeatures, signatures_in_postings
 from viewfinder.service.search.scoring import (
     ImageWeights,
@@ -56,16 +56,50 @@ class RankingQuery:
         return np.concatenate([words, *(f.kept_words for f in self.indexed)])
 
 
-def rank(
+class PendingRanking:
+    """A ranking whose postings are read and whose votes are cast: `population` is what
+    inter-image burstiness counts over its images, and `finish` gives the ranking, under
+    that population or a larger collection's that these images are part of (a shard's,
+    summed over every shard, scores as one index holding them all)."""
+
+    def __init__(
+        self,
+        images: ImageWeights,
+        num_postings: int,
+        votes: HammingPass | None = None,
+        scores: np.ndarray | None = None,
+    ) -> None:
+        self.images = images
+        self.num_postings = num_postings
+        self.votes = votes
+        self.scores = scores  # tf-idf scores, when the ranking has no Hamming votes
+
+    def population(self) -> Population:
+        if self.votes is None:
+            return Population(int(np.count_nonzero(self.images.alive)), np.zeros(0, np.int64))
+        return self.votes.population(self.images.alive)
+
+    def finish(self, shortlist: int, population: Population | None = None) -> Ranking:
+        """The `shortlist` best images, inter-image burstiness counted over `population`
+        (default: this ranking's own)."""
+        if self.votes is None:
+            if self.scores is None:
+                return Ranking.empty(self.num_postings)
+            return top_candidates(self.scores, shortlist, self.num_postings)
+        scored = self.votes.scores(self.images, population)
+        top = top_candidates(scored.top(shortlist), shortlist, self.num_postings)
+        return replace(top, votes=scored.votes)
+
+
+def start_ranking(
     reader: IndexReader,
     snapshot: IndexSnapshot,
     query: RankingQuery,
-    shortlist: int,
     weighting: WeightingOptions,
     options: ScoringOptions = ScoringOptions(),
-) -> Ranking:
-    """The `shortlist` best images for `query`, through `reader`, whose scoring state is
-    `snapshot`; see the module docstring for the scoring chosen."""
+) -> PendingRanking:
+    """Read the postings of `query` through `reader`, whose scoring state is `snapshot`,
+    and cast its votes; see the module docstring for the scoring chosen."""
     norm = Norm(options.norm)
     words = query.all_words()
     vector = within_budget(
@@ -73,10 +107,11 @@ def rank(
         snapshot.num_images,
         options.max_postings,
     )
-    if not vector.words.size:
-        return Ranking.empty()
-    postings = reader.read_postings(vector.words)
     images = ImageWeights(snapshot.norms(norm is Norm.L1), snapshot.alive)
+    if not vector.words.size:
+        return PendingRanking(images, 0)
+    postings = reader.read_postings(vector.words)
+    num_postings = int(postings.image_pks.size)
     signatures = None
     if options.hamming and norm is Norm.L2 and postings.signatures is not None:
         signatures = _ranking_values(postings, vector, query, "signatures")
@@ -87,11 +122,59 @@ def rank(
             geometry = _ranking_values(postings, vector, query, "geometry")
         positions = feature_word_positions(vector, words)
         features = QueryFeatures(positions, signatures, geometry)
-        scored = hamming_scores(vector, features, postings, images, weighting, options)
-        top = top_candidates(scored.top(shortlist), shortlist, int(postings.image_pks.size))
-        return replace(top, votes=scored.votes)
+        votes = HammingPass(vector, features, postings, weighting, options)
+        return PendingRanking(images, num_postings, votes)
     scores = score_postings(vector, postings, images, weighting, norm)
-    return top_candidates(scores, shortlist, int(postings.image_pks.size))
+    return PendingRanking(images, num_postings, scores=scores)
+
+
+def rank(
+    reader: IndexReader,
+    snapshot: IndexSnapshot,
+    query: RankingQuery,
+    shortlist: int,
+    weighting: WeightingOptions,
+    options: ScoringOptions = ScoringOptions(),
+) -> Ranking:
+    """The `shortlist` best images for `query`, through `reader`, whose scoring state is
+    `snapshot`; see the module docstring for the scoring chosen."""
+    return start_ranking(reader, snapshot, query, weighting, options).finish(shortlist)
+
+
+def explicit_query(
+    reader: IndexReader, snapshot: IndexSnapshot, features: IndexedFeatures
+) -> RankingQuery:
+    """The kept features of an indexed image as a query of their own: their words, and
+    the signatures and geometry codes read from the image's postings (the geometry carried
+    into the query's frame as `rank` carries it), so that ranking with it elsewhere (on
+    another shard, which lacks those postings) counts the same votes. Words the frozen
+    weighting leaves out (idf 0) get zeros: no ranking weighs them."""
+    words = np.asarray(features.words, np.int64)
+    keep = np.asarray(features.keep, np.int64)
+    weighted = np.unique(words[snapshot.idf[words] > 0]) if words.size else words
+    if not weighted.size:  # nothing of it is weighed: its values are never read
+        return RankingQuery(
+            words[keep].astype(np.int32),
+            np.zeros(keep.size, np.uint64),
+            (),
+            np.zeros(keep.size, np.uint16),
+        )
+    postings = reader.read_postings(weighted)
+    position = np.minimum(np.searchsorted(weighted, words), weighted.size - 1)
+    positions = np.where(weighted[position] == words, position, -1)
+    signatures = signatures_in_postings(postings, features.pk, positions)
+    geometry = signatures_in_postings(postings, features.pk, positions, "geometry")
+    if geometry is not None:
+        geometry = geometry[keep]
+        if features.query_from_db is not None and features.points is not None:
+            points = np.asarray(features.points)[keep]
+            geometry = codes_in_query(geometry, points, features.query_from_db)
+    return RankingQuery(
+        words[keep].astype(np.int32),
+        None if signatures is None else signatures[keep],
+        (),
+        geometry,
+    )
 
 
 def _ranking_values(

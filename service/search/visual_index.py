@@ -28,6 +28,7 @@ serialised within the process by a lock, and across processes by the database.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 import time
@@ -43,10 +44,11 @@ import numpy as np
 from viewfinder.indexer.build import BuildOptions, BuildSummary, build_index
 from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.features import FeatureOptions, Features, extract_features
-from viewfinder.indexer.indexing import IndexSettings, prepare_entry
+from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, prepare_entry
 from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
-from viewfinder.service.search.query import IndexView, Query, SearchOptions, SearchResult
+from viewfinder.service.search.index_view import IndexView
+from viewfinder.service.search.query import Query, SearchOptions, SearchResult
 from viewfinder.service.search.region import Roi
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
 from viewfinder.storage.catalogue import ImageRecord, NewImage
@@ -82,6 +84,27 @@ class PrepareSummary:
     bytes_before: int | None  # index size on disk (SQLite), before and after
     bytes_after: int | None
     seconds: float
+
+
+def checked_entry(
+    image_id: str,
+    data: bytes,
+    tree: VocabularyTree,
+    indexing: IndexingOptions,
+    metadata: dict[str, Any] | None = None,
+    source_path: str | None = None,
+) -> NewImage:
+    """Decode, extract and quantise one image for an index of `tree` and `indexing` (no
+    write). Raises `ImageDecodeError` for bad bytes and `NoFeaturesError` for an image
+    without features."""
+    entry = prepare_entry(
+        image_id, data, tree, indexing, source_path=source_path, metadata=metadata
+    )
+    if len(entry.words) == 0:
+        raise NoFeaturesError(
+            "the image has no local features (too flat or too small) and could never be found"
+        )
+    return entry
 
 
 def entry_norms(
@@ -128,9 +151,11 @@ class VisualIndex:
         self._snapshot: IndexSnapshot | None = None
         self._snapshot_lock = threading.Lock()
         self._write_lock = threading.Lock()
+        self._vocabulary_digest: str | None = None
         artifact = store.load_vocabulary()
         if artifact is not None:
             self._tree = VocabularyTree.from_bytes(artifact.data)
+            self._vocabulary_digest = hashlib.sha256(artifact.data).hexdigest()
             self._settings = IndexSettings.from_meta(
                 {key: store.get_meta(key) for key in IndexSettings.KEYS}
             ).with_limits(limits)
@@ -142,13 +167,14 @@ class VisualIndex:
         limits: DecodeOptions = DecodeOptions(),
         require_vocabulary: bool = True,
         upgrade: bool = False,
+        verify_threads: int = 0,
     ) -> VisualIndex:
         """Open an existing index (writing nothing to it, unless `upgrade` and its schema
         is older than this program's). Raises `IndexStoreError` when there is none, or when
         it has no vocabulary and `require_vocabulary`."""
         store = IndexStore(location, create=False, upgrade=upgrade)
         try:
-            index = cls(store, limits)
+            index = cls(store, limits, verify_threads)
         except Exception:
             store.close()
             raise
@@ -158,9 +184,11 @@ class VisualIndex:
         return index
 
     @classmethod
-    def create(cls, location: str | Path, limits: DecodeOptions = DecodeOptions()) -> VisualIndex:
+    def create(
+        cls, location: str | Path, limits: DecodeOptions = DecodeOptions(), verify_threads: int = 0
+    ) -> VisualIndex:
         """Open the index at `location`, creating an empty one when there is none."""
-        return cls(IndexStore(location, create=True), limits)
+        return cls(IndexStore(location, create=True), limits, verify_threads)
 
     def close(self) -> None:
         if self._verifier is not None:
@@ -177,6 +205,17 @@ class VisualIndex:
     @property
     def tree(self) -> VocabularyTree | None:
         return self._tree
+
+    @property
+    def verify_executor(self) -> ThreadPoolExecutor | None:
+        """The threads that verify this index's candidates (None: the calling thread)."""
+        return self._verifier
+
+    @property
+    def vocabulary_digest(self) -> str | None:
+        """The SHA-256 of the stored vocabulary (None without one): two indexes share a
+        vocabulary when their digests are equal."""
+        return self._vocabulary_digest
 
     def require_tree(self) -> VocabularyTree:
         if self._tree is None:
@@ -200,13 +239,15 @@ class VisualIndex:
 
     def set_vocabulary(self, tree: VocabularyTree, settings: IndexSettings) -> None:
         """Store the vocabulary and the settings every image will be indexed with."""
+        data = tree.to_bytes()
         with self._write_lock:
             self.store.save_vocabulary(
                 VocabularyArtifact(
-                    tree.to_bytes(), VOCABULARY_FORMAT_VERSION, tree.num_words, asdict(tree.options)
+                    data, VOCABULARY_FORMAT_VERSION, tree.num_words, asdict(tree.options)
                 ),
                 settings.to_meta(),
             )
+            self._vocabulary_digest = hashlib.sha256(data).hexdigest()
             self._tree = tree
             self._settings = settings.with_limits(self._limits)
             self._snapshot = None
@@ -225,19 +266,9 @@ class VisualIndex:
     ) -> NewImage:
         """Decode, extract and quantise one image (no write). Raises `ImageDecodeError` for
         bad bytes and `NoFeaturesError` for an image without features."""
-        entry = prepare_entry(
-            image_id,
-            data,
-            self.require_tree(),
-            self._settings.indexing,
-            source_path=source_path,
-            metadata=metadata,
+        return checked_entry(
+            image_id, data, self.require_tree(), self._settings.indexing, metadata, source_path
         )
-        if len(entry.words) == 0:
-            raise NoFeaturesError(
-                "the image has no local features (too flat or too small) and could never be found"
-            )
-        return entry
 
     def add(
         self,
@@ -288,15 +319,22 @@ class VisualIndex:
             any(self.store.count_changes_since(stored.generation)) or self.store.num_segments() > 1
         )
 
-    def prepare(self) -> PrepareSummary:
+    def prepare(self, shared: tuple[np.ndarray, int] | None = None) -> PrepareSummary:
         """Freeze the weighting over the live images (idf, stop list), renormalise every
-        image with it, merge posting segments and purge deleted images."""
+        image with it, merge posting segments and purge deleted images. `shared` is a
+        larger collection's weighting instead, `(idf (num_words,) float32, num_images)`,
+        frozen as it is (a shard of a sharded index: see `collection_counts`)."""
         start = time.perf_counter()
         num_words = self.require_tree().num_words
         weighting = self.weighting
         before = self.store.size_bytes()
         with self._write_lock:
-            stored = freeze_weighting(self.store, num_words, weighting)
+            if shared is None:
+                stored = freeze_weighting(self.store, num_words, weighting)
+            else:
+                stored = self.store.freeze_weighting(
+                    num_words, shared, lambda w, i: image_norms(w, i, weighting)
+                )
             self.store.compact()
         return PrepareSummary(
             stored.num_images,
@@ -305,6 +343,14 @@ class VisualIndex:
             self.store.size_bytes(),
             time.perf_counter() - start,
         )
+
+    def collection_counts(self) -> tuple[np.ndarray, int]:
+        """The document frequency of every word `(num_words,) int64` over the live images,
+        and their number: what a weighting is frozen from, summed over the shards of a
+        sharded index."""
+        num_words = self.require_tree().num_words
+        with self.store.read() as reader:
+            return reader.all_document_frequencies(num_words), reader.count_images()
 
     def build(
         self,

@@ -82,7 +82,8 @@ def test_search_finds_the_warped_image_with_its_transform_and_outline(
         response = client.post("/v1/search", files=_files(query.path.read_bytes()))
         assert response.status_code == 200, response.text
         body = response.json()
-        assert set(body) == {"results", "timing_ms", "query"}
+        assert set(body) == {"results", "timing_ms", "query", "partial", "missing_shards"}
+        assert body["partial"] is False and body["missing_shards"] == []  # one index
         first = body["results"][0]
         assert first["image_id"] == query.image_id
         assert first["num_inliers"] >= 12 and first["score"] >= first["num_inliers"]

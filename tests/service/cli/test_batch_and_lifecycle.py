@@ -59,7 +59,7 @@ def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(
     records = [json.loads(line) for line in result.stdout.splitlines()]
     assert [r["query"]["path"] for r in records] == [str(q) for q in queries]
     for record, truth in zip(records, built_index.collection.queries, strict=False):
-        assert set(record) == {"results", "timing_ms", "query"}
+        assert set(record) == {"results", "timing_ms", "query", "partial", "missing_shards"}
         assert record["query"]["num_features"] > 0 and record["query"]["width"] > 0
         assert 0 < len(record["results"]) <= TOP_K
         hit = record["results"][0]

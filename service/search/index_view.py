@@ -1,0 +1,131 @@
+"""What a query reads of an index, as one object: `SearchView`, the reads and the work a
+`viewfinder.service.search.query.Query` asks of the images it searches (ranking them,
+their records, keypoints and the verification of candidates), and `IndexView`, the view of
+one index in one consistent state.
+
+A sharded index (`viewfinder.service.search.sharded_view`) is another `SearchView`: the
+same `Query` runs over it, its stages fanned out to the shards and merged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from viewfinder.indexer.vocabulary import VocabularyTree
+from viewfinder.indexer.weighting import WeightingOptions
+from viewfinder.service.search.candidates import (
+    Candidate,
+    VerifyPlan,
+    candidate_matches,
+    verify_candidates,
+)
+from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms, indexed_image_terms
+from viewfinder.service.search.ranking import (
+    PendingRanking,
+    RankingQuery,
+    explicit_query,
+    start_ranking,
+)
+from viewfinder.service.search.scoring import Ranking, ScoringOptions
+from viewfinder.service.search.snapshot import IndexSnapshot
+from viewfinder.service.search.verification import Verification
+from viewfinder.storage.catalogue import ImageRecord
+from viewfinder.storage.index_store import IndexReader
+
+#: A candidate to verify: its pk and its `(width, height)` px.
+SizedCandidate = tuple[int, tuple[int, int]]
+
+
+class SearchView(Protocol):
+    """The images a query searches, in one consistent state. Images are named by integer
+    keys (an index's pks; a sharded view's keys name the shard too), and every method takes
+    and returns keys."""
+
+    @property
+    def tree(self) -> VocabularyTree: ...
+    @property
+    def weighting(self) -> WeightingOptions: ...
+
+    def rank(self, query: RankingQuery, length: int, options: ScoringOptions) -> Ranking:
+        """The `length` best images for `query`, best first, ties by key."""
+
+    def records(self, keys: Sequence[int]) -> dict[int, ImageRecord]:
+        """The records of the live images among `keys`, by key (`ImageRecord.pk` is the
+        key)."""
+
+    def image(self, image_id: str) -> ImageRecord | None:
+        """The record of the live image `image_id` (its `pk` is its key), None if absent."""
+
+    def image_terms(self, record: ImageRecord, max_side: int) -> QueryTerms | None:
+        """The query terms of the indexed image of `record` (see `indexed_image_terms`)."""
+
+    def keypoints(self, keys: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Per key: the image's keypoints `(M, 4) float32` and words `(M,) int32`."""
+
+    def verify(
+        self,
+        terms: QueryTerms,
+        candidates: Sequence[SizedCandidate],
+        by_codes: bool,
+        plan: VerifyPlan,
+        executor: Executor | None,
+    ) -> dict[int, Verification]:
+        """The candidates' verifications by key, those that cannot reach the top
+        `plan.top_k` possibly left out (`verify_candidates`)."""
+
+
+@dataclass(frozen=True)
+class IndexView:
+    """One consistent state of an index as a query reads it: a read transaction, the
+    scoring `snapshot` of the state it sees, the vocabulary `tree` and the `weighting`.
+    Keys are the index's pks."""
+
+    reader: IndexReader
+    snapshot: IndexSnapshot
+    tree: VocabularyTree
+    weighting: WeightingOptions
+
+    def rank(self, query: RankingQuery, length: int, options: ScoringOptions) -> Ranking:
+        return self.start_ranking(query, options).finish(length)
+
+    def start_ranking(self, query: RankingQuery, options: ScoringOptions) -> PendingRanking:
+        """The ranking of `query` with its postings read and its votes cast
+        (`ranking.start_ranking`)."""
+        return start_ranking(self.reader, self.snapshot, query, self.weighting, options)
+
+    def explicit(self, features: IndexedFeatures) -> RankingQuery:
+        """The kept features of one of this index's images as a query of their own
+        (`ranking.explicit_query`)."""
+        return explicit_query(self.reader, self.snapshot, features)
+
+    def records(self, keys: Sequence[int]) -> dict[int, ImageRecord]:
+        return self.reader.images_by_pk(list(keys), live_only=True)
+
+    def image(self, image_id: str) -> ImageRecord | None:
+        return self.reader.get_image(image_id)
+
+    def image_terms(self, record: ImageRecord, max_side: int) -> QueryTerms | None:
+        return indexed_image_terms(self.reader, record.pk, record, max_side)
+
+    def keypoints(self, keys: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        return self.reader.keypoints(list(keys))
+
+    def verify(
+        self,
+        terms: QueryTerms,
+        candidates: Sequence[SizedCandidate],
+        by_codes: bool,
+        plan: VerifyPlan,
+        executor: Executor | None,
+    ) -> dict[int, Verification]:
+        sizes = dict(candidates)
+        matches = candidate_matches(
+            self.reader, self.tree, terms, list(sizes), by_codes, plan.options
+        )
+        to_verify = [Candidate(pk, *matches[pk], sizes[pk]) for pk in sizes if pk in matches]
+        return verify_candidates(to_verify, plan, terms, executor)

@@ -1,0 +1,174 @@
+"""A sharded index answers as one index over the same images: the same hits with the same
+scores, through adds, deletes and a collection-wide prepare."""
+
+from __future__ import annotations
+
+import itertools
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from demo_index import TEST_VOCABULARY, BuiltIndex, copy_index
+
+from viewfinder.indexer.build import BuildOptions, build_folder
+from viewfinder.service.search.metadata_filter import parse_filter
+from viewfinder.service.search.query import SearchOptions, SearchResult
+from viewfinder.service.search.scoring import Ranking
+from viewfinder.service.search.sharded_index import ShardedIndex
+from viewfinder.service.search.sharded_view import merge_rankings, shard_key, split_keys
+from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.storage.index_store import IndexStoreError
+from viewfinder.storage.shard_layout import init_layout, shard_of
+
+#: Every stage a query can run: the vote, the fallback and expansion included.
+OPTIONS = (
+    SearchOptions(top_k=10),
+    SearchOptions(top_k=10, expand=True),
+    SearchOptions(top_k=10, verify="hough", verified_only=True),
+    SearchOptions(top_k=10, verify="none"),
+)
+
+
+def _same(one: SearchResult, sharded: SearchResult) -> None:
+    assert [h.image_id for h in sharded.hits] == [h.image_id for h in one.hits]
+    np.testing.assert_allclose(
+        [h.score for h in sharded.hits], [h.score for h in one.hits], rtol=0, atol=1e-6
+    )
+    assert [h.num_inliers for h in sharded.hits] == [h.num_inliers for h in one.hits]
+
+
+def _compare(one: VisualIndex, sharded: ShardedIndex, built: BuiltIndex) -> int:
+    """Search both with every query photo and every indexed image, under every option set;
+    the number of searches compared."""
+    compared = 0
+    for options in OPTIONS:
+        for path in sorted(built.collection.queries_dir.glob("*.jpg")):
+            data = path.read_bytes()
+            _same(one.search(data, options), sharded.search(data, options))
+            compared += 1
+        for image_id in sorted(one.live_image_ids())[:4]:
+            a, b = one.search_indexed(image_id, options), sharded.search_indexed(image_id, options)
+            assert a is not None and b is not None
+            _same(a, b)
+            compared += 1
+    return compared
+
+
+_names = itertools.count()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def pair(request: pytest.FixtureRequest, built_index: BuiltIndex, tmp_path: Path):
+    """The demo index, and a 3-shard index of the same images with its vocabulary: SQLite
+    files, or PostgreSQL databases that creating the index creates on the server."""
+    location = copy_index(built_index.path, tmp_path / "one")
+    base, server = "shards", None
+    if request.param == "postgresql":
+        server = request.getfixturevalue("postgres_server")
+        name = f"sharded_{os.getpid()}_{next(_names)}"
+        base = server.url(name)
+    layout = init_layout(tmp_path / "shards.toml", 3, base)
+    try:
+        yield from _pair(location, layout, built_index)
+    finally:
+        if server is not None:
+            for i in range(3):
+                server.drop_database(f"{name}_shard{i}")
+
+
+def _pair(location: Path, layout, built_index: BuiltIndex):
+    with VisualIndex.open(location) as one, ShardedIndex.create(layout.path) as sharded:
+        sharded.set_vocabulary(one.require_tree(), one.settings)
+        summary = build_folder(
+            sharded,
+            built_index.collection.images_dir,
+            BuildOptions(workers=1, vocabulary=TEST_VOCABULARY),
+            progress=False,
+        )
+        assert summary.indexed == len(one.live_image_ids()) and not summary.failed
+        yield one, sharded
+
+
+def test_every_shard_holds_part_and_each_image_is_on_its_hashed_shard(pair) -> None:
+    one, sharded = pair
+    counts = [len(s.live_image_ids()) for s in sharded.shards]
+    assert sum(counts) == len(one.live_image_ids()) and min(counts) > 0
+    for i, index in enumerate(sharded.shards):
+        assert all(shard_of(image_id, 3) == i for image_id in index.live_image_ids())
+
+
+def test_a_sharded_index_answers_as_one_index(pair, built_index: BuiltIndex) -> None:
+    one, sharded = pair
+    assert not sharded.needs_prepare()
+    assert _compare(one, sharded, built_index) > 40
+
+
+def test_equal_after_adds_deletes_and_a_collection_wide_prepare(
+    pair, built_index: BuiltIndex
+) -> None:
+    one, sharded = pair
+    queries = sorted(built_index.collection.queries_dir.glob("*.jpg"))[:6]
+    for path in queries:
+        for index in (one, sharded):
+            index.add(f"added/{path.name}", path.read_bytes(), {"added": True})
+    for image_id in sorted(one.live_image_ids())[:2]:
+        assert one.delete(image_id) and sharded.delete(image_id)
+    assert sharded.needs_prepare()
+    _compare(one, sharded, built_index)  # the weighting of the last prepare, on both
+    one.prepare()
+    summary = sharded.prepare()
+    assert summary.num_images == len(one.live_image_ids())
+    assert not sharded.needs_prepare()
+    weightings = [s.store.stored_weighting() for s in sharded.shards]
+    assert {w.num_images for w in weightings} == {summary.num_images}
+    _compare(one, sharded, built_index)
+    added = parse_filter(["added:true"])
+    data = queries[0].read_bytes()
+    filtered = SearchOptions(top_k=10, metadata_filter=added)
+    _same(one.search(data, filtered), sharded.search(data, filtered))
+
+
+def test_writes_go_to_the_owning_shard_and_pages_cover_every_shard(pair) -> None:
+    one, sharded = pair
+    ids = sorted(one.live_image_ids())
+    records, total = sharded.page(0, 100)
+    assert total == len(ids) and sorted(r.image_id for r in records) == ids
+    first, _ = sharded.page(0, 3)
+    rest, _ = sharded.page(3, 100)
+    assert [r.image_id for r in first + rest] == [r.image_id for r in records]
+    record = sharded.update_metadata(ids[0], {"k": 1})
+    assert record is not None and record.metadata == {"k": 1}
+    assert sharded.shard_for(ids[0]).get(ids[0]).metadata == {"k": 1}
+    assert sharded.thumbnail(ids[0]) == one.thumbnail(ids[0])
+    assert sharded.stats()["images"] == len(ids) and len(sharded.stats()["shards"]) == 3
+
+
+def test_shards_with_different_vocabularies_are_refused(built_index, tmp_path: Path) -> None:
+    layout = init_layout(tmp_path / "shards.toml", 2, "shards")
+    with ShardedIndex.create(layout.path):
+        pass
+    location = copy_index(built_index.path, tmp_path / "other")
+    with VisualIndex.open(location) as other:
+        tree, settings = other.require_tree(), other.settings
+    with VisualIndex.create(layout.shards[0].location) as s0:
+        s0.set_vocabulary(tree, settings)
+    with VisualIndex.create(layout.shards[1].location) as s1:
+        s1.set_vocabulary(replace(tree, centers=tree.centers + 1.0), settings)
+    with pytest.raises(IndexStoreError, match="different vocabularies"):
+        ShardedIndex.open(layout.path)
+
+
+def test_keys_name_the_shard_and_the_merge_orders_by_score_then_key() -> None:
+    assert split_keys([shard_key(5, 2, 3), shard_key(7, 0, 3), shard_key(1, 2, 3)], 3) == {
+        2: [5, 1],
+        0: [7],
+    }
+    rankings = [
+        Ranking(np.array([4, 9]), np.array([0.9, 0.5]), 10),
+        Ranking(np.array([2]), np.array([0.5]), 5),
+    ]
+    merged = merge_rankings(rankings, 2)
+    assert merged.pks.tolist() == [shard_key(4, 0, 2), shard_key(2, 1, 2)]  # 5 < 18
+    assert merged.scores.tolist() == [0.9, 0.5] and merged.num_postings == 15
