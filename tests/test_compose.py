@@ -1,13 +1,16 @@
 """The compose stack (`docker/compose.yaml`) and its image (`docker/Dockerfile`), read as
-data: which services there are, how each waits for the others, what they check, and that
-the scaled-out build and the replicas use the same PostgreSQL index and Dask scheduler.
+data: which services there are, how each waits for the others, what they check, that the
+scaled-out build and the replicas use the same PostgreSQL index and Dask scheduler, and that
+the sharded mode's coordinator and build use the layout its init writes once.
 `docker compose config` validates the file too where Docker Compose is installed."""
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,12 +19,16 @@ import yaml
 from sqlalchemy import make_url
 
 from viewfinder.service.api.app import create_app
-from viewfinder.service.api.settings import Settings
+from viewfinder.service.api.settings import ENV_PREFIX, Settings
+from viewfinder.storage.shard_layout import read_layout
 
 DOCKER = Path(__file__).resolve().parents[1] / "docker"
 COMPOSE_FILE = DOCKER / "compose.yaml"
 REPLICAS = ("viewfinder-1", "viewfinder-2")
 CLUSTER = {"postgres", *REPLICAS, "dask-scheduler", "dask-worker"}
+SHARDS = {"postgres", "dask-scheduler", "shards-init", "shard-worker", "viewfinder-shards"}
+#: What `run --rm build-index-shards` enables: the build and what it waits for.
+SHARDS_BUILD = SHARDS - {"viewfinder-shards"} | {"build-index-shards"}
 #: `${NAME:-default}`: compose's interpolation with a default.
 _VARIABLE = re.compile(r"\$\{(\w+):-([^}]*)\}")
 
@@ -75,16 +82,19 @@ def _volume_targets(service: dict[str, Any]) -> dict[str, str]:
     return mounts
 
 
-def test_the_stack_has_a_single_container_mode_and_a_scaled_out_one(
+def test_the_stack_has_a_single_container_mode_a_scaled_out_one_and_a_sharded_one(
     services: dict[str, dict[str, Any]],
 ) -> None:
-    assert set(services) == {"viewfinder", "build-index-sqlite", "demo", "build-index"} | CLUSTER
+    jobs = {"build-index-sqlite", "build-index", "build-index-shards"}
+    assert set(services) == {"viewfinder", "demo"} | jobs | CLUSTER | SHARDS
     profiles = {name: set(s.get("profiles", [])) for name, s in services.items()}
     assert {name for name, p in profiles.items() if "cluster" in p} == CLUSTER
+    assert {name for name, p in profiles.items() if "shards" in p} == SHARDS
+    assert {name for name, p in profiles.items() if "shards-build" in p} == SHARDS_BUILD
     assert "sqlite" in profiles["viewfinder"] and not profiles["viewfinder"] & profiles["postgres"]
-    # A job runs only when asked for (`run --rm`), never with `up` of either mode.
-    for job in ("build-index", "build-index-sqlite"):
-        assert not profiles[job] & (profiles["viewfinder"] | {"cluster"}), job
+    # A job runs only when asked for (`run --rm`), never with `up` of any mode.
+    for job in jobs:
+        assert not profiles[job] & (profiles["viewfinder"] | {"cluster", "shards"}), job
 
 
 def test_every_dependency_is_enabled_whenever_its_dependent_is(
@@ -214,8 +224,185 @@ def test_every_service_of_the_image_is_built_from_it_with_the_extras_it_needs(
     dockerfile = (DOCKER / "Dockerfile").read_text(encoding="utf-8")
     assert re.search(r"pip install \"?/src\[postgres,cluster\]", dockerfile)
     assert "/readyz" in dockerfile.split("HEALTHCHECK", 1)[1]
-    for name in ("dask-worker", "build-index", "build-index-sqlite"):  # not servers: no readiness
+    not_servers = ("dask-worker", "build-index", "build-index-sqlite")
+    for name in (*not_servers, "shards-init", "build-index-shards"):  # no readiness
         assert services[name]["healthcheck"] == {"disable": True}, name
+
+
+def _settings_given(service: dict[str, Any]) -> dict[str, str]:
+    """The `Settings` fields a service's `VIEWFINDER_*` variables name, with their values."""
+    return {
+        key.removeprefix(ENV_PREFIX).lower(): value
+        for key, value in service.get("environment", {}).items()
+        if key.startswith(ENV_PREFIX)
+    }
+
+
+def test_the_servers_environment_names_settings_of_the_service(
+    services: dict[str, dict[str, Any]],
+) -> None:
+    """Every `VIEWFINDER_*` variable a server is given is a field of `Settings` (which
+    ignores unknown ones), and their defaults make settings the app accepts."""
+    servers = {
+        name: s
+        for name, s in services.items()
+        if s.get("command", [])[:2] == ["viewfinder", "serve"]
+    }
+    assert set(servers) == {"viewfinder", *REPLICAS, "viewfinder-shards"}
+    for name, server in servers.items():
+        given = _settings_given(server)
+        unknown = set(given) - set(Settings.model_fields)
+        assert "index" in given and not unknown, (name, unknown)
+        settings = Settings(**given)
+        assert settings.index == given["index"], name
+        assert "/readyz" in create_app(settings).openapi()["paths"], name
+    sharded = Settings(**_settings_given(servers["viewfinder-shards"]))
+    assert sharded.cluster == "tcp://dask-scheduler:8786" and sharded.workers == 1
+    assert (sharded.shard_deadline_seconds, sharded.partial_results) == (30.0, True)
+
+
+def test_the_shards_coordinator_and_build_use_one_layout_and_one_scheduler(
+    raw: dict[str, Any], services: dict[str, dict[str, Any]]
+) -> None:
+    server, build, init = (
+        services["viewfinder-shards"],
+        services["build-index-shards"],
+        services["shards-init"],
+    )
+    postgres, scheduler = services["postgres"], services["dask-scheduler"]
+    layout = server["environment"]["VIEWFINDER_INDEX"]
+    assert layout.endswith(".toml")
+    command = _command(build)
+    assert command[:3] == ["viewfinder", "build", "/images"]
+    assert _option(command, "--index") == layout
+    address = f"tcp://dask-scheduler:{_option(_command(scheduler), '--port')}"
+    assert _option(command, "--cluster") == address
+    assert server["environment"]["VIEWFINDER_CLUSTER"] == address
+    # The three see the layout's folder on one named volume; only the init writes it.
+    folder = str(Path(layout).parent)
+    volume = _volume_targets(init)[folder]
+    assert volume in raw["volumes"]
+    assert _volume_targets(server)[folder] == _volume_targets(build)[folder] == volume
+    for reader in (server, build):
+        assert f"{volume}:{folder}:ro" in reader["volumes"]
+    # The build writes into the shards' databases, and a write through the server creates a
+    # missing one: both connect to PostgreSQL themselves.
+    for client in (server, build):
+        assert client["environment"]["PGPASSWORD"] == postgres["environment"]["POSTGRES_PASSWORD"]
+
+    serve = _command(server)
+    assert serve[:2] == ["viewfinder", "serve"] and _option(serve, "--host") == "0.0.0.0"
+    port = _option(serve, "--port")
+    (mapping,) = server["ports"]
+    assert mapping == f"8003:{port}"
+    assert raw["services"]["viewfinder-shards"]["ports"] == [
+        f"${{VIEWFINDER_SHARDS_PORT:-8003}}:{port}"
+    ]
+    readiness = re.search(r"http://127\.0\.0\.1:(\d+)(/\w+)", _healthcheck_text(server))
+    assert readiness and readiness.groups() == (port, "/readyz")
+    assert "build-index-shards" in server["environment"]["VIEWFINDER_BUILD_COMMAND"]
+
+    for client in (server, build):
+        needs = client["depends_on"]
+        assert needs["postgres"]["condition"] == "service_healthy"
+        assert needs["shards-init"]["condition"] == "service_completed_successfully"
+        assert needs["dask-scheduler"]["condition"] == "service_healthy"
+        assert needs["shard-worker"]["condition"] == "service_healthy"
+    # The workers read the images at the paths the build names them by.
+    assert _volume_targets(services["shard-worker"])["/images"] == _volume_targets(build)["/images"]
+
+
+def _init_script(init: dict[str, Any]) -> str:
+    command = _command(init)
+    assert command[:2] == ["sh", "-c"] and len(command) == 3, command
+    return command[2]
+
+
+def test_the_shards_init_writes_the_layout_on_postgres_once(
+    tmp_path: Path, raw: dict[str, Any], services: dict[str, dict[str, Any]]
+) -> None:
+    """The init's script, run here with the layout in a temporary folder: the first run
+    writes N PostgreSQL shards of the `postgres` service, the next leaves the file alone
+    (`viewfinder shards init` would refuse it, exit status 2) and succeeds."""
+    sh = shutil.which("sh")
+    viewfinder = Path(sys.executable).parent / "viewfinder"
+    if sh is None or not viewfinder.exists():
+        pytest.skip("no sh, or no viewfinder command beside this Python")
+    layout = services["viewfinder-shards"]["environment"]["VIEWFINDER_INDEX"]
+    script = _init_script(services["shards-init"])
+    assert f"[ -e {layout} ]" in script
+    assert "${VIEWFINDER_SHARDS:-2}" in _init_script(raw["services"]["shards-init"])
+    here = tmp_path / "shards.toml"
+    environment = {**os.environ, "PATH": f"{viewfinder.parent}{os.pathsep}{os.environ['PATH']}"}
+
+    def run() -> subprocess.CompletedProcess[str]:
+        done = subprocess.run(
+            [sh, "-c", script.replace(layout, str(here))],
+            capture_output=True,
+            text=True,
+            env=environment,
+            timeout=120,
+        )
+        assert done.returncode == 0, done.stderr
+        return done
+
+    run()
+    written = read_layout(here)
+    postgres = services["postgres"]["environment"]
+    assert len(written.shards) == 2  # VIEWFINDER_SHARDS's default
+    for i, shard in enumerate(written.shards):
+        url = make_url(shard.location)
+        assert (url.drivername, url.host, url.port, url.password) == (
+            "postgresql+psycopg",
+            "postgres",
+            5432,
+            None,
+        )
+        assert (url.username, url.database) == (
+            postgres["POSTGRES_USER"],
+            f"{postgres['POSTGRES_DB']}_shard{i}",
+        )
+    text = here.read_text(encoding="utf-8")
+    again = run()
+    assert here.read_text(encoding="utf-8") == text and "exists already" in again.stdout
+
+
+def test_the_shard_workers_reach_the_scheduler_and_postgres_one_per_shard(
+    raw: dict[str, Any], services: dict[str, dict[str, Any]]
+) -> None:
+    worker, postgres = services["shard-worker"], services["postgres"]
+    command = _command(worker)
+    scheduler_port = _option(_command(services["dask-scheduler"]), "--port")
+    assert command[:3] == ["dask", "worker", f"tcp://dask-scheduler:{scheduler_port}"]
+    assert worker["depends_on"]["dask-scheduler"]["condition"] == "service_healthy"
+    # The image's: the actors import viewfinder and open their shard's database.
+    assert worker["image"] == services["viewfinder-shards"]["image"]
+    assert worker["environment"]["PGPASSWORD"] == postgres["environment"]["POSTGRES_PASSWORD"]
+    # A shard's actor may land on any worker of the scheduler, the `cluster` ones included.
+    assert (
+        services["dask-worker"]["environment"]["PGPASSWORD"] == worker["environment"]["PGPASSWORD"]
+    )
+    # As many as shards by default, and `--scale shard-worker=N` needs no fixed name or port.
+    assert raw["services"]["shard-worker"]["deploy"]["replicas"] == "${VIEWFINDER_SHARDS:-2}"
+    assert "container_name" not in worker and "ports" not in worker
+    dashboard = _option(command, "--dashboard-address").rsplit(":", 1)[1]
+    assert f"http://127.0.0.1:{dashboard}/health" in _healthcheck_text(worker)
+    assert _option(command, "--nworkers") == "1"  # one dashboard port per container
+
+
+def test_every_long_running_service_of_the_shards_profile_reports_health(
+    services: dict[str, dict[str, Any]],
+) -> None:
+    """The ones that restart are the long-running ones; the one-shot init does not."""
+    running = {name for name in SHARDS_BUILD | SHARDS if "restart" in services[name]}
+    assert running == SHARDS - {"shards-init"}
+    for name in running:
+        assert services[name]["restart"] == "unless-stopped", name
+        check = services[name]["healthcheck"]
+        assert _healthcheck_text(services[name]), name
+        assert {"interval", "timeout", "retries"} <= set(check), name
+    for job in ("shards-init", "build-index-shards"):
+        assert services[job]["healthcheck"] == {"disable": True}, job
 
 
 def _compose() -> list[str] | None:
@@ -244,3 +431,5 @@ def test_docker_compose_accepts_the_file_and_resolves_the_profiles() -> None:
     assert enabled("cluster") == CLUSTER
     assert enabled("sqlite") == {"viewfinder"}
     assert enabled("build") == {"postgres", "dask-scheduler", "dask-worker", "build-index"}
+    assert enabled("shards") == SHARDS
+    assert enabled("shards-build") == SHARDS_BUILD
