@@ -4,28 +4,17 @@ command that takes `--index` opens it here, so each accepts all three."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 from viewfinder.indexer.decode import DecodeOptions
-from viewfinder.service.search.sharded_index import ShardedIndex
+from viewfinder.service.search.sharded_index import ShardedIndex, ShardServing
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.shard_layout import is_layout
 
+__all__ = ["AnyIndex", "ShardServing", "create_index", "open_index"]
+
 #: An index as the commands use it: one index or a sharded one (the same methods).
 AnyIndex = VisualIndex | ShardedIndex
-
-
-@dataclass(frozen=True)
-class ShardServing:
-    """How a sharded index's shards are served: by the actors of the Dask `cluster`
-    (`local:N` or a scheduler address; empty: opened in this process), each call given
-    `deadline` seconds, a search some shard did not answer returning the others' hits
-    when `partial_results`."""
-
-    cluster: str = ""
-    deadline: float | None = None
-    partial_results: bool = True
 
 
 def open_index(
@@ -38,15 +27,7 @@ def open_index(
     """Open the existing index (or sharded index) at `location` (see `VisualIndex.open`);
     `serving` applies to a sharded index only."""
     if is_layout(location):
-        return ShardedIndex.open(
-            location,
-            limits,
-            require_vocabulary,
-            upgrade,
-            serving.cluster,
-            serving.deadline,
-            serving.partial_results,
-        )
+        return ShardedIndex.open(location, limits, require_vocabulary, upgrade, serving)
     if serving.cluster:
         raise ValueError(f"a cluster serves the shards of a sharded index: {location} is one index")
     return VisualIndex.open(location, limits, require_vocabulary, upgrade)

@@ -36,6 +36,7 @@ from viewfinder.service.search.snapshot import IndexSnapshot
 from viewfinder.service.search.verification import Verification
 from viewfinder.storage.catalogue import ImageRecord
 from viewfinder.storage.index_store import IndexReader
+from viewfinder.storage.inverted_file import Postings
 
 #: A candidate to verify: its pk and its `(width, height)` px.
 SizedCandidate = tuple[int, tuple[int, int]]
@@ -79,16 +80,31 @@ class SearchView(Protocol):
         `plan.top_k` possibly left out (`verify_candidates`)."""
 
 
+class PostingSource(Protocol):
+    """Where a ranking reads postings: the index's own reader (SQL), or the inverted file
+    held in memory (`viewfinder.storage.resident_postings.ResidentPostings`) of the same
+    state; both give the same arrays."""
+
+    def read_postings(self, words: np.ndarray) -> Postings: ...
+
+
 @dataclass(frozen=True)
 class IndexView:
     """One consistent state of an index as a query reads it: a read transaction, the
-    scoring `snapshot` of the state it sees, the vocabulary `tree` and the `weighting`.
-    Keys are the index's pks."""
+    scoring `snapshot` of the state it sees, the vocabulary `tree` and the `weighting`;
+    `postings`, when given, the inverted file of that state held in memory, which rankings
+    read instead of the database. Keys are the index's pks."""
 
     reader: IndexReader
     snapshot: IndexSnapshot
     tree: VocabularyTree
     weighting: WeightingOptions
+    postings: PostingSource | None = None
+
+    @property
+    def source(self) -> PostingSource:
+        """What rankings read postings from."""
+        return self.postings if self.postings is not None else self.reader
 
     def rank(self, query: RankingQuery, length: int, options: ScoringOptions) -> Ranking:
         return self.start_ranking(query, options).finish(length)
@@ -96,12 +112,12 @@ class IndexView:
     def start_ranking(self, query: RankingQuery, options: ScoringOptions) -> PendingRanking:
         """The ranking of `query` with its postings read and its votes cast
         (`ranking.start_ranking`)."""
-        return start_ranking(self.reader, self.snapshot, query, self.weighting, options)
+        return start_ranking(self.source, self.snapshot, query, self.weighting, options)
 
     def explicit(self, features: IndexedFeatures) -> RankingQuery:
         """The kept features of one of this index's images as a query of their own
         (`ranking.explicit_query`)."""
-        return explicit_query(self.reader, self.snapshot, features)
+        return explicit_query(self.source, self.snapshot, features)
 
     def records(self, keys: Sequence[int]) -> dict[int, ImageRecord]:
         return self.reader.images_by_pk(list(keys), live_only=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 
@@ -30,7 +31,6 @@ from viewfinder.service.search.scoring import (
 )
 from viewfinder.service.search.snapshot import IndexSnapshot
 from viewfinder.service.search.weak_geometry import codes_in_query
-from viewfinder.storage.index_store import IndexReader
 from viewfinder.storage.inverted_file import Postings
 
 
@@ -91,8 +91,14 @@ class PendingRanking:
         return replace(top, votes=scored.votes)
 
 
+class PostingReader(Protocol):
+    """Anything that reads a query's postings (`IndexReader`, `ResidentPostings`)."""
+
+    def read_postings(self, words: np.ndarray) -> Postings: ...
+
+
 def start_ranking(
-    reader: IndexReader,
+    reader: PostingReader,
     snapshot: IndexSnapshot,
     query: RankingQuery,
     weighting: WeightingOptions,
@@ -129,7 +135,7 @@ def start_ranking(
 
 
 def rank(
-    reader: IndexReader,
+    reader: PostingReader,
     snapshot: IndexSnapshot,
     query: RankingQuery,
     shortlist: int,
@@ -142,7 +148,7 @@ def rank(
 
 
 def explicit_query(
-    reader: IndexReader, snapshot: IndexSnapshot, features: IndexedFeatures
+    reader: PostingReader, snapshot: IndexSnapshot, features: IndexedFeatures
 ) -> RankingQuery:
     """The kept features of an indexed image as a query of their own: their words, and
     the signatures and geometry codes read from the image's postings (the geometry carried

@@ -4,10 +4,12 @@ a Dask actor holds on the worker that serves the shard (`shard_cluster`).
 It opens the shard's index once, in the worker, and keeps it, with its in-memory snapshot
 and vocabulary, for every later call: a query's stages (`IndexView`'s methods, each query in
 its own read transaction, opened by `begin` and closed by `end`) and the shard's writes and
-reads (`VisualIndex`'s methods). A query's ranking is in two calls, `start_ranking` and
-`finish_ranking`, between which the coordinator sums the shards' populations
-(`sharded_view`); the votes stay here, and only the counts the pre-verification vote asks
-of the shard's best candidates go back (`KnownCounts`).
+reads (`VisualIndex`'s methods). The shard's inverted file is held in memory
+(`ResidentPostings`), loaded when the actor starts and caught up at every query. A query's
+ranking is in two calls, `start_ranking` and `finish_ranking`, between which the
+coordinator sums the shards' populations (`sharded_view`); the votes stay here, and only
+the counts the pre-verification vote asks of the shard's best candidates go back
+(`KnownCounts`).
 
 Dask runs an actor's calls one at a time on one thread of its worker, so a shard serves
 one call at a time. A query whose coordinator never ends it is closed after
@@ -29,6 +31,7 @@ from viewfinder.service.search.index_view import IndexView
 from viewfinder.service.search.ranking import PendingRanking, RankingQuery
 from viewfinder.service.search.scoring import Ranking, ScoringOptions
 from viewfinder.service.search.visual_index import VisualIndex
+from viewfinder.storage.database import ensure_database
 
 #: A query left open this long (its coordinator gone) is closed at the next `begin`.
 STALE_VIEW_SECONDS = 300.0
@@ -110,9 +113,14 @@ class ShardServer:
 
     def __init__(self, location: str, limits: DecodeOptions, create: bool = False) -> None:
         if create:
-            self.index = VisualIndex.create(location, limits)
+            ensure_database(location)
+            self.index = VisualIndex.create(location, limits, resident_postings=True)
         else:
-            self.index = VisualIndex.open(location, limits, require_vocabulary=False)
+            self.index = VisualIndex.open(
+                location, limits, require_vocabulary=False, resident_postings=True
+            )
+        if self.index.tree is not None:
+            self.index.warm()  # the shard's inverted file into memory now
         self._queries: dict[str, _OpenQuery] = {}
 
     def call(self, name: str, *args: Any) -> Any:

@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -50,6 +50,18 @@ from viewfinder.storage.index_store import IndexStoreError
 from viewfinder.storage.shard_layout import ShardLayout, read_layout
 
 T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class ShardServing:
+    """How a sharded index's shards are served: by the actors of the Dask `cluster`
+    (`local:N` or a scheduler address; empty: opened in this process), each call given
+    `deadline` seconds, a search some shard did not answer returning the others' hits
+    when `partial_results`."""
+
+    cluster: str = ""
+    deadline: float | None = None
+    partial_results: bool = True
 
 
 class ShardedStore:
@@ -141,20 +153,19 @@ class ShardedIndex:
         limits: DecodeOptions = DecodeOptions(),
         require_vocabulary: bool = True,
         upgrade: bool = False,
-        cluster: str = "",
-        deadline: float | None = None,
-        partial_results: bool = True,
+        serving: ShardServing = ShardServing(),
     ) -> ShardedIndex:
         """Open the sharded index described by the layout file `location`; every shard
-        must exist (`IndexStoreError` names the first that does not). With `cluster`
-        (`local:N` or a scheduler address) the shards are served by Dask actors, each
-        call given `deadline` seconds."""
+        must exist (`IndexStoreError` names the first that does not). With
+        `serving.cluster` (`local:N` or a scheduler address) the shards are served by Dask
+        actors (see `ShardServing`)."""
         layout = read_layout(location)
-        if cluster:
-            index = cls._served(layout, limits, cluster, deadline, False, partial_results)
-            if require_vocabulary:
-                index.require_tree()
-            return index
+        if serving.cluster:
+            served = cls._served(layout, limits, serving, create=False)
+            if require_vocabulary and served.tree is None:
+                served.close()
+                served.require_tree()  # raises, saying what to do
+            return served
         with ExitStack() as stack:
             shards = []
             for i, shard in enumerate(layout.shards):
@@ -168,27 +179,26 @@ class ShardedIndex:
                 stack.callback(index.close)
                 shards.append(index)
             stack.pop_all()
-        return cls(layout, shards, partial_results=partial_results)
+        return cls(layout, shards, partial_results=serving.partial_results)
 
     @classmethod
     def create(
         cls,
         location: str | Path,
         limits: DecodeOptions = DecodeOptions(),
-        cluster: str = "",
-        deadline: float | None = None,
+        serving: ShardServing = ShardServing(),
     ) -> ShardedIndex:
         """Open the sharded index of the layout file `location`, creating the shards that
         do not exist yet (empty: SQLite files, or databases on their PostgreSQL servers);
-        on Dask actors with `cluster`."""
+        on Dask actors with `serving.cluster`."""
         layout = read_layout(location)
         for shard in layout.shards:
             if "://" not in shard.location:
                 Path(shard.location).parent.mkdir(parents=True, exist_ok=True)
             else:
                 ensure_database(shard.location)  # a PostgreSQL shard's database
-        if cluster:
-            return cls._served(layout, limits, cluster, deadline, True, True)
+        if serving.cluster:
+            return cls._served(layout, limits, serving, create=True)
         shards = []
         try:
             for i, shard in enumerate(layout.shards):
@@ -203,23 +213,18 @@ class ShardedIndex:
 
     @classmethod
     def _served(
-        cls,
-        layout: ShardLayout,
-        limits: DecodeOptions,
-        cluster: str,
-        deadline: float | None,
-        create: bool,
-        partial_results: bool,
+        cls, layout: ShardLayout, limits: DecodeOptions, serving: ShardServing, create: bool
     ) -> ShardedIndex:
         from viewfinder.service.search.shard_cluster import DEFAULT_DEADLINE, ShardCluster
 
-        served = ShardCluster(cluster)
+        served = ShardCluster(serving.cluster)
         try:
-            shards = served.shards(layout.shards, limits, deadline or DEFAULT_DEADLINE, create)
+            deadline = serving.deadline or DEFAULT_DEADLINE
+            shards = served.shards(layout.shards, limits, deadline, create)
         except BaseException:
             served.close()
             raise
-        return cls(layout, shards, served, partial_results)
+        return cls(layout, shards, served, serving.partial_results)
 
     def close(self) -> None:
         self._fan_out.shutdown()

@@ -32,6 +32,7 @@ import hashlib
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -59,6 +60,7 @@ from viewfinder.storage.index_store import (
     NormsFunction,
     StoredWeighting,
 )
+from viewfinder.storage.resident_postings import ResidentPostings
 from viewfinder.storage.vocabulary_store import VocabularyArtifact
 
 
@@ -135,12 +137,26 @@ class VisualIndex:
     """One index, opened on a location (a SQLite path or an SQLAlchemy URL)."""
 
     def __init__(
-        self, store: IndexStore, limits: DecodeOptions = DecodeOptions(), verify_threads: int = 0
+        self,
+        store: IndexStore,
+        limits: DecodeOptions = DecodeOptions(),
+        verify_threads: int = 0,
+        resident_postings: bool | None = None,
     ) -> None:
         """Prefer `open` and `create`. `limits` supplies the input limits (`max_pixels`,
         `min_side`) of whoever serves the index; everything else comes from the index.
-        `verify_threads` verify a query's candidates in parallel (0 = one per core)."""
+        `verify_threads` verify a query's candidates in parallel (0 = one per core).
+        `resident_postings` keeps the inverted file in memory (`ResidentPostings`, caught
+        up with the index at every query) and ranks from it instead of reading postings
+        from the database; None (the default) does so on PostgreSQL, where every read is
+        a round trip to the server, and not on SQLite, whose reads are local."""
         self.store = store
+        if resident_postings is None:
+            resident_postings = store.backend == "postgresql"
+        self.resident_postings = resident_postings
+        # The last few states of the inverted file in memory, oldest first.
+        self._postings_history: deque[ResidentPostings] = deque(maxlen=4)
+        self._postings_lock = threading.Lock()
         threads = verify_threads or os.cpu_count() or 1
         self._verifier = (
             ThreadPoolExecutor(threads, thread_name_prefix="verify") if threads > 1 else None
@@ -168,13 +184,15 @@ class VisualIndex:
         require_vocabulary: bool = True,
         upgrade: bool = False,
         verify_threads: int = 0,
+        resident_postings: bool | None = None,
     ) -> VisualIndex:
         """Open an existing index (writing nothing to it, unless `upgrade` and its schema
         is older than this program's). Raises `IndexStoreError` when there is none, or when
-        it has no vocabulary and `require_vocabulary`."""
+        it has no vocabulary and `require_vocabulary`. `verify_threads` and
+        `resident_postings` as in `__init__`."""
         store = IndexStore(location, create=False, upgrade=upgrade)
         try:
-            index = cls(store, limits, verify_threads)
+            index = cls(store, limits, verify_threads, resident_postings)
         except Exception:
             store.close()
             raise
@@ -185,10 +203,14 @@ class VisualIndex:
 
     @classmethod
     def create(
-        cls, location: str | Path, limits: DecodeOptions = DecodeOptions(), verify_threads: int = 0
+        cls,
+        location: str | Path,
+        limits: DecodeOptions = DecodeOptions(),
+        verify_threads: int = 0,
+        resident_postings: bool | None = None,
     ) -> VisualIndex:
         """Open the index at `location`, creating an empty one when there is none."""
-        return cls(IndexStore(location, create=True), limits, verify_threads)
+        return cls(IndexStore(location, create=True), limits, verify_threads, resident_postings)
 
     def close(self) -> None:
         if self._verifier is not None:
@@ -251,6 +273,7 @@ class VisualIndex:
             self._tree = tree
             self._settings = settings.with_limits(self._limits)
             self._snapshot = None
+            self._postings_history.clear()
 
     # -- writing -------------------------------------------------------------------------
     def extract(self, data: bytes) -> Features:
@@ -381,13 +404,41 @@ class VisualIndex:
         features = self.extract(data)
         return self.search_features(features, options, roi, (time.perf_counter() - start) * 1e3)
 
+    def _postings_for(self, reader: IndexReader) -> ResidentPostings | None:
+        """The inverted file in memory as `reader` sees it, published for later queries
+        when it is the newest: caught up from the newest held (new segments only, or all
+        again after a `prepare`). A reader older than the newest gets the copy of its own
+        generation when one of the last few is held, else None (it reads the database)."""
+        generation = reader.generation()
+        with self._postings_lock:  # one load at a time
+            held = {p.generation: p for p in self._postings_history}
+            if generation in held:
+                return held[generation]
+            newest = self._postings_history[-1] if self._postings_history else None
+            if newest is not None and generation < newest.generation:
+                return None
+            postings = ResidentPostings.load(reader) if newest is None else newest.refreshed(reader)
+            if newest is not None and postings.epoch != newest.epoch:
+                self._postings_history.clear()  # reloaded whole: the old copies share nothing
+            self._postings_history.append(postings)
+        return postings
+
+    def warm(self) -> None:
+        """Load what queries keep in memory now (the snapshot, and the inverted file when
+        it is resident), not at the first query."""
+        with self.view():
+            pass
+
     @contextmanager
     def view(self) -> Iterator[IndexView]:
         """One consistent state of the index for a `Query` to read: a read transaction and
-        the in-memory snapshot of the state it sees, with the tree and the weighting."""
+        the in-memory snapshot of the state it sees (and its inverted file, when
+        resident), with the tree and the weighting."""
         tree = self.require_tree()
         with self.store.read() as reader:
-            yield IndexView(reader, self._snapshot_for(reader), tree, self.weighting)
+            postings = self._postings_for(reader) if self.resident_postings else None
+            snapshot = self._snapshot_for(reader)
+            yield IndexView(reader, snapshot, tree, self.weighting, postings)
 
     def search_features(
         self,

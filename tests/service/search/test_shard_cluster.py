@@ -15,7 +15,7 @@ from demo_index import TEST_VOCABULARY, BuiltIndex
 
 from viewfinder.indexer.build import BuildOptions, build_folder
 from viewfinder.service.search.query import SearchOptions
-from viewfinder.service.search.sharded_index import ShardedIndex
+from viewfinder.service.search.sharded_index import ShardedIndex, ShardServing
 from viewfinder.service.search.sharded_view import ShardUnavailable
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.shard_layout import init_layout
@@ -45,7 +45,7 @@ def test_actors_answer_as_the_shards_in_this_process(layout: Path, built_index) 
     queries = sorted(built_index.collection.queries_dir.glob("*.jpg"))[:4]
     with (
         ShardedIndex.open(layout) as local,
-        ShardedIndex.open(layout, cluster="local:2", deadline=60) as served,
+        ShardedIndex.open(layout, serving=ShardServing("local:2", 60)) as served,
     ):
         for path in queries:
             data = path.read_bytes()
@@ -63,7 +63,7 @@ def test_actors_answer_as_the_shards_in_this_process(layout: Path, built_index) 
 
 def test_a_killed_shard_is_left_out_then_back_with_its_writes(layout: Path, built_index) -> None:
     query = sorted(built_index.collection.queries_dir.glob("*.jpg"))[0].read_bytes()
-    with ShardedIndex.open(layout, cluster="local:2", deadline=20) as served:
+    with ShardedIndex.open(layout, serving=ShardServing("local:2", 20)) as served:
         full = served.search(query, SearchOptions(top_k=20))
         target = served.shards[0]
         kept = "kept/acknowledged.jpg"

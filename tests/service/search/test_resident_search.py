@@ -1,0 +1,66 @@
+"""Searches that rank from the inverted file held in memory answer exactly as those that
+read it from the database: at first, after adds and deletes (caught up by segment), after
+a `prepare` (loaded again), and for a read transaction older than the newest copy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from demo_index import BuiltIndex, copy_index
+
+from viewfinder.service.search.query import SearchOptions
+from viewfinder.service.search.visual_index import VisualIndex
+
+OPTIONS = (SearchOptions(top_k=10), SearchOptions(top_k=10, expand=True))
+
+
+def _answers(index: VisualIndex, queries: list[bytes]) -> list[list[tuple[str, float, int]]]:
+    return [
+        [(h.image_id, h.score, h.num_inliers) for h in index.search(q, o).hits]
+        for q in queries
+        for o in OPTIONS
+    ]
+
+
+@pytest.fixture
+def indexes(built_index: BuiltIndex, tmp_path: Path):
+    location = copy_index(built_index.path, tmp_path / "index")
+    with (
+        VisualIndex.open(location, resident_postings=False) as database,
+        VisualIndex.open(location, resident_postings=True) as memory,
+    ):
+        yield database, memory
+
+
+def test_ranking_from_memory_is_ranking_from_the_database(indexes, built_index) -> None:
+    database, memory = indexes
+    queries = [p.read_bytes() for p in sorted(built_index.collection.queries_dir.glob("*.jpg"))]
+    assert not database.resident_postings and memory.resident_postings
+    assert _answers(memory, queries) == _answers(database, queries)
+    first = memory._postings_history[-1]
+    for i, path in enumerate(sorted(built_index.collection.queries_dir.glob("*.jpg"))[:3]):
+        database.add(f"added/{i}.jpg", path.read_bytes())
+    database.delete(sorted(database.live_image_ids())[0])
+    assert _answers(memory, queries) == _answers(database, queries)
+    caught_up = memory._postings_history[-1]
+    assert caught_up.epoch == first.epoch and caught_up.parts[0] is first.parts[0]
+    database.prepare()
+    assert _answers(memory, queries) == _answers(database, queries)
+    assert memory._postings_history[-1].epoch != first.epoch
+    assert len(memory._postings_history) == 1  # the copies before the prepare let go
+
+
+def test_an_older_transaction_uses_its_own_copy_or_the_database(indexes, built_index) -> None:
+    database, memory = indexes
+    photo = next(iter(sorted(built_index.collection.queries_dir.glob("*.jpg")))).read_bytes()
+    memory.warm()
+    with memory.store.read() as old:
+        before = old.generation()  # the transaction's snapshot starts at its first read
+        database.add("added/new.jpg", photo)
+        memory.warm()  # a newer state, published
+        held = memory._postings_for(old)
+        assert held is not None and held.generation == before == old.generation()
+        assert memory._postings_history[-1].generation > before
+        memory._postings_history.popleft()  # that copy no longer held
+        assert memory._postings_for(old) is None  # then it reads the database
