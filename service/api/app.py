@@ -70,6 +70,7 @@ def create_app(settings: Settings, index: AnyIndex | None = None) -> FastAPI:
             ShardServing(
                 settings.cluster, settings.shard_deadline_seconds, settings.partial_results
             ),
+            settings.resident_postings,
         )
         gate.check()
         app.state.gate = gate

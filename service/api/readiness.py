@@ -90,7 +90,10 @@ def _absent_database(exc: IndexStoreError) -> bool:
 
 
 def try_open(
-    location: str, limits: DecodeOptions = DecodeOptions(), serving: ShardServing = ShardServing()
+    location: str,
+    limits: DecodeOptions = DecodeOptions(),
+    serving: ShardServing = ShardServing(),
+    resident_postings: bool | None = None,
 ) -> tuple[AnyIndex | None, IndexStatus]:
     """Open the index at `location` for searching, if it can be searched: an open index
     holding a vocabulary and a ready status, or None and why not."""
@@ -100,7 +103,9 @@ def try_open(
     if path is not None and path.stat().st_size == 0:
         return None, IndexStatus(False, f"the index file {location} is empty", absent=True)
     try:
-        index = open_index(location, limits, require_vocabulary=False, serving=serving)
+        index = open_index(
+            location, limits, False, serving=serving, resident_postings=resident_postings
+        )
     except ShardLayoutError as exc:
         return None, IndexStatus(False, str(exc), absent=False)
     except IndexStoreError as exc:
@@ -146,12 +151,14 @@ class IndexGate:
         build_command: str = "",
         index: AnyIndex | None = None,
         serving: ShardServing = ShardServing(),
+        resident_postings: bool | None = None,
     ) -> None:
         """`index`, an already open index (for embedding), is used as it is and not closed;
         otherwise the index at `location` is opened by `check` and later attempts."""
         self.location = location
         self.limits = limits
         self.serving = serving
+        self.resident_postings = resident_postings
         self.recheck_seconds = recheck_seconds
         self.build_command = build_command or default_build_command(location)
         self._owned = index is None
@@ -193,7 +200,7 @@ class IndexGate:
                 False, "no index is configured (--index or VIEWFINDER_INDEX)", absent=False
             )
             return self._status
-        index, status = try_open(self.location, self.limits, self.serving)
+        index, status = try_open(self.location, self.limits, self.serving, self.resident_postings)
         self._next_attempt = time.monotonic() + self.recheck_seconds
         changed = status != self._status
         if index is not None:

@@ -40,6 +40,10 @@ class Settings(BaseSettings):
     # Whether a search that some shard did not answer returns the others' hits, marked
     # `"partial": true` (otherwise it answers 503 `shard_unavailable`).
     partial_results: bool = True
+    # Whether searches rank from the inverted file held in memory (caught up with the index
+    # at every search) rather than reading postings from the database; unset: on
+    # PostgreSQL, where every read is a round trip, and not on SQLite.
+    resident_postings: bool | None = None
     # Least time between two attempts to open an index that is not ready yet, seconds.
     index_recheck_seconds: float = Field(2.0, gt=0)
     # The command quoted to build the index while it is not ready (default

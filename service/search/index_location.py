@@ -23,14 +23,16 @@ def open_index(
     require_vocabulary: bool = True,
     upgrade: bool = False,
     serving: ShardServing = ShardServing(),
+    resident_postings: bool | None = None,
 ) -> AnyIndex:
     """Open the existing index (or sharded index) at `location` (see `VisualIndex.open`);
-    `serving` applies to a sharded index only."""
+    `serving` applies to a sharded index only, `resident_postings` to one index (or to
+    each shard opened in this process): see `VisualIndex`."""
     if is_layout(location):
         return ShardedIndex.open(location, limits, require_vocabulary, upgrade, serving)
     if serving.cluster:
         raise ValueError(f"a cluster serves the shards of a sharded index: {location} is one index")
-    return VisualIndex.open(location, limits, require_vocabulary, upgrade)
+    return VisualIndex.open(location, limits, require_vocabulary, upgrade, 0, resident_postings)
 
 
 def create_index(location: str | Path, limits: DecodeOptions = DecodeOptions()) -> AnyIndex:
