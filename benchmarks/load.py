@@ -20,6 +20,10 @@ the clients have stopped, every replica is checked:
   acknowledged (during the run, or the final searches of every photo on every replica),
   plus (replica, id) pairs a replica still returns by id or lists.
 
+Against a sharded index, a search answered without some shard (`"partial": true`) counts
+in `partial_searches`, and a write refused because its shard did not answer (503
+`shard_unavailable`, nothing written) in `refused_writes`, not in `errors`.
+
 Photos: `--images DIR` (every image in it is both added and searched with), or by default the
 demo collection made from scikit-image's photos (`viewfinder.service.evaluation.demo_collection`):
 its images are added and its warped copies searched with. The images the run added are
@@ -103,6 +107,8 @@ class Ledger:
     error_samples: list[str] = field(default_factory=list)
     stale_reads: int = 0
     searches: list[tuple[float, list[str]]] = field(default_factory=list)  # (sent at, hit ids)
+    partial_searches: int = 0  # answered without some shard of a sharded index
+    refused_writes: Counter = field(default_factory=Counter)  # kind → 503 shard_unavailable
 
     def record(self, kind: str, ms: float, ok: bool, detail: str = "") -> None:
         with self.lock:
@@ -121,14 +127,32 @@ class Ledger:
             return self.deletable.pop()
 
 
+def refused(response: httpx.Response) -> bool:
+    """Whether `response` is a write a sharded index refused, having written nothing, for
+    its shard did not answer (503 `shard_unavailable`)."""
+    if response.status_code != 503:
+        return False
+    try:
+        return response.json()["error"]["code"] == "shard_unavailable"
+    except (ValueError, KeyError, TypeError):
+        return False
+
+
 def timed(ledger: Ledger, kind: str, send, expected: tuple[int, ...]) -> httpx.Response | None:  # noqa: ANN001
-    """Send one request (`send()`), record its latency and whether its status was expected."""
+    """Send one request (`send()`), record its latency and whether its status was expected
+    (a write refused by a sharded index whose shard is down is counted apart, not as an
+    error, and returned: the caller knows nothing was written)."""
     start = time.perf_counter()
     try:
         response = send()
     except httpx.HTTPError as exc:
         ledger.record(kind, (time.perf_counter() - start) * 1e3, False, repr(exc))
         return None
+    if kind in ("add", "delete") and refused(response):
+        with ledger.lock:
+            ledger.latencies[kind].append((time.perf_counter() - start) * 1e3)
+            ledger.refused_writes[kind] += 1
+        return response
     ok = response.status_code in expected
     ledger.record(
         kind,
@@ -199,9 +223,11 @@ class Client:
             (200,),
         )
         if response is not None:
-            hits = [hit["image_id"] for hit in response.json()["results"]]
+            body = response.json()
+            hits = [hit["image_id"] for hit in body["results"]]
             with self.ledger.lock:
                 self.ledger.searches.append((sent, hits))
+                self.ledger.partial_searches += bool(body.get("partial"))
 
     def add(self, replica: int) -> None:
         name, data = self.rng.choice(self.photos.add)
@@ -217,8 +243,8 @@ class Client:
             ),
             (201,),
         )
-        if response is None:
-            return  # not acknowledged: its outcome is unknown, and it is not checked
+        if response is None or refused(response):
+            return  # not acknowledged: its outcome is unknown (or nothing), and it is not checked
         with self.ledger.lock:
             self.ledger.added[image_id] = time.monotonic()
         self.read_back(replica, image_id, stale_status=404)
@@ -235,6 +261,10 @@ class Client:
         if response is None:
             with self.ledger.lock:  # unknown outcome: neither checked nor deleted again
                 self.ledger.uncertain.add(image_id)
+            return
+        if refused(response):  # nothing was written: the image is still there
+            with self.ledger.lock:
+                self.ledger.deletable.append(image_id)
             return
         with self.ledger.lock:
             self.ledger.deleted[image_id] = time.monotonic()
@@ -418,6 +448,8 @@ def main(argv: list[str] | None = None) -> int:
         "lost_acknowledged_adds": consistency.pop("lost_acknowledged_adds"),
         "deleted_returned": consistency.pop("deleted_returned"),
         "stale_reads": ledger.stale_reads,
+        "partial_searches": ledger.partial_searches,
+        "refused_writes": dict(ledger.refused_writes),
         "throughput_rps": round(len(every) / elapsed, 2),
         **percentiles(every),
         "per_kind": {
