@@ -445,16 +445,22 @@ class ShardedIndex:
         return self._keyed(self.shard_for(image_id).get(image_id))
 
     def page(self, offset: int, limit: int) -> tuple[list[ImageRecord], int]:
-        """Records `offset … offset + limit` in the order they were added (by `added_at`,
-        then image id), and the total, over every shard."""
+        """Records `offset … offset + limit` by shard, then in the order each shard's
+        images were added, and the total: a page reads at most `limit` records of the
+        shards it spans, whatever the offset."""
+        totals = self._each(lambda shard: shard.store.count_images())
         records: list[ImageRecord] = []
-        total = 0
-        for shard, index in enumerate(self.shards):
-            part, count = index.page(0, offset + limit)
+        start = offset
+        for shard, (index, total) in enumerate(zip(self.shards, totals, strict=True)):
+            if len(records) >= limit:
+                break
+            if start >= total:
+                start -= total
+                continue
+            part, _ = index.page(start, limit - len(records))
             records += [r for r in (self._keyed(r, shard) for r in part) if r is not None]
-            total += count
-        records.sort(key=lambda r: (r.added_at, r.image_id))
-        return records[offset : offset + limit], total
+            start = 0
+        return records, sum(totals)
 
     def thumbnail(self, image_id: str) -> bytes | None:
         return self.shard_for(image_id).thumbnail(image_id)

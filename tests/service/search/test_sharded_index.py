@@ -138,6 +138,12 @@ def test_writes_go_to_the_owning_shard_and_pages_cover_every_shard(pair) -> None
     first, _ = sharded.page(0, 3)
     rest, _ = sharded.page(3, 100)
     assert [r.image_id for r in first + rest] == [r.image_id for r in records]
+    shards = [sharded.layout.shard_of(r.image_id) for r in records]
+    assert shards == sorted(shards)  # by shard, then as each shard's were added
+    for offset in range(len(ids) + 1):
+        assert [r.image_id for r in sharded.page(offset, 2)[0]] == [
+            r.image_id for r in records[offset : offset + 2]
+        ]
     record = sharded.update_metadata(ids[0], {"k": 1})
     assert record is not None and record.metadata == {"k": 1}
     assert sharded.shard_for(ids[0]).get(ids[0]).metadata == {"k": 1}
