@@ -100,6 +100,22 @@ class _SharedObject(WorkerPlugin):
         self._install(self._key, None)
 
 
+#: Where a local cluster's nannies take the environment of their workers from.
+WORKER_ENVIRON = "distributed.nanny.pre-spawn-environ"
+
+
+def serving_settings(malloc_trim: bool = False) -> dict[str, Any]:
+    """Dask settings for a client whose actors serve queries (to set while `connect`
+    makes it): calls go straight to the actors' workers, not relayed by the scheduler;
+    and, unless `malloc_trim`, a local cluster's workers keep glibc's own allocator
+    settings (Dask's nannies set `MALLOC_TRIM_THRESHOLD_`, which turns off glibc's adaptive
+    mmap threshold: every large array is then mapped, faulted in and unmapped again)."""
+    settings: dict[str, Any] = {"distributed.client.direct-to-workers": True}
+    if not malloc_trim:
+        settings[f"{WORKER_ENVIRON}.MALLOC_TRIM_THRESHOLD_"] = None
+    return settings
+
+
 def connect(address: str, num_local_workers: int, stack: ExitStack) -> Client:
     """A client of the scheduler at `address`, or of a new `LocalCluster` of
     `num_local_workers` one-thread worker processes (when `address` is empty), both closed
@@ -111,9 +127,7 @@ def connect(address: str, num_local_workers: int, stack: ExitStack) -> Client:
     # process loads afterwards for the vocabulary's k-means, whose larger nodes depend on it.
     # The tasks hold their own threads to one (`prepare_worker`, `one_thread`), as in the
     # process pool.
-    with dask.config.set(
-        {f"distributed.nanny.pre-spawn-environ.{name}": None for name in THREAD_VARIABLES}
-    ):
+    with dask.config.set({f"{WORKER_ENVIRON}.{name}": None for name in THREAD_VARIABLES}):
         cluster = stack.enter_context(
             LocalCluster(
                 n_workers=num_local_workers,

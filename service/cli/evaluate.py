@@ -25,6 +25,7 @@ from viewfinder.service.evaluation.ranking_benchmark import (
     run_ranking_benchmark,
 )
 from viewfinder.service.evaluation.scale_benchmark import VocabularyFrom
+from viewfinder.service.evaluation.shard_benchmark import ShardBenchmarkOptions
 from viewfinder.service.evaluation.word_laws import WordLaw
 from viewfinder.service.search.query import MatchingMode, SearchOptions
 from viewfinder.service.search.scoring import Norm, RankingMode
@@ -34,6 +35,7 @@ _S = SearchOptions()
 
 app = typer.Typer()
 _R = RankingBenchmarkOptions()
+_B = ShardBenchmarkOptions()
 bench = typer.Typer(help="Speed benchmarks.", no_args_is_help=True)
 app.add_typer(bench, name="bench")
 
@@ -203,6 +205,69 @@ def bench_ranking(
         weak_geometry=weak_geometry,
     )
     result = run_ranking_benchmark(options, workdir, progress=True)
+    typer.echo(json.dumps(result))
+
+
+@bench.command("shards")
+def bench_shards(
+    num_images: int = typer.Option(_B.num_images, min=1, help="Synthetic images, over all shards."),
+    shards: int = typer.Option(
+        _B.num_shards,
+        "--shards",
+        min=1,
+        help="Shards: Dask actors, one per one-thread worker process of a local cluster.",
+    ),
+    words_per_image: int = typer.Option(_B.words_per_image, min=1, help="Visual words per image."),
+    num_words: int = typer.Option(
+        _B.num_words,
+        min=0,
+        help="Vocabulary size (0: the law's index's, 156,014 words; 424,746 for real).",
+    ),
+    num_queries: int = typer.Option(_B.num_queries, min=1, help="Queries timed."),
+    law: WordLaw = typer.Option(
+        _B.law,
+        help="Word frequencies: measured (the benchmarks and 10^5 synthetic distractors), "
+        "real (the benchmarks and 16,376 real photos) or zipf.",
+    ),
+    zipf: float = typer.Option(_B.zipf, help="Zipf exponent of word frequencies, with --law zipf."),
+    seed: int = typer.Option(_B.seed, help="Seed of the synthetic words, signatures and queries."),
+    shortlist: int = typer.Option(
+        _B.shortlist, min=1, help="Images each shard returns and the merged ranking keeps."
+    ),
+    max_postings: int = typer.Option(
+        _B.max_postings,
+        min=0,
+        help="The ranking's cap on postings read per query, over all shards (0 = none).",
+    ),
+    dask_malloc_trim: bool = typer.Option(
+        _B.dask_malloc_trim,
+        "--dask-malloc-trim/--no-dask-malloc-trim",
+        help="Keep Dask's MALLOC_TRIM_THRESHOLD_=65536 in the shards' worker processes "
+        "(default: glibc's own, as in one process).",
+    ),
+    quiet: bool = QuietOption,
+) -> None:
+    """Sharded ranking latency on a synthetic collection in memory; prints a JSON line last.
+
+    Each query's postings are generated in memory on the shards (not timed); timed at the
+    coordinator: both ranking phases on every shard, the population sum and the merge."""
+    from viewfinder.service.evaluation.shard_benchmark import run_shard_benchmark
+
+    with reported_errors():
+        options = ShardBenchmarkOptions(
+            num_images=num_images,
+            num_shards=shards,
+            words_per_image=words_per_image,
+            num_words=num_words,
+            num_queries=num_queries,
+            law=WordLaw(law).value,
+            zipf=zipf,
+            shortlist=shortlist,
+            max_postings=max_postings,
+            seed=seed,
+            dask_malloc_trim=dask_malloc_trim,
+        )
+        result = run_shard_benchmark(options, progress=not quiet)
     typer.echo(json.dumps(result))
 
 

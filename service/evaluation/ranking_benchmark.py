@@ -53,7 +53,8 @@ import numpy as np
 from viewfinder.indexer.descriptor_code import DescriptorCodeOptions
 from viewfinder.indexer.hamming import hamming_distances
 from viewfinder.indexer.progress import progress_bar
-from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
+from viewfinder.indexer.weighting import WeightingOptions
+from viewfinder.service.evaluation.synthetic_postings import collection_law, flip_noise
 from viewfinder.service.evaluation.word_laws import (
     WordLaw,
     law_by_rank,
@@ -112,18 +113,6 @@ class RankingBenchmarkOptions:
         object.__setattr__(self, "law", WordLaw(self.law).value)  # ValueError names it
         if not 0 <= self.flip_probability <= 1:
             raise ValueError(f"flip_probability must be in [0, 1], got {self.flip_probability}")
-
-
-def flip_noise(size: int, probability: float, rng: np.random.Generator) -> np.ndarray:
-    """`(size,) uint64` whose bits are independently 1 with `probability` rounded to a
-    multiple of 1/256: from its binary digits, least significant first, `x ← x | r`
-    for a 1 and `x ← x & r` for a 0, `r` uniform random words."""
-    k = int(round(probability * 256))
-    x = np.zeros(size, np.uint64)
-    for bit in range(8):
-        r = rng.integers(0, 2**64, size, dtype=np.uint64)
-        x = (x | r) if (k >> bit) & 1 else (x & r)
-    return x if k < 256 else ~np.zeros(size, np.uint64)
 
 
 def run_ranking_benchmark(
@@ -323,15 +312,10 @@ def _run_in_memory(
     the top-K shortlist, per query.
     """
     n, size = options.words_per_image, options.num_images
-    rate = n * probability  # expected occurrences of each word in an image
-    presence = -np.expm1(-rate)
+    law = collection_law(probability, size, n, weighting)
+    idf, presence, more = law.idf, law.presence, law.more
     df = np.rint(presence * size).astype(np.int64)
-    idf = frozen_idf(df, size, weighting).astype(np.float64)
-    norm = float(np.sqrt((rate * idf**2).sum()))  # f(tf)² = tf for the default tf^0.5
-    norms, alive = np.full(size, norm), np.ones(size, bool)
-    more = np.divide(
-        presence - rate * np.exp(-rate), presence, out=np.zeros(num_words), where=presence > 0
-    )
+    norms, alive = np.full(size, law.norm), np.ones(size, bool)
     scoring = ScoringOptions(hamming=options.hamming, max_postings=options.max_postings)
     latencies, cpu, postings, occurrences, words_read = [], [], [], [], []
     wgc_latencies: list[float] = []

@@ -255,10 +255,16 @@ def feature_word_positions(query: QueryVector, feature_words: np.ndarray) -> np.
 
 
 def top_candidates(scores: np.ndarray, k: int, num_postings: int) -> Ranking:
-    """The `k` best-scoring images with a positive score, best first, ties by pk."""
+    """The `k` best-scoring images with a positive score, best first, ties by pk: of the
+    images tied with the `k`-th score, the lowest pks (whatever order the partition left
+    them in), so that the choice is the same however the images are split."""
     k = min(k, int(np.count_nonzero(scores > 0)))
     if k <= 0:
         return Ranking.empty(num_postings)
     top = np.argpartition(-scores, k - 1)[:k]
+    kth = scores[top].min()
+    if np.count_nonzero(scores == kth) > np.count_nonzero(scores[top] == kth):
+        above = np.flatnonzero(scores > kth)
+        top = np.concatenate([above, np.flatnonzero(scores == kth)[: k - above.size]])
     top = top[np.lexsort((top, -scores[top]))]
     return Ranking(top.astype(np.int64), scores[top], num_postings)

@@ -21,7 +21,9 @@ from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from typing import Any
 
-from viewfinder.indexer.cluster import connect, parse_cluster
+import dask
+
+from viewfinder.indexer.cluster import connect, parse_cluster, serving_settings
 from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VocabularyTree
@@ -256,7 +258,8 @@ class ShardCluster:
         address, workers = parse_cluster(spec)
         self._stack = ExitStack()
         try:
-            self.client = connect(address, workers, self._stack)
+            with dask.config.set(serving_settings()):
+                self.client = connect(address, workers, self._stack)
         except BaseException:
             self._stack.close()
             raise

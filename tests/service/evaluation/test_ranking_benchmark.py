@@ -7,9 +7,9 @@ import pytest
 
 from viewfinder.service.evaluation.ranking_benchmark import (
     RankingBenchmarkOptions,
-    flip_noise,
     run_ranking_benchmark,
 )
+from viewfinder.service.evaluation.synthetic_postings import flip_noise
 from viewfinder.service.evaluation.word_laws import law_by_rank
 
 

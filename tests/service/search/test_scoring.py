@@ -405,6 +405,15 @@ def test_top_candidates_breaks_ties_by_pk_and_skips_zero_scores() -> None:
     )
 
 
+def test_the_images_tied_at_the_cut_are_the_lowest_pks() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        scores = rng.integers(1, 4, 5000).astype(float)  # many ties at every score
+        k = int(rng.integers(1, 200))
+        order = np.lexsort((np.arange(scores.size), -scores))[:k]
+        assert top_candidates(scores, k, 0).pks.tolist() == order.tolist()
+
+
 def test_shortlist_limits_the_candidates(index: Index) -> None:
     full = _ranked(index, index.entries["img5"].words)
     top = _ranked(index, index.entries["img5"].words, shortlist=3)
