@@ -318,6 +318,13 @@ def bench_scale(
         "query features (reused by a re-run with the same "
         "benchmarks, --distractors and --seed).",
     ),
+    index: str | None = typer.Option(
+        None,
+        "--index",
+        "-i",
+        help="The index to build and search: a SQLite file or an SQLAlchemy URL, e.g. a "
+        "PostgreSQL database (default: WORKDIR/index.sqlite).",
+    ),
     report: Path = typer.Option(..., "--report", help="Write the JSON report here."),
     verify: VerifyMode = VerifyOption,
     ranking: RankingMode = RankingOption,
@@ -388,7 +395,7 @@ def bench_scale(
         vocabulary_from=vocabulary_from,
     )
     with reported_errors():
-        result = run_scale_benchmark(benchmarks, workdir, options, progress=not quiet)
+        result = run_scale_benchmark(benchmarks, workdir, options, not quiet, index)
         write_report(result, report)
     typer.echo(format_summary(result))
     typer.echo(f"report: {report}")

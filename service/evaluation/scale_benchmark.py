@@ -153,10 +153,13 @@ def run_scale_benchmark(
     workdir: Path,
     options: ScaleBenchmarkOptions = ScaleBenchmarkOptions(),
     progress: bool = True,
+    index_location: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Build (or reuse) the index of the benchmarks plus the distractors in `workdir`,
-    run every query and return the report (`evaluate`'s layout plus sizes, build times and
-    memory; see the module docstring)."""
+    """Build (or reuse) the index of the benchmarks plus the distractors in `workdir` (or
+    at `index_location`, a SQLite file or an SQLAlchemy URL, e.g. a PostgreSQL database;
+    the work folder keeps the distractors and the query features either way), run every
+    query and return the report (`evaluate`'s layout plus sizes, build times and memory;
+    see the module docstring)."""
     benchmarks = [load_benchmark(Path(p)) for p in benchmark_paths]
     names = [b.name for b in benchmarks]
     if len(set(names)) != len(names) or len({b.folder_name for b in benchmarks}) != len(names):
@@ -181,7 +184,7 @@ def run_scale_benchmark(
     expected = {f[0] for f in files} | set(distractor_ids)
     config = _config(benchmarks, options)
     manifest = _check_manifest(workdir, config)
-    with VisualIndex.create(workdir / INDEX_FILE) as index:
+    with VisualIndex.create(index_location or workdir / INDEX_FILE) as index:
         others = sorted(index.live_image_ids() - expected)
         if others:
             raise ValueError(
@@ -326,6 +329,7 @@ def _run(
         "bytes_per_image": (size / max(num_images, 1)) if size else None,
         "built_now": build_summary.indexed + distractors.added,
         "failed": build_summary.failed,
+        "backend": store.backend,
     }
     report["num_images"] = num_images
     report["num_benchmark_images"] = len(files)

@@ -285,6 +285,16 @@ def test_an_index_holding_other_images_is_refused(bench: Path, tmp_path: Path) -
         run_scale_benchmark([bench], tmp_path, OPTIONS, progress=False)
 
 
+def test_the_index_may_live_elsewhere_even_in_postgresql(
+    bench: Path, first_run: tuple[Path, dict], tmp_path: Path, postgres_url: str
+) -> None:
+    report = run_scale_benchmark([bench], tmp_path / "work", OPTIONS, False, postgres_url)
+    assert not (tmp_path / "work" / "index.sqlite").exists()
+    assert report["index"]["backend"] == "postgresql"
+    assert report["index"]["images"] == first_run[1]["index"]["images"]
+    assert report["benchmarks"] == first_run[1]["benchmarks"]  # the same index, elsewhere
+
+
 def test_distractors_from_a_folder_of_photos(bench: Path, tmp_path: Path) -> None:
     photos = tmp_path / "photos"
     write_scenes(photos, range(20, 24), prefix="other")
