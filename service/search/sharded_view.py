@@ -35,7 +35,7 @@ from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.candidates import VerifyPlan
 from viewfinder.service.search.hamming_scoring import Population
 from viewfinder.service.search.index_view import IndexView, SizedCandidate
-from viewfinder.service.search.query_terms import QueryTerms
+from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms
 from viewfinder.service.search.ranking import RankingQuery
 from viewfinder.service.search.scoring import Ranking, ScoringOptions
 from viewfinder.service.search.verification import Verification
@@ -197,15 +197,17 @@ class ShardedView:
         if not query.indexed:
             return query
         num_shards = len(self.views)
-        located = [divmod(int(f.pk), num_shards) for f in query.indexed]
-        found = self._on_shards(
-            range(len(located)),
-            lambda i: self.views[located[i][1]].explicit(
-                replace(query.indexed[i], pk=located[i][0])
-            ),
-        )
+
+        def explicit(features: IndexedFeatures) -> RankingQuery | None:
+            pk, shard = divmod(int(features.pk), num_shards)
+            part = self._on_shards(
+                [shard], lambda s: self.views[s].explicit(replace(features, pk=pk))
+            )
+            return part.get(shard)  # None when its shard is missing
+
+        found = self._map(explicit, list(query.indexed))
         own = RankingQuery(query.words, query.signatures, (), query.geometry)
-        return joined_query([own, *(found[i] for i in sorted(found))])
+        return joined_query([own, *(part for part in found if part is not None)])
 
     def rank(self, query: RankingQuery, length: int, options: ScoringOptions) -> Ranking:
         query = self._explicit(query)
