@@ -46,6 +46,7 @@ from viewfinder.service.api.schemas import (
 from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.api.uploads import ReceivedImage, media_type, receive_image
+from viewfinder.service.search.index_front import NoFeaturesError
 from viewfinder.service.search.index_location import AnyIndex
 from viewfinder.service.search.metadata_filter import (
     MAX_FILTER_TERMS,
@@ -55,7 +56,6 @@ from viewfinder.service.search.metadata_filter import (
 )
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
-from viewfinder.service.search.visual_index import NoFeaturesError
 from viewfinder.storage.catalogue import (
     ImageRecord,
     MetadataError,

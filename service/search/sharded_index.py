@@ -31,18 +31,16 @@ import numpy as np
 
 from viewfinder.indexer.build import BuildOptions, BuildSummary, build_index
 from viewfinder.indexer.decode import DecodeOptions
-from viewfinder.indexer.features import FeatureOptions, Features, extract_features
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
-from viewfinder.service.search.query import Query, SearchOptions, SearchResult
-from viewfinder.service.search.region import Roi
+from viewfinder.service.search.index_front import IndexFront
+from viewfinder.service.search.query import SearchResult
 from viewfinder.service.search.sharded_view import ShardedView, ShardUnavailable, shard_key
 from viewfinder.service.search.visual_index import (
     AddOutcome,
     PrepareSummary,
     VisualIndex,
-    checked_entry,
 )
 from viewfinder.storage.catalogue import ImageRecord, NewImage
 from viewfinder.storage.database import ensure_database
@@ -120,7 +118,7 @@ class _Unavailable:
         raise AttributeError(f"a missing shard has no {name}")
 
 
-class ShardedIndex:
+class ShardedIndex(IndexFront):
     """The shards of a layout file, opened as one index."""
 
     def __init__(
@@ -267,10 +265,6 @@ class ShardedIndex:
         return self.shards[0].settings
 
     @property
-    def feature_options(self) -> FeatureOptions:
-        return self.settings.indexing.features
-
-    @property
     def weighting(self) -> WeightingOptions:
         return self.settings.weighting
 
@@ -283,29 +277,6 @@ class ShardedIndex:
     def shard_for(self, image_id: str) -> VisualIndex:
         """The shard that holds, or will hold, `image_id`."""
         return self.shards[self.layout.shard_of(image_id)]
-
-    def extract(self, data: bytes) -> Features:
-        return extract_features(data, self.feature_options)
-
-    def prepare_entry(
-        self,
-        image_id: str,
-        data: bytes,
-        metadata: dict[str, Any] | None = None,
-        source_path: str | None = None,
-    ) -> NewImage:
-        return checked_entry(
-            image_id, data, self.require_tree(), self.settings.indexing, metadata, source_path
-        )
-
-    def add(
-        self,
-        image_id: str,
-        data: bytes,
-        metadata: dict[str, Any] | None = None,
-        source_path: str | None = None,
-    ) -> AddOutcome:
-        return self.add_entry(self.prepare_entry(image_id, data, metadata, source_path))
 
     def add_entry(self, entry: NewImage) -> AddOutcome:
         return self.shard_for(entry.image_id).add_entry(entry)
@@ -392,35 +363,7 @@ class ShardedIndex:
             view.missing.update(i for i, v in enumerate(opened) if v is None)
             yield view
 
-    def search(
-        self, data: bytes, options: SearchOptions = SearchOptions(), roi: Roi | None = None
-    ) -> SearchResult:
-        start = time.perf_counter()
-        features = self.extract(data)
-        return self.search_features(features, options, roi, (time.perf_counter() - start) * 1e3)
-
-    def search_features(
-        self,
-        features: Features,
-        options: SearchOptions = SearchOptions(),
-        roi: Roi | None = None,
-        extract_ms: float = 0.0,
-    ) -> SearchResult:
-        with self.view() as view:
-            query = Query.for_features(view, features, options, roi, extract_ms, self._verifier)
-            return self._answered(view, query.run())
-
-    def search_indexed(
-        self, image_id: str, options: SearchOptions = SearchOptions(), exclude_self: bool = True
-    ) -> SearchResult | None:
-        max_side = self.feature_options.decode.max_side
-        with self.view() as view:
-            query = Query.for_indexed_image(
-                view, image_id, max_side, options, exclude_self, self._verifier
-            )
-            return self._answered(view, query.run()) if query is not None else None
-
-    def _answered(self, view: ShardedView, result: SearchResult) -> SearchResult:
+    def _answered(self, view: ShardedView, result: SearchResult) -> SearchResult:  # type: ignore[override]
         """`result`, naming the shards that did not answer; `ShardUnavailable` for the
         first of them when partial results are not wanted."""
         if not view.missing:

@@ -44,13 +44,11 @@ import numpy as np
 
 from viewfinder.indexer.build import BuildOptions, BuildSummary, build_index
 from viewfinder.indexer.decode import DecodeOptions
-from viewfinder.indexer.features import FeatureOptions, Features, extract_features
-from viewfinder.indexer.indexing import IndexingOptions, IndexSettings, prepare_entry
+from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
+from viewfinder.service.search.index_front import IndexFront
 from viewfinder.service.search.index_view import IndexView
-from viewfinder.service.search.query import Query, SearchOptions, SearchResult
-from viewfinder.service.search.region import Roi
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
 from viewfinder.storage.catalogue import ImageRecord, NewImage
 from viewfinder.storage.index_store import (
@@ -62,10 +60,6 @@ from viewfinder.storage.index_store import (
 )
 from viewfinder.storage.resident_postings import ResidentPostings
 from viewfinder.storage.vocabulary_store import VocabularyArtifact
-
-
-class NoFeaturesError(ValueError):
-    """The image decodes but has no local features, so it could never be found."""
 
 
 @dataclass(frozen=True)
@@ -86,27 +80,6 @@ class PrepareSummary:
     bytes_before: int | None  # index size on disk (SQLite), before and after
     bytes_after: int | None
     seconds: float
-
-
-def checked_entry(
-    image_id: str,
-    data: bytes,
-    tree: VocabularyTree,
-    indexing: IndexingOptions,
-    metadata: dict[str, Any] | None = None,
-    source_path: str | None = None,
-) -> NewImage:
-    """Decode, extract and quantise one image for an index of `tree` and `indexing` (no
-    write). Raises `ImageDecodeError` for bad bytes and `NoFeaturesError` for an image
-    without features."""
-    entry = prepare_entry(
-        image_id, data, tree, indexing, source_path=source_path, metadata=metadata
-    )
-    if len(entry.words) == 0:
-        raise NoFeaturesError(
-            "the image has no local features (too flat or too small) and could never be found"
-        )
-    return entry
 
 
 def entry_norms(
@@ -133,7 +106,7 @@ def freeze_weighting(
     )
 
 
-class VisualIndex:
+class VisualIndex(IndexFront):
     """One index, opened on a location (a SQLite path or an SQLAlchemy URL)."""
 
     def __init__(
@@ -252,10 +225,6 @@ class VisualIndex:
         return self._settings
 
     @property
-    def feature_options(self) -> FeatureOptions:
-        return self._settings.indexing.features
-
-    @property
     def weighting(self) -> WeightingOptions:
         return self._settings.weighting
 
@@ -276,33 +245,6 @@ class VisualIndex:
             self._postings_history.clear()
 
     # -- writing -------------------------------------------------------------------------
-    def extract(self, data: bytes) -> Features:
-        """Features of image bytes, extracted as this index's images were."""
-        return extract_features(data, self.feature_options)
-
-    def prepare_entry(
-        self,
-        image_id: str,
-        data: bytes,
-        metadata: dict[str, Any] | None = None,
-        source_path: str | None = None,
-    ) -> NewImage:
-        """Decode, extract and quantise one image (no write). Raises `ImageDecodeError` for
-        bad bytes and `NoFeaturesError` for an image without features."""
-        return checked_entry(
-            image_id, data, self.require_tree(), self._settings.indexing, metadata, source_path
-        )
-
-    def add(
-        self,
-        image_id: str,
-        data: bytes,
-        metadata: dict[str, Any] | None = None,
-        source_path: str | None = None,
-    ) -> AddOutcome:
-        """Index `data` as `image_id`, replacing an image of that id; committed on return."""
-        return self.add_entry(self.prepare_entry(image_id, data, metadata, source_path))
-
     def add_entry(self, entry: NewImage) -> AddOutcome:
         """Write one prepared entry (see `prepare_entry`); committed on return. Whether it
         replaced an image is what its own write transaction did, so two processes adding
@@ -396,14 +338,6 @@ class VisualIndex:
                     self._snapshot = snapshot
         return snapshot
 
-    def search(
-        self, data: bytes, options: SearchOptions = SearchOptions(), roi: Roi | None = None
-    ) -> SearchResult:
-        """Search with image bytes; raises `ImageDecodeError` for bad bytes."""
-        start = time.perf_counter()
-        features = self.extract(data)
-        return self.search_features(features, options, roi, (time.perf_counter() - start) * 1e3)
-
     def _postings_for(self, reader: IndexReader) -> ResidentPostings | None:
         """The inverted file in memory as `reader` sees it, published for later queries
         when it is the newest: caught up from the newest held (new segments only, or all
@@ -439,31 +373,6 @@ class VisualIndex:
             postings = self._postings_for(reader) if self.resident_postings else None
             snapshot = self._snapshot_for(reader)
             yield IndexView(reader, snapshot, tree, self.weighting, postings)
-
-    def search_features(
-        self,
-        features: Features,
-        options: SearchOptions = SearchOptions(),
-        roi: Roi | None = None,
-        extract_ms: float = 0.0,
-    ) -> SearchResult:
-        """Search with features extracted by `extract` (or with the same settings)."""
-        with self.view() as view:
-            query = Query.for_features(view, features, options, roi, extract_ms, self._verifier)
-            return query.run()
-
-    def search_indexed(
-        self, image_id: str, options: SearchOptions = SearchOptions(), exclude_self: bool = True
-    ) -> SearchResult | None:
-        """Search with the indexed image `image_id`, from its stored words, signatures,
-        keypoints and codes (no image bytes: see `viewfinder.service.search.query_terms`);
-        the image itself is left out when `exclude_self`. None when it is not indexed."""
-        max_side = self.feature_options.decode.max_side
-        with self.view() as view:
-            query = Query.for_indexed_image(
-                view, image_id, max_side, options, exclude_self, self._verifier
-            )
-            return query.run() if query is not None else None
 
     def live_image_ids(self) -> set[str]:
         return self.store.live_image_ids()

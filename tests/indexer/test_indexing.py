@@ -21,9 +21,9 @@ from viewfinder.indexer.indexing import (
     prepare_entry,
 )
 from viewfinder.indexer.weighting import WeightingOptions, image_norms
+from viewfinder.service.search.index_front import NoFeaturesError
 from viewfinder.service.search.visual_index import (
     AddOutcome,
-    NoFeaturesError,
     PrepareSummary,
     VisualIndex,
     entry_norms,
