@@ -5,7 +5,9 @@ both sides, optionally kept only where they agree on one angle and scale differe
 geometric consistency, `viewfinder.service.search.weak_geometry`), plus a share of the
 tf-idf cosine.
 
-Pure: arrays in, arrays out; reading the postings is the caller's.
+The votes are cast by `hamming_kernel`'s compiled loops when numba is installed, by the
+numpy below otherwise (the same votes). Pure: arrays in, arrays out; reading the postings
+is the caller's.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from viewfinder.indexer.weighting import WeightingOptions, term_weights
+from viewfinder.service.search import hamming_kernel
 from viewfinder.service.search.scoring import (
     DatabaseBurstiness,
     ImageWeights,
@@ -131,11 +134,12 @@ class HammingPass:
         if not np.any(np.asarray(features.positions) >= 0) or not np.size(postings.tfs):
             return
         voter = _HammingVoter(query, features, postings, weighting, options)
-        pairs = voter.passing_pairs()
-        if options.database_burstiness is not DatabaseBurstiness.NONE:
-            pairs = voter.damped_on_database_side(list(pairs))
-        for occurrence, distance, level, factor in pairs:
-            voter.add_votes(occurrence, distance, level, factor)
+        if voter.compiled is None:  # the numpy path (see `hamming_kernel.enabled`)
+            pairs = voter.passing_pairs()
+            if options.database_burstiness is not DatabaseBurstiness.NONE:
+                pairs = voter.damped_on_database_side(list(pairs))
+            for occurrence, distance, level, factor in pairs:
+                voter.add_votes(occurrence, distance, level, factor)
         self.voter = voter
 
     def population(self, alive: np.ndarray) -> Population:
@@ -157,10 +161,7 @@ class HammingPass:
             return HammingScores(np.zeros(size))
         if population is None:
             population = self.population(images.alive)
-        posting_weight = voter.posting_weight
-        if voter.pending and not voter.weak_geometry:
-            posting_weight = posting_weight + voter.inter_image_votes(population)
-        scores = np.bincount(self.postings.image_pks, posting_weight, minlength=size)[:size]
+        scores = voter.image_sums(size, population)
         normalised = np.divide(
             scores, images.norms, out=np.zeros(size), where=(images.norms > 0) & images.alive
         )
@@ -235,6 +236,22 @@ class _HammingVoter:
         query_norm = float(
             np.sqrt(((term_weights(self.per_word, weighting) * query.idf) ** 2).sum())
         )
+        self.vote_of_distance = np.exp(
+            -((np.arange(options.hamming_threshold + 1) / options.hamming_sigma) ** 2)
+        )
+        self.word_vote = query.idf**2 / query_norm
+        # With inter-image burstiness the votes of each (query feature, posting) pair are
+        # kept until every level is done, to count the images each query feature votes in:
+        # (posting, vote, feature) per level. With weak geometric consistency every
+        # passing pair is kept: (posting, vote, feature, occurrence, first pair of its
+        # (feature, posting)).
+        self.pending: list[tuple[np.ndarray, ...]] = []
+        word_share = options.tfidf_weight * query.weights * query.idf
+        self.compiled: hamming_kernel.CompiledPass | None = None
+        if hamming_kernel.enabled():
+            self._cast_compiled(word_share, weighting)
+            return
+        tf_weight = term_weights(np.arange(max(int(tfs.max()), 1) + 1), weighting)
         # Runs of postings of one word: their first posting, word, postings and occurrences.
         run_start = np.r_[0, np.flatnonzero(word_index[1:] != word_index[:-1]) + 1]
         self.run_word = word_index[run_start].astype(np.int64)
@@ -255,8 +272,6 @@ class _HammingVoter:
         self.run_first_occurrence = np.cumsum(self.run_occurrences) - self.run_occurrences
         # Per posting: the tf-idf share first; the posting's votes are added to it.
         if options.tfidf_weight:
-            tf_weight = term_weights(np.arange(max(int(tfs.max()), 1) + 1), weighting)
-            word_share = options.tfidf_weight * query.weights * query.idf
             self.posting_weight = np.repeat(word_share[self.run_word] * tf_weight[1], run_postings)
             if multiple is not None:
                 self.posting_weight[multiple] = (
@@ -264,16 +279,36 @@ class _HammingVoter:
                 )
         else:
             self.posting_weight = np.zeros(num_postings)
-        self.vote_of_distance = np.exp(
-            -((np.arange(options.hamming_threshold + 1) / options.hamming_sigma) ** 2)
-        )
-        self.word_vote = query.idf**2 / query_norm
-        # With inter-image burstiness the votes of each (query feature, posting) pair are
-        # kept until every level is done, to count the images each query feature votes in:
-        # (posting, vote, feature) per level. With weak geometric consistency every
-        # passing pair is kept: (posting, vote, feature, occurrence, first pair of its
-        # (feature, posting)).
-        self.pending: list[tuple[np.ndarray, ...]] = []
+
+    def _cast_compiled(self, share: np.ndarray, weighting: WeightingOptions) -> None:
+        """Cast the votes with `hamming_kernel`, as the numpy path does: kept as `pending`
+        for inter-image burstiness or weak geometric consistency, else with the scores."""
+        by_word = self.by_word
+        tables = hamming_kernel.WordTables(
+            self.per_word, self.word_start, by_word, self.feature_signatures[by_word],
+            self.word_vote, self.vote_of_distance, share,
+        )  # fmt: skip
+        tfs, image_pks = np.asarray(self.postings.tfs), np.asarray(self.postings.image_pks)
+        read = (self.word_index, tfs, self.signatures, image_pks)
+        self.compiled = hamming_kernel.CompiledPass(tables, read, weighting)
+        if self.weak_geometry or self.options.inter_burstiness:
+            votes = self.compiled.votes(self.options, pairs=self.weak_geometry)
+            self.pending = [votes] if votes[0].size else []
+
+    def image_sums(self, size: int, population: Population) -> np.ndarray:
+        """`(size,) float64`: per image pk, its postings' tf-idf shares plus their votes
+        (not those kept for weak geometric consistency), with inter-image burstiness over
+        `population`; pks past `size` left out."""
+        inter = bool(self.pending) and not self.weak_geometry
+        if self.compiled is not None:
+            if not (self.weak_geometry or self.options.inter_burstiness):
+                return self.compiled.scored(size, self.options)
+            scale = self._inter_image_scale(population) if inter else None
+            return self.compiled.image_sums(size, self.pending[0] if inter else None, scale)
+        posting_weight = self.posting_weight
+        if inter:
+            posting_weight = posting_weight + self.inter_image_votes(population)
+        return np.bincount(self.postings.image_pks, posting_weight, minlength=size)[:size]
 
     def passing_pairs(self) -> Iterator[tuple[np.ndarray, np.ndarray, int, None]]:
         """Per level `k`, the occurrences `(Q,) int64` (ascending) whose signature is within
@@ -394,23 +429,22 @@ class _HammingVoter:
         live[live] = alive[pks[live]]
         return pks, live
 
-    def _inter_image_scale(self, feature: np.ndarray, population: Population) -> np.ndarray:
-        """Inter-image burstiness: the factor `(V,)` that turns one of an entry's two idf
+    def _inter_image_scale(self, population: Population) -> np.ndarray:
+        """Inter-image burstiness: the factor `(F,)` that turns one of a vote's two idf
         factors into its query feature's own, `log(N / n)`, `N` the live images of
         `population` and `n` those the feature votes in."""
         images = max(population.images, 1)
         feature_idf = np.log(images / np.maximum(population.voted_in, 1))
-        word_idf = self.query.idf[self.feature_words[feature]]
+        word_idf = np.where(self.feature_words >= 0, self.query.idf[self.feature_words], 0.0)
         return np.divide(
-            np.maximum(feature_idf[feature], 0.0),
-            word_idf,
-            out=np.zeros(feature.size),
-            where=word_idf > 0,
+            np.maximum(feature_idf, 0.0), word_idf, out=np.zeros(word_idf.size), where=word_idf > 0
         )
 
     def voted_in(self, alive: np.ndarray) -> np.ndarray:
         """`(F,) int64`: the live images each query feature votes in, from the pending
         votes (one entry per (feature, posting) counted, and a posting is one image)."""
+        if self.compiled is not None:
+            return self.compiled.voted_in(self.pending[0], alive, self.feature_words.size)
         pending = list(zip(*self.pending, strict=True))
         posting, feature = np.concatenate(pending[0]), np.concatenate(pending[2])
         _, counted = self._live(posting, alive)
@@ -441,7 +475,7 @@ class _HammingVoter:
         )
         pks, live = self._live(posting, alive)
         if self.options.inter_burstiness:
-            vote = vote * self._inter_image_scale(feature, population)
+            vote = vote * self._inter_image_scale(population)[feature]
         return GeometricVotes(
             pks[live],
             vote[live],
@@ -457,5 +491,5 @@ class _HammingVoter:
         posting, vote, feature = (
             np.concatenate(parts) for parts in zip(*self.pending, strict=True)
         )
-        scale = self._inter_image_scale(feature, population)
+        scale = self._inter_image_scale(population)[feature]
         return np.bincount(posting, vote * scale, minlength=self.posting_weight.size)
