@@ -28,7 +28,8 @@ ENV PATH=/opt/viewfinder/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     VIEWFINDER_INDEX=/data/index.sqlite \
     VIEWFINDER_HOST=0.0.0.0 \
-    VIEWFINDER_PORT=8000
+    VIEWFINDER_PORT=8000 \
+    NUMBA_CACHE_DIR=/data/.numba-cache
 USER viewfinder
 WORKDIR /data
 VOLUME ["/data"]
