@@ -12,11 +12,12 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any
 
+import numpy as np
 from sqlalchemy import Row
 
 #: Longest image id the catalogue holds, characters (`schema.images.image_id`). Its URL,
@@ -329,3 +330,21 @@ class NewImage:
     codes: Any = None
     signatures: Any = None
     geometry: Any = None
+
+
+def batch_column(batch: Sequence[NewImage], name: str, dtype: type) -> np.ndarray | None:
+    """The batch's per-keypoint `name` values (`signatures` `(N,) uint64`, `geometry`
+    `(N,) uint16`) in keypoint order, or None unless every image has them (a segment's
+    postings either all carry them or none do)."""
+    if not batch or any(getattr(im, name) is None for im in batch):
+        return None
+    parts = []
+    for im in batch:
+        values = np.asarray(getattr(im, name))
+        if values.dtype != dtype or values.shape != (len(im.words),):
+            raise ValueError(
+                f"{name} {values.dtype}{values.shape} of {im.image_id!r} do not "
+                f"match its {len(im.words)} keypoints"
+            )
+        parts.append(values)
+    return np.concatenate(parts)

@@ -42,11 +42,13 @@ MAX_INTEGER_COLUMN = 2**31 - 1
 
 @dataclass(frozen=True)
 class StoredWeighting:
-    """The weighting frozen by the last `prepare`: `idf` `(num_words,) float32`."""
+    """The weighting frozen by the last `prepare`: `idf` `(num_words,) float32`, and the
+    images' `hub_factors` `(n,) float32` by pk when they were measured after it."""
 
     idf: np.ndarray
     num_images: int  # live images when it was frozen
     generation: int  # write generation that froze it
+    hub_factors: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -110,13 +112,17 @@ class IndexReads:
         """The weighting frozen by the last `prepare`, or None before the first."""
         with self._connection() as conn:
             row = conn.execute(
-                select(weighting.c.idf, weighting.c.num_images, weighting.c.generation).where(
-                    weighting.c.id == 1
-                )
+                select(
+                    weighting.c.idf,
+                    weighting.c.num_images,
+                    weighting.c.generation,
+                    weighting.c.hub_factors,
+                ).where(weighting.c.id == 1)
             ).first()
         if row is None:
             return None
-        return StoredWeighting(np.frombuffer(row[0], "<f4").copy(), int(row[1]), int(row[2]))
+        hubs = None if row[3] is None else np.frombuffer(row[3], "<f4").copy()
+        return StoredWeighting(np.frombuffer(row[0], "<f4").copy(), int(row[1]), int(row[2]), hubs)
 
     def count_images(self) -> int:
         with self._connection() as conn:

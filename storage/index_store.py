@@ -41,6 +41,7 @@ from viewfinder.storage.catalogue import (
     ImageRecord,
     MetadataError,
     NewImage,
+    batch_column,
     check_storable,
     is_storable_image_id,
     is_storable_text,
@@ -95,24 +96,6 @@ __all__ = [
 #: `(l1, l2)` norms of each image of a batch, given the weighting frozen in the index
 #: (None before the first `prepare`); called inside the batch's write transaction.
 NormsFunction = Callable[["StoredWeighting | None"], Sequence[tuple[float, float]]]
-
-
-def _batch_column(batch: Sequence[NewImage], name: str, dtype: type) -> np.ndarray | None:
-    """The batch's per-keypoint `name` values (`signatures` `(N,) uint64`, `geometry`
-    `(N,) uint16`) in keypoint order, or None unless every image has them (a segment's
-    postings either all carry them or none do)."""
-    if not batch or any(getattr(im, name) is None for im in batch):
-        return None
-    parts = []
-    for im in batch:
-        values = np.asarray(getattr(im, name))
-        if values.dtype != dtype or values.shape != (len(im.words),):
-            raise ValueError(
-                f"{name} {values.dtype}{values.shape} of {im.image_id!r} do not "
-                f"match its {len(im.words)} keypoints"
-            )
-        parts.append(values)
-    return np.concatenate(parts)
 
 
 class IndexStoreError(RuntimeError):
@@ -305,7 +288,7 @@ class IndexStore(IndexReads):
         with self.engine.begin() as conn:
             segment = self._bump_generation(conn)
             if callable(norms):  # norms of the batch as given, repeated ids included
-                norms = norms(self._stored_weighting(conn))
+                norms = norms(IndexReader(conn).stored_weighting())
             if len(keep) < len(norms):
                 norms = [norms[i] for i in keep]
             self._delete_live(conn, [im.image_id for im in batch], segment)
@@ -375,8 +358,8 @@ class IndexStore(IndexReads):
                 grouped = inverted_file.group_postings(
                     all_pks,
                     all_words,
-                    _batch_column(batch, "signatures", np.uint64),
-                    _batch_column(batch, "geometry", np.uint16),
+                    batch_column(batch, "signatures", np.uint64),
+                    batch_column(batch, "geometry", np.uint16),
                 )
                 inverted_file.write_segment(conn, segment, grouped)
             return pks
@@ -436,10 +419,6 @@ class IndexStore(IndexReads):
         )
         return len(rows)
 
-    @staticmethod
-    def _stored_weighting(conn: Connection) -> StoredWeighting | None:
-        return IndexReader(conn).stored_weighting()
-
     def freeze_weighting(
         self,
         num_words: int,
@@ -454,21 +433,30 @@ class IndexStore(IndexReads):
         `make_idf` may instead be a whole sharded collection's `(idf, num_images)`
         (`maintenance.freeze_weighting`).
         """
+        with self._reloading_write() as (conn, generation):
+            return maintenance.freeze_weighting(conn, generation, num_words, make_idf, image_norms)
+
+    @contextmanager
+    def _reloading_write(self) -> Iterator[tuple[Connection, int]]:
+        """A write transaction and its generation, after which readers reload everything
+        (it moves the epoch: `load_snapshot`)."""
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)
-            stored = maintenance.freeze_weighting(
-                conn, generation, num_words, make_idf, image_norms
-            )
+            yield conn, generation
             _set_meta(conn, EPOCH_KEY, str(generation))
-        return stored
+
+    def store_hub_factors(self, factors: np.ndarray) -> None:
+        """Keep `factors` `(n,) float32` by pk with the frozen weighting
+        (`maintenance.store_hub_factors`), in a write that moves the epoch."""
+        with self._reloading_write() as (conn, _):
+            if not maintenance.store_hub_factors(conn, factors):
+                raise IndexStoreError("no weighting is frozen yet: run prepare first")
 
     def compact(self) -> None:
         """Merge posting segments into one row per word, purge deleted images (their
         postings, keypoints, codes, thumbnails and records) and give the space back."""
-        with self.engine.begin() as conn:
-            generation = self._bump_generation(conn)
+        with self._reloading_write() as (conn, _):
             maintenance.compact(conn)
-            _set_meta(conn, EPOCH_KEY, str(generation))
         maintenance.return_free_space(self.engine)
 
     def size_bytes(self) -> int | None:

@@ -66,6 +66,17 @@ def freeze_weighting(
     return StoredWeighting(word_idf.astype(np.float32), num_images, generation)
 
 
+def store_hub_factors(conn: Connection, factors: np.ndarray) -> bool:
+    """Keep `factors` `(n,) float32` by pk with the frozen weighting (the divisors of the
+    images' ranking scores, `service.search.hubness`); False when none is frozen yet."""
+    done = conn.execute(
+        update(weighting)
+        .where(weighting.c.id == 1)
+        .values(hub_factors=np.asarray(factors, "<f4").tobytes())
+    ).rowcount
+    return bool(done)
+
+
 def compact(conn: Connection) -> None:
     """Merge posting segments into one row per word and purge the deleted images: their
     postings, keypoints, codes, thumbnails and records."""

@@ -11,6 +11,8 @@ The versions, each upgraded from the one before:
 - 6: `postings.geometry`, each occurrence's angle and scale code for weak geometric
   consistency (rows written before have none: a query reading them ranks without it until
   the images are indexed again).
+- 7: `weighting.hub_factors`, the damping of each image's ranking score for its hubness
+  (NULL until the next `prepare` measures it).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from viewfinder.storage.schema import keypoints
 
 #: Version of the table layout this program writes; an older index is upgraded (see
 #: `is_upgradable`), any other version is refused.
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 
 def is_upgradable(version: int) -> bool:
@@ -68,6 +70,12 @@ def _upgrade_5_to_6(conn: Connection) -> None:
     conn.exec_driver_sql(f"ALTER TABLE postings ADD COLUMN geometry {blob}")
 
 
+def _upgrade_6_to_7(conn: Connection) -> None:
+    """Schema 6 → 7: the weighting gains a nullable `hub_factors` column."""
+    blob = LargeBinary().compile(dialect=conn.dialect)
+    conn.exec_driver_sql(f"ALTER TABLE weighting ADD COLUMN hub_factors {blob}")
+
+
 def _rewrite_keypoints(conn: Connection, repack: Callable[[bytes], bytes], batch: int) -> None:
     """Replace every keypoint blob by `repack(blob)`, `batch` images at a time."""
     last = -1
@@ -93,4 +101,5 @@ _UPGRADES: dict[int, Callable[[Connection], None]] = {
     3: _upgrade_3_to_4,
     4: _upgrade_4_to_5,
     5: _upgrade_5_to_6,
+    6: _upgrade_6_to_7,
 }

@@ -102,6 +102,9 @@ weighting = Table(
     Column("num_images", Integer, nullable=False),  # live images it was computed over
     Column("idf", LargeBinary, nullable=False),
     Column("created_at", DateTime(timezone=True), nullable=False),
+    # `(n,) float32` by image pk: the divisor of each image's ranking score for its hubness
+    # (`service.search.hubness`), measured after the weighting was frozen; NULL until then.
+    Column("hub_factors", LargeBinary, nullable=True),
 )
 
 #: Inverted file: `image_pks` is `(n,) int32` sorted, `tfs` the n term counts (`uint8`, or

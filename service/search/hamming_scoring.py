@@ -12,7 +12,7 @@ is the caller's.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,6 +112,20 @@ class Population:
 
     def __add__(self, other: Population) -> Population:
         return Population(self.images + other.images, self.voted_in + other.voted_in)
+
+    @staticmethod
+    def summed(populations: Sequence[Population]) -> Population:
+        """The collection's population: the parts' summed (those of another length, from a
+        part that read no postings, count their images only)."""
+        sizes = {p.voted_in.size for p in populations if p.voted_in.size}
+        if len(sizes) > 1:
+            raise ValueError("the parts counted different query features")
+        size = sizes.pop() if sizes else 0
+        images = sum(p.images for p in populations)
+        voted_in = sum(
+            (p.voted_in for p in populations if p.voted_in.size), np.zeros(size, np.int64)
+        )
+        return Population(images, voted_in)
 
 
 class HammingPass:

@@ -79,6 +79,13 @@ class PendingRanking:
             return Population(int(np.count_nonzero(self.images.alive)), np.zeros(0, np.int64))
         return self.votes.population(self.images.alive)
 
+    def all_scores(self, population: Population | None = None) -> np.ndarray:
+        """`(num_pks,) float64`: every image's score, inter-image burstiness counted over
+        `population` (default: this ranking's own)."""
+        if self.votes is not None:
+            return self.votes.scores(self.images, population).all()
+        return self.scores if self.scores is not None else np.zeros(self.images.alive.size)
+
     def finish(self, shortlist: int, population: Population | None = None) -> Ranking:
         """The `shortlist` best images, inter-image burstiness counted over `population`
         (default: this ranking's own)."""
@@ -113,7 +120,7 @@ def start_ranking(
         snapshot.num_images,
         options.max_postings,
     )
-    images = ImageWeights(snapshot.norms(norm is Norm.L1), snapshot.alive)
+    images = ImageWeights(snapshot.norms(norm is Norm.L1, options.hubness), snapshot.alive)
     if not vector.words.size:
         return PendingRanking(images, 0)
     postings = reader.read_postings(vector.words)

@@ -95,6 +95,9 @@ class ScoringOptions:
     # add up to at most this many postings (0: every weighted word). Reached only past
     # about 2.5·10⁵ images (a real photo reads about 12 postings per indexed image).
     max_postings: int = 3_000_000
+    # Each image's score divided by its hub factor, measured at `prepare` (`hubness`):
+    # photos of text and repeated patterns, which score high against every query, lose.
+    hubness: bool = True
 
     @property
     def ranking(self) -> RankingMode:

@@ -34,6 +34,8 @@ from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
+from viewfinder.service.search.hub_survey import survey_hub_factors
+from viewfinder.service.search.hubness import HUBNESS, HubnessOptions, sample_ids
 from viewfinder.service.search.index_front import IndexFront
 from viewfinder.service.search.query import SearchResult
 from viewfinder.service.search.sharded_view import ShardedView, ShardUnavailable, shard_key
@@ -313,10 +315,15 @@ class ShardedIndex(IndexFront):
             return True
         return any(s.needs_prepare() for s in self.shards)
 
-    def prepare(self) -> PrepareSummary:
+    def prepare(
+        self, *, hubness: HubnessOptions = HUBNESS, progress: bool = False
+    ) -> PrepareSummary:
         """Freeze one weighting over every shard's live images (the document frequencies
         summed), store it in each shard and renormalise its images with it; then merge each
-        shard's posting segments and purge its deleted images."""
+        shard's posting segments, purge its deleted images and measure the hubness of its
+        images against a sample of the whole collection (`hub_survey`), as one index
+        holding every shard's images would. Shards served by a cluster are prepared
+        without the survey: prepare a sharded index from the shards themselves."""
         start = time.perf_counter()
         num_words = self.require_tree().num_words
         weighting = self.weighting
@@ -329,6 +336,8 @@ class ShardedIndex(IndexFront):
                 num_images += images
             idf = frozen_idf(df, num_images, weighting)
             self._each(lambda shard: shard.prepare((idf, num_images)))
+            if hubness.sample and all(isinstance(s, VisualIndex) for s in self.shards):
+                self._survey_hubness(hubness, progress)
         return PrepareSummary(
             num_images,
             int(np.count_nonzero(idf)),
@@ -336,6 +345,20 @@ class ShardedIndex(IndexFront):
             self.store.size_bytes(),
             time.perf_counter() - start,
         )
+
+    def _survey_hubness(self, options: HubnessOptions, progress: bool) -> None:
+        """Every shard's hub factors, from one sample of the whole collection's ids."""
+        with ExitStack() as stack:
+            views = [stack.enter_context(shard.view()) for shard in self.shards]
+            sample = []
+            for image_id in sample_ids(self.live_image_ids(), options.sample):
+                owner = self.layout.shard_of(image_id)
+                record = views[owner].image(image_id)
+                if record is not None:
+                    sample.append((owner, record.pk))
+            factors = survey_hub_factors(views, sample, options, progress=progress)
+        for shard, shard_factors in zip(self.shards, factors, strict=True):
+            shard.store.store_hub_factors(shard_factors)
 
     def _each(self, fn: Callable[[Any], T]) -> list[T]:
         """`fn(shard)` on every shard, in parallel; in shard order."""

@@ -116,18 +116,6 @@ class ShardVotes:
         return out
 
 
-def _total(populations: Sequence[Population]) -> Population | None:
-    """The collection's population: the shards' summed (those of another length, from a
-    shard that read no postings, count their images only)."""
-    sizes = {p.voted_in.size for p in populations if p.voted_in.size}
-    if len(sizes) > 1:
-        raise ValueError("the shards counted different query features")
-    size = sizes.pop() if sizes else 0
-    images = sum(p.images for p in populations)
-    voted_in = sum((p.voted_in for p in populations if p.voted_in.size), np.zeros(size, np.int64))
-    return Population(images, voted_in)
-
-
 class ShardedView:
     """One consistent state of every shard (each an `IndexView`, or a remote shard's view
     of the same methods, with its own read transaction) as one `SearchView`, of the
@@ -213,7 +201,7 @@ class ShardedView:
         query = self._explicit(query)
         every = range(len(self.views))
         pending = self._on_shards(every, lambda s: self.views[s].start_ranking(query, options))
-        population = _total([p.population() for p in pending.values()])
+        population = Population.summed([p.population() for p in pending.values()])
         finished = self._on_shards(list(pending), lambda s: pending[s].finish(length, population))
         rankings = [finished.get(s, Ranking.empty()) for s in every]
         return merge_rankings(rankings, length)

@@ -11,7 +11,7 @@ query reads come from the same state of the index.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,7 +24,9 @@ class IndexSnapshot:
 
     `norm_l1`, `norm_l2` `(P,) float64` and `alive` `(P,) bool` are indexed by image pk
     (`P` = largest pk + 1); `idf` is `(num_words,) float32`, the frozen weighting (ones
-    before the first `prepare`: every word weighs the same until then).
+    before the first `prepare`: every word weighs the same until then). `hub_factor`
+    `(P,) float64` divides each image's ranking score for its hubness
+    (`viewfinder.service.search.hubness`; 1 where it was not measured).
     """
 
     generation: int
@@ -34,6 +36,8 @@ class IndexSnapshot:
     norm_l1: np.ndarray
     norm_l2: np.ndarray
     alive: np.ndarray
+    hub_factor: np.ndarray
+    _damped: dict[bool, np.ndarray] = field(default_factory=dict, repr=False)
 
     @property
     def num_alive(self) -> int:
@@ -44,8 +48,17 @@ class IndexSnapshot:
         """Live images when the idf was frozen (those its df count), else live images now."""
         return self.weighting.num_images if self.weighting is not None else self.num_alive
 
-    def norms(self, l1: bool) -> np.ndarray:
-        return self.norm_l1 if l1 else self.norm_l2
+    def norms(self, l1: bool, damped: bool = True) -> np.ndarray:
+        """`(P,) float64`: the images' L1 or L2 norms, times their hub factors when
+        `damped` (a ranking divides by them)."""
+        norms = self.norm_l1 if l1 else self.norm_l2
+        if not damped:
+            return norms
+        if l1 not in self._damped:  # computed once per snapshot, not per query
+            product = norms * self.hub_factor
+            product.setflags(write=False)
+            self._damped[l1] = product
+        return self._damped[l1]
 
 
 def idf_or_uniform(stored: StoredWeighting | None, num_words: int) -> np.ndarray:
@@ -104,5 +117,9 @@ def load_snapshot(
         deleted = reader.deleted_since(previous.generation)
         new_alive[deleted[deleted < size]] = False
     new_alive[0] = False  # pks start at 1
-    _read_only(idf, new_l1, new_l2, new_alive)
-    return IndexSnapshot(generation, epoch, weighting, idf, new_l1, new_l2, new_alive)
+    hub = np.ones(size)
+    factors = None if weighting is None else weighting.hub_factors
+    if factors is not None:
+        hub[: min(size, factors.size)] = factors[:size]
+    _read_only(idf, new_l1, new_l2, new_alive, hub)
+    return IndexSnapshot(generation, epoch, weighting, idf, new_l1, new_l2, new_alive, hub)

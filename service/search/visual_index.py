@@ -47,6 +47,8 @@ from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
+from viewfinder.service.search.hub_survey import survey_hub_factors
+from viewfinder.service.search.hubness import HUBNESS, HubnessOptions, sample_ids
 from viewfinder.service.search.index_front import IndexFront
 from viewfinder.service.search.index_view import IndexView
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
@@ -284,11 +286,19 @@ class VisualIndex(IndexFront):
             any(self.store.count_changes_since(stored.generation)) or self.store.num_segments() > 1
         )
 
-    def prepare(self, shared: tuple[np.ndarray, int] | None = None) -> PrepareSummary:
+    def prepare(
+        self,
+        shared: tuple[np.ndarray, int] | None = None,
+        *,
+        hubness: HubnessOptions = HUBNESS,
+        progress: bool = False,
+    ) -> PrepareSummary:
         """Freeze the weighting over the live images (idf, stop list), renormalise every
-        image with it, merge posting segments and purge deleted images. `shared` is a
-        larger collection's weighting instead, `(idf (num_words,) float32, num_images)`,
-        frozen as it is (a shard of a sharded index: see `collection_counts`)."""
+        image with it, merge posting segments, purge deleted images and measure the
+        images' hubness (`hubness.sample` of them ranked as queries; `hub_survey`). `shared`
+        is a larger collection's weighting instead, `(idf (num_words,) float32,
+        num_images)`, frozen as it is (a shard of a sharded index: see
+        `collection_counts`; the sharded index then surveys hubness over every shard)."""
         start = time.perf_counter()
         num_words = self.require_tree().num_words
         weighting = self.weighting
@@ -301,6 +311,15 @@ class VisualIndex(IndexFront):
                     num_words, shared, lambda w, i: image_norms(w, i, weighting)
                 )
             self.store.compact()
+            if shared is None and hubness.sample:
+                with self.view() as view:
+                    sample = [
+                        (0, record.pk)
+                        for image_id in sample_ids(self.live_image_ids(), hubness.sample)
+                        if (record := view.image(image_id)) is not None
+                    ]
+                    factors = survey_hub_factors([view], sample, hubness, progress=progress)
+                self.store.store_hub_factors(factors[0])
         return PrepareSummary(
             stored.num_images,
             int(np.count_nonzero(stored.idf)),

@@ -441,6 +441,7 @@ def _downgrade_to_version_4(path) -> None:
             )
         _two_byte_tfs(conn)
         conn.execute("ALTER TABLE postings DROP COLUMN geometry")
+        conn.execute("ALTER TABLE weighting DROP COLUMN hub_factors")
         conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
 
 
@@ -462,6 +463,7 @@ def _downgrade_to_version_2(path) -> None:
         conn.execute("UPDATE keypoints SET data = ? WHERE image_pk = ?", (records.tobytes(), pk))
     conn.execute("ALTER TABLE postings DROP COLUMN signatures")
     conn.execute("ALTER TABLE postings DROP COLUMN geometry")
+    conn.execute("ALTER TABLE weighting DROP COLUMN hub_factors")
     conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
     conn.commit()
     conn.close()
@@ -1032,3 +1034,42 @@ def test_geometry_codes_travel_with_the_signatures_through_compaction(store):
     store.compact()
     assert store.read_postings(words).geometry is None
     assert store.read_postings(words).signatures is None
+
+
+def test_a_version_6_index_gains_hub_factors_and_keeps_its_weighting(tmp_path):
+    """Schema 6 had no `weighting.hub_factors`: the upgrade adds it, the frozen weighting
+    stays, and the factors are stored with it from the next write on."""
+    path = tmp_path / "index.sqlite"
+    store = IndexStore(path)
+    _add(store, random_entries(4, NUM_WORDS, seed=5))
+    stored = store.freeze_weighting(
+        NUM_WORDS, lambda df, n: np.ones(df.size, np.float32), lambda w, i: (1.0, 1.0)
+    )
+    store.close()
+    with sqlite3.connect(path) as conn:
+        conn.execute("ALTER TABLE weighting DROP COLUMN hub_factors")
+        conn.execute("UPDATE meta SET value = '6' WHERE key = 'schema_version'")
+    store = IndexStore(path, create=False, upgrade=True)
+    assert store.get_meta("schema_version") == str(SCHEMA_VERSION)
+    upgraded = store.stored_weighting()
+    assert upgraded is not None and upgraded.hub_factors is None
+    np.testing.assert_array_equal(upgraded.idf, stored.idf)
+    before = store.generation()
+    store.store_hub_factors(np.array([1.0, 1.5, 2.0, 1.0, 3.0], np.float32))
+    assert store.generation() == before + 1 and store.epoch() == store.generation()
+    np.testing.assert_array_equal(store.stored_weighting().hub_factors, [1.0, 1.5, 2.0, 1.0, 3.0])
+    store.close()
+
+
+def test_hub_factors_need_a_frozen_weighting_and_a_new_one_clears_them(tmp_path):
+    store = IndexStore(tmp_path / "index.sqlite")
+    _add(store, random_entries(3, NUM_WORDS, seed=6))
+    with pytest.raises(IndexStoreError, match="prepare"):
+        store.store_hub_factors(np.ones(4, np.float32))
+    freeze = (lambda df, n: np.ones(df.size, np.float32), lambda w, i: (1.0, 1.0))
+    store.freeze_weighting(NUM_WORDS, *freeze)
+    store.store_hub_factors(np.full(4, 2.0, np.float32))
+    assert store.stored_weighting().hub_factors is not None
+    store.freeze_weighting(NUM_WORDS, *freeze)  # measured on the old weighting: dropped
+    assert store.stored_weighting().hub_factors is None
+    store.close()

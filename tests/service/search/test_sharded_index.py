@@ -123,6 +123,13 @@ def test_equal_after_adds_deletes_and_a_collection_wide_prepare(
     assert not sharded.needs_prepare()
     weightings = [s.store.stored_weighting() for s in sharded.shards]
     assert {w.num_images for w in weightings} == {summary.num_images}
+    # Hubness is surveyed over the whole collection: each image's factor is one index's.
+    one_factors = one.store.stored_weighting().hub_factors
+    for shard, weighting in zip(sharded.shards, weightings, strict=True):
+        for image_id in shard.live_image_ids():
+            expected = one_factors[one.get(image_id).pk]
+            assert weighting.hub_factors[shard.get(image_id).pk] == pytest.approx(expected)
+    assert (one_factors > 1).any()
     _compare(one, sharded, built_index)
     added = parse_filter(["added:true"])
     data = queries[0].read_bytes()
