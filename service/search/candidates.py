@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from concurrent.futures import Executor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -24,6 +24,7 @@ from viewfinder.service.search.verification import (
     Verification,
     VerificationOptions,
     VerifyMode,
+    inlier_pairs,
     verify_matches,
 )
 from viewfinder.storage.index_store import IndexReader
@@ -47,6 +48,9 @@ class VerifyPlan:
     mode: VerifyMode
     options: VerificationOptions
     top_k: int
+    # Inlier pairs kept with each verification that finds a model (`inlier_pairs`); 0 keeps
+    # none, and costs nothing.
+    max_pairs: int = 0
 
 
 def verify_candidates(
@@ -63,7 +67,9 @@ def verify_candidates(
     with `m + 1 < t` matches can only rank below all of them and is left unverified: the
     top `top_k` are exactly those of verifying everything. Results are as verifying each
     candidate on its own, in any order (the verifiers are deterministic); `executor`, when
-    given, verifies a wave in parallel (OpenCV and NumPy release the GIL).
+    given, verifies a wave in parallel (OpenCV and NumPy release the GIL). With
+    `plan.max_pairs`, each verification that finds a model carries its inlier pairs
+    (`inlier_pairs`, in the original pixels of the query's and the candidate's keypoints).
     """
     ordered = sorted(candidates, key=lambda c: -len(c.matches))
     min_inliers = plan.options.min_inliers
@@ -74,6 +80,9 @@ def verify_candidates(
         result = verify_matches(
             plan.mode, query, candidate.keypoints, candidate.matches, candidate.size, plan.options
         )
+        if plan.max_pairs and result.found:
+            kept = (query.keypoints, candidate.keypoints, candidate.matches, result.inliers)
+            result = replace(result, inlier_pairs=inlier_pairs(*kept, plan.max_pairs))
         return candidate.pk, result
 
     wave = max(8, 4 * (os.cpu_count() or 1))  # candidates per wave: keeps every thread busy

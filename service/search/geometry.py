@@ -42,6 +42,9 @@ class Verification:
     query_from_db: np.ndarray | None
     # (K,) bool over the K tentative matches that were verified; True for an inlier.
     inliers: np.ndarray
+    # (M, 4) float64 rows [query_x, query_y, db_x, db_y] of inliers, original px of each
+    # image (`verification.inlier_pairs`); None unless asked for (and for no model).
+    inlier_pairs: np.ndarray | None = None
 
     @classmethod
     def none(cls, num_matches: int) -> Verification:

@@ -37,6 +37,7 @@ from viewfinder.service.search.ranking import RankingQuery
 from viewfinder.service.search.region import Roi
 from viewfinder.service.search.scoring import Ranking, ScoringOptions
 from viewfinder.service.search.verification import (
+    MAX_INLIER_PAIRS,
     Verification,
     VerificationOptions,
     VerifyMode,
@@ -87,6 +88,8 @@ class SearchOptions:
     # The vote of a long candidate list before full verification (`preverify`; needs the
     # ranking's weak geometric consistency).
     preverify: PreverifyOptions = PreverifyOptions()
+    # Each verified hit carries its inlier pairs (`Hit.matches`, at most MAX_INLIER_PAIRS).
+    return_matches: bool = False
 
     def __post_init__(self) -> None:
         # Plain strings are accepted and checked: ValueError names the bad value.
@@ -103,7 +106,15 @@ class SearchOptions:
 @dataclass(frozen=True)
 class Hit:
     """One result. `query_from_db` `(3, 3) float64` maps database pixels into the query;
-    `polygon` `(4, 2) float64` is the database image's outline in query pixels."""
+    `polygon` `(4, 2) float64` is the database image's outline in query pixels.
+
+    `matches`, with `SearchOptions.return_matches` and for a verified hit only (None
+    otherwise), are its inliers: `(M, 4) float64` rows `[query_x, query_y, db_x, db_y]`, in
+    original pixels of the query (EXIF orientation applied, the frame of `polygon`) and of
+    the database image (the frame of `width × height` and of `query_from_db`'s domain).
+    A hit with more than `MAX_INLIER_PAIRS` (500) inliers carries that many of them, at an
+    even stride over the verifier's order: a deterministic, spatially spread subset
+    (`verification.inlier_pairs`)."""
 
     image_id: str
     score: float  # ranking score: inliers + bow_score when verified, else bow_score
@@ -115,6 +126,7 @@ class Hit:
     width: int
     height: int
     verified: bool = False  # spatial verification found at least `min_inliers` inliers
+    matches: np.ndarray | None = None  # (M, 4) float64 inlier pairs, see above
 
 
 @dataclass(frozen=True)
@@ -326,7 +338,8 @@ class Query:
             return
         by_codes = options.matching is MatchingMode.DESCRIPTORS
         sized = [(pk, (self.records[pk].width, self.records[pk].height)) for pk in candidates]
-        plan = VerifyPlan(options.verify, options.verification, options.top_k)
+        pairs = MAX_INLIER_PAIRS if options.return_matches else 0
+        plan = VerifyPlan(options.verify, options.verification, options.top_k, pairs)
         self.found.update(self.view.verify(self.terms, sized, by_codes, plan, self.executor))
 
     def fallback(self, candidates: Shortlist) -> np.ndarray:
@@ -401,14 +414,12 @@ class Query:
             pk = int(candidates.pks[i])
             if pk not in self.records:
                 continue
-            found = self.found.get(pk)
-            transform = found.query_from_db if found is not None else None
             hit = _hit(
                 self.records[pk],
                 float(score[i]),
                 float(candidates.bow[i]),
                 int(num_inliers[i]),
-                transform,
+                self.found.get(pk),
                 options.min_inliers,
             )
             if hit.verified or not options.verified_only:
@@ -456,9 +467,10 @@ def _hit(
     score: float,
     bow: float,
     num_inliers: int,
-    transform: np.ndarray | None,
+    found: Verification | None,
     min_inliers: int,
 ) -> Hit:
+    transform = found.query_from_db if found is not None else None
     h = transform if num_inliers >= min_inliers else None
     return Hit(
         record.image_id,
@@ -471,4 +483,5 @@ def _hit(
         record.width,
         record.height,
         h is not None,
+        found.inlier_pairs if h is not None and found is not None else None,
     )

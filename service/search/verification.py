@@ -36,6 +36,7 @@ __all__ = [
     "Verification",
     "VerificationOptions",
     "VerifyMode",
+    "inlier_pairs",
     "is_plausible",
     "project_outline",
     "project_points",
@@ -93,6 +94,41 @@ class QueryPoints:
 
     keypoints: np.ndarray
     scale: float = 1.0
+
+
+#: Inlier pairs a verified hit carries at most (`inlier_pairs`).
+MAX_INLIER_PAIRS = 500
+
+
+def inlier_pairs(
+    query_keypoints: np.ndarray,
+    db_keypoints: np.ndarray,
+    matches: np.ndarray,
+    inliers: np.ndarray,
+    limit: int = MAX_INLIER_PAIRS,
+) -> np.ndarray:
+    """The inliers of a verification as point pairs: `(M, 4) float64` rows `[query_x,
+    query_y, db_x, db_y]`, each in its own image's keypoint frame (the original pixels of
+    the query, EXIF orientation applied, and of the database image), in the order of
+    `matches`.
+
+    `query_keypoints` `(N, 4)` and `db_keypoints` `(M', 4)` are the two images' keypoints,
+    `matches` `(K, 2)` rows `(query_index, db_index)` and `inliers` `(K,) bool` the
+    verification's mask over them. With more than `limit` inliers, `limit` of them are kept
+    at an even stride over that order (the first and the last included): a deterministic
+    subset that spreads over the image as the whole set does, since the order of tentative
+    matches (by word, or by query keypoint) is unrelated to where they lie.
+    """
+    chosen = np.flatnonzero(np.asarray(inliers, bool))
+    if chosen.size > limit:
+        chosen = chosen[np.linspace(0, chosen.size - 1, limit).astype(np.int64)]
+    pairs = np.asarray(matches).reshape(-1, 2)[chosen]
+    return np.hstack(
+        [
+            np.asarray(query_keypoints, np.float64)[pairs[:, 0], :2],
+            np.asarray(db_keypoints, np.float64)[pairs[:, 1], :2],
+        ]
+    )
 
 
 def _detection_frame(query_scale: float) -> np.ndarray:

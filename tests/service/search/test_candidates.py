@@ -4,6 +4,7 @@ reach the top k."""
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -64,3 +65,21 @@ def test_candidates_that_cannot_reach_the_top_k_are_not_verified() -> None:
 
 def test_no_candidates() -> None:
     assert verify_candidates([], _plan(SearchOptions()), FEATURES) == {}
+
+
+@pytest.mark.parametrize("verify", ["ransac", "hough"])
+def test_inlier_pairs_are_kept_only_when_the_plan_asks(verify: str) -> None:
+    options = SearchOptions(top_k=100, verify=verify)
+    plain = verify_candidates(_candidates(5), _plan(options), FEATURES)
+    asked = verify_candidates(_candidates(5), replace(_plan(options), max_pairs=50), FEATURES)
+    assert all(r.inlier_pairs is None for r in plain.values())
+    for candidate in _candidates(5):
+        result = asked[candidate.pk]
+        assert result.found and result.num_inliers > 50
+        assert result.inlier_pairs is not None and result.inlier_pairs.shape == (50, 4)
+        first = candidate.matches[np.flatnonzero(result.inliers)[0]]
+        np.testing.assert_array_equal(
+            result.inlier_pairs[0],
+            np.r_[SCENE.query_keypoints[first[0], :2], SCENE.db_keypoints[first[1], :2]],
+        )
+        assert result.num_inliers == plain[candidate.pk].num_inliers

@@ -10,6 +10,7 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from demo_index import TEST_VOCABULARY, BuiltIndex
 
@@ -54,6 +55,17 @@ def test_actors_answer_as_the_shards_in_this_process(layout: Path, built_index) 
                 assert _answer(b) == _answer(a) and not b.missing_shards
         image_id = sorted(local.live_image_ids())[0]
         assert _answer(served.search_indexed(image_id)) == _answer(local.search_indexed(image_id))
+        # The actors verify their candidates: the matches come back with the verifications.
+        asked = SearchOptions(return_matches=True)
+        a, b = (
+            local.search(queries[0].read_bytes(), asked),
+            served.search(queries[0].read_bytes(), asked),
+        )
+        assert b.hits[0].verified and b.hits[0].matches is not None
+        for x, y in zip(a.hits, b.hits, strict=True):
+            assert (x.matches is None) == (y.matches is None)
+            if x.matches is not None:
+                np.testing.assert_array_equal(y.matches, x.matches)
         added = served.add("added/one.jpg", queries[0].read_bytes(), {"k": "v"})
         assert not added.replaced
         assert served.get("added/one.jpg").metadata == {"k": "v"}

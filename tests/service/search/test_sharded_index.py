@@ -130,6 +130,34 @@ def test_equal_after_adds_deletes_and_a_collection_wide_prepare(
     _same(one.search(data, filtered), sharded.search(data, filtered))
 
 
+def _same_matches(one: SearchResult, sharded: SearchResult) -> int:
+    """The hits' matches are equal on both (None on the same hits); the verified hits."""
+    _same(one, sharded)
+    for a, b in zip(one.hits, sharded.hits, strict=True):
+        assert (a.matches is None) == (b.matches is None) == (not a.verified)
+        if a.matches is not None:
+            np.testing.assert_array_equal(b.matches, a.matches)
+    return sum(h.verified for h in one.hits)
+
+
+def test_the_shards_send_back_the_matches_one_index_finds(pair, built_index: BuiltIndex) -> None:
+    one, sharded = pair
+    verified = 0
+    for options in (
+        SearchOptions(top_k=5, return_matches=True),
+        SearchOptions(top_k=5, verify="hough", expand=True, return_matches=True),
+    ):
+        for path in sorted(built_index.collection.queries_dir.glob("*.jpg"))[:4]:
+            data = path.read_bytes()
+            verified += _same_matches(one.search(data, options), sharded.search(data, options))
+        image_id = sorted(one.live_image_ids())[0]
+        a = one.search_indexed(image_id, options, exclude_self=False)
+        b = sharded.search_indexed(image_id, options, exclude_self=False)
+        assert a is not None and b is not None
+        verified += _same_matches(a, b)
+    assert verified >= 10
+
+
 def test_writes_go_to_the_owning_shard_and_pages_cover_every_shard(pair) -> None:
     one, sharded = pair
     ids = sorted(one.live_image_ids())
