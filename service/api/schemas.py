@@ -10,10 +10,12 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from datetime import datetime
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 from pydantic import BaseModel, Field, TypeAdapter
 from pydantic_core import PydanticSerializationError
+
+from viewfinder.service.search.verification import MAX_INLIER_PAIRS
 
 if TYPE_CHECKING:
     from viewfinder.service.search.query import SearchResult
@@ -78,6 +80,10 @@ class ImagePage(BaseModel):
     limit: int
 
 
+#: One inlier match: `[query_x, query_y, db_x, db_y]`, px.
+Match = Annotated[list[float], Field(min_length=4, max_length=4)]
+
+
 class SearchHit(BaseModel):
     """One result of a search, best first."""
 
@@ -103,6 +109,15 @@ class SearchHit(BaseModel):
     width: int = Field(description="Width of the database image, px.")
     height: int = Field(description="Height of the database image, px.")
     thumbnail_url: str
+    matches: list[Match] | None = Field(
+        None,
+        description="With `return_matches=true`, a verified hit's inlier matches, "
+        "`[query_x, query_y, db_x, db_y]`: the query point in query pixels (EXIF orientation "
+        "applied, as `polygon`), the database point in the database image's pixels (as "
+        f"`width`, `height` and `transform`'s input); at most {MAX_INLIER_PAIRS}, an evenly "
+        "spread subset when there are more inliers. Null otherwise.",
+        max_length=MAX_INLIER_PAIRS,
+    )
 
 
 class QueryInfo(BaseModel):
@@ -147,6 +162,7 @@ def search_response(result: SearchResult, thumbnail_url: Callable[[str], str]) -
             width=h.width,
             height=h.height,
             thumbnail_url=thumbnail_url(h.image_id),
+            matches=h.matches.tolist() if h.matches is not None else None,
         )
         for h in result.hits
     ]

@@ -13,7 +13,7 @@ from viewfinder.service.api.schemas import MAX_MIN_INLIERS, MAX_TOP_K
 from viewfinder.service.search.metadata_filter import MetadataFilter
 from viewfinder.service.search.query import MatchingMode, SearchOptions
 from viewfinder.service.search.scoring import Norm, RankingMode
-from viewfinder.service.search.verification import VerifyMode
+from viewfinder.service.search.verification import MAX_INLIER_PAIRS, VerifyMode
 
 _S = SearchOptions()
 
@@ -52,6 +52,12 @@ class SearchParams(BaseModel):
         _S.verified_only,
         description="Only hits confirmed by spatial verification (none with `verify=none`).",
     )
+    return_matches: bool = Field(
+        _S.return_matches,
+        description="Give each verified hit its inlier matches, `[query_x, query_y, db_x, "
+        "db_y]` in original pixels of the query and of the database image (at most "
+        f"{MAX_INLIER_PAIRS} a hit).",
+    )
 
     @classmethod
     def help(cls, name: str) -> str:
@@ -78,5 +84,6 @@ class SearchParams(BaseModel):
             metadata_filter=metadata_filter,
             verified_only=self.verified_only,
             expand=self.expand,
+            return_matches=self.return_matches,
             preverify=replace(_S.preverify, fallback=fallback),
         )
