@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from viewfinder.indexer.image_files import find_images
 from viewfinder.service.api.search_params import SearchParams
+from viewfinder.service.cli.hit_drawing import drawing_path, write_drawing
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
 from viewfinder.service.search.index_location import AnyIndex, open_index
 from viewfinder.service.search.query import MatchingMode, SearchOptions, SearchResult
@@ -136,9 +137,11 @@ def run_batch(
     output: OutputFormat,
     progress: bool,
     echo: Callable[[str], None],
+    answered: Callable[[QueryInput, SearchResult], None] | None = None,
 ) -> int:
-    """Search with every input and `echo` its lines as it is answered; failures go to
-    stderr, one line each. Returns the number of inputs that failed."""
+    """Search with every input and `echo` its lines as it is answered (then `answered` is
+    given its result); failures go to stderr, one line each. Returns the number of inputs
+    that failed."""
     width = max([len("query")] + [len(i.name) for i in inputs])
     if output is OutputFormat.TABLE:
         echo(f"{'query':<{width}}  {'rank':>4}  {'score':>10}  {'inliers':>7}  image_id")
@@ -160,6 +163,8 @@ def run_batch(
                 continue
             for line in _lines(result, item.name, output, width):
                 write(line)
+            if answered is not None:
+                answered(item, result)
     return failures
 
 
@@ -196,6 +201,13 @@ def query(
         help="query, rank, image_id, score, inliers: tab-separated, one hit a line, no header.",
     ),
     quiet: bool = QuietOption,
+    draw: Path | None = typer.Option(
+        None,
+        metavar="OUT.png",
+        callback=drawing_path,
+        help="Draw the photo and its top verified hit side by side, with the inlier matches "
+        "and the hit's outline, into OUT.png (or .jpg); one photo only.",
+    ),
 ) -> None:
     """Search the index with IMAGES and print the hits.
 
@@ -211,6 +223,7 @@ def query(
         matching=matching,
         ranking=ranking,
         expand=expand,
+        return_matches=draw is not None,
     )
     options = params.options(shortlist, norm)
     with reported_errors():
@@ -218,6 +231,9 @@ def query(
         if not paths:
             fail("no query photos: name some, or a folder, or --list FILE")
         inputs = expand_inputs(paths)
+        if draw is not None and len(inputs) != 1:
+            fail(f"--draw draws one photo's top hit, not {len(inputs)} photos")
+        answers: list[tuple[Path, SearchResult]] = []  # what --draw draws
         with open_index(index) as visual_index:
             failures = run_batch(
                 visual_index,
@@ -227,7 +243,10 @@ def query(
                 output,
                 progress=not quiet and sys.stderr.isatty(),
                 echo=typer.echo,
+                answered=lambda item, result: answers.append((item.path or Path(), result)),
             )
+            if draw is not None and answers:
+                typer.echo(write_drawing(visual_index, *answers[0], draw), err=True)
     if failures:
         typer.echo(f"{failures} of {len(inputs)} queries failed", err=True)
         raise typer.Exit(1)
