@@ -64,6 +64,19 @@ class EvaluationOptions:
 
 
 MODES = ("bow", "verified")
+#: Verified hits per query whose matches an outcome keeps when asked (`run_queries`): what
+#: the HTML report draws, the best hit besides the query's own image (first, when a
+#: benchmark indexes its queries).
+MATCHES_KEPT = 2
+
+
+@dataclass(frozen=True)
+class HitMatches:
+    """A verified hit's inlier matches, `(M, 4) float64` rows `[query_x, query_y, db_x,
+    db_y]` (`Hit.matches`), and its image's `(width, height)` px, their database frame."""
+
+    matches: np.ndarray
+    size: tuple[int, int]
 
 
 @dataclass
@@ -80,6 +93,8 @@ class QueryOutcome:
         default_factory=dict
     )  # image → (4, 2) float64 outline, query px
     query_size: tuple[int, int] = (0, 0)  # (width, height) of the query in the pixels of `polygons`
+    # The first `MATCHES_KEPT` verified hits' matches, by image (only when asked).
+    matches: dict[str, HitMatches] = field(default_factory=dict)
 
 
 def _cache_path(workdir: Path, name: str) -> Path:
@@ -128,11 +143,13 @@ def run_queries(
     options: SearchOptions,
     progress: bool,
     ranking_length: int = RANKING_LENGTH,
+    keep_matches: bool = False,
 ) -> dict[str, list[QueryOutcome]]:
     """Every query of every benchmark, searched without and with verification, each ranking
-    `ranking_length` images: `name → outcomes` in query order."""
+    `ranking_length` images: `name → outcomes` in query order; with `keep_matches`, each
+    keeps the matches of its first `MATCHES_KEPT` verified hits."""
     bow_options = replace(options, verify=VerifyMode.NONE, top_k=ranking_length)
-    verified_options = replace(options, top_k=ranking_length)
+    verified_options = replace(options, top_k=ranking_length, return_matches=keep_matches)
     out: dict[str, list[QueryOutcome]] = {}
     total = sum(len(b.queries) for b in benchmarks)
     bar = progress_bar(
@@ -156,6 +173,10 @@ def run_queries(
                     timing_ms=ver.timing_ms,
                     polygons={h.image_id: h.polygon for h in ver.hits if h.polygon is not None},
                     query_size=(ver.query_width, ver.query_height),
+                    matches={
+                        h.image_id: HitMatches(h.matches, (h.width, h.height))
+                        for h in [h for h in ver.hits if h.matches is not None][:MATCHES_KEPT]
+                    },
                 )
             )
             bar.update(1)
@@ -274,7 +295,9 @@ def _evaluate(
     )
     length = options.ranking_length or max(store.count_images(), 1)
     queries_start = time.perf_counter()
-    outcomes = run_queries(benchmarks, index, features, options.search, progress, length)
+    outcomes = run_queries(
+        benchmarks, index, features, options.search, progress, length, html_path is not None
+    )
     query_seconds = time.perf_counter() - queries_start
 
     report: dict[str, Any] = {

@@ -5,7 +5,9 @@ mailed or attached to a CI run: the summary table and the timings, the precision
 plot, and for each benchmark its worst queries (lowest verified average precision) with
 their top hits — the index's thumbnails framed green when relevant, red when wrong, grey
 for junk — and the verified outline of each hit (its `polygon`, in query pixels) drawn on
-the query image in the same colour.
+the query image in the same colour; below them, the query and its best verified hit side
+by side with their inlier matches and that outline (`match_drawing`, the picture of
+`viewfinder query --draw`), the hit drawn from its thumbnail.
 """
 
 from __future__ import annotations
@@ -19,18 +21,30 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from PIL import Image, ImageDraw, ImageOps
 
 from viewfinder.service.evaluation.benchmark import Benchmark
-from viewfinder.service.evaluation.evaluate import MODES, QueryOutcome, query_average_precisions
+from viewfinder.service.evaluation.evaluate import (
+    MODES,
+    HitMatches,
+    QueryOutcome,
+    query_average_precisions,
+)
 from viewfinder.service.evaluation.pr_plot import PrCurve, plot_curves
 from viewfinder.service.evaluation.report_table import format_number, table_columns
+from viewfinder.service.search.match_drawing import MatchDrawingOptions, draw_matches
 
 NUM_WORST = 5  # worst queries shown per benchmark
 NUM_HITS = 5  # hits shown per query
 QUERY_SIDE = 360  # longer side of a query image on the page, px
 QUERY_JPEG_QUALITY = 80
+#: The picture of a query and its best hit: its height (px), the matches it draws at most
+#: (more lines at this size hide the images), its JPEG quality.
+PAIR_HEIGHT = 200
+PAIR_LINES = 100
+PAIR_JPEG_QUALITY = 75
 #: Outline and frame colours of a hit: relevant, wrong, junk.
 COLOURS = {"relevant": "#1a9850", "wrong": "#d73027", "junk": "#888888"}
 ROI_COLOUR = "#f0b400"
@@ -46,11 +60,11 @@ table.figures th:first-child, table.figures td:first-child,
 table.figures th:nth-child(2), table.figures td:nth-child(2) { text-align: left; }
 .settings { color: #555; }
 .plot { max-width: 840px; width: 100%; }
-.query { display: flex; gap: 16px; align-items: flex-start; margin: 14px 0; padding: 10px;
-         border: 1px solid #e4e4e4; border-radius: 6px; }
+.query { display: flex; flex-wrap: wrap; gap: 16px; align-items: flex-start; margin: 14px 0;
+         padding: 10px; border: 1px solid #e4e4e4; border-radius: 6px; }
 .query figure { margin: 0; }
 .query figcaption { font-size: 12px; color: #555; max-width: 360px; word-break: break-all; }
-.hits { display: flex; flex-wrap: wrap; gap: 8px; }
+.hits { display: flex; flex-wrap: wrap; gap: 8px; flex: 1; }
 .hit { width: 132px; font-size: 12px; text-align: center; }
 .hit .id, .query .id { word-break: break-all; color: #555; }
 .hit img { max-width: 124px; max-height: 124px; border: 4px solid; display: block;
@@ -60,6 +74,8 @@ table.figures th:nth-child(2), table.figures td:nth-child(2) { text-align: left;
 .nothumb { width: 124px; height: 80px; border: 4px solid; display: flex; align-items: center;
            justify-content: center; color: #888; margin: 0 auto 2px; }
 .relevant .nothumb { border-color: #1a9850; } .wrong .nothumb { border-color: #d73027; }
+.pair { flex-basis: 100%; margin: 0; }
+.pair img { max-width: 100%; }
 .legend span { display: inline-block; padding: 0 6px; margin-right: 8px; color: #fff;
                 border-radius: 3px; }
 """
@@ -74,6 +90,7 @@ class ShownHit:
     score: float
     verdict: str  # "relevant", "wrong" or "junk"
     polygon: np.ndarray | None  # (4, 2) float64 outline in query pixels, when verified
+    matches: HitMatches | None = None  # its inlier matches, when verified and kept
 
 
 @dataclass(frozen=True)
@@ -115,9 +132,8 @@ def worst_queries(
             verdict = (
                 "relevant" if image_id in relevant else "junk" if image_id in junk else "wrong"
             )
-            hits.append(
-                ShownHit(len(hits) + 1, image_id, score, verdict, outcome.polygons.get(image_id))
-            )
+            polygon, matches = outcome.polygons.get(image_id), outcome.matches.get(image_id)
+            hits.append(ShownHit(len(hits) + 1, image_id, score, verdict, polygon, matches))
             if len(hits) == num_hits:
                 break
         out.append(
@@ -170,6 +186,39 @@ def query_picture(query: WorstQuery, side: int = QUERY_SIDE) -> bytes:
     out = io.BytesIO()
     image.save(out, "JPEG", quality=QUERY_JPEG_QUALITY, optimize=True)
     return out.getvalue()
+
+
+def _bgr(hex_colour: str) -> tuple[int, int, int]:
+    red, green, blue = (int(hex_colour[i : i + 2], 16) for i in (1, 3, 5))
+    return blue, green, red
+
+
+def pair_picture(
+    query: WorstQuery, hit: ShownHit, thumbnail: bytes | None, height: int = PAIR_HEIGHT
+) -> bytes:
+    """JPEG of the query and `hit` side by side, `height` px high, with the hit's inlier
+    matches (`PAIR_LINES` of them at most) and its outline in its verdict's colour
+    (`match_drawing.draw_matches`); the hit drawn from its `thumbnail` (JPEG bytes; grey
+    without one) stretched to its image's size. `hit.matches` must be given."""
+    assert hit.matches is not None
+    with Image.open(query.image_path) as opened:
+        opened.draft("RGB", (4 * height, 4 * height))  # a large JPEG decodes shrunk
+        image = ImageOps.exif_transpose(opened).convert("RGB")
+    image.thumbnail((8 * height, 2 * height))
+    query_bgr = cv2.cvtColor(np.asarray(image), cv2.COLOR_RGB2BGR)
+    db_bgr = np.full((1, 1, 3), 200, np.uint8)
+    if thumbnail:
+        decoded = cv2.imdecode(np.frombuffer(thumbnail, np.uint8), cv2.IMREAD_COLOR)
+        db_bgr = decoded if decoded is not None else db_bgr
+    size = query.query_size if all(query.query_size) else image.size
+    colour = _bgr(COLOURS[hit.verdict])
+    options = MatchDrawingOptions(max_height=height, outline_colour=colour, max_lines=PAIR_LINES)
+    drawing = draw_matches(
+        query_bgr, size, db_bgr, hit.matches.size, hit.matches.matches, hit.polygon, options
+    )
+    ok, encoded = cv2.imencode(".jpg", drawing, [cv2.IMWRITE_JPEG_QUALITY, PAIR_JPEG_QUALITY])
+    assert ok
+    return encoded.tobytes()
 
 
 def plot_png(curves: Sequence[PrCurve]) -> bytes:
@@ -245,6 +294,23 @@ def _hit_html(hit: ShownHit, thumbnail: Callable[[str], bytes | None], folder: s
     )
 
 
+def _pair_html(query: WorstQuery, thumbnail: Callable[[str], bytes | None], folder: str) -> str:
+    """The picture of the query and its best verified hit with their matches, or a line
+    saying there is none."""
+    best = next((h for h in query.hits if h.matches is not None), None)
+    if best is None:
+        return '<p class="pair">no verified hit: no matches to draw</p>'
+    assert best.matches is not None
+    jpeg = pair_picture(query, best, thumbnail(best.image_id))
+    kept = len(best.matches.matches)
+    return (
+        f'<figure class="pair"><img alt="matches" src="{_data_uri(jpeg, "image/jpeg")}">'
+        f"<figcaption>#{best.rank} {best.verdict}, "
+        f"{html.escape(_shown_name(best.image_id, folder))}: {min(kept, PAIR_LINES)} of its "
+        f"{kept} inlier matches drawn, its outline on the query</figcaption></figure>"
+    )
+
+
 def _query_html(query: WorstQuery, thumbnail: Callable[[str], bytes | None], folder: str) -> str:
     hits = "".join(_hit_html(h, thumbnail, folder) for h in query.hits) or "<p>no hit</p>"
     found = sum(h.verdict == "relevant" for h in query.hits)
@@ -255,7 +321,7 @@ def _query_html(query: WorstQuery, thumbnail: Callable[[str], bytes | None], fol
         f"{query.num_relevant} relevant in the top {len(query.hits)}<br>"
         f'<span class="id">{html.escape(_shown_name(query.name, folder))}</span>'
         "</figcaption></figure>"
-        f'<div class="hits">{hits}</div></div>'
+        f'<div class="hits">{hits}</div>{_pair_html(query, thumbnail, folder)}</div>'
     )
 
 

@@ -36,10 +36,12 @@ class MatchDrawingOptions:
     background: tuple[int, int, int] = (255, 255, 255)
     # Matches are drawn in this many hues, neighbours in the list in different ones.
     num_colours: int = 8
+    # At most this many matches are drawn, at an even stride over the list (0: all of them).
+    max_lines: int = 0
 
     def __post_init__(self) -> None:
-        if self.max_height < 1 or self.gap < 0 or self.num_colours < 1:
-            raise ValueError("max_height and num_colours must be at least 1, gap at least 0")
+        if self.max_height < 1 or self.num_colours < 1 or min(self.gap, self.max_lines) < 0:
+            raise ValueError("max_height and num_colours must be at least 1, gap and max_lines 0")
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,8 @@ def draw_matches(
     picture[:, layout.db_left :] = _bgr(db_image, db_at)
     if matches is not None and len(matches):
         pairs = np.asarray(matches, np.float64).reshape(-1, 4)
+        if 0 < options.max_lines < len(pairs):
+            pairs = pairs[np.linspace(0, len(pairs) - 1, options.max_lines).astype(np.int64)]
         _draw_lines(picture, pairs, layout, query_size, db_size, options)
     if polygon is not None and np.all(np.isfinite(polygon)):  # on top of the lines
         corners = _to_picture(polygon, query_size, query_at, 0)

@@ -3,11 +3,13 @@ precision-recall curve per benchmark and mode."""
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from PIL import Image
@@ -16,12 +18,15 @@ from test_scale_benchmark import NUM_SCENES, write_benchmark
 from typer.testing import CliRunner
 
 from viewfinder.service.cli import app
-from viewfinder.service.evaluation.evaluate import EvaluationOptions, evaluate
+from viewfinder.service.evaluation.evaluate import EvaluationOptions, HitMatches, evaluate
 from viewfinder.service.evaluation.html_report import (
     COLOURS,
     NUM_HITS,
+    PAIR_HEIGHT,
+    PAIR_LINES,
     ShownHit,
     WorstQuery,
+    pair_picture,
     query_picture,
 )
 from viewfinder.service.evaluation.pr_plot import PrCurve, plot_curves
@@ -162,3 +167,54 @@ def test_the_outline_of_a_verified_hit_is_drawn_on_the_query(tmp_path: Path) -> 
         np.abs(pixels[25, 100] - red).max() < 60
     )  # the top edge, mapped to half size: (100, 50) → (50, 25)
     assert np.abs(pixels[100, 140] - 255).max() < 10  # inside the outline: untouched
+
+
+def _pictures(section: str, alt: str) -> list[np.ndarray]:
+    found = re.findall(rf'<img alt="{alt}" src="data:image/jpeg;base64,([^"]+)"', section)
+    return [cv2.imdecode(np.frombuffer(base64.b64decode(b), np.uint8), 1) for b in found]
+
+
+def test_each_worst_query_shows_its_best_verified_hit_with_the_matches(
+    page: tuple[str, dict, Path],
+) -> None:
+    text, _, _ = page
+    queries = text.split('<div class="query">')[1:]
+    drawn = 0
+    for query in queries:
+        pictures = _pictures(query, "matches")
+        if "no verified hit: no matches to draw" in query:
+            assert not pictures
+            continue
+        (picture,) = pictures
+        drawn += 1
+        assert picture.shape[0] == PAIR_HEIGHT and picture.shape[1] > 1.5 * PAIR_HEIGHT
+        caption = re.search(r"#\d+ (relevant|wrong|junk), [^:]+: (\d+) of its (\d+) inlier", query)
+        assert caption is not None and int(caption.group(3)) >= 12
+        assert int(caption.group(2)) == min(int(caption.group(3)), PAIR_LINES)
+        # Lines of many colours join the two halves: not a grey photo and a thumbnail alone.
+        hsv = cv2.cvtColor(picture, cv2.COLOR_BGR2HSV)
+        assert np.count_nonzero(hsv[..., 1] > 150) > 500
+    assert drawn >= len(queries) // 2
+    # Still a page to mail: each of these pictures a small JPEG.
+    assert max(len(b) for b in re.findall(r'alt="matches" src="([^"]+)"', text)) < 60_000
+
+
+def test_the_pair_picture_draws_the_matches_and_the_outline(tmp_path: Path) -> None:
+    path = tmp_path / "q.png"
+    Image.fromarray(np.full((200, 400, 3), 255, np.uint8)).save(path)
+    square = np.array([[100.0, 50.0], [300.0, 50.0], [300.0, 150.0], [100.0, 150.0]])
+    matches = np.array([[150.0, 100.0, 40.0, 30.0], [250.0, 120.0, 60.0, 45.0]])
+    hit = ShownHit(1, "db/a", 30.0, "relevant", square, HitMatches(matches, (80, 60)))
+    query = WorstQuery("q", path, 0.5, None, (800, 400), [hit], 1)
+    ok, thumbnail = cv2.imencode(".jpg", np.zeros((30, 40, 3), np.uint8))  # half size, black
+    assert ok
+    picture = cv2.imdecode(
+        np.frombuffer(pair_picture(query, hit, thumbnail.tobytes(), height=200), np.uint8), 1
+    )
+    # The query at 200 px high (its frame is 800 × 400), the gap, the hit at 200 px high.
+    assert picture.shape == (200, 400 + 8 + 267, 3)
+    green = np.array([int(COLOURS["relevant"][i : i + 2], 16) for i in (5, 3, 1)])  # BGR
+    assert np.abs(picture[25, 100].astype(int) - green).max() < 60  # (200, 50) at half size
+    assert np.abs(picture[100, 120].astype(int) - 255).max() < 10  # inside: untouched
+    db_end = picture[round((30.5) * 200 / 60 - 0.5), 408 + round(40.5 * 200 / 60 - 0.5)]
+    assert db_end.max() > 120  # a match's dot on the black thumbnail
