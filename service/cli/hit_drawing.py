@@ -40,7 +40,7 @@ def oriented_bgr(data: bytes) -> np.ndarray:
 
 @dataclass(frozen=True)
 class HitPicture:
-    """The hit's image as drawn, and what it came from, said as `describe_drawing` prints it."""
+    """The hit's image as drawn, and what it came from, as `write_drawing` says it."""
 
     image: np.ndarray  # (h, w, 3) uint8 BGR
     source: str

@@ -84,7 +84,9 @@ def _bgr(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
 
 
-def _to_picture(points: np.ndarray, frame: tuple[int, int], size: tuple[int, int], left: int):
+def _to_picture(
+    points: np.ndarray, frame: tuple[int, int], size: tuple[int, int], left: int
+) -> np.ndarray:
     """`(K, 2)` frame pixels → `(K, 2) int32` fixed-point picture pixels (`_SHIFT` bits), for
     an image of frame `(width, height)` drawn at `size` from column `left`."""
     scale = np.array([size[0] / frame[0], size[1] / frame[1]])
