@@ -64,3 +64,25 @@ def parse_filter(terms: Iterable[str]) -> MetadataFilter:
             f"at most {MAX_FILTER_TERMS} filter terms are accepted, got {len(parsed)}"
         )
     return MetadataFilter(tuple(parsed))
+
+
+def filter_from_mapping(terms: Mapping[str, object]) -> MetadataFilter:
+    """A filter from `{key: value}`: each value a JSON scalar, compared as `scalar_text`
+    writes it (`{"year": 2020}` is the term `year:2020`). Raises `FilterError` for an empty
+    key, a value that is not a scalar, or more than `MAX_FILTER_TERMS` terms."""
+    parsed = []
+    for key, value in terms.items():
+        text = scalar_text(value)
+        if not isinstance(key, str) or not key:
+            raise FilterError(f"filter key {key!r} is not a non-empty string")
+        if text is None:
+            raise FilterError(
+                f"filter value of {key!r} must be a string, number, boolean or None, "
+                f"not {type(value).__name__}"
+            )
+        parsed.append((key, text))
+    if len(parsed) > MAX_FILTER_TERMS:
+        raise FilterError(
+            f"at most {MAX_FILTER_TERMS} filter terms are accepted, got {len(parsed)}"
+        )
+    return MetadataFilter(tuple(parsed))
