@@ -1,10 +1,9 @@
-"""The dependency directions service → indexer → storage, cli → api | evaluation → search,
-and no storage in the pure algorithms, checked by import-linter with the contracts in
-pyproject.toml ([tool.importlinter])."""
+"""The dependency directions viewfinder (the Python API) → service → indexer → storage,
+cli → api | evaluation → search, and no storage in the pure algorithms, checked by
+import-linter with the contracts in pyproject.toml ([tool.importlinter])."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import sys
@@ -13,6 +12,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The folders that are the subpackages of `viewfinder`.
+FOLDERS = ("storage", "indexer", "service")
 
 
 def _lint_imports() -> str | None:
@@ -33,41 +34,45 @@ def test_layers_contract_is_kept():
     assert "broken" in result.stdout and "0 broken" in result.stdout
 
 
-def test_the_check_catches_an_upward_import(tmp_path):
-    """Guard against a vacuous pass: in a copy of the packages where storage imports
-    service, the same command fails, naming the offending module.
+@pytest.mark.parametrize(
+    ("planted", "imported"),
+    [
+        ("storage/upward.py", "viewfinder.service.search.query"),
+        ("service/search/upward.py", "viewfinder.index"),
+    ],
+    ids=["storage imports service", "service imports the python api"],
+)
+def test_the_check_catches_an_upward_import(tmp_path: Path, planted: str, imported: str) -> None:
+    """Guard against a vacuous pass: in a copy of the package where a lower layer imports
+    a higher one, the same command fails, naming the offending module.
 
-    The copy is laid out as installed, `viewfinder/{storage,indexer,service}` under a
-    namespace folder `viewfinder` (no `__init__.py`). grimp locates each root package with
-    `importlib.util.find_spec`; the editable install's finder (which maps `viewfinder.*` to
-    this repository) is appended to `sys.meta_path`, after the path-based finder, so with the
-    copy first on `PYTHONPATH` the `viewfinder` namespace starts with the copy's folder and
-    `viewfinder.storage` resolves there. The assertions below check that it is indeed the
-    copy that was analysed: `viewfinder.storage.upward` exists nowhere else.
+    The copy is laid out as installed, `viewfinder/` with the Python API's modules and
+    `viewfinder/{storage,indexer,service}` (copies, not links). lint-imports puts its
+    working folder first on `sys.path`, so run there it analyses the copy; the assertions
+    below check that it did: the planted module exists nowhere else.
     """
     command = _lint_imports()
     if command is None:
         pytest.skip("import-linter (lint-imports) is not installed")
-    namespace = tmp_path / "viewfinder"
-    for package in ("storage", "indexer", "service"):
-        shutil.copytree(
-            ROOT / package,
-            namespace / package,
-            ignore=shutil.ignore_patterns("__pycache__", "static"),
-        )
-    assert not (namespace / "__init__.py").exists()
-    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    (namespace / "storage" / "upward.py").write_text(
-        "import viewfinder.service.search.query  # noqa: F401\n"
+    package = tmp_path / "viewfinder"
+    shutil.copytree(
+        ROOT / "viewfinder",
+        package,
+        ignore=shutil.ignore_patterns("__pycache__", *FOLDERS),
     )
-    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    for folder in FOLDERS:
+        shutil.copytree(
+            ROOT / folder, package / folder, ignore=shutil.ignore_patterns("__pycache__", "static")
+        )
+    assert (package / "__init__.py").is_file()
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    (package / planted).write_text(f"import {imported}  # noqa: F401\n")
+    module = "viewfinder." + planted.removesuffix(".py").replace("/", ".")
     result = subprocess.run(
-        [command, "--no-cache"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+        [command, "--no-cache"], cwd=tmp_path, capture_output=True, text=True, timeout=120
     )
     assert result.returncode != 0, result.stdout + result.stderr
-    assert "service -> indexer -> storage BROKEN" in result.stdout, result.stdout
-    assert "viewfinder.storage.upward -> viewfinder.service.search.query" in result.stdout, (
-        result.stdout
-    )
+    assert "python api -> service -> indexer -> storage BROKEN" in result.stdout, result.stdout
+    assert f"{module} -> {imported}" in result.stdout, result.stdout
     # Only the planted import breaks anything: the other contracts still hold in the copy.
     assert "Contracts: 2 kept, 1 broken." in result.stdout, result.stdout
