@@ -1,8 +1,11 @@
-"""Fixtures shared by every test suite: the database backends an index can live on.
+"""Fixtures shared by every test suite: the database backends an index can live on, and the
+small demo index (`demo_index.py`).
 
 `backend` parametrises a test over SQLite and PostgreSQL; `index_location` gives it a new,
 empty index location on that backend (an SQLite file path, or the URL of a new database on
-the session's throwaway PostgreSQL server, `postgres_server.py`). The PostgreSQL cases are
+the session's throwaway PostgreSQL server, `postgres_server.py`). `built_index` is the demo
+index, built once per test run; `shared_index` the same on each backend (read-only), and
+`index_copy` a private copy of it for a test that writes. The PostgreSQL cases are
 skipped, with the reason, only when the server's programs or the driver are not installed
 (`VIEWFINDER_REQUIRE_POSTGRES=1` makes that an error, as in CI).
 """
@@ -17,7 +20,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from postgres_server import REQUIRE_ENV, PostgresServer, find_binaries, start_server
+from demo_index import BuiltIndex, build_demo_index, copy_index
+from postgres_server import (
+    REQUIRE_ENV,
+    PostgresServer,
+    copy_index_rows,
+    find_binaries,
+    start_server,
+)
 
 BACKENDS = ("sqlite", "postgresql")
 #: Marks the PostgreSQL cases (`-m postgres` runs only them, `-m "not postgres"` none).
@@ -132,3 +142,53 @@ def index_location(backend: str, request: pytest.FixtureRequest, tmp_path: Path)
     if backend == "sqlite":
         return str(tmp_path / "index.sqlite")
     return request.getfixturevalue("postgres_url")
+
+
+#: Database of the session's PostgreSQL server holding the demo index, never connected to
+#: once filled: PostgreSQL copies it (`CREATE DATABASE … TEMPLATE`) for each test that
+#: needs a private copy, as fast as a file copy.
+DEMO_TEMPLATE = "demo_template"
+
+
+@pytest.fixture(scope="session")
+def built_index(tmp_path_factory: pytest.TempPathFactory) -> BuiltIndex:
+    return build_demo_index(tmp_path_factory.mktemp("demo"))
+
+
+@pytest.fixture(scope="session")
+def postgres_demo_template(postgres_server: PostgresServer, built_index: BuiltIndex) -> str:
+    """The name of a database holding the demo index (`built_index`, row for row)."""
+    copy_index_rows(str(built_index.path), postgres_server.create_database(DEMO_TEMPLATE))
+    return DEMO_TEMPLATE
+
+
+@pytest.fixture(scope="session")
+def postgres_demo_index(
+    postgres_server: PostgresServer, postgres_demo_template: str
+) -> Iterator[str]:
+    """URL of a copy of the demo index on PostgreSQL shared by the tests: read-only."""
+    yield postgres_server.create_database("demo_shared", template=postgres_demo_template)
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def shared_index(request: pytest.FixtureRequest, built_index: BuiltIndex) -> str:
+    """The demo index on each backend, shared by a module's tests: read-only."""
+    if request.param == "sqlite":
+        return str(built_index.path)
+    return request.getfixturevalue("postgres_demo_index")
+
+
+@pytest.fixture
+def index_copy(
+    backend: str, built_index: BuiltIndex, tmp_path: Path, request: pytest.FixtureRequest
+) -> Iterator[str]:
+    """A private, writable copy of the shared index on each backend: a file path, or the
+    URL of a new database."""
+    if backend == "sqlite":
+        yield str(copy_index(built_index.path, tmp_path / "index"))
+        return
+    server: PostgresServer = request.getfixturevalue("postgres_server")
+    template = request.getfixturevalue("postgres_demo_template")
+    name = f"copy_{os.getpid()}_{request.node.name}"[:60].translate(str.maketrans("[]-.", "____"))
+    yield server.create_database(name, template=template)
+    server.drop_database(name)
