@@ -56,6 +56,7 @@ class Index:
         verify: VerifyMode | str = DEFAULTS.verify,
         roi: Roi | str | None = None,
         filter: FilterInput = None,
+        matches: bool = False,
         **options: Any,
     ) -> SearchResult:
         """The collection images that show what `image` shows, best first.
@@ -66,13 +67,14 @@ class Index:
         - `roi`: `(x0, y0, x1, y1)` (or `"x0,y0,x1,y1"`), the part of the image to search
           with, in its pixels.
         - `filter`: `{key: value}`: only images whose metadata has each key with that value.
+        - `matches`: each verified hit gets its inlier pairs (`Hit.matches`).
         - `options`: other search settings by name (`min_inliers`, `verified_only`,
           `expand`, `shortlist`, `matching`, `ranking`…: `viewfinder.search_options`).
 
         Raises `ImageDecodeError` for an image that cannot be decoded (or is too small or
         too large), `OSError` for a file that cannot be read, `RoiError`, `FilterError` or
         `ValueError` for a bad setting and `TypeError` for an unknown one."""
-        searched = search_options(top_k, verify, filter, options)
+        searched = search_options(top_k, verify, filter, options, matches)
         region = parse_roi(roi)
         return SearchResult.of(self.engine.search(image_data(image).data, searched, region))
 
@@ -83,13 +85,14 @@ class Index:
         verify: VerifyMode | str = DEFAULTS.verify,
         filter: FilterInput = None,
         exclude_self: bool = True,
+        matches: bool = False,
         **options: Any,
     ) -> SearchResult:
         """Search with the collection's image `image_id` ("more like this"), from what the
         index stores of it (no file is read); the image itself is left out of the hits
         when `exclude_self`. The other arguments as in `search`. Raises `KeyError` when
         `image_id` is not in the index."""
-        searched = search_options(top_k, verify, filter, options)
+        searched = search_options(top_k, verify, filter, options, matches)
         result = self.engine.search_indexed(image_id, searched, exclude_self)
         if result is None:
             raise KeyError(f"no image {image_id!r} in the index")

@@ -2,9 +2,10 @@
 
 They carry the names of the HTTP API's search response (`SearchHit` in
 `viewfinder.service.api.schemas`): `image_id`, `score`, `bow_score`, `num_inliers`,
-`verified`, `transform`, `polygon`, `metadata`, `width`, `height`. Coordinates are `(x, y)`
-pixels as in OpenCV, origin at the top-left corner; `transform` maps database-image pixels
-into the query's, `polygon` is the database image's outline in query pixels.
+`verified`, `transform`, `polygon`, `metadata`, `width`, `height`, `matches`. Coordinates
+are `(x, y)` pixels as in OpenCV, origin at the top-left corner; `transform` maps
+database-image pixels into the query's, `polygon` is the database image's outline in query
+pixels.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ RECORD_KEYS = (
     "metadata",
     "width",
     "height",
+    "matches",
 )
 
 
@@ -50,6 +52,9 @@ class Hit:
     metadata: dict[str, Any]  # the image's metadata, as it was added
     width: int  # of the database image, px
     height: int  # of the database image, px
+    # With `matches=True`, a verified hit's inlier pairs `(M, 4) float64`, rows
+    # `[query_x, query_y, db_x, db_y]` (at most 500); else None.
+    matches: np.ndarray | None = None
 
     @classmethod
     def of(cls, hit: engine.Hit) -> Hit:
@@ -65,6 +70,7 @@ class Hit:
             metadata=dict(hit.metadata),
             width=int(hit.width),
             height=int(hit.height),
+            matches=hit.matches,
         )
 
     def to_record(self) -> dict[str, Any]:

@@ -1,12 +1,13 @@
 """The keyword arguments of `Index.search` and `Index.search_image` as the engine's
 `SearchOptions`.
 
-`top_k`, `verify` and `filter` are named parameters; any other field of `SearchOptions`
-(`shortlist`, `matching`, `scoring`, `verification`, `filter_pool`, `verified_only`,
-`expand`, `expansion`, `preverify`) may be given by name, and so may the two settings the
-HTTP API and the command line name on their own: `min_inliers` (of `verification`) and
-`ranking` (`"hamming"` or `"tfidf"`, of `scoring`). Defaults are `SearchOptions`' own, but
-for the shortlist, which is at least `top_k` long as in the HTTP API.
+`top_k`, `verify`, `filter` and `matches` (`return_matches`) are named parameters; any other
+field of `SearchOptions` (`shortlist`, `matching`, `scoring`, `verification`, `filter_pool`,
+`verified_only`, `expand`, `expansion`, `preverify`) may be given by name, and so may the
+two settings the HTTP API and the command line name on their own: `min_inliers` (of
+`verification`) and `ranking` (`"hamming"` or `"tfidf"`, of `scoring`). Defaults are
+`SearchOptions`' own, but for the shortlist, which is at least `top_k` long as in the HTTP
+API.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ OPTION_FIELDS = frozenset(f.name for f in fields(SearchOptions)) - {
     "top_k",
     "verify",
     "metadata_filter",
+    "return_matches",
 }
 #: The names of the HTTP API's settings that live inside a `SearchOptions` field.
 NESTED_SETTINGS = frozenset({"min_inliers", "ranking"})
@@ -54,6 +56,7 @@ def search_options(
     verify: VerifyMode | str,
     filter: FilterInput,
     options: Mapping[str, Any],
+    matches: bool = False,
 ) -> SearchOptions:
     """The `SearchOptions` of one search (see the module docstring). Raises `TypeError`
     for an unknown option and `ValueError` for a bad value (`FilterError` for the filter)."""
@@ -72,5 +75,9 @@ def search_options(
         given["scoring"] = scoring.with_ranking(RankingMode(ranking))
     given.setdefault("shortlist", max(DEFAULTS.shortlist, top_k))
     return SearchOptions(
-        top_k=top_k, verify=verify, metadata_filter=metadata_filter(filter), **given
+        top_k=top_k,
+        verify=verify,
+        metadata_filter=metadata_filter(filter),
+        return_matches=matches,
+        **given,
     )
