@@ -76,6 +76,7 @@ class LazyGroup(TyperGroup):
 app = typer.Typer(
     cls=LazyGroup,
     no_args_is_help=True,
+    rich_markup_mode=None,  # plain-text help, as every command's (`command.CommandApp`)
     help="Viewfinder: find the images of a collection that show the same object as a photo.",
 )
 

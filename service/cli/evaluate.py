@@ -9,8 +9,10 @@ from pathlib import Path
 
 import typer
 
-from viewfinder.indexer.vocabulary import VocabularyOptions
+from viewfinder.indexer.vocabulary import KMeansEngine, VocabularyOptions
 from viewfinder.service.api.search_params import SearchParams
+from viewfinder.service.cli.command import CommandApp
+from viewfinder.service.cli.index import VocabularySize
 from viewfinder.service.cli.options import QuietOption, reported_errors
 from viewfinder.service.cli.query import (
     MatchingOption,
@@ -33,10 +35,10 @@ from viewfinder.service.search.verification import VerifyMode
 
 _S = SearchOptions()
 
-app = typer.Typer()
+app = CommandApp()
 _R = RankingBenchmarkOptions()
 _B = ShardBenchmarkOptions()
-bench = typer.Typer(help="Speed benchmarks.", no_args_is_help=True)
+bench = CommandApp(help="Speed benchmarks.", no_args_is_help=True)
 app.add_typer(bench, name="bench")
 
 
@@ -68,7 +70,7 @@ def eval_command(
         "--index",
         "-i",
         help="Build and query this index instead of WORKDIR/index.sqlite: a SQLite file or a "
-        "SQLAlchemy URL (postgresql+psycopg://user:password@host/db). It must be empty or hold "
+        "SQLAlchemy URL such as postgresql+psycopg://host/db; it must be empty or hold "
         "these benchmarks only.",
     ),
     verify: VerifyMode = VerifyOption,
@@ -166,7 +168,11 @@ def bench_ranking(
     zipf: float = typer.Option(_R.zipf, help="Zipf exponent of word frequencies, with --law zipf."),
     ranking: RankingMode = RankingOption,
     code_dims: int = typer.Option(
-        _R.code_dims, min=0, max=128, help="Descriptor-code bytes per feature stored (0 = none)."
+        _R.code_dims,
+        min=0,
+        max=128,
+        help="Bytes of random descriptor code stored per feature (0 = none), as an 8-bit code "
+        "of that many dimensions takes; `build --code-dims N` keeps 4-bit codes, N / 2 bytes.",
     ),
     workdir: Path | None = typer.Option(
         None, help="Where to put the index (default: a temporary folder)."
@@ -278,11 +284,11 @@ def bench_build(
     workdir: Path | None = typer.Option(
         None, help="Where to put the indexes (default: a temporary folder)."
     ),
-    vocabulary_size: str = typer.Option(
-        "auto", "--vocabulary-size", help="auto|max, as for `viewfinder build`."
+    vocabulary_size: VocabularySize = typer.Option(
+        VocabularySize.AUTO, "--vocabulary-size", help="As for `viewfinder build`."
     ),
-    kmeans: str = typer.Option(
-        "sklearn", "--kmeans", help="sklearn|faiss, as for `viewfinder build`."
+    kmeans: KMeansEngine = typer.Option(
+        KMeansEngine.SKLEARN, "--kmeans", help="As for `viewfinder build`."
     ),
     quiet: bool = QuietOption,
 ) -> None:
@@ -295,7 +301,7 @@ def bench_build(
     )
 
     with reported_errors():
-        vocabulary = VocabularyOptions(sizing=vocabulary_size, kmeans=kmeans)
+        vocabulary = VocabularyOptions(sizing=VocabularySize(vocabulary_size).value, kmeans=kmeans)
         options = BuildBenchmarkOptions(build=BuildOptions(workers=workers, vocabulary=vocabulary))
         result = run_build_benchmark(images_dir, options, workdir, progress=not quiet)
     typer.echo(json.dumps(result))

@@ -9,6 +9,7 @@ from typing import Any
 
 import typer
 
+from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.options import IndexOption, reported_errors
 from viewfinder.service.cli.query import failure_reason
 from viewfinder.service.search.index_location import open_index
@@ -19,7 +20,7 @@ from viewfinder.storage.catalogue import (
     metadata_from_json,
 )
 
-app = typer.Typer()
+app = CommandApp()
 
 #: Records read per page by `export`.
 EXPORT_PAGE = 1000
@@ -84,9 +85,7 @@ def add(
 
 @app.command()
 def delete(
-    image_ids: list[str] = typer.Argument(
-        ..., metavar="ID...", help="Ids of the images to remove."
-    ),
+    image_ids: list[str] = typer.Argument(..., metavar="ID", help="Ids of the images to remove."),
     index: str = IndexOption,
 ) -> None:
     """Remove images from the index: they never appear in a result again.

@@ -18,6 +18,7 @@ from viewfinder.indexer.image_files import find_images
 from viewfinder.indexer.indexing import IndexingOptions
 from viewfinder.indexer.vocabulary import KMeansEngine, VocabularyOptions
 from viewfinder.service.cli.build_failures import load_failed, update_failed
+from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.display import describe_index, describe_stats, megabytes, plural
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
 from viewfinder.service.search.index_location import create_index, open_index
@@ -26,7 +27,7 @@ from viewfinder.storage.database import database_url, sqlite_file
 from viewfinder.storage.index_store import IndexStore, IndexStoreError
 from viewfinder.storage.shard_layout import is_layout
 
-app = typer.Typer()
+app = CommandApp()
 
 
 class VocabularySize(str, Enum):
@@ -112,11 +113,14 @@ ClusterOption = typer.Option(
     "(N one-thread worker processes here). Needs pip install 'viewfinder[cluster]'.",
 )
 SeedOption = typer.Option(_D.vocabulary.seed, help="Seed of the vocabulary training.")
+_CODE = DescriptorCodeOptions()
 CodeDimsOption = typer.Option(
     _D.descriptor_code.dims if _D.descriptor_code else 0,
     min=0,
     max=128,
-    help="Bytes of descriptor code kept per feature for matching (0 = none).",
+    help=f"Dimensions of the descriptor code kept per feature for matching: principal "
+    f"components at {_CODE.bits} bits each, so {_CODE.dims} take "
+    f"{_CODE.dims * _CODE.bits // 8} bytes (an even number; 0 = no code).",
 )
 
 

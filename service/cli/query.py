@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from viewfinder.indexer.image_files import find_images
 from viewfinder.service.api.search_params import SearchParams
+from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
 from viewfinder.service.search.index_location import AnyIndex, open_index
 from viewfinder.service.search.query import MatchingMode, SearchOptions, SearchResult
@@ -28,7 +29,7 @@ from viewfinder.service.search.region import Roi, RoiError, parse_roi
 from viewfinder.service.search.scoring import Norm, RankingMode
 from viewfinder.service.search.verification import VerifyMode
 
-app = typer.Typer()
+app = CommandApp()
 
 _S = SearchOptions()
 _P = SearchParams()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import os
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -14,18 +15,29 @@ from viewfinder.indexer.image_files import find_images
 from viewfinder.indexer.vocabulary import VocabularyOptions
 from viewfinder.service.api.readiness import default_build_command, try_open
 from viewfinder.service.api.settings import ENV_PREFIX, Settings
+from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.options import fail, reported_errors
 from viewfinder.service.evaluation.demo_collection import make_demo_collection
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.database import masked_url
 from viewfinder.storage.shard_layout import is_layout, read_layout
 
-app = typer.Typer()
+app = CommandApp()
 
 #: Vocabulary of `viewfinder demo`: a few thousand words suit a collection of tens of images.
 DEMO_VOCABULARY = VocabularyOptions(branching=8, depth=4)
 
 _D = Settings.model_fields
+
+
+class LogLevel(str, Enum):
+    """`serve --log-level`: uvicorn's levels, most severe first."""
+
+    CRITICAL = "critical"
+    ERROR = "error"
+    WARNING = "warning"
+    INFO = "info"
+    DEBUG = "debug"
 
 
 def settings_from_flags(**flags: Any) -> Settings:
@@ -132,7 +144,7 @@ def serve(
     ),
     port: int | None = typer.Option(None, help=f"TCP port (default {_D['port'].default})."),
     workers: int | None = typer.Option(None, help="Worker processes (default 1)."),
-    log_level: str | None = typer.Option(None, help="critical, error, warning, info or debug."),
+    log_level: LogLevel | None = typer.Option(None, help="Least severe messages logged."),
 ) -> None:
     """Serve the HTTP API and the web page on an index built with `viewfinder build`.
 
@@ -140,7 +152,12 @@ def serve(
     /readyz and on searches until a build gives it one. Other settings (API keys, upload
     limits…) come from VIEWFINDER_* variables."""
     settings = settings_from_flags(
-        index=index, cluster=cluster, host=host, port=port, workers=workers, log_level=log_level
+        index=index,
+        cluster=cluster,
+        host=host,
+        port=port,
+        workers=workers,
+        log_level=LogLevel(log_level).value if log_level else None,
     )
     check_index(settings)
     run_server(settings)

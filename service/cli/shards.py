@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import typer
 
+from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.options import fail, reported_errors
 from viewfinder.service.search.index_location import create_index, open_index
 from viewfinder.storage.shard_layout import ShardLayoutError, init_layout, read_layout
 
-app = typer.Typer()
-shards = typer.Typer(help="Create and inspect sharded indexes.", no_args_is_help=True)
+app = CommandApp()
+shards = CommandApp(help="Create and inspect sharded indexes.", no_args_is_help=True)
 app.add_typer(shards, name="shards")
 
 
