@@ -8,10 +8,13 @@ imported when it runs or shows its own help.
 from __future__ import annotations
 
 import importlib
+import sys
 from typing import Any
 
 import typer
 from typer.core import TyperCommand, TyperGroup
+
+from viewfinder.service.cli.closed_output import quiet_when_output_closed
 
 #: Command name → (module under `viewfinder.service.cli`, its short help). The short help
 #: must equal the first line of the command's docstring (a test checks it).
@@ -71,6 +74,16 @@ class LazyGroup(TyperGroup):
         if name in COMMANDS:
             return name, load_command(name), args[1:]
         return super().resolve_command(ctx, args)
+
+    def make_context(self, *args: Any, **kwargs: Any) -> Any:
+        with quiet_when_output_closed():  # `viewfinder --help | head -1`
+            return super().make_context(*args, **kwargs)
+
+    def invoke(self, ctx: Any) -> Any:
+        with quiet_when_output_closed():  # every command's output, its help included
+            result = super().invoke(ctx)
+            sys.stdout.flush()  # what is still buffered fails here, not at exit
+            return result
 
 
 app = typer.Typer(

@@ -9,6 +9,7 @@ from typing import NoReturn
 import click
 import typer
 
+from viewfinder.service.cli.closed_output import stdout_closed
 from viewfinder.storage.database import FaultKind, storage_fault
 
 IndexOption = typer.Option(
@@ -38,6 +39,8 @@ def reported_errors(*kinds: type[Exception]) -> Iterator[None]:
     except (typer.Exit, click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
         raise  # `fail`, usage errors: already said (the Exit and Abort classes are RuntimeErrors)
     except tuple(kinds or EXPECTED_ERRORS) as exc:
+        if stdout_closed(exc):
+            raise  # the reader has gone: not a failure (`closed_output`)
         fail(exc)
     except Exception as exc:
         fault = storage_fault(exc)
