@@ -53,7 +53,7 @@ def _roi(value: str | None) -> Roi | None:
 class OutputFormat(str, Enum):
     """How `query` prints its hits."""
 
-    TABLE = "table"  # aligned columns: query, rank, image_id, score, inliers
+    TABLE = "table"  # aligned columns: query, rank, score, inliers, verified, image_id
     JSON = "json"  # one JSON object per query, shaped as the HTTP search response
     TSV = "tsv"  # query<TAB>rank<TAB>image_id<TAB>score<TAB>inliers, one hit a line
 
@@ -112,21 +112,43 @@ def search_response(result: SearchResult, name: str) -> dict[str, Any]:
     return body
 
 
-def _table_rows(result: SearchResult, name: str, width: int) -> Iterator[str]:
+#: How the table marks a hit that spatial verification confirmed.
+VERIFIED_MARK = "✓"
+#: The line after a photo's rows when verification confirmed none of its hits.
+NO_VERIFIED_MATCH = "no verified match"
+
+
+def table_header(width: int) -> str:
+    """The table's header, its query column `width` wide."""
+    return f"{'query':<{width}}  {'rank':>4}  {'score':>10}  {'inliers':>7}  verified  image_id"
+
+
+def _table_rows(result: SearchResult, name: str, width: int, verifying: bool) -> Iterator[str]:
+    """A photo's rows; then, when `verifying` and no hit is verified, a last row saying so
+    (the rows above are the bag-of-words ranking alone)."""
     if not result.hits:
         yield f"{name:<{width}}  {'-':>4}  (no hits)"
+        return
     for rank, h in enumerate(result.hits, start=1):
-        yield f"{name:<{width}}  {rank:>4}  {h.score:10.4f}  {h.num_inliers:7d}  {h.image_id}"
+        mark = VERIFIED_MARK if h.verified else ""
+        yield (
+            f"{name:<{width}}  {rank:>4}  {h.score:10.4f}  {h.num_inliers:7d}  {mark:^8}  "
+            f"{h.image_id}"
+        )
+    if verifying and not any(h.verified for h in result.hits):
+        yield f"{name:<{width}}  {'-':>4}  {NO_VERIFIED_MATCH}"
 
 
-def _lines(result: SearchResult, name: str, output: OutputFormat, width: int) -> Iterator[str]:
+def _lines(
+    result: SearchResult, name: str, output: OutputFormat, width: int, verifying: bool
+) -> Iterator[str]:
     if output is OutputFormat.JSON:
         yield json.dumps(search_response(result, name))
     elif output is OutputFormat.TSV:
         for rank, h in enumerate(result.hits, start=1):
             yield f"{name}\t{rank}\t{h.image_id}\t{h.score:.6g}\t{h.num_inliers}"
     else:
-        yield from _table_rows(result, name, width)
+        yield from _table_rows(result, name, width, verifying)
 
 
 def run_batch(
@@ -141,8 +163,9 @@ def run_batch(
     """Search with every input and `echo` its lines as it is answered; failures go to
     stderr, one line each. Returns the number of inputs that failed."""
     width = max([len("query")] + [len(i.name) for i in inputs])
+    verifying = options.verify is not VerifyMode.NONE
     if output is OutputFormat.TABLE:
-        echo(f"{'query':<{width}}  {'rank':>4}  {'score':>10}  {'inliers':>7}  image_id")
+        echo(table_header(width))
     failures = 0
     with tqdm(inputs, desc="queries", unit="img", file=sys.stderr, disable=not progress) as bar:
         write = bar.write if progress else echo
@@ -159,7 +182,7 @@ def run_batch(
                 else:
                     typer.echo(message, err=True)
                 continue
-            for line in _lines(result, item.name, output, width):
+            for line in _lines(result, item.name, output, width, verifying):
                 write(line)
     return failures
 

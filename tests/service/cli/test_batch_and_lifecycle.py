@@ -39,11 +39,62 @@ def test_a_folder_is_every_image_under_it_in_a_table(built_index: BuiltIndex) ->
     result = _run("query", collection.queries_dir, "--index", built_index.path, "--top-k", TOP_K)
     assert result.exit_code == 0, result.output
     lines = result.stdout.strip().splitlines()
-    assert lines[0].split() == ["query", "rank", "score", "inliers", "image_id"]
+    assert lines[0].split() == ["query", "rank", "score", "inliers", "verified", "image_id"]
     rows = [line.split() for line in lines[1:]]
     assert {row[0] for row in rows} == {str(q.path) for q in collection.queries}
-    best = {row[0]: row[4] for row in rows if row[1] == "1"}
+    best = {row[0]: row[-1] for row in rows if row[1] == "1"}
     assert all(best[str(q.path)] == q.image_id for q in collection.queries)
+
+
+@pytest.fixture(scope="module")
+def unindexed_photo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A photo of the demo collection that the test index does not hold."""
+    import cv2
+
+    from viewfinder.service.evaluation.demo_collection import load_photo
+
+    path = tmp_path_factory.mktemp("unindexed") / "clock.jpg"
+    cv2.imwrite(str(path), load_photo("clock"))
+    return path
+
+
+def test_the_table_marks_verified_hits_and_says_when_there_is_none(
+    built_index: BuiltIndex, unindexed_photo: Path
+) -> None:
+    match = built_index.collection.queries[0]
+    result = _run("query", match.path, unindexed_photo, "--index", built_index.path, "--top-k", 3)
+    assert result.exit_code == 0, result.output
+    header, *rows = result.stdout.splitlines()
+    column = header.index("verified")
+    marks = {(row.split()[0], row.split()[1]): row[column : column + 8].strip() for row in rows}
+    assert marks[(str(match.path), "1")] == "✓" and rows[0].endswith(f"  {match.image_id}")
+    width = header.index("rank") - 2  # of the query column
+    assert [row for row in rows if "no verified match" in row] == [
+        f"{str(unindexed_photo):<{width}}  {'-':>4}  no verified match"
+    ]
+    unmatched = [row for row in rows if row.startswith(str(unindexed_photo))]
+    assert len(unmatched) == 4 and unmatched[-1].endswith("  no verified match")
+    assert all(row[column : column + 8].strip() == "" for row in unmatched[:-1])
+    assert not any("no verified match" in row for row in rows if row.startswith(str(match.path)))
+
+
+def test_json_says_verified_false_on_every_hit_of_a_photo_without_a_match(
+    built_index: BuiltIndex, unindexed_photo: Path
+) -> None:
+    result = _run("query", unindexed_photo, "--index", built_index.path, "--top-k", 3, "--json")
+    assert result.exit_code == 0, result.output
+    hits = json.loads(result.stdout)["results"]
+    assert len(hits) == 3 and [hit["verified"] for hit in hits] == [False] * 3
+    assert "no verified match" not in result.stdout
+
+
+def test_without_verification_the_table_marks_nothing_and_says_nothing(
+    built_index: BuiltIndex,
+) -> None:
+    photo = built_index.collection.queries[0].path
+    result = _run("query", photo, "--index", built_index.path, "--top-k", 2, "--verify", "none")
+    assert result.exit_code == 0, result.output
+    assert "✓" not in result.stdout and "no verified match" not in result.stdout
 
 
 def test_a_list_file_gives_json_lines_with_the_query_and_the_metadata(
