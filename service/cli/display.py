@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from viewfinder.storage.database import masked_url
+
 
 def megabytes(num_bytes: int | None) -> str:
     """`12.3 MB`, or `size unknown` (a database server does not say)."""
@@ -16,10 +18,11 @@ def plural(count: int, noun: str) -> str:
     return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
-def describe_index(description: dict[str, Any]) -> str:
-    """One line from `IndexStore.describe()`: where the index is, what it holds, its size."""
+def describe_index(location: str, description: dict[str, Any]) -> str:
+    """One line from `IndexStore.describe()`: where the index is (`location` as the user
+    gave it, a password masked), what it holds, its size."""
     return (
-        f"{description['url']}: {plural(description['images'], 'image')}, "
+        f"{masked_url(location)}: {plural(description['images'], 'image')}, "
         f"{plural(description['features'], 'feature')}, "
         f"{plural(description['segments'], 'posting segment')}, "
         f"{megabytes(description['bytes'])}"

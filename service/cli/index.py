@@ -23,7 +23,7 @@ from viewfinder.service.cli.display import describe_index, describe_stats, megab
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
 from viewfinder.service.search.index_location import create_index, open_index
 from viewfinder.service.search.visual_index import PrepareSummary
-from viewfinder.storage.database import database_url, sqlite_file
+from viewfinder.storage.database import database_url, masked_url, sqlite_file
 from viewfinder.storage.index_store import IndexStore, IndexStoreError
 from viewfinder.storage.shard_layout import is_layout
 
@@ -257,10 +257,10 @@ def build(
     if held:
         typer.echo(
             f"not retried: {plural(len(held), 'image')} that failed in an earlier build "
-            f"(listed by `viewfinder stats --failed --index {index}`; "
+            f"(listed by `viewfinder stats --failed --index {masked_url(index)}`; "
             "retry them with --retry-failed)"
         )
-    typer.echo(f"index: {describe_index(description)}")
+    typer.echo(f"index: {describe_index(index, description)}")
 
 
 @app.command()
@@ -319,7 +319,7 @@ def prepare(index: str = IndexOption) -> None:
             summary = visual_index.prepare()
             description = visual_index.store.describe()
     typer.echo(describe_prepare(summary))
-    typer.echo(f"index: {describe_index(description)}")
+    typer.echo(f"index: {describe_index(index, description)}")
 
 
 @app.command()
@@ -358,5 +358,5 @@ def stats(
     if failures:
         typer.echo(
             f"{plural(len(failures), 'image')} could not be indexed by a build "
-            f"(list: viewfinder stats --failed --index {index})"
+            f"(list: viewfinder stats --failed --index {masked_url(index)})"
         )
