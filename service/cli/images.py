@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
-from datetime import timezone
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import typer
+from pydantic import TypeAdapter
 
 from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.options import IndexOption, reported_errors
@@ -105,8 +106,13 @@ def delete(
         raise typer.Exit(1)
 
 
+#: How `export` writes a time: as the HTTP API does (pydantic), RFC 3339 in UTC with `Z`.
+_TIME = TypeAdapter(datetime)
+
+
 def export_record(record: ImageRecord) -> dict[str, Any]:
-    """One line of `export`: the image's id, size, metadata and when it was added (UTC)."""
+    """One line of `export`: the image's id, size, metadata and when it was added, as
+    `GET /v1/images/{image_id}` gives them (`2026-12-21T00:42:05.824189Z`)."""
     added_at = (
         record.added_at if record.added_at.tzinfo else record.added_at.replace(tzinfo=timezone.utc)
     )
@@ -115,7 +121,7 @@ def export_record(record: ImageRecord) -> dict[str, Any]:
         "width": record.width,
         "height": record.height,
         "metadata": record.metadata,
-        "added_at": added_at.isoformat(),
+        "added_at": _TIME.dump_python(added_at.astimezone(timezone.utc), mode="json"),
     }
 
 

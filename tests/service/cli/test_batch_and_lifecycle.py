@@ -220,7 +220,7 @@ def test_add_stats_export_delete_round_trip(
     )
     assert lines[-2]["image_id"] == "extra/one" and lines[-2]["metadata"] == {"shelf": 7}
     assert lines[-1]["image_id"] == "fresh.jpg" and lines[-1]["metadata"] == {}
-    assert lines[-2]["added_at"].endswith("+00:00")
+    assert lines[-2]["added_at"].endswith("Z")
 
     deleted = _run("delete", "extra/one", "nothing-here", "--index", writable_index)
     assert deleted.exit_code == 1
