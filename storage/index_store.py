@@ -452,7 +452,8 @@ class IndexStore(IndexReads):
         `image_norms(words (N,) int32, idf) → (l1, l2)` are the weighting's mathematics;
         the store gives them the document frequencies and words as of this transaction.
         `make_idf` may instead be a whole sharded collection's `(idf, num_images)`
-        (`maintenance.freeze_weighting`).
+        (`maintenance.freeze_weighting`). Every image row rewritten, the write-ahead log
+        is folded back into the file (SQLite), as after a compaction.
         """
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)
@@ -460,6 +461,7 @@ class IndexStore(IndexReads):
                 conn, generation, num_words, make_idf, image_norms
             )
             _set_meta(conn, EPOCH_KEY, str(generation))
+        maintenance.return_free_space(self.engine)
         return stored
 
     def compact(self) -> None:

@@ -285,22 +285,25 @@ class VisualIndex(IndexFront):
         )
 
     def prepare(self, shared: tuple[np.ndarray, int] | None = None) -> PrepareSummary:
-        """Freeze the weighting over the live images (idf, stop list), renormalise every
-        image with it, merge posting segments and purge deleted images. `shared` is a
+        """Merge posting segments and purge deleted images, then freeze the weighting over
+        the live images (idf, stop list) and renormalise every image with it. `shared` is a
         larger collection's weighting instead, `(idf (num_words,) float32, num_images)`,
-        frozen as it is (a shard of a sharded index: see `collection_counts`)."""
+        frozen as it is (a shard of a sharded index: see `collection_counts`).
+
+        The freeze is the last write, so the weighting records the generation the prepare
+        leaves: `stats()` reads `prepared_generation == generation` until the next write."""
         start = time.perf_counter()
         num_words = self.require_tree().num_words
         weighting = self.weighting
         before = self.store.size_bytes()
         with self._write_lock:
+            self.store.compact()
             if shared is None:
                 stored = freeze_weighting(self.store, num_words, weighting)
             else:
                 stored = self.store.freeze_weighting(
                     num_words, shared, lambda w, i: image_norms(w, i, weighting)
                 )
-            self.store.compact()
         return PrepareSummary(
             stored.num_images,
             int(np.count_nonzero(stored.idf)),
