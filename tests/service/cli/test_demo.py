@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 from pathlib import Path
 
 import cv2
@@ -11,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from viewfinder.service.api.settings import Settings
-from viewfinder.service.cli import app
+from viewfinder.service.cli import app, load_command
 from viewfinder.service.cli import serve as serve_cli
 from viewfinder.service.evaluation.demo_collection import (
     DEMO_PHOTOS,
@@ -112,3 +114,16 @@ def test_demo_command_makes_a_collection_indexes_it_and_serves_it(
         app, ["demo", "--workdir", str(workdir), "--images", str(workdir / "images"), "--no-serve"]
     )
     assert again.exit_code == 0 and "already indexed 3" in again.output and len(served) == 1
+
+
+def test_the_demo_folder_is_ignored_by_git() -> None:
+    """After `viewfinder demo` in a checkout, `git status` does not list its folder."""
+    workdir = next(p for p in load_command("demo").params if p.name == "workdir").default
+    root = Path(__file__).resolve().parents[3]
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    for path in (f"{workdir}/", f"{workdir}/queries/astronaut.jpg", f"{workdir}/index.sqlite"):
+        ignored = subprocess.run(
+            ["git", "check-ignore", "--no-index", "-q", path], cwd=root, timeout=30
+        )
+        assert ignored.returncode == 0, f"{path} is not ignored by {root / '.gitignore'}"
