@@ -143,7 +143,8 @@ def load_benchmark(path: Path) -> Benchmark:
 
     Raises `BenchmarkFormatError` when the file is missing, is not JSON, lacks a required
     key, has a value of the wrong type, names a relevant or junk image outside the database,
-    a bad `roi` or an `H` that is not a finite (3, 3) matrix.
+    a query whose only relevant image is itself (with `queries_in_database`: it is left out
+    of its own ranking), a bad `roi` or an `H` that is not a finite (3, 3) matrix.
     """
     path = Path(path)
     file = path / BENCHMARK_FILENAME if path.is_dir() else path
@@ -299,6 +300,13 @@ class _BenchmarkFile(_Model):
                 raise ValueError(
                     f"queries[{i}].image: {query.image!r} is not in 'database' although "
                     "'queries_in_database' is true"
+                )
+            if self.queries_in_database and set(query.relevant) == {query.image}:
+                # A query is left out of its own ranking: nothing relevant would be left.
+                raise ValueError(
+                    f"queries[{i}].relevant: lists only the query image {query.image!r}, "
+                    "which is left out of its own ranking when 'queries_in_database' is true: "
+                    "name at least one other image"
                 )
             for field, images in (("relevant", query.relevant), ("junk", query.junk)):
                 outside = [image for image in images if image not in database]

@@ -157,6 +157,10 @@ def _broken(edit: Any) -> dict[str, Any]:
             _broken(lambda r: r["database"].append("c#roi1.png")),
             "database[3]: 'c#roi1.png' must not contain",
         ),
+        (
+            _broken(lambda r: r["queries"][1].update(relevant=["scene/b1.png"])),
+            "queries[1].relevant: lists only the query image 'scene/b1.png'",
+        ),
         ([1, 2, 3], "JSON object"),
     ],
 )
@@ -167,6 +171,17 @@ def test_malformed_benchmark_names_file_and_problem(tmp_path: Path, raw: Any, me
     assert str(file) in str(caught.value)
     assert message in str(caught.value)
     assert isinstance(caught.value, ValueError)
+
+
+def test_a_query_may_list_itself_among_other_relevant_images(tmp_path: Path) -> None:
+    raw = _broken(lambda r: r["queries"][1].update(relevant=["scene/b1.png", "scene/a1.png"]))
+    assert load_benchmark(_write(tmp_path, raw)).queries[1].relevant == (
+        "scene/b1.png",
+        "scene/a1.png",
+    )
+    alone = _broken(lambda r: r.update(queries_in_database=False))
+    alone["queries"][1]["relevant"] = ["scene/b1.png"]  # not indexed: it is not left out
+    assert load_benchmark(_write(tmp_path, alone, "apart")).queries[1].relevant == ("scene/b1.png",)
 
 
 def test_not_json(tmp_path: Path) -> None:
