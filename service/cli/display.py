@@ -20,9 +20,11 @@ def plural(count: int, noun: str) -> str:
 
 def describe_index(location: str, description: dict[str, Any]) -> str:
     """One line from `IndexStore.describe()`: where the index is (`location` as the user
-    gave it, a password masked), what it holds, its size."""
+    gave it, a password masked, and the number of shards of a sharded index), what it
+    holds, its size."""
+    shards = f" ({plural(description['shards'], 'shard')})" if "shards" in description else ""
     return (
-        f"{masked_url(location)}: {plural(description['images'], 'image')}, "
+        f"{masked_url(location)}{shards}: {plural(description['images'], 'image')}, "
         f"{plural(description['features'], 'feature')}, "
         f"{plural(description['segments'], 'posting segment')}, "
         f"{megabytes(description['bytes'])}"

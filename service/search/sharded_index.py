@@ -96,6 +96,7 @@ class ShardedStore:
         parts = [s.store.describe() for s in self.shards]
         return {
             "url": f"{self.layout.path} ({len(parts)} shards)",
+            "shards": len(parts),
             "images": sum(p["images"] for p in parts),
             "features": sum(p["features"] for p in parts),
             "segments": sum(p["segments"] for p in parts),

@@ -73,7 +73,7 @@ def test_every_command_takes_a_layout(built_index: BuiltIndex, tmp_path: Path) -
     query = built_index.collection.queries[0]
     sharded = _rows(_run("query", query.path, "--index", layout, "--top-k", 5))
     one = _rows(_run("query", query.path, "--index", single, "--top-k", 5))
-    assert [r[1:] for r in sharded] == [r[1:] for r in one] and sharded[0][4] == query.image_id
+    assert [r[1:] for r in sharded] == [r[1:] for r in one] and sharded[0][-1] == query.image_id
     removed = _run("delete", ids[0], "--index", layout)
     assert removed.exit_code == 0, removed.output
     added = _run("add", images / ids[0], "--index", layout)
