@@ -431,10 +431,15 @@ class IndexStore(IndexReads):
         `image_norms(words (N,) int32, idf) → (l1, l2)` are the weighting's mathematics;
         the store gives them the document frequencies and words as of this transaction.
         `make_idf` may instead be a whole sharded collection's `(idf, num_images)`
-        (`maintenance.freeze_weighting`).
+        (`maintenance.freeze_weighting`). Every image row rewritten, the write-ahead log
+        is folded back into the file (SQLite), as after a compaction.
         """
         with self._reloading_write() as (conn, generation):
-            return maintenance.freeze_weighting(conn, generation, num_words, make_idf, image_norms)
+            stored = maintenance.freeze_weighting(
+                conn, generation, num_words, make_idf, image_norms
+            )
+        maintenance.return_free_space(self.engine)
+        return stored
 
     @contextmanager
     def _reloading_write(self) -> Iterator[tuple[Connection, int]]:
@@ -448,8 +453,8 @@ class IndexStore(IndexReads):
     def store_hub_factors(self, factors: np.ndarray) -> None:
         """Keep `factors` `(n,) float32` by pk with the frozen weighting
         (`maintenance.store_hub_factors`), in a write that moves the epoch."""
-        with self._reloading_write() as (conn, _):
-            if not maintenance.store_hub_factors(conn, factors):
+        with self._reloading_write() as (conn, generation):
+            if not maintenance.store_hub_factors(conn, factors, generation):
                 raise IndexStoreError("no weighting is frozen yet: run prepare first")
 
     def compact(self) -> None:

@@ -66,15 +66,19 @@ def freeze_weighting(
     return StoredWeighting(word_idf.astype(np.float32), num_images, generation)
 
 
-def store_hub_factors(conn: Connection, factors: np.ndarray) -> bool:
+def store_hub_factors(conn: Connection, factors: np.ndarray, generation: int) -> bool:
     """Keep `factors` `(n,) float32` by pk with the frozen weighting (the divisors of the
-    images' ranking scores, `service.search.hubness`); False when none is frozen yet."""
-    done = conn.execute(
-        update(weighting)
-        .where(weighting.c.id == 1)
-        .values(hub_factors=np.asarray(factors, "<f4").tobytes())
-    ).rowcount
-    return bool(done)
+    images' ranking scores, `service.search.hubness`), in the write of `generation`; False
+    when none is frozen yet. When the freeze was the write just before, the weighting
+    records this one's generation: prepared as of it, nothing written since."""
+    frozen = conn.execute(select(weighting.c.generation).where(weighting.c.id == 1)).scalar()
+    if frozen is None:
+        return False
+    values: dict[str, object] = {"hub_factors": np.asarray(factors, "<f4").tobytes()}
+    if frozen == generation - 1:
+        values["generation"] = generation
+    conn.execute(update(weighting).where(weighting.c.id == 1).values(**values))
+    return True
 
 
 def compact(conn: Connection) -> None:

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
-from datetime import timezone
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import typer
+from pydantic import TypeAdapter
 
+from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.options import IndexOption, reported_errors
 from viewfinder.service.cli.query import failure_reason
 from viewfinder.service.search.index_location import open_index
@@ -19,7 +21,7 @@ from viewfinder.storage.catalogue import (
     metadata_from_json,
 )
 
-app = typer.Typer()
+app = CommandApp()
 
 #: Records read per page by `export`.
 EXPORT_PAGE = 1000
@@ -84,9 +86,7 @@ def add(
 
 @app.command()
 def delete(
-    image_ids: list[str] = typer.Argument(
-        ..., metavar="ID...", help="Ids of the images to remove."
-    ),
+    image_ids: list[str] = typer.Argument(..., metavar="ID", help="Ids of the images to remove."),
     index: str = IndexOption,
 ) -> None:
     """Remove images from the index: they never appear in a result again.
@@ -106,8 +106,13 @@ def delete(
         raise typer.Exit(1)
 
 
+#: How `export` writes a time: as the HTTP API does (pydantic), RFC 3339 in UTC with `Z`.
+_TIME = TypeAdapter(datetime)
+
+
 def export_record(record: ImageRecord) -> dict[str, Any]:
-    """One line of `export`: the image's id, size, metadata and when it was added (UTC)."""
+    """One line of `export`: the image's id, size, metadata and when it was added, as
+    `GET /v1/images/{image_id}` gives them (`2026-12-21T00:42:05.824189Z`)."""
     added_at = (
         record.added_at if record.added_at.tzinfo else record.added_at.replace(tzinfo=timezone.utc)
     )
@@ -116,7 +121,7 @@ def export_record(record: ImageRecord) -> dict[str, Any]:
         "width": record.width,
         "height": record.height,
         "metadata": record.metadata,
-        "added_at": added_at.isoformat(),
+        "added_at": _TIME.dump_python(added_at.astimezone(timezone.utc), mode="json"),
     }
 
 

@@ -9,8 +9,10 @@ finds the scores one index holding every image would give (and the same factors)
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, ExitStack
 from dataclasses import replace
+from typing import Protocol
 
 import numpy as np
 
@@ -21,10 +23,46 @@ from viewfinder.service.search.hubness import (
     NeighbourScores,
     hub_factors,
     median_hubness,
+    sample_ids,
 )
 from viewfinder.service.search.index_view import IndexView
 from viewfinder.service.search.query_terms import IndexedFeatures
 from viewfinder.service.search.scoring import ScoringOptions
+
+
+class _FactorStore(Protocol):
+    def store_hub_factors(self, factors: np.ndarray) -> None: ...
+
+
+class SurveyedIndex(Protocol):
+    """One index of those surveyed together (`VisualIndex`, a shard of a `ShardedIndex`)."""
+
+    store: _FactorStore
+
+    def view(self) -> AbstractContextManager[IndexView]: ...
+
+    def live_image_ids(self) -> set[str]: ...
+
+
+def survey_indexes(
+    indexes: Sequence[SurveyedIndex],
+    owner: Callable[[str], int],
+    options: HubnessOptions,
+    progress: bool = False,
+) -> None:
+    """Survey `indexes` together (one index, or every shard of a sharded one, `owner(id)`
+    the position of the index that holds image `id`) and store each one's hub factors."""
+    with ExitStack() as stack:
+        views = [stack.enter_context(index.view()) for index in indexes]
+        ids = set().union(*(index.live_image_ids() for index in indexes))
+        sample = []
+        for image_id in sample_ids(ids, options.sample):
+            record = views[owner(image_id)].image(image_id)
+            if record is not None:
+                sample.append((owner(image_id), record.pk))
+        factors = survey_hub_factors(views, sample, options, progress=progress)
+    for index, own in zip(indexes, factors, strict=True):
+        index.store.store_hub_factors(own)
 
 
 def survey_hub_factors(

@@ -34,8 +34,8 @@ from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
-from viewfinder.service.search.hub_survey import survey_hub_factors
-from viewfinder.service.search.hubness import HUBNESS, HubnessOptions, sample_ids
+from viewfinder.service.search.hub_survey import survey_indexes
+from viewfinder.service.search.hubness import HUBNESS, HubnessOptions
 from viewfinder.service.search.index_front import IndexFront
 from viewfinder.service.search.query import SearchResult
 from viewfinder.service.search.sharded_view import ShardedView, ShardUnavailable, shard_key
@@ -98,6 +98,7 @@ class ShardedStore:
         parts = [s.store.describe() for s in self.shards]
         return {
             "url": f"{self.layout.path} ({len(parts)} shards)",
+            "shards": len(parts),
             "images": sum(p["images"] for p in parts),
             "features": sum(p["features"] for p in parts),
             "segments": sum(p["segments"] for p in parts),
@@ -337,7 +338,7 @@ class ShardedIndex(IndexFront):
             idf = frozen_idf(df, num_images, weighting)
             self._each(lambda shard: shard.prepare((idf, num_images)))
             if hubness.sample and all(isinstance(s, VisualIndex) for s in self.shards):
-                self._survey_hubness(hubness, progress)
+                survey_indexes(self.shards, self.layout.shard_of, hubness, progress)
         return PrepareSummary(
             num_images,
             int(np.count_nonzero(idf)),
@@ -345,20 +346,6 @@ class ShardedIndex(IndexFront):
             self.store.size_bytes(),
             time.perf_counter() - start,
         )
-
-    def _survey_hubness(self, options: HubnessOptions, progress: bool) -> None:
-        """Every shard's hub factors, from one sample of the whole collection's ids."""
-        with ExitStack() as stack:
-            views = [stack.enter_context(shard.view()) for shard in self.shards]
-            sample = []
-            for image_id in sample_ids(self.live_image_ids(), options.sample):
-                owner = self.layout.shard_of(image_id)
-                record = views[owner].image(image_id)
-                if record is not None:
-                    sample.append((owner, record.pk))
-            factors = survey_hub_factors(views, sample, options, progress=progress)
-        for shard, shard_factors in zip(self.shards, factors, strict=True):
-            shard.store.store_hub_factors(shard_factors)
 
     def _each(self, fn: Callable[[Any], T]) -> list[T]:
         """`fn(shard)` on every shard, in parallel; in shard order."""

@@ -47,8 +47,8 @@ from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
-from viewfinder.service.search.hub_survey import survey_hub_factors
-from viewfinder.service.search.hubness import HUBNESS, HubnessOptions, sample_ids
+from viewfinder.service.search.hub_survey import survey_indexes
+from viewfinder.service.search.hubness import HUBNESS, HubnessOptions
 from viewfinder.service.search.index_front import IndexFront
 from viewfinder.service.search.index_view import IndexView
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
@@ -293,33 +293,30 @@ class VisualIndex(IndexFront):
         hubness: HubnessOptions = HUBNESS,
         progress: bool = False,
     ) -> PrepareSummary:
-        """Freeze the weighting over the live images (idf, stop list), renormalise every
-        image with it, merge posting segments, purge deleted images and measure the
-        images' hubness (`hubness.sample` of them ranked as queries; `hub_survey`). `shared`
-        is a larger collection's weighting instead, `(idf (num_words,) float32,
+        """Merge posting segments and purge deleted images, then freeze the weighting over
+        the live images (idf, stop list) and renormalise every image with it, then measure
+        the images' hubness (`hubness.sample` of them ranked as queries; `hub_survey`).
+        `shared` is a larger collection's weighting instead, `(idf (num_words,) float32,
         num_images)`, frozen as it is (a shard of a sharded index: see
-        `collection_counts`; the sharded index then surveys hubness over every shard)."""
+        `collection_counts`; the sharded index then surveys hubness over every shard).
+
+        The weighting records the generation the prepare leaves (its hub factors, or else
+        its freeze, are the last write): `stats()` reads `prepared_generation ==
+        generation` until the next write."""
         start = time.perf_counter()
         num_words = self.require_tree().num_words
         weighting = self.weighting
         before = self.store.size_bytes()
         with self._write_lock:
+            self.store.compact()
             if shared is None:
                 stored = freeze_weighting(self.store, num_words, weighting)
             else:
                 stored = self.store.freeze_weighting(
                     num_words, shared, lambda w, i: image_norms(w, i, weighting)
                 )
-            self.store.compact()
             if shared is None and hubness.sample:
-                with self.view() as view:
-                    sample = [
-                        (0, record.pk)
-                        for image_id in sample_ids(self.live_image_ids(), hubness.sample)
-                        if (record := view.image(image_id)) is not None
-                    ]
-                    factors = survey_hub_factors([view], sample, hubness, progress=progress)
-                self.store.store_hub_factors(factors[0])
+                survey_indexes([self], lambda _: 0, hubness, progress)
         return PrepareSummary(
             stored.num_images,
             int(np.count_nonzero(stored.idf)),
