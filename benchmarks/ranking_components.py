@@ -42,7 +42,7 @@ from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.service.search.weak_geometry import WeakGeometryOptions
 
 #: Hamming embedding with nothing else: the base every variant adds to.
-_HE = ScoringOptions(burstiness=False, inter_burstiness=False, tfidf_weight=0.0)
+_HE = ScoringOptions(burstiness=False, inter_burstiness=False, tfidf_weight=0.0, hubness=False)
 _BEFORE = replace(
     _HE, burstiness=True, tfidf_weight=0.1
 )  # the ranking before inter-image burstiness
@@ -158,12 +158,17 @@ VARIANTS = {
     "vote": Variant(
         "WGC + database-side burstiness, 0.03 × tf-idf; of 500 candidates the first 100 and "
         "those with 6 consistent votes verified",
-        ScoringOptions(),
+        replace(ScoringOptions(), hubness=False),
         preverify=_vote(500, 100, 6),
     ),
     "default": Variant(
         "the same, and when none verifies, the others of the first 1 000 verified (the default)",
         ScoringOptions(),
+        preverify=SearchOptions().preverify,
+    ),
+    "default-hubness": Variant(
+        "the default without hubness damping (the scores as they were before it)",
+        replace(ScoringOptions(), hubness=False),
         preverify=SearchOptions().preverify,
     ),
     "default+fallback500": Variant(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from enum import Enum
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from viewfinder.service.cli.build_failures import load_failed, update_failed
 from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.display import describe_index, describe_stats, megabytes, plural
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
+from viewfinder.service.search.hubness import HUBNESS
 from viewfinder.service.search.index_location import create_index, open_index
 from viewfinder.service.search.visual_index import PrepareSummary
 from viewfinder.storage.database import database_url, masked_url, sqlite_file
@@ -309,14 +311,28 @@ def train(
 
 
 @app.command()
-def prepare(index: str = IndexOption) -> None:
-    """Freeze the weighting, merge posting segments and purge deleted images.
+def prepare(
+    index: str = IndexOption,
+    hub_sample: int = typer.Option(
+        HUBNESS.sample,
+        "--hub-sample",
+        min=0,
+        help="Images of the collection ranked as queries to measure each image's "
+        "hubness, whose score is then damped (0: no damping).",
+    ),
+    quiet: bool = QuietOption,
+) -> None:
+    """Freeze the weighting, merge posting segments, purge deleted images and measure
+    hubness.
 
     Run it after many online adds or deletes: until then, scores use the weighting of the
-    last prepare."""
+    last prepare. Images that score high against every query (pages of text, repeated
+    patterns) are found by ranking a sample of the collection's own images, and their
+    scores are damped."""
+    hubness = replace(HUBNESS, sample=hub_sample)
     with reported_errors():
         with open_index(index, upgrade=True) as visual_index:
-            summary = visual_index.prepare()
+            summary = visual_index.prepare(hubness=hubness, progress=not quiet)
             description = visual_index.store.describe()
     typer.echo(describe_prepare(summary))
     typer.echo(f"index: {describe_index(index, description)}")

@@ -320,6 +320,25 @@ def test_prepare_prints_a_readable_summary(writable_index: Path) -> None:
     assert "index: " in result.stdout and "{" not in result.stdout and "MB" in result.stdout
 
 
+def test_prepare_measures_hubness_unless_the_sample_is_zero(writable_index: Path) -> None:
+    from viewfinder.storage.index_store import IndexStore
+
+    def factors():
+        store = IndexStore(writable_index, create=False)
+        try:
+            return store.stored_weighting().hub_factors
+        finally:
+            store.close()
+
+    assert _run("prepare", "--index", writable_index, "--hub-sample", "0", "-q").exit_code == 0
+    assert factors() is None
+    assert _run("prepare", "--index", writable_index, "-q").exit_code == 0
+    measured = factors()
+    assert measured is not None and (measured >= 1).all() and (measured > 1).any()
+    refused = _run("prepare", "--index", writable_index, "--hub-sample", "-1")
+    assert refused.exit_code == 2 and "--hub-sample" in refused.output
+
+
 def test_the_new_commands_show_their_choices_and_options() -> None:
     # Wide enough that no choice list is wrapped across lines.
     query_help = CliRunner().invoke(app, ["query", "--help"], terminal_width=200).stdout
