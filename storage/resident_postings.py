@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from viewfinder.storage.elias_fano import gather_ranges, pack_pks, unpack_pks
 from viewfinder.storage.index_reader import IndexReader
 from viewfinder.storage.inverted_file import Postings, decode_tfs
 
@@ -37,9 +38,6 @@ from viewfinder.storage.inverted_file import Postings, decode_tfs
 _TF_ESCAPE = 255
 #: Row kinds: 0 without signatures, 1 with signatures only, 2 with both.
 _BOTH = 2
-#: Low bits of a pk at most, so that they and their shift fit a 4-byte window; a row of
-#: fewer than one pk in 2^25 (an index of more images than that) pays it in high bits.
-_MAX_LOW_BITS = 24
 
 
 @dataclass(frozen=True)
@@ -56,81 +54,6 @@ _DEFAULT_OPTIONS = ResidentOptions()
 #: What each array of a part codes, for `memory` (the others are the directory).
 _MEMORY_GROUP = {"stream": "image_pks", "width": "image_pks", "tf8": "tfs", "escape_at": "tfs"}
 _MEMORY_GROUP |= {"escape_tfs": "tfs", "signatures": "signatures", "geometry": "geometry"}
-
-
-def pack_pks(pks: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Elias–Fano code of rows of pks: `pks` `(P,) int` (≥ 0, ascending within a row),
-    rows of `lengths` `(R,) int` pks. Returns each row's low-bit width `(R,) uint8`, its
-    byte offsets `(R+1,) int64` into the stream and the stream `(B + 4,) uint8` (4 zero
-    bytes at the end, so that every 4-byte window of a row is inside). A row is its pks'
-    low bits, least significant first, then from the next byte the bit
-    `(pk >> width) + i` of its `i`-th pk set."""
-    pks, lengths = np.asarray(pks, np.int64), np.asarray(lengths, np.int64)
-    starts = np.cumsum(lengths) - lengths
-    within = np.arange(pks.size) - np.repeat(starts, lengths)
-    if (pks < 0).any() or (np.diff(pks)[within[1:] > 0] < 0).any():
-        raise ValueError("pks must be non-negative and ascending within a row")
-    full = lengths > 0
-    last = np.zeros(lengths.size, np.int64)
-    last[full] = pks[starts[full] + lengths[full] - 1]
-    width = np.zeros(lengths.size, np.int64)
-    width[full] = np.frexp(((last[full] + 1) // lengths[full]).astype(np.float64))[1] - 1
-    np.minimum(width, _MAX_LOW_BITS, out=width)
-    low_bytes = (lengths * width + 7) >> 3
-    high_bytes = np.where(full, (lengths + (last >> width) + 7) >> 3, 0)
-    row_bytes = np.r_[0, np.cumsum(low_bytes + high_bytes)].astype(np.int64)
-    plane = np.zeros(int(row_bytes[-1]) * 8, np.uint8)
-    bits = np.repeat(width, lengths)
-    plane[np.repeat((row_bytes[:-1] + low_bytes) * 8, lengths) + (pks >> bits) + within] = 1
-    low_at = np.repeat(row_bytes[:-1] * 8, lengths) + within * bits
-    for b in range(int(width.max(initial=0))):
-        sel = bits > b
-        plane[low_at[sel] + b] = (pks[sel] >> b) & 1
-    stream = np.concatenate([np.packbits(plane, bitorder="little"), np.zeros(4, np.uint8)])
-    return width.astype(np.uint8), row_bytes, stream
-
-
-def unpack_pks(
-    stream: np.ndarray, width: np.ndarray, row_bytes: np.ndarray, row_ends: np.ndarray, lengths
-) -> np.ndarray:
-    """`(Σ lengths,) int32`: the pks of some rows of `pack_pks`'s `stream`, row after row,
-    given each row's `width`, first byte `row_bytes`, end byte `row_ends` and `lengths`
-    (`(R',)` arrays)."""
-    lengths = np.asarray(lengths, np.int64)
-    total = int(lengths.sum())
-    # Bit offsets within the query's rows fit 32 bits unless it reads some 10^8 postings.
-    small, unsigned = (
-        (np.int32, np.uint32) if total * _MAX_LOW_BITS < 2**31 else (np.int64, np.uint64)
-    )
-    width = np.asarray(width).astype(small)
-    first_byte = np.asarray(row_bytes).astype(np.int64)
-    out_start = np.cumsum(lengths) - lengths
-    index = np.arange(total, dtype=small)
-    bits = np.repeat(width, lengths)
-    offset = index * bits  # each pk's low bits, in bits from its row's first byte
-    offset -= np.repeat((out_start * width).astype(small), lengths)
-    at = np.repeat(first_byte, lengths)
-    at += offset >> 3
-    # Every unaligned little-endian 4-byte word of the stream, one per byte offset.
-    window = np.ndarray((stream.size - 3,), "<u4", stream, 0, (1,))
-    low = window[at]
-    offset &= 7
-    np.right_shift(low, offset.view(unsigned), out=low, casting="unsafe")
-    low &= np.repeat((np.uint32(1) << width.astype(np.uint32)) - np.uint32(1), lengths)
-    # The i-th set bit of a row's high bits is at `(pk >> width) + i`.
-    high_start = first_byte + ((lengths * width.astype(np.int64) + 7) >> 3)
-    high_bytes = np.asarray(row_ends).astype(np.int64) - high_start
-    high_out = np.cumsum(high_bytes) - high_bytes
-    taken = np.repeat(high_start - high_out, high_bytes)
-    taken += np.arange(taken.size)
-    unary = np.unpackbits(np.take(stream, taken), bitorder="little").view(bool)
-    high = np.flatnonzero(unary)
-    high -= np.repeat(high_out * 8 - out_start, lengths)
-    high -= index
-    pks = high.astype(np.int32)
-    pks <<= bits
-    pks |= low.view(np.int32)
-    return pks
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,24 +214,26 @@ class _Part:
         """The rows `rows` (`(R',) int64`, ascending), decoded."""
         p0 = self.row_postings[rows].astype(np.int64)
         lengths = self.row_postings[rows + 1].astype(np.int64) - p0
-        posting = _expand(p0, lengths)
-        tfs = np.take(self.tf8, posting).astype(np.uint16)
+        tfs = gather_ranges(self.tf8, p0, lengths).astype(np.uint16)
         escaped = np.flatnonzero(tfs >= _TF_ESCAPE)
-        if escaped.size:
-            tfs[escaped] = self.escape_tfs[np.searchsorted(self.escape_at, posting[escaped])]
+        if escaped.size:  # their postings: the row each falls in, and its place there
+            out_start = np.cumsum(lengths) - lengths
+            row = np.searchsorted(out_start, escaped, "right") - 1
+            posting = p0[row] + escaped - out_start[row]
+            tfs[escaped] = self.escape_tfs[np.searchsorted(self.escape_at, posting)]
         pks = unpack_pks(
             self.stream, self.width[rows], self.row_bytes[rows], self.row_bytes[rows + 1], lengths
         )
         o0 = self.row_occurrences[rows].astype(np.int64)
-        occurrence = _expand(o0, self.row_occurrences[rows + 1].astype(np.int64) - o0)
+        occurrences = self.row_occurrences[rows + 1].astype(np.int64) - o0
         return _Rows(
             self.row_words[rows].astype(np.int64),
             lengths,
             self.kinds[rows],
             pks,
             tfs,
-            None if self.signatures is None else np.take(self.signatures, occurrence),
-            None if self.geometry is None else np.take(self.geometry, occurrence),
+            None if self.signatures is None else gather_ranges(self.signatures, o0, occurrences),
+            None if self.geometry is None else gather_ranges(self.geometry, o0, occurrences),
         )
 
     def rows_between(self, lo: int, hi: int) -> np.ndarray:

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf
+from viewfinder.storage.elias_fano import gather_ranges, pack_pks, unpack_pks
 from viewfinder.storage.inverted_file import Postings
-from viewfinder.storage.resident_postings import pack_pks, unpack_pks
 
 
 def flip_noise(size: int, probability: float, rng: np.random.Generator) -> np.ndarray:
@@ -183,8 +183,9 @@ class CompactPostings:
         pks = unpack_pks(
             self.stream, self.width, self.row_bytes[:-1], self.row_bytes[1:], self.lengths
         )
-        tfs = np.take(self.tf8, np.arange(self.tf8.size)).astype(np.uint16)
-        signatures = np.take(self.signatures, np.arange(self.signatures.size))
+        rows = np.zeros(1, np.int64)  # one range each, gathered as a resident read gathers
+        tfs = gather_ranges(self.tf8, rows, [self.tf8.size]).astype(np.uint16)
+        signatures = gather_ranges(self.signatures, rows, [self.signatures.size])
         word_index = np.repeat(self.row_words, self.lengths)
         return Postings(word_index, pks, tfs, signatures)
 

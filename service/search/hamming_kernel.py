@@ -34,6 +34,8 @@ try:
 except ImportError:  # `hamming_scoring` falls back to its numpy path
     njit = None
 
+
+#: Set to `numpy` to force the numpy paths (as `storage.elias_fano` reads it too).
 KERNEL_VARIABLE = "VIEWFINDER_KERNEL"
 
 _DATABASE = {DatabaseBurstiness.NONE: 0, DatabaseBurstiness.SQRT: 1, DatabaseBurstiness.BEST: 2}

@@ -11,14 +11,13 @@ import numpy as np
 import pytest
 from synthetic_entries import make_entry, random_entries
 
+from viewfinder.storage.elias_fano import pack_pks, unpack_pks
 from viewfinder.storage.index_reader import IndexReader
 from viewfinder.storage.index_store import IndexStore
 from viewfinder.storage.inverted_file import Postings
 from viewfinder.storage.resident_postings import (
     ResidentOptions,
     ResidentPostings,
-    pack_pks,
-    unpack_pks,
 )
 
 NUM_WORDS = 120
