@@ -1,5 +1,6 @@
 """What the HTTP service inherits from the index object: the index's own extraction
-settings, and exact tf-idf cosines after online adds and deletes."""
+settings, and exact tf-idf cosines (divided by the images' hub factors) after online adds
+and deletes."""
 
 from __future__ import annotations
 
@@ -66,11 +67,14 @@ def _dense_scores(index: VisualIndex, query_words: np.ndarray) -> dict[str, floa
 
     q = vector(query_words)
     ids = {r.pk: r.image_id for r in index.store.list_images(limit=10_000)}
+    # Each image's hub factor, from the last prepare (1 for images added after it).
+    factors = stored.hub_factors if stored.hub_factors is not None else np.ones(0)
     out = {}
     for pk, words in index.store.iter_image_words():
         d = vector(words)
         denominator = np.linalg.norm(q) * np.linalg.norm(d)
-        out[ids[pk]] = float(q @ d / denominator) if denominator > 0 else 0.0
+        factor = float(factors[pk]) if pk < factors.size else 1.0
+        out[ids[pk]] = float(q @ d / denominator) / factor if denominator > 0 else 0.0
     return out
 
 
