@@ -27,7 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "index",
         "Train the vocabulary tree only (on a sample of IMAGES_DIR) and store it in the index.",
     ),
-    "prepare": ("index", "Freeze the weighting, merge posting segments and purge deleted images."),
+    "prepare": (
+        "index",
+        "Merge posting segments, purge deleted images, freeze the weighting, measure hubness.",
+    ),
     "stats": ("index", "Print the index's counts, size and state since the last prepare."),
     "add": ("images", "Index image files, replacing images of the same ids."),
     "delete": ("images", "Remove images from the index: they never appear in a result again."),

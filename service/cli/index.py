@@ -322,8 +322,7 @@ def prepare(
     ),
     quiet: bool = QuietOption,
 ) -> None:
-    """Freeze the weighting, merge posting segments, purge deleted images and measure
-    hubness.
+    """Merge posting segments, purge deleted images, freeze the weighting, measure hubness.
 
     Run it after many online adds or deletes: until then, scores use the weighting of the
     last prepare. Images that score high against every query (pages of text, repeated

@@ -47,7 +47,7 @@ def index_file(built_index: BuiltIndex, tmp_path_factory: pytest.TempPathFactory
         ["stats", "--json"],
         ["query", "QUERY"],
         ["query", "QUERY", "--json"],
-        ["prepare"],
+        ["prepare", "-q"],  # its progress bar aside
         ["build", "--help"],
         ["--help"],
     ],
