@@ -9,8 +9,10 @@ measure for accurate and efficient image search", CVPR 2007) corrects a similari
 density of each image's neighbourhood; this module does it with what `prepare` can afford,
 a sample of the collection's own images used as queries:
 
-- `hubness` `r_j` of an image `j` is the mean of its `neighbours` best scores against the
-  sampled queries (its own score, as a query of the sample, left out);
+- `hubness` `r_j` of an image `j` is its `neighbours`-th best score against the sampled
+  queries (its own score, as a query of the sample, left out): high only when that many
+  queries score it high, as a hub is near many queries (its k-occurrence, in Radovanović
+  et al.'s terms), not when a few sampled images truly show the same thing as it;
 - its `factor` is `f_j = max(1, (1 + strength · r_j / r̃) / (1 + strength))`, `r̃` the
   median hubness of the images with any score. Its ranking score is divided by `f_j`: an
   image as popular as the median one keeps its score, one many times more popular loses
@@ -34,7 +36,7 @@ import numpy as np
 @dataclass(frozen=True)
 class HubnessOptions:
     """How `prepare` measures hubness: `sample` images used as queries (0: no damping),
-    each image's `neighbours` best scores averaged, and the `strength` of the damping."""
+    each image's `neighbours`-th best score over them, and the `strength` of the damping."""
 
     sample: int = 600
     neighbours: int = 5
@@ -82,8 +84,9 @@ class NeighbourScores:
             best[k - 1, swap], best[k, swap] = best[k, swap], best[k - 1, swap]
 
     def hubness(self) -> np.ndarray:
-        """`(size,) float64`: each image's mean of its best scores."""
-        return self.best.mean(axis=0)
+        """`(size,) float64`: each image's `neighbours`-th best score (0 when fewer queries
+        scored it)."""
+        return self.best[0].copy()
 
 
 def median_hubness(hubness: Iterable[np.ndarray]) -> float:

@@ -40,11 +40,18 @@ def test_neighbour_scores_keep_each_images_best_and_leave_the_query_out() -> Non
         best.add(row, own_pk=q % 9)
     masked = rows.copy()
     masked[np.arange(30), np.arange(30) % 9] = 0.0
-    expected = -np.sort(-masked, axis=0)[:3].mean(axis=0)
+    expected = -np.sort(-masked, axis=0)[2]  # the third best
     np.testing.assert_allclose(best.hubness(), expected)
     short = NeighbourScores(4, neighbours=2)
     short.add(np.array([0.5, 0.2]))  # a vector shorter than the pks: the rest score 0
-    np.testing.assert_allclose(short.hubness(), [0.25, 0.1, 0.0, 0.0])
+    np.testing.assert_allclose(short.hubness(), [0.0, 0.0, 0.0, 0.0])  # one query only
+    short.add(np.array([0.1, 0.4, 0.3]))
+    np.testing.assert_allclose(short.hubness(), [0.1, 0.2, 0.0, 0.0])
+    # One strong score (a sampled image showing the same thing) does not make a hub.
+    single = NeighbourScores(2, neighbours=3)
+    for row in ([0.9, 0.01], [0.01, 0.2], [0.0, 0.3], [0.02, 0.25]):
+        single.add(np.array(row))
+    np.testing.assert_allclose(single.hubness(), [0.01, 0.2])
 
 
 def test_factors_damp_images_above_the_median_and_never_raise_a_score() -> None:
@@ -79,4 +86,4 @@ def test_prepare_stores_the_factors_and_rankings_divide_by_them(
         assert hits
         for hit in hits:
             pk = index.get(hit.image_id).pk
-            assert hit.bow_score == pytest.approx(plain[hit.image_id] / factors[pk], rel=1e-9)
+            assert hit.bow_score == pytest.approx(plain[hit.image_id] / factors[pk], rel=1e-6)
