@@ -51,10 +51,13 @@ def survey_indexes(
     progress: bool = False,
 ) -> None:
     """Survey `indexes` together (one index, or every shard of a sharded one, `owner(id)`
-    the position of the index that holds image `id`) and store each one's hub factors."""
+    the position of the index that holds image `id`) and store each one's hub factors;
+    nothing when the collection is too small for `options` (`HubnessOptions.surveys`)."""
+    ids = set().union(*(index.live_image_ids() for index in indexes))
+    if not options.surveys(len(ids)):
+        return
     with ExitStack() as stack:
         views = [stack.enter_context(index.view()) for index in indexes]
-        ids = set().union(*(index.live_image_ids() for index in indexes))
         sample = []
         for image_id in sample_ids(ids, options.sample):
             record = views[owner(image_id)].image(image_id)

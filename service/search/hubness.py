@@ -36,15 +36,27 @@ import numpy as np
 @dataclass(frozen=True)
 class HubnessOptions:
     """How `prepare` measures hubness: `sample` images used as queries (0: no damping),
-    each image's `neighbours`-th best score over them, and the `strength` of the damping."""
+    each image's `neighbours`-th best score over them, and the `strength` of the damping.
+
+    A collection is surveyed only when the sample is at most `max_fraction` of it: in a
+    smaller one the sample holds most of an image's true neighbours (the other views of
+    its object), and its `neighbours`-th best score counts them instead of its hubness."""
 
     sample: int = 600
     neighbours: int = 5
     strength: float = 2.0
+    max_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if self.sample < 0 or self.neighbours < 1 or self.strength < 0:
             raise ValueError("sample must be ≥ 0, neighbours ≥ 1 and strength ≥ 0")
+        if not 0 < self.max_fraction <= 1:
+            raise ValueError("max_fraction must be in (0, 1]")
+
+    def surveys(self, num_images: int) -> bool:
+        """Whether a collection of `num_images` live images is surveyed (all of them are
+        the sample when there are fewer than `sample`)."""
+        return self.sample > 0 and min(self.sample, num_images) <= self.max_fraction * num_images
 
 
 #: The defaults `prepare` measures with.

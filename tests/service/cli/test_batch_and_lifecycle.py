@@ -332,9 +332,14 @@ def test_prepare_measures_hubness_unless_the_sample_is_zero(writable_index: Path
 
     assert _run("prepare", "--index", writable_index, "--hub-sample", "0", "-q").exit_code == 0
     assert factors() is None
+    # 600 queries are more than a tenth of the small test collection: not surveyed.
     assert _run("prepare", "--index", writable_index, "-q").exit_code == 0
+    assert factors() is None
+    # One query is a small enough sample: surveyed, though one score per image cannot reach
+    # the 5th best, so nothing is damped.
+    assert _run("prepare", "--index", writable_index, "--hub-sample", "1", "-q").exit_code == 0
     measured = factors()
-    assert measured is not None and (measured >= 1).all() and (measured > 1).any()
+    assert measured is not None and (measured == 1).all()
     refused = _run("prepare", "--index", writable_index, "--hub-sample", "-1")
     assert refused.exit_code == 2 and "--hub-sample" in refused.output
 

@@ -22,6 +22,18 @@ from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
+#: Every image of the small test collection surveyed.
+WHOLE = HubnessOptions(max_fraction=1.0)
+
+
+def test_a_collection_is_surveyed_only_when_the_sample_is_a_small_part_of_it() -> None:
+    options = HubnessOptions(sample=600)
+    assert not options.surveys(5999) and options.surveys(6000)
+    assert not HubnessOptions(sample=0).surveys(10**6)
+    assert WHOLE.surveys(12) and HubnessOptions(sample=1).surveys(10)
+    with pytest.raises(ValueError):
+        HubnessOptions(max_fraction=0.0)
+
 
 def test_the_sample_depends_on_the_ids_alone() -> None:
     ids = [f"photo-{i}.jpg" for i in range(50)]
@@ -74,7 +86,9 @@ def test_prepare_stores_the_factors_and_rankings_divide_by_them(
     with VisualIndex.open(location) as index:
         index.prepare(hubness=HubnessOptions(sample=0))
         assert index.store.stored_weighting().hub_factors is None
-        index.prepare()
+        index.prepare()  # 600 queries: more than a tenth of the demo collection
+        assert index.store.stored_weighting().hub_factors is None
+        index.prepare(hubness=WHOLE)
         factors = index.store.stored_weighting().hub_factors
         pks = {index.get(i).pk for i in index.live_image_ids()}
         assert factors.size == max(pks) + 1 and (factors >= 1).all() and (factors > 1).any()

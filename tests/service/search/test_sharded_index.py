@@ -13,6 +13,7 @@ import pytest
 from demo_index import TEST_VOCABULARY, BuiltIndex, copy_index
 
 from viewfinder.indexer.build import BuildOptions, build_folder
+from viewfinder.service.search.hubness import HubnessOptions
 from viewfinder.service.search.metadata_filter import parse_filter
 from viewfinder.service.search.query import SearchOptions, SearchResult
 from viewfinder.service.search.scoring import Ranking
@@ -117,8 +118,9 @@ def test_equal_after_adds_deletes_and_a_collection_wide_prepare(
         assert one.delete(image_id) and sharded.delete(image_id)
     assert sharded.needs_prepare()
     _compare(one, sharded, built_index)  # the weighting of the last prepare, on both
-    one.prepare()
-    summary = sharded.prepare()
+    whole = HubnessOptions(max_fraction=1.0)  # the test collection is small: survey it all
+    one.prepare(hubness=whole)
+    summary = sharded.prepare(hubness=whole)
     assert summary.num_images == len(one.live_image_ids())
     assert not sharded.needs_prepare()
     weightings = [s.store.stored_weighting() for s in sharded.shards]
