@@ -128,14 +128,21 @@ def unpack_pks(
     return out
 
 
+def expand_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """`(Σ counts,) int64`: the indices `starts[i] … starts[i] + counts[i] - 1`, range
+    after range."""
+    counts = np.asarray(counts, np.int64)
+    out = np.repeat(np.asarray(starts, np.int64) - (np.cumsum(counts) - counts), counts)
+    out += np.arange(out.size)
+    return out
+
+
 def gather_ranges(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """`(Σ counts,)` of `values`' dtype: `values[starts[i] : starts[i] + counts[i]]`, range
     after range."""
     starts, counts = np.asarray(starts, np.int64), np.asarray(counts, np.int64)
     if not compiled():
-        index = np.repeat(starts - (np.cumsum(counts) - counts), counts)
-        index += np.arange(index.size)
-        return np.take(values, index)
+        return np.take(values, expand_ranges(starts, counts))
     out = np.empty(int(counts.sum()), np.asarray(values).dtype)
     _gather(np.asarray(values), starts, counts, out)
     return out

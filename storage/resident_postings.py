@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from viewfinder.storage.elias_fano import gather_ranges, pack_pks, unpack_pks
+from viewfinder.storage.elias_fano import expand_ranges, gather_ranges, pack_pks, unpack_pks
 from viewfinder.storage.index_reader import IndexReader
 from viewfinder.storage.inverted_file import Postings, decode_tfs
 
@@ -118,9 +118,9 @@ class _Rows:
         signatures = _joined([p.signatures for p in parts], occurrences, np.uint64)
         geometry = _joined([p.geometry for p in parts], occurrences, np.uint16)
         order = np.argsort(words, kind="stable")  # older rows first within a word
-        posting = _expand((np.cumsum(lengths) - lengths)[order], lengths[order])
+        posting = expand_ranges((np.cumsum(lengths) - lengths)[order], lengths[order])
         per_row = _row_sums(tfs, lengths)
-        occurrence = _expand((np.cumsum(per_row) - per_row)[order], per_row[order])
+        occurrence = expand_ranges((np.cumsum(per_row) - per_row)[order], per_row[order])
         return cls(
             words[order],
             lengths[order],
@@ -208,7 +208,7 @@ class _Part:
         # Searched as `int32`, as stored (numpy would convert the whole directory).
         words = words[(words >= 0) & (words < 2**31)].astype(np.int32)
         first = np.searchsorted(self.row_words, words)
-        return _expand(first, np.searchsorted(self.row_words, words, "right") - first)
+        return expand_ranges(first, np.searchsorted(self.row_words, words, "right") - first)
 
     def decode(self, rows: np.ndarray) -> _Rows:
         """The rows `rows` (`(R',) int64`, ascending), decoded."""
@@ -382,15 +382,6 @@ def _encode(rows: _Rows) -> dict[str, np.ndarray | None]:
         "signatures": rows.signatures,
         "geometry": rows.geometry,
     }
-
-
-def _expand(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """`(Σ counts,) int64`: the indices `starts[i] … starts[i] + counts[i] - 1`, range
-    after range."""
-    counts = np.asarray(counts, np.int64)
-    out = np.repeat(np.asarray(starts, np.int64) - (np.cumsum(counts) - counts), counts)
-    out += np.arange(out.size)
-    return out
 
 
 def _row_sums(tfs: np.ndarray, lengths: np.ndarray) -> np.ndarray:
