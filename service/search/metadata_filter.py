@@ -48,6 +48,15 @@ class MetadataFilter:
         )
 
 
+def _bounded(parsed: list[tuple[str, str]]) -> MetadataFilter:
+    """The filter of `parsed` `(key, value)` terms; `FilterError` past `MAX_FILTER_TERMS`."""
+    if len(parsed) > MAX_FILTER_TERMS:
+        raise FilterError(
+            f"at most {MAX_FILTER_TERMS} filter terms are accepted, got {len(parsed)}"
+        )
+    return MetadataFilter(tuple(parsed))
+
+
 def parse_filter(terms: Iterable[str]) -> MetadataFilter:
     """A filter from `key:value` strings (split at the first `:`, so values may hold `:`;
     the key must not be empty). Raises `FilterError` saying which term is wrong."""
@@ -59,11 +68,7 @@ def parse_filter(terms: Iterable[str]) -> MetadataFilter:
                 f"filter {term!r} is not key:value (a non-empty key, then ':', then the value)"
             )
         parsed.append((key, value))
-    if len(parsed) > MAX_FILTER_TERMS:
-        raise FilterError(
-            f"at most {MAX_FILTER_TERMS} filter terms are accepted, got {len(parsed)}"
-        )
-    return MetadataFilter(tuple(parsed))
+    return _bounded(parsed)
 
 
 def filter_from_mapping(terms: Mapping[str, object]) -> MetadataFilter:
@@ -81,8 +86,4 @@ def filter_from_mapping(terms: Mapping[str, object]) -> MetadataFilter:
                 f"not {type(value).__name__}"
             )
         parsed.append((key, text))
-    if len(parsed) > MAX_FILTER_TERMS:
-        raise FilterError(
-            f"at most {MAX_FILTER_TERMS} filter terms are accepted, got {len(parsed)}"
-        )
-    return MetadataFilter(tuple(parsed))
+    return _bounded(parsed)
