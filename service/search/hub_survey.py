@@ -53,6 +53,8 @@ def survey_indexes(
     """Survey `indexes` together (one index, or every shard of a sharded one, `owner(id)`
     the position of the index that holds image `id`) and store each one's hub factors;
     nothing when the collection is too small for `options` (`HubnessOptions.surveys`)."""
+    if not options.sample:
+        return
     ids = set().union(*(index.live_image_ids() for index in indexes))
     if not options.surveys(len(ids)):
         return
@@ -60,9 +62,10 @@ def survey_indexes(
         views = [stack.enter_context(index.view()) for index in indexes]
         sample = []
         for image_id in sample_ids(ids, options.sample):
-            record = views[owner(image_id)].image(image_id)
+            at = owner(image_id)
+            record = views[at].image(image_id)
             if record is not None:
-                sample.append((owner(image_id), record.pk))
+                sample.append((at, record.pk))
         factors = survey_hub_factors(views, sample, options, progress=progress)
     for index, own in zip(indexes, factors, strict=True):
         index.store.store_hub_factors(own)

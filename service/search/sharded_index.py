@@ -337,7 +337,7 @@ class ShardedIndex(IndexFront):
                 num_images += images
             idf = frozen_idf(df, num_images, weighting)
             self._each(lambda shard: shard.prepare((idf, num_images)))
-            if hubness.sample and all(isinstance(s, VisualIndex) for s in self.shards):
+            if all(isinstance(s, VisualIndex) for s in self.shards):
                 survey_indexes(self.shards, self.layout.shard_of, hubness, progress)
         return PrepareSummary(
             num_images,

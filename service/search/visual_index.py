@@ -315,7 +315,7 @@ class VisualIndex(IndexFront):
                 stored = self.store.freeze_weighting(
                     num_words, shared, lambda w, i: image_norms(w, i, weighting)
                 )
-            if shared is None and hubness.sample:
+            if shared is None:
                 survey_indexes([self], lambda _: 0, hubness, progress)
         return PrepareSummary(
             stored.num_images,
