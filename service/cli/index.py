@@ -317,8 +317,9 @@ def prepare(
         HUBNESS.sample,
         "--hub-sample",
         min=0,
-        help="Images of the collection ranked as queries to measure each image's "
-        "hubness, whose score is then damped (0: no damping).",
+        help="Most images of the collection ranked as queries to measure each image's "
+        "hubness, whose score is then damped (0: no damping). At most a tenth of the "
+        "collection; one under 6,000 images is not surveyed.",
     ),
     quiet: bool = QuietOption,
 ) -> None:

@@ -56,12 +56,13 @@ def survey_indexes(
     if not options.sample:
         return
     ids = set().union(*(index.live_image_ids() for index in indexes))
-    if not options.surveys(len(ids)):
+    size = options.sample_size(len(ids))
+    if not size:
         return
     with ExitStack() as stack:
         views = [stack.enter_context(index.view()) for index in indexes]
         sample = []
-        for image_id in sample_ids(ids, options.sample):
+        for image_id in sample_ids(ids, size):
             at = owner(image_id)
             record = views[at].image(image_id)
             if record is not None:

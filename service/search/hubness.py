@@ -35,28 +35,39 @@ import numpy as np
 
 @dataclass(frozen=True)
 class HubnessOptions:
-    """How `prepare` measures hubness: `sample` images used as queries (0: no damping),
-    each image's `neighbours`-th best score over them, and the `strength` of the damping.
+    """How `prepare` measures hubness: up to `sample` images used as queries (0: no
+    damping), each image's `neighbours`-th best score over them, and the `strength` of the
+    damping.
 
-    A collection is surveyed only when the sample is at most `max_fraction` of it: in a
-    smaller one the sample holds most of an image's true neighbours (the other views of
-    its object), and its `neighbours`-th best score counts them instead of its hubness."""
+    The sample is at most `max_fraction` of the collection, and a collection whose sample
+    would hold fewer than `min_sample` images (or `sample`, when that is fewer) is not
+    surveyed: in a small one the sample holds most of an image's true neighbours (the
+    other views of its object), and its `neighbours`-th best score counts them instead of
+    its hubness. At the defaults, a collection is surveyed from 6 000 images, with a tenth
+    of it up to 1 500 images from 15 000. A larger sample measures the 5th best score of
+    an image that is a hub for some queries only (text, a pattern) more surely."""
 
-    sample: int = 600
+    sample: int = 1500
     neighbours: int = 5
     strength: float = 2.0
     max_fraction: float = 0.1
+    min_sample: int = 600
 
     def __post_init__(self) -> None:
-        if self.sample < 0 or self.neighbours < 1 or self.strength < 0:
-            raise ValueError("sample must be ≥ 0, neighbours ≥ 1 and strength ≥ 0")
+        if min(self.sample, self.min_sample) < 0 or self.neighbours < 1 or self.strength < 0:
+            raise ValueError("sample and min_sample must be ≥ 0, neighbours ≥ 1, strength ≥ 0")
         if not 0 < self.max_fraction <= 1:
             raise ValueError("max_fraction must be in (0, 1]")
 
+    def sample_size(self, num_images: int) -> int:
+        """Images ranked as queries in a collection of `num_images` live images (0: it is
+        not surveyed)."""
+        size = min(self.sample, int(self.max_fraction * num_images + 1e-9))
+        return size if size > 0 and size >= min(self.min_sample, self.sample) else 0
+
     def surveys(self, num_images: int) -> bool:
-        """Whether a collection of `num_images` live images is surveyed (all of them are
-        the sample when there are fewer than `sample`)."""
-        return self.sample > 0 and min(self.sample, num_images) <= self.max_fraction * num_images
+        """Whether a collection of `num_images` live images is surveyed."""
+        return self.sample_size(num_images) > 0
 
 
 #: The defaults `prepare` measures with.

@@ -30,6 +30,8 @@ from viewfinder.service.search.geometry import (
 )
 
 RANSAC_MODELS = ("homography", "affine")
+#: Point pairs in a minimal sample of each model.
+MIN_SAMPLE = {"homography": 4, "affine": 3}
 
 
 @dataclass(frozen=True)
@@ -53,14 +55,16 @@ class RansacOptions:
     refine: bool = True
     # Most least-squares rounds of the polishing step; rounds.
     refine_iterations: int = 5
-    # When the homography fit gives no model or an implausible one, fit an affine map
-    # instead (then polished as above on every match), on the matches of the fullest Hough
-    # pose bin when the caller has them (`verify_matches` with its prefilter): few true
-    # matches among many false ones let the 8-dof sample fold into an implausible model, or
-    # settle on a plausible one that keeps only a few of them, and the pose bin holds them
-    # nearly without the false ones, so the fit is quick. With a pose bin, the affine map is
-    # also fitted when the homography keeps fewer inliers than the bin holds matches, and
-    # the one with more inliers is kept.
+    # When the homography fit gives no model or an implausible one, fit again (then polish
+    # as above on every match) on the matches of the fullest Hough pose bin when the caller
+    # has them (`verify_matches` with its prefilter), or an affine map on every match when
+    # it has not: few true matches among many false ones let the 8-dof sample fold into an
+    # implausible model, or settle on a plausible one that keeps only a few of them, and the
+    # pose bin holds them nearly without the false ones, so the fit is quick. On the bin,
+    # both a homography (a plane under strong perspective, whose far matches an affine map
+    # leaves beyond the threshold) and an affine map (a bin too small or too flat for 8
+    # dof) are fitted. With a bin, this also happens when the homography keeps fewer inliers
+    # than the bin holds matches; of all the models, the one with most inliers is kept.
     affine_fallback: bool = True
 
     def __post_init__(self) -> None:
@@ -88,13 +92,12 @@ def verify_ransac(
     Returns a `Verification` over the `K` matches: no model (zero inliers) when there are
     too few matches for a minimal sample (4 for a homography, 3 for an affine map), when the
     estimator fails, or when the model is not plausible (a homography's failure, or one
-    that keeps fewer inliers than the pose bin holds matches, is also tried with an affine
-    map, see `RansacOptions.affine_fallback`).
+    that keeps fewer inliers than the pose bin holds matches, is fitted again on the pose
+    bin, see `RansacOptions.affine_fallback`).
     """
     matches = np.asarray(matches).reshape(-1, 2)
     num_matches = len(matches)
-    min_sample = 4 if options.model == "homography" else 3
-    if num_matches < min_sample:
+    if num_matches < MIN_SAMPLE[options.model]:
         return Verification.none(num_matches)
 
     query_xy = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0], :2]
@@ -106,10 +109,13 @@ def verify_ransac(
         )
         # The homography failed, or kept fewer inliers than the pose bin holds matches.
         weak = result is None or (fallback_seed is not None and result.num_inliers < seed.size)
-        if weak and seed.size >= 3:
-            affine = _fitted("affine", db_xy, query_xy, seed, db_size, options)
-            if affine is not None and (result is None or affine.num_inliers > result.num_inliers):
-                result = affine
+        refits = ("homography", "affine") if fallback_seed is not None else ("affine",)
+        for model in refits if weak else ():
+            if seed.size < MIN_SAMPLE[model]:
+                continue
+            refit = _fitted(model, db_xy, query_xy, seed, db_size, options)
+            if refit is not None and (result is None or refit.num_inliers > result.num_inliers):
+                result = refit
     return Verification.none(num_matches) if result is None else result
 
 

@@ -23,12 +23,16 @@ from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
 #: Every image of the small test collection surveyed.
-WHOLE = HubnessOptions(max_fraction=1.0)
+WHOLE = HubnessOptions(max_fraction=1.0, min_sample=1)
 
 
 def test_a_collection_is_surveyed_only_when_the_sample_is_a_small_part_of_it() -> None:
     options = HubnessOptions(sample=600)
     assert not options.surveys(5999) and options.surveys(6000)
+    # The default sample grows with the collection, a tenth of it, up to 1 500 images.
+    default = HubnessOptions()
+    sizes = [default.sample_size(n) for n in (5999, 6000, 9999, 15000, 10**6)]
+    assert sizes == [0, 600, 999, 1500, 1500]
     assert not HubnessOptions(sample=0).surveys(10**6)
     assert WHOLE.surveys(12) and HubnessOptions(sample=1).surveys(10)
     with pytest.raises(ValueError):

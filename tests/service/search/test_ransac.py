@@ -138,3 +138,27 @@ def test_a_weak_homography_gives_way_to_the_pose_bins_affine_map() -> None:
             weak += 1
             recovered += seeded.num_inliers >= 0.8 * true
     assert weak >= 5 and recovered == weak
+
+
+#: A floor seen at a grazing angle: the far side shrinks to about half.
+GRAZING = np.array([[1.0, 0.3, 0.0], [0.0, 1.2, 0.0], [0.0, 3e-3, 1.0]])
+
+
+def test_the_pose_bin_is_refitted_with_a_homography_first() -> None:
+    """10 % true matches under a strong perspective, 1 px noise: the homography over all
+    matches folds, and an affine map over the fullest pose bin leaves too many of the bin's
+    matches beyond the threshold for its polishing to recover. A homography fitted to the
+    bin itself keeps them, so each scene verifies with the true transform."""
+    verified = 0
+    for seed in range(30):
+        scene = make_scene(GRAZING, seed, num=300, outlier_fraction=0.9)
+        noisy = scene.query_keypoints.copy()
+        noise = np.random.default_rng(seed + 100).normal(0.0, 1.0, (len(noisy), 2))
+        noisy[:, :2] += noise.astype(np.float32)
+        args = (noisy, scene.db_keypoints, scene.matches, DB_SIZE)
+        plain = verify_ransac(*args, RansacOptions(affine_fallback=False))
+        seeded = verify_ransac(*args, fallback_seed=pose_peak(*args))
+        assert seeded.num_inliers >= plain.num_inliers
+        if seeded.num_inliers >= 12 and corner_error(seeded.query_from_db, GRAZING) < 5.0:
+            verified += 1
+    assert verified == 30
