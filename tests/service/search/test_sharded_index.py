@@ -118,7 +118,7 @@ def test_equal_after_adds_deletes_and_a_collection_wide_prepare(
         assert one.delete(image_id) and sharded.delete(image_id)
     assert sharded.needs_prepare()
     _compare(one, sharded, built_index)  # the weighting of the last prepare, on both
-    whole = HubnessOptions(max_fraction=1.0)  # the test collection is small: survey it all
+    whole = HubnessOptions(max_fraction=1.0, min_sample=1)  # the small collection: all of it
     one.prepare(hubness=whole)
     summary = sharded.prepare(hubness=whole)
     assert summary.num_images == len(one.live_image_ids())
