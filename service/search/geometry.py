@@ -45,11 +45,21 @@ class Verification:
     # (M, 4) float64 rows [query_x, query_y, db_x, db_y] of inliers, original px of each
     # image (`verification.inlier_pairs`); None unless asked for (and for no model).
     inlier_pairs: np.ndarray | None = None
+    # With no acceptable model: the inliers of the best model found all the same, too few
+    # to verify (`VerificationOptions.min_weak_inliers`), 0 when there is none; they order
+    # the unverified candidates (`query.order_candidates`).
+    weak_inliers: int = 0
 
     @classmethod
-    def none(cls, num_matches: int) -> Verification:
-        """The "no model" result for `num_matches` tentative matches."""
-        return cls(num_inliers=0, query_from_db=None, inliers=np.zeros(num_matches, dtype=bool))
+    def none(cls, num_matches: int, weak_inliers: int = 0) -> Verification:
+        """The "no model" result for `num_matches` tentative matches; `weak_inliers`, the
+        inliers of a model too weak to accept."""
+        return cls(
+            num_inliers=0,
+            query_from_db=None,
+            inliers=np.zeros(num_matches, dtype=bool),
+            weak_inliers=weak_inliers,
+        )
 
     @property
     def found(self) -> bool:

@@ -141,17 +141,23 @@ class SearchResult:
 
 
 def order_candidates(
-    bow_scores: np.ndarray, num_inliers: np.ndarray, min_inliers: int
+    bow_scores: np.ndarray,
+    num_inliers: np.ndarray,
+    min_inliers: int,
+    weak_inliers: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Re-rank by inliers (Philbin et al., CVPR 2007, §5): images with at least
-    `min_inliers` come first by inlier count, the rest keep their bag-of-words order.
+    `min_inliers` come first by inlier count, then the others by the inliers of a model too
+    weak to verify (`weak_inliers`, `Verification.weak_inliers`: a few matches that agree
+    on one pose are more evidence than none), then in bag-of-words order.
 
     `(K,)` arrays in bag-of-words order → `(order (K,) int64, score (K,) float64)` where
     `score = inliers + bow` for verified images and `bow` (≤ 1) otherwise.
     """
     verified = num_inliers >= min_inliers
     score = np.where(verified, num_inliers + bow_scores, bow_scores)
-    order = np.lexsort((np.arange(score.size), -score))
+    weak = np.zeros(score.size) if weak_inliers is None else np.where(verified, 0, weak_inliers)
+    order = np.lexsort((np.arange(score.size), -score, -weak, ~verified))
     return order, score
 
 
@@ -170,10 +176,15 @@ class Shortlist:
     pks: np.ndarray
     bow: np.ndarray
 
-    def inliers(self, found: dict[int, Verification]) -> np.ndarray:
-        """`(K,) int64`: each candidate's inliers in `found`, 0 when it was not verified."""
+    def inliers(self, found: dict[int, Verification], weak: bool = False) -> np.ndarray:
+        """`(K,) int64`: each candidate's inliers in `found` (its `weak_inliers` when
+        `weak`), 0 when it was not verified."""
+
+        def count(result: Verification) -> int:
+            return result.weak_inliers if weak else result.num_inliers
+
         return np.array(
-            [found[pk].num_inliers if pk in found else 0 for pk in self.pks.tolist()], np.int64
+            [count(found[pk]) if pk in found else 0 for pk in self.pks.tolist()], np.int64
         )
 
 
@@ -406,7 +417,8 @@ class Query:
         `options.top_k` (verified ones only with `options.verified_only`)."""
         options = self.options
         num_inliers = candidates.inliers(self.found)
-        order, score = order_candidates(candidates.bow, num_inliers, options.min_inliers)
+        weak = candidates.inliers(self.found, weak=True)
+        order, score = order_candidates(candidates.bow, num_inliers, options.min_inliers, weak)
         if not options.verified_only:  # the verified ones' records are read already
             self.read_records(candidates.pks[order[: options.top_k]])
         hits = []

@@ -62,6 +62,10 @@ class VerificationOptions:
     hough: HoughOptions = field(default_factory=HoughOptions)
     # A model with fewer inliers than this is reported as no model; matches.
     min_inliers: int = 12
+    # A model with fewer than `min_inliers` inliers but at least this many is kept as the
+    # no-model result's `weak_inliers`: unverified candidates are ordered by them before
+    # their bag-of-words score (0 never keeps them); matches.
+    min_weak_inliers: int = 9
     # Before fitting (RANSAC, or the peaks of `hough`), skip a candidate whose fullest 4-D
     # Hough pose bin (`hough.pose_peak`) holds fewer than `min_inliers` matches: a true
     # match's inliers agree on one pose and gather there, a junk candidate's matches scatter
@@ -158,7 +162,8 @@ def verify_matches(
     that the verifiers' pixel tolerances mean the same whatever the upload's resolution,
     and the result is mapped back into query pixels. Returns a `Verification` whose
     `inliers` mask runs over `matches`, reported only with at least `options.min_inliers`
-    inliers (otherwise `Verification.none`).
+    inliers (otherwise `Verification.none`, with the inliers of a model too weak to accept
+    as its `weak_inliers` when they are at least `options.min_weak_inliers`).
     """
     method = VerifyMode(mode)
     if method is VerifyMode.NONE:
@@ -190,7 +195,9 @@ def verify_matches(
             min_peak_votes=options.min_inliers if options.prefilter else 0,
         )
     if result.num_inliers < options.min_inliers or result.query_from_db is None:
-        return Verification.none(len(matches))
+        weak = result.num_inliers if result.query_from_db is not None else 0
+        kept = options.min_weak_inliers and weak >= options.min_weak_inliers
+        return Verification.none(len(matches), weak if kept else 0)
     if query_scale == 1.0:
         return result
     query_from_db = np.linalg.solve(to_detection, result.query_from_db)

@@ -165,6 +165,17 @@ def test_order_candidates_puts_verified_images_first_by_inliers() -> None:
     assert order.dtype == np.int64
 
 
+def test_order_candidates_puts_weak_models_before_no_model() -> None:
+    """Unverified images with a model too weak to accept come after the verified ones, by
+    its inliers, before those with none; each keeps its bag-of-words score."""
+    bow = np.array([0.9, 0.8, 0.7, 0.6, 0.5])
+    inliers = np.array([0, 0, 20, 0, 0])
+    weak = np.array([0, 7, 0, 9, 7])
+    order, score = order_candidates(bow, inliers, 12, weak)
+    assert order.tolist() == [2, 3, 1, 4, 0]
+    np.testing.assert_allclose(score, [0.9, 0.8, 20.7, 0.6, 0.5])
+
+
 def test_order_candidates_keeps_bow_order_without_verification() -> None:
     bow = np.array([0.9, 0.5, 0.5, 0.1])
     order, score = order_candidates(bow, np.zeros(4, np.int64), min_inliers=12)

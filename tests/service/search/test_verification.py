@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 from PIL import Image
-from synthetic_matches import verify_words
+from synthetic_matches import SIMILARITY, make_scene, verify_words
 
 from viewfinder.service.search.hough import verify_hough
 from viewfinder.service.search.ransac import verify_ransac
 from viewfinder.service.search.verification import (
     PlausibilityOptions,
+    QueryPoints,
     Verification,
     VerificationOptions,
     is_plausible,
@@ -22,6 +23,7 @@ from viewfinder.service.search.verification import (
     project_points,
     refine_homography,
     reprojection_errors,
+    verify_matches,
 )
 
 DB_SIZE = (640, 480)
@@ -274,3 +276,17 @@ def test_verifiers_localise_oxford_pairs(scene: str, query_image: str) -> None:
             axis=1,
         )
         assert error.max() < 5.0
+
+
+def test_a_model_too_weak_to_accept_keeps_its_inliers_as_weak() -> None:
+    """9 true matches under a 12-inlier bar: no model is reported, and its inliers are kept
+    as `weak_inliers` from `min_weak_inliers` up; none below it, none when it is 0."""
+    scene = make_scene(SIMILARITY, 4, num=12, outlier_fraction=0.25)
+    query = QueryPoints(scene.query_keypoints)
+    args = (query, scene.db_keypoints, scene.matches, DB_SIZE)
+    weak = verify_matches("ransac", *args, VerificationOptions(prefilter=False))
+    assert not weak.found and weak.num_inliers == 0 and weak.weak_inliers == 9
+    for bar in (10, 0):
+        options = VerificationOptions(prefilter=False, min_weak_inliers=bar)
+        assert verify_matches("ransac", *args, options).weak_inliers == 0
+    assert verify_matches("ransac", *args, VerificationOptions(min_inliers=9)).num_inliers == 9
