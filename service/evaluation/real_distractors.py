@@ -57,6 +57,26 @@ def view_id(seed: int, i: int) -> str:
     return f"{DISTRACTOR_PREFIX}view-{seed}/{i:07d}.jpg"
 
 
+def shifted_corners(
+    width: float, height: float, corner_shift: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The corners `(4, 2) float32` of a `width` × `height` px image, `(0, 0)`, `(w, 0)`,
+    `(w, h)`, `(0, h)`, and the same corners each moved by a uniform draw of up to
+    `corner_shift` × the side along each axis: `cv2.getPerspectiveTransform(corners, moved)`
+    is the homography of a view."""
+    corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], np.float32)
+    shift = rng.uniform(-corner_shift, corner_shift, (4, 2)) * [width, height]
+    return corners, corners + shift.astype(np.float32)
+
+
+def brightness_contrast(image: np.ndarray, amount: float, rng: np.random.Generator) -> np.ndarray:
+    """`image` (uint8) with its contrast scaled by `1 + u` and `255 v` grey levels added, `u`
+    then `v` drawn uniformly within `±amount`, saturated to uint8."""
+    contrast = 1.0 + rng.uniform(-amount, amount)
+    brightness = 255.0 * rng.uniform(-amount, amount)
+    return cv2.convertScaleAbs(image, alpha=contrast, beta=brightness)
+
+
 def perturbed_view(image: np.ndarray, rng: np.random.Generator, options: ViewOptions) -> bytes:
     """A seeded perturbed view of `image` `(H, W, 3) uint8` (BGR), as JPEG bytes (see the
     module docstring for the perturbations)."""
@@ -68,9 +88,8 @@ def perturbed_view(image: np.ndarray, rng: np.random.Generator, options: ViewOpt
     y0 = int(rng.integers(0, height - crop_h + 1))
     crop = image[y0 : y0 + crop_h, x0 : x0 + crop_w]
     scale = rng.uniform(options.min_scale, options.max_scale)
-    corners = np.array([[0, 0], [crop_w, 0], [crop_w, crop_h], [0, crop_h]], np.float32)
-    shift = rng.uniform(-options.corner_shift, options.corner_shift, (4, 2)) * [crop_w, crop_h]
-    target = (corners + shift.astype(np.float32)) * np.float32(scale)
+    corners, moved = shifted_corners(crop_w, crop_h, options.corner_shift, rng)
+    target = moved * np.float32(scale)
     target -= target.min(axis=0)
     homography = cv2.getPerspectiveTransform(corners, target.astype(np.float32))
     out_w = max(int(np.ceil(target[:, 0].max())), 8)
@@ -78,9 +97,7 @@ def perturbed_view(image: np.ndarray, rng: np.random.Generator, options: ViewOpt
     warped = cv2.warpPerspective(
         crop, homography, (out_w, out_h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT
     )
-    contrast = 1.0 + rng.uniform(-options.photometric, options.photometric)
-    brightness = 255.0 * rng.uniform(-options.photometric, options.photometric)
-    adjusted = cv2.convertScaleAbs(warped, alpha=contrast, beta=brightness)
+    adjusted = brightness_contrast(warped, options.photometric, rng)
     quality = int(rng.integers(options.min_quality, options.max_quality + 1))
     ok, encoded = cv2.imencode(".jpg", adjusted, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
