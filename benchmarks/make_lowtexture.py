@@ -360,11 +360,15 @@ def make_benchmark(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("out", type=Path)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--objects", dest="num_objects", type=int, default=100)
-    parser.add_argument("--queries-per-object", type=int, default=3)
-    parser.add_argument("--distractors", dest="num_distractors", type=int, default=1000)
-    parser.add_argument("--backgrounds", type=Path, help="photo folder (default: scikit-image's)")
+    parser.add_argument("--seed", metavar="N", type=int, default=0)
+    parser.add_argument("--objects", dest="num_objects", metavar="N", type=int, default=100)
+    parser.add_argument("--queries-per-object", metavar="N", type=int, default=3)
+    parser.add_argument(
+        "--distractors", dest="num_distractors", metavar="N", type=int, default=1000
+    )
+    parser.add_argument(
+        "--backgrounds", metavar="DIR", type=Path, help="photo folder (default: scikit-image's)"
+    )
     path = make_benchmark(**vars(parser.parse_args(argv)))
     print(path)
     return 0
