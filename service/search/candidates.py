@@ -5,6 +5,7 @@ enter the top hits.
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Sequence
 from concurrent.futures import Executor
@@ -28,6 +29,9 @@ from viewfinder.service.search.verification import (
     verify_matches,
 )
 from viewfinder.storage.index_store import IndexReader
+
+#: Candidates below which a part of the descriptor matching is not worth a thread of its own.
+MIN_PART = 8
 
 
 @dataclass(frozen=True)
@@ -107,10 +111,13 @@ def candidate_matches(
     pks: list[int],
     by_codes: bool,
     options: VerificationOptions,
+    executor: Executor | None = None,
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Per candidate pk: its keypoints `(M, 4)` and the tentative matches `(K, 2)` between
     the query and it, by descriptor codes when `by_codes`, the index keeps them and the
-    query has descriptors or codes; by shared words otherwise."""
+    query has descriptors or codes; by shared words otherwise. `executor`, when given,
+    matches the codes of parts of the candidates in parallel (the same matches: each
+    candidate's depend on the query and on it alone)."""
     geometry = reader.keypoints(pks)
     code = tree.code
     words = terms.words
@@ -125,21 +132,22 @@ def candidate_matches(
     }
     coded = [pk for pk in pks if pk in geometry and pk in codes]
     if coded and code is not None:
-        found = _code_matches(
-            tree, terms, [(geometry[pk][1], codes[pk]) for pk in coded], options.descriptor_matching
-        )
+        databases = [(geometry[pk][1], codes[pk]) for pk in coded]
+        found = code_matches(tree, terms, databases, options.descriptor_matching, executor)
         out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found, strict=True)})
     return out
 
 
-def _code_matches(
+def code_matches(
     tree: VocabularyTree,
     terms: QueryTerms,
     databases: list[tuple[np.ndarray, np.ndarray]],
     matching: DescriptorMatchingOptions,
+    executor: Executor | None = None,
 ) -> list[np.ndarray]:
     """The descriptor-code matches `(K, 2)` of the query with each database image, given
-    as its words `(M,)` and codes."""
+    as its words `(M,)` and codes; with `executor`, in one part per core, in parallel
+    (NumPy's products and reductions release the GIL)."""
     code = tree.code
     assert code is not None
     cells = tree.word_cells(matching.cell_level)
@@ -152,10 +160,14 @@ def _code_matches(
     else:  # an indexed image: its own cells only (multiple assignment needs descriptors)
         query_cells = cells[np.asarray(words)][:, None].astype(np.int32)
         query_codes = code.decode(terms.codes)
-    return match_descriptors(
-        query_cells,
-        query_codes,
-        [(cells[db_words], db_codes) for db_words, db_codes in databases],
-        matching,
-        code.decode,
-    )
+    celled = [(cells[db_words], db_codes) for db_words, db_codes in databases]
+
+    def matched(part: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+        return match_descriptors(query_cells, query_codes, part, matching, code.decode)
+
+    parts = os.cpu_count() or 1
+    if executor is None or parts < 2 or len(celled) < parts * MIN_PART:
+        return matched(celled)
+    bounds = np.linspace(0, len(celled), parts + 1).round().astype(int).tolist()
+    pieces = [celled[lo:hi] for lo, hi in itertools.pairwise(bounds)]
+    return [m for found in executor.map(matched, pieces) for m in found]

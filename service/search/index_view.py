@@ -141,7 +141,7 @@ class IndexView:
     ) -> dict[int, Verification]:
         sizes = dict(candidates)
         matches = candidate_matches(
-            self.reader, self.tree, terms, list(sizes), by_codes, plan.options
+            self.reader, self.tree, terms, list(sizes), by_codes, plan.options, executor
         )
         to_verify = [Candidate(pk, *matches[pk], sizes[pk]) for pk in sizes if pk in matches]
         return verify_candidates(to_verify, plan, terms, executor)

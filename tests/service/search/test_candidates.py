@@ -1,5 +1,5 @@
-"""Verifying a shortlist: in parallel threads, and without the candidates that cannot
-reach the top k."""
+"""Verifying a shortlist: its descriptor matching and its fits in parallel threads, and
+without the candidates that cannot reach the top k."""
 
 from __future__ import annotations
 
@@ -8,11 +8,19 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from demo_index import BuiltIndex
 from synthetic_matches import DB_SIZE, PERSPECTIVE, make_scene
 
 from viewfinder.indexer.features import Features
-from viewfinder.service.search.candidates import Candidate, VerifyPlan, verify_candidates
-from viewfinder.service.search.query import SearchOptions
+from viewfinder.service.search.candidates import (
+    MIN_PART,
+    Candidate,
+    VerifyPlan,
+    code_matches,
+    verify_candidates,
+)
+from viewfinder.service.search.query import Query, SearchOptions
+from viewfinder.service.search.visual_index import VisualIndex
 
 SCENE = make_scene(PERSPECTIVE, seed=3, num=400, outlier_fraction=0.3)
 FEATURES = Features(
@@ -83,3 +91,26 @@ def test_inlier_pairs_are_kept_only_when_the_plan_asks(verify: str) -> None:
             np.r_[SCENE.query_keypoints[first[0], :2], SCENE.db_keypoints[first[1], :2]],
         )
         assert result.num_inliers == plain[candidate.pk].num_inliers
+
+
+def test_descriptor_matching_in_parts_on_threads_gives_the_matches_of_one_call(
+    built_index: BuiltIndex,
+) -> None:
+    """Each candidate's matches depend on the query and on it alone: matched in one part
+    per core on a pool, every candidate gets the matches of matching them all at once."""
+    photo = built_index.collection.queries[0].path.read_bytes()
+    with VisualIndex.open(built_index.path, verify_threads=1) as index, index.view() as view:
+        terms = Query.for_features(view, index.extract(photo), SearchOptions()).terms
+        stored = view.reader.keypoints(list(range(1, 100)))
+        codes = view.reader.descriptor_codes(list(stored))
+        # Every image three times over: enough candidates to be split on any core count.
+        databases = [(stored[pk][1], codes[pk]) for pk in sorted(stored)] * 3
+        assert len(databases) >= MIN_PART * 2
+        options = SearchOptions().verification.descriptor_matching
+        alone = code_matches(view.tree, terms, databases, options)
+        with ThreadPoolExecutor(2) as pool:
+            parts = code_matches(view.tree, terms, databases, options, pool)
+    assert len(alone) == len(parts) == len(databases)
+    assert sum(len(m) for m in alone) > 0
+    for one, part in zip(alone, parts, strict=True):
+        np.testing.assert_array_equal(part, one)
