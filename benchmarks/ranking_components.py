@@ -68,7 +68,8 @@ _SQRT = replace(_E_WGC, database_burstiness="sqrt")
 
 
 def _vote(candidates: int, head: int, min_votes: int, fallback: int = 0) -> PreverifyOptions:
-    return PreverifyOptions(candidates, head, min_votes, fallback)
+    """The vote with every candidate of the head verified, whatever its votes."""
+    return PreverifyOptions(candidates, head, min_votes, fallback, head_votes=0)
 
 
 #: name → Variant
@@ -151,7 +152,8 @@ VARIANTS = {
         preverify=_vote(500, 100, 5),
     ),
     "default+head50": Variant(
-        "the default with only the first 50 verified whatever their votes",
+        "the default with only the first 50 verified whatever their votes, those past them "
+        "with 6 consistent votes",
         ScoringOptions(),
         preverify=_vote(500, 50, 6, 1000),
     ),
@@ -165,6 +167,12 @@ VARIANTS = {
         "the same, and when none verifies, the others of the first 1 000 verified (the default)",
         ScoringOptions(),
         preverify=SearchOptions().preverify,
+    ),
+    "default+votes6": Variant(
+        "the default with every candidate of the first 100 verified, and those past them "
+        "with 6 consistent votes",
+        ScoringOptions(),
+        preverify=replace(SearchOptions().preverify, head_votes=0, min_votes=6),
     ),
     "default-hubness": Variant(
         "the default without hubness damping (the scores as they were before it)",

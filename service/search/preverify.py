@@ -28,25 +28,31 @@ class PreverifyOptions:
 
     # Bag-of-words candidates voted on (0: no vote, the first `shortlist` are verified).
     candidates: int = 500
-    # The first this many candidates are verified in full whatever their votes.
+    # The first this many candidates are verified in full with only `head_votes` votes.
     head: int = 100
     # Weakly consistent matches a candidate past the head needs to be verified in full.
-    min_votes: int = 6
+    min_votes: int = 8
     # When no candidate verified has `min_inliers` inliers (`unsure`), the unverified ones
     # among the first this many are verified too, in bag-of-words order (0: never).
     fallback: int = 1000
+    # Weakly consistent matches a candidate of the head needs to be verified in full (0:
+    # every candidate of the head is).
+    head_votes: int = 2
 
     def __post_init__(self) -> None:
-        if min(self.candidates, self.head, self.min_votes, self.fallback) < 0:
-            raise ValueError("candidates, head, min_votes and fallback must be non-negative")
+        if min(self.candidates, self.head, self.min_votes, self.fallback, self.head_votes) < 0:
+            raise ValueError(
+                "candidates, head, min_votes, fallback and head_votes must be non-negative"
+            )
 
 
 def passes_vote(consistent: np.ndarray, options: PreverifyOptions) -> np.ndarray:
     """`(K,) bool`: which candidates, in bag-of-words order with `(K,)` weakly consistent
-    match counts, are verified in full: the first `options.head`, and the others with at
-    least `options.min_votes`."""
+    match counts, are verified in full: those of the first `options.head` with at least
+    `options.head_votes`, and the others with at least `options.min_votes`."""
     consistent = np.asarray(consistent)
-    return (np.arange(consistent.size) < options.head) | (consistent >= options.min_votes)
+    head = (np.arange(consistent.size) < options.head) & (consistent >= options.head_votes)
+    return head | (consistent >= options.min_votes)
 
 
 def unsure(num_inliers: np.ndarray, min_inliers: int) -> bool:

@@ -27,11 +27,18 @@ def test_the_rule_is_a_threshold_on_consistent_votes() -> None:
         [0, 0, 1, 1, 0, 1],
     )
     np.testing.assert_array_equal(
-        passes_vote(counts, PreverifyOptions(candidates=10, head=2, min_votes=5)),
+        passes_vote(counts, PreverifyOptions(candidates=10, head=2, min_votes=5, head_votes=0)),
         [1, 1, 1, 1, 0, 1],
+    )
+    # The head needs `head_votes`: of the first five, those with fewer are not verified.
+    np.testing.assert_array_equal(
+        passes_vote(counts, PreverifyOptions(candidates=10, head=5, min_votes=5, head_votes=3)),
+        [0, 1, 1, 1, 0, 1],
     )
     with pytest.raises(ValueError):
         PreverifyOptions(min_votes=-1)
+    with pytest.raises(ValueError):
+        PreverifyOptions(head_votes=-1)
     with pytest.raises(ValueError):
         PreverifyOptions(fallback=-1)
 
