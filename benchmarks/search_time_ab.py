@@ -6,12 +6,16 @@ alternating order), so that a busy machine slows both alike.
 Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
+        [--against earlier|chamfer-off]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
-(and the index, unless `--index`). "earlier" is the search before inter-image burstiness,
-the posting cap and the affine fallback of `ransac` (`EARLIER`); "default" is
-`SearchOptions()` (with query expansion, `--expand`). Prints one JSON line: p50 and p95
-(ms) of quantise + rank + verify (+ expand) per setting, their ratio, and the peak RSS.
+(and the index, unless `--index`); features cached without their grey image are extracted
+again, with it. "earlier" is the search before inter-image burstiness, the posting cap and
+the affine fallback of `ransac` (`EARLIER`), or with `--against chamfer-off` the default
+search without edge verification; "default" is `SearchOptions()` (with query expansion,
+`--expand`). Prints one JSON line: p50 and p95 (ms) of the stages after extraction
+(`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per setting,
+their ratio, the p50 of each stage, and the peak RSS.
 """
 
 from __future__ import annotations
@@ -57,22 +61,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--expand", action="store_true", help="the default setting with query expansion"
     )
+    parser.add_argument(
+        "--against",
+        choices=("earlier", "chamfer-off"),
+        default="earlier",
+        help="what the default is timed against (see the module docstring)",
+    )
     args = parser.parse_args(argv)
     benchmarks = [load_benchmark(p) for p in args.benchmarks]
+    default = replace(_S, expand=args.expand)
+    earlier = EARLIER if args.against == "earlier" else replace(default, chamfer="off")
     settings = {
         name: replace(
             options, verify=VerifyMode(args.verify), top_k=args.top_k, shortlist=args.shortlist
         )
-        for name, options in (("earlier", EARLIER), ("default", replace(_S, expand=args.expand)))
+        for name, options in (("earlier", earlier), ("default", default))
     }
     with VisualIndex.open(args.index or args.workdir / "index.sqlite") as index:
         features = query_features(
-            benchmarks, args.workdir, index.settings.indexing, 2, progress=False
+            benchmarks, args.workdir, index.settings.indexing, 2, False, _S.grey_side
         )
         queries = [(b.qualify(q.image), q.roi) for b in benchmarks for q in b.queries]
         if args.queries:
             queries = random.Random(0).sample(queries, min(args.queries, len(queries)))
         times: dict[str, list[float]] = {name: [] for name in settings}
+        checked: dict[str, list[float]] = {name: [] for name in settings}  # chamfer ran
         stages: dict[str, dict[str, list[float]]] = {
             name: {stage: [] for stage in AFTER_EXTRACTION} for name in settings
         }
@@ -85,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 for stage in AFTER_EXTRACTION:
                     stages[setting][stage].append(result.timing_ms.get(stage, 0.0))
+                if "chamfer" in result.timing_ms:
+                    checked[setting].append(result.timing_ms["chamfer"])
     figures = {
         name: {
             "p50": round(float(np.percentile(t, 50)), 1),
@@ -101,8 +116,17 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "queries": len(queries),
                 "expand": args.expand,
+                "against": args.against,
                 "after_extraction_ms": figures,
                 "stage_p50_ms": per_stage,
+                "chamfer_ran": {
+                    name: {
+                        "queries": len(t),
+                        "p50": round(float(np.percentile(t, 50)), 1) if t else None,
+                        "p95": round(float(np.percentile(t, 95)), 1) if t else None,
+                    }
+                    for name, t in checked.items()
+                },
                 "ratio_p50": round(figures["default"]["p50"] / figures["earlier"]["p50"], 3),
                 "ratio_p95": round(figures["default"]["p95"] / figures["earlier"]["p95"], 3),
                 "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),

@@ -120,6 +120,7 @@ class _Pass:
 
     options: IndexingOptions
     tree: str = ""  # a `VocabularyTree.save` folder, or a key of `_worker_trees`
+    grey_side: int = 0  # features keep their grey image shrunk to this side (0: none)
 
 
 def _init_worker() -> None:
@@ -192,7 +193,9 @@ def _features_one(item: tuple[str, _Pass]) -> tuple[Features | str, float]:
     path, job = item
     start = time.perf_counter()
     try:
-        features: Features | str = extract_features(read_file(Path(path)), job.options.features)
+        features: Features | str = extract_features(
+            read_file(Path(path)), job.options.features, job.grey_side
+        )
     except Exception as exc:  # noqa: BLE001
         features = f"{type(exc).__name__}: {exc}"
     return features, time.perf_counter() - start
@@ -204,10 +207,12 @@ def extract_many(
     workers: int = 0,
     progress: bool = True,
     desc: str = "features",
+    grey_side: int = 0,
 ) -> Iterator[tuple[Features | str, float]]:
     """Features of each file, in order, extracted in parallel: `(features or error message,
-    seconds spent decoding and extracting)`."""
-    job = _Pass(options)
+    seconds spent decoding and extracting)`; with `grey_side`, each keeps its grey image
+    shrunk to that side (`Features.grey`)."""
+    job = _Pass(options, grey_side=grey_side)
     items = [(str(p), job) for p in paths]
     with _Workers(workers) as pool:
         with progress_bar(total=len(items), desc=desc, unit="img", enabled=progress) as bar:

@@ -38,6 +38,10 @@ class Features:
     px; `scale` is detection pixels per original pixel (≤ 1: the image was shrunk to
     `DecodeOptions.max_side` before detection), so that tolerances can be stated in the
     pixels keypoints were detected in, whatever the upload's resolution.
+
+    `grey`, when extraction was asked to keep it (`grey_side`), is the decoded grey image
+    `(h, w) uint8` shrunk to at most that side: what the edges of a query are found in
+    (`viewfinder.service.search.chamfer`); its pixels per original pixel are `grey_scale`.
     """
 
     keypoints: np.ndarray
@@ -45,6 +49,12 @@ class Features:
     width: int
     height: int
     scale: float = 1.0
+    grey: np.ndarray | None = None
+
+    @property
+    def grey_scale(self) -> float:
+        """`grey` pixels per original pixel (1 without `grey`)."""
+        return 1.0 if self.grey is None else self.grey.shape[1] / self.width
 
     @property
     def num_features(self) -> int:
@@ -56,7 +66,12 @@ class Features:
         x, y = self.keypoints[:, 0], self.keypoints[:, 1]
         keep = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
         return Features(
-            self.keypoints[keep], self.descriptors[keep], self.width, self.height, self.scale
+            self.keypoints[keep],
+            self.descriptors[keep],
+            self.width,
+            self.height,
+            self.scale,
+            self.grey,
         )
 
 
@@ -79,8 +94,26 @@ def _sift(options: FeatureOptions) -> cv2.SIFT:
     )
 
 
-def extract_from_grey(image: DecodedImage, options: FeatureOptions = FeatureOptions()) -> Features:
-    """Detect and describe SIFT features in a decoded image."""
+def kept_grey(image: DecodedImage, side: int) -> np.ndarray | None:
+    """`image.grey` shrunk (`cv2.INTER_AREA`) to at most `side` px on its longer side, a
+    copy; None when `side` is 0."""
+    if side <= 0:
+        return None
+    grey = image.grey
+    longest = max(grey.shape)
+    if longest <= side:
+        return grey.copy()
+    factor = side / longest
+    size = (max(1, round(grey.shape[1] * factor)), max(1, round(grey.shape[0] * factor)))
+    return cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+
+
+def extract_from_grey(
+    image: DecodedImage, options: FeatureOptions = FeatureOptions(), grey_side: int = 0
+) -> Features:
+    """Detect and describe SIFT features in a decoded image; with `grey_side`, the features
+    keep the grey image shrunk to that side (`Features.grey`)."""
+    grey = kept_grey(image, grey_side)
     keypoints, descriptors = _sift(options).detectAndCompute(image.grey, None)
     if descriptors is None or not keypoints:
         return Features(
@@ -89,6 +122,7 @@ def extract_from_grey(image: DecodedImage, options: FeatureOptions = FeatureOpti
             image.width,
             image.height,
             image.scale,
+            grey,
         )
     if options.max_keypoints and len(keypoints) > options.max_keypoints:
         # OpenCV may return a few more than asked (ties, extra orientations).
@@ -102,9 +136,12 @@ def extract_from_grey(image: DecodedImage, options: FeatureOptions = FeatureOpti
     geometry[:, :2] = (geometry[:, :2] + 0.5) / image.scale - 0.5
     geometry[:, 2] /= image.scale
     descriptors = root_sift(descriptors) if options.root_sift else descriptors.astype(np.float32)
-    return Features(geometry, descriptors, image.width, image.height, image.scale)
+    return Features(geometry, descriptors, image.width, image.height, image.scale, grey)
 
 
-def extract_features(data: bytes, options: FeatureOptions = FeatureOptions()) -> Features:
-    """Decode image bytes and extract their features; raises `ImageDecodeError` on bad bytes."""
-    return extract_from_grey(decode_image(data, options.decode), options)
+def extract_features(
+    data: bytes, options: FeatureOptions = FeatureOptions(), grey_side: int = 0
+) -> Features:
+    """Decode image bytes and extract their features (keeping the grey image shrunk to
+    `grey_side` px, when given); raises `ImageDecodeError` on bad bytes."""
+    return extract_from_grey(decode_image(data, options.decode), options, grey_side)

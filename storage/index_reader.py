@@ -204,6 +204,19 @@ class IndexReads:
                 .where(images.c.image_id == image_id, images.c.deleted.is_(False))
             ).scalar()
 
+    def thumbnails(self, pks: Sequence[int]) -> dict[int, bytes]:
+        """The JPEG thumbnail of each image in `pks` that has one, by pk."""
+        out: dict[int, bytes] = {}
+        with self._connection() as conn:
+            for chunk in in_chunks(pks):
+                rows = conn.execute(
+                    select(thumbnails.c.image_pk, thumbnails.c.jpeg).where(
+                        thumbnails.c.image_pk.in_(chunk)
+                    )
+                )
+                out.update({int(pk): bytes(jpeg) for pk, jpeg in rows})
+        return out
+
     def keypoints(self, pks: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Geometry `(N, 4) float32` and words `(N,) int32` of each image in `pks`."""
         out = {}

@@ -149,7 +149,10 @@ def test_hits_and_results_print_readably(built_index: BuiltIndex) -> None:
     assert lines[2].split()[:2] == ["1", "moon.jpg"] and lines[2].endswith("✓")
     assert lines[3].split()[:2] == ["2", result[1].image_id] and not lines[3].endswith("✓")
     assert repr(result[0]).startswith("Hit(image_id='moon.jpg', score=")
-    assert "verified=True, transform=<3×3 array>, polygon=<4×2 array>" in repr(result[0])
+    assert (
+        "verified=True, verified_by='keypoints', transform=<3×3 array>, polygon=<4×2 array>"
+        in repr(result[0])
+    )
     assert "transform=None, polygon=None" in repr(result[1])
     assert repr(empty).startswith("SearchResult: 0 hits (0 verified)") and len(empty) == 0
 
@@ -193,16 +196,21 @@ def test_search_settings_by_name(built_index: BuiltIndex) -> None:
         default = index.search(photo, top_k=5)
         hough = index.search(photo, top_k=5, verify="hough", verified_only=True)
         unverified = index.search(photo, top_k=5, verify="none")
-        strict = index.search(photo, top_k=5, min_inliers=100_000)
+        strict = index.search(photo, top_k=5, min_inliers=100_000, chamfer="off")
+        by_edges = index.search(photo, top_k=5, min_inliers=100_000)  # rescue, the default
         tfidf = index.search(photo, top_k=5, ranking="tfidf", matching="words", shortlist=20)
         with pytest.raises(TypeError, match="unknown search options \\['top'\\]"):
             index.search(photo, top=5)
         with pytest.raises(ValueError, match="magic"):
             index.search(photo, verify="magic")
+        with pytest.raises(ValueError, match="magic"):
+            index.search(photo, chamfer="magic")
     assert default[0].image_id == "page.jpg" and default[0].verified
+    assert default[0].verified_by == "keypoints"
     assert [h.image_id for h in hough] == ["page.jpg"]
     assert not any(h.verified for h in unverified) and unverified[0].transform is None
     assert not any(h.verified for h in strict)
+    assert by_edges[0].image_id == "page.jpg" and by_edges[0].verified_by == "edges"
     assert tfidf[0].image_id == "page.jpg" and tfidf[0].bow_score != default[0].bow_score
 
 

@@ -2,10 +2,10 @@
 
 They carry the names of the HTTP API's search response (`SearchHit` in
 `viewfinder.service.api.schemas`): `image_id`, `score`, `bow_score`, `num_inliers`,
-`verified`, `transform`, `polygon`, `metadata`, `width`, `height`, `matches`. Coordinates
-are `(x, y)` pixels as in OpenCV, origin at the top-left corner; `transform` maps
-database-image pixels into the query's, `polygon` is the database image's outline in query
-pixels.
+`verified`, `verified_by`, `transform`, `polygon`, `metadata`, `width`, `height`,
+`matches`. Coordinates are `(x, y)` pixels as in OpenCV, origin at the top-left corner;
+`transform` maps database-image pixels into the query's, `polygon` is the database image's
+outline in query pixels.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ RECORD_KEYS = (
     "bow_score",
     "num_inliers",
     "verified",
+    "verified_by",
     "transform",
     "polygon",
     "metadata",
@@ -43,10 +44,15 @@ class Hit:
     """One image of the collection that a search found, best first in its result."""
 
     image_id: str
-    score: float  # ranking score: num_inliers + bow_score when verified, else bow_score
+    # Ranking score: num_inliers + bow_score when verified (min_inliers + bow_score for a hit
+    # verified by its edges alone), else bow_score.
+    score: float
     bow_score: float  # the bag-of-words (tf-idf or Hamming embedding) similarity
     num_inliers: int  # matches consistent with `transform`; 0 when unverified
-    verified: bool  # spatial verification found at least `min_inliers` inliers
+    # Spatial verification confirmed it: at least `min_inliers` keypoint inliers, or edges
+    # that confirm its pose (`verified_by`).
+    verified: bool
+    verified_by: str | None  # "keypoints", "edges" or "both"; None when unverified
     transform: np.ndarray | None  # (3, 3) float64 homography, database px → query px
     polygon: np.ndarray | None  # (4, 2) float64 outline of the database image in query px
     metadata: dict[str, Any]  # the image's metadata, as it was added
@@ -65,6 +71,7 @@ class Hit:
             bow_score=float(hit.bow_score),
             num_inliers=int(hit.num_inliers),
             verified=bool(hit.verified),
+            verified_by=hit.verified_by,
             transform=hit.query_from_db,
             polygon=hit.polygon,
             metadata=dict(hit.metadata),
@@ -82,7 +89,8 @@ class Hit:
         return (
             f"Hit(image_id={self.image_id!r}, score={self.score:.4f}, "
             f"bow_score={self.bow_score:.4f}, num_inliers={self.num_inliers}, "
-            f"verified={self.verified}, transform={_shape(self.transform)}, "
+            f"verified={self.verified}, verified_by={self.verified_by!r}, "
+            f"transform={_shape(self.transform)}, "
             f"polygon={_shape(self.polygon)}, metadata={self.metadata!r}, "
             f"width={self.width}, height={self.height})"
         )

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from datetime import datetime
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, TypeAdapter
 from pydantic_core import PydanticSerializationError
@@ -89,13 +89,21 @@ class SearchHit(BaseModel):
 
     image_id: str
     score: float = Field(
-        description="Ranking score: inliers + bow_score when verified, else bow_score."
+        description="Ranking score: inliers + bow_score when verified (`min_inliers` + "
+        "bow_score for a hit verified by its edges alone), else bow_score."
     )
     bow_score: float = Field(description="Bag-of-words (tf-idf) similarity.")
     num_inliers: int = Field(description="Matches consistent with `transform`; 0 when unverified.")
     verified: bool = Field(
-        description="Spatial verification confirmed the hit (at least `min_inliers` inliers); "
-        "false for the bag-of-words padding and with `verify=none`."
+        description="Spatial verification confirmed the hit (at least `min_inliers` keypoint "
+        "inliers, or edges that confirm its pose: see `verified_by`); false for the "
+        "bag-of-words padding and with `verify=none`."
+    )
+    verified_by: Literal["keypoints", "edges", "both"] | None = Field(
+        None,
+        description="What verified the hit: its keypoint inliers, its edges (chamfer "
+        "verification of a pose from a few matches, `chamfer=rescue`), or both (a hit with "
+        "few inliers whose edges confirmed it, `chamfer=confirm`); null when unverified.",
     )
     transform: list[list[float]] | None = Field(
         description="3×3 homography mapping database-image pixels (x, y, 1) into query pixels; "
@@ -156,6 +164,7 @@ def search_response(result: SearchResult, thumbnail_url: Callable[[str], str]) -
             bow_score=h.bow_score,
             num_inliers=h.num_inliers,
             verified=h.verified,
+            verified_by=h.verified_by,
             transform=h.query_from_db.tolist() if h.query_from_db is not None else None,
             polygon=h.polygon.tolist() if h.polygon is not None else None,
             metadata=h.metadata,

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pydantic import BaseModel, ConfigDict, Field
 
 from viewfinder.service.api.schemas import MAX_MIN_INLIERS, MAX_TOP_K
+from viewfinder.service.search.edge_verification import ChamferMode
 from viewfinder.service.search.metadata_filter import MetadataFilter
 from viewfinder.service.search.query import MatchingMode, SearchOptions
 from viewfinder.service.search.scoring import Norm, RankingMode
@@ -48,6 +49,14 @@ class SearchParams(BaseModel):
         description="Query expansion: rank again with the features of the best verified hits "
         "added, and verify the new candidates (no effect with `verify=none`).",
     )
+    chamfer: ChamferMode = Field(
+        _S.chamfer,
+        description="Edge verification (chamfer matching on the query's distance transform): "
+        "`rescue` verifies, by its edges, a hit whose keypoints were too few when no hit is "
+        "verified by keypoints (`verified_by: edges`); `confirm` makes a hit with few keypoint "
+        "inliers also pass the edge test (`both`) or lose its verification; `all` does both; "
+        "`off`, keypoints only. No effect with `verify=none` or a search by `image_id`.",
+    )
     verified_only: bool = Field(
         _S.verified_only,
         description="Only hits confirmed by spatial verification (none with `verify=none`).",
@@ -85,5 +94,6 @@ class SearchParams(BaseModel):
             verified_only=self.verified_only,
             expand=self.expand,
             return_matches=self.return_matches,
+            chamfer=self.chamfer,
             preverify=replace(_S.preverify, fallback=fallback),
         )

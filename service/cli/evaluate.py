@@ -15,6 +15,7 @@ from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.index import VocabularySize
 from viewfinder.service.cli.options import QuietOption, reported_errors
 from viewfinder.service.cli.query import (
+    ChamferOption,
     MatchingOption,
     MinInliersOption,
     NormOption,
@@ -29,6 +30,7 @@ from viewfinder.service.evaluation.ranking_benchmark import (
 from viewfinder.service.evaluation.scale_benchmark import VocabularyFrom
 from viewfinder.service.evaluation.shard_benchmark import ShardBenchmarkOptions
 from viewfinder.service.evaluation.word_laws import WordLaw
+from viewfinder.service.search.edge_verification import ChamferMode
 from viewfinder.service.search.query import MatchingMode, SearchOptions
 from viewfinder.service.search.scoring import Norm, RankingMode
 from viewfinder.service.search.verification import VerifyMode
@@ -84,6 +86,7 @@ def eval_command(
         "--expand/--no-expand",
         help="Query expansion from the verified hits (on by default here; see `query`).",
     ),
+    chamfer: ChamferMode = ChamferOption,
     ranking_length: int | None = typer.Option(
         None,
         "--ranking-length",
@@ -126,6 +129,7 @@ def eval_command(
             matching=matching,
             ranking=ranking,
             expand=expand,
+            chamfer=chamfer,
         ).options(shortlist, norm),
         ranking_length=ranking_length,
     )
@@ -334,6 +338,7 @@ def bench_scale(
     report: Path = typer.Option(..., "--report", help="Write the JSON report here."),
     verify: VerifyMode = VerifyOption,
     ranking: RankingMode = RankingOption,
+    chamfer: ChamferMode = ChamferOption,
     seed: int = typer.Option(0, help="Seed of the distractors (and of the demo-photo pool views)."),
     distractor_images: Path | None = typer.Option(
         None,
@@ -392,7 +397,9 @@ def bench_scale(
         num_distractors=distractors or 0,
         seed=seed,
         search=with_max_postings(
-            SearchParams(top_k=RANKING_LENGTH, verify=verify, ranking=ranking).options(),
+            SearchParams(
+                top_k=RANKING_LENGTH, verify=verify, ranking=ranking, chamfer=chamfer
+            ).options(),
             max_postings,
         ),
         build=BuildOptions(workers=workers, vocabulary=VocabularyOptions(depth=depth)),

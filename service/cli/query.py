@@ -24,6 +24,7 @@ from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.hit_drawing import drawing_path, write_drawing
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
+from viewfinder.service.search.edge_verification import ChamferMode
 from viewfinder.service.search.index_location import AnyIndex, open_index
 from viewfinder.service.search.query import MatchingMode, SearchOptions, SearchResult
 from viewfinder.service.search.region import Roi, RoiError, parse_roi
@@ -42,6 +43,7 @@ MatchingOption = typer.Option(_P.matching, help=SearchParams.help("matching"))
 NormOption = typer.Option(_S.scoring.norm, help="Bag-of-words norm.")
 RankingOption = typer.Option(_P.ranking, "--ranking", help=SearchParams.help("ranking"))
 ExpandOption = typer.Option(_P.expand, "--expand", help=SearchParams.help("expand"))
+ChamferOption = typer.Option(_P.chamfer, "--chamfer", help=SearchParams.help("chamfer"))
 
 
 def _roi(value: str | None) -> Roi | None:
@@ -212,6 +214,7 @@ def query(
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
     expand: bool = ExpandOption,
+    chamfer: ChamferMode = ChamferOption,
     roi: str | None = typer.Option(None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."),
     as_json: bool = typer.Option(
         False,
@@ -247,6 +250,7 @@ def query(
         matching=matching,
         ranking=ranking,
         expand=expand,
+        chamfer=chamfer,
         return_matches=draw is not None,
     )
     options = params.options(shortlist, norm)

@@ -95,6 +95,8 @@ class QueryOutcome:
     query_size: tuple[int, int] = (0, 0)  # (width, height) of the query in the pixels of `polygons`
     # The first `MATCHES_KEPT` verified hits' matches, by image (only when asked).
     matches: dict[str, HitMatches] = field(default_factory=dict)
+    # What verified each verified hit (`Hit.verified_by`), by image.
+    verified_by: dict[str, str] = field(default_factory=dict)
 
 
 def _cache_path(workdir: Path, name: str) -> Path:
@@ -107,9 +109,12 @@ def query_features(
     indexing: IndexingOptions,
     workers: int,
     progress: bool,
+    grey_side: int = 0,
 ) -> dict[str, tuple[Features, float]]:
     """Features (and extraction seconds) of every distinct query image, extracted with the
-    index's settings `indexing` and cached on disk."""
+    index's settings `indexing` and cached on disk; with `grey_side`, each keeps its grey
+    image at that side (`Features.grey`, for edge verification), and a cached one without
+    it, or of another side, is extracted again."""
     wanted: dict[str, Path] = {}
     for b in benchmarks:
         for q in b.queries:
@@ -120,18 +125,20 @@ def query_features(
         cache = _cache_path(workdir, name)
         if cache.exists():
             features, extra = load_features(cache)
-            out[name] = (features, extra["seconds"])
-        else:
-            missing.append(name)
+            if not grey_side or extra.get("grey_side") == grey_side:
+                out[name] = (features, extra["seconds"])
+                continue
+        missing.append(name)
     results = extract_many(
-        [wanted[n] for n in missing], indexing, workers, progress, desc="query features"
+        [wanted[n] for n in missing], indexing, workers, progress, "query features", grey_side
     )
     # strict: after the last name, zip asks `results` for one more, which lets the bar and the
     # worker pool finish (a plain zip stops at `missing` and leaves the generator suspended).
     for name, (features, seconds) in zip(missing, results, strict=True):
         if isinstance(features, str):
             raise ValueError(f"query {name} cannot be read: {features}")
-        save_features(_cache_path(workdir, name), features, seconds=seconds)
+        extra = {"grey_side": grey_side} if grey_side else {}
+        save_features(_cache_path(workdir, name), features, seconds=seconds, **extra)
         out[name] = (features, seconds)
     return out
 
@@ -177,6 +184,7 @@ def run_queries(
                         h.image_id: HitMatches(h.matches, (h.width, h.height))
                         for h in [h for h in ver.hits if h.matches is not None][:MATCHES_KEPT]
                     },
+                    verified_by={h.image_id: h.verified_by for h in ver.hits if h.verified_by},
                 )
             )
             bar.update(1)
@@ -231,9 +239,17 @@ def is_ukbench_style(benchmark: Benchmark) -> bool:
 
 
 def stage_percentiles(rows: list[QueryOutcome]) -> dict[str, dict[str, float]]:
-    """p50 and p95 of each stage of the verified searches `rows`, optional stages when run."""
+    """p50 and p95 of each stage of the verified searches `rows` (0 for a query it did not
+    run in), optional stages when run."""
     stages = [s for s in STAGES if s not in OPTIONAL_STAGES or any(s in o.timing_ms for o in rows)]
     return {stage: percentiles([o.timing_ms.get(stage, 0.0) for o in rows]) for stage in stages}
+
+
+def chamfer_percentiles(rows: list[QueryOutcome]) -> dict[str, float]:
+    """p50 and p95 of the `chamfer` stage over the searches `rows` it ran in (a candidate
+    checked by its edges), and their number (`queries`)."""
+    ran = [o.timing_ms["chamfer"] for o in rows if "chamfer" in o.timing_ms]
+    return {**percentiles(ran), "queries": len(ran)}
 
 
 def percentiles(values: list[float]) -> dict[str, float]:
@@ -291,7 +307,12 @@ def _evaluate(
         raise ValueError("the index holds other images; use a new --workdir (or an empty --index)")
     tree = index.require_tree()
     features = query_features(
-        benchmarks, workdir, index.settings.indexing, options.build.workers, progress
+        benchmarks,
+        workdir,
+        index.settings.indexing,
+        options.build.workers,
+        progress,
+        options.search.grey_side,
     )
     length = options.ranking_length or max(store.count_images(), 1)
     queries_start = time.perf_counter()
@@ -306,6 +327,7 @@ def _evaluate(
     }
     all_rows = [o for rows in outcomes.values() for o in rows]
     report["timing_ms"] = stage_percentiles(all_rows)
+    report["chamfer_ms"] = chamfer_percentiles(all_rows)
     size = store.size_bytes()
     report["index"] = {
         "images": store.count_images(),
@@ -369,6 +391,7 @@ def search_settings(
         "matching": options.matching.value if tree.code is not None else "words",
         "expand": options.expand,
         "expansion_hits": options.expansion.hits,
+        "chamfer": options.chamfer.value,
         "vocabulary_words": tree.num_words,
         "ranking_length": "all" if ranking_length is None else ranking_length,
     }
@@ -393,6 +416,8 @@ def benchmark_figures(
                 summary["ns_score"] = (
                     None  # a count in the top 4 means nothing for other group sizes
                 )
+            if stage == "verified":
+                summary.update(verified_counts(b, rows))
             if b.homographies:
                 summary.update(
                     summarise_homographies(homography_errors(b, rows))
@@ -404,6 +429,19 @@ def benchmark_figures(
             entry[stage] = summary
         out[b.name] = entry
     return out
+
+
+def verified_counts(benchmark: Benchmark, outcomes: list[QueryOutcome]) -> dict[str, int]:
+    """Over a benchmark's queries: the verified hits (`verified_hits`), those neither
+    relevant nor junk nor the query itself (`verified_non_relevant`), and those verified by
+    their edges alone (`verified_by_edges`, `Hit.verified_by`)."""
+    hits = wrong = by_edges = 0
+    for q, outcome in zip(benchmark.queries, outcomes, strict=True):
+        right = {benchmark.qualify(i) for i in (q.image, *q.relevant, *q.junk)}
+        hits += len(outcome.transforms)
+        wrong += sum(1 for image in outcome.transforms if image not in right)
+        by_edges += sum(1 for how in outcome.verified_by.values() if how == "edges")
+    return {"verified_hits": hits, "verified_non_relevant": wrong, "verified_by_edges": by_edges}
 
 
 def _mean_curve(b: Benchmark, rankings: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:

@@ -302,7 +302,12 @@ def _run(
 
     tree = index.require_tree()
     features = query_features(
-        benchmarks, workdir, index.settings.indexing, options.build.workers, progress
+        benchmarks,
+        workdir,
+        index.settings.indexing,
+        options.build.workers,
+        progress,
+        options.search.grey_side,
     )
     outcomes = run_queries(benchmarks, index, features, options.search, progress)
 

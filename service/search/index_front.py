@@ -73,9 +73,10 @@ class IndexFront:
         """`result` as the caller gets it, knowing the view it came from."""
         return result
 
-    def extract(self, data: bytes) -> Features:
-        """Features of image bytes, extracted as this index's images were."""
-        return extract_features(data, self.feature_options)
+    def extract(self, data: bytes, grey_side: int = 0) -> Features:
+        """Features of image bytes, extracted as this index's images were (keeping the grey
+        image shrunk to `grey_side` px when given, for edge verification)."""
+        return extract_features(data, self.feature_options, grey_side)
 
     def prepare_entry(
         self,
@@ -106,7 +107,7 @@ class IndexFront:
     ) -> SearchResult:
         """Search with image bytes; raises `ImageDecodeError` for bad bytes."""
         start = time.perf_counter()
-        features = self.extract(data)
+        features = self.extract(data, options.grey_side)
         return self.search_features(features, options, roi, (time.perf_counter() - start) * 1e3)
 
     def search_features(
@@ -116,7 +117,8 @@ class IndexFront:
         roi: Roi | None = None,
         extract_ms: float = 0.0,
     ) -> SearchResult:
-        """Search with features extracted by `extract` (or with the same settings)."""
+        """Search with features extracted by `extract` (or with the same settings); edge
+        verification needs their grey image (`extract`'s `grey_side`)."""
         with self.view() as view:
             query = Query.for_features(view, features, options, roi, extract_ms, self._verifier)
             return self._answered(view, query.run())

@@ -24,6 +24,9 @@ from viewfinder.service.search.candidates import (
     candidate_matches,
     verify_candidates,
 )
+from viewfinder.service.search.chamfer import QueryEdges
+from viewfinder.service.search.edge_candidates import EdgePlan, edge_checks
+from viewfinder.service.search.edge_verification import EdgeCheck, EdgeRequest
 from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms, indexed_image_terms
 from viewfinder.service.search.ranking import (
     PendingRanking,
@@ -78,6 +81,17 @@ class SearchView(Protocol):
     ) -> dict[int, Verification]:
         """The candidates' verifications by key, those that cannot reach the top
         `plan.top_k` possibly left out (`verify_candidates`)."""
+
+    def check_edges(
+        self,
+        terms: QueryTerms,
+        edges: QueryEdges,
+        requests: Sequence[EdgeRequest],
+        by_codes: bool,
+        plan: EdgePlan,
+        executor: Executor | None,
+    ) -> dict[int, EdgeCheck]:
+        """The edge check of each request, by key (`edge_candidates.edge_checks`)."""
 
 
 class PostingSource(Protocol):
@@ -145,3 +159,14 @@ class IndexView:
         )
         to_verify = [Candidate(pk, *matches[pk], sizes[pk]) for pk in sizes if pk in matches]
         return verify_candidates(to_verify, plan, terms, executor)
+
+    def check_edges(
+        self,
+        terms: QueryTerms,
+        edges: QueryEdges,
+        requests: Sequence[EdgeRequest],
+        by_codes: bool,
+        plan: EdgePlan,
+        executor: Executor | None,
+    ) -> dict[int, EdgeCheck]:
+        return edge_checks(self.reader, self.tree, terms, edges, requests, by_codes, plan, executor)

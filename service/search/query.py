@@ -1,10 +1,11 @@
 """The query pipeline, one object per query: features → words → bag-of-words ranking →
 metadata filter → shortlist → (the vote before verification) → tentative matches → spatial
-verification → (the fallback of an unsure ranking) → (query expansion) → re-ranked hits.
+verification → (the fallback of an unsure ranking) → (edge verification) → (query
+expansion) → re-ranked hits.
 
 A `Query` holds everything one query reads and has computed, and its methods are the
-stages: `rank`, `shortlist`, `preverify`, `verify`, `fallback`, `expand` and `hits`; `run`
-runs them in order.
+stages: `rank`, `shortlist`, `preverify`, `verify`, `fallback`, `chamfer`, `expand` and
+`hits`; `run` runs them in order.
 It reads one consistent state of the images it searches through a `SearchView`
 (`viewfinder.service.search.index_view`): an `IndexView` of one index (one read
 transaction and the matching in-memory snapshot, with the vocabulary tree and the
@@ -18,9 +19,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Executor
-from dataclasses import dataclass, field, replace
-from enum import Enum
-from typing import Any
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -28,131 +27,52 @@ from viewfinder.indexer.features import Features
 from viewfinder.indexer.keypoint_geometry import geometry_codes
 from viewfinder.indexer.thread_limits import SharedOneThread
 from viewfinder.service.search.candidates import VerifyPlan
-from viewfinder.service.search.expansion import ExpansionOptions, expansion_hits, features_in_view
+from viewfinder.service.search.edge_candidates import EdgePlan
+from viewfinder.service.search.edge_stage import EdgeStage
+from viewfinder.service.search.edge_verification import ChamferMode, EdgeRequest
+from viewfinder.service.search.expansion import expansion_hits, features_in_view
+from viewfinder.service.search.hits import Hit, SearchResult, make_hit, order_candidates
 from viewfinder.service.search.index_view import SearchView
-from viewfinder.service.search.metadata_filter import MetadataFilter
-from viewfinder.service.search.preverify import PreverifyOptions, passes_vote, unsure
+from viewfinder.service.search.preverify import passes_vote, unsure
+from viewfinder.service.search.query_options import MatchingMode, SearchOptions
 from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms, features_terms
 from viewfinder.service.search.ranking import RankingQuery
 from viewfinder.service.search.region import Roi
-from viewfinder.service.search.scoring import Ranking, ScoringOptions
-from viewfinder.service.search.verification import (
-    MAX_INLIER_PAIRS,
-    Verification,
-    VerificationOptions,
-    VerifyMode,
-    project_outline,
-)
+from viewfinder.service.search.scoring import Ranking
+from viewfinder.service.search.verification import MAX_INLIER_PAIRS, Verification, VerifyMode
 from viewfinder.storage.catalogue import ImageRecord
 
+__all__ = [
+    "AFTER_EXTRACTION",
+    "OPTIONAL_STAGES",
+    "STAGES",
+    "ChamferMode",
+    "Hit",
+    "MatchingMode",
+    "Query",
+    "SearchOptions",
+    "SearchResult",
+    "order_candidates",
+]
+
 #: The stages of a query's `SearchResult.timing_ms`, in order (ms): extraction (`load` for
-#: an indexed image), quantisation, ranking, the vote before verification and query
-#: expansion (only when they run), verification and their total. Eval reports and the HTTP
-#: metrics use these names.
-STAGES = ("decode_extract", "quantize", "rank", "preverify", "verify", "expand", "total")
-#: The stages that run only with some options.
-OPTIONAL_STAGES = ("preverify", "expand")
+#: an indexed image), quantisation, ranking, the vote before verification, edge
+#: verification and query expansion (only when they run), verification and their total.
+#: Eval reports and the HTTP metrics use these names.
+STAGES = (
+    "decode_extract",
+    "quantize",
+    "rank",
+    "preverify",
+    "verify",
+    "chamfer",
+    "expand",
+    "total",
+)
+#: The stages that run only with some options (`chamfer` only when a candidate is checked).
+OPTIONAL_STAGES = ("preverify", "chamfer", "expand")
 #: The stages after extraction: what a query costs once its features are known.
 AFTER_EXTRACTION = tuple(s for s in STAGES if s not in ("decode_extract", "total"))
-
-
-class MatchingMode(str, Enum):
-    """How tentative matches are formed for verification."""
-
-    DESCRIPTORS = "descriptors"  # nearest-neighbour descriptor codes (when the index keeps them)
-    WORDS = "words"  # shared visual words
-
-
-@dataclass(frozen=True)
-class SearchOptions:
-    """Per-query settings."""
-
-    top_k: int = 10  # hits returned
-    shortlist: int = 100  # bag-of-words candidates passed to spatial verification
-    verify: VerifyMode = VerifyMode.RANSAC
-    # Tentative matches for verification; an index without descriptor codes uses words.
-    matching: MatchingMode = MatchingMode.DESCRIPTORS
-    scoring: ScoringOptions = ScoringOptions()  # tf-idf ranking
-    # Matching, verifiers and the inliers a verified hit needs (`min_inliers`).
-    verification: VerificationOptions = field(default_factory=VerificationOptions)
-    # Only images whose metadata passes are shortlisted (empty: every image).
-    metadata_filter: MetadataFilter = MetadataFilter()
-    # With a filter, the best this many bag-of-words candidates are filtered, and the
-    # shortlist taken from those that pass (the filter reads their records, in one query).
-    filter_pool: int = 2000
-    verified_only: bool = False  # leave out hits that verification did not confirm
-    # Average query expansion from the verified hits (`viewfinder.service.search.expansion`):
-    # rank again with their features added, verify the new shortlist's unverified candidates.
-    expand: bool = False
-    expansion: ExpansionOptions = ExpansionOptions()
-    # The vote of a long candidate list before full verification (`preverify`; needs the
-    # ranking's weak geometric consistency).
-    preverify: PreverifyOptions = PreverifyOptions()
-    # Each verified hit carries its inlier pairs (`Hit.matches`, at most MAX_INLIER_PAIRS).
-    return_matches: bool = False
-
-    def __post_init__(self) -> None:
-        # Plain strings are accepted and checked: ValueError names the bad value.
-        object.__setattr__(self, "verify", VerifyMode(self.verify))
-        object.__setattr__(self, "matching", MatchingMode(self.matching))
-        if self.top_k < 1 or self.shortlist < 1 or self.filter_pool < 1:
-            raise ValueError("top_k, shortlist and filter_pool must be at least 1")
-
-    @property
-    def min_inliers(self) -> int:
-        return self.verification.min_inliers
-
-
-@dataclass(frozen=True)
-class Hit:
-    """One result. `query_from_db` `(3, 3) float64` maps database pixels into the query;
-    `polygon` `(4, 2) float64` is the database image's outline in query pixels.
-
-    `matches`, with `SearchOptions.return_matches` and for a verified hit only (None
-    otherwise), are its inliers: `(M, 4) float64` rows `[query_x, query_y, db_x, db_y]`, in
-    original pixels of the query (EXIF orientation applied, the frame of `polygon`) and of
-    the database image (the frame of `width × height` and of `query_from_db`'s domain).
-    A hit with more than `MAX_INLIER_PAIRS` (500) inliers carries that many of them, at an
-    even stride over the verifier's order: a deterministic, spatially spread subset
-    (`verification.inlier_pairs`)."""
-
-    image_id: str
-    score: float  # ranking score: inliers + bow_score when verified, else bow_score
-    bow_score: float
-    num_inliers: int
-    query_from_db: np.ndarray | None
-    polygon: np.ndarray | None
-    metadata: dict[str, Any]
-    width: int
-    height: int
-    verified: bool = False  # spatial verification found at least `min_inliers` inliers
-    matches: np.ndarray | None = None  # (M, 4) float64 inlier pairs, see above
-
-
-@dataclass(frozen=True)
-class SearchResult:
-    hits: list[Hit]
-    timing_ms: dict[str, float]  # by stage (`STAGES`; `load` for an indexed image)
-    num_query_features: int
-    query_width: int  # px, EXIF orientation applied
-    query_height: int
-    # The shards of a sharded index that did not answer: the hits are the others' (partial).
-    missing_shards: tuple[str, ...] = ()
-
-
-def order_candidates(
-    bow_scores: np.ndarray, num_inliers: np.ndarray, min_inliers: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Re-rank by inliers (Philbin et al., CVPR 2007, §5): images with at least
-    `min_inliers` come first by inlier count, the rest keep their bag-of-words order.
-
-    `(K,)` arrays in bag-of-words order → `(order (K,) int64, score (K,) float64)` where
-    `score = inliers + bow` for verified images and `bow` (≤ 1) otherwise.
-    """
-    verified = num_inliers >= min_inliers
-    score = np.where(verified, num_inliers + bow_scores, bow_scores)
-    order = np.lexsort((np.arange(score.size), -score))
-    return order, score
 
 
 #: A query's matrix products are small (tens of query rows against a cell's codes), so BLAS
@@ -182,7 +102,10 @@ class Query:
     its stages have read and found so far (image records, verifications, timings).
 
     `executor`, when given, verifies candidates in parallel; images of pk in `exclude` are
-    never hits. Use `for_features` or `for_indexed_image`, then `run`.
+    never hits. `grey` `(h, w) uint8`, the query's picture at `grey_scale` of its pixels,
+    lets its edges verify candidates (`SearchOptions.chamfer`; without it only keypoints
+    do, as for a query by an indexed image). Use `for_features` or `for_indexed_image`,
+    then `run`.
     """
 
     def __init__(
@@ -192,6 +115,8 @@ class Query:
         options: SearchOptions,
         executor: Executor | None = None,
         exclude: frozenset[int] = frozenset(),
+        grey: np.ndarray | None = None,
+        grey_scale: float = 1.0,
     ) -> None:
         self.view = view
         self.terms = terms
@@ -202,7 +127,13 @@ class Query:
         self.records: dict[int, ImageRecord] = {}  # by pk, of every candidate read
         self.found: dict[int, Verification] = {}  # by pk, every candidate verified
         self.skipped: set[int] = set()  # candidates the vote kept from full verification
+        self.votes: dict[int, int] = {}  # their weakly consistent votes, by pk
         verifying = options.verify is not VerifyMode.NONE
+        self.edge_stage: EdgeStage | None = None
+        if verifying and options.chamfer is not ChamferMode.OFF and grey is not None:
+            self.edge_stage = EdgeStage(
+                options.chamfer, options.edges, options.min_inliers, grey, grey_scale, terms.view
+            )
         self.length = max(options.top_k, options.shortlist if verifying else options.top_k)
         if verifying:
             vote = options.preverify
@@ -247,7 +178,9 @@ class Query:
         quantize_ms = (time.perf_counter() - t) * 1e3
         terms = features_terms(features, words, signatures, extra_words, extra_signatures, roi)
         terms = replace(terms, geometry=geometry, extra_geometry=extra_geometry)
-        query = cls(view, terms, options, executor)
+        query = cls(
+            view, terms, options, executor, grey=features.grey, grey_scale=features.grey_scale
+        )
         query.timing.update(decode_extract=extract_ms, quantize=quantize_ms)
         return query
 
@@ -326,6 +259,7 @@ class Query:
         counts = ranking.votes.counts_of(listed)
         passing = passes_vote(counts, options.preverify)
         self.skipped.update(int(pk) for pk in listed[~passing])
+        self.votes.update(zip(listed[~passing].tolist(), counts[~passing].tolist(), strict=True))
         return listed[passing]
 
     def verify(self, pks: np.ndarray) -> None:
@@ -341,6 +275,48 @@ class Query:
         pairs = MAX_INLIER_PAIRS if options.return_matches else 0
         plan = VerifyPlan(options.verify, options.verification, options.top_k, pairs)
         self.found.update(self.view.verify(self.terms, sized, by_codes, plan, self.executor))
+
+    def chamfer(self, candidates: Shortlist) -> None:
+        """Edge verification (`edge_stage`): the candidates to confirm and to rescue among
+        `candidates` that were not checked yet, checked against the query's edges."""
+        stage = self.edge_stage
+        if stage is None:
+            return
+        confirm = stage.to_confirm(candidates.pks, self.found)
+        votes = {pk: n for pk, n in self.votes.items() if pk in self.skipped}
+        rescue = stage.to_rescue(candidates.pks, self.found, votes)
+        if not confirm and not rescue:
+            return
+        self.read_records([*confirm, *rescue])
+        requests = [
+            EdgeRequest(pk, self._size(pk), self.found[pk].query_from_db) for pk in confirm
+        ] + [EdgeRequest(pk, self._size(pk)) for pk in rescue if pk in self.records]
+        options = self.options
+        by_codes = options.matching is MatchingMode.DESCRIPTORS
+        plan = EdgePlan(options.edges, options.verification)
+        found = self.view.check_edges(
+            self.terms, stage.query_edges(), requests, by_codes, plan, self.executor
+        )
+        stage.add(found, [r.pk for r in requests])
+
+    def _size(self, pk: int) -> tuple[int, int]:
+        record = self.records[pk]
+        return record.width, record.height
+
+    def verified(self, pk: int) -> bool:
+        """Whether candidate `pk` is verified, by its keypoints or its edges."""
+        found = self.found.get(pk)
+        if self.edge_stage is not None:
+            return self.edge_stage.verified_by(pk, found) is not None
+        return found is not None and found.num_inliers >= self.options.min_inliers
+
+    def ranked_inliers(self, candidates: Shortlist) -> np.ndarray:
+        """`(K,) int64`: the inliers each candidate ranks with (its keypoint inliers, or
+        the rule of `edge_stage` for those its edges decided)."""
+        inliers = candidates.inliers(self.found)
+        if self.edge_stage is None:
+            return inliers
+        return self.edge_stage.ranked_inliers(candidates.pks, inliers, self.found)
 
     def fallback(self, candidates: Shortlist) -> np.ndarray:
         """The candidates to verify when verification left the ranking unsure
@@ -358,7 +334,7 @@ class Query:
         candidates. `first` itself when no hit is verified."""
         options = self.options
         sources = expansion_hits(
-            first.inliers(self.found), options.min_inliers, options.expansion.hits
+            self.ranked_inliers(first), options.min_inliers, options.expansion.hits
         )
         if not sources.size:
             return first
@@ -371,13 +347,7 @@ class Query:
         self.verify(new)
         kept = set(expanded.pks.tolist())
         left_out = np.array(
-            [
-                i
-                for i, pk in enumerate(first.pks.tolist())
-                if pk in self.found
-                and pk not in kept
-                and self.found[pk].num_inliers >= options.min_inliers
-            ],
+            [i for i, pk in enumerate(first.pks.tolist()) if pk not in kept and self.verified(pk)],
             np.int64,
         )
         return Shortlist(
@@ -390,7 +360,7 @@ class Query:
         stored = self.view.keypoints(pks)
         out = []
         for pk in pks:
-            transform = self.found[pk].query_from_db
+            transform = self.found[pk].query_from_db if pk in self.found else None
             if pk not in stored or transform is None or pk == self.terms.own_pk:
                 continue
             geometry, words = stored[pk]
@@ -405,22 +375,29 @@ class Query:
         """The hits: `candidates` re-ranked by inliers (`order_candidates`), the best
         `options.top_k` (verified ones only with `options.verified_only`)."""
         options = self.options
-        num_inliers = candidates.inliers(self.found)
-        order, score = order_candidates(candidates.bow, num_inliers, options.min_inliers)
+        ranked = self.ranked_inliers(candidates)
+        order, score = order_candidates(candidates.bow, ranked, options.min_inliers)
         if not options.verified_only:  # the verified ones' records are read already
             self.read_records(candidates.pks[order[: options.top_k]])
+        stage = self.edge_stage
         hits = []
         for i in order if options.verified_only else order[: options.top_k]:
             pk = int(candidates.pks[i])
             if pk not in self.records:
                 continue
-            hit = _hit(
+            found = self.found.get(pk)
+            if stage is not None:
+                verified_by = stage.verified_by(pk, found)
+            else:
+                verified_by = "keypoints" if ranked[i] >= options.min_inliers else None
+            checked = stage.checks.get(pk) if stage is not None else None
+            hit = make_hit(
                 self.records[pk],
                 float(score[i]),
                 float(candidates.bow[i]),
-                int(num_inliers[i]),
-                self.found.get(pk),
-                options.min_inliers,
+                found,
+                checked,
+                verified_by,
             )
             if hit.verified or not options.verified_only:
                 hits.append(hit)
@@ -430,6 +407,17 @@ class Query:
         """Every stage in order; the result with the time of each (`STAGES`)."""
         with single_threaded_blas():
             return self._run()
+
+    def _timed_chamfer(self, candidates: Shortlist) -> None:
+        """`chamfer`, its time added to the `chamfer` stage when it checked a candidate."""
+        if self.edge_stage is None:
+            return
+        t = time.perf_counter()
+        checked = len(self.edge_stage.checks)
+        self.chamfer(candidates)
+        if len(self.edge_stage.checks) > checked:
+            elapsed = (time.perf_counter() - t) * 1e3
+            self.timing["chamfer"] = self.timing.get("chamfer", 0.0) + elapsed
 
     def _run(self) -> SearchResult:
         options, timing = self.options, self.timing
@@ -452,36 +440,13 @@ class Query:
             ):
                 self.verify(self.fallback(candidates))
         timing["verify"] = (time.perf_counter() - t) * 1e3
+        self._timed_chamfer(candidates)
         if verifying and options.expand:
             t = time.perf_counter()
             candidates = self.expand(candidates)
             timing["expand"] = (time.perf_counter() - t) * 1e3
+            self._timed_chamfer(candidates)
         hits = self.hits(candidates)
         timing["total"] = sum(timing.values())
         terms = self.terms
         return SearchResult(hits, timing, terms.num_features, terms.width, terms.height)
-
-
-def _hit(
-    record: ImageRecord,
-    score: float,
-    bow: float,
-    num_inliers: int,
-    found: Verification | None,
-    min_inliers: int,
-) -> Hit:
-    transform = found.query_from_db if found is not None else None
-    h = transform if num_inliers >= min_inliers else None
-    return Hit(
-        record.image_id,
-        score,
-        bow,
-        num_inliers if h is not None else 0,
-        h,
-        project_outline(h, record.width, record.height) if h is not None else None,
-        record.metadata,
-        record.width,
-        record.height,
-        h is not None,
-        found.inlier_pairs if h is not None and found is not None else None,
-    )

@@ -28,6 +28,9 @@ from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.service.search.candidates import VerifyPlan
+from viewfinder.service.search.chamfer import QueryEdges
+from viewfinder.service.search.edge_candidates import EdgePlan
+from viewfinder.service.search.edge_verification import EdgeCheck, EdgeRequest
 from viewfinder.service.search.hamming_scoring import Population
 from viewfinder.service.search.index_view import SizedCandidate
 from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms
@@ -248,6 +251,17 @@ class RemoteShardView:
         executor: object = None,
     ) -> dict[int, Verification]:
         return self._call("verify", terms, list(candidates), by_codes, plan, None)
+
+    def check_edges(
+        self,
+        terms: QueryTerms,
+        edges: QueryEdges,
+        requests: Sequence[EdgeRequest],
+        by_codes: bool,
+        plan: EdgePlan,
+        executor: object = None,
+    ) -> dict[int, EdgeCheck]:
+        return self._call("check_edges", terms, edges, list(requests), by_codes, plan, None)
 
 
 class ShardCluster:

@@ -71,7 +71,9 @@ STORE_CALLS = frozenset(
     }
 )
 #: `IndexView` methods a query's stages call on a shard.
-VIEW_CALLS = frozenset({"records", "image", "image_terms", "keypoints", "explicit", "verify"})
+VIEW_CALLS = frozenset(
+    {"records", "image", "image_terms", "keypoints", "explicit", "verify", "check_edges"}
+)
 
 
 class QueryNotOpen(RuntimeError):
@@ -156,13 +158,13 @@ class ShardServer:
         return query
 
     def view_call(self, token: str, name: str, *args: Any) -> Any:
-        """`IndexView.<name>(*args)` in query `token`'s transaction; `verify` runs on this
-        shard's own verification threads."""
+        """`IndexView.<name>(*args)` in query `token`'s transaction; `verify` and
+        `check_edges` run on this shard's own verification threads."""
         if name not in VIEW_CALLS:
             raise ValueError(f"{name} cannot be called on a shard's view")
         view = self._query(token).view
-        if name == "verify":
-            args = (*args[:4], self.index.verify_executor)
+        if name in ("verify", "check_edges"):
+            args = (*args[:-1], self.index.verify_executor)
         return getattr(view, name)(*args)
 
     def start_ranking(self, token: str, query: RankingQuery, options: ScoringOptions) -> Population:

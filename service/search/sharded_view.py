@@ -13,8 +13,11 @@ the shards' `Population`s, and each shard then scores under that total. Each sha
 `length` best are then a superset of its images among the collection's `length` best, so
 merging them by score (ties by key) gives the collection's ranking. Verification is per
 image; a shard verifying its candidates skips only those that cannot enter its own top
-`top_k`, hence not the collection's. The query's other stages (the vote, the fallback,
-expansion, the hits) are `Query`'s own, on the merged lists.
+`top_k`, hence not the collection's. So is an edge check (`check_edges`): each shard reads
+the thumbnails and matches of its own candidates and checks them against the query's
+edges, found once by the coordinator and sent with the request. The query's other stages
+(the vote, the fallback, which candidates the edges check, expansion, the hits) are
+`Query`'s own, on the merged lists.
 
 An indexed image's features that join a ranking (an `image_id=` search, query expansion)
 are read from their own shard as an explicit query (`IndexView.explicit`) before ranking,
@@ -33,6 +36,9 @@ import numpy as np
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.candidates import VerifyPlan
+from viewfinder.service.search.chamfer import QueryEdges
+from viewfinder.service.search.edge_candidates import EdgePlan
+from viewfinder.service.search.edge_verification import EdgeCheck, EdgeRequest
 from viewfinder.service.search.hamming_scoring import Population
 from viewfinder.service.search.index_view import IndexView, SizedCandidate
 from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms
@@ -252,3 +258,21 @@ class ShardedView:
             return self.views[shard].verify(terms, sized, by_codes, plan, executor)
 
         return self._on_keys(list(sizes), run)
+
+    def check_edges(
+        self,
+        terms: QueryTerms,
+        edges: QueryEdges,
+        requests: Sequence[EdgeRequest],
+        by_codes: bool,
+        plan: EdgePlan,
+        executor: Executor | None,
+    ) -> dict[int, EdgeCheck]:
+        num_shards = len(self.views)
+        by_key = {r.pk: r for r in requests}
+
+        def run(shard: int, pks: list[int]) -> dict[int, EdgeCheck]:
+            mine = [replace(by_key[int(shard_key(pk, shard, num_shards))], pk=pk) for pk in pks]
+            return self.views[shard].check_edges(terms, edges, mine, by_codes, plan, executor)
+
+        return self._on_keys(list(by_key), run)

@@ -117,7 +117,9 @@ def test_search_options(client: TestClient, built_index: BuiltIndex) -> None:
         hough["results"][0]["image_id"] == "astronaut.jpg"
         and hough["results"][0]["num_inliers"] >= 12
     )
-    strict = client.post("/v1/search", params={"min_inliers": 100000}, files=_files(data)).json()
+    strict = client.post(
+        "/v1/search", params={"min_inliers": 100000, "chamfer": "off"}, files=_files(data)
+    ).json()
     assert all(r["polygon"] is None for r in strict["results"])
     full = client.post("/v1/search", files=_files(data)).json()
     w, h = full["query"]["width"], full["query"]["height"]
@@ -145,6 +147,9 @@ def test_search_options(client: TestClient, built_index: BuiltIndex) -> None:
         {"roi": "a,b,c,d"},
         {"min_inliers": 2},
         {"matching": "magic"},
+        {"chamfer": "magic"},
+        {"chamfer": ""},
+        {"chamfer": "RESCUE"},
     ],
 )
 def test_search_rejects_bad_parameters(

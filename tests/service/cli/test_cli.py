@@ -49,7 +49,7 @@ def test_the_listing_says_what_each_command_says_of_itself(name: str) -> None:
 def test_mode_choices_are_shown_in_help() -> None:
     result = CliRunner().invoke(app, ["query", "--help"], terminal_width=200)
     assert result.exit_code == 0, result.output
-    for choices in ("none|ransac|hough", "descriptors|words", "l1|l2"):
+    for choices in ("none|ransac|hough", "descriptors|words", "l1|l2", "off|rescue|confirm|all"):
         assert choices in result.output
 
 
@@ -57,6 +57,22 @@ def test_a_bad_mode_is_refused_with_the_choices() -> None:
     result = CliRunner().invoke(app, ["query", "x.jpg", "--index", "i.sqlite", "--verify", "magic"])
     assert result.exit_code == 2
     assert "magic" in result.output and "ransac" in result.output
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["query", "x.jpg", "--index", "i.sqlite"],
+        ["eval", "b.json", "--workdir", "w"],
+        ["bench", "scale", "b.json", "--workdir", "w", "--report", "r.json", "--distractors", "1"],
+    ],
+)
+@pytest.mark.parametrize("value", ["magic", "", "RESCUE"])
+def test_a_bad_chamfer_mode_is_a_usage_error(command: list[str], value: str) -> None:
+    result = CliRunner().invoke(app, [*command, "--chamfer", value])
+    assert result.exit_code == 2, result.output
+    assert "--chamfer" in result.output and "rescue" in result.output
+    assert "Traceback" not in result.output and isinstance(result.exception, SystemExit)
 
 
 def test_an_unknown_command_is_refused() -> None:

@@ -352,10 +352,20 @@ def test_top_k_and_timing(index: VisualIndex, warped_query: bytes) -> None:
 def test_unreachable_min_inliers_means_no_transform(
     index: VisualIndex, warped_query: bytes
 ) -> None:
-    options = SearchOptions(verify="ransac", verification=VerificationOptions(min_inliers=10_000))
+    verification = VerificationOptions(min_inliers=10_000)
+    options = SearchOptions(verify="ransac", verification=verification, chamfer="off")
     result = index.search(warped_query, options)
     assert result.hits[0].image_id == _name(102)  # bag-of-words order still finds it
     assert all(h.query_from_db is None and h.num_inliers == 0 for h in result.hits)
+    # The edges still confirm the pose its matches suggest: a hit verified by its edges,
+    # ranked as one with `min_inliers` inliers.
+    rescued = index.search(warped_query, replace(options, chamfer="rescue"))
+    top = rescued.hits[0]
+    assert top.image_id == _name(102) and top.verified and top.verified_by == "edges"
+    assert top.score == pytest.approx(10_000 + top.bow_score)
+    assert 0 < top.num_inliers < 10_000 and top.polygon is not None
+    assert not any(h.verified for h in rescued.hits[1:])
+    assert "chamfer" in rescued.timing_ms and "chamfer" not in result.timing_ms
 
 
 def test_search_features_equals_search(index: VisualIndex, warped_query: bytes) -> None:

@@ -18,6 +18,7 @@ from viewfinder.indexer.build import BuildOptions, build_folder
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.sharded_index import ShardedIndex, ShardServing
 from viewfinder.service.search.sharded_view import ShardUnavailable
+from viewfinder.service.search.verification import VerificationOptions
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.shard_layout import init_layout
 
@@ -55,6 +56,16 @@ def test_actors_answer_as_the_shards_in_this_process(layout: Path, built_index) 
                 assert _answer(b) == _answer(a) and not b.missing_shards
         image_id = sorted(local.live_image_ids())[0]
         assert _answer(served.search_indexed(image_id)) == _answer(local.search_indexed(image_id))
+        # The actors check their candidates' edges too: every keypoint bar out of reach, the
+        # hits are verified by their edges alone, as on the shards in this process.
+        rescue = SearchOptions(verification=VerificationOptions(min_inliers=10_000))
+        a, b = (
+            local.search(queries[0].read_bytes(), rescue),
+            served.search(queries[0].read_bytes(), rescue),
+        )
+        assert _answer(b) == _answer(a) and b.hits[0].verified_by == "edges"
+        assert [h.verified_by for h in b.hits] == [h.verified_by for h in a.hits]
+        np.testing.assert_array_equal(b.hits[0].query_from_db, a.hits[0].query_from_db)
         # The actors verify their candidates: the matches come back with the verifications.
         asked = SearchOptions(return_matches=True)
         a, b = (

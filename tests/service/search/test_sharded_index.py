@@ -13,12 +13,14 @@ import pytest
 from demo_index import TEST_VOCABULARY, BuiltIndex, copy_index
 
 from viewfinder.indexer.build import BuildOptions, build_folder
+from viewfinder.service.search.edge_verification import EdgeOptions
 from viewfinder.service.search.hubness import HubnessOptions
 from viewfinder.service.search.metadata_filter import parse_filter
 from viewfinder.service.search.query import SearchOptions, SearchResult
 from viewfinder.service.search.scoring import Ranking
 from viewfinder.service.search.sharded_index import ShardedIndex
 from viewfinder.service.search.sharded_view import merge_rankings, shard_key, split_keys
+from viewfinder.service.search.verification import VerificationOptions
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.index_store import IndexStoreError
 from viewfinder.storage.shard_layout import init_layout, shard_of
@@ -137,6 +139,30 @@ def test_equal_after_adds_deletes_and_a_collection_wide_prepare(
     data = queries[0].read_bytes()
     filtered = SearchOptions(top_k=10, metadata_filter=added)
     _same(one.search(data, filtered), sharded.search(data, filtered))
+
+
+def test_edge_verification_answers_as_one_index(pair, built_index: BuiltIndex) -> None:
+    """The shards check their own candidates' edges: with every keypoint bar out of reach
+    (rescue) or every verified hit to confirm, the hits, how each is verified and their
+    poses are one index's."""
+    one, sharded = pair
+    rescue = SearchOptions(top_k=5, verification=VerificationOptions(min_inliers=10_000))
+    confirm = SearchOptions(top_k=5, chamfer="all", edges=EdgeOptions(confirm_below=10_000))
+    by_edges = 0
+    for options in (rescue, confirm, replace(rescue, expand=True)):
+        for path in sorted(built_index.collection.queries_dir.glob("*.jpg"))[:5]:
+            a, b = (
+                one.search(path.read_bytes(), options),
+                sharded.search(path.read_bytes(), options),
+            )
+            _same(a, b)
+            assert [h.verified_by for h in b.hits] == [h.verified_by for h in a.hits]
+            for x, y in zip(a.hits, b.hits, strict=True):
+                assert (x.query_from_db is None) == (y.query_from_db is None)
+                if x.query_from_db is not None:
+                    np.testing.assert_allclose(y.query_from_db, x.query_from_db, atol=1e-9)
+            by_edges += sum(h.verified_by in ("edges", "both") for h in a.hits)
+    assert by_edges >= 10
 
 
 def _same_matches(one: SearchResult, sharded: SearchResult) -> int:

@@ -1,0 +1,139 @@
+"""The chamfer stage of a query (`SearchOptions.chamfer`): which candidates the edges are
+asked about, what they answered, and how that changes which hits are verified and where
+they rank.
+
+- **rescue** (`rescue`, `all`): while fewer than `EdgeOptions.rescue_below` hits are
+  verified by keypoints, the candidates whose keypoint verification failed with at least
+  `RescueOptions.min_matches` tentative matches, and those the vote before verification
+  skipped with as many weakly consistent votes (`preverify.passes_vote`, `Query.skipped`),
+  most matches first (then in bag-of-words order), at most `rescue_candidates` of them,
+  get the poses their matches suggest tested against the edges.
+- **confirm** (`confirm`, `all`): a hit verified by fewer than `confirm_below` keypoint
+  inliers takes the edge test at its keypoint pose.
+
+The rule that ranks them (`ranked_inliers`): a hit verified by its edges alone counts as
+`min_inliers` inliers (its score is `min_inliers + bow`, below every hit with more keypoint
+inliers and above every unverified candidate); a hit that fails its confirmation counts 0
+(unverified); every other candidate keeps its keypoint inliers.
+
+The query's edges (`chamfer.query_edges`) are found once, on the first check a query
+needs, and only then.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from viewfinder.service.search.chamfer import QueryEdges, query_edges
+from viewfinder.service.search.edge_verification import ChamferMode, EdgeCheck, EdgeOptions
+from viewfinder.service.search.verification import Verification
+
+#: Where each mode acts.
+RESCUES = (ChamferMode.RESCUE, ChamferMode.ALL)
+CONFIRMS = (ChamferMode.CONFIRM, ChamferMode.ALL)
+
+
+class EdgeStage:
+    """The chamfer stage of one query in `mode` with `options`, hits verified with
+    `min_inliers`; the query's picture `grey` `(h, w) uint8` at `grey_scale` of its pixels
+    and `frame`, the part searched (query px)."""
+
+    def __init__(
+        self,
+        mode: ChamferMode,
+        options: EdgeOptions,
+        min_inliers: int,
+        grey: np.ndarray,
+        grey_scale: float,
+        frame: tuple[float, float, float, float],
+    ) -> None:
+        self.mode = mode
+        self.options = options
+        self.min_inliers = min_inliers
+        self.grey = grey
+        self.grey_scale = grey_scale
+        self.frame = frame
+        self.checks: dict[int, EdgeCheck] = {}  # by pk, every candidate checked
+        self._edges: QueryEdges | None = None
+
+    def query_edges(self) -> QueryEdges:
+        """The query's edges, found on the first call."""
+        if self._edges is None:
+            self._edges = query_edges(self.grey, self.grey_scale, self.frame, self.options.chamfer)
+        return self._edges
+
+    def to_confirm(self, pks: np.ndarray, found: Mapping[int, Verification]) -> list[int]:
+        """The candidates among `pks` (bag-of-words order) whose keypoint verification
+        needs confirming and has not been checked."""
+        if self.mode not in CONFIRMS:
+            return []
+        return [
+            pk
+            for pk in pks.tolist()
+            if pk in found
+            and pk not in self.checks
+            and self.min_inliers <= found[pk].num_inliers < self.options.confirm_below
+        ]
+
+    def to_rescue(
+        self, pks: np.ndarray, found: Mapping[int, Verification], votes: Mapping[int, int]
+    ) -> list[int]:
+        """The candidates among `pks` (bag-of-words order) to rescue (see the module
+        docstring): `found` are the keypoint verifications, `votes` the weakly consistent
+        votes of the candidates the vote skipped."""
+        if self.mode not in RESCUES:
+            return []
+        listed = pks.tolist()
+        verified = sum(
+            1 for pk in listed if pk in found and found[pk].num_inliers >= self.min_inliers
+        )
+        if verified >= self.options.rescue_below:
+            return []
+        least = self.options.rescue.min_matches
+        pool = []
+        for position, pk in enumerate(listed):
+            if pk in self.checks:
+                continue
+            if pk in found:
+                count = (
+                    int(found[pk].inliers.size) if found[pk].num_inliers < self.min_inliers else 0
+                )
+            else:
+                count = int(votes.get(pk, 0))
+            if count >= least:
+                pool.append((-count, position, pk))
+        return [pk for _, _, pk in sorted(pool)[: self.options.rescue_candidates]]
+
+    def add(self, checks: Mapping[int, EdgeCheck], asked: list[int]) -> None:
+        """Record the `checks` of the candidates `asked` (a candidate not answered, as of
+        a shard that did not, counts as not verified by its edges)."""
+        for pk in asked:
+            self.checks[pk] = checks.get(pk, EdgeCheck.none())
+
+    def verified_by(self, pk: int, found: Verification | None) -> str | None:
+        """How candidate `pk` is verified: "keypoints", "edges", "both" or None."""
+        by_keypoints = found is not None and found.num_inliers >= self.min_inliers
+        check = self.checks.get(pk)
+        if check is None:
+            return "keypoints" if by_keypoints else None
+        if by_keypoints:
+            return "both" if check.verified else None
+        return "edges" if check.verified else None
+
+    def ranked_inliers(
+        self, pks: np.ndarray, num_inliers: np.ndarray, found: Mapping[int, Verification]
+    ) -> np.ndarray:
+        """`(K,) int64`: the inliers each candidate of `pks` ranks with (module docstring),
+        from their keypoint inliers `num_inliers` `(K,)`."""
+        out = np.array(num_inliers, np.int64, copy=True)
+        for i, pk in enumerate(pks.tolist()):
+            if pk not in self.checks:
+                continue
+            how = self.verified_by(pk, found.get(pk))
+            if how is None:
+                out[i] = 0
+            elif how == "edges":
+                out[i] = self.min_inliers
+        return out
