@@ -44,8 +44,8 @@ class Hit:
     """One image of the collection that a search found, best first in its result."""
 
     image_id: str
-    # Ranking score: num_inliers + bow_score when verified (min_inliers + bow_score for a hit
-    # verified by its edges alone), else bow_score.
+    # Ranking score: num_inliers + bow_score when verified (min_inliers + its edge score for
+    # a hit verified by its edges alone), else bow_score.
     score: float
     bow_score: float  # the bag-of-words (tf-idf or Hamming embedding) similarity
     num_inliers: int  # matches consistent with `transform`; 0 when unverified

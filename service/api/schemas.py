@@ -89,8 +89,9 @@ class SearchHit(BaseModel):
 
     image_id: str
     score: float = Field(
-        description="Ranking score: inliers + bow_score when verified (`min_inliers` + "
-        "bow_score for a hit verified by its edges alone), else bow_score."
+        description="Ranking score: inliers + bow_score when verified (`min_inliers` + its "
+        "edge score, the share of its edge points on the query's edges, for a hit verified "
+        "by its edges alone), else bow_score."
     )
     bow_score: float = Field(description="Bag-of-words (tf-idf) similarity.")
     num_inliers: int = Field(description="Matches consistent with `transform`; 0 when unverified.")

@@ -323,7 +323,8 @@ def perturbations(model: EdgeModel, options: ChamferOptions = ChamferOptions()) 
 @dataclass(frozen=True)
 class EdgeVerdict:
     """The edge test of one pose: its `score`, the `baseline` mean and `spread` (standard
-    deviation) of the perturbed poses' scores, and whether it passed (`verified`)."""
+    deviation) of the perturbed poses' scores (nan when the score or the model is too
+    small for them to matter), and whether it passed (`verified`)."""
 
     score: float
     baseline: float
@@ -343,13 +344,19 @@ def edge_test(
     query): verified when the model has `min_model_points` points, `s ≥ min_score`,
     `s − m ≥ min_margin` and `s − m ≥ min_z · σ`.
 
-    The bars were set by measurement (docs/benchmarks.md): on true pairs at their true pose
-    `s` is mostly above 0.6 with `m` below 0.2; wrong pairs at the best pose their few
-    matches suggest score at most about 0.35, and within 0.15 of their own baseline."""
+    Why these bars (measured, docs/benchmarks.md): on the low-texture benchmark the poses a
+    rescue tests score 0.17–0.84 for the right drawing (38 candidates) and mostly below 0.3
+    for the 2424 wrong ones; at `s ≥ 0.4` 22 right and 7 wrong pass, at 0.45 20 and 3, and
+    the demo's `clock` scores 0.44 at its true pose. The baseline matters where the query
+    is cluttered: at `s ≥ 0.3` it takes 26 wrong passes down to 14 (margin 0.25, z 4) and
+    keeps 28 of the 29 right ones; on the demo's photos a wrong image placed where the
+    right one is scores at most 0.22, within 0.11 of its baseline. `baseline` and `spread`
+    are not measured (nan) when `s` or the model is below its bar.
+    """
     h = np.asarray(query_from_db, np.float64)
     score = edge_score(model, edges, h, options)
-    if model.size < options.min_model_points:
-        return EdgeVerdict(score, 0.0, 0.0, False)
+    if model.size < options.min_model_points or score < options.min_score:
+        return EdgeVerdict(score, float("nan"), float("nan"), False)  # no baseline needed
     scores = edge_scores(model, edges, h[None] @ perturbations(model, options), options)
     baseline, spread = float(scores.mean()), float(scores.std())
     margin = score - baseline

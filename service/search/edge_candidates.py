@@ -7,7 +7,7 @@ holds the images when the index is sharded.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
 
@@ -24,6 +24,7 @@ from viewfinder.service.search.edge_verification import (
     check_edges,
     pose_hypotheses,
 )
+from viewfinder.service.search.hough import pose_peak
 from viewfinder.service.search.query_terms import QueryTerms
 from viewfinder.service.search.verification import VerificationOptions
 from viewfinder.storage.index_store import IndexReader
@@ -38,6 +39,15 @@ class EdgePlan:
     verification: VerificationOptions
 
 
+def compact_matches(db_keypoints: np.ndarray, matches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A candidate's tentative matches `(K, 2)` rows `(query_index, db_index)` into its
+    keypoints `(M, 4)` as the matched keypoints `(K, 4)` and matches `(K, 2)` into those:
+    what an edge check needs of them, without the candidate's other keypoints."""
+    matches = np.asarray(matches).reshape(-1, 2)
+    rows = np.asarray(db_keypoints)[matches[:, 1]]
+    return rows, np.column_stack([matches[:, 0], np.arange(len(matches))])
+
+
 def thumbnail_model(jpeg: bytes, width: int, options: ChamferOptions) -> EdgeModel | None:
     """The edge model of an image of `width` px from its JPEG thumbnail, in the image's own
     pixels; None when the thumbnail cannot be decoded."""
@@ -45,6 +55,42 @@ def thumbnail_model(jpeg: bytes, width: int, options: ChamferOptions) -> EdgeMod
     if grey is None or not grey.size or width <= 0:
         return None
     return edge_model(grey, grey.shape[1] / width, options)
+
+
+def known_matches(
+    reader: IndexReader,
+    tree: VocabularyTree,
+    terms: QueryTerms,
+    pks: Sequence[int],
+    by_codes: bool,
+    plan: EdgePlan,
+    known: Mapping[int, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The tentative matches of each of `pks` with the query, by pk: those of `known`
+    (`compact_matches`), the others read as verification reads them (`by_codes`)."""
+    known = known or {}
+    out = {pk: known[pk] for pk in pks if pk in known}
+    unknown = [pk for pk in pks if pk not in known]
+    if unknown:
+        out.update(candidate_matches(reader, tree, terms, unknown, by_codes, plan.verification))
+    return out
+
+
+def pose_peaks(
+    terms: QueryTerms,
+    matches: Mapping[int, tuple[np.ndarray, np.ndarray]],
+    sizes: Mapping[int, tuple[int, int]],
+    plan: EdgePlan,
+) -> dict[int, int]:
+    """The matches in the fullest bin of each candidate's pose histogram (`hough.pose_peak`,
+    with the verification's bins), by pk: its `matches` (keypoints and matches) with the
+    query, its `(width, height)` in `sizes`."""
+    hough = plan.verification.hough
+    return {
+        pk: int(pose_peak(terms.keypoints, *matches[pk], sizes[pk], hough).size)
+        for pk in sizes
+        if pk in matches
+    }
 
 
 def edge_checks(
@@ -56,22 +102,20 @@ def edge_checks(
     by_codes: bool,
     plan: EdgePlan,
     executor: Executor | None = None,
+    known: Mapping[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> dict[int, EdgeCheck]:
     """The edge check of each request, by pk (`EdgeCheck.none()` for an image without a
     thumbnail or, in a rescue, without hypotheses). A request with a pose is tested at that
     pose; one without is given the hypotheses of its tentative matches with the query
-    (`pose_hypotheses`), read as keypoint verification reads them (`by_codes`).
+    (`pose_hypotheses`): those verification formed, when `known` has them by pk (keypoints
+    and matches, `compact_matches`), else read as verification reads them (`by_codes`).
     `executor`, when given, checks the candidates in parallel."""
     if not requests:
         return {}
     options = plan.edges
     thumbnails = reader.thumbnails([r.pk for r in requests])
     rescued = [r.pk for r in requests if r.query_from_db is None and r.pk in thumbnails]
-    matches = (
-        candidate_matches(reader, tree, terms, rescued, by_codes, plan.verification)
-        if rescued
-        else {}
-    )
+    matches = known_matches(reader, tree, terms, rescued, by_codes, plan, known)
 
     def one(request: EdgeRequest) -> tuple[int, EdgeCheck]:
         jpeg = thumbnails.get(request.pk)

@@ -5,16 +5,21 @@ they rank.
 - **rescue** (`rescue`, `all`): while fewer than `EdgeOptions.rescue_below` hits are
   verified by keypoints, the candidates whose keypoint verification failed with at least
   `RescueOptions.min_matches` tentative matches, and those the vote before verification
-  skipped with as many weakly consistent votes (`preverify.passes_vote`, `Query.skipped`),
-  most matches first (then in bag-of-words order), at most `rescue_candidates` of them,
-  get the poses their matches suggest tested against the edges.
+  skipped with as many weakly consistent votes (`preverify.passes_vote`, `Query.skipped`):
+  the `rescue_pool` with most matches (then in bag-of-words order) have the fullest bin of
+  their pose histogram measured (`hough.pose_peak`), and the `rescue_candidates` with the
+  fullest bins (ties as in the pool) get the poses their matches suggest tested against
+  the edges.
+  A rescued candidate whose best pose passes `chamfer.edge_test` is verified by its edges
+  when its edge score is also within `rival_margin` of the best rescued score of the query.
 - **confirm** (`confirm`, `all`): a hit verified by fewer than `confirm_below` keypoint
   inliers takes the edge test at its keypoint pose.
 
-The rule that ranks them (`ranked_inliers`): a hit verified by its edges alone counts as
-`min_inliers` inliers (its score is `min_inliers + bow`, below every hit with more keypoint
-inliers and above every unverified candidate); a hit that fails its confirmation counts 0
-(unverified); every other candidate keeps its keypoint inliers.
+The rule that ranks them (`ranked_inliers`, `tiebreaks`): a hit verified by its edges alone
+counts as `min_inliers` inliers and, among its equals, by its edge score instead of its
+bag-of-words score (its score is `min_inliers + edge score`: below every hit with more
+keypoint inliers, above every unverified candidate); a hit that fails its confirmation
+counts 0 (unverified); every other candidate keeps its keypoint inliers.
 
 The query's edges (`chamfer.query_edges`) are found once, on the first check a query
 needs, and only then.
@@ -56,6 +61,7 @@ class EdgeStage:
         self.grey_scale = grey_scale
         self.frame = frame
         self.checks: dict[int, EdgeCheck] = {}  # by pk, every candidate checked
+        self.rescued: set[int] = set()  # the candidates checked for a rescue
         self._edges: QueryEdges | None = None
 
     def query_edges(self) -> QueryEdges:
@@ -104,13 +110,37 @@ class EdgeStage:
                 count = int(votes.get(pk, 0))
             if count >= least:
                 pool.append((-count, position, pk))
-        return [pk for _, _, pk in sorted(pool)[: self.options.rescue_candidates]]
+        return [pk for _, _, pk in sorted(pool)[: self.options.rescue_pool]]
 
-    def add(self, checks: Mapping[int, EdgeCheck], asked: list[int]) -> None:
-        """Record the `checks` of the candidates `asked` (a candidate not answered, as of
-        a shard that did not, counts as not verified by its edges)."""
-        for pk in asked:
+    def fullest(self, pool: list[int], peaks: Mapping[int, int]) -> list[int]:
+        """Of the rescue `pool` (`to_rescue`'s order), the `rescue_candidates` whose fullest
+        pose bins `peaks` (by pk; 0 when absent) hold most matches, at least `min_matches`."""
+        least = self.options.rescue.min_matches
+        ranked = sorted(
+            (-peaks.get(pk, 0), position, pk)
+            for position, pk in enumerate(pool)
+            if peaks.get(pk, 0) >= least
+        )
+        return [pk for _, _, pk in ranked[: self.options.rescue_candidates]]
+
+    def add(
+        self, checks: Mapping[int, EdgeCheck], confirmed: list[int], rescued: list[int]
+    ) -> None:
+        """Record the `checks` of the candidates asked to be `confirmed` and `rescued` (a
+        candidate not answered, as of a shard that did not, counts as not verified by its
+        edges)."""
+        for pk in [*confirmed, *rescued]:
             self.checks[pk] = checks.get(pk, EdgeCheck.none())
+        self.rescued.update(rescued)
+
+    def _best_rescue(self) -> float:
+        """The best edge score of the rescued candidates that passed the edge test."""
+        scores = [
+            self.checks[pk].verdict.score  # type: ignore[union-attr]
+            for pk in self.rescued
+            if self.checks[pk].verified
+        ]
+        return max(scores, default=0.0)
 
     def verified_by(self, pk: int, found: Verification | None) -> str | None:
         """How candidate `pk` is verified: "keypoints", "edges", "both" or None."""
@@ -120,7 +150,10 @@ class EdgeStage:
             return "keypoints" if by_keypoints else None
         if by_keypoints:
             return "both" if check.verified else None
-        return "edges" if check.verified else None
+        if not check.verified or check.verdict is None:
+            return None
+        rivals = self._best_rescue() - self.options.rival_margin
+        return "edges" if check.verdict.score >= rivals else None
 
     def ranked_inliers(
         self, pks: np.ndarray, num_inliers: np.ndarray, found: Mapping[int, Verification]
@@ -136,4 +169,16 @@ class EdgeStage:
                 out[i] = 0
             elif how == "edges":
                 out[i] = self.min_inliers
+        return out
+
+    def tiebreaks(
+        self, pks: np.ndarray, bow: np.ndarray, found: Mapping[int, Verification]
+    ) -> np.ndarray:
+        """`(K,) float64`: what orders the candidates of `pks` of equal ranked inliers (and
+        is added to them in their score): the bag-of-words scores `bow` `(K,)`, the edge
+        score for a hit verified by its edges alone."""
+        out = np.array(bow, np.float64, copy=True)
+        for i, pk in enumerate(pks.tolist()):
+            if pk in self.rescued and self.verified_by(pk, found.get(pk)) == "edges":
+                out[i] = self.checks[pk].verdict.score  # type: ignore[union-attr]
         return out

@@ -93,15 +93,24 @@ class EdgeOptions:
     # none is, where the query is a low-texture object, for whatever else could rank
     # among the keypoint-verified hits costs a check); hits.
     rescue_below: int = 1
-    # Candidates a rescue examines at most, most tentative matches first; candidates.
+    # Candidates whose fullest pose bin (`hough.pose_peak`) a rescue measures, most
+    # tentative matches first; candidates.
+    rescue_pool: int = 100
+    # Of those, the candidates with the fullest bins a rescue checks; candidates.
     rescue_candidates: int = 10
+    # A rescued hit's edge score must be within this of the best rescued hit's of the same
+    # query (a ratio test between drawings: one that explains the view in part scores below
+    # the one that explains all of it); share of model points.
+    rival_margin: float = 0.15
     # With `confirm`, keypoint-verified hits with fewer inliers than this take the edge
     # test too; inliers.
     confirm_below: int = 20
 
     def __post_init__(self) -> None:
-        if min(self.rescue_below, self.rescue_candidates, self.confirm_below) < 0:
-            raise ValueError("rescue_below, rescue_candidates and confirm_below must be ≥ 0")
+        if min(self.rescue_below, self.rescue_pool, self.rescue_candidates, self.confirm_below) < 0:
+            raise ValueError(
+                "rescue_below, rescue_pool, rescue_candidates and confirm_below must be ≥ 0"
+            )
 
 
 @dataclass(frozen=True)
@@ -122,31 +131,44 @@ def similarity_from_match(query_kp: np.ndarray, db_kp: np.ndarray) -> np.ndarray
     scale = float(query_kp[2]) / max(float(db_kp[2]), 1e-9)
     theta = np.radians(float(query_kp[3]) - float(db_kp[3]))
     linear = scale * np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-    pose = np.eye(3)
-    pose[:2, :2] = linear
-    pose[:2, 2] = np.asarray(query_kp[:2], np.float64) - linear @ np.asarray(db_kp[:2], np.float64)
-    return pose
+    origin = np.asarray(query_kp[:2], np.float64) - linear @ np.asarray(db_kp[:2], np.float64)
+    return _pose(linear, origin)
 
 
 def _fitted(db_xy: np.ndarray, query_xy: np.ndarray) -> list[np.ndarray]:
-    """Least-squares poses of a consistent group: similarity (≥ 2), affine (≥ 3) and
-    homography (≥ 4 points)."""
-    out = []
+    """Least-squares poses `(3, 3)` of a consistent group of `(n, 2)` point pairs: the
+    similarity (n ≥ 2, in closed form: complex least squares on centred points), the affine
+    map (n ≥ 3) and the homography (n ≥ 4, `cv2.findHomography`'s DLT); the degenerate
+    ones left out."""
     n = len(db_xy)
-    src, dst = db_xy.astype(np.float32), query_xy.astype(np.float32)
-    fits = []
-    if n >= 2:
-        fits.append(cv2.estimateAffinePartial2D(src, dst, method=cv2.LMEDS)[0])
+    out = []
+    if n < 2:
+        return out
+    src_mean, dst_mean = db_xy.mean(axis=0), query_xy.mean(axis=0)
+    src = (db_xy - src_mean) @ np.array([1.0, 1j])
+    dst = (query_xy - dst_mean) @ np.array([1.0, 1j])
+    norm = float(np.sum(np.abs(src) ** 2))
+    if norm > 1e-9:
+        a = complex(np.sum(np.conj(src) * dst) / norm)
+        linear = np.array([[a.real, -a.imag], [a.imag, a.real]])
+        out.append(_pose(linear, dst_mean - linear @ src_mean))
     if n >= 3:
-        fits.append(cv2.estimateAffine2D(src, dst, method=cv2.LMEDS)[0])
-    for fit in fits:
-        if fit is not None:
-            out.append(np.vstack([fit, [0.0, 0.0, 1.0]]))
+        design = np.column_stack([db_xy, np.ones(n)])
+        solution, _, rank, _ = np.linalg.lstsq(design, query_xy, rcond=None)
+        if rank == 3:
+            out.append(_pose(solution[:2].T, solution[2]))
     if n >= 4:
-        found, _ = cv2.findHomography(src, dst, 0)
+        found, _ = cv2.findHomography(db_xy.astype(np.float32), query_xy.astype(np.float32), 0)
         if found is not None and abs(found[2, 2]) > 1e-12:
             out.append(found / found[2, 2])
     return out
+
+
+def _pose(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    pose = np.eye(3)
+    pose[:2, :2] = linear
+    pose[:2, 2] = translation
+    return pose
 
 
 def pose_hypotheses(

@@ -23,8 +23,9 @@ class Hit:
     (`viewfinder.service.search.chamfer`: a pose from a few matches that the database
     image's edges confirm), or by both: `verified_by` says which ("keypoints", "edges",
     "both"; None when unverified). A hit verified by its edges alone ranks as one with
-    `min_inliers` inliers (`score = min_inliers + bow_score`); its `num_inliers` are the
-    tentative matches its pose explains, fewer than `min_inliers`.
+    `min_inliers` inliers and, among its equals, by its edge score (`score = min_inliers +
+    edge score`, the share of its edge points on the query's edges); its `num_inliers` are
+    the tentative matches its pose explains, fewer than `min_inliers`.
 
     `matches`, with `SearchOptions.return_matches` and for a hit verified by its keypoints
     (None otherwise, and for one verified by its edges alone), are its inliers: `(M, 4)
@@ -36,7 +37,7 @@ class Hit:
     (`verification.inlier_pairs`)."""
 
     image_id: str
-    score: float  # ranking score: inliers (or their equivalent) + bow_score when verified
+    score: float  # ranking score: inliers + bow_score (or edge score) when verified
     bow_score: float
     num_inliers: int
     query_from_db: np.ndarray | None

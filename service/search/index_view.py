@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from concurrent.futures import Executor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -25,7 +25,13 @@ from viewfinder.service.search.candidates import (
     verify_candidates,
 )
 from viewfinder.service.search.chamfer import QueryEdges
-from viewfinder.service.search.edge_candidates import EdgePlan, edge_checks
+from viewfinder.service.search.edge_candidates import (
+    EdgePlan,
+    compact_matches,
+    edge_checks,
+    known_matches,
+    pose_peaks,
+)
 from viewfinder.service.search.edge_verification import EdgeCheck, EdgeRequest
 from viewfinder.service.search.query_terms import IndexedFeatures, QueryTerms, indexed_image_terms
 from viewfinder.service.search.ranking import (
@@ -93,6 +99,16 @@ class SearchView(Protocol):
     ) -> dict[int, EdgeCheck]:
         """The edge check of each request, by key (`edge_candidates.edge_checks`)."""
 
+    def pose_peaks(
+        self,
+        terms: QueryTerms,
+        candidates: Sequence[SizedCandidate],
+        by_codes: bool,
+        plan: EdgePlan,
+    ) -> dict[int, int]:
+        """The matches in the fullest pose bin of each candidate, by key
+        (`edge_candidates.pose_peaks`)."""
+
 
 class PostingSource(Protocol):
     """Where a ranking reads postings: the index's own reader (SQL), or the inverted file
@@ -114,6 +130,10 @@ class IndexView:
     tree: VocabularyTree
     weighting: WeightingOptions
     postings: PostingSource | None = None
+    # The tentative matches verification formed, by pk, for an edge check to reuse: the
+    # matched keypoints of each candidate `(K, 4)` and its matches `(K, 2)` into them (the
+    # view lives for one query, so these are that query's).
+    matched: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     @property
     def source(self) -> PostingSource:
@@ -157,6 +177,7 @@ class IndexView:
         matches = candidate_matches(
             self.reader, self.tree, terms, list(sizes), by_codes, plan.options
         )
+        self.matched.update({pk: compact_matches(*found) for pk, found in matches.items()})
         to_verify = [Candidate(pk, *matches[pk], sizes[pk]) for pk in sizes if pk in matches]
         return verify_candidates(to_verify, plan, terms, executor)
 
@@ -169,4 +190,22 @@ class IndexView:
         plan: EdgePlan,
         executor: Executor | None,
     ) -> dict[int, EdgeCheck]:
-        return edge_checks(self.reader, self.tree, terms, edges, requests, by_codes, plan, executor)
+        return edge_checks(
+            self.reader, self.tree, terms, edges, requests, by_codes, plan, executor, self.matched
+        )
+
+    def pose_peaks(
+        self,
+        terms: QueryTerms,
+        candidates: Sequence[SizedCandidate],
+        by_codes: bool,
+        plan: EdgePlan,
+    ) -> dict[int, int]:
+        sizes = dict(candidates)
+        matches = known_matches(
+            self.reader, self.tree, terms, list(sizes), by_codes, plan, self.matched
+        )
+        self.matched.update(
+            {pk: compact_matches(*m) for pk, m in matches.items() if pk not in self.matched}
+        )
+        return pose_peaks(terms, matches, sizes, plan)

@@ -284,20 +284,26 @@ class Query:
             return
         confirm = stage.to_confirm(candidates.pks, self.found)
         votes = {pk: n for pk, n in self.votes.items() if pk in self.skipped}
-        rescue = stage.to_rescue(candidates.pks, self.found, votes)
-        if not confirm and not rescue:
-            return
-        self.read_records([*confirm, *rescue])
-        requests = [
-            EdgeRequest(pk, self._size(pk), self.found[pk].query_from_db) for pk in confirm
-        ] + [EdgeRequest(pk, self._size(pk)) for pk in rescue if pk in self.records]
+        pool = stage.to_rescue(candidates.pks, self.found, votes)
         options = self.options
         by_codes = options.matching is MatchingMode.DESCRIPTORS
         plan = EdgePlan(options.edges, options.verification)
+        rescue: list[int] = []
+        if pool:
+            self.read_records(pool)
+            sized = [(pk, self._size(pk)) for pk in pool if pk in self.records]
+            peaks = self.view.pose_peaks(self.terms, sized, by_codes, plan)
+            rescue = stage.fullest([pk for pk, _ in sized], peaks)
+        if not confirm and not rescue:
+            return
+        self.read_records(confirm)
+        requests = [
+            EdgeRequest(pk, self._size(pk), self.found[pk].query_from_db) for pk in confirm
+        ] + [EdgeRequest(pk, self._size(pk)) for pk in rescue]
         found = self.view.check_edges(
             self.terms, stage.query_edges(), requests, by_codes, plan, self.executor
         )
-        stage.add(found, [r.pk for r in requests])
+        stage.add(found, confirm, rescue)
 
     def _size(self, pk: int) -> tuple[int, int]:
         record = self.records[pk]
@@ -376,10 +382,13 @@ class Query:
         `options.top_k` (verified ones only with `options.verified_only`)."""
         options = self.options
         ranked = self.ranked_inliers(candidates)
-        order, score = order_candidates(candidates.bow, ranked, options.min_inliers)
+        stage = self.edge_stage
+        tiebreaks = candidates.bow
+        if stage is not None:
+            tiebreaks = stage.tiebreaks(candidates.pks, candidates.bow, self.found)
+        order, score = order_candidates(tiebreaks, ranked, options.min_inliers)
         if not options.verified_only:  # the verified ones' records are read already
             self.read_records(candidates.pks[order[: options.top_k]])
-        stage = self.edge_stage
         hits = []
         for i in order if options.verified_only else order[: options.top_k]:
             pk = int(candidates.pks[i])

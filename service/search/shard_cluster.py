@@ -263,6 +263,15 @@ class RemoteShardView:
     ) -> dict[int, EdgeCheck]:
         return self._call("check_edges", terms, edges, list(requests), by_codes, plan, None)
 
+    def pose_peaks(
+        self,
+        terms: QueryTerms,
+        candidates: Sequence[SizedCandidate],
+        by_codes: bool,
+        plan: EdgePlan,
+    ) -> dict[int, int]:
+        return self._call("pose_peaks", terms, list(candidates), by_codes, plan)
+
 
 class ShardCluster:
     """A Dask client for a sharded index's actors: `spec` is `local:N` (a `LocalCluster` of

@@ -72,7 +72,16 @@ STORE_CALLS = frozenset(
 )
 #: `IndexView` methods a query's stages call on a shard.
 VIEW_CALLS = frozenset(
-    {"records", "image", "image_terms", "keypoints", "explicit", "verify", "check_edges"}
+    {
+        "records",
+        "image",
+        "image_terms",
+        "keypoints",
+        "explicit",
+        "verify",
+        "check_edges",
+        "pose_peaks",
+    }
 )
 
 

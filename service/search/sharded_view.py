@@ -276,3 +276,19 @@ class ShardedView:
             return self.views[shard].check_edges(terms, edges, mine, by_codes, plan, executor)
 
         return self._on_keys(list(by_key), run)
+
+    def pose_peaks(
+        self,
+        terms: QueryTerms,
+        candidates: Sequence[SizedCandidate],
+        by_codes: bool,
+        plan: EdgePlan,
+    ) -> dict[int, int]:
+        num_shards = len(self.views)
+        sizes = dict(candidates)
+
+        def run(shard: int, pks: list[int]) -> dict[int, int]:
+            sized = [(pk, sizes[int(shard_key(pk, shard, num_shards))]) for pk in pks]
+            return self.views[shard].pose_peaks(terms, sized, by_codes, plan)
+
+        return self._on_keys(list(sizes), run)

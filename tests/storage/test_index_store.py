@@ -77,6 +77,19 @@ def test_add_images_records_the_catalogue(store):
     )
 
 
+def test_thumbnails_are_read_by_pk_in_one_call(store):
+    entries = [
+        make_entry("with", [1], thumbnail_jpeg=b"\xff\xd8one"),
+        make_entry("without", [2]),
+        make_entry("other", [3], thumbnail_jpeg=b"\xff\xd8two"),
+    ]
+    pks = _add(store, entries)
+    found = store.thumbnails([*pks, 10_000])
+    assert found == {pks[0]: b"\xff\xd8one", pks[2]: b"\xff\xd8two"}
+    assert all(isinstance(jpeg, bytes) for jpeg in found.values())
+    assert store.thumbnails([]) == {}
+
+
 def test_empty_batch_writes_nothing(store):
     generation = store.generation()
     assert store.add_images([], []) == []

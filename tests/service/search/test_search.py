@@ -358,11 +358,11 @@ def test_unreachable_min_inliers_means_no_transform(
     assert result.hits[0].image_id == _name(102)  # bag-of-words order still finds it
     assert all(h.query_from_db is None and h.num_inliers == 0 for h in result.hits)
     # The edges still confirm the pose its matches suggest: a hit verified by its edges,
-    # ranked as one with `min_inliers` inliers.
+    # ranked as one with `min_inliers` inliers, by its edge score.
     rescued = index.search(warped_query, replace(options, chamfer="rescue"))
     top = rescued.hits[0]
     assert top.image_id == _name(102) and top.verified and top.verified_by == "edges"
-    assert top.score == pytest.approx(10_000 + top.bow_score)
+    assert 10_000.4 <= top.score <= 10_001  # min_inliers + an edge score of at least 0.4
     assert 0 < top.num_inliers < 10_000 and top.polygon is not None
     assert not any(h.verified for h in rescued.hits[1:])
     assert "chamfer" in rescued.timing_ms and "chamfer" not in result.timing_ms
