@@ -9,9 +9,11 @@ they rank.
   the `rescue_pool` with most matches (then in bag-of-words order) have the fullest bin of
   their pose histogram measured (`hough.pose_peak`), and the `rescue_candidates` with the
   fullest bins (ties as in the pool) get the poses their matches suggest tested against
-  the edges.
-  A rescued candidate whose best pose passes `chamfer.edge_test` is verified by its edges
+  the edges. A query chooses its pool once, after verification and the fallback. A
+  rescued candidate whose best pose passes `chamfer.edge_test` is verified by its edges
   when its edge score is also within `rival_margin` of the best rescued score of the query.
+  Hits verified by their edges alone are no sources of query expansion (their features
+  are too few to matter, and their pose is not a keypoint model).
 - **confirm** (`confirm`, `all`): a hit verified by fewer than `confirm_below` keypoint
   inliers takes the edge test at its keypoint pose.
 
@@ -62,6 +64,7 @@ class EdgeStage:
         self.frame = frame
         self.checks: dict[int, EdgeCheck] = {}  # by pk, every candidate checked
         self.rescued: set[int] = set()  # the candidates checked for a rescue
+        self.pooled = False  # a rescue pool was chosen (once per query: `to_rescue`)
         self._edges: QueryEdges | None = None
 
     def query_edges(self) -> QueryEdges:
@@ -88,8 +91,9 @@ class EdgeStage:
     ) -> list[int]:
         """The candidates among `pks` (bag-of-words order) to rescue (see the module
         docstring): `found` are the keypoint verifications, `votes` the weakly consistent
-        votes of the candidates the vote skipped."""
-        if self.mode not in RESCUES:
+        votes of the candidates the vote skipped. A query chooses its pool once: a later
+        call (after query expansion) gives none."""
+        if self.mode not in RESCUES or self.pooled:
             return []
         listed = pks.tolist()
         verified = sum(
@@ -110,6 +114,7 @@ class EdgeStage:
                 count = int(votes.get(pk, 0))
             if count >= least:
                 pool.append((-count, position, pk))
+        self.pooled = bool(pool)
         return [pk for _, _, pk in sorted(pool)[: self.options.rescue_pool]]
 
     def fullest(self, pool: list[int], peaks: Mapping[int, int]) -> list[int]:

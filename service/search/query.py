@@ -335,13 +335,14 @@ class Query:
 
     def expand(self, first: Shortlist) -> Shortlist:
         """Average query expansion (`viewfinder.service.search.expansion`): rank again with
-        the features of the best verified hits of `first` added, verify the new shortlist's
-        unverified candidates; verified hits of `first` that the new ranking left out stay
-        candidates. `first` itself when no hit is verified."""
+        the features of the best hits of `first` verified by keypoints added, verify the new
+        shortlist's unverified candidates; verified hits of `first` that the new ranking left
+        out stay candidates. `first` itself when no hit is verified by keypoints."""
         options = self.options
-        sources = expansion_hits(
-            self.ranked_inliers(first), options.min_inliers, options.expansion.hits
-        )
+        by_keypoints = first.inliers(self.found)
+        if self.edge_stage is not None:  # a hit that failed its confirmation is no source
+            by_keypoints = np.minimum(by_keypoints, self.ranked_inliers(first))
+        sources = expansion_hits(by_keypoints, options.min_inliers, options.expansion.hits)
         if not sources.size:
             return first
         extra = self._expansion_features([int(first.pks[i]) for i in sources])

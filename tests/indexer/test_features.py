@@ -211,3 +211,22 @@ def test_jpeg_with_exif_rotation_reports_viewer_coordinates():
     found = extract_features(out.getvalue(), FeatureOptions(decode=DecodeOptions(max_side=0)))
     assert (found.width, found.height) == (240, 400)
     assert np.hypot(found.keypoints[:, 0] - 100, found.keypoints[:, 1] - 300).min() < 1.5
+
+
+def test_the_grey_image_is_kept_when_asked_and_cached_without_loss(scene, features, tmp_path):
+    from viewfinder.indexer.image_files import load_features, save_features
+
+    assert features.grey is None and features.grey_scale == 1.0
+    kept = extract_features(encode_png(scene), FULL, grey_side=160)
+    assert max(kept.grey.shape) == 160 and kept.grey.dtype == np.uint8
+    assert kept.grey_scale == pytest.approx(160 / scene.shape[1])
+    np.testing.assert_array_equal(kept.keypoints, features.keypoints)  # the features alike
+    whole = extract_features(encode_png(scene), FULL, grey_side=10_000)  # never enlarged
+    np.testing.assert_array_equal(whole.grey, scene)
+    assert kept.within((0, 0, 100, 100)).grey is kept.grey  # a region keeps the picture
+    save_features(tmp_path / "f.npz", kept, seconds=0.5, grey_side=160)
+    again, extra = load_features(tmp_path / "f.npz")
+    np.testing.assert_array_equal(again.grey, kept.grey)
+    assert extra == {"seconds": 0.5, "grey_side": 160.0}
+    save_features(tmp_path / "g.npz", features, seconds=0.5)
+    assert load_features(tmp_path / "g.npz")[0].grey is None
