@@ -17,11 +17,16 @@ they rank.
 - **confirm** (`confirm`, `all`): a hit verified by fewer than `confirm_below` keypoint
   inliers takes the edge test at its keypoint pose.
 
-The rule that ranks them (`ranked_inliers`, `tiebreaks`): a hit verified by its edges alone
-counts as `min_inliers` inliers and, among its equals, by its edge score instead of its
-bag-of-words score (its score is `min_inliers + edge score`: below every hit with more
-keypoint inliers, above every unverified candidate); a hit that fails its confirmation
-counts 0 (unverified); every other candidate keeps its keypoint inliers.
+The rule that ranks them (`ranked_inliers`, `tiebreaks`, then `hits.order_candidates`): a
+hit verified by its edges alone counts as `min_inliers` inliers and, among its equals, by
+its edge score instead of its bag-of-words score (its score is `min_inliers + edge score`:
+below every hit with more keypoint inliers, above every unverified candidate, those whose
+model was too weak to verify included); a hit that fails its confirmation counts 0
+(unverified, and with no weak inliers, since its keypoint model was accepted: it ranks
+among the candidates with no model, by its bag-of-words score); every other candidate
+keeps its keypoint inliers, and an unverified one its weak inliers
+(`Verification.weak_inliers`), which order the unverified before their bag-of-words score
+whether or not a rescue checked them.
 
 The query's edges (`chamfer.query_edges`) are found once, on the first check a query
 needs, and only then.

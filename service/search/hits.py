@@ -1,5 +1,6 @@
 """What a query answers: its hits (`Hit`), the result (`SearchResult`), and the re-ranking
-that orders verified candidates before the others (`order_candidates`).
+that orders verified candidates before the others, and those with a model too weak to
+verify before the rest (`order_candidates`).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ class Hit:
     image's edges confirm), or by both: `verified_by` says which ("keypoints", "edges",
     "both"; None when unverified). A hit verified by its edges alone ranks as one with
     `min_inliers` inliers and, among its equals, by its edge score (`score = min_inliers +
-    edge score`, the share of its edge points on the query's edges); its `num_inliers` are
+    edge score`, the share of its edge points on the query's edges: before every unverified
+    candidate, those with weak inliers included, `order_candidates`); its `num_inliers` are
     the tentative matches its pose explains, fewer than `min_inliers`.
 
     `matches`, with `SearchOptions.return_matches` and for a hit verified by its keypoints
@@ -62,17 +64,29 @@ class SearchResult:
 
 
 def order_candidates(
-    bow_scores: np.ndarray, num_inliers: np.ndarray, min_inliers: int
+    bow_scores: np.ndarray,
+    num_inliers: np.ndarray,
+    min_inliers: int,
+    weak_inliers: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Re-rank by inliers (Philbin et al., CVPR 2007, §5): images with at least
-    `min_inliers` come first by inlier count, the rest keep their bag-of-words order.
+    `min_inliers` come first by inlier count, then the others by the inliers of a model too
+    weak to verify (`weak_inliers`, `Verification.weak_inliers`: a few matches that agree
+    on one pose are more evidence than none), then in bag-of-words order.
 
     `(K,)` arrays in bag-of-words order → `(order (K,) int64, score (K,) float64)` where
     `score = inliers + bow` for verified images and `bow` (≤ 1) otherwise.
+
+    A query with edge verification passes the inliers and tiebreaks of `edge_stage`
+    (`EdgeStage.ranked_inliers`, `EdgeStage.tiebreaks`): a hit verified by its edges alone
+    comes as `min_inliers` inliers with its edge score for `bow`, so it ranks after every
+    hit with more keypoint inliers and before every unverified candidate, those with weak
+    inliers included (a verified image's weak inliers are not counted).
     """
     verified = num_inliers >= min_inliers
     score = np.where(verified, num_inliers + bow_scores, bow_scores)
-    order = np.lexsort((np.arange(score.size), -score))
+    weak = np.zeros(score.size) if weak_inliers is None else np.where(verified, 0, weak_inliers)
+    order = np.lexsort((np.arange(score.size), -score, -weak, ~verified))
     return order, score
 
 

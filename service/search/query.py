@@ -90,10 +90,15 @@ class Shortlist:
     pks: np.ndarray
     bow: np.ndarray
 
-    def inliers(self, found: dict[int, Verification]) -> np.ndarray:
-        """`(K,) int64`: each candidate's inliers in `found`, 0 when it was not verified."""
+    def inliers(self, found: dict[int, Verification], weak: bool = False) -> np.ndarray:
+        """`(K,) int64`: each candidate's inliers in `found` (its `weak_inliers` when
+        `weak`), 0 when it was not verified."""
+
+        def count(result: Verification) -> int:
+            return result.weak_inliers if weak else result.num_inliers
+
         return np.array(
-            [found[pk].num_inliers if pk in found else 0 for pk in self.pks.tolist()], np.int64
+            [count(found[pk]) if pk in found else 0 for pk in self.pks.tolist()], np.int64
         )
 
 
@@ -383,11 +388,12 @@ class Query:
         `options.top_k` (verified ones only with `options.verified_only`)."""
         options = self.options
         ranked = self.ranked_inliers(candidates)
+        weak = candidates.inliers(self.found, weak=True)
         stage = self.edge_stage
         tiebreaks = candidates.bow
         if stage is not None:
             tiebreaks = stage.tiebreaks(candidates.pks, candidates.bow, self.found)
-        order, score = order_candidates(tiebreaks, ranked, options.min_inliers)
+        order, score = order_candidates(tiebreaks, ranked, options.min_inliers, weak)
         if not options.verified_only:  # the verified ones' records are read already
             self.read_records(candidates.pks[order[: options.top_k]])
         hits = []
