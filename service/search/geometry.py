@@ -47,7 +47,7 @@ class Verification:
     inlier_pairs: np.ndarray | None = None
     # With no acceptable model: the inliers of the best model found all the same, too few
     # to verify (`VerificationOptions.min_weak_inliers`), 0 when there is none; they order
-    # the unverified candidates (`query.order_candidates`).
+    # the unverified candidates (`hits.order_candidates`).
     weak_inliers: int = 0
 
     @classmethod
