@@ -6,16 +6,22 @@ alternating order), so that a busy machine slows both alike.
 Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
-        [--against earlier|chamfer-off]
+        [--against earlier|chamfer-off|votes-before|first-stage-before] [--extract]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
 (and the index, unless `--index`); features cached without their grey image are extracted
 again, with it. "earlier" is the search before inter-image burstiness, the posting cap and
 the affine fallback of `ransac` (`EARLIER`), or with `--against chamfer-off` the default
 search without edge verification; "default" is `SearchOptions()` (with query expansion,
-`--expand`). Prints one JSON line: p50 and p95 (ms) of the stages after extraction
-(`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per setting,
-their ratio, the p50 of each stage, and the peak RSS.
+`--expand`). `--against votes-before` times it against the vote verifying every candidate
+of the first 100 and those past them with 6 votes (`VOTES_BEFORE`), `first-stage-before`
+against the ranking before weak geometric consistency, database-side burstiness and
+hubness, verifying the first 100 (`FIRST_STAGE_BEFORE`). Prints one JSON line: p50 and
+p95 (ms) of the stages after extraction (`AFTER_EXTRACTION`: quantise + rank + preverify +
+verify + chamfer + expand) per setting, their ratio, the p50 of each stage, and the peak
+RSS. With `--extract`, each query's image is also decoded and its features extracted
+again, timed, and each setting's sum of stage p50s after extraction (`expand` aside) is
+given over the extraction p50 (`over_extraction`).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import json
 import random
 import resource
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -32,6 +39,7 @@ import numpy as np
 
 from viewfinder.service.evaluation.benchmark import load_benchmark
 from viewfinder.service.evaluation.evaluate import query_features
+from viewfinder.service.search.preverify import PreverifyOptions
 from viewfinder.service.search.query import AFTER_EXTRACTION, SearchOptions
 from viewfinder.service.search.verification import VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
@@ -45,6 +53,23 @@ EARLIER = replace(
         _S.verification, ransac=replace(_S.verification.ransac, affine_fallback=False)
     ),
 )
+
+#: The vote verifying every candidate of the first 100, and those past them with 6 votes.
+VOTES_BEFORE = replace(_S, preverify=replace(_S.preverify, head_votes=0, min_votes=6))
+#: The ranking before weak geometric consistency, database-side burstiness and hubness,
+#: and no vote: the first 100 verified.
+FIRST_STAGE_BEFORE = replace(
+    _S,
+    scoring=replace(
+        _S.scoring,
+        weak_geometry=False,
+        database_burstiness="none",
+        tfidf_weight=0.1,
+        hubness=False,
+    ),
+    preverify=PreverifyOptions(candidates=0, fallback=0),
+)
+AGAINST = {"votes-before": VOTES_BEFORE, "first-stage-before": FIRST_STAGE_BEFORE}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,14 +88,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--against",
-        choices=("earlier", "chamfer-off"),
+        choices=("earlier", "chamfer-off", *AGAINST),
         default="earlier",
         help="what the default is timed against (see the module docstring)",
+    )
+    parser.add_argument(
+        "--extract", action="store_true", help="time each query's decoding and extraction too"
     )
     args = parser.parse_args(argv)
     benchmarks = [load_benchmark(p) for p in args.benchmarks]
     default = replace(_S, expand=args.expand)
-    earlier = EARLIER if args.against == "earlier" else replace(default, chamfer="off")
+    earlier = {"earlier": EARLIER, "chamfer-off": replace(default, chamfer="off")}.get(
+        args.against
+    ) or replace(AGAINST[args.against], expand=args.expand)
     settings = {
         name: replace(
             options, verify=VerifyMode(args.verify), top_k=args.top_k, shortlist=args.shortlist
@@ -81,7 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         features = query_features(
             benchmarks, args.workdir, index.settings.indexing, 2, False, _S.grey_side
         )
-        queries = [(b.qualify(q.image), q.roi) for b in benchmarks for q in b.queries]
+        queries = [
+            (b.qualify(q.image), q.roi, b.image_path(q.image))
+            for b in benchmarks
+            for q in b.queries
+        ]
         if args.queries:
             queries = random.Random(0).sample(queries, min(args.queries, len(queries)))
         times: dict[str, list[float]] = {name: [] for name in settings}
@@ -89,7 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         stages: dict[str, dict[str, list[float]]] = {
             name: {stage: [] for stage in AFTER_EXTRACTION} for name in settings
         }
-        for i, (name, roi) in enumerate(queries):
+        extraction: list[float] = []
+        for i, (name, roi, path) in enumerate(queries):
+            if args.extract:
+                data = path.read_bytes()
+                start = time.perf_counter()
+                index.extract(data)
+                extraction.append((time.perf_counter() - start) * 1e3)
             order = list(settings) if i % 2 == 0 else list(reversed(settings))
             for setting in order:
                 result = index.search_features(features[name][0], settings[setting], roi)
@@ -111,6 +151,18 @@ def main(argv: list[str] | None = None) -> int:
         name: {stage: round(float(np.percentile(t, 50)), 1) for stage, t in by_stage.items()}
         for name, by_stage in stages.items()
     }
+    over = {}
+    if extraction:
+        extract_p50 = float(np.percentile(extraction, 50))
+        over = {
+            "extraction_p50_ms": round(extract_p50, 1),
+            "over_extraction": {
+                name: round(
+                    sum(p for stage, p in by_stage.items() if stage != "expand") / extract_p50, 3
+                )
+                for name, by_stage in per_stage.items()
+            },
+        }
     print(
         json.dumps(
             {
@@ -129,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
                 },
                 "ratio_p50": round(figures["default"]["p50"] / figures["earlier"]["p50"], 3),
                 "ratio_p95": round(figures["default"]["p95"] / figures["earlier"]["p95"], 3),
+                **over,
                 "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             }
         )

@@ -33,7 +33,7 @@ from viewfinder.service.search.preverify import PreverifyOptions
 from viewfinder.service.search.query import Query, SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
-DEFAULT_RULES = "100:0:6,100:1:6,100:2:6,100:2:8,100:2:10,100:3:6,100:3:10,100:4:10"
+DEFAULT_RULES = "100:0:6,100:1:6,100:1:8,100:1:10,100:2:6,100:2:8,100:3:6"
 
 
 class Candidate(NamedTuple):

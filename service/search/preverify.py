@@ -37,7 +37,7 @@ class PreverifyOptions:
     fallback: int = 1000
     # Weakly consistent matches a candidate of the head needs to be verified in full (0:
     # every candidate of the head is).
-    head_votes: int = 2
+    head_votes: int = 1
 
     def __post_init__(self) -> None:
         if min(self.candidates, self.head, self.min_votes, self.fallback, self.head_votes) < 0:
