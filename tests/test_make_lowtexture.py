@@ -3,30 +3,23 @@ each query's homography putting the object where the query shows it."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import cv2
 import numpy as np
 import pytest
+from benchmark_scripts import load_script
 
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
 
-SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "make_lowtexture.py"
 SIZES = {"num_objects": 4, "queries_per_object": 1, "num_distractors": 3}
 
 
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("make_lowtexture", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script("make_lowtexture")
 
 
 @pytest.fixture(scope="module")

@@ -2,26 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import pytest
+from benchmark_scripts import load_script
 
 from viewfinder.service.search.preverify import PreverifyOptions
-
-SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "vote_thresholds.py"
 
 
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("vote_thresholds", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # NamedTuple looks its module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script("vote_thresholds")
 
 
 def test_a_rule_verifies_the_candidates_its_votes_pass(script: ModuleType) -> None:
