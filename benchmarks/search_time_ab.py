@@ -69,7 +69,12 @@ FIRST_STAGE_BEFORE = replace(
     ),
     preverify=PreverifyOptions(candidates=0, fallback=0),
 )
-AGAINST = {"votes-before": VOTES_BEFORE, "first-stage-before": FIRST_STAGE_BEFORE}
+#: What `--against` can name, besides "chamfer-off" (the default without edges).
+AGAINST = {
+    "earlier": EARLIER,
+    "votes-before": VOTES_BEFORE,
+    "first-stage-before": FIRST_STAGE_BEFORE,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--against",
-        choices=("earlier", "chamfer-off", *AGAINST),
+        choices=(*AGAINST, "chamfer-off"),
         default="earlier",
         help="what the default is timed against (see the module docstring)",
     )
@@ -98,9 +103,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     benchmarks = [load_benchmark(p) for p in args.benchmarks]
     default = replace(_S, expand=args.expand)
-    earlier = {"earlier": EARLIER, "chamfer-off": replace(default, chamfer="off")}.get(
-        args.against
-    ) or replace(AGAINST[args.against], expand=args.expand)
+    if args.against == "chamfer-off":
+        earlier = replace(default, chamfer="off")
+    elif args.against == "earlier":  # as it ran: without query expansion
+        earlier = EARLIER
+    else:
+        earlier = replace(AGAINST[args.against], expand=args.expand)
     settings = {
         name: replace(
             options, verify=VerifyMode(args.verify), top_k=args.top_k, shortlist=args.shortlist
