@@ -17,7 +17,10 @@ forms it, on the compact codes of `viewfinder.indexer.descriptor_code`:
   feature is closer than `ratio` times the second nearest.
 
 Every shortlisted image is matched in one pass: for each cell, one matrix product
-between the query's codes and the codes of all candidates in that cell.
+between the query's codes and the codes of all candidates in that cell, whose nearest and
+second-nearest rows and mutual test are then found by a loop compiled by numba (`nogil`)
+when `hamming_kernel.enabled()`, by numpy reductions otherwise: the same pairs, by the same
+floating operations.
 """
 
 from __future__ import annotations
@@ -26,6 +29,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from viewfinder.service.search import hamming_kernel
+
+try:
+    from numba import njit
+except ImportError:  # the numpy path serves
+    njit = None
+
+_jit = njit(cache=True, nogil=True) if njit is not None else (lambda function: function)
 
 
 @dataclass(frozen=True)
@@ -110,37 +122,23 @@ def match_descriptors(
     cells = np.intersect1d(q_sorted, d_sorted)
     q_lo, q_hi = np.searchsorted(q_sorted, cells), np.searchsorted(q_sorted, cells, "right")
     d_lo, d_hi = np.searchsorted(d_sorted, cells), np.searchsorted(d_sorted, cells, "right")
-    ratio_sq = options.ratio**2
+    ratio_sq = np.float32(options.ratio**2)
     found_q, found_d, found_dist = [], [], []
+    compiled = hamming_kernel.enabled()
     for a, b, c, e in zip(q_lo.tolist(), q_hi.tolist(), d_lo.tolist(), d_hi.tolist(), strict=True):
         if b - a < 2:  # no second neighbour: the ratio test cannot pass
             continue
-        # (t, n): −2 d·q, then + ‖q‖², + ‖d‖² below; one row per db column, so that the
-        # reductions over the query rows run along contiguous memory.
-        dist = d_cols[c:e] @ q_rows[a:b].T
-        dist += q_sq[None, a:b]
-        nearest = np.argmin(dist, axis=1)  # query row nearest to each db column
-        columns = np.arange(dist.shape[0])
-        best = dist[columns, nearest]
-        dist[columns, nearest] = np.inf
-        second = dist.min(axis=1)
-        dist[columns, nearest] = best
-        column_sq = d_sq[c:e]
-        best = best + column_sq  # squared distances
-        passes = best < ratio_sq * (second + column_sq)
-        # Nearest db column of each query row within each candidate (columns are grouped
-        # by candidate inside the cell).
-        dist += column_sq[:, None]
-        owner = d_owner[c:e]
-        change = owner[1:] != owner[:-1]
-        starts = np.flatnonzero(np.r_[True, change])
-        row_min = np.minimum.reduceat(dist, starts, axis=0)  # (segments, n)
-        segment = np.cumsum(np.r_[False, change])
-        mutual = best <= row_min[segment, nearest]
-        keep = np.flatnonzero(passes & mutual)
-        found_q.append(q_feature[a + nearest[keep]])
+        if compiled:
+            keep, nearest, best = _cell_pairs(
+                q_rows[a:b] @ d_cols[c:e].T, q_sq[a:b], d_sq[c:e], d_owner[c:e], ratio_sq
+            )
+        else:
+            keep, nearest, best = _cell_pairs_numpy(
+                d_cols[c:e] @ q_rows[a:b].T, q_sq[a:b], d_sq[c:e], d_owner[c:e], ratio_sq
+            )
+        found_q.append(q_feature[a + nearest])
         found_d.append(d_order[c + keep])
-        found_dist.append(best[keep])
+        found_dist.append(best)
     if not found_q:
         return out
     fq, fd, fdist = np.concatenate(found_q), np.concatenate(found_d), np.concatenate(found_dist)
@@ -158,3 +156,85 @@ def match_descriptors(
         if t > s:
             out[j] = np.stack([fq[s:t], db_local[fd[s:t]]], axis=1).astype(np.int32)
     return out
+
+
+def _cell_pairs_numpy(
+    dist: np.ndarray, row_sq: np.ndarray, column_sq: np.ndarray, owner: np.ndarray, ratio_sq
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs of one cell: `dist` `(t, n) float32` is −2 d·q of its `t` database columns
+    (grouped by `owner`, their candidate) against its `n` query rows, `row_sq` `(n,)` and
+    `column_sq` `(t,)` the squared norms. Returns the columns kept `(K,)`, their nearest row
+    `(K,)` and squared distance `(K,) float32`: the column's nearest row passes the ratio
+    test against its second nearest, and no column of the same candidate is nearer to that
+    row. One row per db column, so that the reductions run along contiguous memory."""
+    dist += row_sq[None, :]
+    nearest = np.argmin(dist, axis=1)  # query row nearest to each db column
+    columns = np.arange(dist.shape[0])
+    best = dist[columns, nearest]
+    dist[columns, nearest] = np.inf
+    second = dist.min(axis=1)
+    dist[columns, nearest] = best
+    best = best + column_sq  # squared distances
+    passes = best < ratio_sq * (second + column_sq)
+    # Nearest db column of each query row within each candidate.
+    dist += column_sq[:, None]
+    change = owner[1:] != owner[:-1]
+    starts = np.flatnonzero(np.r_[True, change])
+    row_min = np.minimum.reduceat(dist, starts, axis=0)  # (segments, n)
+    segment = np.cumsum(np.r_[False, change])
+    mutual = best <= row_min[segment, nearest]
+    keep = np.flatnonzero(passes & mutual)
+    return keep, nearest[keep], best[keep]
+
+
+@_jit
+def _cell_pairs(
+    dist: np.ndarray, row_sq: np.ndarray, column_sq: np.ndarray, owner: np.ndarray, ratio_sq
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_cell_pairs_numpy` compiled, over the transposed block: `dist` `(n, t)`, one row
+    per query row, so that each column's nearest and second nearest are updated for all
+    columns at once along contiguous memory; the mutual test then reads only the rows that
+    are some passing column's nearest. The same floating operations in the same order."""
+    n, t = dist.shape
+    inf = np.float32(np.inf)
+    best = np.full(t, inf, np.float32)
+    second = np.full(t, inf, np.float32)
+    nearest = np.zeros(t, np.int32)
+    for r in range(n):
+        add = row_sq[r]
+        row = dist[r]
+        for c in range(t):
+            v = row[c] + add
+            b = best[c]
+            closer = v < b
+            other = b if closer else v
+            s = second[c]
+            second[c] = other if other < s else s
+            best[c] = v if closer else b
+            nearest[c] = np.int32(r) if closer else nearest[c]
+    passes = np.empty(t, np.bool_)
+    for c in range(t):
+        total = best[c] + column_sq[c]
+        passes[c] = total < ratio_sq * (second[c] + column_sq[c])
+        best[c] = total
+    keep = np.empty(t, np.int64)
+    k = 0
+    start = 0
+    while start < t:
+        end = start + 1
+        while end < t and owner[end] == owner[start]:
+            end += 1
+        for c in range(start, end):
+            if passes[c]:
+                r = nearest[c]
+                mutual = True
+                for other_column in range(start, end):
+                    if (dist[r, other_column] + row_sq[r]) + column_sq[other_column] < best[c]:
+                        mutual = False
+                        break
+                if mutual:
+                    keep[k] = c
+                    k += 1
+        start = end
+    keep = keep[:k]
+    return keep, nearest[keep].astype(np.int64), best[keep]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from viewfinder.service.search import hamming_kernel
 from viewfinder.service.search.descriptor_matching import (
     DescriptorMatchingOptions,
     match_descriptors,
@@ -128,3 +129,24 @@ def test_stored_codes_decoded_once_give_the_pairs_of_decoded_codes(bits: int):
     )
     assert sum(len(m) for m in decoded) >= 50
     assert all(np.array_equal(a, b) for a, b in zip(decoded, stored, strict=True))
+
+
+@pytest.mark.skipif(hamming_kernel.njit is None, reason="numba is not installed")
+@pytest.mark.parametrize("integer", [True, False], ids=["tied-integer-codes", "float-codes"])
+def test_the_compiled_cell_pass_gives_the_pairs_of_the_numpy_one(integer: bool, monkeypatch):
+    rng = np.random.default_rng(7)
+    db = []
+    for size in rng.integers(0, 90, 40):  # 40 candidates, some empty
+        codes = _codes(rng, int(size), 8) if integer else rng.normal(0, 1, (size, 8))
+        db.append((rng.integers(0, 6, int(size)), codes.astype(np.float32)))
+    source = np.vstack([codes for _, codes in db if len(codes)])
+    query = np.vstack([source[rng.choice(len(source), 150)], _codes(rng, 60, 8)]).astype(np.float32)
+    if not integer:
+        query += rng.normal(0, 0.05, query.shape).astype(np.float32)
+    cells_q = rng.integers(0, 6, (len(query), 2))
+    runs = {}
+    for kernel in ("numba", "numpy"):
+        monkeypatch.setenv(hamming_kernel.KERNEL_VARIABLE, kernel)
+        runs[kernel] = match_descriptors(cells_q, query, db, DescriptorMatchingOptions(ratio=0.9))
+    assert sum(len(m) for m in runs["numpy"]) >= 100
+    assert all(np.array_equal(a, b) for a, b in zip(runs["numba"], runs["numpy"], strict=True))
