@@ -36,6 +36,7 @@ from viewfinder.service.evaluation.evaluate import (
 from viewfinder.service.search.descriptor_matching import DescriptorMatchingOptions
 from viewfinder.service.search.preverify import PreverifyOptions
 from viewfinder.service.search.query import SearchOptions
+from viewfinder.service.search.ransac import RansacOptions
 from viewfinder.service.search.scoring import ScoringOptions
 from viewfinder.service.search.verification import VerificationOptions, VerifyMode
 from viewfinder.service.search.visual_index import VisualIndex
@@ -189,6 +190,12 @@ VARIANTS = {
         ScoringOptions(),
         preverify=SearchOptions().preverify,
         verification=VerificationOptions(descriptor_matching=DescriptorMatchingOptions(ratio=0.9)),
+    ),
+    "default+iters1000": Variant(
+        "the default with at most 1 000 RANSAC iterations (instead of 10 000)",
+        ScoringOptions(),
+        preverify=SearchOptions().preverify,
+        verification=VerificationOptions(ransac=RansacOptions(max_iters=1000)),
     ),
     "he+intra+tfidf+expand": Variant(
         "the ranking before inter-image burstiness + query expansion", _BEFORE, True

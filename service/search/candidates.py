@@ -18,6 +18,7 @@ from viewfinder.service.search.descriptor_matching import (
     DescriptorMatchingOptions,
     match_descriptors,
 )
+from viewfinder.service.search.hough import batched_pose_peaks
 from viewfinder.service.search.matching import tentative_matches
 from viewfinder.service.search.query_terms import QueryTerms
 from viewfinder.service.search.verification import (
@@ -79,10 +80,25 @@ def verify_candidates(
     min_inliers = plan.options.min_inliers
     verified: list[int] = []
     out: dict[int, Verification] = {}
+    peaks: dict[int, np.ndarray] = {}
+    if VerifyMode(plan.mode) is VerifyMode.RANSAC and plan.options.prefilter:
+        # The prefilter's pose peaks of every candidate that can reach `min_inliers`, in
+        # one pass (`batched_pose_peaks`): the same peaks as one call per candidate.
+        able = [c for c in ordered if len(c.matches) >= min_inliers]
+        found = batched_pose_peaks(
+            query.keypoints, [(c.keypoints, c.matches, c.size) for c in able], plan.options.hough
+        )
+        peaks = {c.pk: peak for c, peak in zip(able, found, strict=True)}
 
     def one(candidate: Candidate) -> tuple[int, Verification]:
         result = verify_matches(
-            plan.mode, query, candidate.keypoints, candidate.matches, candidate.size, plan.options
+            plan.mode,
+            query,
+            candidate.keypoints,
+            candidate.matches,
+            candidate.size,
+            plan.options,
+            peaks.get(candidate.pk),
         )
         if plan.max_pairs and result.found:
             kept = (query.keypoints, candidate.keypoints, candidate.matches, result.inliers)

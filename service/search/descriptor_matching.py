@@ -105,8 +105,8 @@ def match_descriptors(
     db_local = np.arange(db_cells.size) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     # By cell, then by candidate: the candidates are concatenated in order, so a stable
     # sort by cell alone keeps each cell's columns grouped by candidate.
-    d_order = np.argsort(db_cells, kind="stable")
-    q_order = np.argsort(row_cells, kind="stable")
+    d_order = _stable_order(db_cells)
+    q_order = _stable_order(row_cells)
     # Rows and columns gathered once in cell order, so that each cell is a slice. The
     # columns carry −2× their codes: a product then gives −2 q·d directly.
     q_feature = row_feature[q_order]
@@ -156,6 +156,15 @@ def match_descriptors(
         if t > s:
             out[j] = np.stack([fq[s:t], db_local[fd[s:t]]], axis=1).astype(np.int32)
     return out
+
+
+def _stable_order(cells: np.ndarray) -> np.ndarray:
+    """`np.argsort(cells, kind="stable")`; of cells under 2¹⁶ (a coarse level's), sorted
+    as 16-bit integers, which numpy's stable sort orders by radix, in linear time."""
+    cells = np.asarray(cells)
+    if cells.size and 0 <= cells.min() and cells.max() < 1 << 16:
+        cells = cells.astype(np.uint16)
+    return np.argsort(cells, kind="stable")
 
 
 def _cell_pairs_numpy(

@@ -24,7 +24,7 @@ from viewfinder.service.search.edge_verification import (
     check_edges,
     pose_hypotheses,
 )
-from viewfinder.service.search.hough import pose_peak
+from viewfinder.service.search.hough import batched_pose_peaks
 from viewfinder.service.search.query_terms import QueryTerms
 from viewfinder.service.search.verification import VerificationOptions
 from viewfinder.storage.index_store import IndexReader
@@ -83,14 +83,15 @@ def pose_peaks(
     plan: EdgePlan,
 ) -> dict[int, int]:
     """The matches in the fullest bin of each candidate's pose histogram (`hough.pose_peak`,
-    with the verification's bins), by pk: its `matches` (keypoints and matches) with the
-    query, its `(width, height)` in `sizes`."""
-    hough = plan.verification.hough
-    return {
-        pk: int(pose_peak(terms.keypoints, *matches[pk], sizes[pk], hough).size)
-        for pk in sizes
-        if pk in matches
-    }
+    with the verification's bins, all in one pass), by pk: its `matches` (keypoints and
+    matches) with the query, its `(width, height)` in `sizes`."""
+    pks = [pk for pk in sizes if pk in matches]
+    peaks = batched_pose_peaks(
+        terms.keypoints,
+        [(*matches[pk], sizes[pk]) for pk in pks],
+        plan.verification.hough,
+    )
+    return {pk: int(peak.size) for pk, peak in zip(pks, peaks, strict=True)}
 
 
 def edge_checks(

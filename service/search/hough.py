@@ -22,6 +22,7 @@ Keypoint and transform conventions are those of `viewfinder.service.search.geome
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,15 +90,12 @@ def _closest_two(u: np.ndarray) -> np.ndarray:
     return np.stack([low, low + 1], axis=-1)
 
 
-def _vote(
-    query_kp: np.ndarray, db_kp: np.ndarray, db_size: tuple[float, float], options: HoughOptions
-) -> _Votes:
-    """Cast 16 pose votes per match and count them per bin (no loop over matches).
-
-    `query_kp` and `db_kp` `(K, 4) float64` are the keypoints of the matches, row for row;
-    `db_size` is the database image's `(width, height)` in pixels; `options` holds the bin
-    sizes.
-    """
+def _voting(
+    query_kp: np.ndarray, db_kp: np.ndarray, options: HoughOptions
+) -> tuple[np.ndarray, np.ndarray]:
+    """The matches that vote, `(K',)` indices into the `(K, 4) float64` keypoint rows,
+    and their scales `size_q / size_d` `(K',)`: finite keypoints of positive size whose
+    scale is within `options.max_scale_ratio` either way."""
     valid = (
         np.all(np.isfinite(query_kp), axis=1)
         & np.all(np.isfinite(db_kp), axis=1)
@@ -108,31 +106,67 @@ def _vote(
     scale[valid] = query_kp[valid, 2] / db_kp[valid, 2]
     valid &= (scale <= options.max_scale_ratio) & (scale >= 1.0 / options.max_scale_ratio)
     index = np.flatnonzero(valid)
-    if index.size == 0:
-        empty = np.empty(0, dtype=np.int64)
-        return _Votes(empty, empty, empty, np.empty((0, 2)))
-    q, d, s = query_kp[index], db_kp[index], scale[index]
+    return index, scale[index]
 
+
+def _angle_bins(options: HoughOptions) -> int:
+    return max(1, int(round(360.0 / options.angle_bin_deg)))
+
+
+def _pose_bins(
+    q: np.ndarray,
+    d: np.ndarray,
+    s: np.ndarray,
+    width: np.ndarray,
+    height: np.ndarray,
+    longest: np.ndarray,
+    options: HoughOptions,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The 2 closest bins of each pose dimension of `(K,)` voting matches: `q` and `d`
+    `(K, 4) float64` their query and database keypoints, `s` `(K,)` their scales, `width`,
+    `height` and `longest` `(K,)` the size of each one's database image in pixels. Returns
+    the scale `(K, 2)`, angle `(K, 2)`, x and y `(K, 2 scale, 2)` bins and the location
+    bin width `(K, 2)` of each scale bin, in query pixels."""
     rotation_deg = np.mod(q[:, 3] - d[:, 3], 360.0)
     theta = np.radians(rotation_deg)
     cos, sin = np.cos(theta), np.sin(theta)
-    to_centre_x = 0.5 * db_size[0] - d[:, 0]
-    to_centre_y = 0.5 * db_size[1] - d[:, 1]
+    to_centre_x = 0.5 * width - d[:, 0]
+    to_centre_y = 0.5 * height - d[:, 1]
     centre_x = q[:, 0] + s * (cos * to_centre_x - sin * to_centre_y)
     centre_y = q[:, 1] + s * (sin * to_centre_x + cos * to_centre_y)
 
-    num_angle_bins = max(1, int(round(360.0 / options.angle_bin_deg)))
-    scale_bins = _closest_two(np.log2(s) / options.scale_bin_log2)  # (K', 2)
+    num_angle_bins = _angle_bins(options)
+    scale_bins = _closest_two(np.log2(s) / options.scale_bin_log2)  # (K, 2)
     angle_bins = np.mod(_closest_two(rotation_deg * num_angle_bins / 360.0), num_angle_bins)
     # The location bin grows with the pose scale (Lowe: "the maximum projected training
     # image dimension, using the predicted scale"); each scale bin uses its centre scale.
-    width_px = (
-        options.location_bin_fraction
-        * max(db_size)
-        * np.exp2((scale_bins + 0.5) * options.scale_bin_log2)
-    )  # (K', 2)
-    x_bins = _closest_two(centre_x[:, None] / width_px)  # (K', 2 scale, 2 x)
-    y_bins = _closest_two(centre_y[:, None] / width_px)  # (K', 2 scale, 2 y)
+    width_px = (options.location_bin_fraction * longest)[:, None] * np.exp2(
+        (scale_bins + 0.5) * options.scale_bin_log2
+    )  # (K, 2)
+    x_bins = _closest_two(centre_x[:, None] / width_px)  # (K, 2 scale, 2 x)
+    y_bins = _closest_two(centre_y[:, None] / width_px)  # (K, 2 scale, 2 y)
+    return scale_bins, angle_bins, x_bins, y_bins, width_px
+
+
+def _vote(
+    query_kp: np.ndarray, db_kp: np.ndarray, db_size: tuple[float, float], options: HoughOptions
+) -> _Votes:
+    """Cast 16 pose votes per match and count them per bin (no loop over matches).
+
+    `query_kp` and `db_kp` `(K, 4) float64` are the keypoints of the matches, row for row;
+    `db_size` is the database image's `(width, height)` in pixels; `options` holds the bin
+    sizes.
+    """
+    index, s = _voting(query_kp, db_kp, options)
+    if index.size == 0:
+        empty = np.empty(0, dtype=np.int64)
+        return _Votes(empty, empty, empty, np.empty((0, 2)))
+    q, d = query_kp[index], db_kp[index]
+    sides = np.repeat(
+        np.array([[db_size[0]], [db_size[1]], [max(db_size)]], np.float64), index.size, 1
+    )
+    scale_bins, angle_bins, x_bins, y_bins, width_px = _pose_bins(q, d, s, *sides, options)
+    num_angle_bins = _angle_bins(options)
 
     # Pack the 4 bin indices into one int64 key, laid out (match, scale, angle, x, y) so
     # that vote v belongs to match v // 16; the scale limit keeps the ranges small.
@@ -172,19 +206,87 @@ def pose_peak(
     widths and the scale-ratio limit. Returns `(P,) int64` sorted indices into `matches`;
     empty when none votes.
     """
-    matches = np.asarray(matches).reshape(-1, 2)
-    if not len(matches):
-        return np.zeros(0, np.int64)
-    votes = _vote(
-        np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]],
-        np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]],
-        db_size,
-        options,
+    return batched_pose_peaks(query_keypoints, [(db_keypoints, matches, db_size)], options)[0]
+
+
+def batched_pose_peaks(
+    query_keypoints: np.ndarray,
+    candidates: Sequence[tuple[np.ndarray, np.ndarray, tuple[float, float]]],
+    options: HoughOptions = HoughOptions(),
+) -> list[np.ndarray]:
+    """`pose_peak` of many database images at once: `candidates` holds, per image, its
+    `(db_keypoints (M, 4), matches (K, 2), db_size)`. Returns what `pose_peak` returns for
+    each, by the same floating operations on the concatenated matches (each vote's bins
+    depend on its own match and image only); the bins of one image keep their order, so
+    that ties between its fullest bins fall as in `pose_peak`. One pass of numpy calls
+    instead of one per image: the cost of a few dozen matches is mostly the calls'."""
+    out = [np.zeros(0, np.int64) for _ in candidates]
+    sizes = np.array([np.asarray(m).reshape(-1, 2).shape[0] for _, m, _ in candidates], np.int64)
+    if not sizes.sum():
+        return out
+    query = np.asarray(query_keypoints, dtype=np.float64)
+    q = query[np.concatenate([np.asarray(m).reshape(-1, 2)[:, 0] for _, m, _ in candidates])]
+    d = np.concatenate(
+        [
+            np.asarray(kp, dtype=np.float64)[np.asarray(m).reshape(-1, 2)[:, 1]]
+            for kp, m, _ in candidates
+        ]
     )
-    if not votes.bin_counts.size:
-        return np.zeros(0, np.int64)
-    in_peak = np.flatnonzero(votes.bins == int(np.argmax(votes.bin_counts)))
-    return np.unique(votes.match_index[in_peak // 16]).astype(np.int64)
+    owner = np.repeat(np.arange(len(candidates)), sizes)
+    local = np.arange(owner.size) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    index, s = _voting(q, d, options)
+    if index.size == 0:
+        return out
+    q, d, owner, local = q[index], d[index], owner[index], local[index]
+    sides = np.array([(size[0], size[1], max(size)) for _, _, size in candidates], np.float64)
+    scale_bins, angle_bins, x_bins, y_bins, _ = _pose_bins(q, d, s, *sides[owner].T, options)
+    num_angle_bins = _angle_bins(options)
+
+    # Each image's bins from its own minima, packed as `_vote` packs them, then offset by
+    # the bins of the images before it.
+    groups = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    per_vote = np.diff(np.r_[groups, owner.size])
+
+    def lowest(bins: np.ndarray) -> np.ndarray:
+        flat = bins.reshape(len(bins), -1)
+        return np.repeat(np.minimum.reduceat(flat.min(axis=1), groups), per_vote)
+
+    def extent(bins: np.ndarray) -> np.ndarray:
+        flat = bins.reshape(len(bins), -1)
+        return np.maximum.reduceat(flat.max(axis=1), groups) + 1
+
+    scale_bins = scale_bins - lowest(scale_bins)[:, None]
+    x_bins = x_bins - lowest(x_bins)[:, None, None]
+    y_bins = y_bins - lowest(y_bins)[:, None, None]
+    num_x, num_y = extent(x_bins), extent(y_bins)
+    num_bins = extent(scale_bins) * num_angle_bins * num_x * num_y
+    offset = np.cumsum(num_bins) - num_bins
+    nx, ny, base = (np.repeat(v, per_vote) for v in (num_x, num_y, offset))
+    keys = (
+        base[:, None, None, None, None]
+        + (scale_bins[:, :, None, None, None] * num_angle_bins + angle_bins[:, None, :, None, None])
+        * (nx * ny)[:, None, None, None, None]
+        + x_bins[:, :, None, :, None] * ny[:, None, None, None, None]
+        + y_bins[:, :, None, None, :]
+    ).reshape(len(owner), -1)
+    ordered = np.sort(keys, axis=None)
+    first_of_key = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+    unique, counts = ordered[first_of_key], np.diff(np.r_[first_of_key, ordered.size])
+    # The fullest bin of each image (the first of equals): its bins are a contiguous run of
+    # `unique`, in order.
+    group_of_bin = np.searchsorted(offset, unique, side="right") - 1
+    starts = np.flatnonzero(np.r_[True, group_of_bin[1:] != group_of_bin[:-1]])
+    most = np.repeat(np.maximum.reduceat(counts, starts), np.diff(np.r_[starts, unique.size]))
+    peaks = np.flatnonzero(counts == most)
+    peaks = peaks[np.r_[True, group_of_bin[peaks[1:]] != group_of_bin[peaks[:-1]]]]
+    vote_group = np.repeat(np.arange(groups.size), per_vote)
+    in_peak = np.flatnonzero(np.any(keys == unique[peaks][vote_group][:, None], axis=1))
+    found = owner[in_peak]
+    bounds = np.searchsorted(found, np.arange(len(candidates) + 1))
+    for j in range(len(candidates)):
+        if bounds[j + 1] > bounds[j]:
+            out[j] = local[in_peak[bounds[j] : bounds[j + 1]]].astype(np.int64)
+    return out
 
 
 def _peaks(bin_counts: np.ndarray, options: HoughOptions) -> np.ndarray:

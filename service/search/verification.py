@@ -149,6 +149,7 @@ def verify_matches(
     matches: np.ndarray,
     db_size: tuple[float, float],
     options: VerificationOptions = VerificationOptions(),
+    peak: np.ndarray | None = None,
 ) -> Verification:
     """Verify one database image against the query from tentative matches `(K, 2)` rows
     `(query_index, db_index)` (formed by `viewfinder.service.search.matching.tentative_matches`
@@ -163,7 +164,9 @@ def verify_matches(
     and the result is mapped back into query pixels. Returns a `Verification` whose
     `inliers` mask runs over `matches`, reported only with at least `options.min_inliers`
     inliers (otherwise `Verification.none`, with the inliers of a model too weak to accept
-    as its `weak_inliers` when they are at least `options.min_weak_inliers`).
+    as its `weak_inliers` when they are at least `options.min_weak_inliers`). `peak`, when
+    given, is `hough.pose_peak` of these matches (as `hough.batched_pose_peaks` gives it for
+    many images at once), which the RANSAC prefilter then does not compute again.
     """
     method = VerifyMode(mode)
     if method is VerifyMode.NONE:
@@ -174,7 +177,11 @@ def verify_matches(
         return Verification.none(len(matches))
     seed = None
     if method is VerifyMode.RANSAC and options.prefilter:
-        seed = pose_peak(query_keypoints, db_keypoints, matches, db_size, options.hough)
+        seed = (
+            pose_peak(query_keypoints, db_keypoints, matches, db_size, options.hough)
+            if peak is None
+            else np.asarray(peak, np.int64)
+        )
         if seed.size < options.min_inliers:
             return Verification.none(len(matches))
     to_detection = _detection_frame(query_scale)

@@ -14,7 +14,13 @@ from synthetic_matches import (
     verify_words,
 )
 
-from viewfinder.service.search.hough import HoughOptions, pose_peak, verify_hough
+from viewfinder.service.search.hough import (
+    HoughOptions,
+    _vote,
+    batched_pose_peaks,
+    pose_peak,
+    verify_hough,
+)
 from viewfinder.service.search.verification import QueryPoints, VerificationOptions, verify_matches
 
 
@@ -145,6 +151,56 @@ def test_pose_peak_of_no_match_is_zero() -> None:
         ).size
         == 0
     )
+
+
+def _peak_of_votes(query, db, matches, size, options) -> np.ndarray:
+    """The matches in the fullest bin of `verify_hough`'s own votes (the first of equals)."""
+    votes = _vote(
+        query[matches[:, 0]].astype(np.float64), db[matches[:, 1]].astype(np.float64), size, options
+    )
+    if not votes.bin_counts.size:
+        return np.zeros(0, np.int64)
+    in_peak = np.flatnonzero(votes.bins == int(np.argmax(votes.bin_counts)))
+    return np.unique(votes.match_index[in_peak // 16]).astype(np.int64)
+
+
+@pytest.mark.parametrize("options", [HoughOptions(), HoughOptions(location_bin_fraction=0.01)])
+def test_batched_pose_peaks_are_the_peaks_of_each_images_votes(options: HoughOptions) -> None:
+    rng = np.random.default_rng(15)
+    query = np.column_stack(
+        [
+            rng.uniform(0, 640, 400),
+            rng.uniform(0, 480, 400),
+            rng.uniform(1, 20, 400),
+            rng.integers(0, 12, 400) * 30.0,
+        ]  # angles on bin edges: ties between bins
+    ).astype(np.float32)
+    query[:5, 2] = [0.0, np.nan, 1e-6, 1e4, 3.0]  # invalid sizes and scales beyond the limit
+    candidates = []
+    for j in range(30):
+        size = (int(rng.integers(100, 900)), int(rng.integers(100, 900)))
+        db = np.column_stack(
+            [
+                rng.uniform(0, size[0], 300),
+                rng.uniform(0, size[1], 300),
+                rng.uniform(1, 20, 300),
+                rng.integers(0, 12, 300) * 30.0,
+            ]
+        ).astype(np.float32)
+        count = [0, 3, 40, 150][j % 4]
+        matches = np.column_stack([rng.integers(0, 400, count), rng.integers(0, 300, count)])
+        if j % 3 == 0 and count:  # a consistent group: one similarity pose for half of them
+            half = matches[: count // 2]
+            db[half[:, 1], 2] = query[half[:, 0], 2] / 1.5
+            db[half[:, 1], 3] = np.mod(query[half[:, 0], 3] - 60.0, 360.0)
+        candidates.append((db, matches, size))
+    batched = batched_pose_peaks(query, candidates, options)
+    single = [_peak_of_votes(query, db, m, size, options) for db, m, size in candidates]
+    assert sum(p.size for p in single) > 20
+    assert all(
+        np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(batched, single, strict=True)
+    )
+    assert batched_pose_peaks(query, [], options) == []
 
 
 @pytest.mark.parametrize("method", ["ransac", "hough"])
