@@ -30,6 +30,8 @@ from viewfinder.storage.vocabulary_store import VocabularyArtifact, load_vocabul
 #: Meta key of the generation at which readers must reload everything (weighting frozen
 #: again, or deleted rows purged) instead of catching up incrementally.
 EPOCH_KEY = "epoch"
+#: Meta key of the generation of the last write that rewrote posting rows (a compaction).
+POSTINGS_EPOCH_KEY = "postings_epoch"
 
 #: Largest value of a signed 64-bit SQL integer (PostgreSQL's `bigint`, SQLite's INTEGER):
 #: page offsets and sizes a caller gives are clamped to it, since a larger one is an error
@@ -103,6 +105,14 @@ class IndexReads:
     def epoch(self) -> int:
         """The generation of the last write after which readers must reload everything."""
         return int(self.get_meta(EPOCH_KEY) or 0)
+
+    def postings_epoch(self) -> int:
+        """The generation of the last write that rewrote posting rows (a compaction), after
+        which a copy of the inverted file in memory must be loaded again; a new weighting
+        or new hub factors move `epoch` but not this. An index written before this was
+        kept answers its `epoch`."""
+        stored = self.get_meta(POSTINGS_EPOCH_KEY)
+        return int(stored) if stored is not None else self.epoch()
 
     def load_vocabulary(self) -> VocabularyArtifact | None:
         with self._connection() as conn:

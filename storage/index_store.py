@@ -60,6 +60,7 @@ from viewfinder.storage.database import (
 )
 from viewfinder.storage.index_reader import (
     EPOCH_KEY,
+    POSTINGS_EPOCH_KEY,
     ImageRows,
     IndexReader,
     IndexReads,
@@ -84,6 +85,7 @@ from viewfinder.storage.vocabulary_store import VocabularyArtifact, save_vocabul
 # included.
 __all__ = [
     "EPOCH_KEY",
+    "POSTINGS_EPOCH_KEY",
     "SCHEMA_VERSION",
     "ImageRows",
     "IndexReader",
@@ -442,13 +444,18 @@ class IndexStore(IndexReads):
         return stored
 
     @contextmanager
-    def _reloading_write(self) -> Iterator[tuple[Connection, int]]:
+    def _reloading_write(self, postings: bool = False) -> Iterator[tuple[Connection, int]]:
         """A write transaction and its generation, after which readers reload everything
-        (it moves the epoch: `load_snapshot`)."""
+        (it moves the epoch: `load_snapshot`); with `postings`, a write that rewrites posting
+        rows, after which copies of the inverted file reload too (`postings_epoch`)."""
         with self.engine.begin() as conn:
             generation = self._bump_generation(conn)
+            # What `postings_epoch` answered before (an index from before it was kept: the
+            # epoch), kept when this write rewrites no posting row.
+            before = read_meta(conn, POSTINGS_EPOCH_KEY) or read_meta(conn, EPOCH_KEY) or "0"
             yield conn, generation
             _set_meta(conn, EPOCH_KEY, str(generation))
+            _set_meta(conn, POSTINGS_EPOCH_KEY, str(generation) if postings else before)
 
     def store_hub_factors(self, factors: np.ndarray) -> None:
         """Keep `factors` `(n,) float32` by pk with the frozen weighting
@@ -460,7 +467,7 @@ class IndexStore(IndexReads):
     def compact(self) -> None:
         """Merge posting segments into one row per word, purge deleted images (their
         postings, keypoints, codes, thumbnails and records) and give the space back."""
-        with self._reloading_write() as (conn, _):
+        with self._reloading_write(postings=True) as (conn, _):
             maintenance.compact(conn)
         maintenance.return_free_space(self.engine)
 

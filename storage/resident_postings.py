@@ -15,10 +15,12 @@ one per occurrence; a row without them (written before they existed) holds zeros
 place and a kind that makes a read covering it return None, as SQL does.
 
 Catching up, as `load_snapshot` (`viewfinder.service.search.snapshot`) does: nothing to
-do while the write generation stands; while the epoch stands, the rows of the segments
-written since (a segment's id is the generation of the write that added it) make one more
-part, merged in memory into the one before once that one is not larger; when the epoch
-moved (a compaction rewrote the rows, a weighting was frozen), everything is read again.
+do while the write generation stands; while the postings epoch stands
+(`IndexReader.postings_epoch`), the rows of the segments written since (a segment's id is
+the generation of the write that added it) make one more part, merged in memory into the
+one before once that one is not larger; when it moved (a compaction rewrote the rows),
+everything is read again. A new weighting or new hub factors rewrite no posting row and
+cost no reload.
 Deleted images keep their postings until a compaction, as in SQL. Every array is
 read-only and an object is never modified: concurrent readers need no lock.
 """
@@ -248,7 +250,7 @@ class _Part:
 
 @dataclass(frozen=True, eq=False)
 class ResidentPostings:
-    """Every posting of an index at write `generation` (and `epoch`), in memory, in
+    """Every posting of an index at write `generation` (and postings `epoch`), in memory, in
     `parts` (of ever newer segments).
 
     `read_postings(words)` returns the arrays `inverted_file.read_postings` returns on the
@@ -267,14 +269,14 @@ class ResidentPostings:
         ranges of `options.words_per_pass` word ids."""
         options = options or _DEFAULT_OPTIONS
         part = _read_part(reader, options, None)
-        return cls(reader.generation(), reader.epoch(), (part,), options)
+        return cls(reader.generation(), reader.postings_epoch(), (part,), options)
 
     def refreshed(self, reader: IndexReader) -> ResidentPostings:
         """The postings as `reader` (one read transaction) sees them: this object when the
-        generation is the same; when the epoch is and the generation is newer, a copy that
-        shares the parts held and reads the rows of the segments after `generation` alone;
-        else (a compaction, a new weighting, a reader older than this object) a full load."""
-        generation, epoch = reader.generation(), reader.epoch()
+        generation is the same; when the postings epoch is and the generation is newer, a
+        copy that shares the parts held and reads the rows of the segments after `generation`
+        alone; else (a compaction, a reader older than this object) a full load."""
+        generation, epoch = reader.generation(), reader.postings_epoch()
         if generation == self.generation:
             return self
         if epoch != self.epoch or generation < self.generation:

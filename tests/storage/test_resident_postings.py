@@ -241,6 +241,25 @@ def test_refreshed_reloads_after_a_compaction(store, reads):
     _check(store, reloaded)
 
 
+def test_a_new_weighting_and_hub_factors_cost_no_reload(store, reads):
+    _add(store, random_entries(8, NUM_WORDS, seed=36))
+    resident = _load(store)
+    store.freeze_weighting(
+        NUM_WORDS, lambda df, n: np.log1p(n / (1.0 + df)), lambda words, idf: (1.0, 1.0)
+    )
+    store.store_hub_factors(np.ones(8, np.float32))
+    with store.read() as reader:
+        assert reader.epoch() > resident.epoch == reader.postings_epoch()
+    reads.clear()
+    newer = _refreshed(store, resident)
+    assert reads == [(resident.generation, 0)]  # the segments written since: none
+    assert newer.parts == resident.parts and newer.epoch == resident.epoch
+    _check(store, newer)
+    store.compact()  # a rewrite of the rows: read again
+    reads.clear()
+    assert _refreshed(store, newer).epoch != newer.epoch and reads[0][0] is None
+
+
 def test_a_reader_older_than_the_object_gets_a_full_load(store):
     _add(store, random_entries(8, NUM_WORDS, seed=35))
     with store.read() as old:
