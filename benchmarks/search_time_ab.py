@@ -6,7 +6,7 @@ alternating order), so that a busy machine slows both alike.
 Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
-        [--against earlier|chamfer-off|votes-before|first-stage-before] [--extract]
+        [--against earlier|chamfer-off|votes-before|first-stage-before|numpy] [--extract]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
 (and the index, unless `--index`); features cached without their grey image are extracted
@@ -16,18 +16,21 @@ search without edge verification; "default" is `SearchOptions()` (with query exp
 `--expand`). `--against votes-before` times it against the vote verifying every candidate
 of the first 100 and those past them with 6 votes (`VOTES_BEFORE`), `first-stage-before`
 against the ranking before weak geometric consistency, database-side burstiness and
-hubness, verifying the first 100 (`FIRST_STAGE_BEFORE`). Prints one JSON line: p50 and
-p95 (ms) of the stages after extraction (`AFTER_EXTRACTION`: quantise + rank + preverify +
-verify + chamfer + expand) per setting, their ratio, the p50 of each stage, and the peak
-RSS. With `--extract`, each query's image is also decoded and its features extracted
-again, timed, and each setting's sum of stage p50s after extraction (`expand` aside) is
-given over the extraction p50 (`over_extraction`).
+hubness, verifying the first 100 (`FIRST_STAGE_BEFORE`), `numpy` against the default with
+the compiled kernels off (Hamming scoring and descriptor matching by numpy alone: the
+`VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set while that setting runs). Prints one
+JSON line: p50 and p95 (ms) of the stages after extraction (`AFTER_EXTRACTION`: quantise +
+rank + preverify + verify + chamfer + expand) per setting, their ratio, the p50 of each
+stage, and the peak RSS. With `--extract`, each query's image is also decoded and its
+features extracted again, timed, and each setting's sum of stage p50s after extraction
+(`expand` aside) is given over the extraction p50 (`over_extraction`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import resource
 import sys
@@ -39,6 +42,7 @@ import numpy as np
 
 from viewfinder.service.evaluation.benchmark import load_benchmark
 from viewfinder.service.evaluation.evaluate import query_features
+from viewfinder.service.search.hamming_kernel import KERNEL_VARIABLE
 from viewfinder.service.search.preverify import PreverifyOptions
 from viewfinder.service.search.query import AFTER_EXTRACTION, SearchOptions
 from viewfinder.service.search.verification import VerifyMode
@@ -93,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--against",
-        choices=(*AGAINST, "chamfer-off"),
+        choices=(*AGAINST, "chamfer-off", "numpy"),
         default="earlier",
         help="what the default is timed against (see the module docstring)",
     )
@@ -105,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     default = replace(_S, expand=args.expand)
     if args.against == "chamfer-off":
         earlier = replace(default, chamfer="off")
+    elif args.against == "numpy":  # the same options; the kernels are switched per run
+        earlier = default
     elif args.against == "earlier":  # as it ran: without query expansion
         earlier = EARLIER
     else:
@@ -140,7 +146,16 @@ def main(argv: list[str] | None = None) -> int:
                 extraction.append((time.perf_counter() - start) * 1e3)
             order = list(settings) if i % 2 == 0 else list(reversed(settings))
             for setting in order:
-                result = index.search_features(features[name][0], settings[setting], roi)
+                kernel = os.environ.get(KERNEL_VARIABLE)
+                if args.against == "numpy" and setting == "earlier":
+                    os.environ[KERNEL_VARIABLE] = "numpy"
+                try:
+                    result = index.search_features(features[name][0], settings[setting], roi)
+                finally:
+                    if kernel is None:
+                        os.environ.pop(KERNEL_VARIABLE, None)
+                    else:
+                        os.environ[KERNEL_VARIABLE] = kernel
                 times[setting].append(
                     sum(result.timing_ms.get(stage, 0.0) for stage in AFTER_EXTRACTION)
                 )
