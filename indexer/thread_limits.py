@@ -39,19 +39,26 @@ class SharedOneThread:
 
     OpenBLAS can ignore a limit set from a thread other than the main one once an earlier
     limit has been restored, so a server holds it from its main thread for its whole life
-    (its lifespan), and the queries' own uses, in worker threads, nest inside that."""
+    (its lifespan), and the queries' own uses, in worker threads, nest inside that.
+
+    The libraries are found once, at the first use (as `one_thread_factory` does): finding
+    them scans the loaded shared objects, a few milliseconds that a process running one
+    query after another (the CLI, an evaluation) would otherwise pay at every query."""
 
     def __init__(self, user_api: str | None = "blas") -> None:
         self.user_api = user_api
         self._lock = threading.Lock()
         self._users = 0
         self._limiter: Any = None
+        self._controller: ThreadpoolController | None = None
 
     @contextmanager
     def __call__(self) -> Iterator[None]:
         with self._lock:
             if self._users == 0:
-                self._limiter = one_thread(self.user_api)
+                if self._controller is None:
+                    self._controller = ThreadpoolController()
+                self._limiter = self._controller.limit(limits=1, user_api=self.user_api)
             self._users += 1
         try:
             yield

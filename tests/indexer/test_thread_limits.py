@@ -54,3 +54,12 @@ def test_a_shared_limit_stays_while_any_thread_is_inside():
     leave.set()
     other.join(10)
     assert seen == [{1}, {1}] and _blas_threads() == before
+
+
+def test_a_shared_limit_is_set_again_each_time_its_users_return():
+    before = _blas_threads()
+    shared = SharedOneThread("blas")
+    for _ in range(3):
+        with shared():
+            assert _blas_threads() == {1}
+        assert _blas_threads() == before
