@@ -32,13 +32,6 @@ import numpy as np
 
 from viewfinder.service.search import hamming_kernel
 
-try:
-    from numba import njit
-except ImportError:  # the numpy path serves
-    njit = None
-
-_jit = njit(cache=True, nogil=True) if njit is not None else (lambda function: function)
-
 
 @dataclass(frozen=True)
 class DescriptorMatchingOptions:
@@ -196,7 +189,7 @@ def _cell_pairs_numpy(
     return keep, nearest[keep], best[keep]
 
 
-@_jit
+@hamming_kernel.jit
 def _cell_pairs(
     dist: np.ndarray, row_sq: np.ndarray, column_sq: np.ndarray, owner: np.ndarray, ratio_sq
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -48,7 +48,9 @@ def enabled() -> bool:
 
 
 if njit is not None:
-    _jit = njit(cache=True, nogil=True)
+    #: How the project's kernels are compiled (here and in `descriptor_matching`): cached
+    #: on disk, releasing the GIL; without numba, the plain Python function.
+    jit = njit(cache=True, nogil=True)
 
     @intrinsic
     def _popcount(typingctx, value):
@@ -61,7 +63,7 @@ if njit is not None:
 
 else:  # the kernels are then defined, as plain Python, but not used
 
-    def _jit(function):
+    def jit(function):
         return function
 
     def _popcount(value):
@@ -177,7 +179,7 @@ _PAST = np.int64(2**62)  # the bound of the last tile: whatever the earlier ones
 _ZERO, _ONE = np.int64(0), np.int64(1)
 
 
-@_jit
+@jit
 def _tf_range(tfs):
     """`(Σ tfs, max tfs)`, in one vectorised pass."""
     total, largest = 0, 0
@@ -186,7 +188,7 @@ def _tf_range(tfs):
     return total, largest
 
 
-@_jit
+@jit
 def _scratch(tables, rule):
     """Buffers for one posting's pairs (distances, database-side factors, votes) and the
     vote of each distance capped at `threshold + 1` (0 there: a failing pair)."""
@@ -203,7 +205,7 @@ def _scratch(tables, rule):
     )  # fmt: skip
 
 
-@_jit
+@jit
 def _score(word_index, tfs, signatures, image_pks, runs, size, tables, rule):
     """`CompiledPass.scored`: `(size,)` sums added tile by tile of image pks, each run's
     postings of the tile in turn (`_cast_run`; a run's pks ascend, so that every image
@@ -226,7 +228,7 @@ def _score(word_index, tfs, signatures, image_pks, runs, size, tables, rule):
     return kept[0]
 
 
-@_jit
+@jit
 def _keep(word_index, tfs, signatures, image_pks, keep, tables, rule):
     """`CompiledPass.votes`, and the runs of the postings, found on the way: `(posting,
     vote, feature, occurrence, first, the first posting of each run and P)`. The arrays of
@@ -277,7 +279,7 @@ def _keep(word_index, tfs, signatures, image_pks, keep, tables, rule):
     return (*kept, run_start[: runs + 1])
 
 
-@_jit
+@jit
 def _cast_run(postings, size, keep, tables, rule, scratch, kept, at):
     """The pass over one run of postings of one word, `at = (first posting, end, its first
     occurrence, bound, votes kept, levels)`, until the run or `end` ends, a pk past `bound`
@@ -376,7 +378,7 @@ def _cast_run(postings, size, keep, tables, rule, scratch, kept, at):
     return p, occurrence, used, levels, False
 
 
-@_jit
+@jit
 def _grown(values, size):
     """`values` in an array of `size` (cut, or grown with garbage)."""
     out = np.empty(size, values.dtype)
@@ -385,7 +387,7 @@ def _grown(values, size):
     return out
 
 
-@_jit
+@jit
 def _pairwise(values, first, size):
     """The sum of `values[first : first + size]` as `np.add.reduce` sums float64, so that
     a level's votes of one posting, `values[0] + Σ values[1:]` (`np.add.reduceat`), are
@@ -428,7 +430,7 @@ def _pairwise(values, first, size):
         depth += 1
 
 
-@_jit
+@jit
 def _image_sums(word_index, tfs, image_pks, runs, size, weights, entries):
     """`CompiledPass.image_sums`, by tiles and runs as `_score`; `runs`: `(first posting
     (R + 1,), first vote (R,))`."""
@@ -446,7 +448,7 @@ def _image_sums(word_index, tfs, image_pks, runs, size, weights, entries):
     return sums
 
 
-@_jit
+@jit
 def _sum_run(word_index, tfs, image_pks, share, tf_weight, entries, sums, at):
     """One run's postings from `at = (first posting, end, its first vote, bound)` up to a
     pk past `bound`; returns `(next posting, its first vote)`. The postings between two
@@ -483,7 +485,7 @@ def _sum_run(word_index, tfs, image_pks, share, tf_weight, entries, sums, at):
     return p, entry
 
 
-@_jit
+@jit
 def _voted_in(posting, feature, first, image_pks, alive, num_features):
     counts = np.zeros(num_features, np.int64)
     use_first = first.size == posting.size and posting.size > 0
