@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 from threadpoolctl import threadpool_info
 
 from viewfinder.indexer.thread_limits import SharedOneThread, one_thread, one_thread_factory
@@ -26,9 +27,11 @@ def test_one_thread_holds_blas_until_restored():
     assert _blas_threads() == before
 
 
-def test_a_factory_limits_each_time_it_is_entered():
+@pytest.mark.parametrize("make", [one_thread_factory, SharedOneThread])
+def test_a_limit_found_once_is_set_again_each_time_it_is_entered(make):
+    # Both find the libraries once and set their thread counts at every entry.
     before = _blas_threads()
-    limit = one_thread_factory("blas")
+    limit = make("blas")
     for _ in range(3):
         with limit():
             assert _blas_threads() == {1}
@@ -54,12 +57,3 @@ def test_a_shared_limit_stays_while_any_thread_is_inside():
     leave.set()
     other.join(10)
     assert seen == [{1}, {1}] and _blas_threads() == before
-
-
-def test_a_shared_limit_is_set_again_each_time_its_users_return():
-    before = _blas_threads()
-    shared = SharedOneThread("blas")
-    for _ in range(3):
-        with shared():
-            assert _blas_threads() == {1}
-        assert _blas_threads() == before
