@@ -6,8 +6,9 @@ Each pair's query (its `dst`) is searched at the default settings with its inlie
 the hit of its `src` gives the estimate, scored by `corner_error` as `viewfinder eval` does.
 The refinements start from that estimate:
 
-- `lsq<T`: least squares (`cv2.findHomography`, method 0) on the returned inliers that lie
-  within T px of the current model, repeated until the set stands (5 rounds at most);
+- `lsq<T`: the verifier's own polishing (`geometry.refine_homography`: least squares on the
+  matches within T px, 5 rounds at most, a round kept when it loses none of them) on the
+  returned inliers, at a tolerance T tighter than the verifier's;
 - `ecc-thumbnail`: ECC photometric alignment (Evangelidis & Psarakis, "Parametric image
   alignment using enhanced correlation coefficient maximization", TPAMI 2008;
   `cv2.findTransformECC`, a homography) of the stored thumbnail onto the query shrunk to the
@@ -44,30 +45,12 @@ from PIL import Image
 from viewfinder.service.evaluation.benchmark import load_benchmark
 from viewfinder.service.evaluation.evaluate import query_features
 from viewfinder.service.evaluation.metrics import corner_error
-from viewfinder.service.search.geometry import reprojection_errors
+from viewfinder.service.search.geometry import refine_homography, reprojection_errors
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
 #: ECC's stopping rule: 100 iterations, or a correlation change under 1e-6.
 ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
-
-
-def least_squares(
-    query_from_db: np.ndarray, pairs: np.ndarray, threshold_px: float
-) -> np.ndarray | None:
-    """The homography refitted on the `(M, 4)` `[qx, qy, dx, dy]` pairs within
-    `threshold_px` of the current one, until that set stands; None with fewer than 8."""
-    q, d = pairs[:, :2], pairs[:, 2:]
-    model, kept = query_from_db, None
-    for _ in range(5):
-        within = reprojection_errors(model, q, d) < threshold_px
-        if within.sum() < 8 or (kept is not None and np.array_equal(within, kept)):
-            break
-        fitted, _ = cv2.findHomography(d[within], q[within], 0)
-        if fitted is None:
-            return None
-        model, kept = fitted / fitted[2, 2], within
-    return model if kept is not None else None
 
 
 def ecc(
@@ -132,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
             if hit is not None and hit.matches is not None and len(hit.matches) >= 8:
                 pairs = np.asarray(hit.matches, np.float64)
                 for t in thresholds:
-                    found[f"lsq<{t:g}"] = least_squares(estimate, pairs, t)
+                    found[f"lsq<{t:g}"], _ = refine_homography(
+                        pairs[:, :2], pairs[:, 2:], estimate, t, (width, height), 5
+                    )
                 residuals = tuple(
                     round(float(np.median(reprojection_errors(h, pairs[:, :2], pairs[:, 2:]))), 2)
                     for h in (np.asarray(pair.H), estimate)

@@ -1,4 +1,4 @@
-"""`benchmarks/pose_refinement.py`: its refinements move a perturbed pose back to the true one."""
+"""`benchmarks/pose_refinement.py`: ECC alignment brings a perturbed pose back to the true one."""
 
 from __future__ import annotations
 
@@ -25,19 +25,6 @@ def _corners_off(estimate: np.ndarray, width: int = 240, height: int = 180) -> f
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
     return load_script("pose_refinement")
-
-
-def test_least_squares_refits_the_pairs_near_the_model(script: ModuleType) -> None:
-    rng = np.random.default_rng(0)
-    d = rng.uniform(0, 240, (60, 2))
-    q = cv2.perspectiveTransform(d[None], TRUE)[0] + rng.normal(0, 0.2, (60, 2))
-    outliers = rng.uniform(0, 240, (15, 2))  # far from any model: left out
-    pairs = np.r_[np.c_[q, d], np.c_[outliers, rng.uniform(0, 240, (15, 2))]]
-    refined = script.least_squares(PERTURBED, pairs, threshold_px=8.0)
-    assert _corners_off(PERTURBED) > 2.0
-    assert _corners_off(refined) < 0.5
-    # Fewer than 8 pairs within the threshold: no refit.
-    assert script.least_squares(PERTURBED, pairs[:7], threshold_px=8.0) is None
 
 
 def test_ecc_aligns_a_textured_image_onto_its_warp(script: ModuleType) -> None:
