@@ -29,7 +29,7 @@ import numpy as np
 
 from viewfinder.service.evaluation.benchmark import Benchmark, load_benchmark
 from viewfinder.service.evaluation.evaluate import query_features
-from viewfinder.service.search.preverify import PreverifyOptions
+from viewfinder.service.search.preverify import PreverifyOptions, passes_vote
 from viewfinder.service.search.query import Query, SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
@@ -76,16 +76,13 @@ def loose_run(
 
 
 def outcome(rows: list[Candidate], rule: PreverifyOptions, min_inliers: int) -> tuple[int, int]:
-    """(candidates verified in full, relevant images verified) of one query under `rule`."""
-
-    def passes(c: Candidate) -> bool:
-        if c.rank >= rule.candidates:
-            return False
-        return c.votes >= (rule.head_votes if c.rank < rule.head else rule.min_votes)
-
-    run = [c for c in rows if passes(c)]
+    """(candidates verified in full, relevant images verified) of one query under `rule`;
+    `rows` in bag-of-words order (row i of rank i), as `loose_run` gives them."""
+    votes = np.array([c.votes for c in rows], np.int64)
+    passing = passes_vote(votes, rule) & (np.arange(len(rows)) < rule.candidates)
+    run = [c for c, p in zip(rows, passing, strict=True) if p]
     if not any(c.inliers >= min_inliers for c in run):  # unsure: the fallback
-        run += [c for c in rows if c.rank < rule.fallback and not passes(c)]
+        run += [c for c, p in zip(rows, passing, strict=True) if c.rank < rule.fallback and not p]
     return len(run), sum(c.relevant and c.inliers >= min_inliers for c in run)
 
 
