@@ -148,6 +148,28 @@ def _pose_bins(
     return scale_bins, angle_bins, x_bins, y_bins, width_px
 
 
+def _bin_keys(
+    scale_bins: np.ndarray,
+    angle_bins: np.ndarray,
+    x_bins: np.ndarray,
+    y_bins: np.ndarray,
+    num_angle_bins: int,
+    num_x: int | np.ndarray,
+    num_y: int | np.ndarray,
+) -> np.ndarray:
+    """The 16 bins of each of `K` matches (`_pose_bins`' bins, each counted from 0), each
+    packed into one int64 key laid out (scale, angle, x, y): `(K, 2, 2, 2, 2)`. `num_x` and
+    `num_y` are the x and y extents, one for all or `(K,)` one per match."""
+    shape = (-1, 1, 1, 1, 1)
+    num_x, num_y = np.reshape(num_x, shape), np.reshape(num_y, shape)
+    return (
+        (scale_bins[:, :, None, None, None] * num_angle_bins + angle_bins[:, None, :, None, None])
+        * (num_x * num_y)
+        + x_bins[:, :, None, :, None] * num_y
+        + y_bins[:, :, None, None, :]
+    )
+
+
 def _vote(
     query_kp: np.ndarray, db_kp: np.ndarray, db_size: tuple[float, float], options: HoughOptions
 ) -> _Votes:
@@ -168,18 +190,12 @@ def _vote(
     scale_bins, angle_bins, x_bins, y_bins, width_px = _pose_bins(q, d, s, *sides, options)
     num_angle_bins = _angle_bins(options)
 
-    # Pack the 4 bin indices into one int64 key, laid out (match, scale, angle, x, y) so
-    # that vote v belongs to match v // 16; the scale limit keeps the ranges small.
+    # Vote v belongs to match v // 16; the scale limit keeps the ranges small.
     scale_bins -= scale_bins.min()
     x_bins -= x_bins.min()
     y_bins -= y_bins.min()
     num_x, num_y = int(x_bins.max()) + 1, int(y_bins.max()) + 1
-    keys = (
-        (scale_bins[:, :, None, None, None] * num_angle_bins + angle_bins[:, None, :, None, None])
-        * (num_x * num_y)
-        + x_bins[:, :, None, :, None] * num_y
-        + y_bins[:, :, None, None, :]
-    ).ravel()
+    keys = _bin_keys(scale_bins, angle_bins, x_bins, y_bins, num_angle_bins, num_x, num_y).ravel()
     num_bins = (int(scale_bins.max()) + 1) * num_angle_bins * num_x * num_y
     if num_bins > _MAX_DENSE_BINS:
         _, keys = np.unique(keys, return_inverse=True)
@@ -262,12 +278,8 @@ def batched_pose_peaks(
     num_bins = extent(scale_bins) * num_angle_bins * num_x * num_y
     offset = np.cumsum(num_bins) - num_bins
     nx, ny, base = (np.repeat(v, per_vote) for v in (num_x, num_y, offset))
-    keys = (
-        base[:, None, None, None, None]
-        + (scale_bins[:, :, None, None, None] * num_angle_bins + angle_bins[:, None, :, None, None])
-        * (nx * ny)[:, None, None, None, None]
-        + x_bins[:, :, None, :, None] * ny[:, None, None, None, None]
-        + y_bins[:, :, None, None, :]
+    keys = base[:, None] + _bin_keys(
+        scale_bins, angle_bins, x_bins, y_bins, num_angle_bins, nx, ny
     ).reshape(len(owner), -1)
     ordered = np.sort(keys, axis=None)
     first_of_key = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
