@@ -73,6 +73,10 @@ def _vote(candidates: int, head: int, min_votes: int, fallback: int = 0) -> Prev
     return PreverifyOptions(candidates, head, min_votes, fallback, head_votes=0)
 
 
+#: The vote before multiple assignment: 8 votes past the head.
+_BEFORE_MA = replace(SearchOptions().preverify, min_votes=8)
+
+
 #: name → Variant
 VARIANTS = {
     "tfidf": Variant("tf-idf alone (`--ranking tfidf`)", replace(_HE, hamming=False)),
@@ -190,6 +194,37 @@ VARIANTS = {
         ScoringOptions(),
         preverify=SearchOptions().preverify,
         verification=VerificationOptions(descriptor_matching=DescriptorMatchingOptions(ratio=0.9)),
+    ),
+    "default-ma": Variant(
+        "the default before multiple assignment: each query descriptor in its own leaf only, "
+        "8 votes past the first 100",
+        replace(ScoringOptions(), multiple_assignment=1),
+        preverify=_BEFORE_MA,
+    ),
+    "default+votes8": Variant(
+        "the default with 8 votes past the first 100 (instead of 12)",
+        ScoringOptions(),
+        preverify=_BEFORE_MA,
+    ),
+    "default+ma2": Variant(
+        "the default with multiple assignment to 2 leaves (instead of 3)",
+        replace(ScoringOptions(), multiple_assignment=2),
+        preverify=SearchOptions().preverify,
+    ),
+    "default+ma4": Variant(
+        "the default with multiple assignment to 4 leaves (instead of 3)",
+        replace(ScoringOptions(), multiple_assignment=4),
+        preverify=SearchOptions().preverify,
+    ),
+    "default+ratio11": Variant(
+        "the default with multiple assignment within 1.1 times the distance (instead of 1.2)",
+        replace(ScoringOptions(), assignment_ratio=1.1),
+        preverify=SearchOptions().preverify,
+    ),
+    "default+ratio13": Variant(
+        "the default with multiple assignment within 1.3 times the distance (instead of 1.2)",
+        replace(ScoringOptions(), assignment_ratio=1.3),
+        preverify=SearchOptions().preverify,
     ),
     "default+iters1000": Variant(
         "the default with at most 1 000 RANSAC iterations (instead of 10 000)",

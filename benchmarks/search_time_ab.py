@@ -6,7 +6,8 @@ alternating order), so that a busy machine slows both alike.
 Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
-        [--against earlier|chamfer-off|votes-before|first-stage-before|numpy] [--extract]
+        [--against earlier|chamfer-off|votes-before|first-stage-before|one-leaf|numpy]
+        [--extract]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
 (and the index, unless `--index`); features cached without their grey image are extracted
@@ -16,9 +17,12 @@ search without edge verification; "default" is `SearchOptions()` (with query exp
 `--expand`). `--against votes-before` times it against the vote verifying every candidate
 of the first 100 and those past them with 6 votes (`VOTES_BEFORE`), `first-stage-before`
 against the ranking before weak geometric consistency, database-side burstiness and
-hubness, verifying the first 100 (`FIRST_STAGE_BEFORE`), `numpy` against the default with
-the compiled kernels off (Hamming scoring and descriptor matching by numpy alone: the
-`VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set while that setting runs). Prints one
+hubness, verifying the first 100 (`FIRST_STAGE_BEFORE`), `one-leaf` against the default
+before multiple assignment (`ONE_LEAF`: each query descriptor in its own leaf, 8 votes past
+the head), `numpy`
+against the default with the compiled kernels off (Hamming scoring and descriptor matching
+by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set while that setting
+runs). Prints one
 JSON line: p50 and p95 (ms) of the stages after extraction (`AFTER_EXTRACTION`: quantise +
 rank + preverify + verify + chamfer + expand) per setting, their ratio, the p50 of each
 stage, and the peak RSS. With `--extract`, each query's image is also decoded and its
@@ -73,11 +77,19 @@ FIRST_STAGE_BEFORE = replace(
     ),
     preverify=PreverifyOptions(candidates=0, fallback=0),
 )
+#: The default before multiple assignment: each query descriptor in its own leaf only, and
+#: 8 votes past the head.
+ONE_LEAF = replace(
+    _S,
+    scoring=replace(_S.scoring, multiple_assignment=1),
+    preverify=replace(_S.preverify, min_votes=8),
+)
 #: What `--against` can name, besides "chamfer-off" (the default without edges).
 AGAINST = {
     "earlier": EARLIER,
     "votes-before": VOTES_BEFORE,
     "first-stage-before": FIRST_STAGE_BEFORE,
+    "one-leaf": ONE_LEAF,
 }
 
 

@@ -30,8 +30,10 @@ class PreverifyOptions:
     candidates: int = 500
     # The first this many candidates are verified in full with only `head_votes` votes.
     head: int = 100
-    # Weakly consistent matches a candidate past the head needs to be verified in full.
-    min_votes: int = 8
+    # Weakly consistent matches a candidate past the head needs to be verified in full
+    # (counted over every word a query feature is assigned to: multiple assignment's votes
+    # too).
+    min_votes: int = 12
     # When no candidate verified has `min_inliers` inliers (`unsure`), the unverified ones
     # among the first this many are verified too, in bag-of-words order (0: never).
     fallback: int = 1000

@@ -173,7 +173,7 @@ class Query:
         signatures = tree.signatures(features.descriptors, words) if scoring.hamming else None
         extra_words = extra_signatures = extra_geometry = None
         geometry = geometry_codes(features.keypoints) if scoring.weak_geometry else None
-        if scoring.multiple_assignment > 1:
+        if scoring.multiple_assignment > 1 and scoring.hamming:
             feature, extra_words = tree.nearby_words(
                 features.descriptors, words, scoring.multiple_assignment, scoring.assignment_ratio
             )

@@ -87,9 +87,13 @@ class ScoringOptions:
     # the weak evidence of a strongly distorted view whose descriptors all fail the Hamming
     # test. Weak geometric consistency does not filter it, so it stays small.
     tfidf_weight: float = 0.03
-    # Multiple assignment of the query's descriptors: each also votes in up to this many − 1
-    # sibling leaves no farther than `assignment_ratio` times its own word's centre.
-    multiple_assignment: int = 1
+    # Multiple assignment of the query's descriptors, with Hamming embedding: each also votes
+    # in up to this many − 1 sibling leaves no farther than `assignment_ratio` times its own
+    # word's centre, so that a match the fine vocabulary split between neighbouring leaves
+    # still votes, and the Hamming test drops the extra pairs that are not matches (1: its
+    # own leaf only). Plain tf-idf, which has no such test, ranks with each descriptor's own
+    # word; so does a query by an indexed image, which has no descriptors.
+    multiple_assignment: int = 3
     assignment_ratio: float = 1.2
     # A cap on a query's cost: it reads the postings of its rarest words only, as many as
     # add up to at most this many postings (0: every weighted word). Reached only past

@@ -131,7 +131,14 @@ def test_expand_keeps_every_verified_hit_and_times_the_expansion(
 def test_multiple_assignment_ranks_with_the_extra_words(built_index: BuiltIndex) -> None:
     photo = (built_index.collection.images_dir / "coins.jpg").read_bytes()
     with VisualIndex.open(built_index.path) as index:
-        plain = index.search(photo, SearchOptions(top_k=5, verify="none"))
+        plain = index.search(
+            photo,
+            SearchOptions(
+                top_k=5,
+                verify="none",
+                scoring=replace(SearchOptions().scoring, multiple_assignment=1),
+            ),
+        )
         assigned = index.search(
             photo,
             SearchOptions(
