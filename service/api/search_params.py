@@ -17,6 +17,9 @@ from viewfinder.service.search.scoring import Norm, RankingMode
 from viewfinder.service.search.verification import MAX_INLIER_PAIRS, VerifyMode
 
 _S = SearchOptions()
+#: The most leaves a query descriptor may be assigned to (`assignment`): more than a node's
+#: children would add nothing.
+MAX_ASSIGNMENT = 16
 
 
 class SearchParams(BaseModel):
@@ -43,6 +46,14 @@ class SearchParams(BaseModel):
         _S.scoring.ranking,
         description="Bag-of-words ranking: Hamming embedding (when the index's postings carry "
         "signatures) or plain tf-idf.",
+    )
+    assignment: int = Field(
+        _S.scoring.multiple_assignment,
+        ge=1,
+        le=MAX_ASSIGNMENT,
+        description="Multiple assignment, with `ranking=hamming`: each query descriptor also "
+        "votes in up to this many − 1 neighbouring leaves of the vocabulary, so that a match "
+        "the vocabulary split still votes; 1, its own leaf only (a faster ranking).",
     )
     expand: bool = Field(
         _S.expand,
@@ -88,7 +99,11 @@ class SearchParams(BaseModel):
             verify=self.verify,
             shortlist=shortlist,
             matching=self.matching,
-            scoring=replace(_S.scoring.with_ranking(self.ranking), norm=norm),
+            scoring=replace(
+                _S.scoring.with_ranking(self.ranking),
+                norm=norm,
+                multiple_assignment=self.assignment,
+            ),
             verification=replace(_S.verification, min_inliers=self.min_inliers),
             metadata_filter=metadata_filter,
             verified_only=self.verified_only,

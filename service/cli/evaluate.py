@@ -15,6 +15,7 @@ from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.index import VocabularySize
 from viewfinder.service.cli.options import QuietOption, reported_errors
 from viewfinder.service.cli.query import (
+    AssignmentOption,
     ChamferOption,
     MatchingOption,
     MinInliersOption,
@@ -81,6 +82,7 @@ def eval_command(
     matching: MatchingMode = MatchingOption,
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
+    assignment: int = AssignmentOption,
     expand: bool = typer.Option(
         True,
         "--expand/--no-expand",
@@ -128,6 +130,7 @@ def eval_command(
             min_inliers=min_inliers,
             matching=matching,
             ranking=ranking,
+            assignment=assignment,
             expand=expand,
             chamfer=chamfer,
         ).options(shortlist, norm),
@@ -338,6 +341,7 @@ def bench_scale(
     report: Path = typer.Option(..., "--report", help="Write the JSON report here."),
     verify: VerifyMode = VerifyOption,
     ranking: RankingMode = RankingOption,
+    assignment: int = AssignmentOption,
     chamfer: ChamferMode = ChamferOption,
     seed: int = typer.Option(0, help="Seed of the distractors (and of the demo-photo pool views)."),
     distractor_images: Path | None = typer.Option(
@@ -398,7 +402,11 @@ def bench_scale(
         seed=seed,
         search=with_max_postings(
             SearchParams(
-                top_k=RANKING_LENGTH, verify=verify, ranking=ranking, chamfer=chamfer
+                top_k=RANKING_LENGTH,
+                verify=verify,
+                ranking=ranking,
+                assignment=assignment,
+                chamfer=chamfer,
             ).options(),
             max_postings,
         ),

@@ -20,7 +20,7 @@ import typer
 from tqdm import tqdm
 
 from viewfinder.indexer.image_files import find_images
-from viewfinder.service.api.search_params import SearchParams
+from viewfinder.service.api.search_params import MAX_ASSIGNMENT, SearchParams
 from viewfinder.service.cli.command import CommandApp
 from viewfinder.service.cli.hit_drawing import drawing_path, write_drawing
 from viewfinder.service.cli.options import IndexOption, QuietOption, fail, reported_errors
@@ -42,6 +42,9 @@ MinInliersOption = typer.Option(_P.min_inliers, min=4, help=SearchParams.help("m
 MatchingOption = typer.Option(_P.matching, help=SearchParams.help("matching"))
 NormOption = typer.Option(_S.scoring.norm, help="Bag-of-words norm.")
 RankingOption = typer.Option(_P.ranking, "--ranking", help=SearchParams.help("ranking"))
+AssignmentOption = typer.Option(
+    _P.assignment, "--assignment", min=1, max=MAX_ASSIGNMENT, help=SearchParams.help("assignment")
+)
 ExpandOption = typer.Option(_P.expand, "--expand", help=SearchParams.help("expand"))
 ChamferOption = typer.Option(_P.chamfer, "--chamfer", help=SearchParams.help("chamfer"))
 
@@ -213,6 +216,7 @@ def query(
     matching: MatchingMode = MatchingOption,
     norm: Norm = NormOption,
     ranking: RankingMode = RankingOption,
+    assignment: int = AssignmentOption,
     expand: bool = ExpandOption,
     chamfer: ChamferMode = ChamferOption,
     roi: str | None = typer.Option(None, callback=_roi, help="Region x0,y0,x1,y1 (query pixels)."),
@@ -249,6 +253,7 @@ def query(
         min_inliers=min_inliers,
         matching=matching,
         ranking=ranking,
+        assignment=assignment,
         expand=expand,
         chamfer=chamfer,
         return_matches=draw is not None,

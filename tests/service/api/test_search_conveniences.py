@@ -286,11 +286,41 @@ def test_the_errors_of_the_conveniences(writable: TestClient, built_index: Built
     assert none.status_code == 200 and none.json()["results"] == []
 
 
+def test_assignment_sets_how_many_leaves_a_query_descriptor_votes_in(
+    writable: TestClient, built_index: BuiltIndex
+) -> None:
+    photo = _photo(built_index, "coins.jpg")
+
+    def search(**params: Any) -> httpx.Response:
+        return writable.post(
+            "/v1/search",
+            content=photo,
+            headers={"Content-Type": "image/jpeg"},
+            params={"verify": "none", "top_k": 5, **params},
+        )
+
+    def scores(response: httpx.Response) -> dict[str, float]:
+        assert response.status_code == 200, response.text
+        return {h["image_id"]: h["bow_score"] for h in response.json()["results"]}
+
+    default, three = scores(search()), scores(search(assignment=3))
+    one = scores(search(assignment=1))
+    assert default == three  # the default assigns each descriptor to 3 leaves
+    assert next(iter(one)) == next(iter(default)) == "coins.jpg"
+    assert one != default  # the extra leaves' votes count
+    # With plain tf-idf each descriptor ranks with its own word, whatever the assignment.
+    assert scores(search(ranking="tfidf", assignment=3)) == scores(
+        search(ranking="tfidf", assignment=1)
+    )
+    for bad in (0, 17, "two"):
+        _error(search(assignment=bad), 422, "invalid_request")
+
+
 def test_the_openapi_document_describes_the_conveniences(writable: TestClient) -> None:
     document: dict[str, Any] = writable.get("/openapi.json").json()
     search = document["paths"]["/v1/search"]["post"]
     params = {p["name"]: p for p in search["parameters"]}
-    assert {"image_id", "exclude_self", "verified_only", "filter"} <= set(params)
+    assert {"image_id", "exclude_self", "verified_only", "filter", "assignment"} <= set(params)
     assert set(search["requestBody"]["content"]) == {
         "multipart/form-data",
         "image/*",

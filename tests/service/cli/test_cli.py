@@ -75,6 +75,22 @@ def test_a_bad_chamfer_mode_is_a_usage_error(command: list[str], value: str) -> 
     assert "Traceback" not in result.output and isinstance(result.exception, SystemExit)
 
 
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["query", "x.jpg", "--index", "i.sqlite"],
+        ["eval", "b.json", "--workdir", "w"],
+        ["bench", "scale", "b.json", "--workdir", "w", "--report", "r.json", "--distractors", "1"],
+    ],
+)
+@pytest.mark.parametrize("value", ["0", "17", "two"])
+def test_a_bad_assignment_is_a_usage_error(command: list[str], value: str) -> None:
+    result = CliRunner().invoke(app, [*command, "--assignment", value])
+    assert result.exit_code == 2, result.output
+    assert "--assignment" in result.output
+    assert "Traceback" not in result.output and isinstance(result.exception, SystemExit)
+
+
 def test_an_unknown_command_is_refused() -> None:
     result = CliRunner().invoke(app, ["frobnicate"])
     assert result.exit_code == 2 and "frobnicate" in result.output
