@@ -199,6 +199,9 @@ def test_search_settings_by_name(built_index: BuiltIndex) -> None:
         strict = index.search(photo, top_k=5, min_inliers=100_000, chamfer="off")
         by_edges = index.search(photo, top_k=5, min_inliers=100_000)  # rescue, the default
         tfidf = index.search(photo, top_k=5, ranking="tfidf", matching="words", shortlist=20)
+        one_leaf = index.search(photo, top_k=5, verify="none", assignment=1)
+        with pytest.raises(ValueError, match="multiple_assignment"):
+            index.search(photo, assignment=0)
         with pytest.raises(TypeError, match="unknown search options \\['top'\\]"):
             index.search(photo, top=5)
         with pytest.raises(ValueError, match="magic"):
@@ -212,6 +215,7 @@ def test_search_settings_by_name(built_index: BuiltIndex) -> None:
     assert not any(h.verified for h in strict)
     assert by_edges[0].image_id == "page.jpg" and by_edges[0].verified_by == "edges"
     assert tfidf[0].image_id == "page.jpg" and tfidf[0].bow_score != default[0].bow_score
+    assert one_leaf[0].image_id == "page.jpg" and one_leaf[0].bow_score != unverified[0].bow_score
 
 
 def test_a_region_searches_with_the_features_inside_it(built_index: BuiltIndex) -> None:

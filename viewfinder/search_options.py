@@ -4,8 +4,9 @@
 `top_k`, `verify`, `filter` and `matches` (`return_matches`) are named parameters; any other
 field of `SearchOptions` (`shortlist`, `matching`, `scoring`, `verification`, `filter_pool`,
 `verified_only`, `expand`, `expansion`, `preverify`) may be given by name, and so may the
-two settings the HTTP API and the command line name on their own: `min_inliers` (of
-`verification`) and `ranking` (`"hamming"` or `"tfidf"`, of `scoring`). Defaults are
+three settings the HTTP API and the command line name on their own: `min_inliers` (of
+`verification`), `ranking` (`"hamming"` or `"tfidf"`, of `scoring`) and `assignment`
+(`scoring.multiple_assignment`). Defaults are
 `SearchOptions`' own, but for the shortlist, which is at least `top_k` long as in the HTTP
 API.
 """
@@ -37,7 +38,7 @@ OPTION_FIELDS = frozenset(f.name for f in fields(SearchOptions)) - {
     "return_matches",
 }
 #: The names of the HTTP API's settings that live inside a `SearchOptions` field.
-NESTED_SETTINGS = frozenset({"min_inliers", "ranking"})
+NESTED_SETTINGS = frozenset({"min_inliers", "ranking", "assignment"})
 
 
 def metadata_filter(value: FilterInput) -> MetadataFilter:
@@ -67,12 +68,16 @@ def search_options(
     given = dict(options)
     min_inliers = given.pop("min_inliers", None)
     ranking = given.pop("ranking", None)
+    assignment = given.pop("assignment", None)
     if min_inliers is not None:
         verification = given.get("verification", DEFAULTS.verification)
         given["verification"] = replace(verification, min_inliers=min_inliers)
     if ranking is not None:
         scoring = given.get("scoring", DEFAULTS.scoring)
         given["scoring"] = scoring.with_ranking(RankingMode(ranking))
+    if assignment is not None:
+        scoring = given.get("scoring", DEFAULTS.scoring)
+        given["scoring"] = replace(scoring, multiple_assignment=assignment)
     given.setdefault("shortlist", max(DEFAULTS.shortlist, top_k))
     return SearchOptions(
         top_k=top_k,
