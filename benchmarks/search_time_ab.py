@@ -19,15 +19,14 @@ of the first 100 and those past them with 6 votes (`VOTES_BEFORE`), `first-stage
 against the ranking before weak geometric consistency, database-side burstiness and
 hubness, verifying the first 100 (`FIRST_STAGE_BEFORE`), `one-leaf` against the default
 before multiple assignment (`ONE_LEAF`: each query descriptor in its own leaf, 8 votes past
-the head), `numpy`
-against the default with the compiled kernels off (Hamming scoring and descriptor matching
-by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set while that setting
-runs). Prints one
-JSON line: p50 and p95 (ms) of the stages after extraction (`AFTER_EXTRACTION`: quantise +
-rank + preverify + verify + chamfer + expand) per setting, their ratio, the p50 of each
-stage, and the peak RSS. With `--extract`, each query's image is also decoded and its
-features extracted again, timed, and each setting's sum of stage p50s after extraction
-(`expand` aside) is given over the extraction p50 (`over_extraction`).
+the head), `numpy` against the default with the compiled kernels off (Hamming scoring and
+descriptor matching by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set
+while that setting runs). Prints one JSON line: p50 and p95 (ms) of the stages after
+extraction (`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per
+setting, their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
+query's image is also decoded and its features extracted again, timed, and each setting's
+sum of stage p50s after extraction (`expand` aside) is given over the extraction p50
+(`over_extraction`).
 """
 
 from __future__ import annotations

@@ -6,9 +6,8 @@ field of `SearchOptions` (`shortlist`, `matching`, `scoring`, `verification`, `f
 `verified_only`, `expand`, `expansion`, `preverify`) may be given by name, and so may the
 three settings the HTTP API and the command line name on their own: `min_inliers` (of
 `verification`), `ranking` (`"hamming"` or `"tfidf"`, of `scoring`) and `assignment`
-(`scoring.multiple_assignment`). Defaults are
-`SearchOptions`' own, but for the shortlist, which is at least `top_k` long as in the HTTP
-API.
+(`scoring.multiple_assignment`). Defaults are `SearchOptions`' own, but for the shortlist,
+which is at least `top_k` long as in the HTTP API.
 """
 
 from __future__ import annotations
