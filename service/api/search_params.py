@@ -53,7 +53,8 @@ class SearchParams(BaseModel):
         le=MAX_ASSIGNMENT,
         description="Multiple assignment, with `ranking=hamming`: each query descriptor also "
         "votes in up to this many − 1 neighbouring leaves of the vocabulary, so that a match "
-        "the vocabulary split still votes; 1, its own leaf only (a faster ranking).",
+        "the vocabulary split still votes; 1, its own leaf only (a faster ranking). No effect "
+        "on a search by `image_id`, which ranks with the image's stored words.",
     )
     expand: bool = Field(
         _S.expand,
