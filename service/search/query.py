@@ -178,8 +178,7 @@ class Query:
                 features.descriptors, words, scoring.multiple_assignment, scoring.assignment_ratio
             )
             extra_geometry = geometry[feature] if geometry is not None else None
-            if signatures is not None:
-                extra_signatures = tree.signatures(features.descriptors[feature], extra_words)
+            extra_signatures = tree.signatures(features.descriptors[feature], extra_words)
         quantize_ms = (time.perf_counter() - t) * 1e3
         terms = features_terms(features, words, signatures, extra_words, extra_signatures, roi)
         terms = replace(terms, geometry=geometry, extra_geometry=extra_geometry)
