@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from viewfinder.service.evaluation.benchmark import load_benchmark
 from viewfinder.service.evaluation.evaluate import (
@@ -75,6 +75,22 @@ def _vote(candidates: int, head: int, min_votes: int, fallback: int = 0) -> Prev
 
 #: The vote before multiple assignment: 8 votes past the head.
 _BEFORE_MA = replace(SearchOptions().preverify, min_votes=8)
+
+
+def _default(
+    description: str,
+    preverify: PreverifyOptions = SearchOptions().preverify,
+    verification: VerificationOptions = VerificationOptions(),
+    **scoring: Any,
+) -> Variant:
+    """The default search with the `scoring` fields given changed, and the vote and the
+    verification options given."""
+    return Variant(
+        description,
+        replace(ScoringOptions(), **scoring),
+        preverify=preverify,
+        verification=verification,
+    )
 
 
 #: name → Variant
@@ -168,68 +184,52 @@ VARIANTS = {
         replace(ScoringOptions(), hubness=False),
         preverify=_vote(500, 100, 6),
     ),
-    "default": Variant(
-        "the same, and when none verifies, the others of the first 1 000 verified (the default)",
-        ScoringOptions(),
-        preverify=SearchOptions().preverify,
+    "default": _default(
+        "the same, and when none verifies, the others of the first 1 000 verified (the default)"
     ),
-    "default+votes6": Variant(
+    "default+votes6": _default(
         "the default with every candidate of the first 100 verified, and those past them "
         "with 6 consistent votes",
-        ScoringOptions(),
         preverify=replace(SearchOptions().preverify, head_votes=0, min_votes=6),
     ),
-    "default-hubness": Variant(
+    "default-hubness": _default(
         "the default without hubness damping (the scores as they were before it)",
-        replace(ScoringOptions(), hubness=False),
-        preverify=SearchOptions().preverify,
+        hubness=False,
     ),
     "default+fallback500": Variant(
         "the default with the fallback over the first 500 (instead of 1 000)",
         ScoringOptions(),
         preverify=_vote(500, 100, 6, 500),
     ),
-    "default+ratio90": Variant(
+    "default+ratio90": _default(
         "the default with Lowe's ratio 0.9 for the descriptor matches (instead of 0.85)",
-        ScoringOptions(),
-        preverify=SearchOptions().preverify,
         verification=VerificationOptions(descriptor_matching=DescriptorMatchingOptions(ratio=0.9)),
     ),
-    "default-ma": Variant(
+    "default-ma": _default(
         "the default before multiple assignment: each query descriptor in its own leaf only, "
         "8 votes past the first 100",
-        replace(ScoringOptions(), multiple_assignment=1),
         preverify=_BEFORE_MA,
+        multiple_assignment=1,
     ),
-    "default+votes8": Variant(
-        "the default with 8 votes past the first 100 (instead of 12)",
-        ScoringOptions(),
-        preverify=_BEFORE_MA,
+    "default+votes8": _default(
+        "the default with 8 votes past the first 100 (instead of 12)", preverify=_BEFORE_MA
     ),
-    "default+ma2": Variant(
-        "the default with multiple assignment to 2 leaves (instead of 3)",
-        replace(ScoringOptions(), multiple_assignment=2),
-        preverify=SearchOptions().preverify,
+    "default+ma2": _default(
+        "the default with multiple assignment to 2 leaves (instead of 3)", multiple_assignment=2
     ),
-    "default+ma4": Variant(
-        "the default with multiple assignment to 4 leaves (instead of 3)",
-        replace(ScoringOptions(), multiple_assignment=4),
-        preverify=SearchOptions().preverify,
+    "default+ma4": _default(
+        "the default with multiple assignment to 4 leaves (instead of 3)", multiple_assignment=4
     ),
-    "default+ratio11": Variant(
+    "default+ratio11": _default(
         "the default with multiple assignment within 1.1 times the distance (instead of 1.2)",
-        replace(ScoringOptions(), assignment_ratio=1.1),
-        preverify=SearchOptions().preverify,
+        assignment_ratio=1.1,
     ),
-    "default+ratio13": Variant(
+    "default+ratio13": _default(
         "the default with multiple assignment within 1.3 times the distance (instead of 1.2)",
-        replace(ScoringOptions(), assignment_ratio=1.3),
-        preverify=SearchOptions().preverify,
+        assignment_ratio=1.3,
     ),
-    "default+iters1000": Variant(
+    "default+iters1000": _default(
         "the default with at most 1 000 RANSAC iterations (instead of 10 000)",
-        ScoringOptions(),
-        preverify=SearchOptions().preverify,
         verification=VerificationOptions(ransac=RansacOptions(max_iters=1000)),
     ),
     "he+intra+tfidf+expand": Variant(
