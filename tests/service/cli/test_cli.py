@@ -59,35 +59,28 @@ def test_a_bad_mode_is_refused_with_the_choices() -> None:
     assert "magic" in result.output and "ransac" in result.output
 
 
-@pytest.mark.parametrize(
-    "command",
-    [
-        ["query", "x.jpg", "--index", "i.sqlite"],
-        ["eval", "b.json", "--workdir", "w"],
-        ["bench", "scale", "b.json", "--workdir", "w", "--report", "r.json", "--distractors", "1"],
-    ],
-)
-@pytest.mark.parametrize("value", ["magic", "", "RESCUE"])
-def test_a_bad_chamfer_mode_is_a_usage_error(command: list[str], value: str) -> None:
-    result = CliRunner().invoke(app, [*command, "--chamfer", value])
-    assert result.exit_code == 2, result.output
-    assert "--chamfer" in result.output and "rescue" in result.output
-    assert "Traceback" not in result.output and isinstance(result.exception, SystemExit)
+#: The commands that search, with their required arguments.
+_SEARCHING = [
+    ["query", "x.jpg", "--index", "i.sqlite"],
+    ["eval", "b.json", "--workdir", "w"],
+    ["bench", "scale", "b.json", "--workdir", "w", "--report", "r.json", "--distractors", "1"],
+]
 
 
+@pytest.mark.parametrize("command", _SEARCHING)
 @pytest.mark.parametrize(
-    "command",
+    ("option", "value", "named"),
     [
-        ["query", "x.jpg", "--index", "i.sqlite"],
-        ["eval", "b.json", "--workdir", "w"],
-        ["bench", "scale", "b.json", "--workdir", "w", "--report", "r.json", "--distractors", "1"],
+        *(("--chamfer", v, ("--chamfer", "rescue")) for v in ("magic", "", "RESCUE")),
+        *(("--assignment", v, ("--assignment",)) for v in ("0", "17", "two")),
     ],
 )
-@pytest.mark.parametrize("value", ["0", "17", "two"])
-def test_a_bad_assignment_is_a_usage_error(command: list[str], value: str) -> None:
-    result = CliRunner().invoke(app, [*command, "--assignment", value])
+def test_a_bad_search_setting_is_a_usage_error(
+    command: list[str], option: str, value: str, named: tuple[str, ...]
+) -> None:
+    result = CliRunner().invoke(app, [*command, option, value])
     assert result.exit_code == 2, result.output
-    assert "--assignment" in result.output
+    assert all(word in result.output for word in named), result.output
     assert "Traceback" not in result.output and isinstance(result.exception, SystemExit)
 
 
