@@ -50,15 +50,15 @@ class SharedOneThread:
         self._lock = threading.Lock()
         self._users = 0
         self._limiter: Any = None
-        self._controller: ThreadpoolController | None = None
+        self._limit: Callable[[], Any] | None = None  # `one_thread_factory`'s, at first use
 
     @contextmanager
     def __call__(self) -> Iterator[None]:
         with self._lock:
             if self._users == 0:
-                if self._controller is None:
-                    self._controller = ThreadpoolController()
-                self._limiter = self._controller.limit(limits=1, user_api=self.user_api)
+                if self._limit is None:
+                    self._limit = one_thread_factory(self.user_api)
+                self._limiter = self._limit()
             self._users += 1
         try:
             yield
