@@ -185,7 +185,7 @@ VARIANTS = {
         preverify=_vote(500, 100, 6),
     ),
     "default": _default(
-        "the same, and when none verifies, the others of the first 1 000 verified (the default)"
+        "the same, and when none verifies, the others of the first 2 000 verified (the default)"
     ),
     "default+votes6": _default(
         "the default with every candidate of the first 100 verified, and those past them "
@@ -197,7 +197,7 @@ VARIANTS = {
         hubness=False,
     ),
     "default+fallback500": Variant(
-        "the default with the fallback over the first 500 (instead of 1 000)",
+        "the `vote` search with the fallback over the first 500",
         ScoringOptions(),
         preverify=_vote(500, 100, 6, 500),
     ),
@@ -231,6 +231,22 @@ VARIANTS = {
     "default+iters1000": _default(
         "the default with at most 1 000 RANSAC iterations (instead of 10 000)",
         verification=VerificationOptions(ransac=RansacOptions(max_iters=1000)),
+    ),
+    "default-small-bin": _default(
+        "the default with up to 10 000 RANSAC iterations for every candidate (also those whose "
+        "fullest pose bin holds fewer than 30 matches, sampled at most 1 000 times by default)",
+        verification=VerificationOptions(ransac=RansacOptions(small_bin=0)),
+    ),
+    "sampling-before": _default(
+        "the default before the short sampling of small pose bins and the fallback over the "
+        "first 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over "
+        "the first 1 000",
+        preverify=replace(SearchOptions().preverify, fallback=1000),
+        verification=VerificationOptions(ransac=RansacOptions(small_bin=0)),
+    ),
+    "default+fallback1000": _default(
+        "the default with the fallback over the first 1 000 (instead of 2 000)",
+        preverify=replace(SearchOptions().preverify, fallback=1000),
     ),
     "he+intra+tfidf+expand": Variant(
         "the ranking before inter-image burstiness + query expansion", _BEFORE, True

@@ -6,8 +6,9 @@ alternating order), so that a busy machine slows both alike.
 Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
-        [--against earlier|chamfer-off|votes-before|first-stage-before|one-leaf|numpy]
-        [--extract]
+        [--against earlier|chamfer-off|votes-before|first-stage-before|one-leaf|numpy|same|
+                   full-sampling|sampling-before]
+        [--extract] [--postings memory|database] [--earlier-postings memory|database]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
 (and the index, unless `--index`); features cached without their grey image are extracted
@@ -21,12 +22,18 @@ hubness, verifying the first 100 (`FIRST_STAGE_BEFORE`), `one-leaf` against the 
 before multiple assignment (`ONE_LEAF`: each query descriptor in its own leaf, 8 votes past
 the head), `numpy` against the default with the compiled kernels off (Hamming scoring and
 descriptor matching by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set
-while that setting runs). Prints one JSON line: p50 and p95 (ms) of the stages after
-extraction (`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per
-setting, their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
+while that setting runs), `same` against the default itself (with `--earlier-postings`),
+`full-sampling` against the default before the short sampling of a small pose bin
+(`FULL_SAMPLING`), and `sampling-before` against that one with the fallback over the first
+1 000 (`SAMPLING_BEFORE`). Prints one JSON line: p50 and p95 (ms) of the stages after extraction
+(`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per setting,
+their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
 query's image is also decoded and its features extracted again, timed, and each setting's
 sum of stage p50s after extraction (`expand` aside) is given over the extraction p50
-(`over_extraction`).
+(`over_extraction`). Both settings rank from the inverted file held in memory, as the
+server does by default, each through its own connection to the index (`--postings
+database`: read from the index at every search; `--earlier-postings` sets it for the
+setting timed against alone).
 """
 
 from __future__ import annotations
@@ -83,12 +90,24 @@ ONE_LEAF = replace(
     scoring=replace(_S.scoring, multiple_assignment=1),
     preverify=replace(_S.preverify, min_votes=8),
 )
+#: The default before the short sampling of candidates with a small pose bin: up to 10 000
+#: RANSAC iterations for every candidate.
+FULL_SAMPLING = replace(
+    _S,
+    verification=replace(_S.verification, ransac=replace(_S.verification.ransac, small_bin=0)),
+)
+#: The default before the short sampling of small pose bins and the fallback over the first
+#: 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over the first
+#: 1 000.
+SAMPLING_BEFORE = replace(FULL_SAMPLING, preverify=replace(_S.preverify, fallback=1000))
 #: What `--against` can name, besides "chamfer-off" (the default without edges).
 AGAINST = {
     "earlier": EARLIER,
     "votes-before": VOTES_BEFORE,
     "first-stage-before": FIRST_STAGE_BEFORE,
     "one-leaf": ONE_LEAF,
+    "full-sampling": FULL_SAMPLING,
+    "sampling-before": SAMPLING_BEFORE,
 }
 
 
@@ -108,19 +127,30 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--against",
-        choices=(*AGAINST, "chamfer-off", "numpy"),
+        choices=(*AGAINST, "chamfer-off", "numpy", "same"),
         default="earlier",
         help="what the default is timed against (see the module docstring)",
     )
     parser.add_argument(
         "--extract", action="store_true", help="time each query's decoding and extraction too"
     )
+    parser.add_argument(
+        "--postings",
+        choices=("memory", "database"),
+        default="memory",
+        help="where the rankings read their postings (the server's default: memory)",
+    )
+    parser.add_argument(
+        "--earlier-postings",
+        choices=("memory", "database"),
+        help="where the setting timed against reads them (default: as --postings)",
+    )
     args = parser.parse_args(argv)
     benchmarks = [load_benchmark(p) for p in args.benchmarks]
     default = replace(_S, expand=args.expand)
     if args.against == "chamfer-off":
         earlier = replace(default, chamfer="off")
-    elif args.against == "numpy":  # the same options; the kernels are switched per run
+    elif args.against in ("numpy", "same"):  # the same options, run another way
         earlier = default
     elif args.against == "earlier":  # as it ran: without query expansion
         earlier = EARLIER
@@ -132,7 +162,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         for name, options in (("earlier", earlier), ("default", default))
     }
-    with VisualIndex.open(args.index or args.workdir / "index.sqlite") as index:
+    location = args.index or args.workdir / "index.sqlite"
+    earlier_postings = args.earlier_postings or args.postings
+    with (
+        VisualIndex.open(location, resident_postings=args.postings == "memory") as index,
+        VisualIndex.open(location, resident_postings=earlier_postings == "memory") as other,
+    ):
+        index.warm()  # the inverted files loaded before the first timed query
+        other.warm()
+        searched = {"default": index, "earlier": other}
         features = query_features(
             benchmarks, args.workdir, index.settings.indexing, 2, False, _S.grey_side
         )
@@ -161,7 +199,9 @@ def main(argv: list[str] | None = None) -> int:
                 if args.against == "numpy" and setting == "earlier":
                     os.environ[KERNEL_VARIABLE] = "numpy"
                 try:
-                    result = index.search_features(features[name][0], settings[setting], roi)
+                    result = searched[setting].search_features(
+                        features[name][0], settings[setting], roi
+                    )
                 finally:
                     if kernel is None:
                         os.environ.pop(KERNEL_VARIABLE, None)
@@ -216,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
                 "ratio_p50": round(figures["default"]["p50"] / figures["earlier"]["p50"], 3),
                 "ratio_p95": round(figures["default"]["p95"] / figures["earlier"]["p95"], 3),
                 **over,
+                "postings": {"default": args.postings, "earlier": earlier_postings},
                 "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             }
         )

@@ -36,7 +36,7 @@ class PreverifyOptions:
     min_votes: int = 12
     # When no candidate verified has `min_inliers` inliers (`unsure`), the unverified ones
     # among the first this many are verified too, in bag-of-words order (0: never).
-    fallback: int = 1000
+    fallback: int = 2000
     # Weakly consistent matches a candidate of the head needs to be verified in full (0:
     # every candidate of the head is).
     head_votes: int = 1

@@ -17,7 +17,7 @@ Keypoint and transform conventions are those of `viewfinder.service.search.geome
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -50,6 +50,14 @@ class RansacOptions:
     confidence: float = 0.999
     # Most robust-estimation iterations; iterations.
     max_iters: int = 10000
+    # A candidate whose fullest Hough pose bin (the `fallback_seed` of `verify_ransac`)
+    # holds fewer matches than `small_bin` is sampled with at most `small_bin_iters`
+    # iterations instead. Such a bin is mostly chance: a wrong image's few agreeing matches
+    # among hundreds, where the sampling never reaches its confidence and runs to its
+    # limit. A true model missed by the shorter search is still found by the fit on the bin
+    # (`affine_fallback`), whose matches are nearly all inliers. 0 turns it off.
+    small_bin: int = 30
+    small_bin_iters: int = 1000
     # Polish the model with a least-squares homography on its inliers (the result is then
     # projective even when model is "affine").
     refine: bool = True
@@ -70,6 +78,8 @@ class RansacOptions:
     def __post_init__(self) -> None:
         if self.model not in RANSAC_MODELS:
             raise ValueError(f"unknown model {self.model!r}; expected one of {RANSAC_MODELS}")
+        if self.small_bin < 0 or self.small_bin_iters < 1:
+            raise ValueError("small_bin must be non-negative and small_bin_iters positive")
 
 
 def verify_ransac(
@@ -87,7 +97,8 @@ def verify_ransac(
     the tentative `(query_index, db_index)` pairs; `db_size` is the database image's
     `(width, height)` in pixels; `options` are the estimator settings. `fallback_seed` `(P,)`
     indexes the `matches` that the affine fallback (`RansacOptions.affine_fallback`) fits,
-    e.g. the fullest Hough pose bin's; every match when None.
+    e.g. the fullest Hough pose bin's; every match when None. Fewer than
+    `options.small_bin` of them cap every fit's iterations at `options.small_bin_iters`.
 
     Returns a `Verification` over the `K` matches: no model (zero inliers) when there are
     too few matches for a minimal sample (4 for a homography, 3 for an affine map), when the
@@ -102,6 +113,8 @@ def verify_ransac(
 
     query_xy = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0], :2]
     db_xy = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1], :2]
+    if fallback_seed is not None and np.size(fallback_seed) < options.small_bin:
+        options = replace(options, max_iters=min(options.max_iters, options.small_bin_iters))
     result = _fitted(options.model, db_xy, query_xy, np.arange(num_matches), db_size, options)
     if options.model == "homography" and options.affine_fallback:
         seed = (

@@ -6,11 +6,12 @@ from pathlib import Path
 
 import pytest
 from demo_index import BuiltIndex
+from fastapi.testclient import TestClient
 from pydantic import ValidationError
 from typer.testing import CliRunner
 
 from viewfinder.indexer.decode import DecodeOptions
-from viewfinder.service.api.app import input_limits
+from viewfinder.service.api.app import create_app, input_limits
 from viewfinder.service.api.search_params import SearchParams
 from viewfinder.service.api.settings import Settings
 from viewfinder.service.cli import app
@@ -123,3 +124,20 @@ def test_the_fallback_setting_reaches_the_search_options(monkeypatch: pytest.Mon
     assert options.preverify.fallback == 0
     assert options.preverify.candidates == SearchOptions().preverify.candidates
     assert SearchParams().options().preverify == SearchOptions().preverify
+
+
+@pytest.mark.parametrize("variable, resident", [(None, True), ("false", False)])
+def test_a_server_ranks_from_the_inverted_file_in_memory_unless_told_not_to(
+    monkeypatch: pytest.MonkeyPatch, built_index: BuiltIndex, variable: str | None, resident: bool
+) -> None:
+    """On SQLite too: the default holds the postings in memory (loaded by the first search);
+    `VIEWFINDER_RESIDENT_POSTINGS=false` reads them from the index at every search."""
+    if variable is not None:
+        monkeypatch.setenv("VIEWFINDER_RESIDENT_POSTINGS", variable)
+    photo = next(iter(sorted(built_index.collection.queries_dir.glob("*.jpg")))).read_bytes()
+    with TestClient(create_app(Settings(index=str(built_index.path)))) as client:
+        response = client.post("/v1/search", files={"file": ("q.jpg", photo, "image/jpeg")})
+        assert response.status_code == 200 and response.json()["results"]
+        index = client.app.state.gate.index()
+        assert index.resident_postings is resident
+        assert bool(index._postings_history) is resident  # what the search ranked from

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from synthetic_matches import (
@@ -162,3 +164,35 @@ def test_the_pose_bin_is_refitted_with_a_homography_first() -> None:
         if seeded.num_inliers >= 12 and corner_error(seeded.query_from_db, GRAZING) < 5.0:
             verified += 1
     assert verified == 30
+
+
+def test_a_small_pose_bin_caps_the_sampling_and_its_refit_still_finds_the_object() -> None:
+    """20 % true matches, the fullest pose bin under `small_bin` matches: the sampling is
+    capped at `small_bin_iters` iterations (one iteration over every match finds nothing, where
+    10 000 find the object), a bin at least `small_bin` large is not, and with the default
+    cap every scene that the uncapped search verifies still verifies, with at least 80 % of
+    its inliers."""
+    capped = uncapped = default = 0
+    for seed in range(20):
+        scene = make_scene(SIMILARITY, seed, num=100, outlier_fraction=0.8)
+        args = (scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
+        peak = pose_peak(*args)
+        assert 12 <= peak.size < RansacOptions().small_bin
+        alone = RansacOptions(affine_fallback=False, small_bin_iters=1)
+        capped += verify_ransac(*args, alone, fallback_seed=peak).num_inliers >= 12
+        large = replace(alone, small_bin=peak.size)  # the bin is not smaller: no cap
+        full = verify_ransac(*args, replace(alone, small_bin=0), fallback_seed=peak)
+        assert verify_ransac(*args, large, fallback_seed=peak).num_inliers == full.num_inliers
+        uncapped += full.num_inliers >= 12
+        everything = verify_ransac(*args, RansacOptions(small_bin=0), fallback_seed=peak)
+        found = verify_ransac(*args, fallback_seed=peak)
+        if everything.num_inliers >= 12:
+            default += found.num_inliers >= 12
+            assert found.num_inliers >= 0.8 * everything.num_inliers
+    assert capped <= 2 and uncapped == 20 and default == 20
+
+
+def test_a_negative_small_bin_or_no_iteration_is_misuse() -> None:
+    for bad in ({"small_bin": -1}, {"small_bin_iters": 0}):
+        with pytest.raises(ValueError):
+            RansacOptions(**bad)
