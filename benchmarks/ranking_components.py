@@ -234,7 +234,7 @@ VARIANTS = {
     ),
     "default-small-bin": _default(
         "the default with up to 10 000 RANSAC iterations for every candidate (also those whose "
-        "fullest pose bin holds fewer than 30 matches, sampled at most 1 000 times by default)",
+        "fullest pose bin holds fewer than 20 matches, sampled at most 1 000 times by default)",
         verification=VerificationOptions(ransac=RansacOptions(small_bin=0)),
     ),
     "sampling-before": _default(

@@ -54,9 +54,11 @@ class RansacOptions:
     # holds fewer matches than `small_bin` is sampled with at most `small_bin_iters`
     # iterations instead. Such a bin is mostly chance: a wrong image's few agreeing matches
     # among hundreds, where the sampling never reaches its confidence and runs to its
-    # limit. A true model missed by the shorter search is still found by the fit on the bin
-    # (`affine_fallback`), whose matches are nearly all inliers. 0 turns it off.
-    small_bin: int = 30
+    # limit. A true model missed by the shorter search is mostly still found by the fit on
+    # the bin (`affine_fallback`), whose matches are nearly all inliers; a plane under strong
+    # perspective spreads its matches over several bins, hence a low threshold. 0 turns it
+    # off.
+    small_bin: int = 20
     small_bin_iters: int = 1000
     # Polish the model with a least-squares homography on its inliers (the result is then
     # projective even when model is "affine").

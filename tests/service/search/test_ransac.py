@@ -167,14 +167,14 @@ def test_the_pose_bin_is_refitted_with_a_homography_first() -> None:
 
 
 def test_a_small_pose_bin_caps_the_sampling_and_its_refit_still_finds_the_object() -> None:
-    """20 % true matches, the fullest pose bin under `small_bin` matches: the sampling is
+    """A fifth of the matches true, the fullest pose bin under `small_bin` matches: the sampling is
     capped at `small_bin_iters` iterations (one iteration over every match finds nothing, where
     10 000 find the object), a bin at least `small_bin` large is not, and with the default
     cap every scene that the uncapped search verifies still verifies, with at least 80 % of
     its inliers."""
     capped = uncapped = default = 0
     for seed in range(20):
-        scene = make_scene(SIMILARITY, seed, num=100, outlier_fraction=0.8)
+        scene = make_scene(SIMILARITY, seed, num=60, outlier_fraction=0.78)
         args = (scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
         peak = pose_peak(*args)
         assert 12 <= peak.size < RansacOptions().small_bin
