@@ -29,6 +29,7 @@ serialised within the process by a lock, and across processes by the database.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import threading
 import time
@@ -51,6 +52,7 @@ from viewfinder.service.search.hub_survey import survey_indexes
 from viewfinder.service.search.hubness import HUBNESS, HubnessOptions
 from viewfinder.service.search.index_front import IndexFront
 from viewfinder.service.search.index_view import IndexView
+from viewfinder.service.search.memory import available_memory
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
 from viewfinder.storage.catalogue import ImageRecord, NewImage
 from viewfinder.storage.index_store import (
@@ -62,6 +64,15 @@ from viewfinder.storage.index_store import (
 )
 from viewfinder.storage.resident_postings import ResidentPostings
 from viewfinder.storage.vocabulary_store import VocabularyArtifact
+
+logger = logging.getLogger("viewfinder.service")
+
+#: The share of the memory still available that the inverted file may take when it is
+#: first held in memory; past it, searches read the postings from the index instead.
+RESIDENT_MEMORY_SHARE = 0.5
+#: The bytes one feature's posting takes in memory, about (`ResidentPostings` holds 13 to
+#: 20 per posting, see docs/scaling.md), for that estimate.
+RESIDENT_BYTES_PER_FEATURE = 16.0
 
 
 @dataclass(frozen=True)
@@ -124,7 +135,9 @@ class VisualIndex(IndexFront):
         `resident_postings` keeps the inverted file in memory (`ResidentPostings`, caught
         up with the index at every query) and ranks from it instead of reading postings
         from the database; None (the default) does so on PostgreSQL, where every read is
-        a round trip to the server, and not on SQLite, whose reads are local."""
+        a round trip to the server, and not on SQLite, whose reads are local. An inverted
+        file too large for the memory available (`_postings_fit`) is never loaded: the
+        index then reads the database."""
         self.store = store
         if resident_postings is None:
             resident_postings = store.backend == "postgresql"
@@ -367,11 +380,31 @@ class VisualIndex(IndexFront):
             newest = self._postings_history[-1] if self._postings_history else None
             if newest is not None and generation < newest.generation:
                 return None
+            if newest is None and not self._postings_fit(reader):
+                self.resident_postings = False  # from now on, every search reads the database
+                return None
             postings = ResidentPostings.load(reader) if newest is None else newest.refreshed(reader)
             if newest is not None and postings.epoch != newest.epoch:
                 self._postings_history.clear()  # reloaded whole: the old copies share nothing
             self._postings_history.append(postings)
         return postings
+
+    def _postings_fit(self, reader: IndexReader) -> bool:
+        """Whether the inverted file, at about `RESIDENT_BYTES_PER_FEATURE` bytes per
+        feature, takes at most `RESIDENT_MEMORY_SHARE` of the memory still available
+        (`memory.available_memory`; assumed to fit when that is unknown). Logged when not."""
+        available = available_memory()
+        needed = RESIDENT_BYTES_PER_FEATURE * reader.count_features()
+        if available is None or needed <= RESIDENT_MEMORY_SHARE * available:
+            return True
+        logger.warning(
+            "the inverted file of %s would take about %.0f MB of the %.0f MB of memory "
+            "available: its postings are read from the index at every search instead",
+            self.store.display_url,
+            needed / 1e6,
+            available / 1e6,
+        )
+        return False
 
     def warm(self) -> None:
         """Load what queries keep in memory now (the snapshot, and the inverted file when

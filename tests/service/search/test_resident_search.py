@@ -4,11 +4,13 @@ a `prepare` (loaded again), and for a read transaction older than the newest cop
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import pytest
 from demo_index import BuiltIndex, copy_index
 
+from viewfinder.service.search import visual_index
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
 
@@ -64,3 +66,17 @@ def test_an_older_transaction_uses_its_own_copy_or_the_database(indexes, built_i
         assert memory._postings_history[-1].generation > before
         memory._postings_history.popleft()  # that copy no longer held
         assert memory._postings_for(old) is None  # then it reads the database
+
+
+def test_an_inverted_file_too_large_for_the_memory_left_is_read_from_the_database(
+    indexes, built_index, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Asked to hold its postings in memory with almost none available, an index says so
+    once and reads the database instead, with the same answers, rather than being killed."""
+    database, memory = indexes
+    monkeypatch.setattr(visual_index, "available_memory", lambda: 1000)
+    queries = [p.read_bytes() for p in sorted(built_index.collection.queries_dir.glob("*.jpg"))]
+    with caplog.at_level(logging.WARNING, logger="viewfinder.service"):
+        assert _answers(memory, queries) == _answers(database, queries)
+    assert not memory.resident_postings and not memory._postings_history
+    assert sum("memory available" in r.getMessage() for r in caplog.records) == 1
