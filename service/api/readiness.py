@@ -28,6 +28,7 @@ from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.service.api.errors import ApiError
 from viewfinder.service.search.index_location import AnyIndex, ShardServing, open_index
 from viewfinder.service.search.sharded_index import ShardedIndex
+from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.database import database_url, masked_url, sqlite_file
 from viewfinder.storage.index_store import IndexStoreError
 from viewfinder.storage.shard_layout import ShardLayoutError
@@ -127,6 +128,16 @@ def try_open(
     return index, IndexStatus(True, None, absent=False)
 
 
+def _warm(index: VisualIndex) -> None:
+    """Load what the index's searches hold in memory (its inverted file, its scoring
+    arrays) now, in the background, rather than in the first search; a search that comes
+    meanwhile waits for the load. A failure is logged: the first search tries again."""
+    try:
+        index.warm()
+    except Exception as exc:  # noqa: BLE001 — a background load must never take the server down
+        logger.warning("could not load the index into memory ahead of the searches", exc_info=exc)
+
+
 def _sharded_readiness(index: ShardedIndex) -> Readiness:
     health = index.shard_health()
     down = [name for name, up in health.items() if not up]
@@ -207,6 +218,10 @@ class IndexGate:
             self._index = index  # before the status: a reader that sees no index sees a reason
             self._status = status
             logger.info("the index at %s is ready", masked_url(self.location))
+            if isinstance(index, VisualIndex) and index.resident_postings:
+                threading.Thread(
+                    target=_warm, args=(index,), name="viewfinder-warm", daemon=True
+                ).start()
             return status
         self._status = status
         if changed:

@@ -40,11 +40,11 @@ class Settings(BaseSettings):
     # Whether a search that some shard did not answer returns the others' hits, marked
     # `"partial": true` (otherwise it answers 503 `shard_unavailable`).
     partial_results: bool = True
-    # Whether searches rank from the inverted file held in memory (loaded at the first
-    # search, caught up with the index at every search) rather than reading postings from
-    # the database: about 13 bytes per posting in each server process
-    # (`ResidentPostings`; see docs/scaling.md). `false` reads them from the database at
-    # every search, in less memory.
+    # Whether searches rank from the inverted file held in memory (loaded in the background
+    # once the index is ready, caught up with the index at every search) rather than
+    # reading postings from the database: about 13 bytes per posting in each server
+    # process (`ResidentPostings`; see docs/scaling.md). `false` reads them from the
+    # database at every search, in less memory.
     resident_postings: bool = True
     # Least time between two attempts to open an index that is not ready yet, seconds.
     index_recheck_seconds: float = Field(2.0, gt=0)

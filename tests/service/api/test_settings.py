@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -130,14 +131,19 @@ def test_the_fallback_setting_reaches_the_search_options(monkeypatch: pytest.Mon
 def test_a_server_ranks_from_the_inverted_file_in_memory_unless_told_not_to(
     monkeypatch: pytest.MonkeyPatch, built_index: BuiltIndex, variable: str | None, resident: bool
 ) -> None:
-    """On SQLite too: the default holds the postings in memory (loaded by the first search);
-    `VIEWFINDER_RESIDENT_POSTINGS=false` reads them from the index at every search."""
+    """On SQLite too: the default holds the postings in memory, loaded in the background
+    once the index is ready, before any search; `VIEWFINDER_RESIDENT_POSTINGS=false` reads
+    them from the index at every search."""
     if variable is not None:
         monkeypatch.setenv("VIEWFINDER_RESIDENT_POSTINGS", variable)
     photo = next(iter(sorted(built_index.collection.queries_dir.glob("*.jpg")))).read_bytes()
     with TestClient(create_app(Settings(index=str(built_index.path)))) as client:
-        response = client.post("/v1/search", files={"file": ("q.jpg", photo, "image/jpeg")})
-        assert response.status_code == 200 and response.json()["results"]
         index = client.app.state.gate.index()
         assert index.resident_postings is resident
+        deadline = time.monotonic() + 30.0
+        while resident and not index._postings_history and time.monotonic() < deadline:
+            time.sleep(0.05)  # the load runs on its own thread
+        assert bool(index._postings_history) is resident  # no search has run yet
+        response = client.post("/v1/search", files={"file": ("q.jpg", photo, "image/jpeg")})
+        assert response.status_code == 200 and response.json()["results"]
         assert bool(index._postings_history) is resident  # what the search ranked from
