@@ -53,6 +53,7 @@ from viewfinder.service.search.hubness import HUBNESS, HubnessOptions
 from viewfinder.service.search.index_front import IndexFront
 from viewfinder.service.search.index_view import IndexView
 from viewfinder.service.search.memory import available_memory
+from viewfinder.service.search.query_options import SearchOptions
 from viewfinder.service.search.snapshot import IndexSnapshot, idf_or_uniform, load_snapshot
 from viewfinder.storage.catalogue import ImageRecord, NewImage
 from viewfinder.storage.index_store import (
@@ -408,9 +409,23 @@ class VisualIndex(IndexFront):
 
     def warm(self) -> None:
         """Load what queries keep in memory now (the snapshot, and the inverted file when
-        it is resident), not at the first query."""
+        it is resident), not at the first query; then search once by the first indexed
+        image and once with its thumbnail as an upload, so that the first query does not
+        pay either for the compiled kernels' first calls (loading them from numba's cache)
+        and the libraries' set-up. A failure of those searches is logged, not raised: they
+        only primed the path."""
         with self.view():
             pass
+        try:
+            records, _ = self.page(0, 1)
+            if records and self._tree is not None:
+                first = records[0].image_id
+                self.search_indexed(first, SearchOptions(top_k=1))
+                thumbnail = self.thumbnail(first)
+                if thumbnail:
+                    self.search(thumbnail, SearchOptions(top_k=1))
+        except Exception as exc:  # noqa: BLE001 — priming must never fail a load that worked
+            logger.warning("the warm-up search of %s failed", self.store.display_url, exc_info=exc)
 
     @contextmanager
     def view(self) -> Iterator[IndexView]:

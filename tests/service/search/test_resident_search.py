@@ -80,3 +80,29 @@ def test_an_inverted_file_too_large_for_the_memory_left_is_read_from_the_databas
         assert _answers(memory, queries) == _answers(database, queries)
     assert not memory.resident_postings and not memory._postings_history
     assert sum("memory available" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_warming_searches_once_by_the_first_image_and_once_with_its_thumbnail(
+    indexes, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """`warm` primes the search path (the compiled kernels, the libraries) with two real
+    searches, and a failure of those is logged, never raised: the load itself worked."""
+    _, memory = indexes
+    first = memory.page(0, 1)[0][0].image_id
+    calls: list[tuple[str, object]] = []
+    search_indexed, search = memory.search_indexed, memory.search
+    monkeypatch.setattr(
+        memory, "search_indexed", lambda i, o: calls.append(("indexed", i)) or search_indexed(i, o)
+    )
+    monkeypatch.setattr(memory, "search", lambda d, o: calls.append(("upload", d)) or search(d, o))
+    memory.warm()
+    assert calls == [("indexed", first), ("upload", memory.thumbnail(first))]
+    assert memory._postings_history  # and the inverted file is loaded
+
+    def broken(*_: object) -> None:
+        raise RuntimeError("no search today")
+
+    monkeypatch.setattr(memory, "search_indexed", broken)
+    with caplog.at_level(logging.WARNING, logger="viewfinder.service"):
+        memory.warm()
+    assert any("warm-up search" in r.getMessage() for r in caplog.records)
