@@ -36,7 +36,7 @@ import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from viewfinder.indexer.build import BuildOptions, BuildSummary, build_index
-from viewfinder.indexer.decode import DecodeOptions
+from viewfinder.indexer.decode import DecodeOptions, ImageDecodeError
 from viewfinder.indexer.indexing import IndexSettings
 from viewfinder.indexer.vocabulary import VOCABULARY_FORMAT_VERSION, VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions, frozen_idf, image_norms
@@ -423,7 +423,8 @@ class VisualIndex(IndexFront):
                 self.search_indexed(first, SearchOptions(top_k=1))
                 thumbnail = self.thumbnail(first)
                 if thumbnail:
-                    self.search(thumbnail, SearchOptions(top_k=1))
+                    with suppress(ImageDecodeError):  # refused by the input limits: no upload
+                        self.search(thumbnail, SearchOptions(top_k=1))
         except Exception as exc:  # noqa: BLE001 — priming must never fail a load that worked
             logger.warning("the warm-up search of %s failed", self.store.display_url, exc_info=exc)
 

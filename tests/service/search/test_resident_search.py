@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from demo_index import BuiltIndex, copy_index
 
+from viewfinder.indexer.decode import DecodeOptions
 from viewfinder.service.search import visual_index
 from viewfinder.service.search.query import SearchOptions
 from viewfinder.service.search.visual_index import VisualIndex
@@ -106,3 +107,17 @@ def test_warming_searches_once_by_the_first_image_and_once_with_its_thumbnail(
     with caplog.at_level(logging.WARNING, logger="viewfinder.service"):
         memory.warm()
     assert any("warm-up search" in r.getMessage() for r in caplog.records)
+
+
+def test_a_thumbnail_the_input_limits_refuse_primes_nothing_more_and_logs_nothing(
+    built_index, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """An index served with input limits its thumbnails fail (here a least side of 10 000
+    px) warms without the upload search, and without a warning at every start."""
+    location = copy_index(built_index.path, tmp_path / "strict")
+    strict = DecodeOptions(min_side=10_000)
+    with VisualIndex.open(location, strict, resident_postings=True) as index:
+        with caplog.at_level(logging.WARNING, logger="viewfinder.service"):
+            index.warm()
+        assert index._postings_history
+    assert not [r for r in caplog.records if "warm-up search" in r.getMessage()]
