@@ -31,9 +31,9 @@ their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
 query's image is also decoded and its features extracted again, timed, and each setting's
 sum of stage p50s after extraction (`expand` aside) is given over the extraction p50
 (`over_extraction`). Both settings rank from the inverted file held in memory, as the
-server does by default, each through its own connection to the index (`--postings
-database`: read from the index at every search; `--earlier-postings` sets it for the
-setting timed against alone).
+server does by default (`--postings database`: read from the index at every search;
+`--earlier-postings` sets it for the setting timed against alone, which then searches
+through a second connection to the index).
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ import random
 import resource
 import sys
 import time
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 
@@ -164,12 +165,17 @@ def main(argv: list[str] | None = None) -> int:
     }
     location = args.index or args.workdir / "index.sqlite"
     earlier_postings = args.earlier_postings or args.postings
-    with (
-        VisualIndex.open(location, resident_postings=args.postings == "memory") as index,
-        VisualIndex.open(location, resident_postings=earlier_postings == "memory") as other,
-    ):
-        index.warm()  # the inverted files loaded before the first timed query
-        other.warm()
+    with ExitStack() as stack:
+        index = stack.enter_context(
+            VisualIndex.open(location, resident_postings=args.postings == "memory")
+        )
+        index.warm()  # the inverted file loaded before the first timed query
+        other = index  # a second connection only where the postings come from elsewhere
+        if earlier_postings != args.postings:
+            other = stack.enter_context(
+                VisualIndex.open(location, resident_postings=earlier_postings == "memory")
+            )
+            other.warm()
         searched = {"default": index, "earlier": other}
         features = query_features(
             benchmarks, args.workdir, index.settings.indexing, 2, False, _S.grey_side
