@@ -75,6 +75,10 @@ def _vote(candidates: int, head: int, min_votes: int, fallback: int = 0) -> Prev
 
 #: The vote before multiple assignment: 8 votes past the head.
 _BEFORE_MA = replace(SearchOptions().preverify, min_votes=8)
+#: The fallback over the first 1 000.
+_FALLBACK_1000 = replace(SearchOptions().preverify, fallback=1000)
+#: Up to 10 000 RANSAC iterations for every candidate, whatever its fullest pose bin.
+_FULL_SAMPLING = VerificationOptions(ransac=RansacOptions(small_bin=0))
 
 
 def _default(
@@ -235,18 +239,18 @@ VARIANTS = {
     "default-small-bin": _default(
         "the default with up to 10 000 RANSAC iterations for every candidate (also those whose "
         "fullest pose bin holds fewer than 20 matches, sampled at most 1 000 times by default)",
-        verification=VerificationOptions(ransac=RansacOptions(small_bin=0)),
+        verification=_FULL_SAMPLING,
     ),
     "sampling-before": _default(
         "the default before the short sampling of small pose bins and the fallback over the "
         "first 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over "
         "the first 1 000",
-        preverify=replace(SearchOptions().preverify, fallback=1000),
-        verification=VerificationOptions(ransac=RansacOptions(small_bin=0)),
+        preverify=_FALLBACK_1000,
+        verification=_FULL_SAMPLING,
     ),
     "default+fallback1000": _default(
         "the default with the fallback over the first 1 000 (instead of 2 000)",
-        preverify=replace(SearchOptions().preverify, fallback=1000),
+        preverify=_FALLBACK_1000,
     ),
     "he+intra+tfidf+expand": Variant(
         "the ranking before inter-image burstiness + query expansion", _BEFORE, True
