@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from viewfinder.indexer import tree_descent
 from viewfinder.indexer.descriptor_code import DescriptorCode
 from viewfinder.indexer.hamming import HammingEmbedding, HammingOptions, train_hamming_embedding
 
@@ -263,14 +264,27 @@ class VocabularyTree:
     def quantize(self, descriptors: np.ndarray, chunk: int = 8192) -> np.ndarray:
         """Visual word of each descriptor by greedy descent of the tree.
 
-        `(N, D) float32 → (N,) int32`. Costs k·L distance evaluations per descriptor,
-        vectorised over all descriptors of a level at once (chunked to bound memory).
+        `(N, D) float32 → (N,) int32`. Costs k·L distance evaluations per descriptor:
+        compiled, one descriptor at a time (`tree_descent`, when `tree_descent.enabled()`),
+        or vectorised over all descriptors of a level at once (chunked to bound memory).
         """
         descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
+        if tree_descent.enabled():
+            return tree_descent.descend(
+                descriptors,
+                self._contiguous_centers,
+                self._center_sq_norms,
+                self.children,
+                self.words,
+            )
         out = np.empty(descriptors.shape[0], np.int32)
         for start in range(0, descriptors.shape[0], chunk):
             out[start : start + chunk] = self._descend(descriptors[start : start + chunk])
         return out
+
+    @cached_property
+    def _contiguous_centers(self) -> np.ndarray:
+        return np.ascontiguousarray(self.centers, np.float32)
 
     @cached_property
     def _center_sq_norms(self) -> np.ndarray:

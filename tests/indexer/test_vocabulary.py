@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from viewfinder.indexer import vocabulary_kmeans
+from viewfinder.indexer import tree_descent, vocabulary_kmeans
 from viewfinder.indexer.vocabulary import (
     VOCABULARY_FORMAT_VERSION,
     VocabularyOptions,
@@ -108,12 +108,36 @@ def test_nested_clusters_share_their_parent():
         assert len(parents) == 1
 
 
-def test_quantize_matches_naive_greedy_descent(tree, random_descriptors):
+@pytest.mark.parametrize("kernel", ["numba", "numpy"])
+def test_quantize_matches_naive_greedy_descent(tree, random_descriptors, kernel, monkeypatch):
+    monkeypatch.setenv(tree_descent.KERNEL_VARIABLE, kernel)
     rng = np.random.default_rng(4)
     queries = np.concatenate([random_descriptors[:300], rng.random((300, 32)).astype(np.float32)])
     expected = _naive_quantize(tree, queries)
     np.testing.assert_array_equal(tree.quantize(queries), expected)
     np.testing.assert_array_equal(tree.quantize(queries, chunk=17), expected)
+
+
+def test_the_compiled_descent_is_used_unless_told_not_to(tree, random_descriptors, monkeypatch):
+    calls = []
+    compiled = tree_descent.descend
+    monkeypatch.setattr(tree_descent, "descend", lambda *a: calls.append(1) or compiled(*a))
+    monkeypatch.delenv(tree_descent.KERNEL_VARIABLE, raising=False)
+    words = tree.quantize(random_descriptors[:50])
+    assert calls == ([1] if tree_descent.njit is not None else [])
+    monkeypatch.setenv(tree_descent.KERNEL_VARIABLE, "numpy")
+    np.testing.assert_array_equal(tree.quantize(random_descriptors[:50]), words)
+    assert len(calls) <= 1
+
+
+def test_the_compiled_descent_takes_the_first_of_tied_children():
+    # Two children at the same distance from the descriptor: the first wins, as argmin's.
+    centers = np.array([[0, 0], [1, 0], [-1, 0]], np.float32)
+    children = np.array([[1, 2], [-1, -1], [-1, -1]], np.int32)
+    words = np.array([-1, 0, 1], np.int32)
+    sq = np.einsum("nd,nd->n", centers, centers)
+    x = np.array([[0, 0], [0.5, 0], [-0.5, 0]], np.float32)
+    np.testing.assert_array_equal(tree_descent.descend(x, centers, sq, children, words), [0, 0, 1])
 
 
 def test_quantize_of_nothing_and_dtype(tree):

@@ -1,0 +1,76 @@
+"""Greedy descent of a vocabulary tree (Nistér & Stewénius, CVPR 2006) compiled by numba:
+each descriptor walks from the root to a leaf, at each inner node going to the child
+whose centre is nearest, by `‖c‖² − 2 x·c` (the same criterion as
+`viewfinder.indexer.vocabulary.VocabularyTree`'s numpy descent, which gathers every
+active descriptor's child centres level by level instead).
+
+The loop is compiled with reassociation allowed (`fastmath={"reassoc"}`), so that each
+128-dimensional dot product runs in SIMD lanes: a dot product then sums in another order
+than numpy's, which moves a distance by an ulp or so, and a descriptor changes leaf only
+where two children's distances agree to that precision. The compiled code is cached on
+disk (`cache=True`) and releases the GIL. `enabled()` says whether it is used: numba must
+be importable and the environment variable `VIEWFINDER_KERNEL` must not be `numpy`. Pure:
+arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+try:
+    from numba import njit
+except ImportError:  # the tree then descends with numpy
+    njit = None
+
+#: Set to `numpy` to force the numpy descent (as for the project's other compiled loops).
+KERNEL_VARIABLE = "VIEWFINDER_KERNEL"
+
+
+def enabled() -> bool:
+    """Whether numba is importable and `VIEWFINDER_KERNEL` does not ask for numpy."""
+    return njit is not None and os.environ.get(KERNEL_VARIABLE, "").lower() != "numpy"
+
+
+def _descend(
+    x: np.ndarray,
+    centers: np.ndarray,
+    center_sq: np.ndarray,
+    children: np.ndarray,
+    words: np.ndarray,
+) -> np.ndarray:
+    """`(N,) int32` word of each row of `x` `(N, D) float32`: the greedy descent over
+    `centers` `(num_nodes, D) float32` with their squared norms `center_sq`
+    `(num_nodes,) float32`, `children` `(num_nodes, k)` (−1 where absent) and `words`
+    `(num_nodes,)` (−1 for an inner node). Ties go to the first child, as `argmin` does."""
+    n, dim = x.shape
+    k = children.shape[1]
+    out = np.empty(n, np.int32)
+    two = np.float32(2.0)
+    for i in range(n):
+        row = x[i]
+        node = 0
+        while words[node] < 0:
+            best = np.float32(np.inf)
+            choice = -1
+            for j in range(k):
+                child = children[node, j]
+                if child < 0:
+                    continue
+                centre = centers[child]
+                dot = np.float32(0.0)
+                for d in range(dim):
+                    dot += centre[d] * row[d]
+                value = center_sq[child] - two * dot
+                if choice < 0 or value < best:
+                    best = value
+                    choice = child
+            if choice < 0:  # an inner node without children: no word below it
+                break
+            node = choice
+        out[i] = words[node]
+    return out
+
+
+descend = njit(cache=True, nogil=True, fastmath={"reassoc"})(_descend) if njit else _descend
