@@ -248,6 +248,16 @@ VARIANTS = {
         preverify=_FALLBACK_1000,
         verification=_FULL_SAMPLING,
     ),
+    "default+first50": _default(
+        "the default with the first 50 verified with one consistent vote (instead of 100), "
+        "those past them with 12",
+        preverify=replace(SearchOptions().preverify, head=50),
+    ),
+    "default+first30": _default(
+        "the default with the first 30 verified with one consistent vote (instead of 100), "
+        "those past them with 12",
+        preverify=replace(SearchOptions().preverify, head=30),
+    ),
     "default+fallback1000": _default(
         "the default with the fallback over the first 1 000 (instead of 2 000)",
         preverify=_FALLBACK_1000,

@@ -2,7 +2,8 @@
 each descriptor walks from the root to a leaf, at each inner node going to the child
 whose centre is nearest, by `‖c‖² − 2 x·c` (the same criterion as
 `viewfinder.indexer.vocabulary.VocabularyTree`'s numpy descent, which gathers every
-active descriptor's child centres level by level instead).
+active descriptor's child centres level by level instead); and `child_distances`, the
+same distances to given nodes, which multiple assignment compares among a leaf's siblings.
 
 The loop is compiled with reassociation allowed (`fastmath={"reassoc"}`), so that each
 128-dimensional dot product runs in SIMD lanes: a dot product then sums in another order
@@ -73,4 +74,35 @@ def _descend(
     return out
 
 
-descend = njit(cache=True, nogil=True, fastmath={"reassoc"})(_descend) if njit else _descend
+def _child_distances(
+    x: np.ndarray, centers: np.ndarray, center_sq: np.ndarray, nodes: np.ndarray
+) -> np.ndarray:
+    """`(N, k) float32`: `‖c‖² − 2 x·c` of row `i` of `x` `(N, D) float32` against the
+    centre of each node `nodes[i, j]` `(N, k)` (a node id ≥ 0; the caller masks the others,
+    given as any valid id)."""
+    n, dim = x.shape
+    k = nodes.shape[1]
+    out = np.empty((n, k), np.float32)
+    two = np.float32(2.0)
+    for i in range(n):
+        row = x[i]
+        for j in range(k):
+            node = nodes[i, j]
+            centre = centers[node]
+            dot = np.float32(0.0)
+            for d in range(dim):
+                dot += centre[d] * row[d]
+            out[i, j] = center_sq[node] - two * dot
+    return out
+
+
+def child_distances_numpy(
+    x: np.ndarray, centers: np.ndarray, center_sq: np.ndarray, nodes: np.ndarray
+) -> np.ndarray:
+    """`_child_distances` by numpy: the nodes' centres gathered, then one product each."""
+    return center_sq[nodes] - 2.0 * np.einsum("nkd,nd->nk", centers[nodes], x)
+
+
+_compile = njit(cache=True, nogil=True, fastmath={"reassoc"}) if njit else None
+descend = _compile(_descend) if _compile else _descend
+child_distances = _compile(_child_distances) if _compile else child_distances_numpy

@@ -209,8 +209,13 @@ class VocabularyTree:
         kids = self.children[np.maximum(parent[node], 0)]  # (N, k) siblings and the leaf itself
         valid = (kids >= 0) & (self.words[np.maximum(kids, 0)] >= 0) & (parent[node] >= 0)[:, None]
         safe = np.where(valid, kids, 0)
-        x = np.asarray(descriptors, np.float32)
-        d = self._center_sq_norms[safe] - 2.0 * np.einsum("nkd,nd->nk", self.centers[safe], x)
+        x = np.ascontiguousarray(descriptors, np.float32)
+        distances = (
+            tree_descent.child_distances
+            if tree_descent.enabled()
+            else tree_descent.child_distances_numpy
+        )
+        d = distances(x, self._contiguous_centers, self._center_sq_norms, safe)
         d += np.einsum("nd,nd->n", x, x)[:, None]
         own = np.take_along_axis(d, np.argmax(kids == node[:, None], axis=1)[:, None], axis=1)
         near = valid & (kids != node[:, None]) & (d <= (ratio**2) * np.maximum(own, 0.0))

@@ -17,6 +17,7 @@ from viewfinder.storage import inverted_file
 from viewfinder.storage.catalogue import ImageRecord, is_storable_image_id, is_storable_text
 from viewfinder.storage.inverted_file import in_chunks
 from viewfinder.storage.keypoint_store import unpack_keypoints
+from viewfinder.storage.resident_features import ResidentFeatures
 from viewfinder.storage.schema import (
     descriptor_codes,
     images,
@@ -89,7 +90,11 @@ def live_count(conn: Connection) -> int:
 
 
 class IndexReads:
-    """The read methods, over the connection that `_connection` provides."""
+    """The read methods, over the connection that `_connection` provides. `resident`, when
+    set, is an in-memory copy of the images' keypoints and codes that `keypoints` and
+    `descriptor_codes` answer from first."""
+
+    resident: ResidentFeatures | None = None
 
     def _connection(self) -> AbstractContextManager[Connection]:
         raise NotImplementedError
@@ -228,7 +233,22 @@ class IndexReads:
         return out
 
     def keypoints(self, pks: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Geometry `(N, 4) float32` and words `(N,) int32` of each image in `pks`."""
+        """Geometry `(N, 4) float32` and words `(N,) int32` of each image in `pks`: from
+        `resident` when it is set, the database for what it lacks (`read_keypoints`)."""
+        if self.resident is not None:
+            return self.resident.keypoints(pks, self.read_keypoints)
+        return self.read_keypoints(pks)
+
+    def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
+        """Descriptor codes `(N, width) int8` (`width` bytes per feature) of each image in
+        `pks` that has them: from `resident` when it is set, the database for what it lacks
+        (`read_descriptor_codes`)."""
+        if self.resident is not None:
+            return self.resident.descriptor_codes(pks, self.read_descriptor_codes)
+        return self.read_descriptor_codes(pks)
+
+    def read_keypoints(self, pks: Sequence[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """`keypoints`, read from the database."""
         out = {}
         with self._connection() as conn:
             for chunk in in_chunks(pks):
@@ -244,9 +264,8 @@ class IndexReads:
                 )
         return out
 
-    def descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
-        """Descriptor codes `(N, width) int8` (`width` bytes per feature) of each image in
-        `pks` that has them."""
+    def read_descriptor_codes(self, pks: Sequence[int]) -> dict[int, np.ndarray]:
+        """`descriptor_codes`, read from the database."""
         out = {}
         with self._connection() as conn:
             for chunk in in_chunks(pks):
@@ -263,6 +282,26 @@ class IndexReads:
                     }
                 )
         return out
+
+    def iter_live_pks(self, batch_size: int = 2000) -> Iterator[list[int]]:
+        """The pks of every live image, ascending, `batch_size` at a time."""
+        last = 0
+        while True:
+            with self._connection() as conn:
+                pks = (
+                    conn.execute(
+                        select(images.c.pk)
+                        .where(images.c.pk > last, images.c.deleted.is_(False))
+                        .order_by(images.c.pk)
+                        .limit(batch_size)
+                    )
+                    .scalars()
+                    .all()
+                )
+            if not pks:
+                return
+            yield [int(pk) for pk in pks]
+            last = pks[-1]
 
     def iter_image_words(self, batch_size: int = 2000) -> Iterator[tuple[int, np.ndarray]]:
         """`(pk, words (N,) int32)` of every live image, in pk order."""

@@ -43,8 +43,9 @@ class Settings(BaseSettings):
     # Whether searches rank from the inverted file held in memory (loaded in the background
     # once the index is ready, caught up with the index at every search) rather than
     # reading postings from the database: about 13 bytes per posting in each server
-    # process (`ResidentPostings`; see docs/scaling.md). `false` reads them from the
-    # database at every search, in less memory.
+    # process (`ResidentPostings`; see docs/scaling.md), and verify from the keypoints and
+    # codes held beside it (`ResidentFeatures`, about 36 bytes per feature). `false`
+    # reads them from the database at every search, in less memory.
     resident_postings: bool = True
     # Least time between two attempts to open an index that is not ready yet, seconds.
     index_recheck_seconds: float = Field(2.0, gt=0)

@@ -63,6 +63,7 @@ from viewfinder.storage.index_store import (
     NormsFunction,
     StoredWeighting,
 )
+from viewfinder.storage.resident_features import BYTES_PER_FEATURE, ResidentFeatures
 from viewfinder.storage.resident_postings import ResidentPostings
 from viewfinder.storage.vocabulary_store import VocabularyArtifact
 
@@ -136,9 +137,12 @@ class VisualIndex(IndexFront):
         `resident_postings` keeps the inverted file in memory (`ResidentPostings`, caught
         up with the index at every query) and ranks from it instead of reading postings
         from the database; None (the default) does so on PostgreSQL, where every read is
-        a round trip to the server, and not on SQLite, whose reads are local. An inverted
-        file too large for the memory available (`_postings_fit`) is never loaded: the
-        index then reads the database."""
+        a round trip to the server, and not on SQLite, whose reads are local. With it,
+        the keypoints and descriptor codes that verification reads are held in memory too
+        (`ResidentFeatures`, by pk). An inverted file too large for the memory available
+        (`_postings_fit`) is never loaded: the index then reads the database; keypoints and
+        codes take at most `RESIDENT_MEMORY_SHARE` of the memory left after it
+        (`_features_for`), the others read from the database."""
         self.store = store
         if resident_postings is None:
             resident_postings = store.backend == "postgresql"
@@ -146,6 +150,8 @@ class VisualIndex(IndexFront):
         # The last few states of the inverted file in memory, oldest first.
         self._postings_history: deque[ResidentPostings] = deque(maxlen=4)
         self._postings_lock = threading.Lock()
+        self._features: ResidentFeatures | None = None
+        self._features_lock = threading.Lock()
         threads = verify_threads or os.cpu_count() or 1
         self._verifier = (
             ThreadPoolExecutor(threads, thread_name_prefix="verify") if threads > 1 else None
@@ -259,6 +265,7 @@ class VisualIndex(IndexFront):
             self._settings = settings.with_limits(self._limits)
             self._snapshot = None
             self._postings_history.clear()
+            self._features = None
 
     # -- writing -------------------------------------------------------------------------
     def add_entry(self, entry: NewImage) -> AddOutcome:
@@ -387,6 +394,7 @@ class VisualIndex(IndexFront):
             postings = ResidentPostings.load(reader) if newest is None else newest.refreshed(reader)
             if newest is not None and postings.epoch != newest.epoch:
                 self._postings_history.clear()  # reloaded whole: the old copies share nothing
+                self._features = None  # a compaction purged images: their copies go too
             self._postings_history.append(postings)
         return postings
 
@@ -407,9 +415,31 @@ class VisualIndex(IndexFront):
         )
         return False
 
+    def _features_for(self, reader: IndexReader) -> ResidentFeatures:
+        """The keypoints and codes held in memory, loaded at the first call: all of them
+        when they take at most `RESIDENT_MEMORY_SHARE` of the memory still available (at
+        about `BYTES_PER_FEATURE` a feature), else none at first; either way kept within
+        that share, the images searched since added while they fit."""
+        with self._features_lock:  # one load at a time
+            if self._features is not None:
+                return self._features
+            available = available_memory()
+            budget = int(RESIDENT_MEMORY_SHARE * available) if available is not None else 0
+            if budget and BYTES_PER_FEATURE * reader.count_features() > budget:
+                logger.warning(
+                    "the keypoints and codes of %s would take more than the %.0f MB of "
+                    "memory they may: only those of the images searched are kept",
+                    self.store.display_url,
+                    budget / 1e6,
+                )
+                self._features = ResidentFeatures(budget)
+            else:
+                self._features = ResidentFeatures.load(reader, budget)
+            return self._features
+
     def warm(self) -> None:
-        """Load what queries keep in memory now (the snapshot, and the inverted file when
-        it is resident), not at the first query; then search once by the first indexed
+        """Load what queries keep in memory now (the snapshot, and the inverted file, the
+        keypoints and the codes when they are resident), not at the first query; then search once by the first indexed
         image and once with its thumbnail as an upload, so that the first query does not
         pay either for the compiled kernels' first calls (loading them from numba's cache)
         and the libraries' set-up. A failure of those searches is logged, not raised: they
@@ -431,11 +461,13 @@ class VisualIndex(IndexFront):
     @contextmanager
     def view(self) -> Iterator[IndexView]:
         """One consistent state of the index for a `Query` to read: a read transaction and
-        the in-memory snapshot of the state it sees (and its inverted file, when
-        resident), with the tree and the weighting."""
+        the in-memory snapshot of the state it sees (and its inverted file, keypoints and
+        codes, when resident), with the tree and the weighting."""
         tree = self.require_tree()
         with self.store.read() as reader:
             postings = self._postings_for(reader) if self.resident_postings else None
+            if self.resident_postings:
+                reader.resident = self._features_for(reader)
             snapshot = self._snapshot_for(reader)
             yield IndexView(reader, snapshot, tree, self.weighting, postings)
 

@@ -629,7 +629,11 @@ def test_training_refuses_descriptors_that_are_not_finite(random_descriptors):
         train_vocabulary(x, VocabularyOptions(branching=3, depth=2))
 
 
-def test_nearby_words_are_the_nearest_sibling_leaves_within_the_ratio(tree, random_descriptors):
+@pytest.mark.parametrize("kernel", ["numba", "numpy"])
+def test_nearby_words_are_the_nearest_sibling_leaves_within_the_ratio(
+    tree, random_descriptors, kernel, monkeypatch
+):
+    monkeypatch.setenv(tree_descent.KERNEL_VARIABLE, kernel)
     x = random_descriptors[:400]
     words = tree.quantize(x)
     parent, _ = tree._parents_and_levels
@@ -654,3 +658,15 @@ def test_nearby_words_are_the_nearest_sibling_leaves_within_the_ratio(tree, rand
     # One word per descriptor asks for no others; ratio 1 admits only exact ties.
     assert tree.nearby_words(x, words, count=1, ratio=2.0)[0].size == 0
     assert tree.nearby_words(x, words, count=3, ratio=1.0)[0].size == 0
+
+
+def test_the_compiled_child_distances_are_numpy_s(tree, random_descriptors):
+    x = np.ascontiguousarray(random_descriptors[:200])
+    nodes = np.random.default_rng(5).integers(0, len(tree.words), (200, 3))
+    sq = tree._center_sq_norms
+    np.testing.assert_allclose(
+        tree_descent.child_distances(x, tree.centers, sq, nodes),
+        tree_descent.child_distances_numpy(x, tree.centers, sq, nodes),
+        rtol=1e-5,
+        atol=1e-5,
+    )

@@ -42,15 +42,20 @@ def test_ranking_from_memory_is_ranking_from_the_database(indexes, built_index) 
     assert not database.resident_postings and memory.resident_postings
     assert _answers(memory, queries) == _answers(database, queries)
     first = memory._postings_history[-1]
+    held = memory._features
+    assert held is not None and len(held) == len(database.live_image_ids())
     for i, path in enumerate(sorted(built_index.collection.queries_dir.glob("*.jpg"))[:3]):
         database.add(f"added/{i}.jpg", path.read_bytes())
     database.delete(sorted(database.live_image_ids())[0])
     assert _answers(memory, queries) == _answers(database, queries)
     caught_up = memory._postings_history[-1]
     assert caught_up.epoch == first.epoch and caught_up.parts[0] is first.parts[0]
+    assert memory._features is held  # the images added since are read through
     database.prepare()
     assert _answers(memory, queries) == _answers(database, queries)
     assert memory._postings_history[-1].epoch != first.epoch
+    assert memory._features is not held  # loaded again: the purged images let go
+    assert len(memory._features) == len(database.live_image_ids())
     assert len(memory._postings_history) == 1  # the copies before the prepare let go
 
 
@@ -121,3 +126,22 @@ def test_a_thumbnail_the_input_limits_refuse_primes_nothing_more_and_logs_nothin
             index.warm()
         assert index._postings_history
     assert not [r for r in caplog.records if "warm-up search" in r.getMessage()]
+
+
+def test_keypoints_and_codes_too_large_for_the_memory_left_are_kept_for_the_images_searched(
+    indexes, built_index, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """With room for the inverted file but not for every image's keypoints and codes, an
+    index says so once, holds the postings, and keeps the keypoints and codes of the images
+    its searches verify, within its share of the memory: the same answers."""
+    database, memory = indexes
+    features = database.stats()["features"]
+    monkeypatch.setattr(visual_index, "available_memory", lambda: 36 * features)
+    queries = [p.read_bytes() for p in sorted(built_index.collection.queries_dir.glob("*.jpg"))]
+    with caplog.at_level(logging.WARNING, logger="viewfinder.service"):
+        assert _answers(memory, queries) == _answers(database, queries)
+    assert memory.resident_postings and memory._postings_history
+    held = memory._features
+    assert held is not None and 0 < len(held) < len(database.live_image_ids())
+    assert held.nbytes <= visual_index.RESIDENT_MEMORY_SHARE * 36 * features
+    assert sum("only those of the images searched" in r.getMessage() for r in caplog.records) == 1
