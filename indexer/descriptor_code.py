@@ -23,8 +23,11 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+
+from viewfinder.indexer import kernels
 
 #: Version of `DescriptorCode.to_bytes`'s format (2: `bits` and per-component scales).
 DESCRIPTOR_CODE_FORMAT_VERSION = 2
@@ -115,6 +118,24 @@ class DescriptorCode:
         values /= np.asarray(self.scale, np.float32)
         return values
 
+    def decode_rows(self, codes: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """`decode(codes[rows])`, a new array: `(N, width)` stored codes, `(M,)` row
+        indices → `(M, dims) float32`, the 4-bit codes gathered and decoded in one compiled
+        pass (`kernels.enabled()`) through a table of each component's 16 values, which
+        `decode`'s own float32 operations give: the same values, bit for bit."""
+        rows = np.asarray(rows, np.int64)
+        if self.bits == 8 or not kernels.enabled():
+            return np.asarray(self.decode(np.asarray(codes)[rows]), np.float32)
+        packed = np.ascontiguousarray(np.asarray(codes).view(np.uint8).reshape(-1, self.width))
+        return _decode_nibbles(packed, rows, self._nibble_values)
+
+    @cached_property
+    def _nibble_values(self) -> np.ndarray:
+        """`(dims, 16) float32`: what `decode` makes of each nibble value in each component,
+        by the same operations."""
+        nibbles = np.arange(16, dtype=np.float32) - 8.0
+        return np.ascontiguousarray(nibbles[None, :] / np.asarray(self.scale, np.float32)[:, None])
+
     def to_bytes(self) -> bytes:
         buffer = io.BytesIO()
         np.savez(
@@ -168,3 +189,20 @@ def train_descriptor_code(
     extents = np.quantile(projected, options.coverage, axis=0)
     extents = np.where(extents > 0, extents, 1.0)
     return DescriptorCode(mean, components, (7.0 / extents).astype(np.float32), options.bits)
+
+
+def _decode_nibbles_loop(packed: np.ndarray, rows: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """`(M, 2 w) float32`: row `rows[i]` of `packed` `(N, w) uint8`, each byte's high then
+    low nibble looked up in its component's row of `table` `(2 w, 16) float32`."""
+    width = packed.shape[1]
+    out = np.empty((rows.size, 2 * width), np.float32)
+    for i in range(rows.size):
+        r = rows[i]
+        for j in range(width):
+            byte = packed[r, j]
+            out[i, 2 * j] = table[2 * j, byte >> 4]
+            out[i, 2 * j + 1] = table[2 * j + 1, byte & 15]
+    return out
+
+
+_decode_nibbles = kernels.compiled(_decode_nibbles_loop)

@@ -16,22 +16,11 @@ arrays in, arrays out.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-try:
-    from numba import njit
-except ImportError:  # the tree then descends with numpy
-    njit = None
+from viewfinder.indexer.kernels import KERNEL_VARIABLE, compiled, enabled
 
-#: Set to `numpy` to force the numpy descent (as for the project's other compiled loops).
-KERNEL_VARIABLE = "VIEWFINDER_KERNEL"
-
-
-def enabled() -> bool:
-    """Whether numba is importable and `VIEWFINDER_KERNEL` does not ask for numpy."""
-    return njit is not None and os.environ.get(KERNEL_VARIABLE, "").lower() != "numpy"
+__all__ = ["KERNEL_VARIABLE", "child_distances", "child_distances_numpy", "descend", "enabled"]
 
 
 def _descend(
@@ -103,6 +92,6 @@ def child_distances_numpy(
     return center_sq[nodes] - 2.0 * np.einsum("nkd,nd->nk", centers[nodes], x)
 
 
-_compile = njit(cache=True, nogil=True, fastmath={"reassoc"}) if njit else None
-descend = _compile(_descend) if _compile else _descend
-child_distances = _compile(_child_distances) if _compile else child_distances_numpy
+#: The compiled loops: reassociation lets each dot product run in SIMD lanes.
+descend = compiled(_descend, fastmath={"reassoc"})
+child_distances = compiled(_child_distances, fastmath={"reassoc"})

@@ -179,7 +179,9 @@ def code_matches(
     celled = [(cells[db_words], db_codes) for db_words, db_codes in databases]
 
     def matched(part: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
-        return match_descriptors(query_cells, query_codes, part, matching, code.decode)
+        return match_descriptors(
+            query_cells, query_codes, part, matching, decode_rows=code.decode_rows
+        )
 
     parts = os.cpu_count() or 1
     if executor is None or parts < 2 or len(celled) < parts * MIN_PART:

@@ -63,6 +63,7 @@ def match_descriptors(
     candidates: Sequence[tuple[np.ndarray, np.ndarray]],
     options: DescriptorMatchingOptions = DescriptorMatchingOptions(),
     decode: Callable[[np.ndarray], np.ndarray] | None = None,
+    decode_rows: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> list[np.ndarray]:
     """Match the query's features against each candidate image's features.
 
@@ -76,7 +77,8 @@ def match_descriptors(
     `viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`). `decode` turns `(M, w)`
     stored codes into `(M, d)` decoded ones (`DescriptorCode.decode`): all candidates' codes
     are then gathered in cell order as stored (a few bytes per feature) and decoded once, in
-    one call.
+    one call; `decode_rows(codes, rows)`, when given instead, is `decode(codes[rows])` in
+    one pass (`DescriptorCode.decode_rows`).
 
     Returns, per candidate, `(K_j, 2) int32` rows `(query_index, db_index)`, one-to-one (a
     query feature found in several cells keeps its closest pair), ordered by database index.
@@ -105,16 +107,23 @@ def match_descriptors(
     q_feature = row_feature[q_order]
     q_rows = np.asarray(query_codes, np.float32)[q_feature]
     q_sq = np.einsum("nd,nd->n", q_rows, q_rows)
-    d_cols = db_codes[d_order]
-    d_cols = np.asarray(decode(d_cols) if decode is not None else d_cols, np.float32)  # a new array
+    if decode_rows is not None:
+        d_cols = np.asarray(decode_rows(db_codes, d_order), np.float32)  # a new array
+    else:
+        d_cols = db_codes[d_order]
+        d_cols = np.asarray(decode(d_cols) if decode is not None else d_cols, np.float32)
     d_sq = np.einsum("nd,nd->n", d_cols, d_cols)
     d_cols *= -2.0
     d_owner = db_owner[d_order]
 
     q_sorted, d_sorted = row_cells[q_order], db_cells[d_order]
-    cells = np.intersect1d(q_sorted, d_sorted)
-    q_lo, q_hi = np.searchsorted(q_sorted, cells), np.searchsorted(q_sorted, cells, "right")
+    # The cells both sides have, as slices of the sorted rows and columns.
+    q_lo = np.flatnonzero(np.r_[True, q_sorted[1:] != q_sorted[:-1]])
+    q_hi = np.r_[q_lo[1:], q_sorted.size]
+    cells = q_sorted[q_lo]
     d_lo, d_hi = np.searchsorted(d_sorted, cells), np.searchsorted(d_sorted, cells, "right")
+    shared = d_hi > d_lo
+    q_lo, q_hi, d_lo, d_hi = q_lo[shared], q_hi[shared], d_lo[shared], d_hi[shared]
     ratio_sq = np.float32(options.ratio**2)
     found_q, found_d, found_dist = [], [], []
     compiled = hamming_kernel.enabled()

@@ -439,11 +439,11 @@ class VisualIndex(IndexFront):
 
     def warm(self) -> None:
         """Load what queries keep in memory now (the snapshot, and the inverted file, the
-        keypoints and the codes when they are resident), not at the first query; then search once by the first indexed
-        image and once with its thumbnail as an upload, so that the first query does not
-        pay either for the compiled kernels' first calls (loading them from numba's cache)
-        and the libraries' set-up. A failure of those searches is logged, not raised: they
-        only primed the path."""
+        keypoints and the codes when they are resident), not at the first query; then
+        search once by the first indexed image and once with its thumbnail as an upload,
+        so that the first query does not pay either for the compiled kernels' first calls
+        (loading them from numba's cache) and the libraries' set-up. A failure of those
+        searches is logged, not raised: they only primed the path."""
         with self.view():
             pass
         try:

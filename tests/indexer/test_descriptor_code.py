@@ -8,6 +8,7 @@ import zipfile
 import numpy as np
 import pytest
 
+from viewfinder.indexer import kernels
 from viewfinder.indexer.descriptor_code import (
     DescriptorCode,
     DescriptorCodeOptions,
@@ -149,3 +150,16 @@ def test_a_version_1_code_still_loads(descriptors):
 def test_invalid_widths_raise(kwargs):
     with pytest.raises(ValueError):
         DescriptorCodeOptions(**kwargs)
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+@pytest.mark.parametrize("kernel", ["numba", "numpy"])
+def test_rows_decode_in_one_pass_as_decode_does(descriptors, bits, kernel, monkeypatch):
+    monkeypatch.setenv(kernels.KERNEL_VARIABLE, kernel)
+    code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=32, bits=bits))
+    codes = code.encode(descriptors)
+    rows = np.random.default_rng(2).integers(0, len(codes), 700)
+    decoded = code.decode_rows(codes, rows)
+    assert decoded.dtype == np.float32 and decoded.flags.writeable
+    np.testing.assert_array_equal(decoded, code.decode(codes[rows]))  # bit for bit
+    assert code.decode_rows(codes, rows[:0]).shape == (0, 32)

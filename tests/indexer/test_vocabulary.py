@@ -124,7 +124,7 @@ def test_the_compiled_descent_is_used_unless_told_not_to(tree, random_descriptor
     monkeypatch.setattr(tree_descent, "descend", lambda *a: calls.append(1) or compiled(*a))
     monkeypatch.delenv(tree_descent.KERNEL_VARIABLE, raising=False)
     words = tree.quantize(random_descriptors[:50])
-    assert calls == ([1] if tree_descent.njit is not None else [])
+    assert calls == ([1] if tree_descent.enabled() else [])
     monkeypatch.setenv(tree_descent.KERNEL_VARIABLE, "numpy")
     np.testing.assert_array_equal(tree.quantize(random_descriptors[:50]), words)
     assert len(calls) <= 1
