@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """The inverted file in memory (`ResidentPostings`) against the SQL read: its load time and
-size, and the time to read a query's postings from each, on one index.
+size, and the time to read a query's postings from each, on one index; and likewise the
+keypoints and codes verification reads (`ResidentFeatures`).
 
 Usage:
-    python benchmarks/resident_postings.py WORKDIR_OR_INDEX [--queries 50]
+    python benchmarks/resident_postings.py WORKDIR_OR_INDEX [--queries 50] [--candidates 120]
 
 WORKDIR_OR_INDEX is an index (a file or a database URL) or a work folder holding
 `index.sqlite`. The queries are the distinct words of `--queries` indexed images, spread
@@ -11,7 +12,9 @@ over the index; each is read from SQL and from memory, in alternating order, and
 results are checked equal field by field. Prints one JSON line: load seconds, the bytes in
 memory per posting and per image (with the share of each array), the bytes per posting a
 LEB128 varint code of the same pk gaps would take, and p50 read times in ms with their
-ratio.
+ratio. Under `features`: the keypoints and codes in memory, their load seconds and bytes
+per image, and the p50 time to read those of `--candidates` random live images (a
+verification's reads) from SQL and from memory, checked equal.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 
 from viewfinder.service.search.visual_index import VisualIndex
 from viewfinder.storage.inverted_file import Postings
+from viewfinder.storage.resident_features import ResidentFeatures
 from viewfinder.storage.resident_postings import ResidentPostings
 
 FIELDS = ("word_index", "image_pks", "tfs", "signatures", "geometry")
@@ -49,10 +53,56 @@ def varint_bytes(rows: list) -> int:
     return int(sum((gaps >= 1 << (7 * k)).sum() for k in range(5)) + (gaps == 0).sum())
 
 
+def features_report(reader, reads: int, candidates: int) -> dict:
+    """`ResidentFeatures` loaded through `reader`, and `reads` reads of the keypoints and
+    codes of `candidates` random live images each, from SQL and from memory in alternating
+    order, checked equal."""
+    start = time.perf_counter()
+    resident = ResidentFeatures.load(reader)
+    load_seconds = time.perf_counter() - start
+    live = np.array([pk for batch in reader.iter_live_pks() for pk in batch], np.int64)
+    rng = np.random.default_rng(0)
+    sql_ms, memory_ms = [], []
+    for i in range(reads):
+        pks = rng.choice(live, min(candidates, live.size), replace=False).tolist()
+        for source in ("sql", "memory") if i % 2 == 0 else ("memory", "sql"):
+            start = time.perf_counter()
+            if source == "sql":
+                sql = (reader.read_keypoints(pks), reader.read_descriptor_codes(pks))
+                sql_ms.append(1000 * (time.perf_counter() - start))
+            else:
+                held = (
+                    resident.keypoints(pks, reader.read_keypoints),
+                    resident.descriptor_codes(pks, reader.read_descriptor_codes),
+                )
+                memory_ms.append(1000 * (time.perf_counter() - start))
+        for a, b in zip(sql, held, strict=True):
+            assert a.keys() == b.keys()
+            for pk, value in a.items():
+                pairs = (
+                    zip(value, b[pk], strict=True) if isinstance(value, tuple) else [(value, b[pk])]
+                )
+                assert all(np.array_equal(x, y) for x, y in pairs)
+    sql_p50, memory_p50 = float(np.median(sql_ms)), float(np.median(memory_ms))
+    return {
+        "images": len(resident),
+        "load_s": round(load_seconds, 2),
+        "bytes": resident.nbytes,
+        "bytes_per_image": round(resident.nbytes / max(len(resident), 1), 1),
+        "candidates": candidates,
+        "sql_ms_p50": round(sql_p50, 2),
+        "memory_ms_p50": round(memory_p50, 3),
+        "equal": True,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("location", help="an index, or a work folder holding index.sqlite")
     parser.add_argument("--queries", type=int, default=50, help="indexed images to query with")
+    parser.add_argument(
+        "--candidates", type=int, default=120, help="images whose keypoints and codes a read takes"
+    )
     args = parser.parse_args(argv)
     location = args.location  # a URL stays a string: a `Path` would fold its `//`
     if Path(location).is_dir():
@@ -82,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
                     memory_ms.append(1000 * (time.perf_counter() - start))
             assert_same(from_sql, from_memory)
             postings.append(from_sql.image_pks.size)
+        features = features_report(reader, len(queries), args.candidates)
     num_postings = resident.num_postings
     memory = resident.memory()
     sql_p50, memory_p50 = float(np.median(sql_ms)), float(np.median(memory_ms))
@@ -104,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         "memory_ms_p50": round(memory_p50, 2),
         "speedup": round(sql_p50 / memory_p50, 1),
         "equal": True,
+        "features": features,
     }
     print(json.dumps(report))
     return 0
