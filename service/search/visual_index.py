@@ -420,6 +420,9 @@ class VisualIndex(IndexFront):
         when they take at most `RESIDENT_MEMORY_SHARE` of the memory still available (at
         about `BYTES_PER_FEATURE` a feature), else none at first; either way kept within
         that share, the images searched since added while they fit."""
+        held = self._features
+        if held is not None:
+            return held
         with self._features_lock:  # one load at a time
             if self._features is not None:
                 return self._features
