@@ -336,8 +336,8 @@ def _evaluate(
         "built_now": build_summary.indexed,
         "failed": build_summary.failed,
         "backend": store.backend,
-        "build_seconds": round(build_summary.seconds, 1),
-        "query_seconds": round(query_seconds, 1),
+        "build_seconds": round(build_summary.seconds, 3),
+        "query_seconds": round(query_seconds, 3),
     }
     if rankings_path:
         write_rankings(rankings_path, all_rows)
