@@ -258,6 +258,20 @@ VARIANTS = {
         "those past them with 12",
         preverify=replace(SearchOptions().preverify, head=30),
     ),
+    "default+cells3": _default(
+        "the default with descriptor matching in the cells of level 3 of the tree (instead of "
+        "2), each query feature in its own and the next nearest",
+        verification=VerificationOptions(
+            descriptor_matching=DescriptorMatchingOptions(cell_level=3)
+        ),
+    ),
+    "default+cells3q3": _default(
+        "the default with descriptor matching in the cells of level 3 of the tree, each query "
+        "feature in its own and the 2 next nearest",
+        verification=VerificationOptions(
+            descriptor_matching=DescriptorMatchingOptions(cell_level=3, query_cells=3)
+        ),
+    ),
     "default+fallback1000": _default(
         "the default with the fallback over the first 1 000 (instead of 2 000)",
         preverify=_FALLBACK_1000,

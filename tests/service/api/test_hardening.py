@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,14 @@ def _client(index: str | Path, **settings: Any) -> TestClient:
 def writable(index_copy: str) -> Iterator[TestClient]:
     with _client(index_copy) as client:
         yield client
+
+
+def _warmed(timeout: float = 120.0) -> None:
+    """Wait for the server's background warm-up (`readiness._warm`) to finish."""
+    for thread in threading.enumerate():
+        if thread.name == "viewfinder-warm":
+            thread.join(timeout)
+            assert not thread.is_alive(), "the warm-up did not finish"
 
 
 def _error(response, status: int, code: str | None = None) -> dict[str, str]:  # noqa: ANN001
@@ -202,6 +211,7 @@ def test_a_read_only_database_answers_503_and_still_searches(
 ) -> None:
     with _client(index_copy) as client:
         engine = client.app.state.gate.index().store.engine
+        _warmed()  # the warm-up's connections opened before the database turns read-only
         engine.dispose()
         statement = (
             "PRAGMA query_only=ON"
