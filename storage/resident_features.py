@@ -71,8 +71,9 @@ class ResidentFeatures:
         """Geometry `(N, 4) float32` and words `(N,) int32` of each image of `pks` that has
         them: those held, then those `read` gives (kept, with their codes, when they fit)."""
         held = self._keypoints
-        out = {pk: held[pk] for pk in map(int, pks) if pk in held}
-        missing = [int(pk) for pk in pks if int(pk) not in out]
+        wanted = [int(pk) for pk in pks]
+        out = {pk: held[pk] for pk in wanted if pk in held}
+        missing = [pk for pk in wanted if pk not in out]
         if missing:
             found = read(missing)
             out.update(found)

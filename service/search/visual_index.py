@@ -77,6 +77,13 @@ RESIDENT_MEMORY_SHARE = 0.5
 RESIDENT_BYTES_PER_FEATURE = 16.0
 
 
+def _memory_budget() -> int | None:
+    """Bytes that something first held in memory may take: `RESIDENT_MEMORY_SHARE` of the
+    memory still available (`memory.available_memory`); None when that is unknown."""
+    available = available_memory()
+    return None if available is None else int(RESIDENT_MEMORY_SHARE * available)
+
+
 @dataclass(frozen=True)
 class AddOutcome:
     """What `VisualIndex.add` did."""
@@ -402,16 +409,16 @@ class VisualIndex(IndexFront):
         """Whether the inverted file, at about `RESIDENT_BYTES_PER_FEATURE` bytes per
         feature, takes at most `RESIDENT_MEMORY_SHARE` of the memory still available
         (`memory.available_memory`; assumed to fit when that is unknown). Logged when not."""
-        available = available_memory()
+        budget = _memory_budget()
         needed = RESIDENT_BYTES_PER_FEATURE * reader.count_features()
-        if available is None or needed <= RESIDENT_MEMORY_SHARE * available:
+        if budget is None or needed <= budget:
             return True
         logger.warning(
             "the inverted file of %s would take about %.0f MB of the %.0f MB of memory "
             "available: its postings are read from the index at every search instead",
             self.store.display_url,
             needed / 1e6,
-            available / 1e6,
+            budget / RESIDENT_MEMORY_SHARE / 1e6,
         )
         return False
 
@@ -426,9 +433,8 @@ class VisualIndex(IndexFront):
         with self._features_lock:  # one load at a time
             if self._features is not None:
                 return self._features
-            available = available_memory()
-            budget = int(RESIDENT_MEMORY_SHARE * available) if available is not None else 0
-            if budget and BYTES_PER_FEATURE * reader.count_features() > budget:
+            budget = _memory_budget()
+            if budget is not None and BYTES_PER_FEATURE * reader.count_features() > budget:
                 logger.warning(
                     "the keypoints and codes of %s would take more than the %.0f MB of "
                     "memory they may: only those of the images searched are kept",
@@ -437,7 +443,7 @@ class VisualIndex(IndexFront):
                 )
                 self._features = ResidentFeatures(budget)
             else:
-                self._features = ResidentFeatures.load(reader, budget)
+                self._features = ResidentFeatures.load(reader, budget or 0)
             return self._features
 
     def warm(self) -> None:
