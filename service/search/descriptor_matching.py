@@ -62,7 +62,6 @@ def match_descriptors(
     query_codes: np.ndarray,
     candidates: Sequence[tuple[np.ndarray, np.ndarray]],
     options: DescriptorMatchingOptions = DescriptorMatchingOptions(),
-    decode: Callable[[np.ndarray], np.ndarray] | None = None,
     decode_rows: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> list[np.ndarray]:
     """Match the query's features against each candidate image's features.
@@ -72,13 +71,12 @@ def match_descriptors(
     §3.3); `query_codes` `(N, d)` is the code of each query feature, as
     `DescriptorCode.decode` gives it. `candidates` holds, per database image,
     `(cells (M_j,), codes (M_j, d))` decoded likewise, or with `(M_j, w)` stored codes when
-    `decode` is given. Of `options` only `ratio` is read here: `cell_level` and `query_cells`
-    are applied by the caller, which chooses the cells (see
-    `viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`). `decode` turns `(M, w)`
-    stored codes into `(M, d)` decoded ones (`DescriptorCode.decode`): all candidates' codes
-    are then gathered in cell order as stored (a few bytes per feature) and decoded once, in
-    one call; `decode_rows(codes, rows)`, when given instead, is `decode(codes[rows])` in
-    one pass (`DescriptorCode.decode_rows`).
+    `decode_rows` is given. Of `options` only `ratio` is read here: `cell_level` and
+    `query_cells` are applied by the caller, which chooses the cells (see
+    `viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`). `decode_rows(codes, rows)`
+    gives the decoded `(len(rows), d)` rows of `(M, w)` stored codes
+    (`DescriptorCode.decode_rows`): all candidates' codes are then gathered in cell order
+    as stored (a few bytes per feature) and decoded in that one call.
 
     Returns, per candidate, `(K_j, 2) int32` rows `(query_index, db_index)`, one-to-one (a
     query feature found in several cells keeps its closest pair), ordered by database index.
@@ -107,11 +105,9 @@ def match_descriptors(
     q_feature = row_feature[q_order]
     q_rows = np.asarray(query_codes, np.float32)[q_feature]
     q_sq = np.einsum("nd,nd->n", q_rows, q_rows)
-    if decode_rows is not None:
-        d_cols = np.asarray(decode_rows(db_codes, d_order), np.float32)  # a new array
-    else:
-        d_cols = db_codes[d_order]
-        d_cols = np.asarray(decode(d_cols) if decode is not None else d_cols, np.float32)
+    # A new array either way (it is scaled in place below).
+    gathered = decode_rows(db_codes, d_order) if decode_rows is not None else db_codes[d_order]
+    d_cols = np.asarray(gathered, np.float32)
     d_sq = np.einsum("nd,nd->n", d_cols, d_cols)
     d_cols *= -2.0
     d_owner = db_owner[d_order]

@@ -125,17 +125,10 @@ def test_stored_codes_decoded_once_give_the_pairs_of_decoded_codes(bits: int):
         cells_q,
         query_codes,
         [(c, code.encode(d)) for c, d in zip(cells_db, db, strict=True)],
-        decode=code.decode,
-    )
-    in_one_pass = match_descriptors(
-        cells_q,
-        query_codes,
-        [(c, code.encode(d)) for c, d in zip(cells_db, db, strict=True)],
         decode_rows=code.decode_rows,
     )
     assert sum(len(m) for m in decoded) >= 50
     assert all(np.array_equal(a, b) for a, b in zip(decoded, stored, strict=True))
-    assert all(np.array_equal(a, b) for a, b in zip(decoded, in_one_pass, strict=True))
 
 
 @pytest.mark.skipif(hamming_kernel.njit is None, reason="numba is not installed")
