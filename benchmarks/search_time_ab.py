@@ -30,11 +30,11 @@ while that setting runs), `same` against the default itself (with `--earlier-pos
 their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
 query's image is also decoded and its features extracted again, timed, and each setting's
 sum of stage p50s after extraction (`expand` aside) is given over the extraction p50
-(`over_extraction`). Both settings rank from the inverted file held in memory, and verify from the
-keypoints and codes held beside it, as the server does by default (`--postings database`:
-read from the index at every search;
-`--earlier-postings` sets it for the setting timed against alone, which then searches
-through a second connection to the index).
+(`over_extraction`). Both settings rank from the inverted file held in memory, and verify
+from the keypoints and codes held beside it, as the server does by default (`--postings
+database`: read from the index at every search; `--earlier-postings` sets it for the
+setting timed against alone, which then searches through a second connection to the
+index).
 """
 
 from __future__ import annotations

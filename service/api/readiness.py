@@ -129,9 +129,10 @@ def try_open(
 
 
 def _warm(index: VisualIndex) -> None:
-    """Load what the index's searches hold in memory (its inverted file, its scoring
-    arrays) now, in the background, rather than in the first search; a search that comes
-    meanwhile waits for the load. A failure is logged: the first search tries again."""
+    """Load what the index's searches hold in memory (its inverted file, keypoints and
+    codes, its scoring arrays) now, in the background, rather than in the first search; a
+    search that comes meanwhile waits for the load. A failure is logged: the first search
+    tries again."""
     try:
         index.warm()
     except Exception as exc:  # noqa: BLE001 — a background load must never take the server down

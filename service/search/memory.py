@@ -1,6 +1,7 @@
 """The memory a process may still take: `available_memory`, for deciding whether something
-large (the inverted file held in memory, `storage.resident_postings`) fits before loading
-it, rather than being killed for it.
+large (the inverted file held in memory, `storage.resident_postings`, and the keypoints
+and codes beside it, `storage.resident_features`) fits before loading it, rather than
+being killed for it.
 
 The figure is the smaller of the machine's available memory (`MemAvailable` of
 `/proc/meminfo`: free memory plus what the kernel can reclaim, Linux ≥ 3.14) and what the
