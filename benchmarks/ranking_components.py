@@ -272,6 +272,16 @@ VARIANTS = {
             descriptor_matching=DescriptorMatchingOptions(cell_level=3, query_cells=3)
         ),
     ),
+    "default+bin16": _default(
+        "the default with RANSAC only for candidates whose fullest pose bin holds 16 matches "
+        "(instead of 12)",
+        verification=VerificationOptions(prefilter_votes=16),
+    ),
+    "default+bin20": _default(
+        "the default with RANSAC only for candidates whose fullest pose bin holds 20 matches "
+        "(instead of 12)",
+        verification=VerificationOptions(prefilter_votes=20),
+    ),
     "default+fallback1000": _default(
         "the default with the fallback over the first 1 000 (instead of 2 000)",
         preverify=_FALLBACK_1000,

@@ -1,13 +1,12 @@
 """The shortlist's candidates for spatial verification: their tentative matches with the
-query, read from the index, and their verification in waves that stop once the rest cannot
-enter the top hits.
+query, read from the index, and their verification, a chunk of candidates matched while the
+threads fit the previous one, which stops once the rest cannot enter the top hits.
 """
 
 from __future__ import annotations
 
-import itertools
-import os
-from collections.abc import Sequence
+import heapq
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, replace
 
@@ -31,8 +30,9 @@ from viewfinder.service.search.verification import (
 )
 from viewfinder.storage.index_store import IndexReader
 
-#: Candidates below which a part of the descriptor matching is not worth a thread of its own.
-MIN_PART = 8
+#: Candidates matched at once, in bag-of-words order, while the threads fit the previous
+#: ones (`IndexView.verify`): a few dozen keep a cell's product worth its call.
+CHUNK = 32
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ class VerifyPlan:
 
 
 def verify_candidates(
-    candidates: Sequence[Candidate],
+    chunks: Iterable[Sequence[Candidate]],
     plan: VerifyPlan,
     query: QueryKeypoints,
     executor: Executor | None = None,
@@ -67,30 +67,25 @@ def verify_candidates(
     """Verify candidates, by pk, skipping those that cannot reach the top `plan.top_k`.
 
     A candidate's inliers are at most its tentative matches, and a verified hit's score is
-    its inliers plus a bag-of-words score below 1. So candidates are verified in waves, most
-    matches first, and once `top_k` hits are verified with at least `t` inliers, a candidate
-    with `m + 1 < t` matches can only rank below all of them and is left unverified: the
-    top `top_k` are exactly those of verifying everything. Results are as verifying each
-    candidate on its own, in any order (the verifiers are deterministic); `executor`, when
-    given, verifies a wave in parallel (OpenCV and NumPy release the GIL). With
-    `plan.max_pairs`, each verification that finds a model carries its inlier pairs
-    (`inlier_pairs`, in the original pixels of the query's and the candidate's keypoints).
+    its inliers plus a bag-of-words score below 1. So once `top_k` hits are verified with
+    at least `t` inliers, a candidate with `m + 1 < t` matches can only rank below all of
+    them and is left unverified: the top `top_k` are exactly those of verifying everything.
+    The candidates come in `chunks`, and the bar a chunk's candidates meet is that of the
+    chunks before it, so that results are as verifying each candidate on its own (the
+    verifiers are deterministic), with or without `executor`, whatever the threads' timing.
+    `executor`, when given, fits a chunk's candidates in parallel (OpenCV and NumPy release
+    the GIL) while this thread takes the next chunk from `chunks`: a generator that matches
+    each chunk as it is asked for (`IndexView.verify`) matches the next chunk while the
+    threads fit this one. With `plan.max_pairs`, each verification that finds a model
+    carries its inlier pairs (`inlier_pairs`, in the original pixels of the query's and the
+    candidate's keypoints).
     """
-    ordered = sorted(candidates, key=lambda c: -len(c.matches))
     min_inliers = plan.options.min_inliers
-    verified: list[int] = []
+    prefilter = VerifyMode(plan.mode) is VerifyMode.RANSAC and plan.options.prefilter
     out: dict[int, Verification] = {}
-    peaks: dict[int, np.ndarray] = {}
-    if VerifyMode(plan.mode) is VerifyMode.RANSAC and plan.options.prefilter:
-        # The prefilter's pose peaks of every candidate that can reach `min_inliers`, in
-        # one pass (`batched_pose_peaks`): the same peaks as one call per candidate.
-        able = [c for c in ordered if len(c.matches) >= min_inliers]
-        found = batched_pose_peaks(
-            query.keypoints, [(c.keypoints, c.matches, c.size) for c in able], plan.options.hough
-        )
-        peaks = {c.pk: peak for c, peak in zip(able, found, strict=True)}
+    best: list[int] = []  # the `top_k` most inliers verified so far (a min-heap)
 
-    def one(candidate: Candidate) -> tuple[int, Verification]:
+    def one(candidate: Candidate, peak: np.ndarray | None) -> tuple[int, Verification]:
         result = verify_matches(
             plan.mode,
             query,
@@ -98,25 +93,47 @@ def verify_candidates(
             candidate.matches,
             candidate.size,
             plan.options,
-            peaks.get(candidate.pk),
+            peak,
         )
         if plan.max_pairs and result.found:
             kept = (query.keypoints, candidate.keypoints, candidate.matches, result.inliers)
             result = replace(result, inlier_pairs=inlier_pairs(*kept, plan.max_pairs))
         return candidate.pk, result
 
-    wave = max(8, 4 * (os.cpu_count() or 1))  # candidates per wave: keeps every thread busy
-    for start in range(0, len(ordered), wave):
-        batch = ordered[start : start + wave]
-        if len(verified) >= plan.top_k:
-            bar = sorted(verified, reverse=True)[plan.top_k - 1]
-            batch = [c for c in batch if len(c.matches) + 1 >= bar]
-            if not batch:
-                break
-        for pk, result in executor.map(one, batch) if executor is not None else map(one, batch):
-            out[pk] = result
-            if result.num_inliers >= min_inliers:
-                verified.append(result.num_inliers)
+    def record(found: tuple[int, Verification]) -> None:
+        pk, result = found
+        out[pk] = result
+        if result.num_inliers >= min_inliers:
+            (heapq.heappush if len(best) < plan.top_k else heapq.heappushpop)(
+                best, result.num_inliers
+            )
+
+    # The previous chunk's results, recorded once the next chunk is at hand.
+    pending: list[Callable[[], tuple[int, Verification]]] = []
+    for chunk in chunks:
+        for result in pending:
+            record(result())
+        ordered = sorted(chunk, key=lambda c: -len(c.matches))  # the longest fits first
+        if 0 < plan.top_k <= len(best):
+            ordered = [c for c in ordered if len(c.matches) + 1 >= best[0]]
+        peaks: dict[int, np.ndarray] = {}
+        if prefilter:
+            # The prefilter's pose peaks of the chunk's candidates that can reach
+            # `min_inliers`, in one pass (`batched_pose_peaks`): the same peaks as one call
+            # per candidate.
+            able = [c for c in ordered if len(c.matches) >= min_inliers]
+            kept = [(c.keypoints, c.matches, c.size) for c in able]
+            found = batched_pose_peaks(query.keypoints, kept, plan.options.hough)
+            peaks = {c.pk: peak for c, peak in zip(able, found, strict=True)}
+        pending = []
+        for candidate in ordered:
+            if executor is None:
+                done = one(candidate, peaks.get(candidate.pk))
+                pending.append(lambda done=done: done)
+            else:
+                pending.append(executor.submit(one, candidate, peaks.get(candidate.pk)).result)
+    for result in pending:
+        record(result())
     return out
 
 
@@ -127,13 +144,13 @@ def candidate_matches(
     pks: list[int],
     by_codes: bool,
     options: VerificationOptions,
-    executor: Executor | None = None,
+    side: QuerySide | None = None,
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Per candidate pk: its keypoints `(M, 4)` and the tentative matches `(K, 2)` between
     the query and it, by descriptor codes when `by_codes`, the index keeps them and the
-    query has descriptors or codes; by shared words otherwise. `executor`, when given,
-    matches the codes of parts of the candidates in parallel (the same matches: each
-    candidate's depend on the query and on it alone)."""
+    query has descriptors or codes; by shared words otherwise. `side`, when given, is
+    `query_side(tree, terms, options.descriptor_matching)`, for a query matched against
+    several groups of candidates."""
     geometry = reader.keypoints(pks)
     code = tree.code
     words = terms.words
@@ -149,9 +166,37 @@ def candidate_matches(
     coded = [pk for pk in pks if pk in geometry and pk in codes]
     if coded and code is not None:
         databases = [(geometry[pk][1], codes[pk]) for pk in coded]
-        found = code_matches(tree, terms, databases, options.descriptor_matching, executor)
+        found = code_matches(tree, terms, databases, options.descriptor_matching, side)
         out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found, strict=True)})
     return out
+
+
+@dataclass(frozen=True)
+class QuerySide:
+    """The query's side of descriptor matching: the cells each query feature is searched in
+    `(N, a) int32` and its decoded codes `(N, d) float32` (`match_descriptors`)."""
+
+    cells: np.ndarray
+    codes: np.ndarray
+
+
+def query_side(
+    tree: VocabularyTree, terms: QueryTerms, matching: DescriptorMatchingOptions
+) -> QuerySide:
+    """The query's cells and codes for descriptor matching under `matching`: a query with
+    descriptors is assigned `matching.query_cells` cells each (multiple assignment), an
+    indexed image its own cells only (multiple assignment needs descriptors)."""
+    code = tree.code
+    assert code is not None
+    if terms.descriptors is not None:
+        cells = tree.assign_cells(
+            terms.descriptors, terms.words, matching.cell_level, matching.query_cells
+        )
+        return QuerySide(cells, code.decode(code.encode(terms.descriptors)))
+    word_cells = tree.word_cells(matching.cell_level)
+    return QuerySide(
+        word_cells[np.asarray(terms.words)][:, None].astype(np.int32), code.decode(terms.codes)
+    )
 
 
 def code_matches(
@@ -159,33 +204,14 @@ def code_matches(
     terms: QueryTerms,
     databases: list[tuple[np.ndarray, np.ndarray]],
     matching: DescriptorMatchingOptions,
-    executor: Executor | None = None,
+    side: QuerySide | None = None,
 ) -> list[np.ndarray]:
     """The descriptor-code matches `(K, 2)` of the query with each database image, given
-    as its words `(M,)` and codes; with `executor`, in one part per core, in parallel
-    (NumPy's products and reductions release the GIL)."""
+    as its words `(M,)` and codes; `side` is `query_side(tree, terms, matching)` (computed
+    here when None)."""
     code = tree.code
     assert code is not None
+    side = side or query_side(tree, terms, matching)
     cells = tree.word_cells(matching.cell_level)
-    words = terms.words
-    if terms.descriptors is not None:
-        query_cells = tree.assign_cells(
-            terms.descriptors, words, matching.cell_level, matching.query_cells
-        )
-        query_codes = code.decode(code.encode(terms.descriptors))
-    else:  # an indexed image: its own cells only (multiple assignment needs descriptors)
-        query_cells = cells[np.asarray(words)][:, None].astype(np.int32)
-        query_codes = code.decode(terms.codes)
     celled = [(cells[db_words], db_codes) for db_words, db_codes in databases]
-
-    def matched(part: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
-        return match_descriptors(
-            query_cells, query_codes, part, matching, decode_rows=code.decode_rows
-        )
-
-    parts = os.cpu_count() or 1
-    if executor is None or parts < 2 or len(celled) < parts * MIN_PART:
-        return matched(celled)
-    bounds = np.linspace(0, len(celled), parts + 1).round().astype(int).tolist()
-    pieces = [celled[lo:hi] for lo, hi in itertools.pairwise(bounds)]
-    return [m for found in executor.map(matched, pieces) for m in found]
+    return match_descriptors(side.cells, side.codes, celled, matching, decode_rows=code.decode_rows)

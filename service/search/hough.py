@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from viewfinder.service.search import hamming_kernel
 from viewfinder.service.search.geometry import Verification, is_plausible, refine_homography
 
 # Votes per match: 2 closest bins in each of the 4 pose dimensions.
@@ -237,17 +238,16 @@ def batched_pose_peaks(
     that ties between its fullest bins fall as in `pose_peak`. One pass of numpy calls
     instead of one per image: the cost of a few dozen matches is mostly the calls'."""
     out = [np.zeros(0, np.int64) for _ in candidates]
-    sizes = np.array([np.asarray(m).reshape(-1, 2).shape[0] for _, m, _ in candidates], np.int64)
+    matches = [np.asarray(m).reshape(-1, 2) for _, m, _ in candidates]
+    sizes = np.array([len(m) for m in matches], np.int64)
     if not sizes.sum():
         return out
     query = np.asarray(query_keypoints, dtype=np.float64)
-    q = query[np.concatenate([np.asarray(m).reshape(-1, 2)[:, 0] for _, m, _ in candidates])]
+    q = query[np.concatenate(matches)[:, 0]]
+    # Gathered as stored, then widened: the same float64 values as widening first.
     d = np.concatenate(
-        [
-            np.asarray(kp, dtype=np.float64)[np.asarray(m).reshape(-1, 2)[:, 1]]
-            for kp, m, _ in candidates
-        ]
-    )
+        [np.asarray(kp)[m[:, 1]] for (kp, _, _), m in zip(candidates, matches, strict=True)]
+    ).astype(np.float64)
     owner = np.repeat(np.arange(len(candidates)), sizes)
     local = np.arange(owner.size) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     index, s = _voting(q, d, options)
@@ -257,11 +257,36 @@ def batched_pose_peaks(
     sides = np.array([(size[0], size[1], max(size)) for _, _, size in candidates], np.float64)
     scale_bins, angle_bins, x_bins, y_bins, _ = _pose_bins(q, d, s, *sides[owner].T, options)
     num_angle_bins = _angle_bins(options)
+    groups = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    if hamming_kernel.enabled():
+        bounds = np.r_[groups, owner.size]
+        found = _fullest(scale_bins, angle_bins, x_bins, y_bins, bounds, num_angle_bins)
+        in_peak = np.flatnonzero(found)
+    else:
+        in_peak = _fullest_numpy(scale_bins, angle_bins, x_bins, y_bins, groups, num_angle_bins)
+    found = owner[in_peak]
+    bounds = np.searchsorted(found, np.arange(len(candidates) + 1))
+    for j in range(len(candidates)):
+        if bounds[j + 1] > bounds[j]:
+            out[j] = local[in_peak[bounds[j] : bounds[j + 1]]].astype(np.int64)
+    return out
 
+
+def _fullest_numpy(
+    scale_bins: np.ndarray,
+    angle_bins: np.ndarray,
+    x_bins: np.ndarray,
+    y_bins: np.ndarray,
+    groups: np.ndarray,
+    num_angle_bins: int,
+) -> np.ndarray:
+    """The votes in their image's fullest bin (the first of equals in key order): `(V',)`
+    sorted indices into the `(V,)` votes of `_pose_bins`, whose images' runs start at
+    `groups` `(G,)`."""
+    owner_size = len(scale_bins)
     # Each image's bins from its own minima, packed as `_vote` packs them, then offset by
     # the bins of the images before it.
-    groups = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-    per_vote = np.diff(np.r_[groups, owner.size])
+    per_vote = np.diff(np.r_[groups, owner_size])
 
     def lowest(bins: np.ndarray) -> np.ndarray:
         flat = bins.reshape(len(bins), -1)
@@ -280,7 +305,7 @@ def batched_pose_peaks(
     nx, ny, base = (np.repeat(v, per_vote) for v in (num_x, num_y, offset))
     keys = base[:, None] + _bin_keys(
         scale_bins, angle_bins, x_bins, y_bins, num_angle_bins, nx, ny
-    ).reshape(len(owner), -1)
+    ).reshape(owner_size, -1)
     ordered = np.sort(keys, axis=None)
     first_of_key = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
     unique, counts = ordered[first_of_key], np.diff(np.r_[first_of_key, ordered.size])
@@ -292,13 +317,61 @@ def batched_pose_peaks(
     peaks = np.flatnonzero(counts == most)
     peaks = peaks[np.r_[True, group_of_bin[peaks[1:]] != group_of_bin[peaks[:-1]]]]
     vote_group = np.repeat(np.arange(groups.size), per_vote)
-    in_peak = np.flatnonzero(np.any(keys == unique[peaks][vote_group][:, None], axis=1))
-    found = owner[in_peak]
-    bounds = np.searchsorted(found, np.arange(len(candidates) + 1))
-    for j in range(len(candidates)):
-        if bounds[j + 1] > bounds[j]:
-            out[j] = local[in_peak[bounds[j] : bounds[j + 1]]].astype(np.int64)
-    return out
+    return np.flatnonzero(np.any(keys == unique[peaks][vote_group][:, None], axis=1))
+
+
+@hamming_kernel.jit
+def _fullest(scale_bins, angle_bins, x_bins, y_bins, bounds, num_angle_bins):  # pragma: no cover
+    """`_fullest_numpy` compiled, image by image (`bounds` `(G + 1,)`: the first vote of
+    each and the end), as a `(V,) bool` mask: the same keys, counted in a hash table
+    (open addressing) instead of sorted, the fullest kept as it fills (the lowest key of
+    those that reach the highest count, as the first of equals in key order)."""
+    votes = scale_bins.shape[0]
+    in_peak = np.zeros(votes, np.bool_)
+    most_votes = 1
+    for g in range(bounds.size - 1):
+        most_votes = max(most_votes, bounds[g + 1] - bounds[g])
+    size = 1
+    while size < 32 * most_votes:  # at most half full
+        size *= 2
+    table, counts = np.full(size, -1, np.int64), np.zeros(size, np.int64)
+    keys, slots = np.empty(16 * most_votes, np.int64), np.empty(16 * most_votes, np.int64)
+    for g in range(bounds.size - 1):
+        first, end = bounds[g], bounds[g + 1]
+        low_s, low_x, low_y = scale_bins[first, 0], x_bins[first, 0, 0], y_bins[first, 0, 0]
+        high_x, high_y = low_x, low_y
+        for v in range(first, end):
+            for i in range(2):
+                low_s = min(low_s, scale_bins[v, i])
+                for j in range(2):
+                    low_x, high_x = min(low_x, x_bins[v, i, j]), max(high_x, x_bins[v, i, j])
+                    low_y, high_y = min(low_y, y_bins[v, i, j]), max(high_y, y_bins[v, i, j])
+        num_y = high_y - low_y + 1
+        num_xy = (high_x - low_x + 1) * num_y
+        mask = size - 1
+        while mask > 1 and mask + 1 >= 64 * (end - first):  # a table for this image's votes
+            mask >>= 1
+        n, peak, most = 0, np.int64(-1), 0
+        for v in range(first, end):
+            for i in range(2):
+                for a in range(2):
+                    head = ((scale_bins[v, i] - low_s) * num_angle_bins + angle_bins[v, a]) * num_xy
+                    for j in range(2):
+                        for k in range(2):
+                            key = head + (x_bins[v, i, j] - low_x) * num_y + y_bins[v, i, k] - low_y
+                            slot = (key * np.int64(0x9E3779B97F4A7C15)) >> 40 & mask
+                            while table[slot] != key and table[slot] != -1:
+                                slot = (slot + 1) & mask
+                            keys[n], slots[n], table[slot] = key, slot, key
+                            n += 1
+                            counts[slot] += 1
+                            c = counts[slot]
+                            if c > most or (c == most and key < peak):
+                                peak, most = key, c
+        for r in range(n):  # the table emptied for the next image, and the peak's votes
+            table[slots[r]], counts[slots[r]] = -1, 0
+            in_peak[first + r // 16] |= keys[r] == peak
+    return in_peak
 
 
 def _peaks(bin_counts: np.ndarray, options: HoughOptions) -> np.ndarray:

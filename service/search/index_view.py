@@ -9,7 +9,7 @@ same `Query` runs over it, its stages fanned out to the shards and merged.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -19,9 +19,11 @@ import numpy as np
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.candidates import (
+    CHUNK,
     Candidate,
     VerifyPlan,
     candidate_matches,
+    query_side,
     verify_candidates,
 )
 from viewfinder.service.search.chamfer import QueryEdges
@@ -174,12 +176,23 @@ class IndexView:
         executor: Executor | None,
     ) -> dict[int, Verification]:
         sizes = dict(candidates)
-        matches = candidate_matches(
-            self.reader, self.tree, terms, list(sizes), by_codes, plan.options, executor
-        )
-        self.matched.update({pk: compact_matches(*found) for pk, found in matches.items()})
-        to_verify = [Candidate(pk, *matches[pk], sizes[pk]) for pk in sizes if pk in matches]
-        return verify_candidates(to_verify, plan, terms, executor)
+        pks = list(sizes)
+        side = None
+        if by_codes and self.tree.code is not None and terms.descriptors is not None:
+            side = query_side(self.tree, terms, plan.options.descriptor_matching)
+
+        def matched() -> Iterator[list[Candidate]]:
+            # Each chunk matched when `verify_candidates` asks for it: while the threads fit
+            # the chunk before.
+            for start in range(0, len(pks), CHUNK):
+                chunk = pks[start : start + CHUNK]
+                found = candidate_matches(
+                    self.reader, self.tree, terms, chunk, by_codes, plan.options, side
+                )
+                self.matched.update({pk: compact_matches(*m) for pk, m in found.items()})
+                yield [Candidate(pk, *found[pk], sizes[pk]) for pk in chunk if pk in found]
+
+        return verify_candidates(matched(), plan, terms, executor)
 
     def check_edges(
         self,

@@ -71,6 +71,9 @@ class VerificationOptions:
     # match's inliers agree on one pose and gather there, a junk candidate's matches scatter
     # (docs/benchmarks.md gives the measurement).
     prefilter: bool = True
+    # The matches the fullest pose bin needs for RANSAC to fit a candidate, with `prefilter`
+    # (0: `min_inliers`, the least a verified candidate can have); matches.
+    prefilter_votes: int = 0
 
 
 class VerifyMode(str, Enum):
@@ -182,7 +185,7 @@ def verify_matches(
             if peak is None
             else np.asarray(peak, np.int64)
         )
-        if seed.size < options.min_inliers:
+        if seed.size < max(options.prefilter_votes, options.min_inliers):
             return Verification.none(len(matches))
     to_detection = _detection_frame(query_scale)
     detected = np.array(query_keypoints, np.float32, copy=True)

@@ -1,5 +1,5 @@
-"""Verifying a shortlist: its descriptor matching and its fits in parallel threads, and
-without the candidates that cannot reach the top k."""
+"""Verifying a shortlist: its descriptor matching chunk by chunk while threads fit the
+chunk before, and without the candidates that cannot reach the top k."""
 
 from __future__ import annotations
 
@@ -12,11 +12,12 @@ from demo_index import BuiltIndex
 from synthetic_matches import DB_SIZE, PERSPECTIVE, make_scene
 
 from viewfinder.indexer.features import Features
+from viewfinder.service.search import index_view
 from viewfinder.service.search.candidates import (
-    MIN_PART,
     Candidate,
     VerifyPlan,
     code_matches,
+    query_side,
     verify_candidates,
 )
 from viewfinder.service.search.query import Query, SearchOptions
@@ -42,12 +43,18 @@ def _candidates(count: int = 30) -> list[Candidate]:
     return out
 
 
+def _chunks(candidates: list[Candidate], size: int = 8) -> list[list[Candidate]]:
+    return [candidates[i : i + size] for i in range(0, len(candidates), size)]
+
+
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
-def test_threads_give_the_results_of_one_thread(verify: str) -> None:
-    options = SearchOptions(top_k=100, verify=verify)
-    alone = verify_candidates(_candidates(), _plan(options), FEATURES)
+@pytest.mark.parametrize("top_k", [100, 3])
+def test_threads_give_the_results_of_one_thread(verify: str, top_k: int) -> None:
+    """The same candidates verified (also those a bar leaves out) and the same results."""
+    options = SearchOptions(top_k=top_k, verify=verify)
+    alone = verify_candidates(_chunks(_candidates()), _plan(options), FEATURES)
     with ThreadPoolExecutor(4) as pool:
-        threaded = verify_candidates(_candidates(), _plan(options), FEATURES, pool)
+        threaded = verify_candidates(_chunks(_candidates()), _plan(options), FEATURES, pool)
     assert alone.keys() == threaded.keys()
     for pk, result in alone.items():
         assert threaded[pk].num_inliers == result.num_inliers
@@ -56,10 +63,11 @@ def test_threads_give_the_results_of_one_thread(verify: str) -> None:
 
 
 def test_candidates_that_cannot_reach_the_top_k_are_not_verified() -> None:
-    everything = verify_candidates(_candidates(), _plan(SearchOptions(top_k=100)), FEATURES)
+    plan = _plan(SearchOptions(top_k=100))
+    everything = verify_candidates(_chunks(_candidates()), plan, FEATURES)
     assert len(everything) == 30
-    few = verify_candidates(_candidates(), _plan(SearchOptions(top_k=2)), FEATURES)
-    assert len(few) < len(everything)  # the later waves' small candidates were skipped …
+    few = verify_candidates(_chunks(_candidates()), _plan(SearchOptions(top_k=2)), FEATURES)
+    assert len(few) < len(everything)  # the later chunks' small candidates were skipped …
     best = sorted(everything.items(), key=lambda kv: -kv[1].num_inliers)[:2]
     for pk, result in best:  # … and the top two are those of verifying everything
         assert few[pk].num_inliers == result.num_inliers
@@ -73,13 +81,14 @@ def test_candidates_that_cannot_reach_the_top_k_are_not_verified() -> None:
 
 def test_no_candidates() -> None:
     assert verify_candidates([], _plan(SearchOptions()), FEATURES) == {}
+    assert verify_candidates([[], []], _plan(SearchOptions()), FEATURES) == {}
 
 
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
 def test_inlier_pairs_are_kept_only_when_the_plan_asks(verify: str) -> None:
     options = SearchOptions(top_k=100, verify=verify)
-    plain = verify_candidates(_candidates(5), _plan(options), FEATURES)
-    asked = verify_candidates(_candidates(5), replace(_plan(options), max_pairs=50), FEATURES)
+    plain = verify_candidates([_candidates(5)], _plan(options), FEATURES)
+    asked = verify_candidates([_candidates(5)], replace(_plan(options), max_pairs=50), FEATURES)
     assert all(r.inlier_pairs is None for r in plain.values())
     for candidate in _candidates(5):
         result = asked[candidate.pk]
@@ -93,24 +102,45 @@ def test_inlier_pairs_are_kept_only_when_the_plan_asks(verify: str) -> None:
         assert result.num_inliers == plain[candidate.pk].num_inliers
 
 
-def test_descriptor_matching_in_parts_on_threads_gives_the_matches_of_one_call(
+def test_descriptor_matching_in_chunks_gives_the_matches_of_one_call(
     built_index: BuiltIndex,
 ) -> None:
-    """Each candidate's matches depend on the query and on it alone: matched in one part
-    per core on a pool, every candidate gets the matches of matching them all at once."""
+    """Each candidate's matches depend on the query and on it alone: matched in chunks with
+    the query's side computed once, every candidate gets the matches of one call."""
     photo = built_index.collection.queries[0].path.read_bytes()
     with VisualIndex.open(built_index.path, verify_threads=1) as index, index.view() as view:
         terms = Query.for_features(view, index.extract(photo), SearchOptions()).terms
         stored = view.reader.keypoints(list(range(1, 100)))
         codes = view.reader.descriptor_codes(list(stored))
-        # Every image three times over: enough candidates to be split on any core count.
-        databases = [(stored[pk][1], codes[pk]) for pk in sorted(stored)] * 3
-        assert len(databases) >= MIN_PART * 2
+        databases = [(stored[pk][1], codes[pk]) for pk in sorted(stored)]
         options = SearchOptions().verification.descriptor_matching
         alone = code_matches(view.tree, terms, databases, options)
-        with ThreadPoolExecutor(2) as pool:
-            parts = code_matches(view.tree, terms, databases, options, pool)
-    assert len(alone) == len(parts) == len(databases)
+        side = query_side(view.tree, terms, options)
+        chunked = [
+            m
+            for i in range(0, len(databases), 3)
+            for m in code_matches(view.tree, terms, databases[i : i + 3], options, side)
+        ]
+    assert len(alone) == len(chunked) == len(databases)
     assert sum(len(m) for m in alone) > 0
-    for one, part in zip(alone, parts, strict=True):
+    for one, part in zip(alone, chunked, strict=True):
         np.testing.assert_array_equal(part, one)
+
+
+@pytest.mark.parametrize("verify", ["ransac", "hough"])
+def test_a_shortlist_verified_in_small_chunks_gives_the_hits_of_one_chunk(
+    built_index: BuiltIndex, verify: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The chunks only pace the work: the hits, inliers and poses are those of matching
+    and fitting the whole shortlist at once."""
+    photo = built_index.collection.queries[0].path.read_bytes()
+    options = SearchOptions(verify=verify, top_k=5)
+    answers = []
+    for chunk in (1000, 2):
+        monkeypatch.setattr(index_view, "CHUNK", chunk)
+        with VisualIndex.open(built_index.path) as index:
+            answers.append(index.search(photo, options).hits)
+    assert answers[0] and any(hit.verified for hit in answers[0])
+    assert [(h.image_id, h.num_inliers) for h in answers[1]] == [
+        (h.image_id, h.num_inliers) for h in answers[0]
+    ]
