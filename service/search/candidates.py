@@ -31,8 +31,9 @@ from viewfinder.service.search.verification import (
 from viewfinder.storage.index_store import IndexReader
 
 #: Candidates matched at once, in bag-of-words order, while the threads fit the previous
-#: ones (`IndexView.verify`): a few dozen keep a cell's product worth its call.
-CHUNK = 32
+#: ones (`IndexView.verify`): every chunk pays one product call per cell, so a chunk holds
+#: most of a usual shortlist, and a long one (the fallback's) is still fitted as it is matched.
+CHUNK = 64
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,8 @@ def verify_candidates(
     `executor`, when given, fits a chunk's candidates in parallel (OpenCV and NumPy release
     the GIL) while this thread takes the next chunk from `chunks`: a generator that matches
     each chunk as it is asked for (`IndexView.verify`) matches the next chunk while the
-    threads fit this one. With `plan.max_pairs`, each verification that finds a model
+    threads fit this one. Waiting for a chunk's results, this thread fits those no thread
+    has started yet. With `plan.max_pairs`, each verification that finds a model
     carries its inlier pairs (`inlier_pairs`, in the original pixels of the query's and the
     candidate's keypoints).
     """
@@ -108,6 +110,17 @@ def verify_candidates(
                 best, result.num_inliers
             )
 
+    def fitted(
+        candidate: Candidate, peak: np.ndarray | None
+    ) -> Callable[[], tuple[int, Verification]]:
+        """The candidate's result, when asked for: fitted by a thread of `executor`, or by
+        this one if no thread has started it by then."""
+        if executor is None:
+            done = one(candidate, peak)
+            return lambda: done
+        future = executor.submit(one, candidate, peak)
+        return lambda: one(candidate, peak) if future.cancel() else future.result()
+
     # The previous chunk's results, recorded once the next chunk is at hand.
     pending: list[Callable[[], tuple[int, Verification]]] = []
     for chunk in chunks:
@@ -125,13 +138,7 @@ def verify_candidates(
             kept = [(c.keypoints, c.matches, c.size) for c in able]
             found = batched_pose_peaks(query.keypoints, kept, plan.options.hough)
             peaks = {c.pk: peak for c, peak in zip(able, found, strict=True)}
-        pending = []
-        for candidate in ordered:
-            if executor is None:
-                done = one(candidate, peaks.get(candidate.pk))
-                pending.append(lambda done=done: done)
-            else:
-                pending.append(executor.submit(one, candidate, peaks.get(candidate.pk)).result)
+        pending = [fitted(candidate, peaks.get(candidate.pk)) for candidate in ordered]
     for result in pending:
         record(result())
     return out
