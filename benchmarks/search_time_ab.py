@@ -7,7 +7,7 @@ Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
         [--against earlier|chamfer-off|votes-before|first-stage-before|one-leaf|numpy|same|
-                   full-sampling|sampling-before]
+                   full-sampling|sampling-before|chunks-32|one-chunk]
         [--extract] [--postings memory|database] [--earlier-postings memory|database]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
@@ -24,8 +24,10 @@ the head), `numpy` against the default with the compiled kernels off (Hamming sc
 descriptor matching by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set
 while that setting runs), `same` against the default itself (with `--earlier-postings`),
 `full-sampling` against the default before the short sampling of a small pose bin
-(`FULL_SAMPLING`), and `sampling-before` against that one with the fallback over the first
-1 000 (`SAMPLING_BEFORE`). Prints one JSON line: p50 and p95 (ms) of the stages after extraction
+(`FULL_SAMPLING`), `sampling-before` against that one with the fallback over the first
+1 000 (`SAMPLING_BEFORE`), and `chunks-32` and `one-chunk` against the default verifying in
+chunks of 32 candidates or in one (`CHUNKS_32`, `ONE_CHUNK`). Prints one JSON line: p50 and
+p95 (ms) of the stages after extraction
 (`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per setting,
 their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
 query's image is also decoded and its features extracted again, timed, and each setting's
@@ -102,6 +104,10 @@ FULL_SAMPLING = replace(
 #: 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over the first
 #: 1 000.
 SAMPLING_BEFORE = replace(FULL_SAMPLING, preverify=replace(_S.preverify, fallback=1000))
+#: The default verifying in chunks of 32 candidates, and in one chunk (every match formed
+#: before the first fit).
+CHUNKS_32 = replace(_S, verification=replace(_S.verification, chunk=32))
+ONE_CHUNK = replace(_S, verification=replace(_S.verification, chunk=100_000))
 #: What `--against` can name, besides "chamfer-off" (the default without edges).
 AGAINST = {
     "earlier": EARLIER,
@@ -110,6 +116,8 @@ AGAINST = {
     "one-leaf": ONE_LEAF,
     "full-sampling": FULL_SAMPLING,
     "sampling-before": SAMPLING_BEFORE,
+    "chunks-32": CHUNKS_32,
+    "one-chunk": ONE_CHUNK,
 }
 
 

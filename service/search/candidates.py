@@ -30,11 +30,6 @@ from viewfinder.service.search.verification import (
 )
 from viewfinder.storage.index_store import IndexReader
 
-#: Candidates matched at once, in bag-of-words order, while the threads fit the previous
-#: ones (`IndexView.verify`): every chunk pays one product call per cell, so a chunk holds
-#: most of a usual shortlist, and a long one (the fallback's) is still fitted as it is matched.
-CHUNK = 64
-
 
 @dataclass(frozen=True)
 class Candidate:

@@ -19,7 +19,6 @@ import numpy as np
 from viewfinder.indexer.vocabulary import VocabularyTree
 from viewfinder.indexer.weighting import WeightingOptions
 from viewfinder.service.search.candidates import (
-    CHUNK,
     Candidate,
     VerifyPlan,
     candidate_matches,
@@ -184,8 +183,9 @@ class IndexView:
         def matched() -> Iterator[list[Candidate]]:
             # Each chunk matched when `verify_candidates` asks for it: while the threads fit
             # the chunk before.
-            for start in range(0, len(pks), CHUNK):
-                chunk = pks[start : start + CHUNK]
+            size = plan.options.chunk
+            for start in range(0, len(pks), size):
+                chunk = pks[start : start + size]
                 found = candidate_matches(
                     self.reader, self.tree, terms, chunk, by_codes, plan.options, side
                 )

@@ -12,7 +12,6 @@ from demo_index import BuiltIndex
 from synthetic_matches import DB_SIZE, PERSPECTIVE, make_scene
 
 from viewfinder.indexer.features import Features
-from viewfinder.service.search import index_view
 from viewfinder.service.search.candidates import (
     Candidate,
     VerifyPlan,
@@ -129,16 +128,16 @@ def test_descriptor_matching_in_chunks_gives_the_matches_of_one_call(
 
 @pytest.mark.parametrize("verify", ["ransac", "hough"])
 def test_a_shortlist_verified_in_small_chunks_gives_the_hits_of_one_chunk(
-    built_index: BuiltIndex, verify: str, monkeypatch: pytest.MonkeyPatch
+    built_index: BuiltIndex, verify: str
 ) -> None:
     """The chunks only pace the work: the hits, inliers and poses are those of matching
     and fitting the whole shortlist at once."""
     photo = built_index.collection.queries[0].path.read_bytes()
-    options = SearchOptions(verify=verify, top_k=5)
     answers = []
-    for chunk in (1000, 2):
-        monkeypatch.setattr(index_view, "CHUNK", chunk)
-        with VisualIndex.open(built_index.path) as index:
+    with VisualIndex.open(built_index.path) as index:
+        for chunk in (1000, 2):
+            verification = replace(SearchOptions().verification, chunk=chunk)
+            options = SearchOptions(verify=verify, top_k=5, verification=verification)
             answers.append(index.search(photo, options).hits)
     assert answers[0] and any(hit.verified for hit in answers[0])
     assert [(h.image_id, h.num_inliers) for h in answers[1]] == [

@@ -290,3 +290,9 @@ def test_a_model_too_weak_to_accept_keeps_its_inliers_as_weak() -> None:
         options = VerificationOptions(prefilter=False, min_weak_inliers=bar)
         assert verify_matches("ransac", *args, options).weak_inliers == 0
     assert verify_matches("ransac", *args, VerificationOptions(min_inliers=9)).num_inliers == 9
+
+
+@pytest.mark.parametrize("bad", [{"chunk": 0}, {"prefilter_votes": -1}])
+def test_verification_options_refuse_a_chunk_below_one_and_a_negative_bin(bad) -> None:
+    with pytest.raises(ValueError):
+        VerificationOptions(**bad)
