@@ -7,7 +7,7 @@ Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
         [--against earlier|chamfer-off|votes-before|first-stage-before|one-leaf|numpy|same|
-                   full-sampling|sampling-before|chunks-32|one-chunk]
+                   full-sampling|sampling-before|chunks-32|chunks-128|one-chunk]
         [--extract] [--postings memory|database] [--earlier-postings memory|database]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
@@ -25,9 +25,9 @@ descriptor matching by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_ke
 while that setting runs), `same` against the default itself (with `--earlier-postings`),
 `full-sampling` against the default before the short sampling of a small pose bin
 (`FULL_SAMPLING`), `sampling-before` against that one with the fallback over the first
-1 000 (`SAMPLING_BEFORE`), and `chunks-32` and `one-chunk` against the default verifying in
-chunks of 32 candidates or in one (`CHUNKS_32`, `ONE_CHUNK`). Prints one JSON line: p50 and
-p95 (ms) of the stages after extraction
+1 000 (`SAMPLING_BEFORE`), and `chunks-32`, `chunks-128` and `one-chunk` against the default
+verifying in chunks of 32 or 128 candidates or in one (`CHUNKS_32`, `CHUNKS_128`,
+`ONE_CHUNK`). Prints one JSON line: p50 and p95 (ms) of the stages after extraction
 (`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per setting,
 their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
 query's image is also decoded and its features extracted again, timed, and each setting's
@@ -104,9 +104,10 @@ FULL_SAMPLING = replace(
 #: 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over the first
 #: 1 000.
 SAMPLING_BEFORE = replace(FULL_SAMPLING, preverify=replace(_S.preverify, fallback=1000))
-#: The default verifying in chunks of 32 candidates, and in one chunk (every match formed
-#: before the first fit).
+#: The default verifying in chunks of 32 and 128 candidates, and in one chunk (every match
+#: formed before the first fit).
 CHUNKS_32 = replace(_S, verification=replace(_S.verification, chunk=32))
+CHUNKS_128 = replace(_S, verification=replace(_S.verification, chunk=128))
 ONE_CHUNK = replace(_S, verification=replace(_S.verification, chunk=100_000))
 #: What `--against` can name, besides "chamfer-off" (the default without edges).
 AGAINST = {
@@ -117,6 +118,7 @@ AGAINST = {
     "full-sampling": FULL_SAMPLING,
     "sampling-before": SAMPLING_BEFORE,
     "chunks-32": CHUNKS_32,
+    "chunks-128": CHUNKS_128,
     "one-chunk": ONE_CHUNK,
 }
 
