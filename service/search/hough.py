@@ -320,6 +320,10 @@ def _fullest_numpy(
     return np.flatnonzero(np.any(keys == unique[peaks][vote_group][:, None], axis=1))
 
 
+#: 2⁶⁴ / φ as a signed 64-bit integer: Fibonacci hashing (Knuth, TAOCP vol. 3, §6.4).
+_FIBONACCI = np.int64(-7046029254386353131)
+
+
 @hamming_kernel.jit
 def _fullest(scale_bins, angle_bins, x_bins, y_bins, bounds, num_angle_bins):  # pragma: no cover
     """`_fullest_numpy` compiled, image by image (`bounds` `(G + 1,)`: the first vote of
@@ -359,7 +363,7 @@ def _fullest(scale_bins, angle_bins, x_bins, y_bins, bounds, num_angle_bins):  #
                     for j in range(2):
                         for k in range(2):
                             key = head + (x_bins[v, i, j] - low_x) * num_y + y_bins[v, i, k] - low_y
-                            slot = (key * np.int64(0x9E3779B97F4A7C15)) >> 40 & mask
+                            slot = (key * _FIBONACCI) >> 40 & mask
                             while table[slot] != key and table[slot] != -1:
                                 slot = (slot + 1) & mask
                             keys[n], slots[n], table[slot] = key, slot, key

@@ -14,6 +14,7 @@ from synthetic_matches import (
     verify_words,
 )
 
+from viewfinder.service.search import hamming_kernel
 from viewfinder.service.search.hough import (
     HoughOptions,
     _vote,
@@ -164,8 +165,12 @@ def _peak_of_votes(query, db, matches, size, options) -> np.ndarray:
     return np.unique(votes.match_index[in_peak // 16]).astype(np.int64)
 
 
+@pytest.mark.parametrize("kernel", ["numba", "numpy"])  # the hash table, numpy's reductions
 @pytest.mark.parametrize("options", [HoughOptions(), HoughOptions(location_bin_fraction=0.01)])
-def test_batched_pose_peaks_are_the_peaks_of_each_images_votes(options: HoughOptions) -> None:
+def test_batched_pose_peaks_are_the_peaks_of_each_images_votes(
+    options: HoughOptions, kernel: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(hamming_kernel.KERNEL_VARIABLE, kernel)
     rng = np.random.default_rng(15)
     query = np.column_stack(
         [
