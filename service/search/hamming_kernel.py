@@ -1,8 +1,9 @@
 """Compiled kernels of Hamming-embedding scoring (`hamming_scoring`): the XOR and popcount
 of every (query feature, database occurrence) pair of a word, the Hamming threshold,
-database-side and intra-image burstiness and the accumulation of the votes per posting
-and per image, in loops over the postings compiled by numba (`nogil`, so that
-verification or fan-out threads run beside them) instead of a dozen numpy passes.
+database-side and intra-image burstiness, the accumulation of the votes per posting
+and per image and the selection of the live images' votes with their geometry, in loops
+over the postings compiled by numba (`nogil`, so that verification or fan-out threads run
+beside them) instead of a dozen numpy passes.
 
 The contract is `hamming_scoring._HammingVoter`'s numpy path, exactly: the same passing
 pairs and votes, each by the same floating operations in the same order (a posting's
@@ -155,6 +156,24 @@ class CompiledPass:
         runs = (run_start, first)
         weights = (self.tables.share, self.arrays[7])
         return _image_sums(word_index, tfs, image_pks, runs, size, weights, entries)
+
+    def live_votes(
+        self,
+        votes: tuple[np.ndarray, ...],
+        alive: np.ndarray,
+        scale: np.ndarray | None,
+        query_codes: np.ndarray,
+        db_codes: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The kept pairs `votes` (of `votes` with pairs) of live images (`alive`; pks
+        past it are not), in their order: their image pks `int64`, their votes (times the
+        `scale` `(F,)` of their query feature, when given), and the angle and scale codes
+        of their query feature (`query_codes` `(F,)`) and occurrence (`db_codes`), as
+        `_HammingVoter.consistent_votes` selects them."""
+        scaled = scale is not None
+        factors = np.asarray(scale, np.float64) if scaled else np.zeros(0)
+        arrays = (votes[0], votes[1], votes[2], votes[3], self.postings[3])
+        return _live_votes(*arrays, alive, scaled, factors, query_codes, db_codes)
 
     def voted_in(
         self, votes: tuple[np.ndarray, ...], alive: np.ndarray, num_features: int
@@ -495,3 +514,25 @@ def _voted_in(posting, feature, first, image_pks, alive, num_features):
         if (not use_first or first[at]) and 0 <= pk < alive.size and alive[np.uintp(pk)]:
             counts[np.uintp(feature[at])] += 1
     return counts
+
+
+@jit
+def _live_votes(posting, vote, feature, occurrence, image_pks, alive, scaled, scale, q, db):
+    """`CompiledPass.live_votes`: one pass over the pairs, the same product per vote."""
+    n = 0
+    for i in range(posting.size):  # unsigned indices: see `_cast_run`
+        pk = np.int64(image_pks[np.uintp(posting[np.uintp(i)])])
+        n += 1 if 0 <= pk < alive.size and alive[np.uintp(pk)] else 0
+    pks, votes = np.empty(n, np.int64), np.empty(n)
+    query_codes, db_codes = np.empty(n, q.dtype), np.empty(n, db.dtype)
+    k = 0
+    for i in range(posting.size):
+        at = np.uintp(i)
+        pk = np.int64(image_pks[np.uintp(posting[at])])
+        if 0 <= pk < alive.size and alive[np.uintp(pk)]:
+            f = np.uintp(feature[at])
+            pks[k] = pk
+            votes[k] = vote[at] * scale[f] if scaled else vote[at]
+            query_codes[k], db_codes[k] = q[f], db[np.uintp(occurrence[at])]
+            k += 1
+    return pks, votes, query_codes, db_codes
