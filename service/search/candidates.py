@@ -156,9 +156,7 @@ def candidate_matches(
     geometry = reader.keypoints(pks)
     code = tree.code
     words = terms.words
-    by_codes = (
-        by_codes and code is not None and (terms.descriptors is not None or terms.codes is not None)
-    )
+    by_codes = matches_by_codes(tree, terms, by_codes)
     codes = reader.descriptor_codes(pks) if by_codes else {}
     out = {
         pk: (geometry[pk][0], tentative_matches(words, geometry[pk][1], options.matching))
@@ -171,6 +169,13 @@ def candidate_matches(
         found = code_matches(tree, terms, databases, options.descriptor_matching, side)
         out.update({pk: (geometry[pk][0], m) for pk, m in zip(coded, found, strict=True)})
     return out
+
+
+def matches_by_codes(tree: VocabularyTree, terms: QueryTerms, by_codes: bool) -> bool:
+    """Whether `candidate_matches` matches descriptor codes: asked (`by_codes`), the index
+    keeps codes and the query has descriptors or codes."""
+    has_codes = terms.descriptors is not None or terms.codes is not None
+    return by_codes and tree.code is not None and has_codes
 
 
 @dataclass(frozen=True)
@@ -213,7 +218,7 @@ def code_matches(
     here when None)."""
     code = tree.code
     assert code is not None
-    side = side or query_side(tree, terms, matching)
+    side = side if side is not None else query_side(tree, terms, matching)
     cells = tree.word_cells(matching.cell_level)
     celled = [(cells[db_words], db_codes) for db_words, db_codes in databases]
     return match_descriptors(side.cells, side.codes, celled, matching, decode_rows=code.decode_rows)

@@ -484,23 +484,23 @@ class _HammingVoter:
         """The kept pairs as votes with their geometry codes, votes of dead images and of
         pks past `alive` left out, inter-image burstiness over `population` applied as in
         `inter_image_votes`."""
+        scale = self._inter_image_scale(population) if self.options.inter_burstiness else None
+        query_codes = np.asarray(self.query_geometry)
+        db_codes = np.asarray(self.postings.geometry)
         if self.compiled is not None:  # one pending part: the compiled pass's
-            scale = self._inter_image_scale(population) if self.options.inter_burstiness else None
-            query_codes = np.asarray(self.query_geometry)
-            db_codes = np.asarray(self.postings.geometry)
             found = self.compiled.live_votes(self.pending[0], alive, scale, query_codes, db_codes)
             return GeometricVotes(*found, self.options.geometry)
         posting, vote, feature, occurrence, first = (
             np.concatenate(parts) for parts in zip(*self.pending, strict=True)
         )
         pks, live = self._live(posting, alive)
-        if self.options.inter_burstiness:
-            vote = vote * self._inter_image_scale(population)[feature]
+        if scale is not None:
+            vote = vote * scale[feature]
         return GeometricVotes(
             pks[live],
             vote[live],
-            np.asarray(self.query_geometry)[feature[live]],
-            np.asarray(self.postings.geometry)[occurrence[live]],
+            query_codes[feature[live]],
+            db_codes[occurrence[live]],
             self.options.geometry,
         )
 

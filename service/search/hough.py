@@ -236,7 +236,9 @@ def batched_pose_peaks(
     each, by the same floating operations on the concatenated matches (each vote's bins
     depend on its own match and image only); the bins of one image keep their order, so
     that ties between its fullest bins fall as in `pose_peak`. One pass of numpy calls
-    instead of one per image: the cost of a few dozen matches is mostly the calls'."""
+    instead of one per image (the cost of a few dozen matches is mostly the calls'), then
+    each image's fullest bin counted by a compiled loop (`_fullest`; by numpy reductions,
+    `_fullest_numpy`, without numba)."""
     out = [np.zeros(0, np.int64) for _ in candidates]
     matches = [np.asarray(m).reshape(-1, 2) for _, m, _ in candidates]
     sizes = np.array([len(m) for m in matches], np.int64)

@@ -22,6 +22,7 @@ from viewfinder.service.search.candidates import (
     Candidate,
     VerifyPlan,
     candidate_matches,
+    matches_by_codes,
     query_side,
     verify_candidates,
 )
@@ -177,7 +178,7 @@ class IndexView:
         sizes = dict(candidates)
         pks = list(sizes)
         side = None
-        if by_codes and self.tree.code is not None and terms.descriptors is not None:
+        if matches_by_codes(self.tree, terms, by_codes):  # the query's side once, not per chunk
             side = query_side(self.tree, terms, plan.options.descriptor_matching)
 
         def matched() -> Iterator[list[Candidate]]:
