@@ -77,8 +77,9 @@ def _vote(candidates: int, head: int, min_votes: int, fallback: int = 0) -> Prev
 _BEFORE_MA = replace(SearchOptions().preverify, min_votes=8)
 #: The fallback over the first 1 000.
 _FALLBACK_1000 = replace(SearchOptions().preverify, fallback=1000)
-#: Up to 10 000 RANSAC iterations for every candidate, whatever its fullest pose bin.
-_FULL_SAMPLING = VerificationOptions(ransac=RansacOptions(small_bin=0))
+#: Up to 10 000 RANSAC iterations for every candidate, whatever its fullest pose bin, and
+#: no short fit on the bin first.
+_FULL_SAMPLING = VerificationOptions(ransac=RansacOptions(small_bin=0, gate_bin=0))
 
 
 def _default(
@@ -238,13 +239,14 @@ VARIANTS = {
     ),
     "default-small-bin": _default(
         "the default with up to 10 000 RANSAC iterations for every candidate (also those whose "
-        "fullest pose bin holds fewer than 20 matches, sampled at most 1 000 times by default)",
+        "fullest pose bin holds fewer than 20 matches, sampled at most 1 000 times by default) "
+        "and no short fit on the bin first",
         verification=_FULL_SAMPLING,
     ),
     "sampling-before": _default(
-        "the default before the short sampling of small pose bins and the fallback over the "
-        "first 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over "
-        "the first 1 000",
+        "the default before the short sampling of small pose bins (and the short fit on them) "
+        "and the fallback over the first 2 000: up to 10 000 RANSAC iterations for every "
+        "candidate, the fallback over the first 1 000",
         preverify=_FALLBACK_1000,
         verification=_FULL_SAMPLING,
     ),
@@ -271,6 +273,11 @@ VARIANTS = {
         verification=VerificationOptions(
             descriptor_matching=DescriptorMatchingOptions(cell_level=3, query_cells=3)
         ),
+    ),
+    "default-gate": _default(
+        "the default without the short fit on a pose bin of fewer than 60 matches before the "
+        "fits on every match",
+        verification=VerificationOptions(ransac=RansacOptions(gate_bin=0)),
     ),
     "default+bin16": _default(
         "the default with RANSAC only for candidates whose fullest pose bin holds 16 matches "

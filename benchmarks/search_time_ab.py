@@ -7,7 +7,8 @@ Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
         [--against earlier|chamfer-off|votes-before|first-stage-before|one-leaf|numpy|same|
-                   full-sampling|sampling-before|chunks-32|chunks-128|one-chunk]
+                   full-sampling|sampling-before|chunks-32|chunks-128|one-chunk|gate-off|
+                   threads]
         [--extract] [--postings memory|database] [--earlier-postings memory|database]
 
 WORKDIR holds the cached query features of `viewfinder eval` or `viewfinder bench scale`
@@ -23,11 +24,15 @@ before multiple assignment (`ONE_LEAF`: each query descriptor in its own leaf, 8
 the head), `numpy` against the default with the compiled kernels off (Hamming scoring and
 descriptor matching by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_kernel`, set
 while that setting runs), `same` against the default itself (with `--earlier-postings`),
-`full-sampling` against the default before the short sampling of a small pose bin
-(`FULL_SAMPLING`), `sampling-before` against that one with the fallback over the first
-1 000 (`SAMPLING_BEFORE`), and `chunks-32`, `chunks-128` and `one-chunk` against the default
-verifying in chunks of 32 or 128 candidates or in one (`CHUNKS_32`, `CHUNKS_128`,
-`ONE_CHUNK`). Prints one JSON line: p50 and p95 (ms) of the stages after extraction
+`full-sampling` against the default before the short sampling of a small pose bin and the
+short fit on it (`FULL_SAMPLING`), `sampling-before` against that one with the fallback over
+the first 1 000 (`SAMPLING_BEFORE`), `chunks-32`, `chunks-128` and `one-chunk` against the
+default verifying in chunks of 32 or 128 candidates or in one (`CHUNKS_32`, `CHUNKS_128`,
+`ONE_CHUNK`), `gate-off` against the default without the short fit on a small pose
+bin before the fits on every match (`GATE_OFF`), and `threads` against the default verified
+by one thread per core (through a second connection, `verify_threads=0`) instead of the
+query's own. Prints one JSON line: p50 and p95 (ms) of
+the stages after extraction
 (`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per setting,
 their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
 query's image is also decoded and its features extracted again, timed, and each setting's
@@ -94,11 +99,18 @@ ONE_LEAF = replace(
     scoring=replace(_S.scoring, multiple_assignment=1),
     preverify=replace(_S.preverify, min_votes=8),
 )
-#: The default before the short sampling of candidates with a small pose bin: up to 10 000
-#: RANSAC iterations for every candidate.
+#: The default without the short fit on a small pose bin before the fits on every match.
+GATE_OFF = replace(
+    _S,
+    verification=replace(_S.verification, ransac=replace(_S.verification.ransac, gate_bin=0)),
+)
+#: The default before the short sampling of candidates with a small pose bin (and the
+#: short fit on it): up to 10 000 RANSAC iterations for every candidate.
 FULL_SAMPLING = replace(
     _S,
-    verification=replace(_S.verification, ransac=replace(_S.verification.ransac, small_bin=0)),
+    verification=replace(
+        _S.verification, ransac=replace(_S.verification.ransac, small_bin=0, gate_bin=0)
+    ),
 )
 #: The default before the short sampling of small pose bins and the fallback over the first
 #: 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over the first
@@ -120,6 +132,7 @@ AGAINST = {
     "chunks-32": CHUNKS_32,
     "chunks-128": CHUNKS_128,
     "one-chunk": ONE_CHUNK,
+    "gate-off": GATE_OFF,
 }
 
 
@@ -139,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--against",
-        choices=(*AGAINST, "chamfer-off", "numpy", "same"),
+        choices=(*AGAINST, "chamfer-off", "numpy", "same", "threads"),
         default="earlier",
         help="what the default is timed against (see the module docstring)",
     )
@@ -162,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     default = replace(_S, expand=args.expand)
     if args.against == "chamfer-off":
         earlier = replace(default, chamfer="off")
-    elif args.against in ("numpy", "same"):  # the same options, run another way
+    elif args.against in ("numpy", "same", "threads"):  # the same options, run another way
         earlier = default
     elif args.against == "earlier":  # as it ran: without query expansion
         earlier = EARLIER
@@ -181,10 +194,13 @@ def main(argv: list[str] | None = None) -> int:
             VisualIndex.open(location, resident_postings=args.postings == "memory")
         )
         index.warm()  # the inverted file loaded before the first timed query
-        other = index  # a second connection only where the postings come from elsewhere
-        if earlier_postings != args.postings:
+        other = index  # a second connection where the postings or the threads differ
+        if earlier_postings != args.postings or args.against == "threads":
+            threads = 0 if args.against == "threads" else 1  # 0: one per core
             other = stack.enter_context(
-                VisualIndex.open(location, resident_postings=earlier_postings == "memory")
+                VisualIndex.open(
+                    location, resident_postings=earlier_postings == "memory", verify_threads=threads
+                )
             )
             other.warm()
         searched = {"default": index, "earlier": other}

@@ -104,30 +104,23 @@ class DescriptorCode:
         return out
 
     def decode(self, codes: np.ndarray) -> np.ndarray:
-        """`(N, width)` codes → `(N, dims) float32` projections for matching: at 8 bits
-        the code values themselves (the common scale changes no nearest neighbour or
-        distance ratio, and integer values keep the matching arithmetic exact), at 4 bits
-        the values divided by each component's scale."""
+        """`(N, width)` codes → `(N, dims) float32` projections for matching, a new array:
+        at 8 bits the code values themselves (the common scale changes no nearest neighbour
+        or distance ratio, and integer values keep the matching arithmetic exact), at 4 bits
+        the values divided by each component's scale, decoded in one compiled pass
+        (`kernels.enabled()`) through a table of each component's 16 values, which the
+        numpy path's own float32 operations give: the same values, bit for bit."""
         codes = np.asarray(codes)
         if self.bits == 8:
             return codes.astype(np.float32)
         packed = codes.view(np.uint8).reshape(-1, self.width)
+        if kernels.enabled():
+            return _decode_nibbles(np.ascontiguousarray(packed), self._nibble_values)
         values = np.empty((packed.shape[0], self.dims), np.float32)
         values[:, 0::2] = (packed >> 4).astype(np.float32) - 8.0
         values[:, 1::2] = (packed & 15).astype(np.float32) - 8.0
         values /= np.asarray(self.scale, np.float32)
         return values
-
-    def decode_rows(self, codes: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """`decode(codes[rows])`, a new array: `(N, width)` stored codes, `(M,)` row
-        indices → `(M, dims) float32`, the 4-bit codes gathered and decoded in one compiled
-        pass (`kernels.enabled()`) through a table of each component's 16 values, which
-        `decode`'s own float32 operations give: the same values, bit for bit."""
-        rows = np.asarray(rows, np.int64)
-        if self.bits == 8 or not kernels.enabled():
-            return np.asarray(self.decode(np.asarray(codes)[rows]), np.float32)
-        packed = np.ascontiguousarray(np.asarray(codes).view(np.uint8).reshape(-1, self.width))
-        return _decode_nibbles(packed, rows, self._nibble_values)
 
     @cached_property
     def _nibble_values(self) -> np.ndarray:
@@ -191,15 +184,14 @@ def train_descriptor_code(
     return DescriptorCode(mean, components, (7.0 / extents).astype(np.float32), options.bits)
 
 
-def _decode_nibbles_loop(packed: np.ndarray, rows: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """`(M, 2 w) float32`: row `rows[i]` of `packed` `(N, w) uint8`, each byte's high then
-    low nibble looked up in its component's row of `table` `(2 w, 16) float32`."""
-    width = packed.shape[1]
-    out = np.empty((rows.size, 2 * width), np.float32)
-    for i in range(rows.size):
-        r = rows[i]
+def _decode_nibbles_loop(packed: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """`(N, 2 w) float32`: each row of `packed` `(N, w) uint8`, each byte's high then low
+    nibble looked up in its component's row of `table` `(2 w, 16) float32`."""
+    rows, width = packed.shape
+    out = np.empty((rows, 2 * width), np.float32)
+    for i in range(rows):
         for j in range(width):
-            byte = packed[r, j]
+            byte = packed[i, j]
             out[i, 2 * j] = table[2 * j, byte >> 4]
             out[i, 2 * j + 1] = table[2 * j + 1, byte & 15]
     return out

@@ -197,6 +197,18 @@ class IndexReads:
                 out.update({r.pk: ImageRecord.from_row(r) for r in conn.execute(query)})
         return out
 
+    def image_sizes(self, pks: Sequence[int]) -> dict[int, tuple[int, int]]:
+        """`(width, height)` px of the live images among `pks`: what verification needs of
+        a record, read without the rest of it."""
+        out: dict[int, tuple[int, int]] = {}
+        with self._connection() as conn:
+            for chunk in in_chunks(pks):
+                query = select(images.c.pk, images.c.width, images.c.height).where(
+                    images.c.pk.in_(chunk), images.c.deleted.is_(False)
+                )
+                out.update({pk: (width, height) for pk, width, height in conn.execute(query)})
+        return out
+
     def list_images(self, offset: int = 0, limit: int = 100) -> list[ImageRecord]:
         """Live images `offset … offset + limit` (any sizes ≥ 0) in pk order."""
         with self._connection() as conn:

@@ -221,4 +221,4 @@ def code_matches(
     side = side if side is not None else query_side(tree, terms, matching)
     cells = tree.word_cells(matching.cell_level)
     celled = [(cells[db_words], db_codes) for db_words, db_codes in databases]
-    return match_descriptors(side.cells, side.codes, celled, matching, decode_rows=code.decode_rows)
+    return match_descriptors(side.cells, side.codes, celled, matching, decode=code.decode)

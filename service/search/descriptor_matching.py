@@ -62,7 +62,7 @@ def match_descriptors(
     query_codes: np.ndarray,
     candidates: Sequence[tuple[np.ndarray, np.ndarray]],
     options: DescriptorMatchingOptions = DescriptorMatchingOptions(),
-    decode_rows: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    decode: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> list[np.ndarray]:
     """Match the query's features against each candidate image's features.
 
@@ -71,12 +71,12 @@ def match_descriptors(
     §3.3); `query_codes` `(N, d)` is the code of each query feature, as
     `DescriptorCode.decode` gives it. `candidates` holds, per database image,
     `(cells (M_j,), codes (M_j, d))` decoded likewise, or with `(M_j, w)` stored codes when
-    `decode_rows` is given. Of `options` only `ratio` is read here: `cell_level` and
+    `decode` is given. Of `options` only `ratio` is read here: `cell_level` and
     `query_cells` are applied by the caller, which chooses the cells (see
-    `viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`). `decode_rows(codes, rows)`
-    gives the decoded `(len(rows), d)` rows of `(M, w)` stored codes
-    (`DescriptorCode.decode_rows`): all candidates' codes are then gathered in cell order
-    as stored (a few bytes per feature) and decoded in that one call.
+    `viewfinder.indexer.vocabulary.VocabularyTree.assign_cells`). `decode(codes)` gives
+    `(M, w)` stored codes decoded, a new `(M, d)` array (`DescriptorCode.decode`): all
+    candidates' codes are then gathered in cell order as stored (a few bytes per feature),
+    and each cell's are decoded when it is matched, while they stay in cache.
 
     Returns, per candidate, `(K_j, 2) int32` rows `(query_index, db_index)`, one-to-one (a
     query feature found in several cells keeps its closest pair), ordered by database index.
@@ -100,16 +100,12 @@ def match_descriptors(
     # sort by cell alone keeps each cell's columns grouped by candidate.
     d_order = _stable_order(db_cells)
     q_order = _stable_order(row_cells)
-    # Rows and columns gathered once in cell order, so that each cell is a slice. The
-    # columns carry −2× their codes: a product then gives −2 q·d directly.
+    # Rows and columns gathered once in cell order, so that each cell is a slice (a cell's
+    # columns are decoded when it is matched).
     q_feature = row_feature[q_order]
     q_rows = np.asarray(query_codes, np.float32)[q_feature]
     q_sq = np.einsum("nd,nd->n", q_rows, q_rows)
-    # A new array either way (it is scaled in place below).
-    gathered = decode_rows(db_codes, d_order) if decode_rows is not None else db_codes[d_order]
-    d_cols = np.asarray(gathered, np.float32)
-    d_sq = np.einsum("nd,nd->n", d_cols, d_cols)
-    d_cols *= -2.0
+    d_stored = np.take(db_codes, d_order, axis=0)  # rows copied whole, unlike `[d_order]`
     d_owner = db_owner[d_order]
 
     q_sorted, d_sorted = row_cells[q_order], db_cells[d_order]
@@ -126,13 +122,19 @@ def match_descriptors(
     for a, b, c, e in zip(q_lo.tolist(), q_hi.tolist(), d_lo.tolist(), d_hi.tolist(), strict=True):
         if b - a < 2:  # no second neighbour: the ratio test cannot pass
             continue
+        # A new array either way, scaled in place: the columns carry −2× their codes, so
+        # that a product gives −2 q·d directly.
+        stored = d_stored[c:e]
+        block = np.asarray(decode(stored), np.float32) if decode else stored.astype(np.float32)
+        column_sq = np.einsum("nd,nd->n", block, block)
+        block *= -2.0
         if compiled:
             keep, nearest, best = _cell_pairs(
-                q_rows[a:b] @ d_cols[c:e].T, q_sq[a:b], d_sq[c:e], d_owner[c:e], ratio_sq
+                q_rows[a:b] @ block.T, q_sq[a:b], column_sq, d_owner[c:e], ratio_sq
             )
         else:
             keep, nearest, best = _cell_pairs_numpy(
-                d_cols[c:e] @ q_rows[a:b].T, q_sq[a:b], d_sq[c:e], d_owner[c:e], ratio_sq
+                block @ q_rows[a:b].T, q_sq[a:b], column_sq, d_owner[c:e], ratio_sq
             )
         found_q.append(q_feature[a + nearest])
         found_d.append(d_order[c + keep])
@@ -141,18 +143,21 @@ def match_descriptors(
         return out
     fq, fd, fdist = np.concatenate(found_q), np.concatenate(found_d), np.concatenate(found_dist)
     # A query feature searched in several cells (or tied) keeps its closest pair per candidate.
+    pair_of = db_owner[fd] * np.int64(num_query) + fq  # (candidate, query feature)
+    order = np.lexsort((fdist, pair_of))
+    fq, fd, pair_of = fq[order], fd[order], pair_of[order]
+    first = np.r_[True, pair_of[1:] != pair_of[:-1]]
+    fq, fd = fq[first], fd[first]
+    # By candidate, then by database index: the columns' order, in which each is unique.
+    order = np.argsort(fd)
+    fq, fd = fq[order], fd[order]
     owners = db_owner[fd]
-    order = np.lexsort((fdist, fq, owners))
-    fq, fd, owners = fq[order], fd[order], owners[order]
-    first = np.r_[True, (owners[1:] != owners[:-1]) | (fq[1:] != fq[:-1])]
-    fq, fd, owners = fq[first], fd[first], owners[first]
-    order = np.lexsort((db_local[fd], owners))
-    fq, fd, owners = fq[order], fd[order], owners[order]
-    bounds = np.searchsorted(owners, np.arange(len(candidates) + 1))
+    pairs = np.stack([fq, db_local[fd]], axis=1).astype(np.int32)
+    bounds = np.searchsorted(owners, np.arange(len(candidates) + 1)).tolist()
     for j in range(len(candidates)):
         s, t = bounds[j], bounds[j + 1]
         if t > s:
-            out[j] = np.stack([fq[s:t], db_local[fd[s:t]]], axis=1).astype(np.int32)
+            out[j] = pairs[s:t]
     return out
 
 

@@ -44,7 +44,7 @@ def compact_matches(db_keypoints: np.ndarray, matches: np.ndarray) -> tuple[np.n
     keypoints `(M, 4)` as the matched keypoints `(K, 4)` and matches `(K, 2)` into those:
     what an edge check needs of them, without the candidate's other keypoints."""
     matches = np.asarray(matches).reshape(-1, 2)
-    rows = np.asarray(db_keypoints)[matches[:, 1]]
+    rows = np.take(db_keypoints, matches[:, 1], axis=0)
     return rows, np.column_stack([matches[:, 0], np.arange(len(matches))])
 
 

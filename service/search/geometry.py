@@ -22,6 +22,7 @@ vocabularies and fast spatial matching", CVPR 2007.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -154,46 +155,51 @@ def is_plausible(
     h = np.asarray(query_from_db, dtype=np.float64)
     if h.shape != (3, 3) or not np.all(np.isfinite(h)) or db_width <= 0 or db_height <= 0:
         return False
-
-    points = np.array(
-        [
-            [0.0, 0.0, 1.0],
-            [db_width, 0.0, 1.0],
-            [db_width, db_height, 1.0],
-            [0.0, db_height, 1.0],
-            [0.5 * db_width, 0.5 * db_height, 1.0],
-        ]
-    )
-    mapped = points @ h.T
-    w = mapped[:, 2]
-    if not (np.all(w > 0) or np.all(w < 0)):
+    # Scalar arithmetic on five points: numpy's calls would cost a hundred times the work.
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h.tolist()
+    width, height = float(db_width), float(db_height)
+    points = ((0.0, 0.0), (width, 0.0), (width, height), (0.0, height))
+    points += ((0.5 * width, 0.5 * height),)
+    mapped = [
+        (h00 * x + h01 * y + h02, h10 * x + h11 * y + h12, h20 * x + h21 * y + h22)
+        for x, y in points
+    ]
+    w = [m[2] for m in mapped]
+    if not (all(v > 0 for v in w) or all(v < 0 for v in w)):
         return False
-    w_scale = np.abs(w).max()
-    if np.abs(w).min() <= 1e-9 * w_scale:
+    if min(abs(v) for v in w) <= 1e-9 * max(abs(v) for v in w):
         return False
-    xy = mapped[:, :2] / w[:, None]
+    xy = [(mx / mw, my / mw) for mx, my, mw in mapped]
 
     # Edge cross products: all positive for the db rectangle in the y-down frame, so any
     # other sign pattern means a fold, a self-intersection or a mirror image.
     outline = xy[:4]
-    edges = np.roll(outline, -1, axis=0) - outline
-    turns = edges[:, 0] * np.roll(edges[:, 1], -1) - edges[:, 1] * np.roll(edges[:, 0], -1)
-    if not np.all(turns > 0):
-        return False
-
-    area = 0.5 * float(
-        np.dot(outline[:, 0], np.roll(outline[:, 1], -1))
-        - np.dot(outline[:, 1], np.roll(outline[:, 0], -1))
+    edges = [
+        (outline[(i + 1) % 4][0] - x, outline[(i + 1) % 4][1] - y)
+        for i, (x, y) in enumerate(outline)
+    ]
+    for i, (ex, ey) in enumerate(edges):
+        nx, ny = edges[(i + 1) % 4]
+        if not ex * ny - ey * nx > 0:
+            return False
+    area = 0.5 * sum(
+        x * outline[(i + 1) % 4][1] - y * outline[(i + 1) % 4][0]
+        for i, (x, y) in enumerate(outline)
     )
-    area_ratio = area / (db_width * db_height)
-    if not options.min_area_ratio <= area_ratio <= options.max_area_ratio:
+    if not options.min_area_ratio <= area / (width * height) <= options.max_area_ratio:
         return False
 
-    jacobians = (h[None, :2, :2] - xy[:, :, None] * h[None, 2:3, :2]) / w[:, None, None]
-    singular = np.linalg.svd(jacobians, compute_uv=False)
-    if not np.all(singular[:, 1] > 0):
-        return False
-    return bool(np.all(singular[:, 0] <= options.max_anisotropy * singular[:, 1]))
+    for (u, v), scale in zip(xy, w, strict=True):
+        # J = (H₂ₓ₂ − p' h₃ᵀ) / w, and its singular values in closed form: with
+        # e, f, g, k the halves of J's sums and differences, σ = |(e, k)| ± |(f, g)|.
+        j00, j01 = (h00 - u * h20) / scale, (h01 - u * h21) / scale
+        j10, j11 = (h10 - v * h20) / scale, (h11 - v * h21) / scale
+        q = math.hypot(0.5 * (j00 + j11), 0.5 * (j10 - j01))
+        r = math.hypot(0.5 * (j00 - j11), 0.5 * (j10 + j01))
+        largest, smallest = q + r, abs(q - r)
+        if not (smallest > 0 and largest <= options.max_anisotropy * smallest):
+            return False
+    return True
 
 
 def refine_homography(

@@ -184,7 +184,7 @@ def _vote(
     if index.size == 0:
         empty = np.empty(0, dtype=np.int64)
         return _Votes(empty, empty, empty, np.empty((0, 2)))
-    q, d = query_kp[index], db_kp[index]
+    q, d = np.take(query_kp, index, axis=0), np.take(db_kp, index, axis=0)
     sides = np.repeat(
         np.array([[db_size[0]], [db_size[1]], [max(db_size)]], np.float64), index.size, 1
     )
@@ -244,18 +244,19 @@ def batched_pose_peaks(
     sizes = np.array([len(m) for m in matches], np.int64)
     if not sizes.sum():
         return out
-    query = np.asarray(query_keypoints, dtype=np.float64)
-    q = query[np.concatenate(matches)[:, 0]]
-    # Gathered as stored, then widened: the same float64 values as widening first.
+    # Rows gathered as stored (`np.take`: whole rows, unlike indexing), then widened: the
+    # same float64 values as widening first.
+    q = np.take(query_keypoints, np.concatenate(matches)[:, 0], axis=0).astype(np.float64)
     d = np.concatenate(
-        [np.asarray(kp)[m[:, 1]] for (kp, _, _), m in zip(candidates, matches, strict=True)]
+        [np.take(kp, m[:, 1], axis=0) for (kp, _, _), m in zip(candidates, matches, strict=True)]
     ).astype(np.float64)
     owner = np.repeat(np.arange(len(candidates)), sizes)
     local = np.arange(owner.size) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     index, s = _voting(q, d, options)
     if index.size == 0:
         return out
-    q, d, owner, local = q[index], d[index], owner[index], local[index]
+    q, d = np.take(q, index, axis=0), np.take(d, index, axis=0)
+    owner, local = owner[index], local[index]
     sides = np.array([(size[0], size[1], max(size)) for _, _, size in candidates], np.float64)
     scale_bins, angle_bins, x_bins, y_bins, _ = _pose_bins(q, d, s, *sides[owner].T, options)
     num_angle_bins = _angle_bins(options)
@@ -488,8 +489,8 @@ def verify_hough(
     num_matches = len(matches)
     if num_matches < 3:
         return Verification.none(num_matches)
-    query_kp = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0]]
-    db_kp = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1]]
+    query_kp = np.take(query_keypoints, matches[:, 0], axis=0).astype(np.float64)
+    db_kp = np.take(db_keypoints, matches[:, 1], axis=0).astype(np.float64)
     query_xy = np.ascontiguousarray(query_kp[:, :2])
     db_xy = np.ascontiguousarray(db_kp[:, :2])
 

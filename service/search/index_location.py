@@ -32,7 +32,9 @@ def open_index(
         return ShardedIndex.open(location, limits, require_vocabulary, upgrade, serving)
     if serving.cluster:
         raise ValueError(f"a cluster serves the shards of a sharded index: {location} is one index")
-    return VisualIndex.open(location, limits, require_vocabulary, upgrade, 0, resident_postings)
+    return VisualIndex.open(
+        location, limits, require_vocabulary, upgrade, resident_postings=resident_postings
+    )
 
 
 def create_index(location: str | Path, limits: DecodeOptions = DecodeOptions()) -> AnyIndex:

@@ -70,6 +70,9 @@ class SearchView(Protocol):
         """The records of the live images among `keys`, by key (`ImageRecord.pk` is the
         key)."""
 
+    def sizes(self, keys: Sequence[int]) -> dict[int, tuple[int, int]]:
+        """`(width, height)` px of the live images among `keys`, by key."""
+
     def image(self, image_id: str) -> ImageRecord | None:
         """The record of the live image `image_id` (its `pk` is its key), None if absent."""
 
@@ -157,6 +160,9 @@ class IndexView:
 
     def records(self, keys: Sequence[int]) -> dict[int, ImageRecord]:
         return self.reader.images_by_pk(list(keys), live_only=True)
+
+    def sizes(self, keys: Sequence[int]) -> dict[int, tuple[int, int]]:
+        return self.reader.image_sizes(list(keys))
 
     def image(self, image_id: str) -> ImageRecord | None:
         return self.reader.get_image(image_id)

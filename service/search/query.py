@@ -129,7 +129,8 @@ class Query:
         self.executor = executor
         self.exclude = exclude
         self.timing: dict[str, float] = {}
-        self.records: dict[int, ImageRecord] = {}  # by pk, of every candidate read
+        self.records: dict[int, ImageRecord] = {}  # by pk, of the candidates read
+        self.sizes: dict[int, tuple[int, int]] = {}  # (width, height) px, by pk
         self.found: dict[int, Verification] = {}  # by pk, every candidate verified
         self.skipped: set[int] = set()  # candidates the vote kept from full verification
         self.votes: dict[int, int] = {}  # their weakly consistent votes, by pk
@@ -178,7 +179,8 @@ class Query:
                 features.descriptors, words, scoring.multiple_assignment, scoring.assignment_ratio
             )
             extra_geometry = geometry[feature] if geometry is not None else None
-            extra_signatures = tree.signatures(features.descriptors[feature], extra_words)
+            extra_descriptors = np.take(features.descriptors, feature, axis=0)
+            extra_signatures = tree.signatures(extra_descriptors, extra_words)
         quantize_ms = (time.perf_counter() - t) * 1e3
         terms = features_terms(features, words, signatures, extra_words, extra_signatures, roi)
         terms = replace(terms, geometry=geometry, extra_geometry=extra_geometry)
@@ -243,6 +245,17 @@ class Query:
         if unread:
             self.records.update(self.view.records(unread))
 
+    def read_sizes(self, pks: np.ndarray | list[int]) -> None:
+        """Read the sizes of the live images among `pks` not known yet (from their records
+        when they are read, otherwise in one query of the sizes alone: all that
+        verification needs of a candidate)."""
+        unread = [int(pk) for pk in pks if int(pk) not in self.sizes]
+        known = [self.records[pk] for pk in unread if pk in self.records]
+        self.sizes.update({r.pk: (r.width, r.height) for r in known})
+        unread = [pk for pk in unread if pk not in self.sizes]
+        if unread:
+            self.sizes.update(self.view.sizes(unread))
+
     def _eligible(self, pk: int) -> bool:
         if pk in self.exclude:
             return False
@@ -270,12 +283,12 @@ class Query:
         """Verify the candidates `pks` (those of live images), adding their verifications
         to `found`."""
         options = self.options
-        self.read_records(pks)
-        candidates = [int(pk) for pk in pks if int(pk) in self.records]
+        self.read_sizes(pks)
+        candidates = [int(pk) for pk in pks if int(pk) in self.sizes]
         if not candidates:
             return
         by_codes = options.matching is MatchingMode.DESCRIPTORS
-        sized = [(pk, (self.records[pk].width, self.records[pk].height)) for pk in candidates]
+        sized = [(pk, self.sizes[pk]) for pk in candidates]
         pairs = MAX_INLIER_PAIRS if options.return_matches else 0
         plan = VerifyPlan(options.verify, options.verification, options.top_k, pairs)
         self.found.update(self.view.verify(self.terms, sized, by_codes, plan, self.executor))
@@ -294,24 +307,20 @@ class Query:
         plan = EdgePlan(options.edges, options.verification)
         rescue: list[int] = []
         if pool:
-            self.read_records(pool)
-            sized = [(pk, self._size(pk)) for pk in pool if pk in self.records]
+            self.read_sizes(pool)
+            sized = [(pk, self.sizes[pk]) for pk in pool if pk in self.sizes]
             peaks = self.view.pose_peaks(self.terms, sized, by_codes, plan)
             rescue = stage.fullest([pk for pk, _ in sized], peaks)
         if not confirm and not rescue:
             return
-        self.read_records(confirm)
+        self.read_sizes(confirm)
         requests = [
-            EdgeRequest(pk, self._size(pk), self.found[pk].query_from_db) for pk in confirm
-        ] + [EdgeRequest(pk, self._size(pk)) for pk in rescue]
+            EdgeRequest(pk, self.sizes[pk], self.found[pk].query_from_db) for pk in confirm
+        ] + [EdgeRequest(pk, self.sizes[pk]) for pk in rescue]
         found = self.view.check_edges(
             self.terms, stage.query_edges(), requests, by_codes, plan, self.executor
         )
         stage.add(found, confirm, rescue)
-
-    def _size(self, pk: int) -> tuple[int, int]:
-        record = self.records[pk]
-        return record.width, record.height
 
     def verified(self, pk: int) -> bool:
         """Whether candidate `pk` is verified, by its keypoints or its edges."""
@@ -393,7 +402,12 @@ class Query:
         if stage is not None:
             tiebreaks = stage.tiebreaks(candidates.pks, candidates.bow, self.found)
         order, score = order_candidates(tiebreaks, ranked, options.min_inliers, weak)
-        if not options.verified_only:  # the verified ones' records are read already
+        if options.verified_only:  # of every candidate checked: the hits are among them
+            checks = stage.checks if stage is not None else {}
+            self.read_records(
+                [pk for pk in candidates.pks.tolist() if pk in self.found or pk in checks]
+            )
+        else:
             self.read_records(candidates.pks[order[: options.top_k]])
         hits = []
         for i in order if options.verified_only else order[: options.top_k]:

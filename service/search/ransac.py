@@ -60,6 +60,17 @@ class RansacOptions:
     # off.
     small_bin: int = 20
     small_bin_iters: int = 1000
+    # A candidate whose fullest pose bin holds fewer than `gate_bin` matches is fitted on
+    # every match only when a short fit to the bin's matches alone (a homography or an
+    # affine map, each sampled at most `gate_iters` times, then polished on every match as
+    # below) keeps at least `gate_inliers` of them. A wrong image's bin is chance agreement,
+    # whose polished models keep little more than the 4 matches a homography always fits; a
+    # true one's bin is mostly inliers, and one of its two models keeps them and the inliers
+    # around them (a plane under perspective needs the homography, a bin too flat for it
+    # the affine map; docs/benchmarks.md gives the measurement). 0 turns it off.
+    gate_bin: int = 60
+    gate_iters: int = 100
+    gate_inliers: int = 6
     # Polish the model with a least-squares homography on its inliers (the result is then
     # projective even when model is "affine").
     refine: bool = True
@@ -82,6 +93,8 @@ class RansacOptions:
             raise ValueError(f"unknown model {self.model!r}; expected one of {RANSAC_MODELS}")
         if self.small_bin < 0 or self.small_bin_iters < 1:
             raise ValueError("small_bin must be non-negative and small_bin_iters positive")
+        if min(self.gate_bin, self.gate_inliers) < 0 or self.gate_iters < 1:
+            raise ValueError("gate_bin and gate_inliers must be non-negative, gate_iters positive")
 
 
 def verify_ransac(
@@ -100,7 +113,9 @@ def verify_ransac(
     `(width, height)` in pixels; `options` are the estimator settings. `fallback_seed` `(P,)`
     indexes the `matches` that the affine fallback (`RansacOptions.affine_fallback`) fits,
     e.g. the fullest Hough pose bin's; every match when None. Fewer than
-    `options.small_bin` of them cap every fit's iterations at `options.small_bin_iters`.
+    `options.small_bin` of them cap every fit's iterations at `options.small_bin_iters`;
+    fewer than `options.gate_bin` make the fits on every match wait for the bin's short fit
+    (`RansacOptions.gate_inliers`), without which the result is no model.
 
     Returns a `Verification` over the `K` matches: no model (zero inliers) when there are
     too few matches for a minimal sample (4 for a homography, 3 for an affine map), when the
@@ -113,8 +128,13 @@ def verify_ransac(
     if num_matches < MIN_SAMPLE[options.model]:
         return Verification.none(num_matches)
 
-    query_xy = np.asarray(query_keypoints, dtype=np.float64)[matches[:, 0], :2]
-    db_xy = np.asarray(db_keypoints, dtype=np.float64)[matches[:, 1], :2]
+    # Rows gathered by `np.take` (whole rows, unlike indexing), then widened.
+    query_xy = np.take(query_keypoints, matches[:, 0], axis=0)[:, :2].astype(np.float64)
+    db_xy = np.take(db_keypoints, matches[:, 1], axis=0)[:, :2].astype(np.float64)
+    if fallback_seed is not None and not _passes_gate(
+        db_xy, query_xy, np.asarray(fallback_seed, np.int64), db_size, options
+    ):
+        return Verification.none(num_matches)
     if fallback_seed is not None and np.size(fallback_seed) < options.small_bin:
         options = replace(options, max_iters=min(options.max_iters, options.small_bin_iters))
     result = _fitted(options.model, db_xy, query_xy, np.arange(num_matches), db_size, options)
@@ -132,6 +152,28 @@ def verify_ransac(
             if refit is not None and (result is None or refit.num_inliers > result.num_inliers):
                 result = refit
     return Verification.none(num_matches) if result is None else result
+
+
+def _passes_gate(
+    db_xy: np.ndarray,
+    query_xy: np.ndarray,
+    seed: np.ndarray,
+    db_size: tuple[float, float],
+    options: RansacOptions,
+) -> bool:
+    """Whether the `(K, 2)` point pairs go on to the fits on every match: their pose bin,
+    the pairs `seed` `(P,)`, holds at least `options.gate_bin` of them, or its short fits
+    (`RansacOptions.gate_inliers`) keep at least `options.gate_inliers` pairs."""
+    if seed.size >= options.gate_bin or not options.gate_inliers:
+        return True
+    short = replace(options, max_iters=min(options.max_iters, options.gate_iters))
+    for model in ("homography", "affine"):
+        if seed.size < MIN_SAMPLE[model]:
+            continue
+        fitted = _fitted(model, db_xy, query_xy, seed, db_size, short)
+        if fitted is not None and fitted.num_inliers >= options.gate_inliers:
+            return True
+    return False
 
 
 def _fitted(

@@ -233,6 +233,9 @@ class RemoteShardView:
     def records(self, keys: Sequence[int]) -> dict[int, ImageRecord]:
         return self._call("records", list(keys))
 
+    def sizes(self, keys: Sequence[int]) -> dict[int, tuple[int, int]]:
+        return self._call("sizes", list(keys))
+
     def image(self, image_id: str) -> ImageRecord | None:
         return self._call("image", image_id)
 

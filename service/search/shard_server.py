@@ -74,6 +74,7 @@ STORE_CALLS = frozenset(
 VIEW_CALLS = frozenset(
     {
         "records",
+        "sizes",
         "image",
         "image_terms",
         "keypoints",

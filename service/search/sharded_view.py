@@ -223,6 +223,9 @@ class ShardedView:
 
         return self._on_keys(keys, read)
 
+    def sizes(self, keys: Sequence[int]) -> dict[int, tuple[int, int]]:
+        return self._on_keys(keys, lambda shard, pks: self.views[shard].sizes(pks))
+
     def image(self, image_id: str) -> ImageRecord | None:
         shards = range(len(self.views)) if self.locate is None else [self.locate(image_id)]
         found = self._on_shards(shards, lambda s: self.views[s].image(image_id))

@@ -135,12 +135,16 @@ class VisualIndex(IndexFront):
         self,
         store: IndexStore,
         limits: DecodeOptions = DecodeOptions(),
-        verify_threads: int = 0,
+        verify_threads: int = 1,
         resident_postings: bool | None = None,
     ) -> None:
         """Prefer `open` and `create`. `limits` supplies the input limits (`max_pixels`,
         `min_side`) of whoever serves the index; everything else comes from the index.
-        `verify_threads` verify a query's candidates in parallel (0 = one per core).
+        `verify_threads` verify a query's candidates in parallel, 1 (the default) on the
+        query's own thread, 0 one per core: a candidate's verification is mostly short
+        numpy and OpenCV calls between which the threads wait for each other's hold on the
+        interpreter, and on 2 cores more than one thread made a query slower
+        (docs/benchmarks.md).
         `resident_postings` keeps the inverted file in memory (`ResidentPostings`, caught
         up with the index at every query) and ranks from it instead of reading postings
         from the database; None (the default) does so on PostgreSQL, where every read is
@@ -185,7 +189,7 @@ class VisualIndex(IndexFront):
         limits: DecodeOptions = DecodeOptions(),
         require_vocabulary: bool = True,
         upgrade: bool = False,
-        verify_threads: int = 0,
+        verify_threads: int = 1,
         resident_postings: bool | None = None,
     ) -> VisualIndex:
         """Open an existing index (writing nothing to it, unless `upgrade` and its schema
@@ -208,7 +212,7 @@ class VisualIndex(IndexFront):
         cls,
         location: str | Path,
         limits: DecodeOptions = DecodeOptions(),
-        verify_threads: int = 0,
+        verify_threads: int = 1,
         resident_postings: bool | None = None,
     ) -> VisualIndex:
         """Open the index at `location`, creating an empty one when there is none."""

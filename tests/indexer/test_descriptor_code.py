@@ -153,13 +153,12 @@ def test_invalid_widths_raise(kwargs):
 
 
 @pytest.mark.parametrize("bits", [4, 8])
-@pytest.mark.parametrize("kernel", ["numba", "numpy"])
-def test_rows_decode_in_one_pass_as_decode_does(descriptors, bits, kernel, monkeypatch):
-    monkeypatch.setenv(kernels.KERNEL_VARIABLE, kernel)
+def test_the_compiled_decode_gives_the_numpy_values(descriptors, bits, monkeypatch):
     code = train_descriptor_code(descriptors, DescriptorCodeOptions(dims=32, bits=bits))
-    codes = code.encode(descriptors)
-    rows = np.random.default_rng(2).integers(0, len(codes), 700)
-    decoded = code.decode_rows(codes, rows)
+    codes = code.encode(descriptors)[::-3]  # not contiguous
+    decoded = code.decode(codes)
     assert decoded.dtype == np.float32 and decoded.flags.writeable
-    np.testing.assert_array_equal(decoded, code.decode(codes[rows]))  # bit for bit
-    assert code.decode_rows(codes, rows[:0]).shape == (0, 32)
+    assert not np.shares_memory(decoded, codes)
+    monkeypatch.setenv(kernels.KERNEL_VARIABLE, "numpy")
+    np.testing.assert_array_equal(decoded, code.decode(codes))  # bit for bit
+    assert code.decode(codes[:0]).shape == (0, 32)

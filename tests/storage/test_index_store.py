@@ -77,6 +77,14 @@ def test_add_images_records_the_catalogue(store):
     )
 
 
+def test_image_sizes_are_those_of_the_live_records(store):
+    entries = [make_entry(f"s{i}", [i + 1], width=100 + i, height=50 + i) for i in range(3)]
+    pks = _add(store, entries)
+    assert store.delete_image("s1")
+    assert store.image_sizes([*pks, 10_000]) == {pks[0]: (100, 50), pks[2]: (102, 52)}
+    assert store.image_sizes([]) == {}
+
+
 def test_thumbnails_are_read_by_pk_in_one_call(store):
     entries = [
         make_entry("with", [1], thumbnail_jpeg=b"\xff\xd8one"),

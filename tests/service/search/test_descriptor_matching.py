@@ -125,7 +125,7 @@ def test_stored_codes_decoded_once_give_the_pairs_of_decoded_codes(bits: int):
         cells_q,
         query_codes,
         [(c, code.encode(d)) for c, d in zip(cells_db, db, strict=True)],
-        decode_rows=code.decode_rows,
+        decode=code.decode,
     )
     assert sum(len(m) for m in decoded) >= 50
     assert all(np.array_equal(a, b) for a, b in zip(decoded, stored, strict=True))

@@ -192,7 +192,47 @@ def test_a_small_pose_bin_caps_the_sampling_and_its_refit_still_finds_the_object
     assert capped <= 2 and uncapped == 20 and default == 20
 
 
+def test_a_small_bin_of_chance_agreement_ends_before_the_fits_on_every_match() -> None:
+    """A fifth of the matches true, but the pose bin given holds 20 false matches: their short
+    fits keep fewer than `gate_inliers` matches, so the candidate gets no model, where the
+    fits on every match (the gate off) find the object; a bin of `gate_bin` matches is not
+    gated."""
+    for seed in range(5):
+        scene = make_scene(SIMILARITY, seed, num=150, outlier_fraction=0.8)
+        args = (scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
+        chance = np.flatnonzero(~scene.is_inlier)[:20]
+        gated = verify_ransac(*args, fallback_seed=chance)
+        assert gated.num_inliers == 0 and gated.query_from_db is None
+        off = verify_ransac(*args, RansacOptions(gate_bin=0), fallback_seed=chance)
+        assert_recovers(off, scene, SIMILARITY)
+        large = verify_ransac(*args, RansacOptions(gate_bin=20), fallback_seed=chance)
+        assert large.num_inliers == off.num_inliers
+        np.testing.assert_array_equal(large.inliers, off.inliers)
+
+
+@pytest.mark.parametrize("truth", [SIMILARITY, PERSPECTIVE], ids=["similarity", "perspective"])
+def test_a_true_small_bin_passes_the_gate_with_the_result_of_no_gate(truth: np.ndarray) -> None:
+    """The fullest pose bin of a scene whose matches are a fifth true holds fewer than
+    `gate_bin` matches, most of them true: the short fits keep enough, and the result is
+    exactly that of the fits without the gate."""
+    for seed in range(10):
+        scene = make_scene(truth, seed, num=60, outlier_fraction=0.78)
+        args = (scene.query_keypoints, scene.db_keypoints, scene.matches, DB_SIZE)
+        peak = pose_peak(*args)
+        assert peak.size < RansacOptions().gate_bin
+        gated = verify_ransac(*args, fallback_seed=peak)
+        off = verify_ransac(*args, RansacOptions(gate_bin=0), fallback_seed=peak)
+        assert gated.num_inliers == off.num_inliers >= 12
+        np.testing.assert_array_equal(gated.query_from_db, off.query_from_db)
+
+
 def test_a_negative_small_bin_or_no_iteration_is_misuse() -> None:
-    for bad in ({"small_bin": -1}, {"small_bin_iters": 0}):
+    for bad in (
+        {"small_bin": -1},
+        {"small_bin_iters": 0},
+        {"gate_bin": -1},
+        {"gate_inliers": -1},
+        {"gate_iters": 0},
+    ):
         with pytest.raises(ValueError):
             RansacOptions(**bad)

@@ -131,6 +131,41 @@ def test_none_and_bad_shapes_are_rejected() -> None:
     assert not is_plausible(np.eye(3), 0, 480)
 
 
+def _plausible_by_numpy(h: np.ndarray, width: float, height: float) -> bool:
+    """`is_plausible`'s rule with numpy's matrix products and SVD, for comparison."""
+    options = PlausibilityOptions()
+    points = np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]], float)
+    mapped = np.vstack([points, [0.5 * width, 0.5 * height, 1.0]]) @ h.T
+    w = mapped[:, 2]
+    if not (np.all(w > 0) or np.all(w < 0)) or np.abs(w).min() <= 1e-9 * np.abs(w).max():
+        return False
+    xy = mapped[:, :2] / w[:, None]
+    edges = np.roll(xy[:4], -1, axis=0) - xy[:4]
+    if not np.all(np.cross(edges, np.roll(edges, -1, axis=0)) > 0):
+        return False
+    x, y = xy[:4, 0], xy[:4, 1]
+    area = 0.5 * (x @ np.roll(y, -1) - y @ np.roll(x, -1)) / (width * height)
+    if not options.min_area_ratio <= area <= options.max_area_ratio:
+        return False
+    jacobians = (h[None, :2, :2] - xy[:, :, None] * h[None, 2:3, :2]) / w[:, None, None]
+    singular = np.linalg.svd(jacobians, compute_uv=False)
+    return bool(np.all(singular[:, 1] > 0) and np.all(singular[:, 0] <= 30 * singular[:, 1]))
+
+
+def test_plausibility_decides_as_numpy_matrix_algebra_does() -> None:
+    """Random maps around real views, many of them implausible for one reason or another:
+    the scalar arithmetic decides each as numpy's products and SVD do."""
+    rng = np.random.default_rng(5)
+    decided = []
+    for spread in (0.05, 0.3, 1.0):
+        for _ in range(400):
+            h = np.eye(3) + rng.normal(0, spread, (3, 3)) * [[1, 1, 300], [1, 1, 300], [3e-3] * 3]
+            h[2, 2] = 1.0
+            decided.append(is_plausible(h, *DB_SIZE))
+            assert decided[-1] == _plausible_by_numpy(h, *DB_SIZE)
+    assert 0.2 < np.mean(decided) < 0.8
+
+
 def test_plausibility_bounds_are_options() -> None:
     half = np.diag([0.5, 0.5, 1.0])
     assert is_plausible(half, *DB_SIZE)
