@@ -7,7 +7,7 @@ Usage:
     python benchmarks/search_time_ab.py WORKDIR BENCHMARK [BENCHMARK ...] [--index LOCATION]
         [--queries N] [--verify ransac|hough] [--top-k 10] [--shortlist 100] [--expand]
         [--against earlier|chamfer-off|votes-before|first-stage-before|one-leaf|numpy|same|
-                   full-sampling|sampling-before|chunks-32|chunks-128|one-chunk|gate-off|
+                   full-sampling|sampling-before|chunks-32|chunks-64|one-chunk|gate-off|
                    threads]
         [--extract] [--postings memory|database] [--earlier-postings memory|database]
 
@@ -26,8 +26,8 @@ descriptor matching by numpy alone: the `VIEWFINDER_KERNEL=numpy` of `hamming_ke
 while that setting runs), `same` against the default itself (with `--earlier-postings`),
 `full-sampling` against the default before the short sampling of a small pose bin and the
 short fit on it (`FULL_SAMPLING`), `sampling-before` against that one with the fallback over
-the first 1 000 (`SAMPLING_BEFORE`), `chunks-32`, `chunks-128` and `one-chunk` against the
-default verifying in chunks of 32 or 128 candidates or in one (`CHUNKS_32`, `CHUNKS_128`,
+the first 1 000 (`SAMPLING_BEFORE`), `chunks-32`, `chunks-64` and `one-chunk` against the
+default verifying in chunks of 32 or 64 candidates or in one (`CHUNKS_32`, `CHUNKS_64`,
 `ONE_CHUNK`), `gate-off` against the default without the short fit on a small pose
 bin before the fits on every match (`GATE_OFF`), and `threads` against the default verified
 by one thread per core (through a second connection, `verify_threads=0`) instead of the
@@ -116,10 +116,10 @@ FULL_SAMPLING = replace(
 #: 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over the first
 #: 1 000.
 SAMPLING_BEFORE = replace(FULL_SAMPLING, preverify=replace(_S.preverify, fallback=1000))
-#: The default verifying in chunks of 32 and 128 candidates, and in one chunk (every match
+#: The default verifying in chunks of 32 and 64 candidates, and in one chunk (every match
 #: formed before the first fit).
 CHUNKS_32 = replace(_S, verification=replace(_S.verification, chunk=32))
-CHUNKS_128 = replace(_S, verification=replace(_S.verification, chunk=128))
+CHUNKS_64 = replace(_S, verification=replace(_S.verification, chunk=64))
 ONE_CHUNK = replace(_S, verification=replace(_S.verification, chunk=100_000))
 #: What `--against` can name, besides "chamfer-off" (the default without edges).
 AGAINST = {
@@ -130,7 +130,7 @@ AGAINST = {
     "full-sampling": FULL_SAMPLING,
     "sampling-before": SAMPLING_BEFORE,
     "chunks-32": CHUNKS_32,
-    "chunks-128": CHUNKS_128,
+    "chunks-64": CHUNKS_64,
     "one-chunk": ONE_CHUNK,
     "gate-off": GATE_OFF,
 }

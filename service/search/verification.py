@@ -74,11 +74,12 @@ class VerificationOptions:
     # The matches the fullest pose bin needs for RANSAC to fit a candidate, with `prefilter`
     # (0: `min_inliers`, the least a verified candidate can have); matches.
     prefilter_votes: int = 0
-    # Candidates matched at once, in bag-of-words order, while the verification threads fit
-    # the ones before (`IndexView.verify`): every chunk pays one product call per cell, so a
-    # chunk holds most of a usual shortlist, and a long one (the fallback's) is still fitted
-    # as it is matched. The results do not depend on it; candidates.
-    chunk: int = 64
+    # Candidates matched at once, in bag-of-words order (`IndexView.verify`), while the
+    # verification threads, if any, fit the ones before; the early stop's bar for a chunk
+    # comes from the chunks before it. Every chunk pays one product call per cell, so a
+    # chunk holds a usual shortlist, and a long one (the fallback's) is cut short by the
+    # bar. The top `top_k` hits do not depend on it; candidates.
+    chunk: int = 128
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.prefilter_votes < 0:
