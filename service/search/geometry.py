@@ -155,7 +155,7 @@ def is_plausible(
     h = np.asarray(query_from_db, dtype=np.float64)
     if h.shape != (3, 3) or not np.all(np.isfinite(h)) or db_width <= 0 or db_height <= 0:
         return False
-    # Scalar arithmetic on five points: numpy's calls would cost a hundred times the work.
+    # Scalar arithmetic: on five points, numpy's calls would cost far more than the work.
     (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = h.tolist()
     width, height = float(db_width), float(db_height)
     points = ((0.0, 0.0), (width, 0.0), (width, height), (0.0, height))

@@ -402,11 +402,8 @@ class Query:
         if stage is not None:
             tiebreaks = stage.tiebreaks(candidates.pks, candidates.bow, self.found)
         order, score = order_candidates(tiebreaks, ranked, options.min_inliers, weak)
-        if options.verified_only:  # of every candidate checked: the hits are among them
-            checks = stage.checks if stage is not None else {}
-            self.read_records(
-                [pk for pk in candidates.pks.tolist() if pk in self.found or pk in checks]
-            )
+        if options.verified_only:  # the hits are among the verified candidates
+            self.read_records([pk for pk in candidates.pks.tolist() if self.verified(pk)])
         else:
             self.read_records(candidates.pks[order[: options.top_k]])
         hits = []
