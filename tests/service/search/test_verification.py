@@ -141,7 +141,8 @@ def _plausible_by_numpy(h: np.ndarray, width: float, height: float) -> bool:
         return False
     xy = mapped[:, :2] / w[:, None]
     edges = np.roll(xy[:4], -1, axis=0) - xy[:4]
-    if not np.all(np.cross(edges, np.roll(edges, -1, axis=0)) > 0):
+    turns = edges[:, 0] * np.roll(edges[:, 1], -1) - edges[:, 1] * np.roll(edges[:, 0], -1)
+    if not np.all(turns > 0):
         return False
     x, y = xy[:4, 0], xy[:4, 1]
     area = 0.5 * (x @ np.roll(y, -1) - y @ np.roll(x, -1)) / (width * height)
