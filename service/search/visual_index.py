@@ -143,8 +143,8 @@ class VisualIndex(IndexFront):
         `verify_threads` verify a query's candidates in parallel, 1 (the default) on the
         query's own thread, 0 one per core: a candidate's verification is mostly short
         numpy and OpenCV calls between which the threads wait for each other's hold on the
-        interpreter, and on 2 cores more than one thread made a query slower
-        (docs/benchmarks.md).
+        interpreter, and on 2 cores one thread per core made the median query slower and
+        the slowest no faster (docs/benchmarks.md).
         `resident_postings` keeps the inverted file in memory (`ResidentPostings`, caught
         up with the index at every query) and ranks from it instead of reading postings
         from the database; None (the default) does so on PostgreSQL, where every read is
