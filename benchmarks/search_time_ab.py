@@ -31,8 +31,7 @@ default verifying in chunks of 32 or 64 candidates or in one (`CHUNKS_32`, `CHUN
 `ONE_CHUNK`), `gate-off` against the default without the short fit on a small pose
 bin before the fits on every match (`GATE_OFF`), and `threads` against the default verified
 by one thread per core (through a second connection, `verify_threads=0`) instead of the
-query's own. Prints one JSON line: p50 and p95 (ms) of
-the stages after extraction
+query's own. Prints one JSON line: p50 and p95 (ms) of the stages after extraction
 (`AFTER_EXTRACTION`: quantise + rank + preverify + verify + chamfer + expand) per setting,
 their ratio, the p50 of each stage, and the peak RSS. With `--extract`, each
 query's image is also decoded and its features extracted again, timed, and each setting's
@@ -112,9 +111,9 @@ FULL_SAMPLING = replace(
         _S.verification, ransac=replace(_S.verification.ransac, small_bin=0, gate_bin=0)
     ),
 )
-#: The default before the short sampling of small pose bins and the fallback over the first
-#: 2 000: up to 10 000 RANSAC iterations for every candidate, the fallback over the first
-#: 1 000.
+#: The default before the short sampling of small pose bins (and the short fit on them)
+#: and the fallback over the first 2 000: up to 10 000 RANSAC iterations for every
+#: candidate, the fallback over the first 1 000.
 SAMPLING_BEFORE = replace(FULL_SAMPLING, preverify=replace(_S.preverify, fallback=1000))
 #: The default verifying in chunks of 32 and 64 candidates, and in one chunk (every match
 #: formed before the first fit).
