@@ -17,6 +17,7 @@ Keypoint and transform conventions are those of `viewfinder.service.search.geome
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 
 import cv2
@@ -131,24 +132,18 @@ def verify_ransac(
     # Rows gathered by `np.take` (whole rows, unlike indexing), then widened.
     query_xy = np.take(query_keypoints, matches[:, 0], axis=0)[:, :2].astype(np.float64)
     db_xy = np.take(db_keypoints, matches[:, 1], axis=0)[:, :2].astype(np.float64)
-    if fallback_seed is not None and not _passes_gate(
-        db_xy, query_xy, np.asarray(fallback_seed, np.int64), db_size, options
-    ):
+    seed = None if fallback_seed is None else np.asarray(fallback_seed, np.int64)
+    if seed is not None and not _passes_gate(db_xy, query_xy, seed, db_size, options):
         return Verification.none(num_matches)
-    if fallback_seed is not None and np.size(fallback_seed) < options.small_bin:
+    if seed is not None and seed.size < options.small_bin:
         options = replace(options, max_iters=min(options.max_iters, options.small_bin_iters))
     result = _fitted(options.model, db_xy, query_xy, np.arange(num_matches), db_size, options)
     if options.model == "homography" and options.affine_fallback:
-        seed = (
-            np.arange(num_matches) if fallback_seed is None else np.asarray(fallback_seed, np.int64)
-        )
+        sample = np.arange(num_matches) if seed is None else seed
         # The homography failed, or kept fewer inliers than the pose bin holds matches.
-        weak = result is None or (fallback_seed is not None and result.num_inliers < seed.size)
-        refits = ("homography", "affine") if fallback_seed is not None else ("affine",)
-        for model in refits if weak else ():
-            if seed.size < MIN_SAMPLE[model]:
-                continue
-            refit = _fitted(model, db_xy, query_xy, seed, db_size, options)
+        weak = result is None or (seed is not None and result.num_inliers < sample.size)
+        refits = ("homography", "affine") if seed is not None else ("affine",)
+        for refit in _fits(refits if weak else (), db_xy, query_xy, sample, db_size, options):
             if refit is not None and (result is None or refit.num_inliers > result.num_inliers):
                 result = refit
     return Verification.none(num_matches) if result is None else result
@@ -167,13 +162,23 @@ def _passes_gate(
     if seed.size >= options.gate_bin or not options.gate_inliers:
         return True
     short = replace(options, max_iters=min(options.max_iters, options.gate_iters))
-    for model in ("homography", "affine"):
-        if seed.size < MIN_SAMPLE[model]:
-            continue
-        fitted = _fitted(model, db_xy, query_xy, seed, db_size, short)
-        if fitted is not None and fitted.num_inliers >= options.gate_inliers:
-            return True
-    return False
+    fits = _fits(("homography", "affine"), db_xy, query_xy, seed, db_size, short)
+    return any(fit is not None and fit.num_inliers >= options.gate_inliers for fit in fits)
+
+
+def _fits(
+    models: Sequence[str],
+    db_xy: np.ndarray,
+    query_xy: np.ndarray,
+    sample: np.ndarray,
+    db_size: tuple[float, float],
+    options: RansacOptions,
+) -> Iterator[Verification | None]:
+    """`_fitted` of each of `models` (in turn, as they are asked for) on the pairs
+    `sample`, of those whose minimal sample `sample` holds."""
+    for model in models:
+        if sample.size >= MIN_SAMPLE[model]:
+            yield _fitted(model, db_xy, query_xy, sample, db_size, options)
 
 
 def _fitted(
